@@ -1,0 +1,644 @@
+"""Typed, frozen, validated configuration: one dataclass per role, composed in `RunConfig`.
+
+Every field has a default and a docstring (the string literal under it); the CLI's `--help` is
+built from those docstrings (`field_doc`). Task presets are the paper's hyperparameter table
+(`PRESETS`). Derived values (the cameras a run trains on, the episode length in decisions) come
+from functions of the config and the task spec, never from mutating a config.
+
+Load a file with `load_config_file` (TOML or YAML), apply overrides with `apply_overrides`
+(dotted keys, e.g. ``agent.batch_size=32``), save with `save_config` (JSON) and reload with
+`RunConfig.from_dict`.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Literal, TypeVar, get_args, get_type_hints
+
+from mvd.envs.specs import TASKS, check_cameras, task_spec
+
+Base = Literal["sac_ae", "drq"]
+Method = Literal["mvd", "mvd_shared_only", "randomised", "single", "vib"]
+Variant = Literal["paper", "reference"]
+Similarity = Literal["cosine", "bilinear"]
+Render = Literal["fast", "paper"]
+Device = Literal["cpu", "cuda"]
+Precision = Literal["float32", "bfloat16"]
+Codec = Literal["zstd", "lz4", "none"]
+Mode = Literal["peer", "client", "router"]
+
+
+class ConfigError(ValueError):
+    """A config value is invalid. The message names the field, the value and what is allowed."""
+
+
+def _fail(field_name: str, value: object, allowed: str) -> None:
+    raise ConfigError(f"{field_name}={value!r} is invalid: allowed {allowed}")
+
+
+def _choice(field_name: str, value: object, allowed: tuple[object, ...]) -> None:
+    if value not in allowed:
+        _fail(field_name, value, "one of " + ", ".join(repr(a) for a in allowed))
+
+
+def _positive(field_name: str, value: float, *, zero_ok: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        _fail(field_name, value, "a number")
+    if value < 0 or (value == 0 and not zero_ok):
+        _fail(field_name, value, ">= 0" if zero_ok else "> 0")
+
+
+def _unit(field_name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value <= 1:
+        _fail(field_name, value, "a number in (0, 1]")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    task: str = "panda-reach"
+    """Task name: panda-reach, panda-cube-grasp, metaworld-soccer, metaworld-basketball,
+    metaworld-pick-place, metaworld-peg-insert, smoke."""
+    cameras: tuple[str, ...] = ()
+    """Cameras the run trains on, comma separated; empty = every camera of the task."""
+    image_size: int = 84
+    """Square image side in pixels, rendered straight at this size."""
+    frame_stack: int = 1
+    """Frames stacked per camera (oldest first): 1 for Panda, 3 for MetaWorld in the paper."""
+    action_repeat: int = 1
+    """Env steps per agent decision (the action applied k times, rewards summed)."""
+    proprio: bool = False
+    """Append hand xyz + gripper opening to z (the paper does on MetaWorld only)."""
+    render: Render = "fast"
+    """'fast' (low-poly Panda meshes; MuJoCo without shadows/reflections/MSAA) or 'paper' (the
+    official look: stock meshes; MuJoCo default settings at 480px, area-resized)."""
+
+    def __post_init__(self) -> None:
+        _choice("env.task", self.task, tuple(TASKS))
+        try:
+            check_cameras(self.task, self.cameras)
+        except ValueError as e:
+            raise ConfigError(f"env.cameras={','.join(self.cameras)!r} is invalid: {e}") from None
+        if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 512:
+            _fail("env.image_size", self.image_size, "an integer in [16, 512]")
+        if not isinstance(self.frame_stack, int) or not 1 <= self.frame_stack <= 16:
+            _fail("env.frame_stack", self.frame_stack, "an integer in [1, 16]")
+        if not isinstance(self.action_repeat, int) or not 1 <= self.action_repeat <= 16:
+            _fail("env.action_repeat", self.action_repeat, "an integer in [1, 16]")
+        _choice("env.render", self.render, get_args(Render))
+        if self.proprio and task_spec(self.task).proprio_dim == 0:
+            _fail("env.proprio", self.proprio, f"False for task {self.task!r} (it has no proprio)")
+
+
+@dataclass(frozen=True)
+class MVDConfig:
+    variant: Variant = "paper"
+    """'paper' (eqs. 4-5 as written) or 'reference' (what the official code does: EMA keys,
+    one random positive camera, mean over the others)."""
+    temperature: float = 0.1
+    """InfoNCE temperature τ."""
+    similarity: Similarity = "cosine"
+    """'cosine' (the paper) or 'bilinear' (the ablation, qᵀWk with a learned W)."""
+    shared_negatives: bool = True
+    """Shared loss uses other timesteps' shared keys as negatives (ablation switch)."""
+    private_negatives: bool = True
+    """Shared loss uses the N private parts as negatives (ablation switch)."""
+    weight: float = 1.0
+    """Scale of L_MVD in L = L_RL + weight * L_MVD."""
+    key_tau: float = 0.05
+    """reference variant: EMA rate of the key encoders."""
+    update_every: int = 1
+    """Updates between MVD steps: 1 for the paper (every step), 2 in the reference code."""
+
+    def __post_init__(self) -> None:
+        _choice("agent.mvd.variant", self.variant, get_args(Variant))
+        _choice("agent.mvd.similarity", self.similarity, get_args(Similarity))
+        _positive("agent.mvd.temperature", self.temperature)
+        _positive("agent.mvd.weight", self.weight, zero_ok=True)
+        _unit("agent.mvd.key_tau", self.key_tau)
+        if not isinstance(self.update_every, int) or self.update_every < 1:
+            _fail("agent.mvd.update_every", self.update_every, "an integer >= 1")
+        if not (self.shared_negatives or self.private_negatives):
+            _fail(
+                "agent.mvd.shared_negatives",
+                self.shared_negatives,
+                "True when private_negatives is False (the shared loss needs some negative)",
+            )
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    base: Base = "sac_ae"
+    """Base RL algorithm: 'sac_ae' (SAC with an image decoder) or 'drq' (augmentation)."""
+    method: Method = "mvd"
+    """'mvd', 'mvd_shared_only', 'randomised' (MVD's encoders and camera sampling without the
+    MVD loss), 'single' (one camera, one encoder), 'vib' (fused cameras, Hsu et al. 2022)."""
+    mvd: MVDConfig = field(default_factory=MVDConfig)
+    """MVD loss settings."""
+    batch_size: int = 128
+    """Transitions per update."""
+    discount: float = 0.99
+    """Discount factor γ."""
+    lr: float = 1e-3
+    """Adam learning rate of actor, critic, encoders and decoder."""
+    alpha_lr: float = 1e-4
+    """Adam learning rate of log α."""
+    alpha_betas: tuple[float, float] = (0.5, 0.999)
+    """Adam betas of log α (SAC-AE/DrQ)."""
+    init_temperature: float = 0.1
+    """Initial entropy temperature α₀."""
+    critic_tau: float = 0.01
+    """Polyak rate of the target critic."""
+    encoder_tau: float = 0.05
+    """Polyak rate of the target encoders (SAC-AE)."""
+    target_update_every: int = 2
+    """Updates between Polyak updates of the targets."""
+    actor_update_every: int = 2
+    """Updates between actor and α steps."""
+    actor_log_std_min: float = -10.0
+    """Lower bound of the actor's log-std."""
+    actor_log_std_max: float = 2.0
+    """Upper bound of the actor's log-std."""
+    hidden_dim: int = 1024
+    """Hidden units of actor and critic MLPs."""
+    feature_dim: int = 50
+    """Size of each of s and p (MVD); single-camera encoders use 2 * feature_dim."""
+    num_filters: int = 32
+    """Conv channels of the encoder."""
+    num_conv_layers: int = 4
+    """Conv layers of the encoder (first stride 2)."""
+    decoder_weight_decay: float = 1e-7
+    """SAC-AE: Adam weight decay of the decoder."""
+    decoder_latent_lambda: float = 1e-6
+    """SAC-AE: L2 penalty on the latent fed to the decoder."""
+    decoder_update_every: int = 1
+    """SAC-AE: updates between decoder steps."""
+    drq_pad: int = 4
+    """DrQ: random-shift padding in pixels."""
+    drq_k: int = 2
+    """DrQ: augmentations averaged in the target (K)."""
+    drq_m: int = 2
+    """DrQ: augmentations averaged in the Q loss (M)."""
+    vib_beta: float = 1e-4
+    """VIB: weight of the KL term."""
+    device: Device = "cpu"
+    """Torch device of the learner: 'cpu' or 'cuda'."""
+    precision: Precision = "bfloat16"
+    """Autocast dtype of the conv/linear passes: 'float32' or 'bfloat16' (AMX on this CPU)."""
+    channels_last: bool = True
+    """Keep images and convs in channels_last memory format."""
+    threads: int = 0
+    """torch intra-op threads for the learner; 0 = all cores."""
+
+    def __post_init__(self) -> None:
+        _choice("agent.base", self.base, get_args(Base))
+        _choice("agent.method", self.method, get_args(Method))
+        _choice("agent.device", self.device, get_args(Device))
+        _choice("agent.precision", self.precision, get_args(Precision))
+        for name in ("batch_size", "hidden_dim", "feature_dim", "num_filters", "num_conv_layers"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                _fail(f"agent.{name}", v, "an integer >= 1")
+        for name in ("target_update_every", "actor_update_every", "decoder_update_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                _fail(f"agent.{name}", v, "an integer >= 1")
+        for name in ("lr", "alpha_lr", "init_temperature"):
+            _positive(f"agent.{name}", getattr(self, name))
+        _unit("agent.discount", self.discount)
+        _unit("agent.critic_tau", self.critic_tau)
+        _unit("agent.encoder_tau", self.encoder_tau)
+        if self.actor_log_std_min >= self.actor_log_std_max:
+            _fail("agent.actor_log_std_min", self.actor_log_std_min, "< actor_log_std_max")
+        if not isinstance(self.drq_pad, int) or self.drq_pad < 0:
+            _fail("agent.drq_pad", self.drq_pad, "an integer >= 0")
+        for name in ("drq_k", "drq_m"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                _fail(f"agent.{name}", v, "an integer >= 1")
+        if not isinstance(self.threads, int) or self.threads < 0:
+            _fail("agent.threads", self.threads, "an integer >= 0")
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    num_actors: int = 2
+    """Actor processes (one env each)."""
+    chunk_steps: int = 10
+    """Steps per transition chunk (a chunk is also sent at episode end)."""
+    step_timeout_s: float = 60.0
+    """An env step slower than this is a hung simulator: the actor restarts its env."""
+    threads: int = 1
+    """torch threads of each actor's local policy."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.num_actors, int) or not 0 <= self.num_actors <= 256:
+            _fail("actor.num_actors", self.num_actors, "an integer in [0, 256]")
+        if not isinstance(self.chunk_steps, int) or not 1 <= self.chunk_steps <= 1000:
+            _fail("actor.chunk_steps", self.chunk_steps, "an integer in [1, 1000]")
+        _positive("actor.step_timeout_s", self.step_timeout_s)
+        if not isinstance(self.threads, int) or self.threads < 1:
+            _fail("actor.threads", self.threads, "an integer >= 1")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    init_steps: int = 1000
+    """Env steps of uniform random actions (over all actors) before updates start."""
+    replay_capacity: int = 100_000
+    """Replay buffer capacity in transitions."""
+    updates_per_step: float = 1.0
+    """Update-to-data ratio after init_steps (the paper: 1)."""
+    max_ahead: int = 200
+    """Rate limiter: actors pause when env steps run this far ahead of updates / ratio."""
+    weights_every: int = 100
+    """Updates between weight broadcasts."""
+    checkpoint_every_s: float = 300.0
+    """Seconds between checkpoints."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept on disk (the oldest are deleted)."""
+    save_replay: bool = False
+    """Also checkpoint the replay buffer (can be GBs: its size is printed first)."""
+    log_every: int = 50
+    """Updates between progress rows and TensorBoard scalars."""
+
+    def __post_init__(self) -> None:
+        for name in ("init_steps", "replay_capacity", "max_ahead", "weights_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "init_steps" else 1):
+                _fail(f"learner.{name}", v, "an integer >= " + ("0" if name == "init_steps" else "1"))
+        _positive("learner.updates_per_step", self.updates_per_step)
+        _positive("learner.checkpoint_every_s", self.checkpoint_every_s)
+        if not isinstance(self.keep_checkpoints, int) or self.keep_checkpoints < 1:
+            _fail("learner.keep_checkpoints", self.keep_checkpoints, "an integer >= 1")
+        if not isinstance(self.log_every, int) or self.log_every < 1:
+            _fail("learner.log_every", self.log_every, "an integer >= 1")
+
+
+@dataclass(frozen=True)
+class EvaluatorConfig:
+    camera_sets: tuple[str, ...] = ("all", "each")
+    """Camera sets to evaluate: 'all', 'each' (every single camera), 'subsets' (every non-empty
+    subset), 'none', or camera names joined by '+' (e.g. first_person+third_person_side)."""
+    eval_every: int = 5000
+    """Env steps of learner progress between evaluations (Panda 5k, MetaWorld 20k)."""
+    eval_episodes: int = 20
+    """Deterministic episodes per evaluation."""
+
+    def __post_init__(self) -> None:
+        if not self.camera_sets:
+            _fail("evaluator.camera_sets", self.camera_sets, "at least one entry (or 'none')")
+        if not isinstance(self.eval_every, int) or self.eval_every < 1:
+            _fail("evaluator.eval_every", self.eval_every, "an integer >= 1")
+        if not isinstance(self.eval_episodes, int) or self.eval_episodes < 1:
+            _fail("evaluator.eval_episodes", self.eval_episodes, "an integer >= 1")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    mode: Mode = "peer"
+    """Zenoh session mode: 'peer' (default, one machine needs no router), 'client', 'router'."""
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Endpoints the learner listens on."""
+    connect: tuple[str, ...] = ()
+    """Endpoints the other roles connect to (default: the learner's listen endpoints)."""
+    codec: Codec = "zstd"
+    """Frame compression on the wire: 'zstd' (level 1), 'lz4', 'none'. Always lossless."""
+    config_file: str = ""
+    """A Zenoh json5 config file (TLS, auth, routers); endpoints above are added to it."""
+
+    def __post_init__(self) -> None:
+        _choice("network.mode", self.mode, get_args(Mode))
+        _choice("network.codec", self.codec, get_args(Codec))
+        for ep in (*self.listen, *self.connect):
+            if "/" not in ep:
+                _fail("network.listen/connect", ep, "Zenoh endpoints like tcp/127.0.0.1:7447")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    run_id: str = "run"
+    """Run name: the run folder is runs/<run_id>/ and the key prefix mvd/<run_id>/."""
+    seed: int = 0
+    """Run seed; actor k uses seed + 1000 * (k + 1), evaluators seed + 10**6."""
+    total_steps: int = 250_000
+    """Env steps (over all actors) the run trains for."""
+    runs_dir: str = "runs"
+    """Folder that holds run folders."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """Environment."""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """Agent (learner's algorithm)."""
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    """Actors."""
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    """Learner process."""
+    evaluator: EvaluatorConfig = field(default_factory=EvaluatorConfig)
+    """Evaluators."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """Zenoh network."""
+
+    def __post_init__(self) -> None:
+        bad = set("*$/#?") | {" "}
+        if not self.run_id or any(ch in bad for ch in self.run_id):
+            _fail("run_id", self.run_id, "a non-empty name without '*', '$', '/', '#', '?', ' '")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            _fail("seed", self.seed, "an integer >= 0")
+        if not isinstance(self.total_steps, int) or self.total_steps < 1:
+            _fail("total_steps", self.total_steps, "an integer >= 1")
+        cams = train_cameras(self)
+        if self.agent.method == "single" and len(cams) != 1:
+            _fail("env.cameras", ",".join(cams), "exactly one camera for agent.method='single'")
+        if self.agent.method in ("mvd", "mvd_shared_only", "randomised", "vib") and len(cams) < 2:
+            _fail(
+                "agent.method",
+                self.agent.method,
+                f"'single' when training on one camera ({','.join(cams)})",
+            )
+        for cs in self.evaluator.camera_sets:
+            if cs in ("all", "each", "subsets", "none"):
+                continue
+            try:
+                sub = check_cameras(self.env.task, tuple(cs.split("+")))
+            except ValueError as e:
+                raise ConfigError(f"evaluator.camera_sets={cs!r} is invalid: {e}") from None
+            if not set(sub) <= set(cams):
+                _fail("evaluator.camera_sets", cs, f"subsets of the training cameras {cams}")
+
+    # -- serialisation -------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> RunConfig:
+        return _build(cls, data, "")
+
+
+# -- derived values (functions of the config, never stored back into it) ------------------------
+
+
+def train_cameras(cfg: RunConfig) -> tuple[str, ...]:
+    """The cameras the run trains on: `env.cameras`, or every camera of the task."""
+    return cfg.env.cameras or task_spec(cfg.env.task).cameras
+
+
+def eval_camera_sets(cfg: RunConfig) -> list[tuple[str, ...]]:
+    """The camera sets the evaluators own, expanded ('each' -> one set per camera, ...)."""
+    cams = train_cameras(cfg)
+    out: list[tuple[str, ...]] = []
+    for cs in cfg.evaluator.camera_sets:
+        if cs == "none":
+            continue
+        if cs == "all":
+            new = [cams]
+        elif cs == "each":
+            new = [(c,) for c in cams]
+        elif cs == "subsets":
+            new = [
+                tuple(c for k, c in enumerate(cams) if mask >> k & 1)
+                for mask in range(1, 2 ** len(cams))
+            ]
+        else:
+            new = [tuple(cs.split("+"))]
+        out.extend(s for s in new if s not in out)
+    return out
+
+
+def camera_set_name(cameras: tuple[str, ...], all_cameras: tuple[str, ...]) -> str:
+    """'all' for the full training set, else the cameras joined by '+'."""
+    return "all" if tuple(cameras) == tuple(all_cameras) and len(all_cameras) > 1 else "+".join(cameras)
+
+
+def decisions_per_episode(cfg: RunConfig) -> int:
+    """Agent decisions per episode after action repeat."""
+    return task_spec(cfg.env.task).episode_steps // cfg.env.action_repeat
+
+
+# -- presets: the paper's hyperparameter table ---------------------------------------------------
+
+_METAWORLD = {
+    "env": {"frame_stack": 3, "action_repeat": 1, "proprio": True},
+    "agent": {"base": "drq"},
+    "evaluator": {"eval_every": 20_000},
+    "total_steps": 2_000_000,
+}
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Panda: SAC with a decoder, 3 cameras, no frame stack, no proprio, 250k steps, eval every 5k.
+    "panda-reach": {"env": {"task": "panda-reach"}, "total_steps": 250_000},
+    "panda-cube-grasp": {"env": {"task": "panda-cube-grasp"}, "total_steps": 250_000},
+    # MetaWorld: DrQ, 2 cameras, frame stack 3, proprio. The paper's "action repeat 2" only
+    # relabelled the x-axis in the official code (reference-code.md section 7): the presets use a
+    # real action repeat of 1 and count env steps, which is what the official runs did.
+    "metaworld-soccer": {**_METAWORLD, "env": {**_METAWORLD["env"], "task": "metaworld-soccer"}},
+    "metaworld-basketball": {
+        **_METAWORLD,
+        "env": {**_METAWORLD["env"], "task": "metaworld-basketball"},
+    },
+    "metaworld-pick-place": {
+        **_METAWORLD,
+        "env": {**_METAWORLD["env"], "task": "metaworld-pick-place"},
+    },
+    "metaworld-peg-insert": {
+        **_METAWORLD,
+        "env": {**_METAWORLD["env"], "task": "metaworld-peg-insert"},
+    },
+    # Tiny everything, for tests and CI: 16-px images, small nets, short budget.
+    "smoke": {
+        "env": {"task": "smoke", "image_size": 16},
+        "agent": {
+            "batch_size": 16,
+            "hidden_dim": 32,
+            "feature_dim": 8,
+            "num_filters": 8,
+            "num_conv_layers": 2,
+            "precision": "float32",
+        },
+        "learner": {
+            "init_steps": 100,
+            "replay_capacity": 5_000,
+            "weights_every": 10,
+            "max_ahead": 50,
+            "log_every": 10,
+            "checkpoint_every_s": 30.0,
+        },
+        "evaluator": {"eval_every": 200, "eval_episodes": 2},
+        "total_steps": 400,
+    },
+}
+
+
+def preset(name: str, **overrides: Any) -> RunConfig:
+    """The config of a preset, with nested dict overrides applied (e.g. env={"image_size": 32})."""
+    if name not in PRESETS:
+        raise ConfigError(f"preset={name!r} is invalid: allowed one of {', '.join(PRESETS)}")
+    return RunConfig.from_dict(_merge(PRESETS[name], overrides))
+
+
+# -- files and overrides -----------------------------------------------------------------------
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a TOML (.toml) or YAML (.yaml/.yml) or JSON file into a nested dict."""
+    p = Path(path)
+    text = p.read_text()
+    if p.suffix == ".toml":
+        return tomllib.loads(text)
+    if p.suffix in (".yaml", ".yml"):
+        import yaml
+
+        data = yaml.safe_load(text) or {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {p} must hold a mapping at the top level")
+        return data
+    if p.suffix == ".json":
+        data = json.loads(text)
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {p} must hold a mapping at the top level")
+        return data
+    raise ConfigError(f"config file {p}: allowed suffixes .toml, .yaml, .yml, .json")
+
+
+def apply_overrides(cfg: RunConfig, overrides: Mapping[str, Any]) -> RunConfig:
+    """Apply dotted-key overrides (``{"agent.mvd.variant": "reference"}``) to a config.
+
+    String values are parsed to the field's type ("32" -> 32, "a,b" -> ("a", "b")).
+    """
+    data = cfg.to_dict()
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node: dict[str, Any] = data
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise ConfigError(f"{key}: unknown config section {part!r}")
+            node = node[part]
+        if parts[-1] not in node or isinstance(node[parts[-1]], dict):
+            known = ", ".join(k for k, v in node.items() if not isinstance(v, dict))
+            raise ConfigError(f"{key}: unknown config field; known fields here: {known}")
+        node[parts[-1]] = value
+    return RunConfig.from_dict(data)
+
+
+def save_config(cfg: RunConfig, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
+
+
+def field_doc(cls: type, name: str) -> str:
+    """The docstring written under a dataclass field (used for --help)."""
+    return _field_docs(cls).get(name, "")
+
+
+def _field_docs(cls: type) -> dict[str, str]:
+    import inspect
+
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for prev, node in zip(body, body[1:], strict=False):
+        if (
+            isinstance(prev, ast.AnnAssign)
+            and isinstance(prev.target, ast.Name)
+            and isinstance(node, ast.Expr)
+            and isinstance(node.value, ast.Constant)
+            and isinstance(node.value.value, str)
+        ):
+            docs[prev.target.id] = " ".join(node.value.value.split())
+    return docs
+
+
+T = TypeVar("T")
+
+
+def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _build(cls: type[T], data: Mapping[str, Any], prefix: str) -> T:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'} must be a mapping, got {data!r}")
+    hints = get_type_hints(cls)
+    names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(
+            f"unknown config field(s) {', '.join(prefix + u for u in sorted(unknown))}; "
+            f"known: {', '.join(sorted(names))}"
+        )
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        kwargs[name] = _coerce(hints[name], value, prefix + name)
+    return cls(**kwargs)
+
+
+def _coerce(tp: Any, value: Any, name: str) -> Any:
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        return _build(tp, value, name + ".")  # type: ignore[arg-type]
+    origin = getattr(tp, "__origin__", None)
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in (s.strip() for s in value.split(",")) if v]
+        if not isinstance(value, list | tuple):
+            _fail(name, value, "a list")
+        args = get_args(tp)
+        elem = args[0] if args else str
+        return tuple(_coerce(elem, v, name) for v in value)
+    if tp is bool:
+        if isinstance(value, str):
+            low = value.lower()
+            if low in ("true", "1", "yes", "on"):
+                return True
+            if low in ("false", "0", "no", "off"):
+                return False
+            _fail(name, value, "true or false")
+        return value
+    if tp is int and isinstance(value, str):
+        try:
+            return int(value.replace("_", ""))
+        except ValueError:
+            _fail(name, value, "an integer")
+    if tp is float:
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                _fail(name, value, "a number")
+        if isinstance(value, int) and not isinstance(value, bool):
+            return float(value)
+    return value
+
+
+__all__ = [
+    "PRESETS",
+    "ActorConfig",
+    "AgentConfig",
+    "ConfigError",
+    "EnvConfig",
+    "EvaluatorConfig",
+    "LearnerConfig",
+    "MVDConfig",
+    "NetworkConfig",
+    "RunConfig",
+    "apply_overrides",
+    "camera_set_name",
+    "decisions_per_episode",
+    "eval_camera_sets",
+    "field_doc",
+    "load_config_file",
+    "preset",
+    "replace",
+    "save_config",
+    "train_cameras",
+]
