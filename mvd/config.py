@@ -477,7 +477,7 @@ def preset(name: str, **overrides: Any) -> RunConfig:
     """The config of a preset, with nested dict overrides applied (e.g. env={"image_size": 32})."""
     if name not in PRESETS:
         raise ConfigError(f"preset={name!r} is invalid: allowed one of {', '.join(PRESETS)}")
-    return RunConfig.from_dict(_merge(PRESETS[name], overrides))
+    return RunConfig.from_dict(merge_dicts(PRESETS[name], overrides))
 
 
 # -- files and overrides -----------------------------------------------------------------------
@@ -554,11 +554,11 @@ def _field_docs(cls: type) -> dict[str, str]:
 T = TypeVar("T")
 
 
-def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+def merge_dicts(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in over.items():
         if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = _merge(out[k], v)
+            out[k] = merge_dicts(out[k], v)
         else:
             out[k] = v
     return out

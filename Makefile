@@ -1,0 +1,40 @@
+# Two targets do all the set-up on a fresh machine, idempotently: `make demo` and `make test`.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# glibc maps and unmaps every >32 MB activation on each op without these (feasibility.md §5).
+export MALLOC_MMAP_MAX_ := 0
+export MALLOC_TRIM_THRESHOLD_ := 100000000000
+
+.PHONY: demo test test-slow install check-render lint
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+
+# torch first and pinned to the local CPU build: any other spec pulls a multi-GB CUDA build.
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev,analysis]'
+	touch $(STAMP)
+
+install: $(STAMP) check-render
+
+# MuJoCo renders headless through EGL (Mesa llvmpipe on a CPU machine).
+check-render: $(STAMP)
+	@MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -c "import mujoco; c = mujoco.GLContext(16, 16); c.make_current(); c.free()" 2>/dev/null \
+	  || { echo "headless rendering failed: install Mesa EGL with 'apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri' (or set MUJOCO_GL=osmesa after 'apt-get install -y libosmesa6')"; exit 1; }
+
+demo: install
+	$(BIN)/mvd-cluster up --actors 2 --preset panda-reach --run demo --steps 3000 --init-steps 500 --eval-every 1000 --eval-episodes 3 --set agent.batch_size=32
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy protocol/ mvd/
+
+test: install lint
+	$(BIN)/pytest -q -m "not slow"
+
+test-slow: install
+	$(BIN)/pytest -q -m slow

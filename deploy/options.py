@@ -1,0 +1,155 @@
+"""CLI options that map one-to-one onto config fields, and the function that builds a RunConfig.
+
+The CLI adds no logic: every option here is a dotted config field (`OPTION_FIELDS`), its help
+text is that field's docstring, and its value is validated by the config's `__post_init__`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from mvd.config import (
+    PRESETS,
+    ActorConfig,
+    AgentConfig,
+    ConfigError,
+    EnvConfig,
+    EvaluatorConfig,
+    LearnerConfig,
+    MVDConfig,
+    NetworkConfig,
+    RunConfig,
+    merge_dicts,
+    apply_overrides,
+    field_doc,
+    load_config_file,
+)
+
+_SECTIONS: dict[str, type] = {
+    "": RunConfig,
+    "env": EnvConfig,
+    "agent": AgentConfig,
+    "agent.mvd": MVDConfig,
+    "actor": ActorConfig,
+    "learner": LearnerConfig,
+    "evaluator": EvaluatorConfig,
+    "network": NetworkConfig,
+}
+
+
+def doc(dotted: str) -> str:
+    """The docstring of a dotted config field, for --help."""
+    section, _, name = dotted.rpartition(".")
+    return field_doc(_SECTIONS[section], name)
+
+
+# option name (the python parameter) -> dotted config field
+OPTION_FIELDS = {
+    "run": "run_id",
+    "seed": "seed",
+    "steps": "total_steps",
+    "runs_dir": "runs_dir",
+    "task": "env.task",
+    "cameras": "env.cameras",
+    "image_size": "env.image_size",
+    "render": "env.render",
+    "method": "agent.method",
+    "base": "agent.base",
+    "variant": "agent.mvd.variant",
+    "batch_size": "agent.batch_size",
+    "device": "agent.device",
+    "precision": "agent.precision",
+    "actors": "actor.num_actors",
+    "init_steps": "learner.init_steps",
+    "utd": "learner.updates_per_step",
+    "evaluators": "evaluator.camera_sets",
+    "eval_every": "evaluator.eval_every",
+    "eval_episodes": "evaluator.eval_episodes",
+    "mode": "network.mode",
+    "listen": "network.listen",
+    "connect": "network.connect",
+    "codec": "network.codec",
+}
+
+PresetOpt = Annotated[
+    str,
+    typer.Option(
+        "--preset", help="Task preset (the paper's hyperparameters): " + ", ".join(PRESETS) + "."
+    ),
+]
+ConfigOpt = Annotated[
+    Path | None, typer.Option("--config", help="TOML/YAML/JSON file merged over the preset.")
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="Override any config field: --set agent.mvd.variant=reference."),
+]
+
+
+def _opt(name: str, tp: Any) -> Any:
+    flag = "--" + name.replace("_", "-")
+    return Annotated[tp | None, typer.Option(flag, help=doc(OPTION_FIELDS[name]), show_default=False)]
+
+
+RunOpt = _opt("run", str)
+SeedOpt = _opt("seed", int)
+StepsOpt = _opt("steps", int)
+RunsDirOpt = _opt("runs_dir", str)
+TaskOpt = _opt("task", str)
+CamerasOpt = _opt("cameras", str)
+ImageSizeOpt = _opt("image_size", int)
+RenderOpt = _opt("render", str)
+MethodOpt = _opt("method", str)
+BaseOpt = _opt("base", str)
+VariantOpt = _opt("variant", str)
+BatchSizeOpt = _opt("batch_size", int)
+DeviceOpt = _opt("device", str)
+PrecisionOpt = _opt("precision", str)
+ActorsOpt = _opt("actors", int)
+InitStepsOpt = _opt("init_steps", int)
+UtdOpt = _opt("utd", float)
+EvaluatorsOpt = _opt("evaluators", str)
+EvalEveryOpt = _opt("eval_every", int)
+EvalEpisodesOpt = _opt("eval_episodes", int)
+ModeOpt = _opt("mode", str)
+ListenOpt = _opt("listen", str)
+ConnectOpt = _opt("connect", str)
+CodecOpt = _opt("codec", str)
+
+
+def build_config(
+    preset: str,
+    config_file: Path | None = None,
+    sets: list[str] | None = None,
+    **named: Any,
+) -> RunConfig:
+    """Preset, then the config file, then --set overrides, then named options (None = unset)."""
+    if preset not in PRESETS:
+        raise ConfigError(f"--preset={preset!r} is invalid: allowed one of {', '.join(PRESETS)}")
+    data: dict[str, Any] = PRESETS[preset]
+    if config_file is not None:
+        if not config_file.exists():
+            raise ConfigError(f"--config={str(config_file)!r} is invalid: no such file")
+        data = merge_dicts(data, load_config_file(config_file))
+    cfg = RunConfig.from_dict(data)
+    overrides: dict[str, Any] = {}
+    for item in sets or []:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ConfigError(f"--set={item!r} is invalid: allowed KEY=VALUE, e.g. agent.lr=3e-4")
+        overrides[key.strip()] = value.strip()
+    for name, value in named.items():
+        if value is not None:
+            overrides[OPTION_FIELDS[name]] = value
+    return apply_overrides(cfg, overrides) if overrides else cfg
+
+
+def name_options(message: str) -> str:
+    """Name the CLI option in a config error: 'agent.method=...' -> '--method (agent.method)=...'."""
+    for option, dotted in OPTION_FIELDS.items():
+        if message.startswith(dotted + "="):
+            return f"--{option.replace('_', '-')} ({dotted})" + message[len(dotted) :]
+    return message

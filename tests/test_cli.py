@@ -1,0 +1,60 @@
+"""The CLI as a user runs it: real subprocesses of the installed console script."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXE = Path(sys.executable).with_name("mvd-cluster")
+SUBCOMMANDS = ["up", "learner", "actor", "evaluate", "serial", "status", "plot", "presets", "envs"]
+
+
+def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_top_level_help_lists_the_subcommands() -> None:
+    out = run("--help")
+    assert out.returncode == 0
+    for cmd in SUBCOMMANDS:
+        assert cmd in out.stdout
+
+
+@pytest.mark.parametrize("cmd", SUBCOMMANDS)
+def test_every_subcommand_has_help(cmd: str) -> None:
+    out = run(cmd, "--help")
+    assert out.returncode == 0, out.stderr
+    assert "Usage" in out.stdout
+
+
+def test_help_text_comes_from_the_config_docstrings() -> None:
+    out = run("up", "--help")
+    assert "Actor processes (one env each)" in out.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "option"),
+    [
+        (["up", "--method", "nope"], "--method"),
+        (["up", "--actors", "many"], "--actors"),
+        (["up", "--preset", "atari"], "--preset"),
+        (["serial", "--cameras", "bogus"], "--cameras"),
+        (["up", "--set", "agent.lr=-1"], "agent.lr"),
+    ],
+)
+def test_bad_values_exit_2_with_one_line(args: list[str], option: str) -> None:
+    out = run(*args)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, out.stderr
+    assert option in lines[0] and "Traceback" not in out.stderr
+
+
+def test_presets_prints_key_values() -> None:
+    out = run("presets")
+    assert out.returncode == 0
+    for text in ("panda-reach", "metaworld-soccer", "third_person_front", "250,000", "drq"):
+        assert text in out.stdout
