@@ -36,7 +36,7 @@ class _OneLineErrors(typer.Typer):
             where = f"{e.ctx.command_path}: " if getattr(e, "ctx", None) else ""
             err.print(f"error: {where}{e.format_message()}", markup=False)
             sys.exit(e.exit_code)
-        except click_exc.Abort:
+        except typer.Abort:
             sys.exit(130)
         sys.exit(rv if isinstance(rv, int) else 0)
 
@@ -140,9 +140,10 @@ def up(
     runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
+    no_live: Annotated[bool, typer.Option("--no-live", help="No live table (logs only).")] = False,
 ) -> None:
     """Launch a whole cluster on this machine: learner, N actors, evaluators per camera set."""
-    _resolve(
+    cfg = _resolve(
         preset_name,
         config_file,
         sets,
@@ -163,7 +164,9 @@ def up(
         listen=listen,
         runs_dir=runs_dir,
     )
-    not_implemented("up", 6)
+    from deploy.supervisor import Supervisor
+
+    raise typer.Exit(Supervisor(cfg).run(live=not no_live))
 
 
 @app.command()
@@ -179,7 +182,7 @@ def learner(
     sets: o.SetOpt = None,
 ) -> None:
     """Run the learner role alone (multi-host use)."""
-    _resolve(
+    cfg = _resolve(
         preset_name,
         config_file,
         sets,
@@ -189,7 +192,15 @@ def learner(
         mode=mode,
         device=device,
     )
-    not_implemented("learner", 6)
+    from learner.process import open_transport, setup_logging, stop_on_signals
+    from learner.worker import run_learner
+
+    setup_logging("learner")
+    transport = open_transport(cfg.network, "learner")
+    try:
+        run_learner(cfg, transport, stop_on_signals())
+    finally:
+        transport.close()
 
 
 @app.command()
@@ -204,8 +215,16 @@ def actor(
     sets: o.SetOpt = None,
 ) -> None:
     """Run one actor role alone (multi-host use)."""
-    _resolve(preset_name, config_file, sets, run=run, connect=connect, mode=mode)
-    not_implemented("actor", 6)
+    cfg = _resolve(preset_name, config_file, sets, run=run, connect=connect, mode=mode)
+    from actors.worker import run_actor
+    from learner.process import open_transport, setup_logging, stop_on_signals
+
+    setup_logging(f"actor{index}")
+    transport = open_transport(cfg.network, "actor")
+    try:
+        run_actor(cfg, index, transport, stop_on_signals())
+    finally:
+        transport.close()
 
 
 @app.command()
@@ -223,8 +242,36 @@ def evaluate(
     sets: o.SetOpt = None,
 ) -> None:
     """Join a running cluster, fetch the latest weights and evaluate a camera set."""
-    _resolve(preset_name, config_file, sets, run=run, connect=connect, eval_episodes=eval_episodes)
-    not_implemented("evaluate", 6)
+    cfg = _resolve(
+        preset_name, config_file, sets, run=run, connect=connect, eval_episodes=eval_episodes
+    )
+    saved = Path(cfg.runs_dir) / cfg.run_id / "config.json"
+    if saved.exists() and config_file is None:  # the run's own config (networks, task)
+        from mvd.config import apply_overrides, load_config_file
+
+        cfg = apply_overrides(
+            RunConfig.from_dict(load_config_file(saved)),
+            {k: v for k, v in {"network.connect": connect,
+                               "evaluator.eval_episodes": eval_episodes}.items() if v},
+        )  # fmt: skip
+    cams = tuple(c for c in (cameras or "").split(",") if c) or train_cameras(cfg)
+    from actors.worker import run_evaluator
+    from learner.process import open_transport, setup_logging, stop_on_signals
+
+    setup_logging("evaluate")
+    transport = open_transport(cfg.network, "evaluator")
+    try:
+        results = run_evaluator(cfg, cams, transport, stop_on_signals(), follow=follow)
+    finally:
+        transport.close()
+    for r in results:
+        print(
+            f"{r.camera_set}: env step {r.env_step}, policy {r.policy_version}, "
+            f"success {r.success_rate:.2f}, return {r.mean_return:.2f} ({r.episodes} episodes)"
+        )
+    if not results:
+        err.print("no evaluation ran: no weights or progress received from the learner")
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -245,7 +292,7 @@ def serial(
     sets: o.SetOpt = None,
 ) -> None:
     """Train and evaluate in one process, deterministically for a seed (the debugging story)."""
-    _resolve(
+    cfg = _resolve(
         preset_name,
         config_file,
         sets,
@@ -260,7 +307,9 @@ def serial(
         eval_episodes=eval_episodes,
         runs_dir=runs_dir,
     )
-    not_implemented("serial", 5)
+    from deploy.serial import run_serial
+
+    run_serial(cfg)
 
 
 @app.command()

@@ -301,8 +301,11 @@ class EvaluatorConfig:
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    mode: Mode = "peer"
-    """Zenoh session mode: 'peer' (default, one machine needs no router), 'client', 'router'."""
+    learner_mode: Mode = "router"
+    """Zenoh mode of the learner's session: 'router' (default: it routes for everyone else on
+    one machine, so no separate router is needed), or 'peer'/'client' behind a real router."""
+    mode: Mode = "client"
+    """Zenoh mode of every other role: 'client' (connects to the learner or a router)."""
     listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     """Endpoints the learner listens on."""
     connect: tuple[str, ...] = ()
@@ -314,6 +317,7 @@ class NetworkConfig:
 
     def __post_init__(self) -> None:
         _choice("network.mode", self.mode, get_args(Mode))
+        _choice("network.learner_mode", self.learner_mode, get_args(Mode))
         _choice("network.codec", self.codec, get_args(Codec))
         for ep in (*self.listen, *self.connect):
             if "/" not in ep:
@@ -458,6 +462,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_filters": 8,
             "num_conv_layers": 2,
             "precision": "float32",
+            "threads": 1,  # tiny tensors: one thread beats two
         },
         "learner": {
             "init_steps": 100,

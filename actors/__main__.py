@@ -1,0 +1,35 @@
+"""`python -m actors actor|evaluator --config runs/RUN/config.json ...`: role processes."""
+
+from __future__ import annotations
+
+import argparse
+
+from actors.worker import run_actor, run_evaluator
+from learner.process import open_transport, setup_logging, stop_on_signals
+from mvd.config import RunConfig, load_config_file
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m actors")
+    ap.add_argument("role", choices=("actor", "evaluator"))
+    ap.add_argument("--config", required=True, help="resolved RunConfig JSON")
+    ap.add_argument("--index", type=int, default=0, help="actor index")
+    ap.add_argument("--cameras", default="", help="evaluator: cameras, comma separated")
+    args = ap.parse_args(argv)
+    cfg = RunConfig.from_dict(load_config_file(args.config))
+    cams = tuple(c for c in args.cameras.split(",") if c)
+    setup_logging(f"actor{args.index}" if args.role == "actor" else f"eval-{'+'.join(cams)}")
+    stop = stop_on_signals()
+    transport = open_transport(cfg.network, args.role)
+    try:
+        if args.role == "actor":
+            run_actor(cfg, args.index, transport, stop)
+        else:
+            run_evaluator(cfg, cams, transport, stop)
+    finally:
+        transport.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,178 @@
+"""The actor: one env, a local copy of the policy, transitions out in chunks.
+
+`Actor` is the loop body without a network: `step()` advances the env by one decision and
+returns a `TransitionChunk` when one is complete (every `chunk_steps` steps and at episode end).
+`actors.worker` (or the serial runner) feeds it `Weights` and `Progress` and ships the chunks.
+
+    actor = Actor(cfg, index=0)
+    while not progress.done:
+        actor.on_weights(w)  /  actor.on_progress(p)       # whenever they arrive
+        if actor.paused(): wait
+        else: chunk = actor.step(); if chunk: publish(chunk)
+
+Actions: uniform random for the run's first `init_steps` env steps (counted over all actors from
+the learner's progress plus the steps this actor took since), then the newest policy it holds,
+sampled stochastically (SAC exploration). Each chunk is stamped with the policy version that
+chose its actions (the oldest one, if weights changed mid-chunk).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from mvd.agents import Policy
+from mvd.config import RunConfig
+from mvd.envs import make_from_config, obs_spec
+from protocol.messages import Progress, TransitionChunk, Weights
+
+
+def actor_seed(cfg: RunConfig, index: int) -> int:
+    return cfg.seed + 1000 * (index + 1)
+
+
+def actor_id(index: int) -> str:
+    return f"actor{index}"
+
+
+class Actor:
+    def __init__(self, cfg: RunConfig, index: int) -> None:
+        self.cfg = cfg
+        self.index = index
+        self.name = actor_id(index)
+        self.seed = actor_seed(cfg, index)
+        self.env = make_from_config(cfg.env, seed=self.seed)
+        self.spec = obs_spec(self.env)
+        self.cameras = self.spec.cameras
+        self.policy = Policy(cfg.agent, self.spec, seed=self.seed)
+        self.policy_version = 0
+        """0 until the first weights arrive (the learner's first broadcast is version 1)."""
+        self.rng = np.random.default_rng(self.seed)
+        self.env.action_space.seed(self.seed)
+        self.progress: Progress | None = None
+        self.steps_since_progress = 0
+        self.env_steps = 0
+        self.episodes = 0
+        self.seq = 0
+        self.episode_returns: list[float] = []
+        self._episode_return = 0.0
+        self._start_episode()
+
+    # -- inputs ------------------------------------------------------------------------------
+    def on_weights(self, w: Weights) -> None:
+        if w.policy_version <= self.policy_version:
+            return
+        self.policy.load_tensors(w.tensors)
+        self.policy_version = w.policy_version
+
+    def on_progress(self, p: Progress) -> None:
+        if self.progress is None or p.seq > self.progress.seq or p.env_steps >= self.progress.env_steps:
+            self.progress = p
+            self.steps_since_progress = 0
+
+    # -- decisions ---------------------------------------------------------------------------
+    def run_env_steps(self) -> int:
+        """Our best estimate of the run's env steps so far."""
+        known = self.progress.env_steps if self.progress else 0
+        return known + self.steps_since_progress
+
+    def random_phase(self) -> bool:
+        return self.run_env_steps() < self.cfg.learner.init_steps or self.policy_version == 0
+
+    def paused(self) -> bool:
+        """Rate limiter: the run is too far ahead of the learner (or the budget is spent)."""
+        p = self.progress
+        if p is None:
+            return False
+        if p.done:
+            return True
+        return self.run_env_steps() >= p.allowed_env_steps
+
+    def waiting_for_weights(self) -> bool:
+        """After init_steps an actor waits for its first weights, never afterwards."""
+        return self.policy_version == 0 and self.run_env_steps() >= self.cfg.learner.init_steps
+
+    # -- the loop body -----------------------------------------------------------------------
+    def _start_episode(self) -> None:
+        seed = int(self.rng.integers(2**31 - 1))
+        self.obs, self.info = self.env.reset(seed=seed)
+        self.episode_id = self.index * 10**9 + self.episodes
+        self.episode_step = 0
+        self._episode_return = 0.0
+        self._new_chunk(include_first_frame=True)
+
+    def _new_chunk(self, *, include_first_frame: bool) -> None:
+        self._frames: dict[str, list[np.ndarray]] = {c: [] for c in self.cameras}
+        self._proprio: list[np.ndarray] = []
+        self._actions: list[np.ndarray] = []
+        self._rewards: list[float] = []
+        self._terminated: list[bool] = []
+        self._truncated: list[bool] = []
+        self._success: list[bool] = []
+        self._chunk_version = self.policy_version
+        self._chunk_first_step = self.episode_step
+        if include_first_frame:
+            self._record_obs(self.obs)
+
+    def _record_obs(self, obs: dict[str, Any]) -> None:
+        for c in self.cameras:
+            self._frames[c].append(obs[c][-3:])  # the newest frame of the stack
+        if "proprio" in obs:
+            self._proprio.append(np.asarray(obs["proprio"], dtype=np.float32))
+
+    def act(self) -> np.ndarray:
+        if self.random_phase():
+            return self.env.action_space.sample().astype(np.float32)
+        with torch.no_grad():
+            return self.policy.act(self.obs, self.obs.get("proprio"), deterministic=False)
+
+    def step(self) -> TransitionChunk | None:
+        action = self.act()
+        if not self._actions:
+            self._chunk_version = self.policy_version
+        next_obs, reward, terminated, truncated, info = self.env.step(action)
+        self._actions.append(np.asarray(action, dtype=np.float32))
+        self._rewards.append(float(reward))
+        self._terminated.append(bool(terminated))
+        self._truncated.append(bool(truncated))
+        self._success.append(bool(info.get("is_success", False)))
+        self._record_obs(next_obs)
+        self._episode_return += float(reward)
+        self.obs, self.info = next_obs, info
+        self.episode_step += 1
+        self.env_steps += 1
+        self.steps_since_progress += 1
+        episode_over = terminated or truncated
+        if not episode_over and len(self._actions) < self.cfg.actor.chunk_steps:
+            return None
+        chunk = self._chunk()
+        if episode_over:
+            self.episodes += 1
+            self.episode_returns.append(self._episode_return)
+            self._start_episode()
+        else:
+            self._new_chunk(include_first_frame=False)
+        return chunk
+
+    def _chunk(self) -> TransitionChunk:
+        self.seq += 1
+        return TransitionChunk(
+            run_id=self.cfg.run_id,
+            sender=self.name,
+            seq=self.seq,
+            policy_version=self._chunk_version,
+            episode_id=self.episode_id,
+            first_step=self._chunk_first_step,
+            frames={c: np.stack(v) for c, v in self._frames.items()},
+            actions=np.stack(self._actions),
+            rewards=np.asarray(self._rewards, dtype=np.float32),
+            terminated=np.asarray(self._terminated, dtype=bool),
+            truncated=np.asarray(self._truncated, dtype=bool),
+            success=np.asarray(self._success, dtype=bool),
+            proprio=np.stack(self._proprio) if self._proprio else None,
+        )
+
+    def close(self) -> None:
+        self.env.close()

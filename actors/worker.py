@@ -1,0 +1,165 @@
+"""Actor and evaluator processes: thin shells around `Actor` and `Evaluator`.
+
+Each owns its transport: it subscribes to weights and progress, fetches the latest weights from
+the learner's queryable on start (a late joiner acts at once), publishes its chunks or results,
+holds a liveliness token and heartbeats once a second.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from typing import Any
+
+import torch
+
+from actors.actor import Actor
+from actors.evaluator import Evaluator, eval_row
+from mvd.config import RunConfig, train_cameras
+from mvd.runlog import EVAL_COLUMNS, CsvLog, run_dir
+from protocol import decode, encode, keys
+from protocol.codec import DecodeError, Limits
+from protocol.messages import Heartbeat, Progress, Weights
+from protocol.receive import ReceiveCounters, receive
+from protocol.transport import Subscription, Transport
+
+log = logging.getLogger("mvd.actors")
+HEARTBEAT_EVERY_S = 1.0
+
+
+class _Inbox:
+    """Weights and progress subscriptions of a role, decoded and counted."""
+
+    def __init__(self, cfg: RunConfig, transport: Transport) -> None:
+        self.run = cfg.run_id
+        self.transport = transport
+        self.limits = Limits(cameras=frozenset(train_cameras(cfg)))
+        self.counters = ReceiveCounters()
+        self.weights: Subscription = transport.subscribe(keys.weights_key(self.run), maxsize=4)
+        self.progress: Subscription = transport.subscribe(keys.progress_key(self.run), maxsize=16)
+
+    def fetch_latest_weights(self, timeout: float) -> Weights | None:
+        payload = self.transport.get(keys.latest_weights_key(self.run), timeout=timeout)
+        if payload is None:
+            return None
+        try:
+            msg = decode(payload, limits=self.limits, expected_run=self.run)
+        except DecodeError as e:
+            self.counters.drop(e.reason, str(e))
+            log.warning("latest weights dropped: %s", e)
+            return None
+        return msg if isinstance(msg, Weights) else None
+
+    def poll(self, role: Any, wait_s: float = 0.0) -> None:
+        """Deliver new weights (the newest only) and progress to `role`."""
+        if wait_s and not len(self.weights) and not len(self.progress):
+            time.sleep(wait_s)
+        newest: Weights | None = None
+        for msg in receive(self.weights, self.limits, self.run, self.counters):
+            if isinstance(msg, Weights) and (newest is None or msg.policy_version > newest.policy_version):
+                newest = msg
+        if newest is not None:
+            role.on_weights(newest)
+        for msg in receive(self.progress, self.limits, self.run, self.counters):
+            if isinstance(msg, Progress):
+                role.on_progress(msg)
+
+
+class _Heartbeats:
+    def __init__(self, cfg: RunConfig, transport: Transport, role: str, process_id: str) -> None:
+        self.args = (cfg.run_id, role, process_id)
+        self.transport = transport
+        self.key = keys.heartbeat_key(*self.args)
+        self.token = transport.declare_token(keys.alive_key(*self.args))
+        self.last = 0.0
+        self.seq = 0
+
+    def beat(self, status: str, counters: dict[str, int]) -> None:
+        now = time.monotonic()
+        if now - self.last < HEARTBEAT_EVERY_S:
+            return
+        self.last, self.seq = now, self.seq + 1
+        run, role, pid_name = self.args
+        hb = Heartbeat(
+            run_id=run, sender=pid_name, seq=self.seq, role=role, process_id=pid_name,
+            pid=os.getpid(), status=status, counters=counters,
+        )  # fmt: skip
+        self.transport.publish(self.key, encode(hb), congestion="drop")
+
+    def close(self) -> None:
+        self.token.close()
+
+
+def run_actor(cfg: RunConfig, index: int, transport: Transport, stop: threading.Event) -> Actor:
+    torch.set_num_threads(cfg.actor.threads)
+    actor = Actor(cfg, index)
+    inbox = _Inbox(cfg, transport)
+    beats = _Heartbeats(cfg, transport, "actor", actor.name)
+    key = keys.transitions_key(cfg.run_id, actor.name)
+    w = inbox.fetch_latest_weights(timeout=10.0)
+    if w is not None:
+        actor.on_weights(w)
+    try:
+        while not stop.is_set():
+            inbox.poll(actor)
+            p = actor.progress
+            if p is not None and p.done:
+                break
+            if p is None or actor.paused() or actor.waiting_for_weights():
+                beats.beat("paused" if p else "waiting", {"env_steps": actor.env_steps})
+                inbox.poll(actor, wait_s=0.05)
+                continue
+            chunk = actor.step()
+            if chunk is not None:
+                transport.publish(key, encode(chunk, codec=cfg.network.codec))
+            beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes})
+    finally:
+        beats.close()
+        actor.close()
+    return actor
+
+
+def run_evaluator(
+    cfg: RunConfig,
+    cameras: tuple[str, ...],
+    transport: Transport,
+    stop: threading.Event,
+    *,
+    follow: bool = True,
+    write_csv: bool = True,
+) -> list[Any]:
+    """Evaluate `cameras` whenever due; with `follow=False`, once on the latest weights."""
+    torch.set_num_threads(cfg.actor.threads)
+    ev = Evaluator(cfg, cameras)
+    inbox = _Inbox(cfg, transport)
+    beats = _Heartbeats(cfg, transport, "evaluator", ev.name)
+    eval_log = CsvLog(run_dir(cfg.runs_dir, cfg.run_id) / "eval.csv", EVAL_COLUMNS)
+    results = []
+    w = inbox.fetch_latest_weights(timeout=10.0)
+    if w is not None:
+        ev.on_weights(w)
+    try:
+        while not stop.is_set():
+            inbox.poll(ev, wait_s=0.1)
+            if ev.due() or (not follow and ev.policy_version > 0 and ev.progress is not None):
+                beats.beat("evaluating", {"evaluations": ev.evaluations})
+                r = ev.evaluate()
+                results.append(r)
+                transport.publish(keys.eval_key(cfg.run_id, ev.camera_set), encode(r))
+                if write_csv:
+                    eval_log.append(eval_row(r))
+                log.info(
+                    "%s at %d env steps: success %.2f, return %.2f",
+                    ev.camera_set, r.env_step, r.success_rate, r.mean_return,
+                )  # fmt: skip
+                if not follow:
+                    break
+            if ev.progress is not None and ev.progress.done and not ev.due():
+                break
+            beats.beat("idle", {"evaluations": ev.evaluations})
+    finally:
+        beats.close()
+        ev.close()
+    return results

@@ -1,0 +1,135 @@
+"""Serial mode: learner, actors and evaluators in one process, deterministic for a seed.
+
+The same role objects as the cluster (`learner.core.Learner`, `actors.actor.Actor`,
+`actors.evaluator.Evaluator`), stepped round-robin in a fixed order; every message goes through
+the real codec (`encode` then `decode`), so serial runs exercise the wire format too. This is the
+debugging story: a failure here reproduces exactly with the same seed.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TypeVar
+
+import torch
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from actors.actor import Actor
+from actors.evaluator import Evaluator, eval_row
+from learner.checkpoint import save_checkpoint
+from learner.core import Learner
+from mvd.config import RunConfig, eval_camera_sets, save_config, train_cameras
+from mvd.runlog import EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
+from protocol import decode, encode
+from protocol.messages import EvalResult
+
+M = TypeVar("M")
+
+
+def wire(msg: M, codec: str) -> M:
+    """Send a message through the codec, as the cluster would."""
+    return decode(encode(msg, codec=codec))  # type: ignore[arg-type, return-value]
+
+
+def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult]:
+    """Train `cfg.total_steps` env steps and evaluate every camera set; returns the results."""
+    torch.manual_seed(cfg.seed)
+    if cfg.agent.threads:
+        torch.set_num_threads(cfg.agent.threads)
+    path = run_dir(cfg.runs_dir, cfg.run_id)
+    save_config(cfg, path / "config.json")
+    progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
+    eval_log = CsvLog(path / "eval.csv", EVAL_COLUMNS)
+    scalars = Scalars(path / "tb")
+    codec = cfg.network.codec
+
+    actors = [Actor(cfg, k) for k in range(max(1, cfg.actor.num_actors))]
+    learner = Learner(cfg, actors[0].spec)
+    evaluators = [Evaluator(cfg, cams) for cams in eval_camera_sets(cfg)]
+    results: list[EvalResult] = []
+
+    def broadcast_weights() -> None:
+        w = wire(learner.weights_message(), codec)
+        for role in (*actors, *evaluators):
+            role.on_weights(w)
+
+    def run_evaluations(done: bool) -> None:
+        p = wire(learner.progress_message({}, done=done), codec)
+        for ev in evaluators:
+            ev.on_progress(p)
+            if ev.due():
+                r = wire(ev.evaluate(), codec)
+                results.append(r)
+                eval_log.append(eval_row(r))
+                scalars.add(
+                    {f"eval/{r.camera_set}/success": r.success_rate,
+                     f"eval/{r.camera_set}/return": r.mean_return},
+                    r.env_step,
+                )  # fmt: skip
+
+    broadcast_weights()
+    bar = Progress(
+        TextColumn("[bold]serial[/] {task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} env steps"),
+        TimeElapsedColumn(),
+        disable=not show_progress,
+    )
+    t0 = time.monotonic()
+    with bar:
+        task = bar.add_task(cfg.run_id, total=cfg.total_steps)
+        while learner.counters.env_steps < cfg.total_steps:
+            run_evaluations(done=False)
+            progress = wire(learner.progress_message({}), codec)
+            for actor in actors:
+                actor.on_progress(progress)
+                if learner.counters.env_steps >= cfg.total_steps:
+                    break
+                chunk = actor.step()
+                if chunk is not None:
+                    learner.ingest(wire(chunk, codec))
+            while learner.may_update():
+                stats = learner.maybe_update()
+                if learner.weights_due():
+                    broadcast_weights()
+                if stats:
+                    p = learner.progress_message({})
+                    progress_log.append(learner.progress_row(p))
+                    scalars.add(stats, learner.counters.updates, prefix="train/")
+            bar.update(task, completed=learner.counters.env_steps)
+        while learner.may_update():  # finish the updates the budget allows
+            learner.maybe_update()
+    broadcast_weights()
+    progress_log.append(learner.progress_row(learner.progress_message({}, done=True)))
+    run_evaluations(done=True)
+    save_checkpoint(
+        path / "checkpoints",
+        learner.counters.updates,
+        {**learner.state_dict(), "config": cfg.to_dict()},
+        cfg.learner.keep_checkpoints,
+    )
+    scalars.close()
+    for role in (*actors, *evaluators):
+        role.close()
+    if show_progress:
+        _summary(cfg, results, time.monotonic() - t0, path)
+    return results
+
+
+def _summary(cfg: RunConfig, results: list[EvalResult], wall_s: float, path: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"serial run {cfg.run_id}: final evaluation ({wall_s:.0f} s)")
+    for col in ("camera set", "env step", "policy", "return", "success"):
+        table.add_column(col)
+    last: dict[str, EvalResult] = {}
+    for r in results:
+        last[r.camera_set] = r
+    for name, r in last.items():
+        table.add_row(
+            name, str(r.env_step), str(r.policy_version), f"{r.mean_return:.2f}", f"{r.success_rate:.2f}"
+        )
+    Console().print(table)
+    Console().print(f"run folder: {path} (cameras trained: {', '.join(train_cameras(cfg))})")

@@ -1,0 +1,275 @@
+"""`mvd-cluster up`: spawn the learner, N actors and the evaluators, watch them, show a live table.
+
+Children are separate interpreters (`python -m learner`, `python -m actors ...`: spawned, never
+forked from a process holding a Zenoh session), each with its log in `runs/<run>/logs/`. The
+learner starts first; the others once its liveliness token is up. A crashed actor or evaluator is
+restarted with exponential backoff (1 s doubling to 30 s), a crashed learner too (it resumes from
+its last checkpoint). The run ends when the learner exits after spending the step budget; the
+evaluators get a bounded time for their final round. Ctrl-C stops everything within a bounded
+time (SIGTERM, then SIGKILL after `STOP_TIMEOUT_S`), the learner writing a final checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+
+from learner.process import open_transport
+from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
+from mvd.runlog import run_dir
+from protocol import keys
+from protocol.codec import Limits
+from protocol.messages import EvalResult, Progress
+from protocol.receive import ReceiveCounters, receive
+
+STOP_TIMEOUT_S = 10.0
+FINAL_EVAL_TIMEOUT_S = 300.0
+LEARNER_START_TIMEOUT_S = 120.0
+MAX_BACKOFF_S = 30.0
+
+CHILD_ENV = {
+    # glibc maps/unmaps each >32 MB activation on every op without these (feasibility.md §5).
+    "MALLOC_MMAP_MAX_": "0",
+    "MALLOC_TRIM_THRESHOLD_": "100000000000",
+    "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+    "PYTHONUNBUFFERED": "1",
+}
+
+
+@dataclass
+class Child:
+    name: str
+    role: str
+    argv: list[str]
+    log_path: Path
+    threads: int
+    popen: subprocess.Popen[bytes] | None = None
+    restarts: int = 0
+    backoff_s: float = 1.0
+    restart_at: float | None = None
+    finished: bool = False
+    """Exited with status 0 on its own (its work is done): not restarted."""
+    exit_codes: list[int] = field(default_factory=list)
+
+    def start(self) -> None:
+        env = {**os.environ, **CHILD_ENV, "OMP_NUM_THREADS": str(self.threads)}
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = self.log_path.open("ab")
+        self.popen = subprocess.Popen(
+            self.argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        log.close()
+        self.restart_at = None
+
+    @property
+    def alive(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive:
+            assert self.popen is not None
+            try:
+                os.killpg(self.popen.pid, sig)
+            except ProcessLookupError:
+                pass
+
+
+@dataclass
+class LiveState:
+    progress: Progress | None = None
+    evals: dict[str, EvalResult] = field(default_factory=dict)
+    alive: set[str] = field(default_factory=set)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class Supervisor:
+    def __init__(self, cfg: RunConfig, *, console: Console | None = None) -> None:
+        self.cfg = cfg
+        self.path = run_dir(cfg.runs_dir, cfg.run_id)
+        self.config_path = self.path / "config.json"
+        save_config(cfg, self.config_path)
+        self.console = console or Console()
+        self.state = LiveState()
+        self.stopping = threading.Event()
+        py = sys.executable
+        cfg_arg = ["--config", str(self.config_path)]
+        logs = self.path / "logs"
+        self.learner = Child("learner", "learner", [py, "-m", "learner", *cfg_arg],
+                             logs / "learner.log", threads=max(1, cfg.agent.threads or os.cpu_count() or 1))  # fmt: skip
+        self.actors = [
+            Child(f"actor{k}", "actor", [py, "-m", "actors", "actor", *cfg_arg, "--index", str(k)],
+                  logs / f"actor{k}.log", threads=cfg.actor.threads)  # fmt: skip
+            for k in range(cfg.actor.num_actors)
+        ]
+        all_cams = train_cameras(cfg)
+        self.evaluators = [
+            Child(f"eval-{camera_set_name(cams, all_cams)}", "evaluator",
+                  [py, "-m", "actors", "evaluator", *cfg_arg, "--cameras", ",".join(cams)],
+                  logs / f"eval-{camera_set_name(cams, all_cams)}.log", threads=1)  # fmt: skip
+            for cams in eval_camera_sets(cfg)
+        ]
+
+    @property
+    def children(self) -> list[Child]:
+        return [self.learner, *self.actors, *self.evaluators]
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def run(self, *, live: bool = True) -> int:
+        """Run the cluster to the end of its budget (or Ctrl-C); returns an exit status."""
+        previous = signal.signal(signal.SIGINT, lambda *_: self.stopping.set())
+        signal.signal(signal.SIGTERM, lambda *_: self.stopping.set())
+        transport = None
+        try:
+            self.learner.start()
+            transport = open_transport(self.cfg.network, "supervisor", wait_s=LEARNER_START_TIMEOUT_S)
+            self._watch(transport)
+            return self._loop(live)
+        finally:
+            self.stop()
+            if transport is not None:
+                transport.close()
+            signal.signal(signal.SIGINT, previous)
+
+    def _watch(self, transport) -> None:  # type: ignore[no-untyped-def]
+        run = self.cfg.run_id
+        limits = Limits(cameras=frozenset(train_cameras(self.cfg)))
+        counters = ReceiveCounters()
+        self._subs = [
+            transport.subscribe(keys.progress_key(run), maxsize=8),
+            transport.subscribe(keys.eval_all_key(run), maxsize=64),
+        ]
+
+        def on_alive(key: str, alive: bool) -> None:
+            _, role, pid = keys.parse_alive_key(key)
+            with self.state.lock:
+                (self.state.alive.add if alive else self.state.alive.discard)(pid)
+
+        self._live_handle = transport.watch_liveliness(keys.alive_all_key(run), on_alive)
+        self._drain = lambda: [
+            self._record(m) for sub in self._subs for m in receive(sub, limits, run, counters)
+        ]
+
+    def _record(self, msg: object) -> None:
+        with self.state.lock:
+            if isinstance(msg, Progress):
+                self.state.progress = msg
+            elif isinstance(msg, EvalResult):
+                self.state.evals[msg.camera_set] = msg
+
+    def _loop(self, live: bool) -> int:
+        t0 = time.monotonic()
+        while "learner" not in self.state.alive:
+            self._drain()
+            if not self.learner.alive:
+                self.console.print(f"[red]learner exited at start; see {self.learner.log_path}")
+                return 1
+            if time.monotonic() - t0 > LEARNER_START_TIMEOUT_S or self.stopping.is_set():
+                return 1
+            time.sleep(0.05)
+        for c in (*self.actors, *self.evaluators):
+            c.start()
+        learner_done_at: float | None = None
+        view = Live(self._table(), console=self.console, refresh_per_second=2) if live else None
+        with view or contextlib.nullcontext():
+            while not self.stopping.is_set():
+                self._drain()
+                self._tend()
+                if self.learner.finished and learner_done_at is None:
+                    learner_done_at = time.monotonic()
+                if learner_done_at is not None:
+                    evals_running = any(c.alive for c in self.evaluators)
+                    if not evals_running or time.monotonic() - learner_done_at > FINAL_EVAL_TIMEOUT_S:
+                        break
+                if view:
+                    view.update(self._table())
+                time.sleep(0.2)
+            self._drain()
+            if view:
+                view.update(self._table())
+        if not live:
+            self.console.print(self._table())
+        return 0 if self.learner.finished else 130
+
+    def _tend(self) -> None:
+        """Restart crashed children with backoff; note the ones that finished."""
+        now = time.monotonic()
+        for c in self.children:
+            if c.popen is None or c.alive or c.finished:
+                continue
+            code = c.popen.returncode
+            if c.restart_at is None:
+                c.exit_codes.append(code)
+                if code == 0:
+                    c.finished = True
+                    continue
+                c.restart_at = now + c.backoff_s
+                self.console.log(f"{c.name} exited with status {code}; restart in {c.backoff_s:.0f} s")
+                c.backoff_s = min(c.backoff_s * 2, MAX_BACKOFF_S)
+            elif now >= c.restart_at:
+                c.restarts += 1
+                self.console.log(f"restarting {c.name} (restart {c.restarts})")
+                c.start()
+
+    def stop(self) -> None:
+        """SIGTERM every child, SIGKILL what is left after STOP_TIMEOUT_S."""
+        for c in self.children:
+            c.signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for c in self.children:
+            if c.popen is not None:
+                try:
+                    c.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    c.signal(signal.SIGKILL)
+                    c.popen.wait(timeout=5)
+
+    # -- the live table ----------------------------------------------------------------------
+    def _table(self) -> Group:
+        with self.state.lock:
+            p = self.state.progress
+            evals = dict(self.state.evals)
+            alive = set(self.state.alive)
+        top = Table(title=f"mvd-cluster run {self.cfg.run_id} ({self.cfg.env.task})", expand=False)
+        for col in ("env steps", "env steps/s", "updates", "updates/s", "UTD", "policy lag",
+                    "replay", "dropped"):  # fmt: skip
+            top.add_column(col, justify="right")
+        if p is not None:
+            top.add_row(
+                f"{p.env_steps:,}/{self.cfg.total_steps:,}",
+                f"{p.ingest_steps_per_s:.1f}",
+                f"{p.updates:,}",
+                f"{p.updates_per_s:.2f}",
+                f"{p.utd:.2f}",
+                f"{p.policy_lag_min}/{p.policy_lag_avg:.1f}/{p.policy_lag_max}",
+                f"{p.replay_size:,} ({p.replay_bytes / 2**20:.0f} MiB)",
+                str(sum(p.drops.values())),
+            )
+        ev = Table(title="evaluation (final-step success)")
+        for col in ("camera set", "env step", "policy", "success", "return"):
+            ev.add_column(col)
+        all_cams = train_cameras(self.cfg)
+        for cams in eval_camera_sets(self.cfg):
+            name = camera_set_name(cams, all_cams)
+            r = evals.get(name)
+            ev.add_row(name, *(("-",) * 4 if r is None else (
+                f"{r.env_step:,}", str(r.policy_version), f"{r.success_rate:.2f}",
+                f"{r.mean_return:.1f}")))  # fmt: skip
+        procs = Table(title="processes")
+        for col in ("process", "alive", "restarts"):
+            procs.add_column(col)
+        for c in self.children:
+            state = "done" if c.finished else ("yes" if c.name in alive and c.alive else
+                                                ("starting" if c.alive else "no"))  # fmt: skip
+            procs.add_row(c.name, state, str(c.restarts))
+        return Group(top, ev, procs)

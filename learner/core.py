@@ -1,0 +1,250 @@
+"""The learner as a pure state machine: ingest chunks, update at the configured ratio, report.
+
+No network here (STYLE.md item 3): `learner.worker` owns the transport and calls these methods.
+A test or the serial mode steps it directly.
+
+    learner = Learner(cfg, spec)
+    learner.ingest(chunk)              # TransitionChunk from an actor
+    stats = learner.maybe_update()     # None when the rate limiter says wait
+    if learner.weights_due(): publish(learner.weights_message())
+    publish(learner.progress_message())
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from learner.rate_limiter import RateLimiter
+from mvd.agents import make_agent
+from mvd.config import RunConfig, decisions_per_episode
+from mvd.replay import ReplayBuffer
+from mvd.types import ObsSpec
+from protocol.messages import Progress, TransitionChunk, Weights
+
+LEARNER_ID = "learner"
+
+
+@dataclass
+class Counters:
+    env_steps: int = 0
+    """Env steps ingested (all actors), including the init_steps of random actions."""
+    updates: int = 0
+    policy_version: int = 0
+    chunks: int = 0
+    seq_gaps: int = 0
+    """Chunks missing according to per-actor sequence numbers."""
+    replay_dropped: int = 0
+    """Transitions the replay could not link to an episode (after a gap)."""
+
+
+@dataclass
+class _Rates:
+    """Throughput over the last reporting interval."""
+
+    t: float = field(default_factory=time.monotonic)
+    env_steps: int = 0
+    updates: int = 0
+
+    def rates(self, env_steps: int, updates: int) -> tuple[float, float]:
+        now = time.monotonic()
+        dt = max(now - self.t, 1e-6)
+        out = ((env_steps - self.env_steps) / dt, (updates - self.updates) / dt)
+        self.t, self.env_steps, self.updates = now, env_steps, updates
+        return out
+
+
+class Learner:
+    def __init__(self, cfg: RunConfig, spec: ObsSpec) -> None:
+        self.cfg = cfg
+        self.spec = spec
+        if cfg.agent.threads:
+            torch.set_num_threads(cfg.agent.threads)
+        self.agent = make_agent(cfg.agent, spec, seed=cfg.seed)
+        self.replay = ReplayBuffer(
+            spec,
+            cfg.learner.replay_capacity,
+            seed=cfg.seed,
+            device=cfg.agent.device,
+            min_episode_len=decisions_per_episode(cfg),
+            max_streams=max(16, 2 * cfg.actor.num_actors),
+        )
+        self.sample_rng = np.random.default_rng(cfg.seed)
+        self.limiter = RateLimiter(
+            ratio=cfg.learner.updates_per_step,
+            init_steps=cfg.learner.init_steps,
+            max_ahead=cfg.learner.max_ahead,
+        )
+        self.counters = Counters()
+        self.last_seq: dict[str, int] = {}
+        self.lags: deque[int] = deque(maxlen=1000)
+        self.last_stats: dict[str, float] = {}
+        self._rates = _Rates()
+        self._progress_seq = 0
+        self._weights_seq = 0
+
+    # -- data --------------------------------------------------------------------------------
+    def ingest(self, chunk: TransitionChunk) -> None:
+        """Insert an actor's chunk into the replay; count sequence gaps and policy lag."""
+        prev = self.last_seq.get(chunk.sender)
+        if prev is not None and chunk.seq > prev + 1:
+            self.counters.seq_gaps += chunk.seq - prev - 1
+        self.last_seq[chunk.sender] = max(chunk.seq, prev if prev is not None else -1)
+        before = self.replay.dropped
+        self.replay.add_chunk(
+            chunk.sender,
+            chunk.episode_id,
+            chunk.first_step,
+            chunk.frames,
+            chunk.actions,
+            chunk.rewards,
+            chunk.terminated,
+            chunk.truncated,
+            chunk.proprio if self.spec.proprio_dim else None,
+        )
+        self.counters.replay_dropped += self.replay.dropped - before
+        steps = len(chunk.rewards)
+        self.counters.env_steps += steps
+        self.counters.chunks += 1
+        if chunk.policy_version > 0:  # version 0 = random actions, no policy to be stale
+            self.lags.append(self.counters.policy_version - chunk.policy_version)
+
+    # -- updates -----------------------------------------------------------------------------
+    def may_update(self) -> bool:
+        return len(self.replay) >= self.cfg.agent.batch_size and self.limiter.may_update(
+            self.counters.env_steps, self.counters.updates
+        )
+
+    def maybe_update(self) -> dict[str, float] | None:
+        """One gradient update if the rate limiter allows it; its stats as floats (logged
+        every `log_every` updates only: converting them syncs the device)."""
+        if not self.may_update():
+            return None
+        batch = self.replay.sample(self.cfg.agent.batch_size, self.sample_rng)
+        stats = self.agent.update(batch)
+        self.counters.updates += 1
+        if self.counters.updates % self.cfg.learner.log_every == 0:
+            self.last_stats = stats.to_floats()
+            return self.last_stats
+        return {}
+
+    def weights_due(self) -> bool:
+        return self.counters.updates > 0 and self.counters.updates % self.cfg.learner.weights_every == 0
+
+    def target_updates(self) -> int:
+        return self.limiter.target_updates(min(self.counters.env_steps, self.cfg.total_steps))
+
+    @property
+    def done(self) -> bool:
+        """The env step budget is spent and the updates it allows are done."""
+        return (
+            self.counters.env_steps >= self.cfg.total_steps
+            and self.counters.updates >= self.target_updates()
+        ) or (self.counters.env_steps >= self.cfg.total_steps and not self._can_ever_update())
+
+    def _can_ever_update(self) -> bool:
+        return len(self.replay) >= self.cfg.agent.batch_size
+
+    # -- messages ----------------------------------------------------------------------------
+    def weights_message(self, *, bump: bool = True) -> Weights:
+        """The policy's weights (encoders + actor) as a message; bumps policy_version."""
+        if bump:
+            self.counters.policy_version += 1
+        tensors = {
+            k: v.detach().to("cpu", torch.float32).contiguous().numpy()
+            for k, v in self.agent.policy_tensors().items()
+        }
+        self._weights_seq += 1
+        return Weights(
+            run_id=self.cfg.run_id,
+            sender=LEARNER_ID,
+            seq=self._weights_seq,
+            policy_version=self.counters.policy_version,
+            tensors=tensors,
+        )
+
+    def progress_message(self, drops: dict[str, int], *, done: bool | None = None) -> Progress:
+        c = self.counters
+        ingest_rate, update_rate = self._rates.rates(c.env_steps, c.updates)
+        lags = list(self.lags) or [0]
+        self._progress_seq += 1
+        return Progress(
+            run_id=self.cfg.run_id,
+            sender=LEARNER_ID,
+            seq=self._progress_seq,
+            policy_version=c.policy_version,
+            env_steps=c.env_steps,
+            updates=c.updates,
+            replay_size=len(self.replay),
+            replay_bytes=int(self.replay.nbytes),
+            utd=self.limiter.utd(c.env_steps, c.updates),
+            policy_lag_min=max(0, int(min(lags))),
+            policy_lag_avg=max(0.0, float(np.mean(lags))),
+            policy_lag_max=max(0, int(max(lags))),
+            ingest_steps_per_s=ingest_rate,
+            updates_per_s=update_rate,
+            learner_waiting=not self.may_update() and c.env_steps < self.cfg.total_steps,
+            learner_wait_s=self.limiter.learner_wait_s,
+            actors_should_pause=c.env_steps >= self.limiter.allowed_env_steps(c.updates),
+            allowed_env_steps=min(self.limiter.allowed_env_steps(c.updates), self.cfg.total_steps),
+            init_steps_done=c.env_steps >= self.cfg.learner.init_steps,
+            drops={**drops, "seq_gaps": c.seq_gaps, "replay_unlinked": c.replay_dropped},
+            done=self.done if done is None else done,
+        )
+
+    def progress_row(self, p: Progress) -> dict[str, float | int]:
+        s = self.last_stats
+        return {
+            "time": time.time(),
+            "env_steps": p.env_steps,
+            "updates": p.updates,
+            "policy_version": p.policy_version,
+            "replay_size": p.replay_size,
+            "replay_bytes": p.replay_bytes,
+            "utd": p.utd,
+            "policy_lag_min": p.policy_lag_min,
+            "policy_lag_avg": p.policy_lag_avg,
+            "policy_lag_max": p.policy_lag_max,
+            "ingest_steps_per_s": p.ingest_steps_per_s,
+            "updates_per_s": p.updates_per_s,
+            "learner_wait_s": p.learner_wait_s,
+            "dropped": sum(v for k, v in p.drops.items() if k not in ("seq_gaps",)),
+            "seq_gaps": self.counters.seq_gaps,
+            "critic_loss": s.get("critic_loss", float("nan")),
+            "actor_loss": s.get("actor_loss", float("nan")),
+            "alpha": s.get("alpha", float("nan")),
+            "entropy": s.get("entropy", float("nan")),
+            "q": s.get("q1", float("nan")),
+            "mvd_shared": s.get("mvd_shared", float("nan")),
+            "mvd_private": s.get("mvd_private", float("nan")),
+            "recon_loss": s.get("recon_loss", float("nan")),
+        }
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def state_dict(self, *, with_replay: bool = False) -> dict[str, object]:
+        c = self.counters
+        state: dict[str, object] = {
+            "agent": self.agent.state_dict(),
+            "counters": {
+                "env_steps": c.env_steps,
+                "updates": c.updates,
+                "policy_version": c.policy_version,
+                "chunks": c.chunks,
+                "seq_gaps": c.seq_gaps,
+                "replay_dropped": c.replay_dropped,
+            },
+            "limiter": self.limiter.state_dict(),
+            "sample_rng": self.sample_rng.bit_generator.state,
+        }
+        return state
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        self.agent.load_state_dict(state["agent"])  # type: ignore[arg-type]
+        for k, v in state["counters"].items():  # type: ignore[attr-defined]
+            setattr(self.counters, k, int(v))
+        self.limiter.load_state_dict(state["limiter"])  # type: ignore[arg-type]
+        self.sample_rng.bit_generator.state = state["sample_rng"]

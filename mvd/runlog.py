@@ -1,0 +1,147 @@
+"""The run folder (DESIGN.md section 6) and its machine-readable logs.
+
+    runs/<run_id>/
+      config.json      the resolved RunConfig (+ project version)
+      progress.csv     one row per learner log interval (PROGRESS_COLUMNS)
+      eval.csv         one row per evaluation of one camera set (EVAL_COLUMNS), appended by every
+                       evaluator process (one write() per row under an exclusive flock)
+      tb/              TensorBoard events of the learner
+      checkpoints/     learner state
+      figures/
+
+CSV files are only ever appended to, so a resumed run continues them.
+"""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import io
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+PROGRESS_COLUMNS = (
+    "time",  # unix seconds
+    "env_steps",  # env steps ingested by the learner (all actors)
+    "updates",  # gradient updates done
+    "policy_version",  # weights broadcasts so far
+    "replay_size",  # transitions in the replay buffer
+    "replay_bytes",  # bytes allocated by the replay buffer
+    "utd",  # achieved updates per env step since init_steps
+    "policy_lag_min",  # learner policy_version - version that acted, over the last interval
+    "policy_lag_avg",
+    "policy_lag_max",
+    "ingest_steps_per_s",  # env steps ingested per second over the last interval
+    "updates_per_s",  # updates per second over the last interval
+    "learner_wait_s",  # cumulative seconds the learner waited for data (rate limiter)
+    "dropped",  # messages dropped (all reasons)
+    "seq_gaps",  # transitions chunks missing (sequence gaps over all actors)
+    "critic_loss",
+    "actor_loss",
+    "alpha",
+    "entropy",
+    "q",
+    "mvd_shared",
+    "mvd_private",
+    "recon_loss",
+)
+
+EVAL_COLUMNS = (
+    "time",  # unix seconds
+    "env_step",  # learner env steps when the evaluation started
+    "policy_version",  # weights version evaluated
+    "camera_set",  # 'all' or cameras joined by '+'
+    "episodes",
+    "mean_return",
+    "std_return",
+    "success_rate",  # final-step success (the paper's metric)
+    "any_success_rate",  # success at any step of the episode
+    "fail_schedule",  # camera failure schedule ('' = none)
+    "wall_s",  # seconds the evaluation took
+    "evaluator",  # process id of the evaluator
+)
+
+
+def run_dir(runs_dir: str | Path, run_id: str) -> Path:
+    path = Path(runs_dir) / run_id
+    for sub in ("checkpoints", "figures"):
+        (path / sub).mkdir(parents=True, exist_ok=True)
+    return path
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header; safe for several processes appending at once."""
+
+    def __init__(self, path: str | Path, columns: Sequence[str]) -> None:
+        self.path = Path(path)
+        self.columns = tuple(columns)
+
+    def append(self, row: Mapping[str, Any]) -> None:
+        unknown = set(row) - set(self.columns)
+        if unknown:
+            raise ValueError(f"{self.path.name}: unknown columns {sorted(unknown)}")
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=self.columns, lineterminator="\n")
+        writer.writerow({k: _fmt(v) for k, v in row.items()})
+        line = buf.getvalue().encode()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            if os.fstat(fd).st_size == 0:
+                os.write(fd, (",".join(self.columns) + "\n").encode())
+            os.write(fd, line)
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+
+    def read(self) -> list[dict[str, str]]:
+        if not self.path.exists():
+            return []
+        with self.path.open(newline="") as f:
+            return list(csv.DictReader(f))
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return f"{v:.3f}" if abs(v) >= 1e5 else f"{v:.6g}"
+    if isinstance(v, tuple | list):
+        return "+".join(map(str, v))
+    return v
+
+
+def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
+    """Write JSON atomically (temporary file, fsync, rename)."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w") as f:
+        json.dump(data, f, indent=2, sort_keys=True)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Scalars:
+    """TensorBoard scalars, opened lazily (tensorboard's import costs ~1 s)."""
+
+    def __init__(self, logdir: str | Path) -> None:
+        self.logdir = str(logdir)
+        self._writer: Any = None
+
+    def add(self, values: Mapping[str, float], step: int, prefix: str = "") -> None:
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(self.logdir)
+        for k, v in values.items():
+            self._writer.add_scalar(prefix + k, v, step)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.flush()
+            self._writer.close()
+            self._writer = None

@@ -1,0 +1,87 @@
+"""The runtime's role objects stepped in one process: rate limiter, learner, actor, evaluator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from actors.actor import Actor
+from actors.evaluator import Evaluator
+from learner.core import Learner
+from learner.rate_limiter import RateLimiter
+from mvd.config import RunConfig, preset
+from protocol import decode, encode
+
+
+def smoke(**over: object) -> RunConfig:
+    return preset("smoke", **over)
+
+
+def test_rate_limiter_targets_the_ratio_after_init_steps() -> None:
+    rl = RateLimiter(ratio=0.5, init_steps=100, max_ahead=10)
+    assert rl.target_updates(99) == 0 and rl.target_updates(100) == 0
+    assert rl.target_updates(110) == 5
+    assert rl.may_update(110, 4) and not rl.may_update(110, 5)
+    # actors may run max_ahead env steps beyond what the updates so far have consumed
+    assert rl.allowed_env_steps(5) == 100 + 10 + 10
+    assert rl.utd(120, 10) == pytest.approx(0.5)
+
+
+def test_slow_learner_pauses_the_actor_and_data_starved_learner_waits(tmp_path) -> None:
+    cfg = smoke(runs_dir=str(tmp_path), learner={"init_steps": 20, "max_ahead": 10})
+    actor = Actor(cfg, 0)
+    learner = Learner(cfg, actor.spec)
+    actor.on_weights(decode(encode(learner.weights_message())))
+    # the learner never updates: the actor must stop at init_steps + max_ahead
+    for _ in range(200):
+        actor.on_progress(learner.progress_message({}))
+        if actor.paused():
+            break
+        chunk = actor.step()
+        if chunk is not None:
+            learner.ingest(chunk)
+    assert actor.paused()
+    assert learner.counters.env_steps <= 20 + 10 + cfg.actor.chunk_steps
+    assert learner.may_update()  # it has data it has not trained on
+    # now the learner catches up; then it is data-starved and must wait
+    while learner.may_update():
+        learner.maybe_update()
+    assert learner.counters.updates == learner.limiter.target_updates(learner.counters.env_steps)
+    assert not learner.may_update()
+    actor.on_progress(learner.progress_message({}))
+    assert not actor.paused()
+    actor.close()
+
+
+def test_chunks_carry_each_frame_once_and_rebuild_in_replay(tmp_path) -> None:
+    cfg = smoke(runs_dir=str(tmp_path))
+    actor = Actor(cfg, 0)
+    chunks = []
+    while len(chunks) < 5:
+        c = actor.step()
+        if c is not None:
+            chunks.append(decode(encode(c)))
+    steps = sum(c.steps for c in chunks)
+    frames = sum(next(iter(c.frames.values())).shape[0] for c in chunks)
+    episodes_started = sum(c.first_step == 0 for c in chunks)
+    assert frames == steps + episodes_started
+    learner = Learner(cfg, actor.spec)
+    for c in chunks:
+        learner.ingest(c)
+    assert len(learner.replay) == steps and learner.counters.seq_gaps == 0
+    actor.close()
+
+
+def test_evaluator_uses_only_its_cameras_and_reports_success(tmp_path) -> None:
+    cfg = smoke(runs_dir=str(tmp_path))
+    ev = Evaluator(cfg, ("cam_b",))
+    assert set(ev.env.observation_space.spaces) - {"proprio"} == {"cam_b"}
+    learner = Learner(cfg, Actor(cfg, 0).spec)
+    ev.on_weights(learner.weights_message())
+    ev.on_progress(learner.progress_message({}))
+    assert ev.due()
+    r = ev.evaluate(episodes=2)
+    assert r.camera_set == "cam_b" and r.cameras == ("cam_b",)
+    assert 0.0 <= r.success_rate <= 1.0 and np.isfinite(r.mean_return)
+    assert not ev.due()  # next one at the next multiple of eval_every
+    ev.close()
