@@ -178,6 +178,7 @@ def learner(
     connect: o.ConnectOpt = None,
     mode: o.ModeOpt = None,
     device: o.DeviceOpt = None,
+    runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
 ) -> None:
@@ -191,6 +192,7 @@ def learner(
         connect=connect,
         mode=mode,
         device=device,
+        runs_dir=runs_dir,
     )
     from learner.process import open_transport, setup_logging, stop_on_signals
     from learner.worker import run_learner
@@ -211,11 +213,14 @@ def actor(
     run: o.RunOpt = None,
     connect: o.ConnectOpt = None,
     mode: o.ModeOpt = None,
+    runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
 ) -> None:
     """Run one actor role alone (multi-host use)."""
-    cfg = _resolve(preset_name, config_file, sets, run=run, connect=connect, mode=mode)
+    cfg = _resolve(
+        preset_name, config_file, sets, run=run, connect=connect, mode=mode, runs_dir=runs_dir
+    )
     from actors.worker import run_actor
     from learner.process import open_transport, setup_logging, stop_on_signals
 
@@ -238,12 +243,19 @@ def evaluate(
     connect: o.ConnectOpt = None,
     follow: Annotated[bool, typer.Option(help="Keep evaluating as the run goes on.")] = False,
     eval_episodes: o.EvalEpisodesOpt = None,
+    runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
 ) -> None:
     """Join a running cluster, fetch the latest weights and evaluate a camera set."""
     cfg = _resolve(
-        preset_name, config_file, sets, run=run, connect=connect, eval_episodes=eval_episodes
+        preset_name,
+        config_file,
+        sets,
+        run=run,
+        connect=connect,
+        eval_episodes=eval_episodes,
+        runs_dir=runs_dir,
     )
     saved = Path(cfg.runs_dir) / cfg.run_id / "config.json"
     if saved.exists() and config_file is None:  # the run's own config (networks, task)
@@ -251,7 +263,7 @@ def evaluate(
 
         cfg = apply_overrides(
             RunConfig.from_dict(load_config_file(saved)),
-            {k: v for k, v in {"network.connect": connect,
+            {k: v for k, v in {"network.connect": connect, "runs_dir": runs_dir,
                                "evaluator.eval_episodes": eval_episodes}.items() if v},
         )  # fmt: skip
     cams = tuple(c for c in (cameras or "").split(",") if c) or train_cameras(cfg)
@@ -317,9 +329,15 @@ def serial(
 def status(
     run: o.RunOpt = None,
     connect: o.ConnectOpt = None,
+    preset_name: o.PresetOpt = "panda-reach",
+    wait: Annotated[float, typer.Option(help="Seconds to wait for the learner's progress.")] = 5.0,
 ) -> None:
     """One-shot view of a live run from any shell."""
-    not_implemented("status", 6)
+    from deploy.status import show_status
+
+    cfg = _resolve(preset_name, None, None, run=run, connect=connect)
+    if not show_status(cfg, wait_s=wait):
+        raise typer.Exit(1)
 
 
 @app.command()

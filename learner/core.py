@@ -83,6 +83,8 @@ class Learner:
         self.last_seq: dict[str, int] = {}
         self.lags: deque[int] = deque(maxlen=1000)
         self.last_stats: dict[str, float] = {}
+        self.acting_version = 0
+        """The newest policy version that chose actions in an ingested chunk."""
         self._rates = _Rates()
         self._progress_seq = 0
         self._weights_seq = 0
@@ -110,6 +112,7 @@ class Learner:
         steps = len(chunk.rewards)
         self.counters.env_steps += steps
         self.counters.chunks += 1
+        self.acting_version = max(self.acting_version, chunk.policy_version)
         if chunk.policy_version > 0:  # version 0 = random actions, no policy to be stale
             self.lags.append(self.counters.policy_version - chunk.policy_version)
 
@@ -203,6 +206,7 @@ class Learner:
             "env_steps": p.env_steps,
             "updates": p.updates,
             "policy_version": p.policy_version,
+            "acting_policy_version": self.acting_version,
             "replay_size": p.replay_size,
             "replay_bytes": p.replay_bytes,
             "utd": p.utd,

@@ -28,6 +28,7 @@ PROGRESS_COLUMNS = (
     "env_steps",  # env steps ingested by the learner (all actors)
     "updates",  # gradient updates done
     "policy_version",  # weights broadcasts so far
+    "acting_policy_version",  # newest policy version that acted in an ingested chunk
     "replay_size",  # transitions in the replay buffer
     "replay_bytes",  # bytes allocated by the replay buffer
     "utd",  # achieved updates per env step since init_steps

@@ -1,0 +1,94 @@
+"""End to end: `mvd-cluster up` with real processes over Zenoh on loopback, a standalone
+evaluator joining it, and the serial mode's determinism."""
+
+from __future__ import annotations
+
+import csv
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy.serial import run_serial
+from mvd.config import preset
+
+EXE = Path(sys.executable).with_name("mvd-cluster")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def leftover_processes(marker: str) -> list[str]:
+    out = subprocess.run(["pgrep", "-af", marker], capture_output=True, text=True)
+    return [line for line in out.stdout.splitlines() if "pgrep" not in line]
+
+
+@pytest.mark.timeout(400)
+def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    runs = tmp_path / "runs"
+    common = ["--preset", "smoke", "--run", "e2e", "--runs-dir", str(runs)]
+    up = subprocess.Popen(
+        [str(EXE), "up", "--actors", "2", "--steps", "600", "--listen", endpoint, "--no-live",
+         *common],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        progress = runs / "e2e" / "progress.csv"
+        deadline = time.monotonic() + 120
+        while not (progress.exists() and len(rows(progress)) >= 2):
+            assert up.poll() is None, up.stdout.read() if up.stdout else ""
+            assert time.monotonic() < deadline, "the learner never reported progress"
+            time.sleep(0.2)
+        # a second shell joins the running cluster and evaluates one camera
+        ev = subprocess.run(
+            [str(EXE), "evaluate", "--cameras", "cam_b", "--connect", endpoint,
+             "--eval-episodes", "2", *common],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert ev.returncode == 0, ev.stdout + ev.stderr
+        assert "cam_b: env step" in ev.stdout
+        out, _ = up.communicate(timeout=300)
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait(10)
+    assert up.returncode == 0, out
+    run = runs / "e2e"
+    prog = rows(run / "progress.csv")
+    last = prog[-1]
+    assert int(last["env_steps"]) >= 600
+    init = preset("smoke").learner.init_steps
+    assert int(last["updates"]) == pytest.approx(int(last["env_steps"]) - init, rel=0.1)
+    assert float(last["utd"]) == pytest.approx(1.0, rel=0.1)
+    assert int(last["acting_policy_version"]) > 1, "actors never acted with newer weights"
+    evals = rows(run / "eval.csv")
+    assert {r["camera_set"] for r in evals} == {"all", "cam_a", "cam_b"}
+    assert max(int(r["env_step"]) for r in evals) >= 600
+    assert (run / "config.json").exists() and list((run / "checkpoints").glob("*.pt"))
+    assert not leftover_processes(str(run / "config.json"))
+
+
+def test_serial_mode_is_deterministic(tmp_path: Path) -> None:
+    def once(name: str) -> list[tuple[str, int, float, float]]:
+        cfg = preset("smoke", runs_dir=str(tmp_path), run_id=name, total_steps=250,
+                     learner={"init_steps": 100}, evaluator={"eval_every": 100, "eval_episodes": 2})  # fmt: skip
+        return [
+            (r.camera_set, r.env_step, r.mean_return, r.success_rate)
+            for r in run_serial(cfg, show_progress=False)
+        ]
+
+    a, b = once("a"), once("b")
+    assert a == b and len(a) >= 6
