@@ -68,7 +68,11 @@ class Actor:
         self.policy_version = w.policy_version
 
     def on_progress(self, p: Progress) -> None:
-        if self.progress is None or p.seq > self.progress.seq or p.env_steps >= self.progress.env_steps:
+        if (
+            self.progress is None
+            or p.seq > self.progress.seq
+            or p.env_steps >= self.progress.env_steps
+        ):
             self.progress = p
             self.steps_since_progress = 0
 

@@ -27,7 +27,9 @@ EVAL_SEED_OFFSET = 10**6
 
 
 class Evaluator:
-    def __init__(self, cfg: RunConfig, cameras: tuple[str, ...], *, name: str | None = None) -> None:
+    def __init__(
+        self, cfg: RunConfig, cameras: tuple[str, ...], *, name: str | None = None
+    ) -> None:
         self.cfg = cfg
         self.cameras = tuple(cameras)
         all_cams = train_cameras(cfg)

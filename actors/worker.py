@@ -58,7 +58,9 @@ class _Inbox:
             time.sleep(wait_s)
         newest: Weights | None = None
         for msg in receive(self.weights, self.limits, self.run, self.counters):
-            if isinstance(msg, Weights) and (newest is None or msg.policy_version > newest.policy_version):
+            if isinstance(msg, Weights) and (
+                newest is None or msg.policy_version > newest.policy_version
+            ):
                 newest = msg
         if newest is not None:
             role.on_weights(newest)

@@ -18,7 +18,6 @@ from rich.table import Table
 from deploy import options as o
 from mvd.config import PRESETS, ConfigError, RunConfig, preset, train_cameras
 
-
 F = TypeVar("F", bound=Callable[..., Any])
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
@@ -33,7 +32,8 @@ class _OneLineErrors(typer.Typer):
         try:
             rv = super().__call__(*args, **kwargs)
         except click_exc.ClickException as e:
-            where = f"{e.ctx.command_path}: " if getattr(e, "ctx", None) else ""
+            ctx = getattr(e, "ctx", None)
+            where = f"{ctx.command_path}: " if ctx is not None else ""
             err.print(f"error: {where}{e.format_message()}", markup=False)
             sys.exit(e.exit_code)
         except typer.Abort:
@@ -50,7 +50,6 @@ app = _OneLineErrors(
 )
 envs_app = typer.Typer(help="Look at the multi-camera simulators.", no_args_is_help=True)
 app.add_typer(envs_app, name="envs")
-
 
 
 def usage_errors(fn: F) -> F:
@@ -114,7 +113,9 @@ def config(
     print(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
 
 
-def _resolve(preset_name: str, config_file: Path | None, sets: list[str] | None, **kw: Any) -> RunConfig:
+def _resolve(
+    preset_name: str, config_file: Path | None, sets: list[str] | None, **kw: Any
+) -> RunConfig:
     return o.build_config(preset_name, config_file, sets, **kw)
 
 
@@ -375,9 +376,5 @@ def envs_show(
     print(f"wrote {out}")
 
 
-def main() -> None:  # pragma: no cover - console entry for `python -m deploy.cli`
-    app()
-
-
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    app()

@@ -22,10 +22,10 @@ from mvd.config import (
     MVDConfig,
     NetworkConfig,
     RunConfig,
-    merge_dicts,
     apply_overrides,
     field_doc,
     load_config_file,
+    merge_dicts,
 )
 
 _SECTIONS: dict[str, type] = {
@@ -91,7 +91,9 @@ SetOpt = Annotated[
 
 def _opt(name: str, tp: Any) -> Any:
     flag = "--" + name.replace("_", "-")
-    return Annotated[tp | None, typer.Option(flag, help=doc(OPTION_FIELDS[name]), show_default=False)]
+    return Annotated[
+        tp | None, typer.Option(flag, help=doc(OPTION_FIELDS[name]), show_default=False)
+    ]
 
 
 RunOpt = _opt("run", str)
@@ -148,7 +150,7 @@ def build_config(
 
 
 def name_options(message: str) -> str:
-    """Name the CLI option in a config error: 'agent.method=...' -> '--method (agent.method)=...'."""
+    """Name the CLI option in a config error: 'agent.method=x' -> '--method (agent.method)=x'."""
     for option, dotted in OPTION_FIELDS.items():
         if message.startswith(dotted + "="):
             return f"--{option.replace('_', '-')} ({dotted})" + message[len(dotted) :]

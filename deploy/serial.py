@@ -51,8 +51,10 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
 
     def broadcast_weights() -> None:
         w = wire(learner.weights_message(), codec)
-        for role in (*actors, *evaluators):
-            role.on_weights(w)
+        for actor in actors:
+            actor.on_weights(w)
+        for ev in evaluators:
+            ev.on_weights(w)
 
     def run_evaluations(done: bool) -> None:
         p = wire(learner.progress_message({}, done=done), codec)
@@ -110,8 +112,10 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
         cfg.learner.keep_checkpoints,
     )
     scalars.close()
-    for role in (*actors, *evaluators):
-        role.close()
+    for actor in actors:
+        actor.close()
+    for ev in evaluators:
+        ev.close()
     if show_progress:
         _summary(cfg, results, time.monotonic() - t0, path)
     return results
@@ -129,7 +133,11 @@ def _summary(cfg: RunConfig, results: list[EvalResult], wall_s: float, path: Pat
         last[r.camera_set] = r
     for name, r in last.items():
         table.add_row(
-            name, str(r.env_step), str(r.policy_version), f"{r.mean_return:.2f}", f"{r.success_rate:.2f}"
+            name,
+            str(r.env_step),
+            str(r.policy_version),
+            f"{r.mean_return:.2f}",
+            f"{r.success_rate:.2f}",
         )
     Console().print(table)
     Console().print(f"run folder: {path} (cameras trained: {', '.join(train_cameras(cfg))})")

@@ -10,6 +10,7 @@ from rich.table import Table
 from learner.process import open_transport
 from mvd.config import RunConfig
 from protocol import keys
+from protocol.messages import EvalResult, Progress
 from protocol.receive import ReceiveCounters, receive
 
 
@@ -29,13 +30,18 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
 
         transport.watch_liveliness(keys.alive_all_key(run), on_alive)
         counters = ReceiveCounters()
-        progress = None
+        progress: Progress | None = None
         deadline = time.monotonic() + wait_s
         while progress is None and time.monotonic() < deadline:
-            for msg in receive(progress_sub, None, run, counters):
+            for msg in receive(progress_sub, None, run, counters, expect=Progress):
+                assert isinstance(msg, Progress)
                 progress = msg
             time.sleep(0.05)
-        evals = {m.camera_set: m for m in receive(eval_sub, None, run, counters)}
+        evals = {
+            m.camera_set: m
+            for m in receive(eval_sub, None, run, counters)
+            if isinstance(m, EvalResult)
+        }
     finally:
         transport.close()
     if progress is None:

@@ -32,6 +32,7 @@ from protocol import keys
 from protocol.codec import Limits
 from protocol.messages import EvalResult, Progress
 from protocol.receive import ReceiveCounters, receive
+from protocol.transport import Transport
 
 STOP_TIMEOUT_S = 10.0
 FINAL_EVAL_TIMEOUT_S = 300.0
@@ -79,10 +80,8 @@ class Child:
     def signal(self, sig: int) -> None:
         if self.alive:
             assert self.popen is not None
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.popen.pid, sig)
-            except ProcessLookupError:
-                pass
 
 
 @dataclass
@@ -105,18 +104,30 @@ class Supervisor:
         py = sys.executable
         cfg_arg = ["--config", str(self.config_path)]
         logs = self.path / "logs"
-        self.learner = Child("learner", "learner", [py, "-m", "learner", *cfg_arg],
-                             logs / "learner.log", threads=max(1, cfg.agent.threads or os.cpu_count() or 1))  # fmt: skip
+        learner_threads = max(1, cfg.agent.threads or os.cpu_count() or 1)
+        self.learner = Child(
+            "learner", "learner", [py, "-m", "learner", *cfg_arg], logs / "learner.log",
+            threads=learner_threads,
+        )  # fmt: skip
         self.actors = [
-            Child(f"actor{k}", "actor", [py, "-m", "actors", "actor", *cfg_arg, "--index", str(k)],
-                  logs / f"actor{k}.log", threads=cfg.actor.threads)  # fmt: skip
+            Child(
+                f"actor{k}",
+                "actor",
+                [py, "-m", "actors", "actor", *cfg_arg, "--index", str(k)],
+                logs / f"actor{k}.log",
+                threads=cfg.actor.threads,
+            )
             for k in range(cfg.actor.num_actors)
         ]
         all_cams = train_cameras(cfg)
         self.evaluators = [
-            Child(f"eval-{camera_set_name(cams, all_cams)}", "evaluator",
-                  [py, "-m", "actors", "evaluator", *cfg_arg, "--cameras", ",".join(cams)],
-                  logs / f"eval-{camera_set_name(cams, all_cams)}.log", threads=1)  # fmt: skip
+            Child(
+                f"eval-{camera_set_name(cams, all_cams)}",
+                "evaluator",
+                [py, "-m", "actors", "evaluator", *cfg_arg, "--cameras", ",".join(cams)],
+                logs / f"eval-{camera_set_name(cams, all_cams)}.log",
+                threads=1,
+            )
             for cams in eval_camera_sets(cfg)
         ]
 
@@ -132,7 +143,9 @@ class Supervisor:
         transport = None
         try:
             self.learner.start()
-            transport = open_transport(self.cfg.network, "supervisor", wait_s=LEARNER_START_TIMEOUT_S)
+            transport = open_transport(
+                self.cfg.network, "supervisor", wait_s=LEARNER_START_TIMEOUT_S
+            )
             self._watch(transport)
             return self._loop(live)
         finally:
@@ -141,7 +154,7 @@ class Supervisor:
                 transport.close()
             signal.signal(signal.SIGINT, previous)
 
-    def _watch(self, transport) -> None:  # type: ignore[no-untyped-def]
+    def _watch(self, transport: Transport) -> None:
         run = self.cfg.run_id
         limits = Limits(cameras=frozenset(train_cameras(self.cfg)))
         counters = ReceiveCounters()
@@ -151,14 +164,17 @@ class Supervisor:
         ]
 
         def on_alive(key: str, alive: bool) -> None:
-            _, role, pid = keys.parse_alive_key(key)
+            pid = keys.parse_alive_key(key)[2]
             with self.state.lock:
                 (self.state.alive.add if alive else self.state.alive.discard)(pid)
 
         self._live_handle = transport.watch_liveliness(keys.alive_all_key(run), on_alive)
-        self._drain = lambda: [
-            self._record(m) for sub in self._subs for m in receive(sub, limits, run, counters)
-        ]
+        self._receive = (limits, run, counters)
+
+    def _drain(self) -> None:
+        for sub in self._subs:
+            for m in receive(sub, *self._receive):
+                self._record(m)
 
     def _record(self, msg: object) -> None:
         with self.state.lock:
@@ -189,7 +205,10 @@ class Supervisor:
                     learner_done_at = time.monotonic()
                 if learner_done_at is not None:
                     evals_running = any(c.alive for c in self.evaluators)
-                    if not evals_running or time.monotonic() - learner_done_at > FINAL_EVAL_TIMEOUT_S:
+                    if (
+                        not evals_running
+                        or time.monotonic() - learner_done_at > FINAL_EVAL_TIMEOUT_S
+                    ):
                         break
                 if view:
                     view.update(self._table())
@@ -214,7 +233,9 @@ class Supervisor:
                     c.finished = True
                     continue
                 c.restart_at = now + c.backoff_s
-                self.console.log(f"{c.name} exited with status {code}; restart in {c.backoff_s:.0f} s")
+                self.console.log(
+                    f"{c.name} exited with status {code}; restart in {c.backoff_s:.0f} s"
+                )
                 c.backoff_s = min(c.backoff_s * 2, MAX_BACKOFF_S)
             elif now >= c.restart_at:
                 c.restarts += 1

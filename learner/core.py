@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -136,7 +137,10 @@ class Learner:
         return {}
 
     def weights_due(self) -> bool:
-        return self.counters.updates > 0 and self.counters.updates % self.cfg.learner.weights_every == 0
+        return (
+            self.counters.updates > 0
+            and self.counters.updates % self.cfg.learner.weights_every == 0
+        )
 
     def target_updates(self) -> int:
         return self.limiter.target_updates(min(self.counters.env_steps, self.cfg.total_steps))
@@ -229,9 +233,9 @@ class Learner:
         }
 
     # -- checkpoints -------------------------------------------------------------------------
-    def state_dict(self, *, with_replay: bool = False) -> dict[str, object]:
+    def state_dict(self) -> dict[str, Any]:
         c = self.counters
-        state: dict[str, object] = {
+        state: dict[str, Any] = {
             "agent": self.agent.state_dict(),
             "counters": {
                 "env_steps": c.env_steps,
@@ -246,9 +250,9 @@ class Learner:
         }
         return state
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
-        self.agent.load_state_dict(state["agent"])  # type: ignore[arg-type]
-        for k, v in state["counters"].items():  # type: ignore[attr-defined]
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.agent.load_state_dict(state["agent"])
+        for k, v in state["counters"].items():
             setattr(self.counters, k, int(v))
-        self.limiter.load_state_dict(state["limiter"])  # type: ignore[arg-type]
+        self.limiter.load_state_dict(state["limiter"])
         self.sample_rng.bit_generator.state = state["sample_rng"]

@@ -13,6 +13,7 @@ import time
 from typing import Literal
 
 from mvd.config import NetworkConfig
+from protocol.zenoh_transport import ZenohSettings, ZenohTransport
 
 Role = Literal["learner", "actor", "evaluator", "supervisor", "status", "policy_server"]
 
@@ -38,15 +39,13 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def open_transport(net: NetworkConfig, role: Role, *, wait_s: float = 120.0):  # type: ignore[no-untyped-def]
+def open_transport(net: NetworkConfig, role: Role, *, wait_s: float = 120.0) -> ZenohTransport:
     """A Zenoh session for `role`. The learner listens on `net.listen` in `net.learner_mode`
     (a router by default: Zenoh peers do not forward for each other without scouting, so on
     one machine the learner's session routes between the clients), connecting to
     `net.connect` if given (a real router). Every other role is a `net.mode` session (client)
     connected to `net.connect`, or to the learner's listen endpoints. Multicast scouting is
     always off."""
-    from protocol.zenoh_transport import ZenohSettings, ZenohTransport
-
     if role == "learner":
         mode, listen, connect = net.learner_mode, net.listen, net.connect
     else:

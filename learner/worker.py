@@ -24,6 +24,7 @@ from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
 from mvd.envs import make_from_config, obs_spec
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
+from mvd.types import ObsSpec
 from protocol import encode, keys
 from protocol.codec import Limits
 from protocol.messages import EvalResult, Heartbeat, TransitionChunk
@@ -37,7 +38,7 @@ HEARTBEAT_EVERY_S = 1.0
 DONE_GRACE_S = 2.0
 
 
-def learner_spec(cfg: RunConfig):  # type: ignore[no-untyped-def]
+def learner_spec(cfg: RunConfig) -> ObsSpec:
     """The observation spec, read off one env instance (closed right away)."""
     env = make_from_config(cfg.env, seed=cfg.seed)
     try:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import itertools
 import json
 import tomllib
 from collections.abc import Mapping
@@ -270,8 +271,14 @@ class LearnerConfig:
     def __post_init__(self) -> None:
         for name in ("init_steps", "replay_capacity", "max_ahead", "weights_every"):
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "init_steps" else 1):
-                _fail(f"learner.{name}", v, "an integer >= " + ("0" if name == "init_steps" else "1"))
+            if (
+                not isinstance(v, int)
+                or isinstance(v, bool)
+                or v < (0 if name == "init_steps" else 1)
+            ):
+                _fail(
+                    f"learner.{name}", v, "an integer >= " + ("0" if name == "init_steps" else "1")
+                )
         _positive("learner.updates_per_step", self.updates_per_step)
         _positive("learner.checkpoint_every_s", self.checkpoint_every_s)
         if not isinstance(self.keep_checkpoints, int) or self.keep_checkpoints < 1:
@@ -415,7 +422,11 @@ def eval_camera_sets(cfg: RunConfig) -> list[tuple[str, ...]]:
 
 def camera_set_name(cameras: tuple[str, ...], all_cameras: tuple[str, ...]) -> str:
     """'all' for the full training set, else the cameras joined by '+'."""
-    return "all" if tuple(cameras) == tuple(all_cameras) and len(all_cameras) > 1 else "+".join(cameras)
+    return (
+        "all"
+        if tuple(cameras) == tuple(all_cameras) and len(all_cameras) > 1
+        else "+".join(cameras)
+    )
 
 
 def decisions_per_episode(cfg: RunConfig) -> int:
@@ -425,7 +436,7 @@ def decisions_per_episode(cfg: RunConfig) -> int:
 
 # -- presets: the paper's hyperparameter table ---------------------------------------------------
 
-_METAWORLD = {
+_METAWORLD: dict[str, Any] = {
     "env": {"frame_stack": 3, "action_repeat": 1, "proprio": True},
     "agent": {"base": "drq"},
     "evaluator": {"eval_every": 20_000},
@@ -544,7 +555,7 @@ def _field_docs(cls: type) -> dict[str, str]:
     tree = ast.parse(inspect.getsource(cls))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
-    for prev, node in zip(body, body[1:], strict=False):
+    for prev, node in itertools.pairwise(body):
         if (
             isinstance(prev, ast.AnnAssign)
             and isinstance(prev.target, ast.Name)
@@ -587,10 +598,10 @@ def _build(cls: type[T], data: Mapping[str, Any], prefix: str) -> T:
 
 
 def _coerce(tp: Any, value: Any, name: str) -> Any:
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
-        return _build(tp, value, name + ".")  # type: ignore[arg-type]
+        return _build(tp, value, name + ".")
     origin = getattr(tp, "__origin__", None)
     if origin is tuple:
         if isinstance(value, str):

@@ -83,8 +83,14 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
 
 def test_serial_mode_is_deterministic(tmp_path: Path) -> None:
     def once(name: str) -> list[tuple[str, int, float, float]]:
-        cfg = preset("smoke", runs_dir=str(tmp_path), run_id=name, total_steps=250,
-                     learner={"init_steps": 100}, evaluator={"eval_every": 100, "eval_episodes": 2})  # fmt: skip
+        cfg = preset(
+            "smoke",
+            runs_dir=str(tmp_path),
+            run_id=name,
+            total_steps=250,
+            learner={"init_steps": 100},
+            evaluator={"eval_every": 100, "eval_episodes": 2},
+        )
         return [
             (r.camera_set, r.env_step, r.mean_return, r.success_rate)
             for r in run_serial(cfg, show_progress=False)

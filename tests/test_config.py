@@ -61,7 +61,7 @@ def test_invalid_values_name_the_field(overrides: dict, named: str) -> None:
 
 
 def test_single_method_needs_one_camera() -> None:
-    with pytest.raises(ConfigError, match="env.cameras"):
+    with pytest.raises(ConfigError, match=r"env\.cameras"):
         preset("panda-reach", agent={"method": "single"})
     cfg = preset("panda-reach", agent={"method": "single"}, env={"cameras": ("first_person",)})
     assert train_cameras(cfg) == ("first_person",)
@@ -81,13 +81,17 @@ def test_dotted_overrides_parse_strings_to_field_types() -> None:
     assert cfg.agent.batch_size == 32 and cfg.agent.mvd.variant == "reference"
     assert cfg.env.cameras == ("first_person", "third_person_side")
     assert cfg.learner.save_replay is True and cfg.agent.lr == 3e-4
-    with pytest.raises(ConfigError, match="agent.nope"):
+    with pytest.raises(ConfigError, match=r"agent\.nope"):
         apply_overrides(cfg, {"agent.nope": "1"})
 
 
 def test_toml_and_yaml_files_load(tmp_path: Path) -> None:
-    (tmp_path / "a.toml").write_text('seed = 3\n[agent]\nbatch_size = 64\n[agent.mvd]\nvariant = "reference"\n')
-    (tmp_path / "b.yaml").write_text("seed: 4\nenv:\n  cameras: [first_person, third_person_front]\n")
+    (tmp_path / "a.toml").write_text(
+        'seed = 3\n[agent]\nbatch_size = 64\n[agent.mvd]\nvariant = "reference"\n'
+    )
+    (tmp_path / "b.yaml").write_text(
+        "seed: 4\nenv:\n  cameras: [first_person, third_person_front]\n"
+    )
     a = RunConfig.from_dict(load_config_file(tmp_path / "a.toml"))
     b = RunConfig.from_dict(load_config_file(tmp_path / "b.yaml"))
     assert (a.seed, a.agent.batch_size, a.agent.mvd.variant) == (3, 64, "reference")

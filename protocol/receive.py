@@ -1,0 +1,86 @@
+"""Drain a subscription, decode, count, drop: what every receiving loop does.
+
+    counters = ReceiveCounters()
+    for msg in receive(sub, limits, run_id, counters, expect=TransitionChunk):
+        replay.add(msg)
+    progress.drops = counters.dropped            # reason -> count
+
+A bad payload is dropped and counted under its `DecodeError.reason`; each reason is logged at
+most once per `log_every_s` (with the count since the last line), so a flood costs no log spam.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from protocol.codec import DecodeError, Limits, decode
+from protocol.messages import Message
+from protocol.transport import Subscription
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ReceiveCounters:
+    """What one receiver saw. `dropped` reasons: the `DecodeError` reasons plus "overflow"."""
+
+    received: int = 0
+    """Payloads taken from the subscription (not counting those lost to overflow)."""
+    decoded: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    log_every_s: float = 10.0
+    _overflow_seen: int = field(default=0, repr=False)
+    _last_log: dict[str, tuple[float, int]] = field(default_factory=dict, repr=False)
+
+    def drop(self, reason: str, detail: str = "") -> None:
+        """Count one dropped payload; log the reason if it was not logged recently."""
+        self.add_drops(reason, 1, detail)
+
+    def add_drops(self, reason: str, n: int, detail: str = "") -> None:
+        if n <= 0:
+            return
+        self.dropped[reason] = total = self.dropped.get(reason, 0) + n
+        now = time.monotonic()
+        last_t, last_total = self._last_log.get(reason, (-float("inf"), 0))
+        if now - last_t >= self.log_every_s:
+            log.warning("dropped %d message(s) (%s; %d in all): %s",
+                        total - last_total, reason, total, detail)  # fmt: skip
+            self._last_log[reason] = (now, total)
+
+    @property
+    def total_dropped(self) -> int:
+        return sum(self.dropped.values())
+
+    def as_dict(self) -> dict[str, int]:
+        """Flat counters for a `Heartbeat` or `Progress.drops`."""
+        return {"received": self.received, "decoded": self.decoded,
+                **{f"dropped_{k}": v for k, v in self.dropped.items()}}  # fmt: skip
+
+
+def receive(
+    sub: Subscription,
+    limits: Limits | None,
+    expected_run: str | None,
+    counters: ReceiveCounters,
+    *,
+    max_items: int | None = None,
+    expect: type[Any] | tuple[type[Any], ...] | None = None,
+) -> list[Message]:
+    """Decode what `sub` holds now (up to `max_items`), count every drop, return the good ones."""
+    counters.add_drops("overflow", sub.dropped_overflow - counters._overflow_seen,
+                       f"subscription {sub.key_expr} full ({sub.maxsize})")  # fmt: skip
+    counters._overflow_seen = sub.dropped_overflow
+    out: list[Message] = []
+    for sample in sub.drain(max_items):
+        counters.received += 1
+        try:
+            msg = decode(sample.payload, limits=limits, expected_run=expected_run, expect=expect)
+        except DecodeError as e:
+            counters.drop(e.reason, f"on {sample.key}: {e}")
+            continue
+        counters.decoded += 1
+        out.append(msg)
+    return out

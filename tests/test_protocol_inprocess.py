@@ -1,0 +1,168 @@
+"""The bounded subscription queue, the in-process transport and `receive()`."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+from protocol_helpers import all_messages, make_chunk, messages_equal
+
+from protocol import (
+    Heartbeat,
+    InProcessBus,
+    InProcessTransport,
+    ReceiveCounters,
+    Sample,
+    Subscription,
+    TransitionChunk,
+    Weights,
+    decode,
+    encode,
+    keys,
+    receive,
+)
+
+pytestmark = pytest.mark.timeout(30)
+RUN = "r1"
+
+
+def test_subscription_drops_oldest_on_overflow() -> None:
+    sub = Subscription("a/b", maxsize=3)
+    for i in range(10):
+        sub.push(Sample("a/b", bytes([i])))
+    assert (sub.received, sub.dropped_overflow, len(sub)) == (10, 7, 3)
+    assert [s.payload[0] for s in sub.drain()] == [7, 8, 9]
+    assert sub.drain() == [] and sub.get() is None
+
+
+def test_subscription_get_waits_and_close_wakes() -> None:
+    sub = Subscription("k", maxsize=4)
+    t0 = time.perf_counter()
+    assert sub.get(timeout=0.05) is None
+    assert time.perf_counter() - t0 >= 0.04
+    threading.Timer(0.05, lambda: sub.push(Sample("k", b"x"))).start()
+    got = sub.get(timeout=2.0)
+    assert got is not None and got.payload == b"x"
+    threading.Timer(0.05, sub.close).start()
+    t0 = time.perf_counter()
+    assert sub.get(timeout=5.0) is None
+    assert time.perf_counter() - t0 < 1.0
+    sub.push(Sample("k", b"late"))  # ignored after close
+    assert sub.received == 1
+    sub.drain(max_items=0)
+    with pytest.raises(ValueError):
+        Subscription("k", maxsize=0)
+
+
+def test_pub_sub_with_wildcards() -> None:
+    bus = InProcessBus()
+    learner, actor = InProcessTransport(bus), InProcessTransport(bus)
+    every = learner.subscribe(keys.transitions_all_key(RUN))
+    everything = learner.subscribe(f"mvd/{RUN}/**")
+    weights = actor.subscribe(keys.weights_key(RUN))
+    chunk = make_chunk(np.random.default_rng(0), run=RUN)
+    actor.publish(keys.transitions_key(RUN, "a0"), encode(chunk))
+    actor.publish(keys.transitions_key(RUN, "a1"), encode(chunk))
+    actor.publish(keys.transitions_key("other", "a0"), encode(chunk))
+    learner.publish(keys.latest_weights_key(RUN), b"not for weights subscribers")
+    assert [s.key for s in every.drain()] == [
+        keys.transitions_key(RUN, "a0"),
+        keys.transitions_key(RUN, "a1"),
+    ]
+    assert len(everything.drain()) == 3
+    assert weights.drain() == []
+    with pytest.raises(ValueError):
+        actor.publish("mvd/r1/bad key", b"")
+    learner.close()
+    actor.publish(keys.transitions_key(RUN, "a0"), b"x")
+    assert every.drain() == [] and every.closed
+    with pytest.raises(RuntimeError, match="closed"):
+        learner.publish("a", b"")
+    actor.close()
+
+
+def test_queryable_serve_latest_and_get() -> None:
+    bus = InProcessBus()
+    server, client = InProcessTransport(bus), InProcessTransport(bus)
+    key = keys.latest_weights_key(RUN)
+    assert client.get(key, timeout=0.1) is None
+    latest = {"payload": b""}
+    handle = server.serve_latest(key, lambda: latest["payload"] or None)
+    assert client.get(key) is None  # nothing published yet: no reply
+    w = next(m for m in all_messages(RUN) if isinstance(m, Weights))
+    latest["payload"] = encode(w)
+    got = client.get(key)
+    assert got is not None and messages_equal(decode(got), w)
+    echo = server.declare_queryable(keys.policy_act_key(RUN), lambda req: b"echo:" + req)
+    assert client.get(keys.policy_act_key(RUN), b"hi") == b"echo:hi"
+
+    def boom(req: bytes) -> bytes:
+        raise RuntimeError("handler bug")
+
+    server.declare_queryable("mvd/r1/boom", boom)
+    assert client.get("mvd/r1/boom") is None  # logged, no reply, no crash
+    handle.close()
+    echo.close()
+    assert client.get(key) is None
+    server.close()
+    client.close()
+
+
+def test_liveliness_history_and_changes() -> None:
+    bus = InProcessBus()
+    sup, actor = InProcessTransport(bus), InProcessTransport(bus)
+    events: list[tuple[str, bool]] = []
+    early = actor.declare_token(keys.alive_key(RUN, "actor", "a0"))
+    watch = sup.watch_liveliness(keys.alive_all_key(RUN), lambda k, a: events.append((k, a)))
+    assert events == [(keys.alive_key(RUN, "actor", "a0"), True)]  # history
+    actor.declare_token(keys.alive_key(RUN, "actor", "a1"))
+    actor.declare_token(keys.alive_key("other", "actor", "a1"))  # another run: not watched
+    early.close()
+    early.close()  # idempotent
+    actor.close()  # its remaining tokens go with it
+    assert events[1:] == [
+        (keys.alive_key(RUN, "actor", "a1"), True),
+        (keys.alive_key(RUN, "actor", "a0"), False),
+        (keys.alive_key(RUN, "actor", "a1"), False),
+    ]
+    watch.close()
+    assert sup.wait_for_subscribers("x", 0.01) is False
+    sup.subscribe("x")
+    assert sup.wait_for_subscribers("x", 0.01) is True
+    sup.close()
+
+
+def test_receive_counts_and_drops_with_one_log_line_per_reason(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    t = InProcessTransport()
+    sub = t.subscribe(keys.transitions_all_key(RUN), maxsize=50)
+    key = keys.transitions_key(RUN, "x")
+    rng = np.random.default_rng(0)
+    good = [make_chunk(rng, run=RUN, seq=i, T=2, first_step=2 + 2 * i) for i in range(5)]
+    hb = Heartbeat(run_id=RUN, sender="x", seq=0, role="actor", process_id="x", pid=1,
+                   status="ok")  # fmt: skip
+    for g in good:
+        t.publish(key, b"garbage")
+        t.publish(key, b"more garbage")
+        t.publish(key, encode(make_chunk(rng, run="foreign", T=2, first_step=2)))
+        t.publish(key, encode(hb))
+        t.publish(key, encode(g))
+    counters = ReceiveCounters()
+    with caplog.at_level(logging.WARNING, logger="protocol.receive"):
+        out = receive(sub, None, RUN, counters, expect=TransitionChunk)
+    assert [m.seq for m in out] == [0, 1, 2, 3, 4]
+    assert counters.received == 25 and counters.decoded == 5
+    assert counters.dropped == {"malformed": 10, "foreign_run": 5, "wrong_type": 5}
+    assert len(caplog.records) == 3  # one line per reason, not one per message
+    # overflow is counted too
+    for _ in range(60):
+        t.publish(key, encode(good[0]))
+    assert len(receive(sub, None, RUN, counters, max_items=10)) == 10
+    assert counters.dropped["overflow"] == 10
+    assert len(receive(sub, None, RUN, counters)) == 40
+    assert counters.as_dict()["dropped_overflow"] == 10
+    t.close()
