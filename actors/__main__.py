@@ -15,6 +15,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", required=True, help="resolved RunConfig JSON")
     ap.add_argument("--index", type=int, default=0, help="actor index")
     ap.add_argument("--cameras", default="", help="evaluator: cameras, comma separated")
+    ap.add_argument("--incarnation", type=int, default=0, help="actor: restarts so far")
     args = ap.parse_args(argv)
     cfg = RunConfig.from_dict(load_config_file(args.config))
     cams = tuple(c for c in args.cameras.split(",") if c)
@@ -23,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     transport = open_transport(cfg.network, args.role)
     try:
         if args.role == "actor":
-            run_actor(cfg, args.index, transport, stop)
+            run_actor(cfg, args.index, transport, stop, incarnation=args.incarnation)
         else:
             run_evaluator(cfg, cams, transport, stop)
     finally:

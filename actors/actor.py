@@ -18,6 +18,7 @@ chose its actions (the oldest one, if weights changed mid-chunk).
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import numpy as np
@@ -38,7 +39,7 @@ def actor_id(index: int) -> str:
 
 
 class Actor:
-    def __init__(self, cfg: RunConfig, index: int) -> None:
+    def __init__(self, cfg: RunConfig, index: int, *, incarnation: int = 0) -> None:
         self.cfg = cfg
         self.index = index
         self.name = actor_id(index)
@@ -49,32 +50,34 @@ class Actor:
         self.policy = Policy(cfg.agent, self.spec, seed=self.seed)
         self.policy_version = 0
         """0 until the first weights arrive (the learner's first broadcast is version 1)."""
-        self.rng = np.random.default_rng(self.seed)
-        self.env.action_space.seed(self.seed)
+        # A restarted actor (incarnation k > 0) must neither replay its predecessor's episodes
+        # nor reuse its episode ids: both derive from (seed, incarnation).
+        self.incarnation = incarnation
+        self.rng = np.random.default_rng((self.seed, incarnation))
+        self.env.action_space.seed(int(self.rng.integers(2**31 - 1)))
         self.progress: Progress | None = None
         self.steps_since_progress = 0
         self.env_steps = 0
         self.episodes = 0
         self.seq = 0
         self.episode_returns: list[float] = []
+        self.env_failures = 0
+        """Consecutive env steps that failed or hung (see actors.worker)."""
         self._episode_return = 0.0
         self._start_episode()
 
     # -- inputs ------------------------------------------------------------------------------
     def on_weights(self, w: Weights) -> None:
-        if w.policy_version <= self.policy_version:
+        # Weights arrive in order from the one learner, so the last one received is the one to
+        # use, even with a lower version: a restarted learner resumes from its checkpoint.
+        if w.policy_version == self.policy_version:
             return
         self.policy.load_tensors(w.tensors)
         self.policy_version = w.policy_version
 
     def on_progress(self, p: Progress) -> None:
-        if (
-            self.progress is None
-            or p.seq > self.progress.seq
-            or p.env_steps >= self.progress.env_steps
-        ):
-            self.progress = p
-            self.steps_since_progress = 0
+        self.progress = p  # in order from the learner; a restarted one may report fewer steps
+        self.steps_since_progress = 0
 
     # -- decisions ---------------------------------------------------------------------------
     def run_env_steps(self) -> int:
@@ -102,7 +105,7 @@ class Actor:
     def _start_episode(self) -> None:
         seed = int(self.rng.integers(2**31 - 1))
         self.obs, self.info = self.env.reset(seed=seed)
-        self.episode_id = self.index * 10**9 + self.episodes
+        self.episode_id = (self.incarnation << 32) + self.episodes
         self.episode_step = 0
         self._episode_return = 0.0
         self._new_chunk(include_first_frame=True)
@@ -177,6 +180,13 @@ class Actor:
             success=np.asarray(self._success, dtype=bool),
             proprio=np.stack(self._proprio) if self._proprio else None,
         )
+
+    def restart_env(self) -> None:
+        """Replace a broken or hung env; the episode in progress (and its chunk) is lost."""
+        with contextlib.suppress(Exception):  # a crashed simulator may fail to close
+            self.env.close()
+        self.env = make_from_config(self.cfg.env, seed=int(self.rng.integers(2**31 - 1)))
+        self._start_episode()
 
     def close(self) -> None:
         self.env.close()

@@ -5,7 +5,13 @@ Every `eval_every` env steps of learner progress (and once more when the run is 
 (DESIGN.md section 3: one camera -> (s_c, p_c); a subset -> i, j drawn from the subset), and
 reports return, final-step success (the paper's metric) and any-step success.
 
-    ev = Evaluator(cfg, cameras=("third_person_front",))
+With a fail schedule (`evaluator.fail_schedule`, grammar in `actors.failures`) cameras stop
+and resume delivering frames *during* each episode: at every decision the policy acts on the
+cameras still delivering, and the episode plays on to its end (no restart).
+Cameras are kept in the run's camera order whatever order they were given in, so
+"b,a" and "a,b" are the same set with the same name.
+
+    ev = Evaluator(cfg, cameras=("third_person_front",), fail_schedule="third_person_front@25")
     ev.on_weights(w); ev.on_progress(p)
     if ev.due(): result = ev.evaluate(); publish(result); eval_csv.append(eval_row(result))
 """
@@ -14,12 +20,14 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
 
+from actors.failures import CameraFeed, check_schedule_cameras, parse_schedule
 from mvd.agents import Policy
-from mvd.config import RunConfig, camera_set_name, train_cameras
+from mvd.config import RunConfig, camera_set_name, decisions_per_episode, train_cameras
 from mvd.envs import make, obs_spec
 from protocol.messages import EvalResult, Progress, Weights
 
@@ -28,16 +36,28 @@ EVAL_SEED_OFFSET = 10**6
 
 class Evaluator:
     def __init__(
-        self, cfg: RunConfig, cameras: tuple[str, ...], *, name: str | None = None
+        self,
+        cfg: RunConfig,
+        cameras: tuple[str, ...],
+        *,
+        name: str | None = None,
+        fail_schedule: str | None = None,
     ) -> None:
+        """`fail_schedule` None: the config's `evaluator.fail_schedule`."""
         self.cfg = cfg
-        self.cameras = tuple(cameras)
         all_cams = train_cameras(cfg)
-        unknown = set(self.cameras) - set(all_cams)
-        if not self.cameras or unknown:
+        unknown = set(cameras) - set(all_cams)
+        if not cameras or unknown or len(set(cameras)) != len(cameras):
             raise ValueError(
-                f"evaluator cameras {self.cameras} must be a non-empty subset of {all_cams}"
+                f"evaluator cameras {tuple(cameras)} must be a non-empty subset of {all_cams}, "
+                "each camera once"
             )
+        self.cameras = tuple(c for c in all_cams if c in cameras)
+        self.failures = parse_schedule(
+            cfg.evaluator.fail_schedule if fail_schedule is None else fail_schedule
+        )
+        check_schedule_cameras(self.failures, all_cams)
+        self.fail_schedule = self.failures.text
         self.camera_set = camera_set_name(self.cameras, all_cams)
         self.name = name or f"eval-{self.camera_set}"
         e = cfg.env
@@ -62,13 +82,12 @@ class Evaluator:
         self.seq = 0
 
     def on_weights(self, w: Weights) -> None:
-        if w.policy_version > self.policy_version:
+        if w.policy_version != self.policy_version:  # the latest received (see Actor)
             self.policy.load_tensors(w.tensors)
             self.policy_version = w.policy_version
 
     def on_progress(self, p: Progress) -> None:
-        if self.progress is None or p.env_steps >= self.progress.env_steps:
-            self.progress = p
+        self.progress = p
 
     def due(self) -> bool:
         """An evaluation is due: progress crossed the next multiple of eval_every, or the run is
@@ -80,23 +99,32 @@ class Evaluator:
             return self.next_eval_step <= p.env_steps or self.evaluations == 0
         return p.env_steps >= self.next_eval_step
 
-    def evaluate(self, episodes: int | None = None) -> EvalResult:
+    def evaluate(
+        self, episodes: int | None = None, on_step: Callable[[], None] | None = None
+    ) -> EvalResult:
+        """Play the episodes; `on_step` is called after every env step (heartbeats)."""
         assert self.progress is not None
         env_step = self.progress.env_steps
         n = episodes or self.cfg.evaluator.eval_episodes
         t0 = time.monotonic()
         returns, final, anyst = [], [], []
         base_seed = self.cfg.seed + EVAL_SEED_OFFSET + 1000 * self.evaluations
+        steps = decisions_per_episode(self.cfg)
         for k in range(n):
             obs, info = self.env.reset(seed=base_seed + k)
-            ret, done, any_success, success = 0.0, False, False, False
+            feed = CameraFeed(self.failures.timeline(self.cameras, steps, episode=base_seed + k))
+            ret, done, any_success, success, t = 0.0, False, False, False, 0
             while not done:
+                seen = feed.observe(t, obs)  # only the cameras delivering at decision t
                 with torch.no_grad():
                     action = self.policy.act(
-                        obs, obs.get("proprio"), cameras=self.cameras, deterministic=True
+                        seen, seen.get("proprio"), cameras=feed.cameras(t), deterministic=True
                     )
                 obs, reward, terminated, truncated, info = self.env.step(action)
+                t += 1
                 ret += float(reward)
+                if on_step is not None:
+                    on_step()
                 success = bool(info.get("is_success", False))
                 any_success = any_success or success
                 done = terminated or truncated
@@ -120,7 +148,7 @@ class Evaluator:
             std_return=float(np.std(returns)),
             success_rate=float(np.mean(final)),
             any_success_rate=float(np.mean(anyst)),
-            fail_schedule="",
+            fail_schedule=self.fail_schedule,
             wall_s=time.monotonic() - t0,
         )
 

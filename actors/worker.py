@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import threading
 import time
 from typing import Any
@@ -21,12 +22,14 @@ from mvd.config import RunConfig, train_cameras
 from mvd.runlog import EVAL_COLUMNS, CsvLog, run_dir
 from protocol import decode, encode, keys
 from protocol.codec import DecodeError, Limits
-from protocol.messages import Heartbeat, Progress, Weights
+from protocol.messages import Heartbeat, Progress, TransitionChunk, Weights
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Subscription, Transport
 
 log = logging.getLogger("mvd.actors")
 HEARTBEAT_EVERY_S = 1.0
+MAX_ENV_FAILURES = 3
+"""Consecutive failed steps after which an actor gives up and exits (to be restarted)."""
 
 
 class _Inbox:
@@ -58,10 +61,8 @@ class _Inbox:
             time.sleep(wait_s)
         newest: Weights | None = None
         for msg in receive(self.weights, self.limits, self.run, self.counters):
-            if isinstance(msg, Weights) and (
-                newest is None or msg.policy_version > newest.policy_version
-            ):
-                newest = msg
+            if isinstance(msg, Weights):
+                newest = msg  # the last received is the newest
         if newest is not None:
             role.on_weights(newest)
         for msg in receive(self.progress, self.limits, self.run, self.counters):
@@ -94,9 +95,50 @@ class _Heartbeats:
         self.token.close()
 
 
-def run_actor(cfg: RunConfig, index: int, transport: Transport, stop: threading.Event) -> Actor:
+class StepTimeoutError(Exception):
+    """An env step took longer than `actor.step_timeout_s`."""
+
+
+def _raise_timeout(_signum: int, _frame: object) -> None:
+    raise StepTimeoutError
+
+
+def _step_bounded(actor: Actor, timeout_s: float) -> TransitionChunk | None:
+    """`actor.step()`, with a hung or crashing simulator replaced by a fresh env (the episode
+    in progress is lost; the learner sees the next chunk start a new episode)."""
+    main = threading.current_thread() is threading.main_thread()
+    if main:
+        previous = signal.signal(signal.SIGALRM, _raise_timeout)
+        signal.setitimer(signal.ITIMER_REAL, timeout_s)
+    try:
+        chunk = actor.step()
+        actor.env_failures = 0
+        return chunk
+    except StepTimeoutError:
+        log.error("%s: env step exceeded %.0f s: restarting the env", actor.name, timeout_s)
+    except Exception:
+        if actor.env_failures >= MAX_ENV_FAILURES:
+            raise  # not the simulator's fault: let the supervisor restart the process
+        log.exception("%s: env step failed: restarting the env", actor.name)
+    finally:
+        if main:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, previous)
+    actor.env_failures += 1
+    actor.restart_env()
+    return None
+
+
+def run_actor(
+    cfg: RunConfig,
+    index: int,
+    transport: Transport,
+    stop: threading.Event,
+    *,
+    incarnation: int = 0,
+) -> Actor:
     torch.set_num_threads(cfg.actor.threads)
-    actor = Actor(cfg, index)
+    actor = Actor(cfg, index, incarnation=incarnation)
     inbox = _Inbox(cfg, transport)
     beats = _Heartbeats(cfg, transport, "actor", actor.name)
     key = keys.transitions_key(cfg.run_id, actor.name)
@@ -113,7 +155,7 @@ def run_actor(cfg: RunConfig, index: int, transport: Transport, stop: threading.
                 beats.beat("paused" if p else "waiting", {"env_steps": actor.env_steps})
                 inbox.poll(actor, wait_s=0.05)
                 continue
-            chunk = actor.step()
+            chunk = _step_bounded(actor, cfg.actor.step_timeout_s)
             if chunk is not None:
                 transport.publish(key, encode(chunk, codec=cfg.network.codec))
             beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes})
@@ -131,10 +173,12 @@ def run_evaluator(
     *,
     follow: bool = True,
     write_csv: bool = True,
+    fail_schedule: str | None = None,
 ) -> list[Any]:
-    """Evaluate `cameras` whenever due; with `follow=False`, once on the latest weights."""
+    """Evaluate `cameras` whenever due; with `follow=False`, once on the latest weights.
+    `fail_schedule` (None: `cfg.evaluator.fail_schedule`): cameras failing during episodes."""
     torch.set_num_threads(cfg.actor.threads)
-    ev = Evaluator(cfg, cameras)
+    ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule)
     inbox = _Inbox(cfg, transport)
     beats = _Heartbeats(cfg, transport, "evaluator", ev.name)
     eval_log = CsvLog(run_dir(cfg.runs_dir, cfg.run_id) / "eval.csv", EVAL_COLUMNS)
@@ -147,7 +191,9 @@ def run_evaluator(
             inbox.poll(ev, wait_s=0.1)
             if ev.due() or (not follow and ev.policy_version > 0 and ev.progress is not None):
                 beats.beat("evaluating", {"evaluations": ev.evaluations})
-                r = ev.evaluate()
+                r = ev.evaluate(
+                    on_step=lambda: beats.beat("evaluating", {"evaluations": ev.evaluations})
+                )
                 results.append(r)
                 transport.publish(keys.eval_key(cfg.run_id, ev.camera_set), encode(r))
                 if write_csv:

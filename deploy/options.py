@@ -68,6 +68,7 @@ OPTION_FIELDS = {
     "evaluators": "evaluator.camera_sets",
     "eval_every": "evaluator.eval_every",
     "eval_episodes": "evaluator.eval_episodes",
+    "fail": "evaluator.fail_schedule",
     "mode": "network.mode",
     "listen": "network.listen",
     "connect": "network.connect",
@@ -116,6 +117,7 @@ UtdOpt = _opt("utd", float)
 EvaluatorsOpt = _opt("evaluators", str)
 EvalEveryOpt = _opt("eval_every", int)
 EvalEpisodesOpt = _opt("eval_episodes", int)
+FailOpt = _opt("fail", str)
 ModeOpt = _opt("mode", str)
 ListenOpt = _opt("listen", str)
 ConnectOpt = _opt("connect", str)
@@ -126,12 +128,15 @@ def build_config(
     preset: str,
     config_file: Path | None = None,
     sets: list[str] | None = None,
+    *,
+    saved: dict[str, Any] | None = None,
     **named: Any,
 ) -> RunConfig:
-    """Preset, then the config file, then --set overrides, then named options (None = unset)."""
-    if preset not in PRESETS:
+    """Preset (or `saved`, a saved run's config), then the config file, then --set
+    overrides, then named options (None = unset)."""
+    if saved is None and preset not in PRESETS:
         raise ConfigError(f"--preset={preset!r} is invalid: allowed one of {', '.join(PRESETS)}")
-    data: dict[str, Any] = PRESETS[preset]
+    data: dict[str, Any] = saved if saved is not None else PRESETS[preset]
     if config_file is not None:
         if not config_file.exists():
             raise ConfigError(f"--config={str(config_file)!r} is invalid: no such file")

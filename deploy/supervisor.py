@@ -30,7 +30,7 @@ from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config
 from mvd.runlog import run_dir
 from protocol import keys
 from protocol.codec import Limits
-from protocol.messages import EvalResult, Progress
+from protocol.messages import EvalResult, Heartbeat, Progress
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
 
@@ -38,6 +38,7 @@ STOP_TIMEOUT_S = 10.0
 FINAL_EVAL_TIMEOUT_S = 300.0
 LEARNER_START_TIMEOUT_S = 120.0
 MAX_BACKOFF_S = 30.0
+STALE_AFTER_S = 15.0
 
 CHILD_ENV = {
     # glibc maps/unmaps each >32 MB activation on every op without these (feasibility.md §5).
@@ -62,13 +63,16 @@ class Child:
     finished: bool = False
     """Exited with status 0 on its own (its work is done): not restarted."""
     exit_codes: list[int] = field(default_factory=list)
+    stale: bool = False
+    """Alive but no heartbeat for STALE_AFTER_S."""
 
     def start(self) -> None:
         env = {**os.environ, **CHILD_ENV, "OMP_NUM_THREADS": str(self.threads)}
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = self.log_path.open("ab")
+        argv = self.argv + (["--incarnation", str(self.restarts)] if self.role == "actor" else [])
         self.popen = subprocess.Popen(
-            self.argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
         log.close()
         self.restart_at = None
@@ -89,6 +93,8 @@ class LiveState:
     progress: Progress | None = None
     evals: dict[str, EvalResult] = field(default_factory=dict)
     alive: set[str] = field(default_factory=set)
+    heartbeats: dict[str, float] = field(default_factory=dict)
+    """process id -> monotonic time of its last heartbeat."""
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -161,6 +167,7 @@ class Supervisor:
         self._subs = [
             transport.subscribe(keys.progress_key(run), maxsize=8),
             transport.subscribe(keys.eval_all_key(run), maxsize=64),
+            transport.subscribe(keys.heartbeat_all_key(run), maxsize=256),
         ]
 
         def on_alive(key: str, alive: bool) -> None:
@@ -182,6 +189,8 @@ class Supervisor:
                 self.state.progress = msg
             elif isinstance(msg, EvalResult):
                 self.state.evals[msg.camera_set] = msg
+            elif isinstance(msg, Heartbeat):
+                self.state.heartbeats[msg.process_id] = time.monotonic()
 
     def _loop(self, live: bool) -> int:
         t0 = time.monotonic()
@@ -221,8 +230,19 @@ class Supervisor:
         return 0 if self.learner.finished else 130
 
     def _tend(self) -> None:
-        """Restart crashed children with backoff; note the ones that finished."""
+        """Restart crashed children with backoff; note the ones that finished; report the
+        ones alive but silent (no heartbeat for STALE_AFTER_S: hung, or frozen by SIGSTOP)."""
         now = time.monotonic()
+        with self.state.lock:
+            beats = dict(self.state.heartbeats)
+        for c in self.children:
+            last = beats.get(c.name)
+            if c.alive and last is not None and now - last > STALE_AFTER_S:
+                if not c.stale:
+                    self.console.log(f"{c.name} stopped heartbeating {now - last:.0f} s ago")
+                c.stale = True
+            elif last is not None:
+                c.stale = False
         for c in self.children:
             if c.popen is None or c.alive or c.finished:
                 continue
@@ -290,7 +310,12 @@ class Supervisor:
         for col in ("process", "alive", "restarts"):
             procs.add_column(col)
         for c in self.children:
-            state = "done" if c.finished else ("yes" if c.name in alive and c.alive else
-                                                ("starting" if c.alive else "no"))  # fmt: skip
+            state = (
+                "done" if c.finished
+                else "SILENT" if c.stale
+                else "yes" if c.name in alive and c.alive
+                else "starting" if c.alive
+                else "no"
+            )  # fmt: skip
             procs.add_row(c.name, state, str(c.restarts))
         return Group(top, ev, procs)

@@ -41,6 +41,8 @@ class Counters:
     """Chunks missing according to per-actor sequence numbers."""
     replay_dropped: int = 0
     """Transitions the replay could not link to an episode (after a gap)."""
+    sender_restarts: int = 0
+    """Times an actor's sequence numbers began again (the actor process restarted)."""
 
 
 @dataclass
@@ -94,9 +96,13 @@ class Learner:
     def ingest(self, chunk: TransitionChunk) -> None:
         """Insert an actor's chunk into the replay; count sequence gaps and policy lag."""
         prev = self.last_seq.get(chunk.sender)
-        if prev is not None and chunk.seq > prev + 1:
+        if prev is not None and chunk.seq <= prev:
+            # the actor restarted (its sequence begins again): its open episode is lost
+            self.counters.sender_restarts += 1
+            self.replay.forget_stream(chunk.sender)
+        elif prev is not None and chunk.seq > prev + 1:
             self.counters.seq_gaps += chunk.seq - prev - 1
-        self.last_seq[chunk.sender] = max(chunk.seq, prev if prev is not None else -1)
+        self.last_seq[chunk.sender] = chunk.seq
         before = self.replay.dropped
         self.replay.add_chunk(
             chunk.sender,
@@ -199,7 +205,12 @@ class Learner:
             actors_should_pause=c.env_steps >= self.limiter.allowed_env_steps(c.updates),
             allowed_env_steps=min(self.limiter.allowed_env_steps(c.updates), self.cfg.total_steps),
             init_steps_done=c.env_steps >= self.cfg.learner.init_steps,
-            drops={**drops, "seq_gaps": c.seq_gaps, "replay_unlinked": c.replay_dropped},
+            drops={
+                **drops,
+                "seq_gaps": c.seq_gaps,
+                "replay_unlinked": c.replay_dropped,
+                "actor_restarts": c.sender_restarts,
+            },
             done=self.done if done is None else done,
         )
 
@@ -244,6 +255,7 @@ class Learner:
                 "chunks": c.chunks,
                 "seq_gaps": c.seq_gaps,
                 "replay_dropped": c.replay_dropped,
+                "sender_restarts": c.sender_restarts,
             },
             "limiter": self.limiter.state_dict(),
             "sample_rng": self.sample_rng.bit_generator.state,

@@ -3,35 +3,19 @@ evaluator joining it, and the serial mode's determinism."""
 
 from __future__ import annotations
 
-import csv
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from cluster_helpers import EXE, free_port, pids, rows
 
 from deploy.serial import run_serial
 from mvd.config import preset
 
-EXE = Path(sys.executable).with_name("mvd-cluster")
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
-
-
-def leftover_processes(marker: str) -> list[str]:
-    out = subprocess.run(["pgrep", "-af", marker], capture_output=True, text=True)
-    return [line for line in out.stdout.splitlines() if "pgrep" not in line]
+def leftover_processes(marker: str) -> list[int]:
+    return pids(marker)
 
 
 @pytest.mark.timeout(400)

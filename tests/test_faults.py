@@ -1,0 +1,195 @@
+"""Faults a running cluster must survive (issue 8): killed actors and learners, resumed runs,
+garbage on the wire, Ctrl-C, corrupt checkpoints. Real processes over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from cluster_helpers import EXE, finish, free_port, pids, rows, start_up, wait_for
+
+from learner.checkpoint import list_checkpoints, load_latest, save_checkpoint
+
+FAST_CKPT = ["--set", "learner.checkpoint_every_s=2"]
+
+
+def updates(run: Path) -> int:
+    r = rows(run / "progress.csv")
+    return int(r[-1]["updates"]) if r else 0
+
+
+@pytest.mark.timeout(300)
+def test_sigkilled_actor_is_restarted_and_the_run_finishes(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    up, _ = start_up(runs, "killactor", "--actors", "2", "--steps", "1500", "--evaluators", "none")
+    run = runs / "killactor"
+    pattern = f"actors actor --config {run}/config.json --index 0"
+    try:
+        wait_for(lambda: updates(run) > 20, 120, "the learner to update")
+        (victim,) = pids(pattern)
+        before = updates(run)
+        t0 = time.monotonic()
+        subprocess.run(["kill", "-KILL", str(victim)], check=True)
+        new = wait_for(lambda: [p for p in pids(pattern) if p != victim], 10, "a new actor0")
+        back_s = time.monotonic() - t0
+        assert new and back_s < 10
+        wait_for(lambda: updates(run) > before + 20, 60, "updates to keep rising")
+        out = finish(up, 240)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, out
+    assert "actor0 exited with status -9" in out
+    last = rows(run / "progress.csv")[-1]
+    assert int(last["env_steps"]) >= 1500
+
+
+@pytest.mark.timeout(300)
+def test_sigkilled_learner_resumes_from_its_checkpoint(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    up, _ = start_up(
+        runs, "killlearner", "--actors", "1", "--steps", "3000", "--evaluators", "none", *FAST_CKPT
+    )
+    run = runs / "killlearner"
+    pattern = f"m learner --config {run}/config.json"
+    try:
+        wait_for(lambda: len(list_checkpoints(run / "checkpoints")) >= 1 and updates(run) > 50,
+                 120, "a checkpoint")  # fmt: skip
+        (victim,) = pids(pattern)
+        subprocess.run(["kill", "-KILL", str(victim)], check=True)
+        ckpt_path, ckpt = load_latest(run / "checkpoints")  # type: ignore[misc]
+        wait_for(lambda: [p for p in pids(pattern) if p != victim], 20, "a new learner")
+        out = finish(up, 240)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, out
+    log = (run / "logs" / "learner.log").read_text()
+    resumed = int(ckpt["counters"]["updates"])
+    assert f"at {resumed} updates" in log or "resumed from" in log
+    final_path, final = load_latest(run / "checkpoints")  # type: ignore[misc]
+    assert final_path != ckpt_path
+    # counters and optimiser state carried on: the agent's own step count and Adam's step
+    # count equal the learner's total updates (they would restart from 0 otherwise)
+    c = final["counters"]
+    assert c["updates"] > resumed and c["env_steps"] >= 3000
+    assert c["policy_version"] >= int(ckpt["counters"]["policy_version"])
+    assert int(final["agent"]["step"]) == c["updates"]
+    critic_opt = final["agent"]["optimizers"]["critic"]["state"]
+    adam_steps = {int(torch.as_tensor(s["step"]).item()) for s in critic_opt.values()}
+    assert adam_steps == {c["updates"]}
+
+
+@pytest.mark.timeout(300)
+def test_resuming_a_finished_run_continues_counters_and_appends_csvs(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    up, _ = start_up(runs, "resume", "--actors", "1", "--steps", "300")
+    assert finish(up, 200) and up.returncode == 0
+    run = runs / "resume"
+    first_progress, first_eval = rows(run / "progress.csv"), rows(run / "eval.csv")
+    assert int(first_progress[-1]["env_steps"]) == 300
+    # same run, no --preset: its saved config is used, the budget raised
+    again = subprocess.run(
+        [str(EXE), "up", "--run", "resume", "--runs-dir", str(runs), "--steps", "500",
+         "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-live"],
+        capture_output=True, text=True, timeout=200,
+    )  # fmt: skip
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "resuming run resume" in again.stderr
+    progress, evals = rows(run / "progress.csv"), rows(run / "eval.csv")
+    assert progress[: len(first_progress)] == first_progress  # appended, not rewritten
+    assert evals[: len(first_eval)] == first_eval and len(evals) > len(first_eval)
+    steps = [int(r["env_steps"]) for r in progress[len(first_progress) :]]
+    assert min(steps) >= 300 and max(steps) >= 500
+    updates_after = [int(r["updates"]) for r in progress[len(first_progress) :]]
+    assert min(updates_after) >= int(first_progress[-1]["updates"])
+
+
+def _rogue(endpoint: str, run: str, n: int) -> None:
+    """Publish `n` bad messages on the transitions and weights keys of `run`."""
+    from protocol import encode, keys
+    from protocol.messages import Weights
+    from protocol.zenoh_transport import ZenohSettings, ZenohTransport
+
+    t = ZenohTransport(ZenohSettings(mode="client", connect=(endpoint,)))
+    rng = np.random.default_rng(0)
+    good = encode(Weights(run_id=run, sender="rogue", seq=0, policy_version=999,
+                          tensors={"w": np.zeros(4, np.float32)}))  # fmt: skip
+    foreign = encode(Weights(run_id="other", sender="rogue", seq=0, policy_version=1,
+                             tensors={"w": np.zeros(4, np.float32)}))  # fmt: skip
+    variants = [
+        lambda: rng.bytes(int(rng.integers(1, 300))),  # malformed
+        lambda: good[: len(good) // 2],  # truncated
+        lambda: foreign,  # foreign run
+        lambda: good.replace(b"schema_version", b"schema_versioX"),  # missing/extra field
+    ]
+    for i in range(n):
+        if i % 100 == 0:  # now and then a big one (oversized for nothing, undecodable)
+            payload = bytes(rng.integers(0, 256, 1_000_000, dtype=np.uint8))
+        else:
+            payload = variants[i % len(variants)]()
+        key = keys.transitions_key(run, "x") if i % 2 else keys.weights_key(run)
+        t.publish(key, payload)
+    t.close()
+
+
+@pytest.mark.timeout(300)
+def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    up, endpoint = start_up(runs, "rogue", "--actors", "2", "--steps", "800", "--evaluators", "all")
+    run = runs / "rogue"
+    try:
+        wait_for(lambda: updates(run) > 10, 120, "training to start")
+        p = mp.get_context("spawn").Process(target=_rogue, args=(endpoint, "rogue", 10_000))
+        p.start()
+        p.join(120)
+        assert p.exitcode == 0
+        out = finish(up, 240)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert up.returncode == 0, out  # no process crashed for good
+    assert "exited with status" not in out
+    last = rows(run / "progress.csv")[-1]
+    assert int(last["env_steps"]) >= 800
+    assert int(last["dropped"]) >= 1000  # the learner counted what reached it
+    assert {r["camera_set"] for r in rows(run / "eval.csv")} == {"all"}
+
+
+@pytest.mark.timeout(200)
+def test_ctrl_c_stops_every_process_and_leaves_a_checkpoint(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    up, _ = start_up(runs, "sigint", "--actors", "2", "--steps", "100000")
+    run = runs / "sigint"
+    marker = f"--config {run}/config.json"
+    try:
+        wait_for(lambda: updates(run) > 5, 120, "training to start")
+        assert len(pids(marker)) >= 4
+        up.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        wait_for(lambda: not pids(marker), 15, "every child to exit")
+        assert time.monotonic() - t0 < 15
+        up.wait(15)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    assert list_checkpoints(run / "checkpoints")
+
+
+def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_one(tmp_path: Path) -> None:
+    state = {"counters": {"updates": 1}, "agent": {"w": torch.ones(3)}}
+    save_checkpoint(tmp_path, 1, state, keep=3)
+    newest = save_checkpoint(tmp_path, 2, {**state, "counters": {"updates": 2}}, keep=3)
+    newest.write_bytes(newest.read_bytes()[:100])  # truncated
+    said: list[str] = []
+    found = load_latest(tmp_path, log=said.append)
+    assert found is not None
+    path, loaded = found
+    assert loaded["counters"]["updates"] == 1 and path != newest
+    assert str(newest) in said[0] and "falling back" in said[0]
