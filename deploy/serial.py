@@ -1,9 +1,10 @@
 """Serial mode: learner, actors and evaluators in one process, deterministic for a seed.
 
 The same role objects as the cluster (`learner.core.Learner`, `actors.actor.Actor`,
-`actors.evaluator.Evaluator`), stepped round-robin in a fixed order; every message goes through
-the real codec (`encode` then `decode`), so serial runs exercise the wire format too. This is the
-debugging story: a failure here reproduces exactly with the same seed.
+`actors.evaluator.Evaluator`), stepped round-robin in a fixed order. Every message travels as it
+would in the cluster, through the in-process transport: encoded, published on its key,
+received, validated and decoded (`Wire`), so serial runs exercise the wire format too. This is
+the debugging story: a failure here reproduces exactly with the same seed.
 """
 
 from __future__ import annotations
@@ -21,15 +22,34 @@ from learner.checkpoint import save_checkpoint
 from learner.core import Learner
 from mvd.config import RunConfig, eval_camera_sets, save_config, train_cameras
 from mvd.runlog import EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
-from protocol import decode, encode
+from protocol import encode, keys
+from protocol.codec import Limits
 from protocol.messages import EvalResult
+from protocol.receive import ReceiveCounters, receive
+from protocol.transport import InProcessBus, InProcessTransport
 
 M = TypeVar("M")
 
 
-def wire(msg: M, codec: str) -> M:
-    """Send a message through the codec, as the cluster would."""
-    return decode(encode(msg, codec=codec))  # type: ignore[arg-type, return-value]
+class Wire:
+    """One in-process bus for the whole run: `send` publishes a message on its key and returns
+    what the receiving side decodes (the publish is delivered synchronously)."""
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.run = cfg.run_id
+        self.codec = cfg.network.codec
+        self.limits = Limits(cameras=frozenset(train_cameras(cfg)))
+        self.counters = ReceiveCounters()
+        self.transport = InProcessTransport(InProcessBus())
+        self.sub = self.transport.subscribe(keys.run_all_key(self.run), maxsize=16)
+
+    def send(self, key: str, msg: M) -> M:
+        self.transport.publish(key, encode(msg, codec=self.codec))  # type: ignore[arg-type]
+        (received,) = receive(self.sub, self.limits, self.run, self.counters)
+        return received  # type: ignore[return-value]
+
+    def close(self) -> None:
+        self.transport.close()
 
 
 def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult]:
@@ -42,7 +62,8 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
     progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
     eval_log = CsvLog(path / "eval.csv", EVAL_COLUMNS)
     scalars = Scalars(path / "tb")
-    codec = cfg.network.codec
+    bus = Wire(cfg)
+    run = cfg.run_id
 
     actors = [Actor(cfg, k) for k in range(max(1, cfg.actor.num_actors))]
     learner = Learner(cfg, actors[0].spec)
@@ -50,18 +71,18 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
     results: list[EvalResult] = []
 
     def broadcast_weights() -> None:
-        w = wire(learner.weights_message(), codec)
+        w = bus.send(keys.weights_key(run), learner.weights_message())
         for actor in actors:
             actor.on_weights(w)
         for ev in evaluators:
             ev.on_weights(w)
 
     def run_evaluations(done: bool) -> None:
-        p = wire(learner.progress_message({}, done=done), codec)
+        p = bus.send(keys.progress_key(run), learner.progress_message({}, done=done))
         for ev in evaluators:
             ev.on_progress(p)
             if ev.due():
-                r = wire(ev.evaluate(), codec)
+                r = bus.send(keys.eval_key(run, ev.camera_set), ev.evaluate())
                 results.append(r)
                 eval_log.append(eval_row(r))
                 scalars.add(
@@ -83,14 +104,14 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
         task = bar.add_task(cfg.run_id, total=cfg.total_steps)
         while learner.counters.env_steps < cfg.total_steps:
             run_evaluations(done=False)
-            progress = wire(learner.progress_message({}), codec)
+            progress = bus.send(keys.progress_key(run), learner.progress_message({}))
             for actor in actors:
                 actor.on_progress(progress)
                 if learner.counters.env_steps >= cfg.total_steps:
                     break
                 chunk = actor.step()
                 if chunk is not None:
-                    learner.ingest(wire(chunk, codec))
+                    learner.ingest(bus.send(keys.transitions_key(run, actor.name), chunk))
             while learner.may_update():
                 stats = learner.maybe_update()
                 if learner.weights_due():
@@ -112,6 +133,7 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
         cfg.learner.keep_checkpoints,
     )
     scalars.close()
+    bus.close()
     for actor in actors:
         actor.close()
     for ev in evaluators:

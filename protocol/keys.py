@@ -117,6 +117,11 @@ def parse_alive_key(key: str) -> tuple[str, str, str]:
     return run, role, check_name(pid, "process id")
 
 
+def run_all_key(run: str) -> str:
+    """mvd/<run>/**: everything of a run (serial mode's single bus, debugging taps)."""
+    return _key(run, "**")
+
+
 def policy_act_key(run: str) -> str:
     """mvd/<run>/policy/act: a policy server's queryable (`ActRequest` -> `ActReply`)."""
     return _key(run, "policy", "act")

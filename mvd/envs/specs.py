@@ -36,15 +36,35 @@ TASKS: dict[str, TaskSpec] = {
     for spec in (
         TaskSpec("panda-reach", "mvd/PandaReach-v0", PANDA_CAMERAS, 50, 3, 0, "panda"),
         TaskSpec("panda-cube-grasp", "mvd/PandaCubeGrasp-v0", PANDA_CAMERAS, 50, 4, 0, "panda"),
-        TaskSpec("metaworld-soccer", "mvd/MetaWorldSoccer-v0", METAWORLD_CAMERAS, 500, 4, 4, "metaworld"),
         TaskSpec(
-            "metaworld-basketball", "mvd/MetaWorldBasketball-v0", METAWORLD_CAMERAS, 500, 4, 4, "metaworld"
+            "metaworld-soccer", "mvd/MetaWorldSoccer-v0", METAWORLD_CAMERAS, 500, 4, 4, "metaworld"
         ),
         TaskSpec(
-            "metaworld-pick-place", "mvd/MetaWorldPickPlace-v0", METAWORLD_CAMERAS, 500, 4, 4, "metaworld"
+            "metaworld-basketball",
+            "mvd/MetaWorldBasketball-v0",
+            METAWORLD_CAMERAS,
+            500,
+            4,
+            4,
+            "metaworld",
         ),
         TaskSpec(
-            "metaworld-peg-insert", "mvd/MetaWorldPegInsert-v0", METAWORLD_CAMERAS, 500, 4, 4, "metaworld"
+            "metaworld-pick-place",
+            "mvd/MetaWorldPickPlace-v0",
+            METAWORLD_CAMERAS,
+            500,
+            4,
+            4,
+            "metaworld",
+        ),
+        TaskSpec(
+            "metaworld-peg-insert",
+            "mvd/MetaWorldPegInsert-v0",
+            METAWORLD_CAMERAS,
+            500,
+            4,
+            4,
+            "metaworld",
         ),
         # A cheap synthetic task for tests: two cameras look at a moving dot, no simulator.
         TaskSpec("smoke", "mvd/Smoke-v0", ("cam_a", "cam_b"), 20, 2, 2, "smoke"),
@@ -66,7 +86,8 @@ def check_cameras(task: str, cameras: tuple[str, ...]) -> tuple[str, ...]:
     unknown = [c for c in cameras if c not in known]
     if unknown:
         raise ValueError(
-            f"unknown camera(s) {', '.join(unknown)} for task {task!r}; known cameras: {', '.join(known)}"
+            f"unknown camera(s) {', '.join(unknown)} for task {task!r}; "
+            f"known cameras: {', '.join(known)}"
         )
     if len(set(cameras)) != len(cameras):
         raise ValueError(f"cameras {cameras} name a camera twice")
