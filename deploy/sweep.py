@@ -1,0 +1,382 @@
+"""`mvd-cluster sweep`: the paper's grid of runs (tasks x methods x seeds), then its figure.
+
+Each run is a subprocess, ``mvd-cluster up ...`` (default) or ``mvd-cluster serial ...``
+(``--serial``), one after another or N at a time (``--parallel``), with the run id
+``<task>-<method>-s<seed>`` (':' in a method becomes '-': ``panda-reach-single-first_person-s0``).
+Output of each run goes to ``<runs-dir>/logs/<run_id>.log``.
+
+Resumable: a run is skipped when it is finished, i.e. its ``DONE`` marker (written here after
+the run exits 0) records at least the requested total_steps, or its progress.csv's last row has
+env_steps >= total_steps. An unfinished run is started again with the same run id: ``up``
+resumes it from its checkpoint (DESIGN.md section 6); ``serial`` cannot resume, so its partial
+folder is first moved to ``<runs-dir>/partial/`` (`set_aside_partial`) and the run starts over.
+
+Methods (`METHODS`, plus ``single:<camera>`` and ``single:each`` = one single-camera run per
+camera of the task) map onto config fields; ``--set`` overrides are applied to every run first,
+the method's fields after them. Parallel ``up`` runs get their own learner port
+(tcp/127.0.0.1:7447 + slot).
+
+The sweep ends by drawing ``<runs-dir>/figures/sweep.png`` (mvd.analysis.plot) and writes
+``<runs-dir>/sweep.json``: every run with its status (done, skipped, failed, interrupted),
+exit code, wall time, command and log file.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from deploy import options as o
+from mvd.config import PRESETS, ConfigError, RunConfig
+from mvd.envs.specs import task_spec
+from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
+
+METHODS: dict[str, dict[str, str]] = {
+    "mvd": {"agent.method": "mvd"},
+    "mvd_shared_only": {"agent.method": "mvd_shared_only"},
+    "randomised": {"agent.method": "randomised"},
+    "vib": {"agent.method": "vib"},
+    "mvd:reference": {"agent.method": "mvd", "agent.mvd.variant": "reference"},
+    "mvd:bilinear": {"agent.method": "mvd", "agent.mvd.similarity": "bilinear"},
+    "mvd:no_shared_neg": {"agent.method": "mvd", "agent.mvd.shared_negatives": "false"},
+    "mvd:no_private_neg": {"agent.method": "mvd", "agent.mvd.private_negatives": "false"},
+}
+"""Method name -> dotted config overrides (agent.method goes on the command line as --method)."""
+DONE = "DONE"
+BASE_PORT = 7447
+POLL_S = 0.5
+
+
+@dataclass(frozen=True)
+class SweepRun:
+    task: str
+    method: str
+    seed: int
+    cfg: RunConfig
+    """The run's resolved config (validated before anything starts)."""
+    args: tuple[str, ...]
+    """CLI arguments after the subcommand, without per-slot ones."""
+
+    @property
+    def run_id(self) -> str:
+        return self.cfg.run_id
+
+    @property
+    def path(self) -> Path:
+        return Path(self.cfg.runs_dir) / self.cfg.run_id
+
+
+def allowed_methods() -> str:
+    return ", ".join([*METHODS, "single:<camera>", "single:each"])
+
+
+def cameras_of(preset_name: str) -> tuple[str, ...]:
+    """The cameras of a task preset's task."""
+    return task_spec(PRESETS[preset_name]["env"]["task"]).cameras
+
+
+def run_id(task: str, method: str, seed: int) -> str:
+    return f"{task}-{method.replace(':', '-')}-s{seed}"
+
+
+def expand_methods(methods: Sequence[str], tasks: Sequence[str]) -> dict[str, list[str]]:
+    """task -> its method strings, 'single:each' expanded; ConfigError for unknown names."""
+    out: dict[str, list[str]] = {t: [] for t in tasks}
+    for m in methods:
+        if m in METHODS:
+            for t in tasks:
+                out[t].append(m)
+            continue
+        kind, _, cam = m.partition(":")
+        if kind != "single" or not cam:
+            raise ConfigError(f"--methods={m!r} is invalid: allowed one of {allowed_methods()}")
+        known = {t: cameras_of(t) for t in tasks}
+        if cam != "each" and not any(cam in cams for cams in known.values()):
+            every = sorted({c for cams in known.values() for c in cams})
+            raise ConfigError(
+                f"--methods={m!r} is invalid: allowed single:<camera> with a camera of the tasks "
+                f"({', '.join(every)}) or single:each"
+            )
+        for t, cams in known.items():
+            # A camera of another task is not a run of this one (e.g. third_person_front on
+            # MetaWorld): skipped, not an error.
+            out[t].extend(f"single:{c}" for c in cams if cam in ("each", c))
+    return {t: list(dict.fromkeys(ms)) for t, ms in out.items()}
+
+
+def skipped_combinations(methods: Sequence[str], tasks: Sequence[str]) -> list[str]:
+    """'single:<camera>' x task pairs left out because the task has no such camera (tasks are
+    known task names: call after `plan`)."""
+    out = []
+    for m in methods:
+        kind, _, cam = m.partition(":")
+        if kind == "single" and cam not in ("", "each"):
+            out += [f"{m} on {t}" for t in tasks if cam not in cameras_of(t)]
+    return out
+
+
+def plan(
+    tasks: Sequence[str],
+    methods: Sequence[str],
+    seeds: int,
+    *,
+    steps: int | None = None,
+    sets: Sequence[str] = (),
+    runs_dir: str = "runs",
+) -> list[SweepRun]:
+    """The runs of the grid, each with its resolved config; ConfigError names the bad option."""
+    for t in tasks:
+        if t not in PRESETS:
+            raise ConfigError(f"--tasks={t!r} is invalid: allowed one of {', '.join(PRESETS)}")
+    if not isinstance(seeds, int) or seeds < 1:
+        raise ConfigError(f"--seeds={seeds!r} is invalid: allowed an integer >= 1")
+    runs: list[SweepRun] = []
+    for task, task_methods in expand_methods(methods, tasks).items():
+        for method in task_methods:
+            extra = dict(METHODS.get(method, {}))
+            if method.startswith("single:"):
+                named: dict[str, Any] = {"method": "single", "cameras": method.split(":", 1)[1]}
+            else:
+                named = {"method": extra.pop("agent.method")}
+            method_sets = [f"{k}={v}" for k, v in extra.items()]
+            for seed in range(seeds):
+                rid = run_id(task, method, seed)
+                named_all = {**named, "run": rid, "seed": seed, "runs_dir": runs_dir}
+                if steps is not None:
+                    named_all["steps"] = steps
+                all_sets = [*sets, *method_sets]
+                cfg = o.build_config(task, None, all_sets, **named_all)
+                args = ["--preset", task]
+                for name, value in named_all.items():
+                    args += [f"--{name.replace('_', '-')}", str(value)]
+                for item in all_sets:
+                    args += ["--set", item]
+                runs.append(SweepRun(task, method, seed, cfg, tuple(args)))
+    return runs
+
+
+def command(run: SweepRun, *, serial: bool, slot: int = 0, parallel: int = 1) -> list[str]:
+    """The subprocess command of a run (`up` gets --no-live and, in parallel, its own port)."""
+    cmd = [sys.executable, "-m", "deploy.cli", "serial" if serial else "up", *run.args]
+    if not serial:
+        cmd.append("--no-live")
+        if parallel > 1:
+            cmd += ["--listen", f"tcp/127.0.0.1:{BASE_PORT + slot}"]
+    return cmd
+
+
+def finished(path: Path, total_steps: int) -> str | None:
+    """Why the run in `path` is finished for a budget of `total_steps`, or None."""
+    marker = path / DONE
+    if marker.is_file():
+        try:
+            done_steps = int(json.loads(marker.read_text()).get("total_steps", 0))
+        except (ValueError, AttributeError):
+            done_steps = 0
+        if done_steps >= total_steps:
+            return f"{DONE} marker ({done_steps} steps)"
+    rows = CsvLog(path / "progress.csv", PROGRESS_COLUMNS).read()
+    if rows:
+        try:
+            last = int(float(rows[-1]["env_steps"]))
+        except (KeyError, TypeError, ValueError):
+            return None
+        if last >= total_steps:
+            return f"progress.csv at {last} env steps"
+    return None
+
+
+def set_aside_partial(path: Path, runs_dir: Path) -> Path | None:
+    """Move an unfinished run folder to <runs-dir>/partial/<run_id>-<unix time> (None if there
+    is nothing to move). `serial` cannot resume: it would start over and append a second
+    series to the same eval.csv. partial/ is one level deeper than run folders, so
+    ``plot <runs-dir>`` does not pick these up."""
+    if not ((path / "progress.csv").exists() or (path / "eval.csv").exists()):
+        return None
+    dest = runs_dir / "partial" / f"{path.name}-{int(time.time())}"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    path.rename(dest)
+    return dest
+
+
+@dataclass
+class RunRecord:
+    run_id: str
+    task: str
+    method: str
+    seed: int
+    status: str = "pending"
+    """pending, running, done, skipped, failed, interrupted."""
+    returncode: int | None = None
+    wall_s: float = 0.0
+    command: list[str] = field(default_factory=list)
+    log: str = ""
+    note: str = ""
+
+
+@dataclass
+class _Active:
+    run: SweepRun
+    record: RunRecord
+    proc: subprocess.Popen[bytes]
+    t0: float
+    slot: int
+
+
+def run_sweep(
+    runs: Sequence[SweepRun],
+    *,
+    runs_dir: str | Path,
+    serial: bool = False,
+    parallel: int = 1,
+    console: Console | None = None,
+    meta: dict[str, Any] | None = None,
+) -> list[RunRecord]:
+    """Run (or skip) every run, N at a time; write sweep.json as it goes; draw the figure."""
+    console = console or Console(highlight=False, soft_wrap=True)
+    root = Path(runs_dir)
+    (root / "logs").mkdir(parents=True, exist_ok=True)
+    records = [RunRecord(r.run_id, r.task, r.method, r.seed) for r in runs]
+    started = time.time()
+    summary = root / "sweep.json"
+
+    def save(figure: str = "") -> None:
+        data = {
+            **(meta or {}),
+            "started": started,
+            "wall_s": round(time.time() - started, 3),
+            "figure": figure,
+            "runs": [vars(r) for r in records],
+        }
+        write_json(summary, data)
+
+    pending: deque[tuple[SweepRun, RunRecord]] = deque()
+    for run, rec in zip(runs, records, strict=True):
+        why = finished(run.path, run.cfg.total_steps)
+        if why:
+            rec.status, rec.note = "skipped", f"finished: {why}"
+            console.print(f"skip {run.run_id}: finished ({why})")
+        else:
+            pending.append((run, rec))
+    save()
+    active: list[_Active] = []
+    bar = Progress(
+        TextColumn("[bold]sweep[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=console,
+    )
+    try:
+        with bar:
+            task = bar.add_task("", total=len(runs), completed=len(runs) - len(pending))
+            while pending or active:
+                free = [s for s in range(parallel) if s not in {a.slot for a in active}]
+                while pending and free:
+                    run, rec = pending.popleft()
+                    active.append(_launch(run, rec, root, serial, free.pop(0), parallel, console))
+                save()
+                bar.update(task, description=", ".join(a.run.run_id for a in active))
+                time.sleep(POLL_S)
+                for a in [a for a in active if a.proc.poll() is not None]:
+                    active.remove(a)
+                    _finish(a, console)
+                    bar.advance(task)
+                    save()
+    except KeyboardInterrupt:
+        for a in active:
+            a.proc.send_signal(signal.SIGINT)  # clusters shut down their roles on SIGINT
+        for a in active:
+            try:
+                a.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                a.proc.terminate()
+                a.proc.wait()
+            a.record.status, a.record.returncode = "interrupted", a.proc.returncode
+            a.record.wall_s = round(time.monotonic() - a.t0, 3)
+        save()
+        raise
+    figure = _figure(runs, root / "figures" / "sweep.png", console)
+    save(figure)
+    console.print(f"summary: {summary}")
+    return records
+
+
+def _launch(
+    run: SweepRun,
+    rec: RunRecord,
+    root: Path,
+    serial: bool,
+    slot: int,
+    parallel: int,
+    console: Console,
+) -> _Active:
+    cmd = command(run, serial=serial, slot=slot, parallel=parallel)
+    if serial:
+        aside = set_aside_partial(run.path, root)
+        if aside is not None:
+            console.print(f"note: serial runs do not resume: moved {run.path} to {aside}")
+    log = root / "logs" / f"{run.run_id}.log"
+    rec.status, rec.command, rec.log = "running", cmd, str(log)
+    console.print(f"start {run.run_id}: mvd-cluster {' '.join(cmd[3:])}")
+    with log.open("ab") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    return _Active(run, rec, proc, time.monotonic(), slot)
+
+
+def _finish(a: _Active, console: Console) -> None:
+    rec = a.record
+    rec.returncode = a.proc.returncode
+    rec.wall_s = round(time.monotonic() - a.t0, 3)
+    if rec.returncode == 0:
+        rec.status = "done"
+        write_json(
+            a.run.path / DONE,
+            {"total_steps": a.run.cfg.total_steps, "finished": time.time(), "wall_s": rec.wall_s},
+        )
+        console.print(f"done {rec.run_id} in {rec.wall_s:.0f} s")
+    else:
+        rec.status = "failed"
+        console.print(f"[red]FAILED[/] {rec.run_id} (exit {rec.returncode}); log: {rec.log}")
+
+
+def _figure(runs: Sequence[SweepRun], out: Path, console: Console) -> str:
+    from mvd.analysis.plot import plot_runs
+
+    dirs = [r.path for r in runs if (r.path / "config.json").is_file()]
+    try:
+        _, paths = plot_runs(dirs, out)
+    except ValueError as e:
+        console.print(f"no figure: {e}")
+        return ""
+    console.print(f"figure: {paths[0]}")
+    return str(paths[0])
+
+
+__all__ = [
+    "DONE",
+    "METHODS",
+    "RunRecord",
+    "SweepRun",
+    "allowed_methods",
+    "command",
+    "expand_methods",
+    "finished",
+    "plan",
+    "run_id",
+    "run_sweep",
+    "set_aside_partial",
+    "skipped_combinations",
+]
