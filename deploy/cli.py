@@ -6,6 +6,7 @@ Bad values exit with status 2 and one line naming the option or field and what i
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable
 from functools import wraps
 from pathlib import Path
@@ -124,7 +125,14 @@ def _resolve(
 def up(
     actors: o.ActorsOpt = None,
     evaluators: o.EvaluatorsOpt = None,
-    preset_name: o.PresetOpt = "panda-reach",
+    preset_name: Annotated[
+        str | None,
+        typer.Option(
+            "--preset",
+            help="Task preset (default panda-reach). With --run naming an existing run and no "
+            "--preset, the run's saved config is used and the run resumes.",
+        ),
+    ] = None,
     steps: o.StepsOpt = None,
     run: o.RunOpt = None,
     seed: o.SeedOpt = None,
@@ -137,17 +145,31 @@ def up(
     utd: o.UtdOpt = None,
     eval_every: o.EvalEveryOpt = None,
     eval_episodes: o.EvalEpisodesOpt = None,
+    fail: o.FailOpt = None,
     listen: o.ListenOpt = None,
     runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
     no_live: Annotated[bool, typer.Option("--no-live", help="No live table (logs only).")] = False,
 ) -> None:
-    """Launch a whole cluster on this machine: learner, N actors, evaluators per camera set."""
-    cfg = _resolve(
-        preset_name,
+    """Launch a whole cluster on this machine: learner, N actors, evaluators per camera set.
+
+    `--run NAME` on an existing run resumes it from its last checkpoint (counters, policy
+    version, optimiser state); pass a larger `--steps` to train on."""
+    saved = Path(runs_dir or "runs") / (run or "") / "config.json"
+    saved_cfg = None
+    if run and preset_name is None and saved.exists():
+        from mvd.config import load_config_file
+
+        saved_cfg = load_config_file(saved)
+        err.print(f"resuming run {run} from {saved.parent}")
+    if run is None:
+        run = f"{preset_name or 'panda-reach'}-{time.strftime('%Y%m%d-%H%M%S')}"
+    cfg = o.build_config(
+        preset_name or "panda-reach",
         config_file,
         sets,
+        saved=saved_cfg,
         actors=actors,
         evaluators=evaluators,
         steps=steps,
@@ -162,9 +184,11 @@ def up(
         utd=utd,
         eval_every=eval_every,
         eval_episodes=eval_episodes,
+        fail=fail,
         listen=listen,
         runs_dir=runs_dir,
     )
+    _check_fail_schedule(cfg)
     from deploy.supervisor import Supervisor
 
     raise typer.Exit(Supervisor(cfg).run(live=not no_live))
@@ -177,29 +201,31 @@ def learner(
     run: o.RunOpt = None,
     listen: o.ListenOpt = None,
     connect: o.ConnectOpt = None,
-    mode: o.ModeOpt = None,
+    mode: Annotated[
+        str | None,
+        typer.Option(help=o.doc("network.learner_mode") + " (network.learner_mode)"),
+    ] = None,
     device: o.DeviceOpt = None,
     runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
 ) -> None:
-    """Run the learner role alone (multi-host use)."""
+    """Run the learner role alone (multi-host use: deploy/README.md)."""
     cfg = _resolve(
         preset_name,
         config_file,
-        sets,
+        [*(sets or []), *([f"network.learner_mode={mode}"] if mode is not None else [])],
         run=run,
         listen=listen,
         connect=connect,
-        mode=mode,
         device=device,
         runs_dir=runs_dir,
     )
-    from learner.process import open_transport, setup_logging, stop_on_signals
+    from learner.process import setup_logging, stop_on_signals
     from learner.worker import run_learner
 
     setup_logging("learner")
-    transport = open_transport(cfg.network, "learner")
+    transport = _open_role_transport(cfg, "learner")
     try:
         run_learner(cfg, transport, stop_on_signals())
     finally:
@@ -223,10 +249,10 @@ def actor(
         preset_name, config_file, sets, run=run, connect=connect, mode=mode, runs_dir=runs_dir
     )
     from actors.worker import run_actor
-    from learner.process import open_transport, setup_logging, stop_on_signals
+    from learner.process import setup_logging, stop_on_signals
 
     setup_logging(f"actor{index}")
-    transport = open_transport(cfg.network, "actor")
+    transport = _open_role_transport(cfg, "actor")
     try:
         run_actor(cfg, index, transport, stop_on_signals())
     finally:
@@ -244,11 +270,13 @@ def evaluate(
     connect: o.ConnectOpt = None,
     follow: Annotated[bool, typer.Option(help="Keep evaluating as the run goes on.")] = False,
     eval_episodes: o.EvalEpisodesOpt = None,
+    fail: o.FailOpt = None,
     runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
 ) -> None:
-    """Join a running cluster, fetch the latest weights and evaluate a camera set."""
+    """Join a running cluster, fetch the latest weights and evaluate a camera set (any subset
+    of the training cameras), optionally with cameras failing during the episodes (--fail)."""
     cfg = _resolve(
         preset_name,
         config_file,
@@ -256,23 +284,24 @@ def evaluate(
         run=run,
         connect=connect,
         eval_episodes=eval_episodes,
+        fail=fail,
         runs_dir=runs_dir,
     )
     saved = Path(cfg.runs_dir) / cfg.run_id / "config.json"
     if saved.exists() and config_file is None:  # the run's own config (networks, task)
-        from mvd.config import apply_overrides, load_config_file
+        from mvd.config import load_config_file
 
-        cfg = apply_overrides(
-            RunConfig.from_dict(load_config_file(saved)),
-            {k: v for k, v in {"network.connect": connect, "runs_dir": runs_dir,
-                               "evaluator.eval_episodes": eval_episodes}.items() if v},
+        cfg = o.build_config(
+            preset_name, None, sets, saved=load_config_file(saved), connect=connect,
+            runs_dir=runs_dir, eval_episodes=eval_episodes, fail=fail,
         )  # fmt: skip
-    cams = tuple(c for c in (cameras or "").split(",") if c) or train_cameras(cfg)
+    cams = _check_cameras(cameras, cfg)
+    _check_fail_schedule(cfg)
     from actors.worker import run_evaluator
-    from learner.process import open_transport, setup_logging, stop_on_signals
+    from learner.process import setup_logging, stop_on_signals
 
     setup_logging("evaluate")
-    transport = open_transport(cfg.network, "evaluator")
+    transport = _open_role_transport(cfg, "evaluator")
     try:
         results = run_evaluator(cfg, cams, transport, stop_on_signals(), follow=follow)
     finally:
@@ -281,10 +310,121 @@ def evaluate(
         print(
             f"{r.camera_set}: env step {r.env_step}, policy {r.policy_version}, "
             f"success {r.success_rate:.2f}, return {r.mean_return:.2f} ({r.episodes} episodes)"
+            + (f", cameras failing: {r.fail_schedule}" if r.fail_schedule else "")
         )
     if not results:
         err.print("no evaluation ran: no weights or progress received from the learner")
         raise typer.Exit(1)
+
+
+def _check_cameras(cameras: str | None, cfg: RunConfig) -> tuple[str, ...]:
+    """--cameras of `evaluate`: a subset of the training cameras (default all), put in the run's
+    camera order so that the set has the name `up --evaluators subsets` gives it."""
+    from actors.evaluator import camera_subset
+
+    known = train_cameras(cfg)
+    if cameras is None:
+        return known
+    try:
+        return camera_subset(tuple(c.strip() for c in cameras.split(",") if c.strip()), known)
+    except ValueError:
+        raise ConfigError(
+            f"--cameras={cameras!r} is invalid: allowed a comma-separated subset of "
+            + ",".join(known)
+        ) from None
+
+
+def _check_fail_schedule(cfg: RunConfig) -> None:
+    """The full check of evaluator.fail_schedule (the config checks its syntax only)."""
+    from actors.failures import check_schedule_cameras, parse_schedule
+
+    try:
+        check_schedule_cameras(parse_schedule(cfg.evaluator.fail_schedule), train_cameras(cfg))
+    except ValueError as e:
+        raise ConfigError(f"--fail (evaluator.fail_schedule) is invalid: {e}") from None
+
+
+@app.command()
+@usage_errors
+def serve(
+    checkpoint: Annotated[
+        Path,
+        typer.Argument(
+            help="A checkpoint file (runs/RUN/checkpoints/learner-*.pt) or a run folder "
+            "(its newest readable checkpoint).",
+            show_default=False,
+        ),
+    ],
+    listen: Annotated[
+        str, typer.Option(help="Zenoh endpoint to listen on (robots connect here).")
+    ] = "tcp/127.0.0.1:7448",
+    run: Annotated[
+        str | None,
+        typer.Option(
+            help="Run id of the key mvd/RUN/policy/act (default: the checkpoint's).",
+            show_default=False,
+        ),
+    ] = None,
+    mode: Annotated[
+        str, typer.Option(help="Zenoh mode of the server's session: router or peer.")
+    ] = "router",
+    connect: Annotated[
+        str | None,
+        typer.Option(
+            help="Also connect to these Zenoh endpoints (comma separated; a router).",
+            show_default=False,
+        ),
+    ] = None,
+    threads: Annotated[int, typer.Option(help="torch threads for acting.")] = 1,
+) -> None:
+    """Serve a trained policy: robots send the frames of the cameras they have (any subset)
+    and get the deterministic action back (queryable mvd/RUN/policy/act)."""
+    from protocol.zenoh_transport import ZenohSettings
+
+    if mode not in ("router", "peer"):
+        raise ConfigError(f"--mode={mode!r} is invalid: allowed one of 'router', 'peer'")
+    if threads < 1:
+        raise ConfigError(f"--threads={threads!r} is invalid: allowed an integer >= 1")
+    try:
+        settings = ZenohSettings(
+            mode=mode,  # type: ignore[arg-type]
+            listen=(listen,),
+            connect=tuple(e.strip() for e in (connect or "").split(",") if e.strip()),
+        )
+    except ValueError as e:
+        raise ConfigError(f"--listen/--connect is invalid: {e}") from None
+    if not checkpoint.exists():
+        raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: no such file or folder")
+    from actors.policy_server import PolicyServer, load_policy, run_policy_server
+    from learner.checkpoint import CheckpointError
+    from learner.process import setup_logging, stop_on_signals
+
+    try:
+        loaded = load_policy(checkpoint)
+    except CheckpointError as e:
+        raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: {e}") from None
+    try:
+        server = PolicyServer(
+            loaded.policy, run_id=run or loaded.cfg.run_id, version=loaded.version
+        )
+    except ValueError as e:
+        raise ConfigError(f"--run={run!r} is invalid: {e}") from None
+    import torch
+
+    torch.set_num_threads(threads)
+    setup_logging("policy-server")
+    stop = stop_on_signals()
+    err.print(
+        f"serving {loaded.path} (run {server.run_id}, policy v{server.version}, cameras "
+        f"{','.join(loaded.policy.spec.cameras)}, frames uint8 {loaded.policy.spec.image_shape}) "
+        f"on {listen}; Ctrl-C stops",
+        markup=False,
+    )
+    try:
+        run_policy_server(server, settings, stop, console=err)
+    except RuntimeError as e:  # the listen port is taken, an unreachable router...
+        err.print(f"error: {e}", markup=False)
+        raise typer.Exit(1) from None
 
 
 @app.command()
@@ -332,26 +472,271 @@ def status(
     connect: o.ConnectOpt = None,
     preset_name: o.PresetOpt = "panda-reach",
     wait: Annotated[float, typer.Option(help="Seconds to wait for the learner's progress.")] = 5.0,
+    config_file: o.ConfigOpt = None,
+    sets: o.SetOpt = None,
 ) -> None:
-    """One-shot view of a live run from any shell."""
+    """One-shot view of a live run from any shell (or host: --connect, and --set
+    network.config_file=deploy/zenoh/client-tls.json5 behind a TLS router)."""
     from deploy.status import show_status
 
-    cfg = _resolve(preset_name, None, None, run=run, connect=connect)
-    if not show_status(cfg, wait_s=wait):
+    cfg = _resolve(preset_name, config_file, sets, run=run, connect=connect)
+    try:
+        ok = show_status(cfg, wait_s=wait)
+    except RuntimeError as e:  # nothing answers at the endpoints, or credentials refused
+        err.print(f"error: {e}", markup=False)
+        raise typer.Exit(1) from None
+    if not ok:
         raise typer.Exit(1)
 
 
 @app.command()
 @usage_errors
-def plot(
-    run_dirs: Annotated[list[Path], typer.Argument(help="Run folders to plot.")],
-    out: Annotated[Path, typer.Option(help="Output figure (.png or .pdf).")] = Path("fig.png"),
-    metric: Annotated[str, typer.Option(help="success or return.")] = "success",
+def router(
+    listen: Annotated[
+        str | None,
+        typer.Option(
+            help="Endpoints to listen on, comma separated (replace the --config file's; "
+            "default: the file's, else tcp/127.0.0.1:7447). tcp/0.0.0.0:7447: every interface.",
+            show_default=False,
+        ),
+    ] = None,
+    connect: Annotated[
+        str | None,
+        typer.Option(help="Other routers to connect to, comma separated.", show_default=False),
+    ] = None,
+    zenoh_config: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="A Zenoh json5 router config: TLS, passwords (deploy/zenoh/router-tls.json5, "
+            "router-auth.json5, ...). Scouting is forced off.",
+            show_default=False,
+        ),
+    ] = None,
+    interval: Annotated[float, typer.Option(help="Seconds between status lines.")] = 10.0,
 ) -> None:
-    """Draw the paper's figure from run folders: success vs env steps per camera set."""
+    """Run a Zenoh router in this process: the hub of a multi-host cluster (deploy/README.md).
+    The learner (--mode client), actors, evaluators and status connect to it. Ctrl-C stops."""
+    from deploy.router import router_settings, run_router, split_endpoints
+    from learner.process import setup_logging, stop_on_signals
+
+    if not interval > 0:
+        raise ConfigError(f"--interval={interval!r} is invalid: allowed a number > 0")
+    settings = router_settings(split_endpoints(listen), split_endpoints(connect), zenoh_config)
+    setup_logging("router")
+    stop = stop_on_signals()
+    try:
+        console = Console(highlight=False, soft_wrap=True)
+        run_router(settings, stop, console=console, interval_s=interval)
+    except RuntimeError as e:  # the port is taken, a certificate cannot be read...
+        err.print(f"error: {e}", markup=False)
+        raise typer.Exit(1) from None
+
+
+def _open_role_transport(cfg: RunConfig, role: Any) -> Any:
+    """`open_transport` for a role command; 'cannot open' (nothing answers at the endpoints
+    after the wait, a busy port, credentials refused) is one line on stderr and exit 1."""
+    from learner.process import open_transport
+
+    try:
+        return open_transport(cfg.network, role)
+    except RuntimeError as e:
+        err.print(f"error: {e}", markup=False)
+        raise typer.Exit(1) from None
+
+
+@app.command()
+@usage_errors
+def plot(
+    run_dirs: Annotated[
+        list[Path], typer.Argument(help="Run folders to plot (a folder of runs is expanded).")
+    ],
+    out: Annotated[
+        Path, typer.Option(help="Output figure: .png, .svg, or .pdf (a .png is written beside it).")
+    ] = Path("fig.png"),
+    metric: Annotated[
+        str, typer.Option(help="'success' (final-step success rate) or 'return' (mean return).")
+    ] = "success",
+    by_failure: Annotated[
+        bool,
+        typer.Option(
+            "--by-failure", help="Success vs camera-failure step (eval rows with a fail_schedule)."
+        ),
+    ] = False,
+) -> None:
+    """Draw the paper's figure from run folders: success vs env steps per camera set.
+
+    One row per task; columns 'all cameras' | each camera | other camera sets; one line per
+    method (mean ± std over seeds, evaluations binned to evaluator.eval_every).
+    """
     if metric not in ("success", "return"):
         raise ConfigError(f"--metric={metric!r} is invalid: allowed one of 'success', 'return'")
-    not_implemented("plot", 7)
+    if out.suffix not in (".png", ".pdf", ".svg"):
+        raise ConfigError(f"--out={str(out)!r} is invalid: allowed a file ending .png, .pdf, .svg")
+    for d in run_dirs:
+        if not d.is_dir():
+            raise ConfigError(f"RUN_DIRS={str(d)!r} is invalid: allowed existing folders")
+    from mvd.analysis.plot import plot_runs
+
+    try:
+        data, paths = plot_runs(run_dirs, out, metric=metric, by_failure=by_failure)  # type: ignore[arg-type]
+    except ValueError as e:
+        err.print(f"mvd-cluster plot: {e}", markup=False)
+        raise typer.Exit(1) from None
+    for note in data.notes:
+        err.print(f"warning: {note}", markup=False)
+    for (task, column, label), c in sorted(data.curves.items()):
+        print(
+            f"{task} | {column} | {label}: {len(c.seeds)} seed(s), {len(c.steps)} points, "
+            f"last {c.mean[-1]:.3g} ± {c.std[-1]:.2g} at {c.steps[-1]}"
+        )
+    print(f"wrote {', '.join(map(str, paths))}")
+
+
+@app.command()
+@usage_errors
+def saliency(
+    checkpoint: Annotated[
+        Path,
+        typer.Argument(
+            help="A learner checkpoint (runs/<run>/checkpoints/learner-*.pt), or a run folder "
+            "(its newest checkpoint)."
+        ),
+    ],
+    out: Annotated[Path, typer.Option(help="Output figure: .png, .pdf or .svg.")] = Path(
+        "saliency.png"
+    ),
+    steps: Annotated[int, typer.Option(help="Random env steps before the observation.")] = 5,
+    seed: Annotated[int, typer.Option(help="Env seed (and SmoothGrad noise seed).")] = 0,
+    mode: Annotated[
+        str,
+        typer.Option(
+            help="'weighted' (the paper: pixel attributions of each representation dimension "
+            "weighted by the policy's attribution of it) or 'direct' (policy output attributed "
+            "through each path, the other held fixed; ~D/A times cheaper)."
+        ),
+    ] = "weighted",
+    ig_steps: Annotated[int, typer.Option(help="Integrated Gradients steps.")] = 32,
+    nt_samples: Annotated[int, typer.Option(help="SmoothGrad-Squared noise samples.")] = 5,
+) -> None:
+    """Policy saliency maps through the shared and private representations (paper appendix):
+    Integrated Gradients + SmoothGrad-Squared, per camera, normalised to [0, 1]."""
+    from mvd.analysis.saliency import MODES
+
+    if mode not in MODES:
+        raise ConfigError(f"--mode={mode!r} is invalid: allowed one of {', '.join(MODES)}")
+    limits = {"--steps": (steps, 0), "--seed": (seed, 0), "--ig-steps": (ig_steps, 1),
+              "--nt-samples": (nt_samples, 1)}  # fmt: skip
+    for name, (value, low) in limits.items():
+        if value < low:
+            raise ConfigError(f"{name}={value} is invalid: allowed an integer >= {low}")
+    if out.suffix not in (".png", ".pdf", ".svg"):
+        raise ConfigError(f"--out={str(out)!r} is invalid: allowed a file ending .png, .pdf, .svg")
+    from learner.checkpoint import CheckpointError, load_checkpoint, load_latest
+    from mvd.config import load_config_file
+
+    try:
+        if checkpoint.is_dir():
+            folder = checkpoint / "checkpoints"
+            folder = folder if folder.is_dir() else checkpoint
+            found = load_latest(folder, log=lambda m: err.print(m, markup=False))
+            if found is None:
+                raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: no checkpoint in it")
+            path, state = found
+        elif checkpoint.is_file():
+            path, state = checkpoint, load_checkpoint(checkpoint)
+        else:
+            raise ConfigError(
+                f"CHECKPOINT={str(checkpoint)!r} is invalid: allowed a checkpoint or a run folder"
+            )
+    except CheckpointError as e:
+        err.print(f"mvd-cluster saliency: {e}", markup=False)
+        raise typer.Exit(1) from None
+    saved = path.parent.parent / "config.json"
+    if "config" in state:
+        cfg = RunConfig.from_dict(state["config"])
+    elif saved.is_file():
+        cfg = RunConfig.from_dict(load_config_file(saved))
+    else:
+        raise ConfigError(f"CHECKPOINT={str(path)!r} is invalid: no config in it or beside it")
+    from mvd.analysis.saliency import agent_from_state, draw_saliency, observe, raw_saliency
+
+    obs, spec = observe(cfg, steps=steps, seed=seed)
+    agent = agent_from_state(state, cfg, spec)
+    try:
+        raw = raw_saliency(
+            agent,
+            obs,
+            mode=mode,
+            ig_steps=ig_steps,
+            nt_samples=nt_samples,
+            seed=seed,
+        )
+    except ValueError as e:
+        raise ConfigError(f"CHECKPOINT={str(path)!r} is invalid: {e}") from None
+    title = f"{cfg.run_id} ({cfg.env.task}, {cfg.agent.method}): policy saliency, {path.name}"
+    fig = draw_saliency(obs, raw, title=title)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=150)
+    for cam, m in raw.items():
+        private = "" if m.private is None else f", private max {m.private.max():.3g}"
+        print(f"{cam}: shared max {m.shared.max():.3g}{private}")
+    print(f"wrote {out}")
+
+
+@app.command()
+@usage_errors
+def sweep(
+    methods: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated methods: mvd, mvd_shared_only, randomised, vib, "
+            "single:<camera>, single:each (one per camera), mvd:reference, mvd:bilinear, "
+            "mvd:no_shared_neg, mvd:no_private_neg."
+        ),
+    ] = "mvd,vib,mvd_shared_only,single:each",
+    tasks: Annotated[
+        str, typer.Option(help="Comma-separated task presets: " + ", ".join(PRESETS) + ".")
+    ] = "panda-reach",
+    seeds: Annotated[int, typer.Option(help="Seeds per task and method: 0 .. N-1.")] = 5,
+    steps: o.StepsOpt = None,
+    parallel: Annotated[int, typer.Option(help="Runs at a time (subprocesses).")] = 1,
+    sets: o.SetOpt = None,
+    runs_dir: Annotated[str, typer.Option(help="Folder of the run folders.")] = "runs",
+    serial: Annotated[
+        bool, typer.Option("--serial", help="Each run as `mvd-cluster serial` (default `up`).")
+    ] = False,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the runs' commands and exit.")
+    ] = False,
+) -> None:
+    """Run the paper's grid (tasks x methods x seeds), skipping finished runs, then draw
+    <runs-dir>/figures/sweep.png and write <runs-dir>/sweep.json."""
+    from deploy.sweep import command, plan, run_sweep, skipped_combinations
+
+    if parallel < 1:
+        raise ConfigError(f"--parallel={parallel} is invalid: allowed an integer >= 1")
+    task_list = [t.strip() for t in tasks.split(",") if t.strip()]
+    method_list = [m.strip() for m in methods.split(",") if m.strip()]
+    if not task_list:
+        raise ConfigError(f"--tasks={tasks!r} is invalid: allowed one of {', '.join(PRESETS)}")
+    if not method_list:
+        raise ConfigError(f"--methods={methods!r} is invalid: allowed a comma-separated list")
+    runs = plan(task_list, method_list, seeds, steps=steps, sets=sets or [], runs_dir=runs_dir)
+    for combo in skipped_combinations(method_list, task_list):
+        err.print(f"note: no run for {combo} (no such camera)", markup=False)
+    if dry_run:
+        for k, r in enumerate(runs):
+            cmd = command(r, serial=serial, slot=k % parallel, parallel=parallel)
+            print(f"{r.run_id}: mvd-cluster {' '.join(cmd[3:])}")
+        return
+    meta = {"tasks": task_list, "methods": method_list, "seeds": seeds, "serial": serial,
+            "parallel": parallel, "steps": steps, "sets": sets or []}  # fmt: skip
+    records = run_sweep(runs, runs_dir=runs_dir, serial=serial, parallel=parallel, meta=meta)
+    failed = [r.run_id for r in records if r.status == "failed"]
+    if failed:
+        err.print(f"mvd-cluster sweep: {len(failed)} run(s) failed: {', '.join(failed)}")
+        raise typer.Exit(1)
 
 
 @envs_app.command("show")

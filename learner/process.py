@@ -5,6 +5,7 @@ Used by the learner, actor and evaluator entry points (`python -m learner`, `pyt
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -12,7 +13,9 @@ import threading
 import time
 from typing import Literal
 
-from mvd.config import NetworkConfig
+import zenoh
+
+from mvd.config import ConfigError, NetworkConfig
 from protocol.zenoh_transport import ZenohSettings, ZenohTransport
 
 Role = Literal["learner", "actor", "evaluator", "supervisor", "status", "policy_server"]
@@ -43,26 +46,63 @@ def open_transport(net: NetworkConfig, role: Role, *, wait_s: float = 120.0) -> 
     """A Zenoh session for `role`. The learner listens on `net.listen` in `net.learner_mode`
     (a router by default: Zenoh peers do not forward for each other without scouting, so on
     one machine the learner's session routes between the clients), connecting to
-    `net.connect` if given (a real router). Every other role is a `net.mode` session (client)
-    connected to `net.connect`, or to the learner's listen endpoints. Multicast scouting is
-    always off."""
+    `net.connect` if given (a real router). In `learner_mode='client'` it does not listen (a
+    client needs no listener, and one on `net.listen` would take a router's port on the same
+    host). Every other role is a `net.mode` session (client) connected to `net.connect`, else
+    to the `net.config_file`'s connect endpoints, else to the learner's listen endpoints.
+    Multicast scouting is always off. Raises ConfigError for endpoints that cannot work."""
+    if net.config_file and not os.path.isfile(net.config_file):
+        raise ConfigError(
+            f"network.config_file={net.config_file!r} is invalid: no such file (a relative "
+            f"path is from the working directory, {os.getcwd()})"
+        )
     if role == "learner":
         mode, listen, connect = net.learner_mode, net.listen, net.connect
+        if mode == "client":
+            listen = ()
+            if not connect and not _file_endpoints(net.config_file, "connect", mode):
+                raise ConfigError(
+                    "network.connect=() is invalid: allowed the router's endpoints (e.g. "
+                    "--connect tcp/HOST:7447) when network.learner_mode='client'"
+                )
     else:
-        mode, listen, connect = net.mode, (), net.connect or net.listen
-    settings = ZenohSettings(
-        mode=mode,
-        listen=listen,
-        connect=connect,
-        config_file=net.config_file or None,
-    )
+        mode, listen = net.mode, ()
+        connect = net.connect or _file_endpoints(net.config_file, "connect", mode) or net.listen
+    try:
+        settings = ZenohSettings(
+            mode=mode,
+            listen=listen,
+            connect=connect,
+            config_file=net.config_file or None,
+        )
+    except ValueError as e:
+        raise ConfigError(f"network: {e}") from None
     # A client cannot open before its router (the learner) is up: retry for `wait_s`.
     deadline = time.monotonic() + (0.0 if role == "learner" else wait_s)
+    waiting = False
     while True:
         try:
             return ZenohTransport(settings)
         except RuntimeError as e:
             if time.monotonic() >= deadline:
                 raise
+            if not waiting:  # say it once: on another host a wrong address looks like a hang
+                logging.getLogger("mvd").info(
+                    "waiting up to %.0f s for the learner/router at %s", wait_s, list(connect)
+                )
+                waiting = True
             logging.getLogger("mvd").debug("waiting for the learner/router: %s", e)
             time.sleep(0.5)
+
+
+def _file_endpoints(config_file: str, what: str, mode: str) -> tuple[str, ...]:
+    """The `what` ('listen'/'connect') endpoints a Zenoh json5 file gives a `mode` session."""
+    if not config_file:
+        return ()
+    try:
+        value = json.loads(zenoh.Config.from_file(config_file).get_json(f"{what}/endpoints"))
+    except (zenoh.ZError, ValueError) as e:
+        raise ConfigError(f"network.config_file={config_file!r} is invalid: {e}") from None
+    if isinstance(value, dict):  # per-mode endpoints: {router: [...], peer: [...]}
+        value = value.get(mode)
+    return tuple(value or ())

@@ -16,6 +16,7 @@ import ast
 import dataclasses
 import itertools
 import json
+import re
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -287,6 +288,17 @@ class LearnerConfig:
             _fail("learner.log_every", self.log_every, "an integer >= 1")
 
 
+# The shape of evaluator.fail_schedule (whitespace ignored). mvd must not import actors: the
+# full parse (step order, probabilities, camera names) is actors.failures.parse_schedule, run by
+# the evaluator and the CLI; a test checks that the two accept the same syntax.
+_FAIL_CAMERA = r"[A-Za-z_][A-Za-z0-9_]{0,63}"
+_FAIL_EVENT = rf"{_FAIL_CAMERA}(?:\+{_FAIL_CAMERA})*@\d+(?:-\d+)?"
+_FAIL_PARAM = r"(?:p|r|seed)=[^,=]+"
+FAIL_SCHEDULE_RE = re.compile(
+    rf"(?:{_FAIL_EVENT}(?:,{_FAIL_EVENT})*|random:{_FAIL_PARAM}(?:,{_FAIL_PARAM})*)?"
+)
+
+
 @dataclass(frozen=True)
 class EvaluatorConfig:
     camera_sets: tuple[str, ...] = ("all", "each")
@@ -296,8 +308,21 @@ class EvaluatorConfig:
     """Env steps of learner progress between evaluations (Panda 5k, MetaWorld 20k)."""
     eval_episodes: int = 20
     """Deterministic episodes per evaluation."""
+    fail_schedule: str = ""
+    """Camera failures during each episode: '' (none), 'first_person@25' (first_person delivers
+    no frames from decision 25 on), 'first_person@25-40,cam_b@10' (back at 40; several events),
+    'random:p=0.02,seed=3' (each step each camera fails with probability p and recovers with
+    probability r, default p). The last camera is never removed. Grammar: actors/failures.py."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.fail_schedule, str) or not FAIL_SCHEDULE_RE.fullmatch(
+            "".join(str(self.fail_schedule).split())
+        ):
+            _fail(
+                "evaluator.fail_schedule",
+                self.fail_schedule,
+                "'', CAMERA[+CAMERA]@STEP[-STEP][,...] or random:p=PROB[,r=PROB][,seed=INT]",
+            )
         if not self.camera_sets:
             _fail("evaluator.camera_sets", self.camera_sets, "at least one entry (or 'none')")
         if not isinstance(self.eval_every, int) or self.eval_every < 1:
@@ -320,7 +345,8 @@ class NetworkConfig:
     codec: Codec = "zstd"
     """Frame compression on the wire: 'zstd' (level 1), 'lz4', 'none'. Always lossless."""
     config_file: str = ""
-    """A Zenoh json5 config file (TLS, auth, routers); endpoints above are added to it."""
+    """A Zenoh json5 config file (TLS, auth: deploy/zenoh/); listen/connect above, when set,
+    replace its endpoints (deploy/README.md). A relative path is from the working directory."""
 
     def __post_init__(self) -> None:
         _choice("network.mode", self.mode, get_args(Mode))
