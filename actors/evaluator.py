@@ -8,8 +8,8 @@ reports return, final-step success (the paper's metric) and any-step success.
 With a fail schedule (`evaluator.fail_schedule`, grammar in `actors.failures`) cameras stop
 and resume delivering frames *during* each episode: at every decision the policy acts on the
 cameras still delivering, and the episode plays on to its end (no restart).
-Cameras are kept in the run's camera order whatever order they were given in, so
-"b,a" and "a,b" are the same set with the same name.
+`camera_subset` puts a user's camera list in the run's camera order (the CLI uses it), so that
+`evaluate --cameras b,a` is the set `up --evaluators subsets` calls "a+b" (or "all").
 
     ev = Evaluator(cfg, cameras=("third_person_front",), fail_schedule="third_person_front@25")
     ev.on_weights(w); ev.on_progress(p)
@@ -34,6 +34,18 @@ from protocol.messages import EvalResult, Progress, Weights
 EVAL_SEED_OFFSET = 10**6
 
 
+def camera_subset(cameras: tuple[str, ...], all_cameras: tuple[str, ...]) -> tuple[str, ...]:
+    """`cameras` in the order of `all_cameras` (the run's); ValueError unless they are a
+    non-empty subset of it, each named once."""
+    unknown = set(cameras) - set(all_cameras)
+    if not cameras or unknown or len(set(cameras)) != len(cameras):
+        raise ValueError(
+            f"evaluator cameras {tuple(cameras)} must be a non-empty subset of {all_cameras}, "
+            "each camera once"
+        )
+    return tuple(c for c in all_cameras if c in cameras)
+
+
 class Evaluator:
     def __init__(
         self,
@@ -46,13 +58,8 @@ class Evaluator:
         """`fail_schedule` None: the config's `evaluator.fail_schedule`."""
         self.cfg = cfg
         all_cams = train_cameras(cfg)
-        unknown = set(cameras) - set(all_cams)
-        if not cameras or unknown or len(set(cameras)) != len(cameras):
-            raise ValueError(
-                f"evaluator cameras {tuple(cameras)} must be a non-empty subset of {all_cams}, "
-                "each camera once"
-            )
-        self.cameras = tuple(c for c in all_cams if c in cameras)
+        camera_subset(cameras, all_cams)  # validated; kept in the given order (process names)
+        self.cameras = tuple(cameras)
         self.failures = parse_schedule(
             cfg.evaluator.fail_schedule if fail_schedule is None else fail_schedule
         )

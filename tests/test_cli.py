@@ -9,7 +9,10 @@ from pathlib import Path
 import pytest
 
 EXE = Path(sys.executable).with_name("mvd-cluster")
-SUBCOMMANDS = ["up", "learner", "actor", "evaluate", "serial", "status", "plot", "presets", "envs"]
+SUBCOMMANDS = [
+    "up", "learner", "actor", "evaluate", "serve", "serial", "status", "router", "plot",
+    "saliency", "sweep", "presets", "envs", "config",
+]  # fmt: skip
 
 
 def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:

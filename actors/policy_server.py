@@ -1,0 +1,321 @@
+"""The policy server: a trained policy answering single observations over Zenoh, for robots.
+
+A robot sends the frames of whichever cameras it has right now (any subset of the training
+cameras) in an `ActRequest` to the queryable `keys.policy_act_key(run)` and gets an `ActReply`:
+the action, the policy version and the cameras used. z is built from exactly those cameras
+(DESIGN.md section 3: one camera -> (s_c, p_c); several -> i, j drawn from them afresh on every
+request, the paper's act-time rule, from the policy's generator seeded by the run seed, so a
+sequence of requests is answered reproducibly). `deterministic` (the default) acts with the
+actor's mean; `deterministic=False` samples.
+
+`PolicyServer.handle(request bytes) -> reply bytes` is pure (no network) and never raises: a
+bad request (not decodable, another run, an unknown camera, a wrong shape or dtype, proprio
+missing or unexpected) gets an `ActReply` with `error` set and an empty action, and is counted
+by reason. `serve` is the process shell: its own Zenoh session (a router by default, so a
+robot-side client or peer connects straight to it), the queryable, a liveliness token
+`mvd/<run>/alive/policy_server/<id>`, a status line, and a clean stop on Ctrl-C / SIGTERM.
+
+    loaded = load_policy(Path("runs/reach1"))            # newest readable checkpoint
+    server = PolicyServer(loaded.policy, run_id=loaded.cfg.run_id, version=loaded.version)
+    reply_bytes = server.handle(request_bytes)           # pure: tests, benchmarks
+    run_policy_server(server, ZenohSettings(mode="router", listen=("tcp/0.0.0.0:7448",)), stop)
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from learner.checkpoint import CheckpointError, load_checkpoint, load_latest
+from mvd.agents import Policy
+from mvd.config import RunConfig, train_cameras
+from mvd.envs.specs import task_spec
+from mvd.types import ObsSpec
+from protocol import keys
+from protocol.codec import DecodeError, Limits, MiB, decode, encode
+from protocol.messages import ActReply, ActRequest
+from protocol.transport import Transport
+from protocol.zenoh_transport import ZenohSettings, ZenohTransport
+
+log = logging.getLogger("mvd.policy_server")
+SERVER_ID = "policy-server"
+DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
+STATUS_EVERY_S = 0.5
+LOG_EVERY_S = 30.0
+LATENCY_WINDOW = 1000
+EMPTY_ACTION = np.zeros(0, np.float32)
+
+
+def obs_spec_of(cfg: RunConfig) -> ObsSpec:
+    """The observation spec a run's policy was built for (what `obs_spec(env)` gives the
+    learner), from the config alone: no simulator is started."""
+    t = task_spec(cfg.env.task)
+    side = cfg.env.image_size
+    return ObsSpec(
+        cameras=train_cameras(cfg),
+        image_shape=(3 * cfg.env.frame_stack, side, side),
+        action_dim=t.action_dim,
+        proprio_dim=t.proprio_dim if cfg.env.proprio else 0,
+    )
+
+
+@dataclass(frozen=True)
+class LoadedPolicy:
+    policy: Policy
+    cfg: RunConfig
+    version: int
+    """The checkpoint's `counters.policy_version`."""
+    path: Path | None
+    """The checkpoint file (None when built from a state in memory)."""
+
+
+def policy_from_state(state: Mapping[str, Any], path: Path | None = None) -> LoadedPolicy:
+    """Encoders + actor of a learner checkpoint state (`learner.core.Learner.state_dict()` plus
+    "config"); the critic, decoder and optimisers are not loaded."""
+    where = str(path) if path else "checkpoint"
+    if "config" not in state or "agent" not in state:
+        raise CheckpointError(f"{where} lacks 'config' or 'agent': not a learner checkpoint")
+    cfg = RunConfig.from_dict(state["config"])
+    modules = state["agent"]["modules"]
+    policy = Policy(cfg.agent, obs_spec_of(cfg), seed=cfg.seed)
+    tensors = {f"{part}.{k}": v for part in ("encoders", "actor") for k, v in modules[part].items()}
+    try:
+        policy.load_tensors(tensors)
+    except ValueError as e:
+        raise CheckpointError(f"{where} does not match its own config: {e}") from None
+    version = int(state.get("counters", {}).get("policy_version", 0))
+    return LoadedPolicy(policy, cfg, version, path)
+
+
+def find_checkpoint(path: Path) -> tuple[Path, dict[str, Any]]:
+    """A checkpoint file, or the newest readable one of a run folder (runs/<run>) or of a
+    checkpoints folder. CheckpointError naming the path otherwise."""
+    if path.is_file():
+        return path, load_checkpoint(path)
+    if not path.is_dir():
+        raise CheckpointError(f"{path} is neither a checkpoint file nor a run folder")
+    folder = path / "checkpoints" if (path / "checkpoints").is_dir() else path
+    found = load_latest(folder, log=log.warning)
+    if found is None:
+        raise CheckpointError(f"no readable checkpoint (learner-*.pt) in {folder}")
+    return found
+
+
+def load_policy(path: Path) -> LoadedPolicy:
+    """The policy of a checkpoint file or of a run folder's newest readable checkpoint."""
+    file, state = find_checkpoint(path)
+    return policy_from_state(state, file)
+
+
+class _BadRequestError(Exception):
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass
+class ServerCounters:
+    requests: int = 0
+    replies: int = 0
+    """Requests answered with an action."""
+    errors: dict[str, int] = field(default_factory=dict)
+    """Reason -> requests answered with an error."""
+    last_cameras: tuple[str, ...] = ()
+    latencies_ms: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW)
+    )
+    """handle() times of the latest requests."""
+
+    @property
+    def error_count(self) -> int:
+        return sum(self.errors.values())
+
+    def p50_ms(self) -> float:
+        return float(np.median(self.latencies_ms)) if self.latencies_ms else 0.0
+
+
+class PolicyServer:
+    """Answers `ActRequest` payloads with `ActReply` payloads (see the module docstring)."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        *,
+        run_id: str,
+        version: int,
+        sender: str = SERVER_ID,
+    ) -> None:
+        self.policy = policy
+        self.spec = policy.spec
+        self.run_id = keys.check_name(run_id, "run id")
+        self.version = version
+        self.sender = keys.check_name(sender, "sender")
+        self.counters = ServerCounters()
+        # Frames of a wrong shape up to 16x (or 1 MiB) are decoded, to say what is wrong with
+        # them; anything bigger is refused before it is decompressed.
+        max_frame = max(16 * int(np.prod(self.spec.image_shape)), MiB)
+        n = len(self.spec.cameras)
+        self.limits = Limits(
+            cameras=frozenset(self.spec.cameras),
+            max_cameras=n,
+            max_frame_bytes=max_frame,
+            max_decoded_bytes=n * max_frame + MiB,
+            max_payload_bytes=n * max_frame + MiB,
+        )
+        self._lock = threading.Lock()  # Zenoh may call handle() from several threads
+        self._seq = 0
+
+    def handle(self, request: bytes) -> bytes:
+        """The encoded `ActReply` to one encoded `ActRequest`; never raises."""
+        t0 = time.perf_counter()
+        with self._lock:
+            self.counters.requests += 1
+            try:
+                action, cameras = self._act(request)
+                reply = self._reply(action=action, cameras_used=cameras)
+                self.counters.replies += 1
+                self.counters.last_cameras = cameras
+            except _BadRequestError as e:
+                reply = self._error(e.reason, str(e))
+            except Exception as e:  # a bug must not take the server down: answer and log
+                log.exception("policy server: request failed")
+                reply = self._error("internal", f"internal error: {type(e).__name__}: {e}")
+            self.counters.latencies_ms.append((time.perf_counter() - t0) * 1e3)
+            return reply
+
+    def _act(self, payload: bytes) -> tuple[np.ndarray, tuple[str, ...]]:
+        try:
+            req = decode(payload, limits=self.limits, expected_run=self.run_id, expect=ActRequest)
+        except DecodeError as e:
+            raise _BadRequestError(e.reason, str(e)) from None
+        assert isinstance(req, ActRequest)
+        want = self.spec.image_shape
+        for cam, frame in req.frames.items():
+            if frame.shape != want:
+                raise _BadRequestError(
+                    "bad_shape",
+                    f"frames[{cam!r}] has shape {frame.shape}; this policy takes uint8 {want} "
+                    f"per camera (3 * frame_stack {self.spec.frame_stack}, H, W)",
+                )
+        p_dim = self.spec.proprio_dim
+        if p_dim and req.proprio is None:
+            raise _BadRequestError(
+                "bad_proprio", f"missing proprio: this policy needs float32 ({p_dim},)"
+            )
+        if not p_dim and req.proprio is not None:
+            raise _BadRequestError("bad_proprio", "this policy takes no proprio: send proprio=None")
+        if req.proprio is not None and req.proprio.shape != (p_dim,):
+            raise _BadRequestError(
+                "bad_proprio", f"proprio has shape {req.proprio.shape}, expected ({p_dim},)"
+            )
+        cameras = tuple(c for c in self.spec.cameras if c in req.frames)
+        # decoded arrays are read-only views of the payload: torch wants writable ones
+        frames = {c: np.array(f) for c, f in req.frames.items()}
+        proprio = None if req.proprio is None else np.array(req.proprio)
+        with torch.no_grad():
+            action = self.policy.act(
+                frames, proprio, cameras=cameras, deterministic=req.deterministic
+            )
+        return np.asarray(action, np.float32), cameras
+
+    def _reply(self, **fields: Any) -> bytes:
+        self._seq += 1
+        return encode(
+            ActReply(
+                run_id=self.run_id,
+                sender=self.sender,
+                seq=self._seq,
+                policy_version=self.version,
+                **fields,
+            )
+        )
+
+    def _error(self, reason: str, message: str) -> bytes:
+        self.counters.errors[reason] = self.counters.errors.get(reason, 0) + 1
+        log.debug("bad request (%s): %s", reason, message)
+        return self._reply(action=EMPTY_ACTION, error=message)
+
+
+def status_text(server: PolicyServer, where: str) -> str:
+    c = server.counters
+    errors = ", ".join(f"{k} {v}" for k, v in sorted(c.errors.items())) or "none"
+    return (
+        f"policy server {server.run_id} (policy v{server.version}) on {where}: "
+        f"{c.requests} requests, {c.replies} actions, errors: {errors}; "
+        f"p50 {c.p50_ms():.2f} ms; last cameras {'+'.join(c.last_cameras) or '-'}"
+    )
+
+
+def serve(
+    server: PolicyServer,
+    transport: Transport,
+    stop: threading.Event,
+    *,
+    where: str = "",
+    console: Any = None,
+) -> ServerCounters:
+    """Answer `keys.policy_act_key(server.run_id)` on `transport` until `stop` is set.
+
+    With a rich `console` on a terminal a live status line is shown; otherwise a log line every
+    `LOG_EVERY_S` while requests come in.
+    """
+    key = keys.policy_act_key(server.run_id)
+    queryable = transport.declare_queryable(key, server.handle)
+    token = transport.declare_token(keys.alive_key(server.run_id, "policy_server", server.sender))
+    log.info("serving %s (policy v%d) on %s", key, server.version, where or "the transport")
+    try:
+        if console is not None and console.is_terminal:
+            with console.status(status_text(server, where)) as line:
+                while not stop.wait(STATUS_EVERY_S):
+                    line.update(status_text(server, where))
+        else:
+            last_logged, last_count = time.monotonic(), 0
+            while not stop.wait(STATUS_EVERY_S):
+                now = time.monotonic()
+                if now - last_logged >= LOG_EVERY_S and server.counters.requests != last_count:
+                    log.info(status_text(server, where))
+                    last_logged, last_count = now, server.counters.requests
+    finally:
+        queryable.close()
+        token.close()
+    log.info("stopped: %s", status_text(server, where))
+    return server.counters
+
+
+def run_policy_server(
+    server: PolicyServer,
+    settings: ZenohSettings,
+    stop: threading.Event,
+    *,
+    console: Any = None,
+) -> ServerCounters:
+    """Open the session of `settings`, serve until `stop`, close (bounded in time)."""
+    transport = ZenohTransport(settings)
+    try:
+        return serve(server, transport, stop, where=", ".join(settings.listen), console=console)
+    finally:
+        transport.close()
+
+
+__all__ = [
+    "DEFAULT_LISTEN",
+    "LoadedPolicy",
+    "PolicyServer",
+    "ServerCounters",
+    "find_checkpoint",
+    "load_policy",
+    "obs_spec_of",
+    "policy_from_state",
+    "run_policy_server",
+    "serve",
+    "status_text",
+]
