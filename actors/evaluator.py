@@ -5,7 +5,7 @@ Every `eval_every` env steps of learner progress (and once more when the run is 
 (DESIGN.md section 3: one camera -> (s_c, p_c); a subset -> i, j drawn from the subset), and
 reports return, final-step success (the paper's metric) and any-step success.
 
-With a fail schedule (`evaluator.fail_schedule`, grammar in `actors.failures`) cameras stop
+With a fail schedule (`evaluator.fail_schedule`, grammar in `mvd.failures`) cameras stop
 and resume delivering frames *during* each episode: at every decision the policy acts on the
 cameras still delivering, and the episode plays on to its end (no restart).
 `camera_subset` puts a user's camera list in the run's camera order (the CLI uses it), so that
@@ -25,10 +25,10 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from actors.failures import CameraFeed, check_schedule_cameras, parse_schedule
 from mvd.agents import Policy
 from mvd.config import RunConfig, camera_set_name, decisions_per_episode, train_cameras
 from mvd.envs import make, obs_spec
+from mvd.failures import CameraFeed, check_schedule_cameras, parse_schedule
 from protocol.messages import EvalResult, Progress, Weights
 
 EVAL_SEED_OFFSET = 10**6

@@ -336,7 +336,7 @@ def _check_cameras(cameras: str | None, cfg: RunConfig) -> tuple[str, ...]:
 
 def _check_fail_schedule(cfg: RunConfig) -> None:
     """The full check of evaluator.fail_schedule (the config checks its syntax only)."""
-    from actors.failures import check_schedule_cameras, parse_schedule
+    from mvd.failures import check_schedule_cameras, parse_schedule
 
     try:
         check_schedule_cameras(parse_schedule(cfg.evaluator.fail_schedule), train_cameras(cfg))

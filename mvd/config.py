@@ -16,7 +16,6 @@ import ast
 import dataclasses
 import itertools
 import json
-import re
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -24,6 +23,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_type_hints
 
 from mvd.envs.specs import TASKS, check_cameras, task_spec
+from mvd.failures import check_schedule_cameras, parse_schedule
 
 Base = Literal["sac_ae", "drq"]
 Method = Literal["mvd", "mvd_shared_only", "randomised", "single", "vib"]
@@ -288,17 +288,6 @@ class LearnerConfig:
             _fail("learner.log_every", self.log_every, "an integer >= 1")
 
 
-# The shape of evaluator.fail_schedule (whitespace ignored). mvd must not import actors: the
-# full parse (step order, probabilities, camera names) is actors.failures.parse_schedule, run by
-# the evaluator and the CLI; a test checks that the two accept the same syntax.
-_FAIL_CAMERA = r"[A-Za-z_][A-Za-z0-9_]{0,63}"
-_FAIL_EVENT = rf"{_FAIL_CAMERA}(?:\+{_FAIL_CAMERA})*@\d+(?:-\d+)?"
-_FAIL_PARAM = r"(?:p|r|seed)=[^,=]+"
-FAIL_SCHEDULE_RE = re.compile(
-    rf"(?:{_FAIL_EVENT}(?:,{_FAIL_EVENT})*|random:{_FAIL_PARAM}(?:,{_FAIL_PARAM})*)?"
-)
-
-
 @dataclass(frozen=True)
 class EvaluatorConfig:
     camera_sets: tuple[str, ...] = ("all", "each")
@@ -315,14 +304,12 @@ class EvaluatorConfig:
     probability r, default p). The last camera is never removed. Grammar: actors/failures.py."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.fail_schedule, str) or not FAIL_SCHEDULE_RE.fullmatch(
-            "".join(str(self.fail_schedule).split())
-        ):
-            _fail(
-                "evaluator.fail_schedule",
-                self.fail_schedule,
-                "'', CAMERA[+CAMERA]@STEP[-STEP][,...] or random:p=PROB[,r=PROB][,seed=INT]",
-            )
+        try:
+            parse_schedule(self.fail_schedule)  # the camera names are checked by RunConfig
+        except ValueError as e:
+            raise ConfigError(
+                f"evaluator.fail_schedule={self.fail_schedule!r} is invalid: {e}"
+            ) from None
         if not self.camera_sets:
             _fail("evaluator.camera_sets", self.camera_sets, "at least one entry (or 'none')")
         if not isinstance(self.eval_every, int) or self.eval_every < 1:
@@ -397,6 +384,12 @@ class RunConfig:
                 self.agent.method,
                 f"'single' when training on one camera ({','.join(cams)})",
             )
+        try:
+            check_schedule_cameras(parse_schedule(self.evaluator.fail_schedule), cams)
+        except ValueError as e:
+            raise ConfigError(
+                f"evaluator.fail_schedule={self.evaluator.fail_schedule!r} is invalid: {e}"
+            ) from None
         for cs in self.evaluator.camera_sets:
             if cs in ("all", "each", "subsets", "none"):
                 continue

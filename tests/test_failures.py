@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from actors.evaluator import Evaluator
-from actors.failures import (
+from learner.core import Learner
+from mvd.config import ConfigError, decisions_per_episode, preset
+from mvd.failures import (
     GRAMMAR,
     NO_FAILURES,
     CameraFeed,
@@ -19,8 +21,6 @@ from actors.failures import (
     check_schedule_cameras,
     parse_schedule,
 )
-from learner.core import Learner
-from mvd.config import FAIL_SCHEDULE_RE, ConfigError, decisions_per_episode, preset
 
 CAMS = ("first_person", "third_person_front", "third_person_side")
 
@@ -97,18 +97,17 @@ def test_parse_errors_name_the_bad_part_and_the_grammar(text: str, part: str) ->
     assert GRAMMAR in msg
 
 
-def test_config_accepts_the_same_syntax_as_the_parser() -> None:
-    """mvd.config checks the shape only (it must not import actors): it agrees on syntax, and
-    the semantic errors are left to parse_schedule (run by the evaluator and the CLI)."""
+def test_config_validates_schedules_with_the_parser() -> None:
     for text in VALID:
         parse_schedule(text)
-        preset("smoke", evaluator={"fail_schedule": text})
-    for text, _ in SYNTAX_ERRORS:
-        assert not FAIL_SCHEDULE_RE.fullmatch("".join(text.split())), text
+    for task, text in (("panda-reach", "first_person@25-40,third_person_side@10"),
+                       ("smoke", "random:p=0.02,seed=3"), ("smoke", "cam_a+cam_b@3")):  # fmt: skip
+        assert preset(task, evaluator={"fail_schedule": text}).evaluator.fail_schedule == text
+    for text, _ in (*SYNTAX_ERRORS, *SEMANTIC_ERRORS):
         with pytest.raises(ConfigError, match=r"evaluator\.fail_schedule"):
-            preset("smoke", evaluator={"fail_schedule": text})
-    for text, _ in SEMANTIC_ERRORS:
-        assert FAIL_SCHEDULE_RE.fullmatch("".join(text.split())), text
+            preset("panda-reach", evaluator={"fail_schedule": text})
+    with pytest.raises(ConfigError, match="unknown camera"):  # names are the run's cameras
+        preset("smoke", evaluator={"fail_schedule": "first_person@3"})
 
 
 def test_unknown_cameras_are_rejected_against_the_training_cameras() -> None:

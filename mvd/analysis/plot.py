@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from mvd.config import PRESETS, MVDConfig, RunConfig, load_config_file, train_cameras
 from mvd.envs.specs import TASKS, task_spec
+from mvd.failures import RandomFailures, parse_schedule
 from mvd.runlog import EVAL_COLUMNS, CsvLog
 
 Metric = Literal["success", "return"]
@@ -280,9 +281,6 @@ def collect(run_dirs: Iterable[str | Path], metric: Metric = "success") -> Figur
     return FigureData(metric, curves, notes=tuple(notes))
 
 
-_EVENT = re.compile(r"^([A-Za-z0-9_+]+)@(\d+)(?:-(\d+))?$")
-
-
 class Failure(NamedTuple):
     """What a fixed fail_schedule does, for the failure view."""
 
@@ -296,23 +294,17 @@ class Failure(NamedTuple):
 
 def parse_fail_schedule(schedule: str) -> Failure:
     """'first_person@25' -> Failure(('first_person',), 25, None); 'a@10-20,b+c@30' ->
-    Failure(('a', 'b', 'c'), 10, 10) (grammar: actors/failures.py). ValueError for a random
+    Failure(('a', 'b', 'c'), 10, 10) (grammar: mvd/failures.py). ValueError for a random
     schedule ('random:...': no failure step) or an unreadable one."""
-    text = "".join(schedule.split())
-    if text.startswith("random:"):
+    parsed = parse_schedule(schedule)
+    if isinstance(parsed, RandomFailures):
         raise ValueError(f"fail_schedule {schedule!r} is random: it has no failure step")
-    events = []
-    for item in text.split(","):
-        m = _EVENT.match(item)
-        if not m:
-            raise ValueError(f"fail_schedule {schedule!r}: expected CAMERA[+CAMERA]@STEP[-STEP]")
-        start, end = int(m.group(2)), m.group(3)
-        events.append((start, m.group(1).split("+"), None if end is None else int(end) - start))
-    if not events:
+    if not parsed.outages:
         raise ValueError(f"fail_schedule {schedule!r} names no failure")
-    cams = tuple(dict.fromkeys(c for _, cs, _ in sorted(events, key=lambda e: e[0]) for c in cs))
-    first = min(events, key=lambda e: e[0])
-    return Failure(cams, first[0], first[2])
+    events = sorted(parsed.outages, key=lambda o: o.start)
+    cams = tuple(dict.fromkeys(c for o in events for c in o.cameras))
+    first = events[0]
+    return Failure(cams, first.start, None if first.end is None else first.end - first.start)
 
 
 def collect_failures(run_dirs: Iterable[str | Path], metric: Metric = "success") -> FigureData:
