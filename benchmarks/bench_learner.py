@@ -1,0 +1,571 @@
+"""Learner update speed: the fused `mvd.agents` update against a naive one, FLOP/s, malloc.
+
+    .venv/bin/python benchmarks/bench_learner.py            # everything, about 10 minutes idle
+    .venv/bin/python benchmarks/bench_learner.py --quick    # fewer cases, one cycle each
+    .venv/bin/python benchmarks/bench_learner.py --write-md # also rewrite BENCHMARKS.md's section
+    .venv/bin/python benchmarks/bench_learner.py --render --write-md  # from the saved JSON
+
+Cases (batch 128, random uint8 pixels, 84x84):
+- Panda: SAC-AE + decoder + MVD, 3 cameras, frame stack 1;
+- MetaWorld: DrQ (K = M = 2) + MVD, 2 cameras, frame stack 3, proprio 4;
+- each fused (`Agent.update`: every camera encoded once per update) in fp32 and bf16, 1 and 2
+  threads; and `naive_update` (fp32, NCHW): the same losses written as the official code runs
+  them, every loss re-encoding the batch (18 encoder passes per even Panda step with the
+  reference MVD) with its own backward and optimiser step;
+- the reference-variant config (MVD every 2 updates, EMA keys), the closest to the official code
+  whose Panda update takes 12.8 s here (feasibility.md section 5).
+Times are per update over whole odd/even cycles (actor, target and MVD steps run every 2nd
+update), after one warm-up cycle; the cases of a task run interleaved, one cycle each per round,
+and each reports its best round (the machine is shared) and its median. FLOPs of an update are
+counted with torch's FlopCounterMode (convs and matmuls, forward and backward) and set against
+a measured conv peak.
+
+Workers run in fresh interpreters: one with MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=1e11 (what
+the launcher sets: large activations are otherwise mmapped and page-faulted on every op,
+feasibility.md section 5) for all cases, one with glibc's defaults for the headline pair.
+Results: benchmarks/results/learner.json; a Markdown table on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results" / "learner.json"
+TUNED = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": "100000000000"}
+OFFICIAL_PANDA_S = 12.8
+"""The official code's Panda MVD update on this CPU, glibc defaults (feasibility.md section 5)."""
+OFFICIAL_PANDA_TUNED_S = 7.8
+SECTION = "## Learner update (mvd/agents)"
+
+
+@dataclass(frozen=True)
+class Case:
+    task: str
+    """'panda' or 'metaworld'."""
+    mode: str
+    """'fused' or 'naive'."""
+    precision: str
+    threads: int
+    variant: str = "paper"
+
+    @property
+    def name(self) -> str:
+        v = "" if self.variant == "paper" else ", reference MVD"
+        return f"{self.task} {self.mode} {self.precision} {self.threads}t{v}"
+
+
+# -- worker side (imports torch) ------------------------------------------------------------------
+
+
+def _setup(case: Case) -> tuple[Any, Any, Any]:
+    import torch
+
+    from mvd.agents import make_agent
+    from mvd.config import AgentConfig, MVDConfig
+    from mvd.types import Batch, ObsSpec
+
+    if case.task == "panda":
+        cams = ("first_person", "third_person_front", "third_person_side")
+        spec, base = ObsSpec(cams, (3, 84, 84), 3, 0), "sac_ae"
+    else:
+        spec, base = ObsSpec(("first_person", "third_person"), (9, 84, 84), 4, 4), "drq"
+    mvd = MVDConfig() if case.variant == "paper" else MVDConfig(variant="reference", update_every=2)
+    cfg = AgentConfig(
+        base=base,  # type: ignore[arg-type]
+        method="mvd",
+        mvd=mvd,
+        precision=case.precision,  # type: ignore[arg-type]
+        threads=case.threads,
+        # The naive update mirrors the official code: NCHW fp32.
+        channels_last=case.mode == "fused",
+    )
+    agent = make_agent(cfg, spec, seed=0)
+    g = torch.Generator().manual_seed(0)
+
+    def images() -> dict[str, Any]:
+        return {
+            c: torch.randint(0, 256, (128, *spec.image_shape), dtype=torch.uint8, generator=g)
+            for c in spec.cameras
+        }
+
+    P = spec.proprio_dim
+    batch = Batch(
+        obs=images(),
+        next_obs=images(),
+        action=torch.rand(128, spec.action_dim, generator=g) * 2 - 1,
+        reward=torch.rand(128, 1, generator=g),
+        not_done=torch.ones(128, 1),
+        proprio=torch.rand(128, P, generator=g) if P else None,
+        next_proprio=torch.rand(128, P, generator=g) if P else None,
+    )
+    return agent, batch, naive_update if case.mode == "naive" else type(agent).update
+
+
+def naive_update(agent: Any, batch: Any) -> None:
+    """One update as the official code structures it (reference-code.md 4.4 and 2.2-2.4).
+
+    Same networks, losses and schedule as `Agent.update`, but each loss encodes the batch again
+    through the encoders it needs, draws its own camera pair per forward call, and is backed and
+    stepped on its own: critic (actor on o', target on o', critic on o), actor (actor and critic
+    on o, detached), MVD (online o, plus EMA keys of o and o' or the online p_{t+1}), decoder
+    (online o). Only for timing: not used in training.
+    """
+    import torch
+
+    from mvd.agents.aux import AuxInputs
+    from mvd.losses import actor_loss, alpha_loss, critic_loss, critic_target
+
+    st, cfg, rep, base, aux = agent.state, agent.cfg, agent.rep, agent.base, agent.aux
+    gen, dev, spec = st.update_generator, agent.device, agent.spec
+    step, opt = st.step, st.optimizers
+    obs = torch.stack([batch.obs[c] for c in spec.cameras], 1)
+    nxt = torch.stack([batch.next_obs[c] for c in spec.cameras], 1)
+    B = obs.shape[0]
+    M, K = base.obs_views, base.next_views
+    obs_V, next_V = base.augment(obs, nxt, gen)
+    alpha = st.log_alpha.detach().exp()
+
+    def z_of(nets: Any, x: Any, proprio: Any) -> Any:
+        feats = rep.encode(nets, x, noise=gen)
+        z = rep.compose(nets, feats, rep.draw(x.shape[0], gen, dev))
+        return z if proprio is None else torch.cat([z, proprio], -1)
+
+    with torch.no_grad():
+        ys = []
+        for k in range(K):
+            xk = next_V[k * B : (k + 1) * B]
+            a = st.actor.sample(z_of(st.encoders, xk, batch.next_proprio), gen)
+            tq1, tq2 = st.critic_target(z_of(st.target_encoders, xk, batch.next_proprio), a[0])
+            ys.append(
+                critic_target(
+                    batch.reward,
+                    batch.not_done,
+                    tq1,
+                    tq2,
+                    a[1],
+                    alpha=alpha,
+                    discount=cfg.discount,
+                )
+            )
+        y = torch.stack(ys).mean(0)
+    loss = torch.zeros(())
+    for v in range(M):
+        q1, q2 = st.critic(
+            z_of(st.encoders, obs_V[v * B : (v + 1) * B], batch.proprio), batch.action
+        )
+        loss = loss + critic_loss(q1, q2, y)
+    opt["critic"].zero_grad(set_to_none=True)
+    loss.backward()
+    opt["critic"].step()
+
+    if step % cfg.actor_update_every == 0:
+        x = obs if base.actor_on_unaugmented else obs_V[:B]
+        with torch.no_grad():
+            z_a = z_of(st.encoders, x, batch.proprio)
+            z_c = z_of(st.encoders, x, batch.proprio)
+        out = st.actor.sample(z_a, gen)
+        q1, q2 = st.critic(z_c, out[0])
+        a_loss = actor_loss(out[1], q1, q2, alpha=alpha)
+        opt["actor"].zero_grad(set_to_none=True)
+        a_loss.backward(inputs=list(st.actor.parameters()))
+        opt["actor"].step()
+        al = alpha_loss(st.log_alpha, out[1], target_entropy=agent.target_entropy)
+        opt["alpha"].zero_grad(set_to_none=True)
+        al.backward()
+        opt["alpha"].step()
+    if step % cfg.target_update_every == 0:
+        with torch.no_grad():
+            for tgt, src, tau in (
+                (st.critic_target, st.critic, cfg.critic_tau),
+                (st.target_encoders, st.encoders, cfg.encoder_tau),
+            ):
+                torch._foreach_lerp_(list(tgt.parameters()), list(src.parameters()), tau)
+
+    if aux.enabled and aux.active(step):
+        feats = rep.encode(st.encoders, obs_V[:B])
+        keys = next_keys = next_p = None
+        if aux.needs_keys:
+            with torch.no_grad():
+                keys = rep.encode(st.target_encoders, obs_V[:B])
+                next_keys = rep.encode(st.target_encoders, next_V[:B]).private_BND
+        else:
+            next_p = rep.encode(st.encoders, next_V[:B], shared=False).private_BND
+        out_aux = aux.loss(AuxInputs(feats, next_p, keys, next_keys), st.aux, gen)
+        o = opt.get("aux", opt["critic"])
+        o.zero_grad(set_to_none=True)
+        out_aux.loss.backward()
+        o.step()
+    if st.decoder is not None and step % cfg.decoder_update_every == 0:
+        feats = rep.encode(st.encoders, obs)
+        dec_in = rep.decoder_inputs(feats, rep.draw(B, gen, dev))
+        rec = base.reconstruction(st.decoder, dec_in, obs, gen, nullcontext)
+        opt["critic"].zero_grad(set_to_none=True)
+        opt["decoder"].zero_grad(set_to_none=True)
+        rec.total.backward()
+        opt["critic"].step()
+        opt["decoder"].step()
+    st.step += 1
+
+
+def conv_peak(precision: str, threads: int, seconds: float) -> dict[str, float]:
+    """FLOP/s of a big 3x3 conv (forward, channels_last), and of the encoder's own layer."""
+    import torch
+
+    torch.set_num_threads(threads)
+    out: dict[str, float] = {}
+    shapes = {"big_conv": (64, 64, 64, 64), "encoder_layer": (384, 32, 41, 41)}
+    for name, (n, c, h, w) in shapes.items():
+        conv = torch.nn.Conv2d(c, c, 3).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        x = torch.rand(n, c, h, w).contiguous(memory_format=torch.channels_last)
+        flops = 2 * n * c * c * 9 * (h - 2) * (w - 2)
+        cast = (
+            torch.autocast("cpu", dtype=torch.bfloat16)
+            if precision == "bfloat16"
+            else nullcontext()
+        )
+        with torch.no_grad(), cast:
+            conv(x)
+            reps, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds:
+                conv(x)
+                reps += 1
+            dt_s = (time.perf_counter() - t0) / reps
+        out[name] = flops / dt_s
+    return out
+
+
+def count_flops(update: Any, agent: Any, batch: Any) -> float:
+    """FLOPs of one update (mean over one odd/even cycle)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        update(agent, batch)
+        update(agent, batch)
+    return counter.get_total_flops() / 2
+
+
+def run_group(cases: list[Case], rounds: int, flops: bool, emit: Any) -> None:
+    """Time `cases` interleaved: `rounds` rounds of one odd/even cycle of each case in turn.
+
+    The machine is shared, so a case is reported by its best cycle (the least disturbed) and
+    its median; interleaving puts every case under the same background load.
+    """
+    import gc
+
+    import torch
+
+    live = []
+    for case in cases:
+        torch.set_num_threads(case.threads)
+        agent, batch, update = _setup(case)
+        t0 = time.perf_counter()
+        update(agent, batch)
+        first = time.perf_counter() - t0
+        update(agent, batch)  # the rest of the warm-up cycle
+        live.append((case, agent, batch, update, first, [], []))
+    for _ in range(rounds):
+        for case, agent, batch, update, _, walls, cpus in live:
+            torch.set_num_threads(case.threads)
+            w0, c0 = time.perf_counter(), time.process_time()
+            update(agent, batch)
+            update(agent, batch)
+            walls.append((time.perf_counter() - w0) / 2)
+            cpus.append((time.process_time() - c0) / 2)
+    counted: set[tuple[str, str, str]] = set()
+    for case, agent, batch, update, first, walls, cpus in live:
+        walls_sorted = sorted(walls)
+        result: dict[str, Any] = {
+            **asdict(case),
+            "name": case.name,
+            "s_per_update": walls_sorted[0],
+            "median_s": walls_sorted[len(walls) // 2],
+            "cycles_s": walls,
+            "cpu_s_per_update": min(cpus),
+            "first_update_s": first,
+        }
+        key = (case.task, case.mode, case.variant)
+        if flops and key not in counted:
+            counted.add(key)
+            torch.set_num_threads(case.threads)
+            result["flops_per_update"] = count_flops(update, agent, batch)
+        emit(result)
+    del live
+    gc.collect()
+
+
+def worker(cases: list[Case], rounds: int, peak_s: float, flops: bool) -> None:
+    """Run `cases` in this interpreter (grouped by task and variant, interleaved); one JSON line
+    per result on stdout."""
+    sys.path.insert(0, str(ROOT))
+
+    def emit(res: dict[str, Any]) -> None:
+        print(json.dumps({"case": res}), flush=True)
+
+    if peak_s > 0:
+        for precision in sorted({c.precision for c in cases}):
+            for threads in sorted({c.threads for c in cases}):
+                peaks = conv_peak(precision, threads, peak_s)
+                print(json.dumps({"peak": {"precision": precision, "threads": threads, **peaks}}))
+                sys.stdout.flush()
+    groups: dict[tuple[str, str], list[Case]] = {}
+    for c in cases:
+        groups.setdefault((c.task, c.variant), []).append(c)
+    for group in groups.values():
+        run_group(group, rounds, flops, emit)
+
+
+# -- orchestrator ---------------------------------------------------------------------------------
+
+
+def plan(quick: bool) -> tuple[list[Case], list[Case]]:
+    """(cases under the tuned malloc, cases under glibc defaults)."""
+    if quick:
+        tuned = [
+            Case("panda", "fused", "bfloat16", 2),
+            Case("panda", "fused", "float32", 2),
+            Case("panda", "naive", "float32", 2),
+            Case("metaworld", "fused", "bfloat16", 2),
+            Case("metaworld", "naive", "float32", 2),
+        ]
+        return tuned, [Case("panda", "fused", "bfloat16", 2)]
+    tuned = []
+    for task in ("panda", "metaworld"):
+        tuned += [
+            Case(task, "fused", "bfloat16", 2),
+            Case(task, "fused", "bfloat16", 1),
+            Case(task, "fused", "float32", 2),
+            Case(task, "fused", "float32", 1),
+            Case(task, "naive", "float32", 2),
+        ]
+    tuned += [
+        Case("panda", "fused", "bfloat16", 2, "reference"),
+        Case("panda", "naive", "float32", 2, "reference"),
+    ]
+    defaults = [
+        Case("panda", "fused", "bfloat16", 2, "reference"),
+        Case("panda", "naive", "float32", 2, "reference"),
+    ]
+    return tuned, defaults
+
+
+def _run_worker(
+    cases: list[Case], env: dict[str, str], args: argparse.Namespace, progress: Any, task: Any
+) -> Iterator[dict[str, Any]]:
+    child_env = {k: v for k, v in os.environ.items() if k not in TUNED} | env
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        json.dumps([asdict(c) for c in cases]),
+        "--rounds",
+        str(args.rounds),
+        "--peak-seconds",
+        str(args.peak_seconds),
+    ]
+    if args.no_flops:
+        cmd.append("--no-flops")
+    with subprocess.Popen(cmd, env=child_env, stdout=subprocess.PIPE, text=True, cwd=ROOT) as p:
+        assert p.stdout is not None
+        for line in p.stdout:
+            msg = json.loads(line)
+            if "case" in msg:
+                progress.update(task, advance=1, description=msg["case"]["name"])
+            yield msg
+        if p.wait() != 0:
+            raise SystemExit(f"worker failed with exit code {p.returncode}")
+
+
+def _fmt_table(results: dict[str, Any]) -> str:
+    rows = results["tuned"]
+    peaks = {(p["precision"], p["threads"]): p for p in results["peaks"]}
+    naive = {
+        (r["task"], r["threads"], r["variant"]): r["s_per_update"]
+        for r in rows
+        if r["mode"] == "naive"
+    }
+    flops = {
+        (r["task"], r["mode"], r["variant"]): r["flops_per_update"]
+        for r in rows
+        if "flops_per_update" in r
+    }
+    out = [
+        "| case | s/update (median) | updates/s | x naive fp32 | GFLOP/update | "
+        "achieved GFLOP/s | % of big-conv peak |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        s = r["s_per_update"]
+        nv = naive.get((r["task"], 2, r["variant"]))
+        nv_same = naive.get((r["task"], r["threads"], r["variant"]))
+        ratio = "-" if r["mode"] == "naive" else f"{(nv_same or nv) / s:.1f}x" if nv else "-"
+        if r["mode"] != "naive" and nv_same is None and nv is not None:
+            ratio += " (vs 2t)"
+        f = flops.get((r["task"], r["mode"], r["variant"]))
+        peak = peaks.get((r["precision"], r["threads"]), {}).get("big_conv")
+        gf = "-" if f is None else f"{f / 1e9:.0f}"
+        ach = "-" if f is None else f"{f / s / 1e9:.0f}"
+        pct = "-" if f is None or not peak else f"{100 * f / s / peak:.0f} %"
+        med = r.get("median_s", s)
+        out.append(
+            f"| {r['name']} | {s:.2f} ({med:.2f}) | {1 / s:.2f} | {ratio} | {gf} | {ach} | {pct} |"
+        )
+    return "\n".join(out)
+
+
+def _markdown(results: dict[str, Any]) -> str:
+    peaks = results["peaks"]
+    peak_rows = [
+        "| precision | threads | big conv 64->64 3x3 (64x64x64) | "
+        "encoder layer 32->32 (384x41x41) |",
+        "|---|---|---|---|",
+    ]
+    for p in peaks:
+        peak_rows.append(
+            f"| {p['precision']} | {p['threads']} | {p['big_conv'] / 1e9:.0f} GFLOP/s | "
+            f"{p['encoder_layer'] / 1e9:.0f} GFLOP/s |"
+        )
+    dflt = results["defaults"]
+    tuned_by_name = {r["name"]: r for r in results["tuned"]}
+    d_rows = ["| case | glibc defaults s/update | tuned malloc s/update |", "|---|---|---|"]
+    for r in dflt:
+        t = tuned_by_name.get(r["name"])
+        d_rows.append(
+            f"| {r['name']} | {r['s_per_update']:.2f} | {t['s_per_update']:.2f} |"
+            if t
+            else f"| {r['name']} | {r['s_per_update']:.2f} | - |"
+        )
+    ref = tuned_by_name.get("panda fused bfloat16 2t, reference MVD")
+    ref_line = ""
+    if ref:
+        ref_line = (
+            f"Against the official code's Panda MVD update on this CPU (feasibility.md section 5: "
+            f"{OFFICIAL_PANDA_S} s with glibc defaults, {OFFICIAL_PANDA_TUNED_S} s tuned): the "
+            "fused "
+            f"reference-config update takes {ref['s_per_update']:.2f} s, "
+            f"{OFFICIAL_PANDA_S / ref['s_per_update']:.1f}x less than {OFFICIAL_PANDA_S} s "
+            f"(the project aims at 6x).\n"
+        )
+    m = results["meta"]
+    return (
+        f"{SECTION}\n\n"
+        f"Command: `{m['command']}`. Machine: {m['machine']}. Date: {m['date']}. "
+        f"torch {m['torch']}. Load average at the start / end: {m['load_start']} / "
+        f"{m['load_end']} (the machine is shared: timings move by tens of percent).\n"
+        "Batch 128, 84x84, MVD paper variant unless marked; Panda = SAC-AE + decoder, 3 cameras; "
+        "MetaWorld = DrQ (K = M = 2), 2 cameras, frame stack 3, proprio 4. Fused = `Agent.update` "
+        "(each camera encoded once per update, bf16 autocast on convs, channels_last); naive = "
+        "`naive_update` in the benchmark (each loss re-encodes, fp32, NCHW, as the official code). "
+        "Best (and median) of the rounds; each round times one odd/even cycle of every case of "
+        "a task in turn, after a warm-up cycle; MALLOC_MMAP_MAX_=0 "
+        "MALLOC_TRIM_THRESHOLD_=1e11 (the launcher's setting).\n\n"
+        f"{_fmt_table(results)}\n\n"
+        "FLOPs: torch FlopCounterMode over an odd/even cycle (convs + matmuls, forward and "
+        "backward); the same count holds for bf16. Conv peak (forward, channels_last):\n\n"
+        + "\n".join(peak_rows)
+        + "\n\nglibc malloc defaults vs the tuned malloc (separate interpreters):\n\n"
+        + "\n".join(d_rows)
+        + "\n\n"
+        + ref_line
+    )
+
+
+def write_section(md: str, path: Path) -> None:
+    """Replace (or append) this benchmark's section of BENCHMARKS.md, leaving the rest alone."""
+    text = path.read_text() if path.exists() else "# Benchmarks\n"
+    start = text.find(SECTION)
+    if start < 0:
+        text = text.rstrip("\n") + "\n\n" + md
+    else:
+        nxt = text.find("\n## ", start + len(SECTION))
+        text = text[:start] + md + ("" if nxt < 0 else text[nxt + 1 :])
+    path.write_text(text)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer cases, one timed cycle")
+    ap.add_argument("--rounds", type=int, default=None, help="timed cycles per case (best kept)")
+    ap.add_argument("--peak-seconds", type=float, default=2.0, help="seconds per conv-peak shape")
+    ap.add_argument("--no-flops", action="store_true", help="skip the FLOP counts")
+    ap.add_argument("--write-md", action="store_true", help="rewrite BENCHMARKS.md's section")
+    ap.add_argument("--render", action="store_true", help="only re-render the saved results")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.render:
+        md = _markdown(json.loads(RESULTS.read_text()))
+        print(md)
+        if args.write_md:
+            write_section(md, ROOT / "BENCHMARKS.md")
+        return
+    if args.rounds is None:
+        args.rounds = 1 if args.quick else 3
+    if args.worker:
+        cases = [Case(**c) for c in json.loads(args.worker)]
+        worker(cases, args.rounds, args.peak_seconds, not args.no_flops)
+        return
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    tuned, defaults = plan(args.quick)
+    results: dict[str, Any] = {"tuned": [], "defaults": [], "peaks": []}
+    load_start = " ".join(f"{x:.1f}" for x in os.getloadavg())
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("{task.description:<44}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+    ) as progress:
+        task = progress.add_task("starting", total=len(tuned) + len(defaults))
+        for msg in _run_worker(tuned, TUNED, args, progress, task):
+            if "peak" in msg:
+                results["peaks"].append(msg["peak"])
+            else:
+                results["tuned"].append(msg["case"])
+        # glibc defaults: no conv peaks or FLOPs again.
+        no_extra = replace_args(args, peak_seconds=0.0, no_flops=True)
+        for msg in _run_worker(defaults, {}, no_extra, progress, task):
+            results["defaults"].append(msg["case"])
+    import torch
+
+    results["meta"] = {
+        "command": "benchmarks/bench_learner.py" + (" --quick" if args.quick else ""),
+        "machine": f"{os.cpu_count()}-core {platform.processor() or 'x86_64'} Xeon with AMX-BF16, "
+        "no GPU",
+        "date": dt.date.today().isoformat(),
+        "torch": torch.__version__,
+        "load_start": load_start,
+        "load_end": " ".join(f"{x:.1f}" for x in os.getloadavg()),
+        "wall_s": time.perf_counter() - t0,
+    }
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
+    md = _markdown(results)
+    print(md)
+    if args.write_md:
+        write_section(md, ROOT / "BENCHMARKS.md")
+    print(f"results: {RESULTS} ({results['meta']['wall_s']:.0f} s)")
+
+
+def replace_args(args: argparse.Namespace, **kw: Any) -> argparse.Namespace:
+    new = argparse.Namespace(**vars(args))
+    for k, v in kw.items():
+        setattr(new, k, v)
+    return new
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,167 @@
+"""Auxiliary representation losses as strategies: MVD, MVD-SharedOnly, VIB, none.
+
+Each strategy says which extra encoder outputs it needs (the orchestrator computes them once,
+together with the RL passes), owns its extra parameters (the bilinear W) and computes its loss
+from tensors with the pure functions of `mvd.losses`.
+
+- `mvd` (paper variant): eqs. 4-5 on the online features, keys from the same encoders, p_{t+1}
+  from the online private encoder **with gradient** (the literal L = L_RL + L_MVD with
+  p_{t+1} = g_φ(o_{t+1})); summed into the RL loss, every `mvd.update_every` updates.
+- `mvd` (reference variant): keys from the EMA key encoders (the target encoders unless
+  `mvd.key_tau` differs from `encoder_tau`), one random positive camera per update, its own
+  Adam (lr `lr`, betas (0.9, 0.999)), every `mvd.update_every` updates.
+- `mvd_shared_only`: z = s only (`SharedOnly` representation); the shared loss with in-batch
+  negatives only (there are no private parts to push away from), no private loss.
+- `vib`: beta * KL of the third-person bottleneck (see `mvd.losses.vib_loss`).
+- `none` (`randomised`, `single`): no auxiliary loss.
+"""
+
+# Shape-suffixed field names (STYLE.md 15: z_shared_BND):
+# ruff: noqa: N815
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from mvd.agents.representation import Features
+from mvd.config import AgentConfig, MVDConfig
+from mvd.losses import mvd_loss, vib_loss
+from mvd.nets import Bilinear
+
+
+@dataclass(frozen=True)
+class AuxInputs:
+    """What an auxiliary loss sees of one update (view 0 of the batch)."""
+
+    feats: Features
+    """Online features of o_t, with gradient."""
+    next_private_BND: Tensor | None = None
+    """Online p_{t+1}, with gradient (paper variant)."""
+    keys: Features | None = None
+    """EMA key features of o_t, no gradient (reference variant)."""
+    next_private_keys_BND: Tensor | None = None
+    """EMA key p_{t+1}, no gradient (reference variant)."""
+
+
+@dataclass(frozen=True)
+class AuxOutput:
+    loss: Tensor
+    """The weighted loss added to (or stepped beside) the RL loss."""
+    mvd_shared: Tensor | None = None
+    mvd_private: Tensor | None = None
+    vib_kl: Tensor | None = None
+
+
+class Auxiliary(ABC):
+    enabled: bool = True
+    """False for `NoAux` (no loss ever)."""
+    needs_next_private: bool = False
+    needs_keys: bool = False
+    separate_optimizer: bool = False
+    """True: stepped by its own Adam instead of being summed into the RL loss."""
+    every: int = 1
+
+    def build(self) -> nn.Module | None:
+        """Extra trainable parameters of the loss (None: none)."""
+        return None
+
+    def active(self, step: int) -> bool:
+        return step % self.every == 0
+
+    @abstractmethod
+    def loss(
+        self, inputs: AuxInputs, module: nn.Module | None, generator: torch.Generator
+    ) -> AuxOutput: ...
+
+
+class NoAux(Auxiliary):
+    """randomised / single: RL loss only."""
+
+    enabled = False
+
+    def active(self, step: int) -> bool:
+        return False
+
+    def loss(
+        self, inputs: AuxInputs, module: nn.Module | None, generator: torch.Generator
+    ) -> AuxOutput:
+        raise RuntimeError("NoAux has no loss")
+
+
+class MVDAux(Auxiliary):
+    """L^MVD (eqs. 4-5), either variant; `shared_only` = MVD-SharedOnly."""
+
+    def __init__(self, cfg: MVDConfig, dim: int, *, shared_only: bool = False) -> None:
+        self.cfg = cfg
+        self.dim = dim
+        self.shared_only = shared_only
+        self.every = cfg.update_every
+        self.needs_keys = cfg.variant == "reference"
+        self.needs_next_private = cfg.variant == "paper" and not shared_only
+        self.separate_optimizer = cfg.variant == "reference"
+
+    def build(self) -> nn.Module | None:
+        return Bilinear(self.dim) if self.cfg.similarity == "bilinear" else None
+
+    def loss(
+        self, inputs: AuxInputs, module: nn.Module | None, generator: torch.Generator
+    ) -> AuxOutput:
+        c = self.cfg
+        f = inputs.feats
+        assert f.shared_BND is not None
+        N = f.shared_BND.shape[1]
+        weight = module.weight if isinstance(module, Bilinear) else None
+        positive = None
+        keys = inputs.keys
+        if c.variant == "reference":
+            assert keys is not None, "the reference variant needs key features"
+            positive = int(torch.randint(N, (1,), generator=generator, device=generator.device))
+        out = mvd_loss(
+            f.shared_BND,
+            None if self.shared_only else f.private_BND,
+            None if self.shared_only else inputs.next_private_BND,
+            variant=c.variant,
+            temperature=c.temperature,
+            positive_camera=positive,
+            shared_keys_BND=None if keys is None else keys.shared_BND,
+            private_keys_BND=None if keys is None or self.shared_only else keys.private_BND,
+            next_private_keys_BND=None if self.shared_only else inputs.next_private_keys_BND,
+            shared_negatives=c.shared_negatives,
+            private_negatives=c.private_negatives and not self.shared_only,
+            similarity=c.similarity,
+            weight=weight,
+        )
+        return AuxOutput(c.weight * out.total, mvd_shared=out.shared, mvd_private=out.private)
+
+
+class VIBAux(Auxiliary):
+    """beta * KL(q(u|o^{third person}) || N(0, I))."""
+
+    def __init__(self, beta: float) -> None:
+        self.beta = beta
+
+    def loss(
+        self, inputs: AuxInputs, module: nn.Module | None, generator: torch.Generator
+    ) -> AuxOutput:
+        f = inputs.feats
+        assert f.mu_BKD is not None and f.log_std_BKD is not None
+        out = vib_loss(f.mu_BKD, f.log_std_BKD, beta=self.beta)
+        return AuxOutput(out.total, vib_kl=out.kl)
+
+
+def make_auxiliary(cfg: AgentConfig) -> Auxiliary:
+    """The auxiliary strategy of `cfg.method`."""
+    if cfg.method == "mvd":
+        return MVDAux(cfg.mvd, cfg.feature_dim)
+    if cfg.method == "mvd_shared_only":
+        return MVDAux(cfg.mvd, 2 * cfg.feature_dim, shared_only=True)
+    if cfg.method == "vib":
+        return VIBAux(cfg.vib_beta)
+    return NoAux()
+
+
+__all__ = ["AuxInputs", "AuxOutput", "Auxiliary", "MVDAux", "NoAux", "VIBAux", "make_auxiliary"]

@@ -1,0 +1,323 @@
+"""How each method turns camera images into the RL input z (strategies, one per family).
+
+- `SharedPrivate` (mvd, randomised): a shared encoder f_θ and a private encoder g_φ, each of
+  feature_dim, weights shared across cameras; z = (s^{c_i}, p^{c_j}) (section 4.3).
+- `SharedOnly` (mvd_shared_only, single): one encoder of 2 * feature_dim so that z has the same
+  size as MVD's (the single-camera baselines of the official configs use feature_dim 100);
+  z = s^{c_i}. `single` is this with N = 1.
+- `VIBFused` (vib, Hsu et al. 2022): one encoder of 2 * feature_dim shared across cameras; the
+  third-person cameras' features pass a Gaussian bottleneck (mu, log_std) -> mu + σ·ε during
+  updates (the mean when acting and in targets); the per-camera vectors are concatenated in
+  camera order and fused by one Linear into z (2 * feature_dim). A camera missing at act time
+  contributes zeros (VIB has no mechanism for it: the paper's point is that it fails then).
+  Third-person = every camera not named "first_person" (all but the first camera if none is).
+
+Encoders run on (B*N, C, H, W): every camera of a batch in one conv call.
+"""
+
+# Shape-suffixed field names (STYLE.md 15: z_shared_BND):
+# ruff: noqa: N815
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from mvd.agents.cameras import CameraPick, draw_cameras, gather_cameras
+from mvd.config import AgentConfig
+from mvd.nets import Encoder, GaussianHead
+from mvd.types import ObsSpec
+
+
+@dataclass(frozen=True)
+class Features:
+    """Per-camera encoder outputs of a batch; parts not computed are None."""
+
+    shared_BND: Tensor | None
+    """s (SharedPrivate), the only encoder's output (SharedOnly), the post-bottleneck per-camera
+    vector (VIBFused)."""
+    private_BND: Tensor | None = None
+    """p (SharedPrivate only)."""
+    mu_BKD: Tensor | None = None
+    """VIB: bottleneck means of the K third-person cameras."""
+    log_std_BKD: Tensor | None = None
+
+    def view(self, index: slice) -> Features:
+        """The features of a slice of the (view-stacked) batch."""
+
+        def cut(t: Tensor | None) -> Tensor | None:
+            return None if t is None else t[index]
+
+        return Features(
+            cut(self.shared_BND), cut(self.private_BND), cut(self.mu_BKD), cut(self.log_std_BKD)
+        )
+
+    def detach(self) -> Features:
+        def d(t: Tensor | None) -> Tensor | None:
+            return None if t is None else t.detach()
+
+        return Features(
+            d(self.shared_BND), d(self.private_BND), d(self.mu_BKD), d(self.log_std_BKD)
+        )
+
+
+def _encode_cameras(encoder: nn.Module, obs_BNCHW: Tensor) -> Tensor:
+    B, N = obs_BNCHW.shape[:2]
+    return encoder(obs_BNCHW.reshape(B * N, *obs_BNCHW.shape[2:])).view(B, N, -1)
+
+
+class Representation(ABC):
+    """Strategy: the encoder modules of a method and how z is built from their outputs."""
+
+    z_dim: int
+    """Size of z (before proprio)."""
+    decoder_in_dim: int
+    """Size of the per-camera vector the SAC-AE decoder reconstructs camera n from."""
+    has_private: bool = False
+
+    def __init__(self, cfg: AgentConfig, spec: ObsSpec) -> None:
+        self.cfg = cfg
+        self.spec = spec
+        self.num_cameras = len(spec.cameras)
+
+    def _encoder(self, dim: int, channels_last: bool) -> Encoder:
+        return Encoder(
+            self.spec.image_shape,
+            dim,
+            num_filters=self.cfg.num_filters,
+            num_layers=self.cfg.num_conv_layers,
+            channels_last=channels_last,
+        )
+
+    @abstractmethod
+    def build(self, *, channels_last: bool = False) -> nn.ModuleDict:
+        """The online encoder modules (the target/key copies are deep copies of these)."""
+
+    @abstractmethod
+    def encode(
+        self,
+        nets: nn.ModuleDict,
+        obs_BNCHW: Tensor,
+        *,
+        shared: bool = True,
+        private: bool = True,
+        noise: torch.Generator | None = None,
+    ) -> Features:
+        """Encode every camera of a batch; `noise` = sample the VIB bottleneck with it."""
+
+    def draw(self, batch: int, generator: torch.Generator, device: torch.device) -> CameraPick:
+        """The per-sample cameras of an update (all cameras available)."""
+        return draw_cameras(batch, range(self.num_cameras), generator, device)
+
+    @abstractmethod
+    def compose(self, nets: nn.ModuleDict, feats: Features, pick: CameraPick) -> Tensor:
+        """z (B, z_dim) from the features and the camera pick."""
+
+    @abstractmethod
+    def decoder_inputs(self, feats: Features, pick: CameraPick) -> Tensor:
+        """(B, N, decoder_in_dim): the vector from which camera n's image is reconstructed."""
+
+    @abstractmethod
+    def represent(
+        self,
+        nets: nn.ModuleDict,
+        images: Mapping[int, Tensor],
+        generator: torch.Generator,
+    ) -> Tensor:
+        """z (1, z_dim) at act time from the available cameras' images {index: (1, C, H, W)}."""
+
+
+class SharedPrivate(Representation):
+    """mvd / randomised: s = f_θ(o^c), p = g_φ(o^c); z = (s^{c_i}, p^{c_j})."""
+
+    has_private = True
+
+    def __init__(self, cfg: AgentConfig, spec: ObsSpec) -> None:
+        super().__init__(cfg, spec)
+        self.z_dim = 2 * cfg.feature_dim
+        self.decoder_in_dim = 2 * cfg.feature_dim
+
+    def build(self, *, channels_last: bool = False) -> nn.ModuleDict:
+        d = self.cfg.feature_dim
+        return nn.ModuleDict(
+            {"shared": self._encoder(d, channels_last), "private": self._encoder(d, channels_last)}
+        )
+
+    def encode(
+        self,
+        nets: nn.ModuleDict,
+        obs_BNCHW: Tensor,
+        *,
+        shared: bool = True,
+        private: bool = True,
+        noise: torch.Generator | None = None,
+    ) -> Features:
+        s = _encode_cameras(nets["shared"], obs_BNCHW) if shared else None
+        p = _encode_cameras(nets["private"], obs_BNCHW) if private else None
+        return Features(s, p)
+
+    def compose(self, nets: nn.ModuleDict, feats: Features, pick: CameraPick) -> Tensor:
+        assert feats.shared_BND is not None and feats.private_BND is not None
+        s_BD = gather_cameras(feats.shared_BND, pick.shared_B)
+        p_BD = gather_cameras(feats.private_BND, pick.private_B)
+        return torch.cat([s_BD, p_BD], dim=-1)
+
+    def decoder_inputs(self, feats: Features, pick: CameraPick) -> Tensor:
+        # Reference code: camera n is reconstructed from (s^{c_i}, p^{c_n}); i is the sample's
+        # shared camera of this update.
+        assert feats.shared_BND is not None and feats.private_BND is not None
+        B, N, D = feats.private_BND.shape
+        s_BD = gather_cameras(feats.shared_BND, pick.shared_B)
+        return torch.cat([s_BD.unsqueeze(1).expand(B, N, D), feats.private_BND], dim=-1)
+
+    def represent(
+        self, nets: nn.ModuleDict, images: Mapping[int, Tensor], generator: torch.Generator
+    ) -> Tensor:
+        avail = sorted(images)
+        first = images[avail[0]]
+        pick = draw_cameras(1, avail, generator, first.device)
+        i, j = int(pick.shared_B[0]), int(pick.private_B[0])
+        return torch.cat([nets["shared"](images[i]), nets["private"](images[j])], dim=-1)
+
+
+class SharedOnly(Representation):
+    """mvd_shared_only / single: one encoder of 2 * feature_dim; z = s^{c_i}."""
+
+    def __init__(self, cfg: AgentConfig, spec: ObsSpec) -> None:
+        super().__init__(cfg, spec)
+        self.z_dim = 2 * cfg.feature_dim
+        self.decoder_in_dim = 2 * cfg.feature_dim
+
+    def build(self, *, channels_last: bool = False) -> nn.ModuleDict:
+        return nn.ModuleDict({"shared": self._encoder(2 * self.cfg.feature_dim, channels_last)})
+
+    def encode(
+        self,
+        nets: nn.ModuleDict,
+        obs_BNCHW: Tensor,
+        *,
+        shared: bool = True,
+        private: bool = True,
+        noise: torch.Generator | None = None,
+    ) -> Features:
+        return Features(_encode_cameras(nets["shared"], obs_BNCHW) if shared else None)
+
+    def compose(self, nets: nn.ModuleDict, feats: Features, pick: CameraPick) -> Tensor:
+        assert feats.shared_BND is not None
+        return gather_cameras(feats.shared_BND, pick.shared_B)
+
+    def decoder_inputs(self, feats: Features, pick: CameraPick) -> Tensor:
+        # Without a private part camera n is reconstructed from its own s^{c_n}: a foreign
+        # camera's (aligned) shared vector cannot hold what only camera n sees.
+        assert feats.shared_BND is not None
+        return feats.shared_BND
+
+    def represent(
+        self, nets: nn.ModuleDict, images: Mapping[int, Tensor], generator: torch.Generator
+    ) -> Tensor:
+        avail = sorted(images)
+        pick = draw_cameras(1, avail, generator, images[avail[0]].device)
+        result: Tensor = nets["shared"](images[int(pick.shared_B[0])])
+        return result
+
+
+def bottleneck_cameras(cameras: Sequence[str]) -> list[int]:
+    """VIB's third-person cameras: all not named 'first_person' (all but the first if none is)."""
+    if "first_person" in cameras:
+        return [k for k, c in enumerate(cameras) if c != "first_person"]
+    return list(range(1, len(cameras)))
+
+
+class VIBFused(Representation):
+    """vib: per-camera features, Gaussian bottleneck on the third-person ones, Linear fusion."""
+
+    def __init__(self, cfg: AgentConfig, spec: ObsSpec) -> None:
+        super().__init__(cfg, spec)
+        self.view_dim = 2 * cfg.feature_dim
+        self.z_dim = 2 * cfg.feature_dim
+        self.decoder_in_dim = self.view_dim
+        self.bottlenecked = bottleneck_cameras(spec.cameras)
+
+    def build(self, *, channels_last: bool = False) -> nn.ModuleDict:
+        h = self.view_dim
+        return nn.ModuleDict(
+            {
+                "encoder": self._encoder(h, channels_last),
+                "bottleneck": GaussianHead(h, h),
+                "fusion": nn.Linear(self.num_cameras * h, self.z_dim),
+            }
+        )
+
+    def _views(self, nets: nn.ModuleDict, h_BNH: Tensor, noise: torch.Generator | None) -> Features:
+        K = self.bottlenecked
+        with torch.autocast(device_type=h_BNH.device.type, enabled=False):  # fp32: feeds the KL
+            mu, log_std = nets["bottleneck"](h_BNH[:, K].float())
+        if noise is None:
+            u_BKH = mu
+        else:
+            eps = torch.randn(mu.shape, generator=noise, device=mu.device, dtype=mu.dtype)
+            u_BKH = mu + log_std.exp() * eps
+        slots = [h_BNH[:, n] for n in range(self.num_cameras)]
+        for k, n in enumerate(K):
+            slots[n] = u_BKH[:, k]
+        return Features(torch.stack(slots, dim=1), None, mu, log_std)
+
+    def encode(
+        self,
+        nets: nn.ModuleDict,
+        obs_BNCHW: Tensor,
+        *,
+        shared: bool = True,
+        private: bool = True,
+        noise: torch.Generator | None = None,
+    ) -> Features:
+        return self._views(nets, _encode_cameras(nets["encoder"], obs_BNCHW), noise)
+
+    def compose(self, nets: nn.ModuleDict, feats: Features, pick: CameraPick) -> Tensor:
+        assert feats.shared_BND is not None
+        result: Tensor = nets["fusion"](feats.shared_BND.flatten(1))
+        return result
+
+    def decoder_inputs(self, feats: Features, pick: CameraPick) -> Tensor:
+        assert feats.shared_BND is not None
+        return feats.shared_BND
+
+    def represent(
+        self, nets: nn.ModuleDict, images: Mapping[int, Tensor], generator: torch.Generator
+    ) -> Tensor:
+        avail = sorted(images)
+        h_1KH = nets["encoder"](torch.cat([images[n] for n in avail])).unsqueeze(0)
+        h_1NH = h_1KH.new_zeros(1, self.num_cameras, self.view_dim)
+        h_1NH[:, avail] = h_1KH
+        views = self._views(nets, h_1NH, None).shared_BND
+        assert views is not None
+        missing = [n for n in range(self.num_cameras) if n not in images]
+        views[:, missing] = 0.0  # an absent camera contributes nothing to the fusion
+        result: Tensor = nets["fusion"](views.flatten(1))
+        return result
+
+
+def make_representation(cfg: AgentConfig, spec: ObsSpec) -> Representation:
+    """The representation strategy of `cfg.method`."""
+    if cfg.method in ("mvd", "randomised"):
+        return SharedPrivate(cfg, spec)
+    if cfg.method in ("mvd_shared_only", "single"):
+        return SharedOnly(cfg, spec)
+    if cfg.method == "vib":
+        return VIBFused(cfg, spec)
+    raise ValueError(f"agent.method={cfg.method!r} has no representation")
+
+
+__all__ = [
+    "Features",
+    "Representation",
+    "SharedOnly",
+    "SharedPrivate",
+    "VIBFused",
+    "bottleneck_cameras",
+    "make_representation",
+]

@@ -1,0 +1,58 @@
+"""SAC-AE (Yarats et al. 2021): SAC plus a decoder trained with a reconstruction loss.
+
+Camera n of a sample is reconstructed from the representation's per-camera decoder input
+(MVD: (s^{c_i}, p^{c_n})), against SAC-AE's 5-bit target with dequantisation noise in
+[-0.5, 0.5]; loss = MSE + decoder_latent_lambda * latent L2. The decoder has its own Adam with
+weight decay; the encoder side of the loss joins L = L_RL + L_MVD (one backward, one Adam
+over critic + encoders), where SAC-AE used a separate encoder Adam.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from mvd.agents.base import Autocast, BaseAlgorithm
+from mvd.losses import ReconLoss, reconstruction_loss
+from mvd.nets import Decoder, Encoder
+
+
+def preprocess_target(obs_uint8: Tensor, generator: torch.Generator, bits: int = 5) -> Tensor:
+    """SAC-AE's decoder target: quantise to `bits` bits, add U(0, 1/2^bits) noise, shift by -0.5."""
+    bins = 2**bits
+    x = torch.floor(obs_uint8.float() / 2 ** (8 - bits)) / bins
+    noise = torch.rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+    return x + noise / bins - 0.5
+
+
+class SacAE(BaseAlgorithm):
+    def __init__(self, *, latent_lambda: float) -> None:
+        self.latent_lambda = latent_lambda
+
+    def augment(
+        self, obs_BNCHW: Tensor, next_obs_BNCHW: Tensor, generator: torch.Generator
+    ) -> tuple[Tensor, Tensor]:
+        return obs_BNCHW, next_obs_BNCHW
+
+    def build_decoder(
+        self, in_dim: int, encoder: Encoder, *, channels_last: bool
+    ) -> Decoder | None:
+        return Decoder(in_dim, encoder, channels_last=channels_last)
+
+    def reconstruction(
+        self,
+        decoder: Decoder,
+        inputs_BNZ: Tensor,
+        obs_BNCHW: Tensor,
+        generator: torch.Generator,
+        autocast: Autocast,
+    ) -> ReconLoss:
+        B, N, Z = inputs_BNZ.shape
+        latent = inputs_BNZ.reshape(B * N, Z)
+        with autocast():
+            rec = decoder(latent)
+        target = preprocess_target(obs_BNCHW.reshape(B * N, *obs_BNCHW.shape[2:]), generator)
+        return reconstruction_loss(rec, target, latent, latent_lambda=self.latent_lambda)
+
+
+__all__ = ["SacAE", "preprocess_target"]

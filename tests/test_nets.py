@@ -1,0 +1,218 @@
+"""Shapes, initialisation and distributions of mvd.nets."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import pytest
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import nn
+from torch.distributions import Normal, TanhTransform, TransformedDistribution
+
+from mvd.nets import (
+    Actor,
+    Critic,
+    Decoder,
+    Encoder,
+    GaussianHead,
+    conv_relu,
+    init_weights,
+    squash_log_std,
+    tanh_gaussian,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    """Tiny nets gain nothing from 2 threads, and on a shared 2-core machine OpenMP's
+    spin-waiting makes them 10x slower under load; restored afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _images(n: int, shape: tuple[int, int, int], seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (n, *shape), dtype=torch.uint8, generator=g)
+
+
+@pytest.mark.parametrize(
+    ("shape", "layers", "conv_hw"),
+    [
+        ((3, 84, 84), 4, (35, 35)),
+        ((9, 84, 84), 4, (35, 35)),
+        ((3, 16, 16), 2, (5, 5)),
+        ((3, 17, 20), 2, (6, 7)),
+    ],
+)
+def test_encoder_shapes_from_dummy_pass(shape, layers, conv_hw) -> None:
+    enc = Encoder(shape, 7, num_filters=8, num_layers=layers)
+    assert enc.conv_shape == (8, *conv_hw)
+    assert enc.head.in_features == 8 * conv_hw[0] * conv_hw[1]
+    out = enc(_images(4, shape))
+    assert out.shape == (4, 7)
+    assert out.abs().max() < 1.0  # tanh
+
+
+def test_encoder_rejects_wrong_shape() -> None:
+    enc = Encoder((3, 16, 16), 4, num_filters=4, num_layers=2)
+    with pytest.raises(AssertionError, match="Encoder expects"):
+        enc(_images(2, (3, 16, 17)))
+
+
+@pytest.mark.parametrize(
+    ("shape", "layers"),
+    [((3, 84, 84), 4), ((9, 84, 84), 4), ((3, 16, 16), 2), ((3, 17, 20), 2), ((6, 15, 15), 3)],
+)
+def test_decoder_reconstructs_the_exact_image_size(shape, layers) -> None:
+    enc = Encoder(shape, 6, num_filters=4, num_layers=layers)
+    dec = Decoder(10, enc)
+    assert dec(torch.randn(3, 10)).shape == (3, *shape)
+
+
+def test_encoder_weights_shared_across_cameras_in_one_call() -> None:
+    enc = Encoder((3, 16, 16), 5, num_filters=4, num_layers=2)
+    x_BN = _images(6, (3, 16, 16)).view(2, 3, 3, 16, 16)
+    together = enc(x_BN.reshape(6, 3, 16, 16)).view(2, 3, 5)
+    for n in range(3):
+        torch.testing.assert_close(together[:, n], enc(x_BN[:, n]))
+
+
+def test_channels_last_and_bf16_agree_with_fp32() -> None:
+    torch.manual_seed(0)
+    enc = Encoder((3, 16, 16), 5, num_filters=8, num_layers=2)
+    init_weights(enc, torch.Generator().manual_seed(0))
+    enc_cl = Encoder((3, 16, 16), 5, num_filters=8, num_layers=2, channels_last=True)
+    enc_cl.load_state_dict(enc.state_dict())
+    x = _images(4, (3, 16, 16))
+    torch.testing.assert_close(enc_cl(x), enc(x), atol=1e-5, rtol=1e-5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = enc_cl(x)
+    assert out.dtype == torch.float32  # LayerNorm + tanh leave autocast in fp32
+    torch.testing.assert_close(out, enc(x), atol=0.05, rtol=0.05)
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_fused_conv_relu_matches_the_unfused_pair(transposed: bool, dtype: torch.dtype) -> None:
+    torch.manual_seed(0)
+    conv = (nn.ConvTranspose2d if transposed else nn.Conv2d)(4, 6, 3, stride=1 if transposed else 2)
+    conv = conv.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    x0 = torch.randn(3, 4, 9, 9).to(dtype).contiguous(memory_format=torch.channels_last)
+
+    def run(fused: bool) -> list[torch.Tensor]:
+        conv.zero_grad()
+        x = x0.clone().requires_grad_(True)
+        if fused:
+            y = conv_relu(conv, x)
+        else:
+            y = torch.relu(
+                (F.conv_transpose2d if transposed else F.conv2d)(
+                    x, conv.weight.to(dtype), conv.bias.to(dtype), stride=conv.stride
+                )
+            )
+        (y.float() * torch.linspace(-1, 1, y.numel()).view_as(y)).sum().backward()
+        assert x.grad is not None and conv.weight.grad is not None and conv.bias.grad is not None
+        return [y, x.grad, conv.weight.grad, conv.bias.grad]
+
+    fused, plain = run(True), run(False)
+    assert fused[0].is_contiguous(memory_format=torch.channels_last)
+    for a, b in zip(fused, plain, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_decoder_channels_last_bf16_agrees_with_fp32() -> None:
+    enc = Encoder((3, 16, 16), 5, num_filters=8, num_layers=3)
+    dec = Decoder(6, enc)
+    init_weights(dec, torch.Generator().manual_seed(0))
+    dec_cl = Decoder(6, enc, channels_last=True)
+    dec_cl.load_state_dict(dec.state_dict())
+    z = torch.randn(4, 6)
+    torch.testing.assert_close(dec_cl(z), dec(z), atol=1e-5, rtol=1e-5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = dec_cl(z)
+    torch.testing.assert_close(out.float(), dec(z), atol=0.05, rtol=0.05)
+
+
+def test_init_is_delta_orthogonal_and_orthogonal() -> None:
+    enc = Encoder((3, 16, 16), 6, num_filters=8, num_layers=2)
+    init_weights(enc, torch.Generator().manual_seed(0))
+    gain = nn.init.calculate_gain("relu")
+    for m in enc.modules():
+        if isinstance(m, nn.Conv2d):
+            w = m.weight
+            centre = w[:, :, 1, 1]
+            assert torch.count_nonzero(w) == torch.count_nonzero(centre)
+            assert torch.count_nonzero(m.bias) == 0
+            # (out, in) centre with out >= in: orthonormal columns scaled by the ReLU gain.
+            eye = torch.eye(centre.shape[1])
+            torch.testing.assert_close(centre.T @ centre, gain**2 * eye, atol=1e-5, rtol=0)
+    w = enc.head.weight  # (6, 200): orthonormal rows
+    torch.testing.assert_close(w @ w.T, torch.eye(6), atol=1e-5, rtol=0)
+    assert torch.count_nonzero(enc.head.bias) == 0
+
+
+def test_init_uses_only_the_given_generator() -> None:
+    def build(seed: int) -> Encoder:
+        enc = Encoder((3, 16, 16), 6, num_filters=8, num_layers=2)
+        init_weights(enc, torch.Generator().manual_seed(seed))
+        return enc
+
+    torch.manual_seed(1)
+    a = build(3)
+    torch.manual_seed(2)
+    b = build(3)
+    for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.equal(pa, pb)
+
+
+def test_log_std_bounds() -> None:
+    raw = torch.tensor([-1e4, -1.0, 0.0, 1.0, 1e4])
+    out = squash_log_std(raw, -10.0, 2.0)
+    assert out.min() >= -10.0 and out.max() <= 2.0
+    assert out[0].item() == pytest.approx(-10.0) and out[-1].item() == pytest.approx(2.0)
+    assert out[2].item() == pytest.approx(-4.0)  # midpoint
+
+
+def test_tanh_gaussian_log_prob_matches_torch_distributions() -> None:
+    g = torch.Generator().manual_seed(0)
+    mu, log_std = torch.randn(5, 3, generator=g), torch.randn(5, 3, generator=g) * 0.5
+    noise = torch.randn(5, 3, generator=g)
+    out = tanh_gaussian(mu, log_std, noise)
+    dist = TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform()])
+    expected = dist.log_prob(out.action_BA).sum(-1, keepdim=True)
+    torch.testing.assert_close(out.log_pi_B1, expected, atol=1e-4, rtol=1e-4)
+
+
+def test_actor_sample_and_deterministic() -> None:
+    actor = Actor(6, 2, 16)
+    init_weights(actor, torch.Generator().manual_seed(0))
+    z = torch.randn(4, 6)
+    det = actor.sample(z, None, deterministic=True)
+    mu, log_std = actor(z)
+    torch.testing.assert_close(det.action_BA, torch.tanh(mu))
+    assert log_std.min() >= -10 and log_std.max() <= 2
+    a1 = actor.sample(z, torch.Generator().manual_seed(1)).action_BA
+    a2 = actor.sample(z, torch.Generator().manual_seed(1)).action_BA
+    assert torch.equal(a1, a2) and a1.abs().max() <= 1.0
+    assert len([m for m in actor.trunk if isinstance(m, nn.Linear)]) == 3
+
+
+def test_critic_double_q() -> None:
+    critic = Critic(6, 2, 16)
+    q1, q2 = critic(torch.randn(4, 6), torch.rand(4, 2))
+    assert q1.shape == q2.shape == (4, 1)
+    assert not torch.equal(q1, q2)
+    for q in (critic.q1, critic.q2):
+        assert [m.out_features for m in q if isinstance(m, nn.Linear)] == [16, 16, 1]
+
+
+def test_gaussian_head_bounded() -> None:
+    head = GaussianHead(4, 3)
+    mu, log_std = head(torch.randn(2, 5, 4) * 100)
+    assert mu.shape == log_std.shape == (2, 5, 3)
+    assert log_std.min() >= -10 and log_std.max() <= 2
+    assert math.isfinite(log_std.exp().sum().item())
