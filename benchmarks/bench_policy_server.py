@@ -19,9 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import os
-import platform
-import socket
 import sys
 import time
 from pathlib import Path
@@ -32,18 +29,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.common import free_port, machine, write_section  # noqa: E402
+
 SECTION = "## Policy server (actors/policy_server.py)"
 RUN = "bench-serve"
 CAMS = ("first_person", "third_person_front", "third_person_side")
 SUBSETS = {1: CAMS[:1], 2: (CAMS[0], CAMS[2]), 3: CAMS}
 POOL = 20
 CODECS = ("zstd", "none")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def build_policy() -> Any:
@@ -102,35 +95,6 @@ def time_calls(fn: Any, n: int, warmup: int = 20) -> list[float]:
     return out
 
 
-def machine() -> str:
-    model = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            model = next(ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    return f"{os.cpu_count()} cores, {model}, no GPU (load average at the end {load})"
-
-
-def write_section(path: Path, text: str) -> None:
-    """Replace (or append) this benchmark's section of BENCHMARKS.md, leaving the others."""
-    old = path.read_text() if path.exists() else "# Benchmarks\n"
-    lines = old.splitlines()
-    try:
-        i = lines.index(SECTION)
-    except ValueError:
-        new = old.rstrip("\n") + "\n\n" + text.rstrip("\n") + "\n"
-    else:
-        j = next((k for k in range(i + 1, len(lines)) if lines[k].startswith("## ")), len(lines))
-        rest = lines[j:]
-        new = "\n".join(
-            [*lines[:i], *text.rstrip("\n").splitlines(), *([""] if rest else []), *rest]
-        )
-        new = new.rstrip("\n") + "\n"
-    path.write_text(new)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--requests", type=int, default=400, help="timed requests per row")
@@ -141,7 +105,7 @@ def main() -> None:
     n = args.requests
     if args.from_json:
         saved = json.loads((ROOT / "benchmarks/results/bench_policy_server.json").read_text())
-        write_section(ROOT / "BENCHMARKS.md", section({"rounds": args.rounds, **saved}))
+        write_section(ROOT / "BENCHMARKS.md", SECTION, section({"rounds": args.rounds, **saved}))
         return
 
     import torch
@@ -231,7 +195,7 @@ def main() -> None:
         print(json.dumps(result, indent=2))
         return
     (out_dir / "bench_policy_server.json").write_text(json.dumps(result, indent=2) + "\n")
-    write_section(ROOT / "BENCHMARKS.md", section(result))
+    write_section(ROOT / "BENCHMARKS.md", SECTION, section(result))
     print(f"wrote {SECTION} of BENCHMARKS.md")
 
 

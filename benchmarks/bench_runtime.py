@@ -135,19 +135,27 @@ def end_to_end(task: str, steps: int) -> dict[str, float]:
         wall = time.monotonic() - t0
         if r.returncode != 0:
             raise RuntimeError(f"{mode} failed:\n{r.stdout}\n{r.stderr}")
+        if mode == "up":
+            lag = _lag(runs / "up" / "progress.csv")
         out[f"{mode}_wall_s"] = wall
         out[f"{mode}_steps_per_s"] = steps / wall
         print(f"{mode}: {steps} env steps in {wall:.1f} s", flush=True)
-    import csv
-
-    with (runs / "up" / "progress.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    lags = [float(r["policy_lag_avg"]) for r in rows if r["policy_lag_avg"]]
-    out["up_policy_lag_avg"] = sum(lags) / max(len(lags), 1)
-    out["up_policy_lag_max"] = max((float(r["policy_lag_max"]) for r in rows), default=0.0)
-    out["up_utd_final"] = float(rows[-1]["utd"])
+    out.update(lag)
     out["up_over_serial"] = out["serial_wall_s"] / out["up_wall_s"]
     return out
+
+
+def _lag(progress_csv: Path) -> dict[str, float]:
+    import csv
+
+    with progress_csv.open() as f:
+        rows = list(csv.DictReader(f))
+    lags = [float(r["policy_lag_avg"]) for r in rows if r["policy_lag_avg"]]
+    return {
+        "up_policy_lag_avg": sum(lags) / max(len(lags), 1),
+        "up_policy_lag_max": max((float(r["policy_lag_max"]) for r in rows), default=0.0),
+        "up_utd_final": float(rows[-1]["utd"]),
+    }
 
 
 def _weights_receiver(endpoint: str, task: str, n: int, out: mp.Queue) -> None:  # type: ignore[type-arg]
@@ -250,6 +258,8 @@ def main() -> None:
         print(res["end_to_end"], flush=True)
     out = ROOT / "benchmarks" / "results" / "bench_runtime.json"
     out.parent.mkdir(parents=True, exist_ok=True)
+    previous = json.loads(out.read_text()) if out.exists() else {}
+    res = {**previous, **res}  # parts skipped this time keep their last measurement
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res, indent=2))
 

@@ -19,7 +19,6 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -35,6 +34,7 @@ from rich.progress import Progress
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.common import free_port, machine, write_section  # noqa: E402
 from protocol import (  # noqa: E402
     CODECS,
     TransitionChunk,
@@ -213,14 +213,6 @@ def stop(p: Any, timeout: float) -> None:
         p.join(5)
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def throughput(
     env: dict[str, str], pool_path: str, n: int, codec: str, tmp: Path
 ) -> dict[str, Any]:
@@ -247,35 +239,6 @@ def throughput(
 
 
 # ---- report ----------------------------------------------------------------------------------
-
-
-def machine() -> str:
-    model = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            model = next(ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    return f"{os.cpu_count()} cores, {model}, no GPU (load average at the end {load}: shared)"
-
-
-def write_section(path: Path, text: str) -> None:
-    """Replace (or append) this benchmark's section of BENCHMARKS.md, leaving the others."""
-    old = path.read_text() if path.exists() else "# Benchmarks\n"
-    lines = old.splitlines()
-    try:
-        i = lines.index(SECTION)
-    except ValueError:
-        new = old.rstrip("\n") + "\n\n" + text.rstrip("\n") + "\n"
-    else:
-        j = next((k for k in range(i + 1, len(lines)) if lines[k].startswith("## ")), len(lines))
-        rest = lines[j:]
-        new = "\n".join(
-            [*lines[:i], *text.rstrip("\n").splitlines(), *([""] if rest else []), *rest]
-        )
-        new = new.rstrip("\n") + "\n"
-    path.write_text(new)
 
 
 def main() -> None:
@@ -403,7 +366,7 @@ def main() -> None:
     text = "\n".join(lines)
     print(text)
     if not args.no_write:
-        write_section(ROOT / "BENCHMARKS.md", text)
+        write_section(ROOT / "BENCHMARKS.md", SECTION, text)
         console.print(
             f"[green]wrote {SECTION!r} of BENCHMARKS.md and benchmarks/results/bench_transport.json"
         )
