@@ -26,7 +26,7 @@ check-render: $(STAMP)
 	  || { echo "headless rendering failed: install Mesa EGL with 'apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri' (or set MUJOCO_GL=osmesa after 'apt-get install -y libosmesa6')"; exit 1; }
 
 demo: install
-	$(BIN)/mvd-cluster up --actors 2 --preset panda-reach --steps 2000 --init-steps 1000 --utd 0.25 --eval-every 1000 --eval-episodes 3 --set agent.batch_size=32
+	$(BIN)/mvd-cluster up --actors 2 --preset panda-reach --steps 1500 --init-steps 1000 --utd 0.1 --eval-every 500 --eval-episodes 3 --set agent.batch_size=32
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
