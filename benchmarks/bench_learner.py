@@ -15,10 +15,10 @@ Cases (batch 128, random uint8 pixels, 84x84):
 - the reference-variant config (MVD every 2 updates, EMA keys), the closest to the official code
   whose Panda update takes 12.8 s here (feasibility.md section 5).
 Times are per update over whole odd/even cycles (actor, target and MVD steps run every 2nd
-update), after one warm-up cycle; the cases of a task run interleaved, one cycle each per round,
-and each reports its best round (the machine is shared) and its median. FLOPs of an update are
-counted with torch's FlopCounterMode (convs and matmuls, forward and backward) and set against
-a measured conv peak.
+update), after one warm-up cycle; all cases live at once and run interleaved, one cycle each
+per round, and each reports its best round (the machine is shared) and its median. FLOPs of an
+update are counted with torch's FlopCounterMode (convs and matmuls, forward and backward; on
+the unfused path, the same math) and set against a measured conv peak.
 
 Workers run in fresh interpreters: one with MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=1e11 (what
 the launcher sets: large activations are otherwise mmapped and page-faulted on every op,
@@ -238,12 +238,15 @@ def conv_peak(precision: str, threads: int, seconds: float) -> dict[str, float]:
         )
         with torch.no_grad(), cast:
             conv(x)
-            reps, t0 = 0, time.perf_counter()
-            while time.perf_counter() - t0 < seconds:
+            # Best of short windows: the machine is shared, a window without neighbours is the
+            # closest to the kernel's own speed.
+            best, t_end = float("inf"), time.perf_counter() + seconds
+            while time.perf_counter() < t_end:
+                t0 = time.perf_counter()
                 conv(x)
-                reps += 1
-            dt_s = (time.perf_counter() - t0) / reps
-        out[name] = flops / dt_s
+                conv(x)
+                best = min(best, (time.perf_counter() - t0) / 2)
+        out[name] = flops / best
     return out
 
 
@@ -251,9 +254,17 @@ def count_flops(update: Any, agent: Any, batch: Any) -> float:
     """FLOPs of one update (mean over one odd/even cycle)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as counter:
-        update(agent, batch)
-        update(agent, batch)
+    import mvd.nets
+
+    # FlopCounterMode has no formula for oneDNN's fused conv+ReLU op: count the same math on
+    # the unfused path.
+    fused, mvd.nets._ONEDNN_FUSION = mvd.nets._ONEDNN_FUSION, False
+    try:
+        with FlopCounterMode(display=False) as counter:
+            update(agent, batch)
+            update(agent, batch)
+    finally:
+        mvd.nets._ONEDNN_FUSION = fused
     return counter.get_total_flops() / 2
 
 
@@ -267,7 +278,7 @@ def run_group(cases: list[Case], rounds: int, flops: bool, emit: Any) -> None:
 
     import torch
 
-    live = []
+    live: list[Any] = []
     for case in cases:
         torch.set_num_threads(case.threads)
         agent, batch, update = _setup(case)
@@ -276,7 +287,9 @@ def run_group(cases: list[Case], rounds: int, flops: bool, emit: Any) -> None:
         first = time.perf_counter() - t0
         update(agent, batch)  # the rest of the warm-up cycle
         live.append((case, agent, batch, update, first, [], []))
+    loads = []
     for _ in range(rounds):
+        loads.append(os.getloadavg()[0])
         for case, agent, batch, update, _, walls, cpus in live:
             torch.set_num_threads(case.threads)
             w0, c0 = time.perf_counter(), time.process_time()
@@ -295,6 +308,7 @@ def run_group(cases: list[Case], rounds: int, flops: bool, emit: Any) -> None:
             "cycles_s": walls,
             "cpu_s_per_update": min(cpus),
             "first_update_s": first,
+            "load_per_round": loads,
         }
         key = (case.task, case.mode, case.variant)
         if flops and key not in counted:
@@ -307,8 +321,7 @@ def run_group(cases: list[Case], rounds: int, flops: bool, emit: Any) -> None:
 
 
 def worker(cases: list[Case], rounds: int, peak_s: float, flops: bool) -> None:
-    """Run `cases` in this interpreter (grouped by task and variant, interleaved); one JSON line
-    per result on stdout."""
+    """Run `cases` in this interpreter, all interleaved; one JSON line per result on stdout."""
     sys.path.insert(0, str(ROOT))
 
     def emit(res: dict[str, Any]) -> None:
@@ -320,11 +333,7 @@ def worker(cases: list[Case], rounds: int, peak_s: float, flops: bool) -> None:
                 peaks = conv_peak(precision, threads, peak_s)
                 print(json.dumps({"peak": {"precision": precision, "threads": threads, **peaks}}))
                 sys.stdout.flush()
-    groups: dict[tuple[str, str], list[Case]] = {}
-    for c in cases:
-        groups.setdefault((c.task, c.variant), []).append(c)
-    for group in groups.values():
-        run_group(group, rounds, flops, emit)
+    run_group(cases, rounds, flops, emit)
 
 
 # -- orchestrator ---------------------------------------------------------------------------------
@@ -439,24 +448,36 @@ def _markdown(results: dict[str, Any]) -> str:
         )
     dflt = results["defaults"]
     tuned_by_name = {r["name"]: r for r in results["tuned"]}
+    pair = {r["name"]: r for r in results.get("malloc", {}).get("tuned", [])} or tuned_by_name
     d_rows = ["| case | glibc defaults s/update | tuned malloc s/update |", "|---|---|---|"]
     for r in dflt:
-        t = tuned_by_name.get(r["name"])
+        t = pair.get(r["name"])
         d_rows.append(
             f"| {r['name']} | {r['s_per_update']:.2f} | {t['s_per_update']:.2f} |"
             if t
             else f"| {r['name']} | {r['s_per_update']:.2f} | - |"
         )
-    ref = tuned_by_name.get("panda fused bfloat16 2t, reference MVD")
+    name = "panda fused bfloat16 2t, reference MVD"
+    ref = tuned_by_name.get(name)
+    ref_dflt = next((r for r in dflt if r["name"] == name), None)
+    if ref and name in pair:
+        ref = min(ref, pair[name], key=lambda r: r["s_per_update"])
     ref_line = ""
     if ref:
+        t, d = ref["s_per_update"], None if ref_dflt is None else ref_dflt["s_per_update"]
         ref_line = (
-            f"Against the official code's Panda MVD update on this CPU (feasibility.md section 5: "
-            f"{OFFICIAL_PANDA_S} s with glibc defaults, {OFFICIAL_PANDA_TUNED_S} s tuned): the "
-            "fused "
-            f"reference-config update takes {ref['s_per_update']:.2f} s, "
-            f"{OFFICIAL_PANDA_S / ref['s_per_update']:.1f}x less than {OFFICIAL_PANDA_S} s "
-            f"(the project aims at 6x).\n"
+            "Against the official code's Panda MVD update on this CPU (feasibility.md section 5: "
+            f"{OFFICIAL_PANDA_S} s with glibc defaults, {OFFICIAL_PANDA_TUNED_S} s tuned), the "
+            "fused update of the closest config (reference MVD, bf16, 2 threads) takes "
+            f"{t:.2f} s tuned ({OFFICIAL_PANDA_TUNED_S / t:.1f}x less than {OFFICIAL_PANDA_TUNED_S}"
+            f" s; {OFFICIAL_PANDA_S / t:.1f}x less than the as-shipped {OFFICIAL_PANDA_S} s)"
+            + (
+                ""
+                if d is None
+                else f" and {d:.2f} s with glibc defaults ({OFFICIAL_PANDA_S / d:.1f}x less than "
+                f"{OFFICIAL_PANDA_S} s)"
+            )
+            + "; the project aims at 6x.\n"
         )
     m = results["meta"]
     return (
@@ -468,17 +489,15 @@ def _markdown(results: dict[str, Any]) -> str:
         "MetaWorld = DrQ (K = M = 2), 2 cameras, frame stack 3, proprio 4. Fused = `Agent.update` "
         "(each camera encoded once per update, bf16 autocast on convs, channels_last); naive = "
         "`naive_update` in the benchmark (each loss re-encodes, fp32, NCHW, as the official code). "
-        "Best (and median) of the rounds; each round times one odd/even cycle of every case of "
-        "a task in turn, after a warm-up cycle; MALLOC_MMAP_MAX_=0 "
+        "Best (and median) of the rounds; each round times one odd/even cycle of every case in "
+        "turn (all cases interleaved), after a warm-up cycle; MALLOC_MMAP_MAX_=0 "
         "MALLOC_TRIM_THRESHOLD_=1e11 (the launcher's setting).\n\n"
         f"{_fmt_table(results)}\n\n"
         "FLOPs: torch FlopCounterMode over an odd/even cycle (convs + matmuls, forward and "
         "backward); the same count holds for bf16. Conv peak (forward, channels_last):\n\n"
         + "\n".join(peak_rows)
-        + "\n\nglibc malloc defaults vs the tuned malloc (separate interpreters):\n\n"
-        + "\n".join(d_rows)
-        + "\n\n"
-        + ref_line
+        + "\n\nglibc malloc defaults vs the tuned malloc (fresh interpreters run alternately, "
+        "best of their rounds):\n\n" + "\n".join(d_rows) + "\n\n" + ref_line
     )
 
 
@@ -502,6 +521,11 @@ def main() -> None:
     ap.add_argument("--no-flops", action="store_true", help="skip the FLOP counts")
     ap.add_argument("--write-md", action="store_true", help="rewrite BENCHMARKS.md's section")
     ap.add_argument("--render", action="store_true", help="only re-render the saved results")
+    ap.add_argument(
+        "--defaults-only",
+        action="store_true",
+        help="rerun only the glibc-defaults cases into the saved results (after a noisy run)",
+    )
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.render:
@@ -511,7 +535,7 @@ def main() -> None:
             write_section(md, ROOT / "BENCHMARKS.md")
         return
     if args.rounds is None:
-        args.rounds = 1 if args.quick else 3
+        args.rounds = 1 if args.quick else 2
     if args.worker:
         cases = [Case(**c) for c in json.loads(args.worker)]
         worker(cases, args.rounds, args.peak_seconds, not args.no_flops)
@@ -521,6 +545,10 @@ def main() -> None:
 
     tuned, defaults = plan(args.quick)
     results: dict[str, Any] = {"tuned": [], "defaults": [], "peaks": []}
+    if args.defaults_only:
+        results = json.loads(RESULTS.read_text())
+        results["defaults"] = []
+        tuned = []
     load_start = " ".join(f"{x:.1f}" for x in os.getloadavg())
     t0 = time.perf_counter()
     with Progress(
@@ -529,18 +557,33 @@ def main() -> None:
         TextColumn("{task.completed}/{task.total}"),
         TimeElapsedColumn(),
     ) as progress:
-        task = progress.add_task("starting", total=len(tuned) + len(defaults))
-        for msg in _run_worker(tuned, TUNED, args, progress, task):
+        n_malloc = 2 * len(defaults) * (2 if args.defaults_only else 1)
+        task = progress.add_task("starting", total=len(tuned) + n_malloc)
+        for msg in _run_worker(tuned, TUNED, args, progress, task) if tuned else []:
             if "peak" in msg:
                 results["peaks"].append(msg["peak"])
             else:
                 results["tuned"].append(msg["case"])
-        # glibc defaults: no conv peaks or FLOPs again.
-        no_extra = replace_args(args, peak_seconds=0.0, no_flops=True)
-        for msg in _run_worker(defaults, {}, no_extra, progress, task):
-            results["defaults"].append(msg["case"])
+        # glibc defaults against the tuned malloc on the same cases, in alternating fresh
+        # interpreters (so that both see the same background load); best of each.
+        no_extra = replace_args(args, peak_seconds=0.0, no_flops=True, rounds=2)
+        runs: dict[str, dict[str, dict[str, Any]]] = {"defaults": {}, "tuned": {}}
+        for _ in range(2 if args.defaults_only else 1):
+            for kind, env in (("defaults", {}), ("tuned", TUNED)):
+                for msg in _run_worker(defaults, env, no_extra, progress, task):
+                    r = msg["case"]
+                    best = runs[kind].get(r["name"])
+                    if best is None or r["s_per_update"] < best["s_per_update"]:
+                        runs[kind][r["name"]] = r
+        results["malloc"] = {k: list(v.values()) for k, v in runs.items()}
+        results["defaults"] = results["malloc"]["defaults"]
     import torch
 
+    if args.defaults_only:
+        results["meta"]["defaults_rerun"] = dt.datetime.now().isoformat(timespec="minutes")
+        RESULTS.write_text(json.dumps(results, indent=2) + "\n")
+        print(_markdown(results))
+        return
     results["meta"] = {
         "command": "benchmarks/bench_learner.py" + (" --quick" if args.quick else ""),
         "machine": f"{os.cpu_count()}-core {platform.processor() or 'x86_64'} Xeon with AMX-BF16, "

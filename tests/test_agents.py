@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import io
 import math
+import warnings
 from collections.abc import Iterator
 from dataclasses import replace
 
@@ -395,7 +396,12 @@ def test_policy_tensors_round_trip_to_policy() -> None:
     assert all(k.startswith(("encoders.", "actor.")) for k in tensors)
     assert all(t.dtype == torch.float32 and t.device.type == "cpu" for t in tensors.values())
     policy = Policy(cfg, spec, seed=1)
-    policy.load_tensors({k: v.numpy() for k, v in tensors.items()})
+    arrays = {k: v.numpy() for k, v in tensors.items()}
+    for a in arrays.values():
+        a.setflags(write=False)  # as decoded from the wire
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        policy.load_tensors(arrays)
     obs, proprio = obs_of(spec, 4), np.array([0.1, -0.2], np.float32)
     for cam in spec.cameras:  # one camera: no random draw, deterministic: no noise
         a = agent.act(obs, proprio, cameras=[cam], deterministic=True)

@@ -11,6 +11,7 @@ a subset -> i, j drawn uniformly from the subset with the policy's act generator
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -143,21 +144,29 @@ class Policy:
         return policy_tensors(self.encoders, self.actor)
 
     def load_tensors(self, tensors: Mapping[str, np.ndarray | Tensor]) -> None:
-        """Load `Agent.policy_tensors()` (tensors or numpy arrays); keys and shapes must match."""
-        expected = self.tensors()
-        if set(tensors) != set(expected):
-            extra, lack = sorted(set(tensors) - set(expected)), sorted(set(expected) - set(tensors))
+        """Load `Agent.policy_tensors()` (tensors or numpy arrays); keys and shapes must match.
+
+        Read-only arrays (as decoded from the wire) are fine: they are only read from.
+        """
+        shapes = {
+            f"{prefix}.{k}": tuple(v.shape)
+            for prefix, mod in (("encoders", self.encoders), ("actor", self.actor))
+            for k, v in mod.state_dict().items()
+        }
+        if set(tensors) != set(shapes):
+            extra, lack = sorted(set(tensors) - set(shapes)), sorted(set(shapes) - set(tensors))
             raise ValueError(f"policy tensors mismatch: unexpected {extra}, missing {lack}")
         parts: dict[str, dict[str, Tensor]] = {"encoders": {}, "actor": {}}
-        for name, value in tensors.items():
-            t = torch.as_tensor(
-                np.ascontiguousarray(value) if isinstance(value, np.ndarray) else value
-            )
-            if t.shape != expected[name].shape:
-                raise ValueError(f"{name}: shape {tuple(t.shape)} != {tuple(expected[name].shape)}")
-            prefix, key = name.split(".", 1)
-            parts[prefix][key] = t.to(self.device, torch.float32)
-        self.encoders.load_state_dict(parts["encoders"])
+        with warnings.catch_warnings():
+            # torch warns that a non-writable array gives a non-writable tensor: we only read.
+            warnings.simplefilter("ignore", UserWarning)
+            for name, value in tensors.items():
+                t = torch.as_tensor(value)
+                if tuple(t.shape) != shapes[name]:
+                    raise ValueError(f"{name}: shape {tuple(t.shape)} != {shapes[name]}")
+                prefix, key = name.split(".", 1)
+                parts[prefix][key] = t
+        self.encoders.load_state_dict(parts["encoders"])  # copies into the modules' tensors
         self.actor.load_state_dict(parts["actor"])
 
     def act(

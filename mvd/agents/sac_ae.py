@@ -18,11 +18,19 @@ from mvd.nets import Decoder, Encoder
 
 
 def preprocess_target(obs_uint8: Tensor, generator: torch.Generator, bits: int = 5) -> Tensor:
-    """SAC-AE's decoder target: quantise to `bits` bits, add U(0, 1/2^bits) noise, shift by -0.5."""
-    bins = 2**bits
-    x = torch.floor(obs_uint8.float() / 2 ** (8 - bits)) / bins
-    noise = torch.rand(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-    return x + noise / bins - 0.5
+    """SAC-AE's decoder target: quantise to `bits` bits, add U(0, 1/2^bits) noise, shift by -0.5.
+
+    The dequantisation noise is drawn as uint8 (the centres of 256 sub-bins of a bin): 3x
+    cheaper to generate than float uniforms, and finer than bf16 resolves the target anyway.
+    """
+    assert obs_uint8.dtype == torch.uint8, f"uint8 images expected, got {obs_uint8.dtype}"
+    scale = 1.0 / (256 * 2**bits)
+    noise = torch.randint(
+        0, 256, obs_uint8.shape, generator=generator, device=obs_uint8.device, dtype=torch.uint8
+    )
+    # (floor(x / 2^(8-bits)) + (noise + 0.5) / 256) / 2^bits - 0.5, in integers up to the end.
+    fine = (obs_uint8 >> (8 - bits)).to(torch.int16) * 256 + noise
+    return fine.float().mul_(scale).add_(0.5 * scale - 0.5)
 
 
 class SacAE(BaseAlgorithm):
