@@ -142,6 +142,16 @@ class Learner:
             return self.last_stats
         return {}
 
+    def allowed_env_steps(self) -> int:
+        """Where actors must pause: the rate limiter's bound, except while the replay holds too
+        little for a batch (the learner cannot update: at the start, or resumed from a
+        checkpoint without its replay), when the actors must bring data or both sides wait."""
+        allowed = self.limiter.allowed_env_steps(self.counters.updates)
+        missing = self.cfg.agent.batch_size - len(self.replay)
+        if missing > 0:
+            allowed = max(allowed, self.counters.env_steps + missing + self.cfg.learner.max_ahead)
+        return allowed
+
     def weights_due(self) -> bool:
         return (
             self.counters.updates > 0
@@ -202,8 +212,8 @@ class Learner:
             updates_per_s=update_rate,
             learner_waiting=not self.may_update() and c.env_steps < self.cfg.total_steps,
             learner_wait_s=self.limiter.learner_wait_s,
-            actors_should_pause=c.env_steps >= self.limiter.allowed_env_steps(c.updates),
-            allowed_env_steps=min(self.limiter.allowed_env_steps(c.updates), self.cfg.total_steps),
+            actors_should_pause=c.env_steps >= self.allowed_env_steps(),
+            allowed_env_steps=min(self.allowed_env_steps(), self.cfg.total_steps),
             init_steps_done=c.env_steps >= self.cfg.learner.init_steps,
             drops={
                 **drops,

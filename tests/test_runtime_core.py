@@ -85,3 +85,25 @@ def test_evaluator_uses_only_its_cameras_and_reports_success(tmp_path) -> None:
     assert 0.0 <= r.success_rate <= 1.0 and np.isfinite(r.mean_return)
     assert not ev.due()  # next one at the next multiple of eval_every
     ev.close()
+
+
+def test_a_learner_resumed_without_its_replay_lets_actors_refill_it(tmp_path) -> None:
+    """Counters restored, replay empty: the rate limiter alone would pause the actors (the
+    learner is behind) while the learner cannot update (no batch): a deadlock."""
+    cfg = smoke(runs_dir=str(tmp_path), learner={"init_steps": 100, "max_ahead": 50})
+    actor = Actor(cfg, 0)
+    learner = Learner(cfg, actor.spec)
+    learner.counters.env_steps, learner.counters.updates = 160, 19  # from a checkpoint
+    assert learner.limiter.allowed_env_steps(19) < 160 + cfg.actor.chunk_steps
+    actor.on_weights(learner.weights_message())
+    for _ in range(200):
+        actor.on_progress(learner.progress_message({}))
+        if actor.paused():
+            break
+        chunk = actor.step()
+        if chunk is not None:
+            learner.ingest(chunk)
+        while learner.may_update():
+            learner.maybe_update()
+    assert len(learner.replay) >= cfg.agent.batch_size and learner.counters.updates > 19
+    actor.close()
