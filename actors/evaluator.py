@@ -85,6 +85,8 @@ class Evaluator:
         self.policy_version = 0
         self.progress: Progress | None = None
         self.next_eval_step = 0
+        self.last_eval_step: int | None = None
+        """Env step of the newest evaluation (None before the first)."""
         self.evaluations = 0
         self.seq = 0
 
@@ -103,7 +105,7 @@ class Evaluator:
         if p is None or self.policy_version == 0:
             return False
         if p.done:
-            return self.next_eval_step <= p.env_steps or self.evaluations == 0
+            return self.last_eval_step is None or self.last_eval_step < p.env_steps
         return p.env_steps >= self.next_eval_step
 
     def evaluate(
@@ -141,6 +143,7 @@ class Evaluator:
         self.evaluations += 1
         every = self.cfg.evaluator.eval_every
         self.next_eval_step = (env_step // every + 1) * every
+        self.last_eval_step = env_step
         self.seq += 1
         return EvalResult(
             run_id=self.cfg.run_id,
