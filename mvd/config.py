@@ -100,7 +100,7 @@ class EnvConfig:
 @dataclass(frozen=True)
 class MVDConfig:
     variant: Variant = "paper"
-    """'paper' (eqs. 4-5 as written) or 'reference' (what the official code does: EMA keys,
+    """'paper' (eqs. 3-6 as written) or 'reference' (what the official code does: EMA keys,
     one random positive camera, mean over the others)."""
     temperature: float = 0.1
     """InfoNCE temperature τ."""
@@ -264,8 +264,9 @@ class LearnerConfig:
     """Seconds between checkpoints."""
     keep_checkpoints: int = 3
     """Checkpoints kept on disk (the oldest are deleted)."""
-    save_replay: bool = False
-    """Also checkpoint the replay buffer (can be GBs: its size is printed first)."""
+    save_replay: bool = True
+    """Checkpoints carry the replay buffer (frames zstd-compressed), so a resumed run is the
+    same run; False: a resumed learner starts with an empty replay."""
     log_every: int = 50
     """Updates between progress rows and TensorBoard scalars."""
 

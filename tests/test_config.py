@@ -74,13 +74,13 @@ def test_dotted_overrides_parse_strings_to_field_types() -> None:
             "agent.batch_size": "32",
             "agent.mvd.variant": "reference",
             "env.cameras": "first_person,third_person_side",
-            "learner.save_replay": "true",
+            "learner.save_replay": "false",
             "agent.lr": "3e-4",
         },
     )
     assert cfg.agent.batch_size == 32 and cfg.agent.mvd.variant == "reference"
     assert cfg.env.cameras == ("first_person", "third_person_side")
-    assert cfg.learner.save_replay is True and cfg.agent.lr == 3e-4
+    assert cfg.learner.save_replay is False and cfg.agent.lr == 3e-4
     with pytest.raises(ConfigError, match=r"agent\.nope"):
         apply_overrides(cfg, {"agent.nope": "1"})
 
