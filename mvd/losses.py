@@ -1,8 +1,9 @@
 """Losses as pure functions of tensors (no optimiser, logger, agent or global RNG).
 
-Equation numbers refer to the paper (/work/shared/paper/mvd.tex): eq. 1 cosine similarity,
-eq. 2 InfoNCE, eq. 4 the shared loss L^S, eq. 5 the private loss L^P, L^MVD = L^S + L^P; the SAC
-losses are those of its appendix A. Every loss is *minimised* and is a mean over the batch.
+Equation numbers are the paper's (Dunion & Albrecht, RLC 2024): eq. 1 cosine similarity,
+eq. 2 InfoNCE, eq. 3 the shared loss L^S, eq. 4 the private loss L^P, eq. 5 L^MVD = L^S + L^P,
+eq. 6 L = L^RL + L^MVD; appendix A: eq. 7 the critic loss L_Q, eq. 8 the actor loss L_π.
+Every loss is *minimised* and is a mean over the batch.
 Shapes: B batch, N cameras, D feature size, M negatives, A action size.
 """
 
@@ -62,7 +63,7 @@ def info_nce(
 
 
 def in_batch_negatives(keys_BD: Tensor) -> Tensor:
-    """(B, B-1, D): for each row b the keys of every other batch item b' != b (t' != t in eq. 4)."""
+    """(B, B-1, D): for each row b the keys of every other batch item b' != b (t' != t in eq. 3)."""
     B = keys_BD.shape[0]
     rows = torch.arange(B, device=keys_BD.device).unsqueeze(1)
     shifts = torch.arange(1, B, device=keys_BD.device).unsqueeze(0)
@@ -73,9 +74,9 @@ class MVDLoss(NamedTuple):
     total: Tensor
     """L^MVD = shared + private."""
     shared: Tensor
-    """L^S (eq. 4)."""
+    """L^S (eq. 3)."""
     private: Tensor
-    """L^P (eq. 5); 0 when there is no private representation (MVD-SharedOnly)."""
+    """L^P (eq. 4); 0 when there is no private representation (MVD-SharedOnly)."""
 
 
 def mvd_loss(
@@ -94,13 +95,13 @@ def mvd_loss(
     similarity: Similarity = "cosine",
     weight: Tensor | None = None,
 ) -> MVDLoss:
-    """The MVD auxiliary loss L^MVD = L^S + L^P (eqs. 4, 5) for N >= 2 cameras.
+    """The MVD auxiliary loss L^MVD = L^S + L^P (eqs. 3-5) for N >= 2 cameras.
 
     Queries are `shared_BND` / `private_BND` (s_t, p_t); keys come from the `*_keys_BND` tensors,
     which default to the query-side tensors (the paper: the same encoders compute queries and
     keys; `next_private_BND` = p_{t+1} is then the private positive).
 
-    variant="paper" (eqs. 4 and 5 as written):
+    variant="paper" (eqs. 3 and 4 as written):
       L^S = Σ_{ordered pairs q≠+} InfoNCE(s_t^q, s_t^+, {s_t'^+}_{t'≠t} ∪ {p_t^n}_{n=1..N}), one
             softmax over the union of the B-1 in-batch and N private negatives;
       L^P = Σ_q InfoNCE(p_t^q, p_{t+1}^q, {p_t^n}_{n≠q}).
@@ -212,7 +213,7 @@ def critic_target(
     alpha: Tensor | float,
     discount: float,
 ) -> Tensor:
-    """r + γ (1 - done) [min(Q̄1, Q̄2)(o', a') - α log π(a'|o')], a' ~ π(o') (the V̄ of eq. 6)."""
+    """r + γ (1 - done) [min(Q̄1, Q̄2)(o', a') - α log π(a'|o')], a' ~ π(o') (the V̄ of eq. 7)."""
     for t in (reward_B1, not_done_B1, target_q1_B1, target_q2_B1, next_log_pi_B1):
         assert t.dim() == 2 and t.shape[1] == 1, (
             f"critic_target expects (B, 1), got {tuple(t.shape)}"
@@ -222,7 +223,7 @@ def critic_target(
 
 
 def critic_loss(q1_B1: Tensor, q2_B1: Tensor, target_B1: Tensor) -> Tensor:
-    """Eq. 6 for both Q heads: MSE(Q1, y) + MSE(Q2, y), with y treated as a constant."""
+    """L_Q (eq. 7) for both Q heads: MSE(Q1, y) + MSE(Q2, y), with y treated as a constant."""
     assert q1_B1.shape == q2_B1.shape == target_B1.shape, (
         f"q1 {q1_B1.shape} q2 {q2_B1.shape} target {target_B1.shape}"
     )
@@ -231,7 +232,10 @@ def critic_loss(q1_B1: Tensor, q2_B1: Tensor, target_B1: Tensor) -> Tensor:
 
 
 def actor_loss(log_pi_B1: Tensor, q1_B1: Tensor, q2_B1: Tensor, *, alpha: Tensor | float) -> Tensor:
-    """Eq. 7: E[α log π(a|o) - min(Q1, Q2)(o, a)], a ~ π(o) reparameterised, α a constant."""
+    """L_π (eq. 8): E[α log π(a|o) - min(Q1, Q2)(o, a)], a ~ π(o) reparameterised, α a constant.
+
+    Q is the online critic, as in SAC, SAC-AE, DrQ and the official MVD code; the paper's eq. 8
+    writes the EMA critic Q̄."""
     assert log_pi_B1.shape == q1_B1.shape == q2_B1.shape, (
         f"log_pi {log_pi_B1.shape} q1 {q1_B1.shape} q2 {q2_B1.shape}"
     )

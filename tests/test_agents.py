@@ -431,7 +431,8 @@ def test_construction_leaves_global_rng_alone() -> None:
 
 
 @pytest.mark.parametrize("base", ["sac_ae", "drq"])
-def test_golden_determinism(base: str) -> None:
+def test_same_seed_same_parameters_whatever_the_global_rng(base: str) -> None:
+    """Determinism (the stored-number golden test is tests/test_golden.py)."""
     spec = spec_for(proprio=2 if base == "drq" else 0)
 
     def run() -> str:

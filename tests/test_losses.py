@@ -77,7 +77,7 @@ def test_in_batch_negatives_excludes_self() -> None:
         assert sorted(negs[b, :, 0].tolist()) == [float(x) for x in range(4) if x != b]
 
 
-# -- MVD (eqs. 4-5) against a per-sample python loop ----------------------------------------------
+# -- MVD (eqs. 3-5) against a per-sample python loop ----------------------------------------------
 
 
 def _cos(a: list[float], b: list[float], W: list[list[float]] | None = None) -> float:

@@ -1,17 +1,30 @@
 """The learner's algorithm object: `update(batch) -> UpdateStats`, `act`, state, broadcast weights.
 
-One update, in paper order (DrQ-v2's `update` shape):
+One update, in paper order (DrQ-v2's `update` shape). Equation numbers are the paper's
+(sim 1, InfoNCE 2, L^S 3, L^P 4, L^MVD 5, L = L^RL + L^MVD 6, L_Q 7, L_π 8):
   1. augment (DrQ: random shifts; SAC-AE: none) and draw the per-sample cameras (i, j);
   2. encode each camera ONCE: online encoders on o_t (with gradient), online and target
      encoders on o_{t+1} (no gradient), plus what the auxiliary loss needs (online p_{t+1} with
      gradient for the paper's L^P, EMA keys for the reference variant); every loss below reuses
      these features (the official code re-encodes the batch in each loss: ~3x the conv work);
-  3. critic loss (target from the target critic on the target encoders' features);
-  4. auxiliary loss (MVD / VIB) and 5. reconstruction (SAC-AE) on the same features;
-     L = L_critic + L_aux (+ L_rec), one backward, one Adam step over critic + encoders
-     (reference MVD: its own gradient, stepped by its own Adam after the targets, as the code);
-  6. every `actor_update_every`: actor on detached features against the just-updated critic,
-     then α;
+  3. L_Q (eq. 7), the target from the target critic on the target encoders' features;
+  4. the auxiliary loss (L^MVD, eqs. 3-5; VIB's KL) and 5. the reconstruction L_rec (SAC-AE) on
+     the same features.
+  Which optimiser steps which loss (SAC-AE's and the official code's structure; each Adam
+  normalises its own loss's gradient, so no loss vanishes inside another's step):
+     - "critic" Adam (critic + encoders) steps L_Q, plus L^MVD in the paper variant (eq. 6
+       sums them) and VIB's β·KL;
+     - "encoder" Adam (encoders, lr `lr`) and "decoder" Adam (decoder, weight decay
+       `decoder_weight_decay`) step L_rec, every `decoder_update_every` updates;
+     - "aux" Adam (encoders + the bilinear W; reference variant only) steps L^MVD every
+       `mvd.update_every` updates, after the targets, as the official code;
+     every gradient is taken at the same parameters θ_t, from the one encoding, before any
+     step (the official code re-encodes the batch after the critic step for the decoder and
+     the MVD loss: its gradients are taken one Adam step later; Adam steps are additive, so
+     the order of the steps themselves does not matter);
+  6. every `actor_update_every`: the "actor" Adam steps L_π (eq. 8) on detached features
+     against the just-updated critic, then the "alpha" Adam steps α's loss. L_π uses the
+     online critic Q (usual SAC practice, and the official code) where the paper writes Q̄;
   7. every `target_update_every`: Polyak of the target critic (τ_Q) and encoders (τ_enc).
 
 Mixed precision: a bf16 autocast covers the conv encoders and the decoder; the MLP heads (Q
@@ -92,6 +105,24 @@ def _params(*mods: nn.Module | None) -> list[nn.Parameter]:
     return [p for m in mods if m is not None for p in m.parameters()]
 
 
+def _step_with(
+    opt: torch.optim.Optimizer,
+    params: Sequence[Tensor],
+    grads: Sequence[Tensor | None],
+    name: str,
+) -> None:
+    """Step `opt` with precomputed gradients of its own loss; its parameters must be among
+    `params` (the others' .grad are left alone)."""
+    owned = {id(p) for group in opt.param_groups for p in group["params"]}
+    given = {id(p): g for p, g in zip(params, grads, strict=True)}
+    assert owned <= set(given), f"optimiser {name!r} has parameters without a gradient slot"
+    for group in opt.param_groups:
+        for p in group["params"]:
+            p.grad = given[id(p)]
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+
+
 @torch.no_grad()
 def _polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
     """target <- (1 - τ) target + τ online."""
@@ -154,6 +185,8 @@ class Agent:
             "alpha": _adam([log_alpha], lr=cfg.alpha_lr, betas=cfg.alpha_betas),
         }
         if decoder is not None:
+            # SAC-AE: the reconstruction has its own encoder Adam (not the critic's).
+            optimizers["encoder"] = _adam(_params(encoders), lr=cfg.lr)
             optimizers["decoder"] = _adam(
                 _params(decoder), lr=cfg.lr, weight_decay=cfg.decoder_weight_decay
             )
@@ -187,29 +220,34 @@ class Agent:
         do_actor = step % cfg.actor_update_every == 0
         fwd = self._forward(batch, step=step)
 
-        # L = L_RL + L_MVD (+ L_rec): one backward through the shared encoding.
-        loss = fwd.critic_loss
-        if fwd.recon is not None:
-            loss = loss + fwd.recon.total
+        # Every gradient at θ_t, from the one encoding, before any optimiser steps.
+        enc_params = _params(st.encoders)
+        rec_grads: list[Tensor | None] | None = None
+        if fwd.recon is not None:  # L_rec -> encoder and decoder Adams
+            rec_params = enc_params + _params(st.decoder)
+            rec_grads = list(
+                torch.autograd.grad(
+                    fwd.recon.total, rec_params, retain_graph=True, allow_unused=True
+                )
+            )
         aux_grads: list[Tensor | None] | None = None
-        aux_params = _params(st.encoders, st.aux)
+        aux_params = enc_params + _params(st.aux)
+        loss = fwd.critic_loss  # L_Q (eq. 7) ...
         if fwd.aux is not None:
-            if self.aux.separate_optimizer:
-                # Reference: its own Adam; its gradient is taken now, on the same graph.
+            if self.aux.separate_optimizer:  # reference: its own Adam, stepped after the targets
                 aux_grads = list(
                     torch.autograd.grad(
                         fwd.aux.loss, aux_params, retain_graph=True, allow_unused=True
                     )
                 )
-            else:
+            else:  # ... + L^MVD (eq. 6) or VIB's β·KL: one Adam over critic + encoders
                 loss = loss + fwd.aux.loss
         opt["critic"].zero_grad(set_to_none=True)
-        if "decoder" in opt:
-            opt["decoder"].zero_grad(set_to_none=True)
         loss.backward()
         opt["critic"].step()
-        if fwd.recon is not None:
-            opt["decoder"].step()
+        if rec_grads is not None:
+            _step_with(opt["encoder"], rec_params, rec_grads, "encoder")
+            _step_with(opt["decoder"], rec_params, rec_grads, "decoder")
 
         nan = torch.full((), _NAN, device=self.device)
         a_loss, al_loss, entropy = nan, nan, nan
@@ -218,10 +256,7 @@ class Agent:
         if step % cfg.target_update_every == 0:
             self._update_targets()
         if aux_grads is not None:
-            for p, g in zip(aux_params, aux_grads, strict=True):
-                p.grad = g
-            opt["aux"].step()
-            opt["aux"].zero_grad(set_to_none=True)
+            _step_with(opt["aux"], aux_params, aux_grads, "aux")
         st.step += 1
 
         aux = fwd.aux

@@ -4,7 +4,7 @@ Each strategy says which extra encoder outputs it needs (the orchestrator comput
 together with the RL passes), owns its extra parameters (the bilinear W) and computes its loss
 from tensors with the pure functions of `mvd.losses`.
 
-- `mvd` (paper variant): eqs. 4-5 on the online features, keys from the same encoders, p_{t+1}
+- `mvd` (paper variant): eqs. 3-5 on the online features, keys from the same encoders, p_{t+1}
   from the online private encoder **with gradient** (the literal L = L_RL + L_MVD with
   p_{t+1} = g_φ(o_{t+1})); summed into the RL loss, every `mvd.update_every` updates.
 - `mvd` (reference variant): keys from the EMA key encoders (the target encoders unless
@@ -93,7 +93,7 @@ class NoAux(Auxiliary):
 
 
 class MVDAux(Auxiliary):
-    """L^MVD (eqs. 4-5), either variant; `shared_only` = MVD-SharedOnly."""
+    """L^MVD (eqs. 3-5), either variant; `shared_only` = MVD-SharedOnly."""
 
     def __init__(self, cfg: MVDConfig, dim: int, *, shared_only: bool = False) -> None:
         self.cfg = cfg

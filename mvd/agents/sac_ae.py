@@ -2,9 +2,9 @@
 
 Camera n of a sample is reconstructed from the representation's per-camera decoder input
 (MVD: (s^{c_i}, p^{c_n})), against SAC-AE's 5-bit target with dequantisation noise in
-[-0.5, 0.5]; loss = MSE + decoder_latent_lambda * latent L2. The decoder has its own Adam with
-weight decay; the encoder side of the loss joins L = L_RL + L_MVD (one backward, one Adam
-over critic + encoders), where SAC-AE used a separate encoder Adam.
+[-0.5, 0.5]; loss = MSE + decoder_latent_lambda * latent L2. As in SAC-AE and the official MVD
+code the reconstruction has optimisers of its own: an encoder Adam (all encoder parameters) and
+the decoder Adam (weight decay), both stepped on this loss alone (`mvd.agents.agent`).
 """
 
 from __future__ import annotations

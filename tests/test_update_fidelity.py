@@ -1,0 +1,224 @@
+"""The optimiser structure of SAC-AE and the official MVD code, checked against a hand-written
+update (issue 13): which optimiser steps which loss, and that no loss vanishes in another's step.
+
+The reference update below takes the losses of one update at θ_t (`Agent.loss_terms`, the same
+forward pass), and steps them with plain (non-fused) Adams built here, one per loss, as SAC-AE
+(Yarats et al.) and the official MVD code do:
+  critic Adam  (critic + encoders)  <- L_Q (+ L^MVD in the paper variant, eq. 6)
+  encoder Adam (encoders)           <- L_rec          decoder Adam (decoder, wd) <- L_rec
+  MVD Adam     (encoders [+ W])     <- L^MVD (reference variant)
+The agent's single update must give the same encoder, decoder and critic parameters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import replace
+
+import pytest
+import torch
+from torch import Tensor, nn
+
+from mvd.agents import Agent, make_agent
+from mvd.config import AgentConfig, MVDConfig
+from mvd.types import Batch, ObsSpec
+
+CAMS3 = ("first_person", "third_person_front", "third_person_side")
+TINY = AgentConfig(
+    hidden_dim=32,
+    feature_dim=8,
+    num_filters=8,
+    num_conv_layers=2,
+    batch_size=8,
+    precision="float32",
+    channels_last=False,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _spec(method: str) -> ObsSpec:
+    return ObsSpec(CAMS3[:1] if method == "single" else CAMS3, (3, 16, 16), 2)
+
+
+def _batch(spec: ObsSpec, seed: int = 0, size: int = 8) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+
+    def images() -> dict[str, Tensor]:
+        return {
+            c: torch.randint(0, 256, (size, *spec.image_shape), dtype=torch.uint8, generator=g)
+            for c in spec.cameras
+        }
+
+    return Batch(
+        obs=images(),
+        next_obs=images(),
+        action=torch.rand(size, spec.action_dim, generator=g) * 2 - 1,
+        reward=torch.rand(size, 1, generator=g),
+        not_done=torch.ones(size, 1),
+    )
+
+
+def _params(*mods: nn.Module | None) -> list[nn.Parameter]:
+    return [p for m in mods if m is not None for p in m.parameters()]
+
+
+def _adam_step(params: list[nn.Parameter], grads: tuple[Tensor | None, ...], **kw: object) -> None:
+    opt = torch.optim.Adam(params, foreach=False, fused=False, **kw)  # type: ignore[arg-type]
+    for p, g in zip(params, grads, strict=True):
+        p.grad = g
+    opt.step()
+    for p in params:
+        p.grad = None
+
+
+def reference_update(agent: Agent, batch: Batch) -> None:
+    """One update's encoder, decoder and critic steps with one plain Adam per loss."""
+    st, cfg = agent.state, agent.cfg
+    terms = agent.loss_terms(batch)
+    assert terms.recon is not None
+    enc, crit, dec, aux = _params(st.encoders), _params(st.critic), _params(st.decoder), []
+    reference_mvd = terms.aux is not None and cfg.mvd.variant == "reference"
+    l_q = terms.critic
+    if terms.aux is not None and not reference_mvd:
+        l_q = l_q + terms.aux.loss  # eq. 6: L = L^RL + L^MVD, one Adam
+    grad = torch.autograd.grad
+    g_q = grad(l_q, crit + enc, retain_graph=True, allow_unused=True)
+    g_rec = grad(terms.recon.total, enc + dec, retain_graph=True, allow_unused=True)
+    g_mvd = None
+    if reference_mvd:
+        assert terms.aux is not None
+        aux = _params(st.aux)
+        g_mvd = grad(terms.aux.loss, enc + aux, allow_unused=True)
+    _adam_step(crit + enc, g_q, lr=cfg.lr)
+    _adam_step(enc, g_rec[: len(enc)], lr=cfg.lr)
+    _adam_step(dec, g_rec[len(enc) :], lr=cfg.lr, weight_decay=cfg.decoder_weight_decay)
+    if g_mvd is not None:
+        _adam_step(enc + aux, g_mvd, lr=cfg.lr, betas=(0.9, 0.999))
+
+
+CASES = {
+    "sac_ae+mvd paper": replace(TINY, method="mvd"),
+    "sac_ae+mvd reference": replace(TINY, method="mvd", mvd=MVDConfig(variant="reference")),
+    "sac_ae single": replace(TINY, method="single"),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_update_equals_the_separate_optimiser_reference(name: str) -> None:
+    cfg = CASES[name]
+    spec = _spec(cfg.method)
+    batch = _batch(spec)
+    agent, ref = make_agent(cfg, spec, seed=3), make_agent(cfg, spec, seed=3)
+    agent.update(batch)
+    reference_update(ref, batch)
+    for group in ("encoders", "decoder", "critic"):
+        got, want = agent.parameter_groups()[group], ref.parameter_groups()[group]
+        for k, (p, q) in enumerate(zip(got, want, strict=True)):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=f"{name} {group}[{k}]")
+
+
+def test_the_reference_would_catch_one_summed_adam() -> None:
+    """Sanity of the test above: the pre-fix structure (L_rec summed into the critic's Adam)
+    moves the encoders differently from the reference by a large margin."""
+    cfg = CASES["sac_ae single"]
+    spec = _spec("single")
+    batch = _batch(spec)
+    summed, ref = make_agent(cfg, spec, seed=3), make_agent(cfg, spec, seed=3)
+    st = summed.state
+    terms = summed.loss_terms(batch)
+    assert terms.recon is not None
+    enc, crit = _params(st.encoders), _params(st.critic)
+    g = torch.autograd.grad(terms.critic + terms.recon.total, crit + enc)
+    _adam_step(crit + enc, g, lr=cfg.lr)
+    reference_update(ref, batch)
+    diff = max(
+        float((p - q).detach().abs().max())
+        for p, q in zip(_params(st.encoders), _params(ref.state.encoders), strict=True)
+    )
+    assert diff > 0.5 * cfg.lr
+
+
+@pytest.mark.parametrize("method", ["mvd", "single"])
+def test_reconstruction_alone_moves_the_encoders_by_a_full_adam_step(method: str) -> None:
+    """With every other optimiser frozen (lr 0), one update still moves each encoder weight that
+    L_rec reaches by ~lr (Adam's first step is lr · g/|g|): the reconstruction has a normalised
+    step of its own. Summed into the critic's Adam it moved them by ~1e-4 of that."""
+    cfg = replace(TINY, method=method)
+    spec = _spec(method)
+    agent = make_agent(cfg, spec, seed=0)
+    for name, opt in agent.state.optimizers.items():
+        if name not in ("encoder", "decoder"):
+            for group in opt.param_groups:
+                group["lr"] = 0.0
+    enc = _params(agent.state.encoders)
+    before = [p.detach().clone() for p in enc]
+    agent.update(_batch(spec))
+    conv_w = [
+        (p, b)
+        for p, b in zip(enc, before, strict=True)
+        if p.dim() == 4  # conv weights: every tap reached (the init zeroes only off-centre taps)
+    ]
+    assert conv_w
+    moved = torch.cat([(p.detach() - b).abs().flatten() for p, b in conv_w])
+    reached = moved[moved > 0]
+    assert reached.numel() > 0.5 * moved.numel()
+    assert torch.median(reached) == pytest.approx(cfg.lr, rel=0.05)
+
+
+def _reached(agent: Agent, loss: Tensor) -> set[str]:
+    groups = agent.parameter_groups()
+    for ps in groups.values():
+        for p in ps:
+            p.grad = None
+    loss.backward(retain_graph=True)
+    out = {
+        k
+        for k, ps in groups.items()
+        if any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps)
+    }
+    for ps in groups.values():
+        for p in ps:
+            p.grad = None
+    return out
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_each_loss_reaches_only_what_its_optimiser_steps(name: str) -> None:
+    """Per-loss gradient isolation (TorchRL style) and the optimisers' parameter sets."""
+    cfg = CASES[name]
+    spec = _spec(cfg.method)
+    agent = make_agent(cfg, spec, seed=0)
+    groups = agent.parameter_groups()
+    owned = {
+        opt_name: {id(p) for g in opt.param_groups for p in g["params"]}
+        for opt_name, opt in agent.state.optimizers.items()
+    }
+
+    def ids(*names: str) -> set[int]:
+        return {id(p) for n in names for p in groups.get(n, [])}
+
+    assert owned["critic"] == ids("critic", "encoders")
+    assert owned["encoder"] == ids("encoders")
+    assert owned["decoder"] == ids("decoder")
+    assert owned["actor"] == ids("actor")
+    reference = cfg.method == "mvd" and cfg.mvd.variant == "reference"
+    assert ("aux" in owned) == reference
+    if reference:
+        assert owned["aux"] == ids("encoders", "aux")
+
+    terms = agent.loss_terms(_batch(spec))
+    assert terms.recon is not None
+    assert _reached(agent, terms.critic) == {"critic", "encoders"}
+    assert _reached(agent, terms.recon.total) == {"encoders", "decoder"}
+    assert _reached(agent, terms.actor) == {"actor", "critic"}  # never the encoders (detached)
+    assert _reached(agent, terms.alpha) == {"log_alpha"}
+    if cfg.method == "mvd":
+        assert terms.aux is not None
+        assert _reached(agent, terms.aux.loss) == {"encoders"}
