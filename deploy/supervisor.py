@@ -45,6 +45,9 @@ CHILD_ENV = {
     "MALLOC_MMAP_MAX_": "0",
     "MALLOC_TRIM_THRESHOLD_": "100000000000",
     "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+    # OpenMP threads sleep instead of spinning when they wait: with actors and evaluators on the
+    # same cores a spinning learner update took 5.2 s instead of 2.2 s (issue 19; idle: +7 %).
+    "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),
     "PYTHONUNBUFFERED": "1",
 }
 
