@@ -765,5 +765,109 @@ def envs_show(
     print(f"wrote {out}")
 
 
+study_app = typer.Typer(
+    help="Learning studies (studies/*.toml): advance in time-boxed slices, then report.",
+    no_args_is_help=True,
+)
+app.add_typer(study_app, name="study")
+StudyArg = Annotated[
+    Path, typer.Argument(help="A study file (studies/*.toml).", show_default=False)
+]
+StateDirOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="Run folders, checkpoints and study.json (default "
+        "~/.cache/mvd-cluster/studies/<name>/).",
+        show_default=False,
+    ),
+]
+ResultsDirOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="Report folder (default results/<name>/ beside the studies/ folder).",
+        show_default=False,
+    ),
+]
+
+
+def _study_dirs(study_file: Path, state_dir: Path | None, results_dir: Path | None) -> Any:
+    from deploy.study import load_study
+    from deploy.study_state import default_results_dir, default_state_dir
+
+    study = load_study(study_file)
+    return (
+        study,
+        state_dir or default_state_dir(study.name),
+        results_dir or default_results_dir(study),
+    )
+
+
+@study_app.command("run")
+@usage_errors
+def study_run(
+    study_file: StudyArg,
+    for_: Annotated[
+        str | None,
+        typer.Option(
+            "--for",
+            help="Advance for at most this long (150m, 2h, 1h30m, 20s; required): the runs "
+            "get SIGINT slice.stop_margin_s before the end and write their final checkpoint.",
+            show_default=False,
+        ),
+    ] = None,
+    state_dir: StateDirOpt = None,
+    results_dir: ResultsDirOpt = None,
+    restart: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Start this run over from zero (repeatable): needed to go on after a change "
+            "of the golden checksums (mvd.golden.code_version()).",
+            show_default=False,
+        ),
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Print the schedule and the next command.")
+    ] = False,
+) -> None:
+    """Advance a study: start or resume its runs in order (niced `mvd-cluster up`
+    subprocesses) until the time is up; the next call goes on where this one stopped."""
+    from deploy.study import parse_duration
+    from deploy.study_run import dry_run_lines, run_study_slice
+
+    study, state, results = _study_dirs(study_file, state_dir, results_dir)
+    if dry_run:
+        print("\n".join(dry_run_lines(study, state_dir=state, results_dir=results)))
+        return
+    if for_ is None:
+        raise ConfigError("--for is missing: allowed a duration like 150m, 2h, 1h30m, 20s")
+    for_s = parse_duration(for_)
+    try:
+        code = run_study_slice(
+            study, state_dir=state, results_dir=results, for_s=for_s, restart=restart or []
+        )
+    except RuntimeError as e:  # another slice holds the state; golden.json unreadable
+        err.print(f"error: {e}", markup=False)
+        raise typer.Exit(1) from None
+    raise typer.Exit(code)
+
+
+@study_app.command("report")
+@usage_errors
+def study_report(
+    study_file: StudyArg, state_dir: StateDirOpt = None, results_dir: ResultsDirOpt = None
+) -> None:
+    """Write results/<name>/: each run's eval.csv and progress.csv, the figure in the paper's
+    layout and a README.md with the success table, the runs, commits and code versions."""
+    from deploy.study_report import write_report
+
+    study, state, results = _study_dirs(study_file, state_dir, results_dir)
+    report = write_report(study, state_dir=state, results_dir=results)
+    for r in report.rows:
+        cells = ", ".join(f"{c} {m:.2f}±{s:.2f}" for c, (m, s) in r.values.items())
+        at = "-" if r.step is None else f"{r.step:,}"
+        print(f"{r.label} (seeds {', '.join(map(str, r.seeds))}) at {at}: {cells or '-'}")
+    print(f"wrote {report.folder} (from {report.source})")
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

@@ -1,0 +1,556 @@
+"""A learning study (DESIGN.md section 8): a TOML file in `studies/` and the pure decisions of
+its schedule.
+
+A study names a task preset, methods, seeds, an env-step budget and an evaluation schedule;
+`mvd-cluster study run` (deploy/study_run.py) advances it in time-boxed slices and `study report`
+(deploy/study_report.py) writes `results/<name>/`. Everything here is a function of the study
+file and of what is known about each run (`RunView`), so the schedule is tested without
+processes:
+
+- `entries`: the runs in order: for each seed, the methods in file order; the runs that the
+  extension rule may lengthen come again (with the longer budget) after their seed's block.
+- `plan` / `next_runs`: which entries are done, held, waiting or ready; the next ones to start.
+  A held method (`[held]`, with its reason) is skipped and the next run goes on. Nothing after
+  the extension block starts before the extension is decided and, if it is on, run.
+- `decide_extension` / `own_success`: "if neither of these runs reached `below` success on its
+  own cameras at the budget, extend them to `steps`".
+- `resume_action`: start, resume, restart, or refuse to resume a run trained under another
+  `mvd.golden.code_version()` (the math of the update changed) unless `--restart RUN`.
+
+TOML schema (unknown keys and bad values are refused with the key and what is allowed):
+
+    name = "panda-reach-cpu"      # default: the file's stem; names results/<name>/, the state
+    title = "..."                 # one line, the report's heading
+    note = "..."                  # the scale, what differs from the paper (into the report)
+    preset = "panda-reach"        # the task preset (mvd-cluster presets)
+    steps = 30_000                # env-step budget per run
+    seeds = [0, 1, 2]
+    methods = ["mvd", "single:first_person", ...]   # deploy/sweep.py names; single:each
+    actors = 1                    # actors per run (default: the preset's)
+    parallel = 1                  # runs at a time
+    learner_threads = 2           # torch threads of each run's learner (agent.threads)
+    nice = 10                     # niceness of the runs (0 = not niced)
+    [eval]       every = 2_500, episodes = 20, camera_sets = ["all", "each"]
+    [config]     a partial run config merged over the preset (as `up --config`), e.g.
+                 [config.env] image_size = 84, render = "paper"
+    [held]       method = "why it waits"   (skipped for now)
+    [extend]     methods = [...], seed = 0, below = 0.5, steps = 60_000, measure = "last"|"best"
+    [slice]      stop_margin_s = 120 (SIGINT this long before the deadline), min_run_s = 600
+                 (no run is started with less time left), progress_every_s = 60
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from deploy import options as o
+from deploy.sweep import METHODS, cameras_of
+from deploy.sweep import run_id as sweep_run_id
+from mvd.config import PRESETS, ConfigError, RunConfig
+
+Measure = Literal["last", "best"]
+Status = Literal["done", "held", "skipped", "waiting", "running", "ready"]
+Action = Literal["start", "resume", "restart", "refuse"]
+
+_TOP_KEYS = (
+    "name", "title", "note", "preset", "steps", "seeds", "methods", "actors", "parallel",
+    "learner_threads", "nice", "eval", "config", "held", "extend", "slice",
+)  # fmt: skip
+_EVAL_KEYS = ("every", "episodes", "camera_sets")
+_EXTEND_KEYS = ("methods", "seed", "below", "steps", "measure")
+_SLICE_KEYS = ("stop_margin_s", "min_run_s", "progress_every_s")
+
+
+@dataclass(frozen=True)
+class Extension:
+    """Lengthen `methods`' runs of `seed` to `steps` when none reached `below` success on its
+    own cameras at the study budget (`measure`: the last evaluation, or the best one)."""
+
+    methods: tuple[str, ...]
+    seed: int
+    below: float
+    steps: int
+    measure: Measure = "last"
+
+
+@dataclass(frozen=True)
+class SliceSettings:
+    stop_margin_s: float = 120.0
+    """SIGINT the runs this long before the slice's deadline (final checkpoint and replay)."""
+    min_run_s: float = 600.0
+    """No run is started with less time than this (plus the margin) left in the slice."""
+    progress_every_s: float = 60.0
+    """Seconds between progress lines when the output is not a terminal."""
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    path: Path
+    preset: str
+    steps: int
+    seeds: tuple[int, ...]
+    methods: tuple[str, ...]
+    title: str = ""
+    note: str = ""
+    held: Mapping[str, str] = field(default_factory=dict)
+    """method -> why it waits."""
+    extend: Extension | None = None
+    actors: int | None = None
+    parallel: int = 1
+    learner_threads: int = 2
+    nice: int = 10
+    eval_every: int | None = None
+    eval_episodes: int | None = None
+    camera_sets: tuple[str, ...] | None = None
+    config: Mapping[str, Any] = field(default_factory=dict)
+    slice: SliceSettings = field(default_factory=SliceSettings)
+
+    def run_id(self, method: str, seed: int) -> str:
+        return sweep_run_id(self.preset, method, seed)
+
+    def run_ids(self) -> list[str]:
+        return [e.run_id for e in entries(self) if not e.extension]
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One step of the schedule: train `run_id` until `steps` env steps."""
+
+    run_id: str
+    method: str
+    seed: int
+    steps: int
+    extension: bool = False
+
+
+@dataclass(frozen=True)
+class RunView:
+    """What the schedule knows of a run."""
+
+    finished_at: int = 0
+    """The largest budget the run finished (its learner reached it and `up` exited 0)."""
+    steps: int = 0
+    """Env steps its learner reached."""
+
+
+# -- the study file --------------------------------------------------------------------------
+
+
+class _Checker:
+    def __init__(self, path: Path) -> None:
+        self.where = path.name
+
+    def fail(self, key: str, value: Any, allowed: str) -> ConfigError:
+        return ConfigError(f"{self.where}: {key}={value!r} is invalid: allowed {allowed}")
+
+    def keys(self, table: Mapping[str, Any], allowed: Sequence[str], prefix: str = "") -> None:
+        for k in table:
+            if k not in allowed:
+                raise ConfigError(
+                    f"{self.where}: unknown key {prefix + k!r}; allowed: {', '.join(allowed)}"
+                )
+
+    def int_(self, key: str, value: Any, low: int) -> int:
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise self.fail(key, value, f"an integer >= {low}")
+        return value
+
+    def num(self, key: str, value: Any, low: float, high: float | None = None) -> float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        if not ok or value < low or (high is not None and value > high):
+            raise self.fail(key, value, f"a number in [{low}, {high}]" if high else f">= {low}")
+        return float(value)
+
+    def str_(self, key: str, value: Any) -> str:
+        if not isinstance(value, str):
+            raise self.fail(key, value, "a string")
+        return value
+
+    def table(self, key: str, value: Any) -> Mapping[str, Any]:
+        if not isinstance(value, dict):
+            raise self.fail(key, value, "a table")
+        return value
+
+    def str_list(self, key: str, value: Any) -> tuple[str, ...]:
+        if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+            raise self.fail(key, value, "a non-empty list of strings")
+        return tuple(value)
+
+
+def allowed_methods(preset: str) -> list[str]:
+    return [*METHODS, *(f"single:{c}" for c in cameras_of(preset)), "single:each"]
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and validate a study file; ConfigError (one line) names the bad key and value."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"STUDY={str(path)!r} is invalid: no such file")
+    c = _Checker(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{c.where}: not valid TOML ({e})") from None
+    c.keys(data, _TOP_KEYS)
+    for key in ("preset", "steps", "seeds", "methods"):
+        if key not in data:
+            raise ConfigError(f"{c.where}: {key} is missing")
+    preset = c.str_("preset", data["preset"])
+    if preset not in PRESETS:
+        raise c.fail("preset", preset, f"one of {', '.join(PRESETS)}")
+    steps = c.int_("steps", data["steps"], 1)
+    seeds_raw = data["seeds"]
+    if not isinstance(seeds_raw, list) or not seeds_raw:
+        raise c.fail("seeds", seeds_raw, "a non-empty list of integers >= 0")
+    seeds = tuple(c.int_("seeds", s, 0) for s in seeds_raw)
+    if len(set(seeds)) != len(seeds):
+        raise c.fail("seeds", seeds_raw, "distinct integers")
+    methods = _methods(c, preset, c.str_list("methods", data["methods"]))
+    name = c.str_("name", data.get("name", path.stem))
+    if not name or any(ch in name for ch in "/\\ *?") or name.startswith("."):
+        raise c.fail("name", name, "a non-empty name without '/', '\\', ' ', '*', '?'")
+    ev = c.table("eval", data.get("eval", {}))
+    c.keys(ev, _EVAL_KEYS, "eval.")
+    held_raw = c.table("held", data.get("held", {}))
+    held: dict[str, str] = {}
+    for m, why in held_raw.items():
+        if m not in methods:
+            raise c.fail(f"held.{m}", why, f"a reason for one of the methods {', '.join(methods)}")
+        if not isinstance(why, str) or not why.strip():
+            raise c.fail(f"held.{m}", why, "a non-empty reason (why the method waits)")
+        held[m] = why.strip()
+    sl = c.table("slice", data.get("slice", {}))
+    c.keys(sl, _SLICE_KEYS, "slice.")
+    study = Study(
+        name=name,
+        path=path,
+        preset=preset,
+        steps=steps,
+        seeds=seeds,
+        methods=methods,
+        title=c.str_("title", data.get("title", "")),
+        note=c.str_("note", data.get("note", "")).strip(),
+        held=held,
+        extend=_extension(c, data.get("extend"), methods, seeds, steps),
+        actors=None if "actors" not in data else c.int_("actors", data["actors"], 1),
+        parallel=c.int_("parallel", data.get("parallel", 1), 1),
+        learner_threads=c.int_("learner_threads", data.get("learner_threads", 2), 1),
+        nice=c.int_("nice", data.get("nice", 10), 0),
+        eval_every=None if "every" not in ev else c.int_("eval.every", ev["every"], 1),
+        eval_episodes=None if "episodes" not in ev else c.int_("eval.episodes", ev["episodes"], 1),
+        camera_sets=None
+        if "camera_sets" not in ev
+        else c.str_list("eval.camera_sets", ev["camera_sets"]),
+        config=c.table("config", data.get("config", {})),
+        slice=SliceSettings(
+            stop_margin_s=c.num("slice.stop_margin_s", sl.get("stop_margin_s", 120.0), 1.0),
+            min_run_s=c.num("slice.min_run_s", sl.get("min_run_s", 600.0), 0.0),
+            progress_every_s=c.num("slice.progress_every_s", sl.get("progress_every_s", 60.0), 1),
+        ),
+    )
+    if study.nice > 19:
+        raise c.fail("nice", study.nice, "an integer in [0, 19]")
+    for entry in entries(study):  # every run's config resolves (names the bad config field)
+        try:
+            run_config(study, entry, runs_dir="runs")
+        except ConfigError as err:
+            raise ConfigError(f"{c.where}: config of run {entry.run_id}: {err}") from None
+    return study
+
+
+def _methods(c: _Checker, preset: str, raw: tuple[str, ...]) -> tuple[str, ...]:
+    allowed = allowed_methods(preset)
+    out: list[str] = []
+    for m in raw:
+        if m == "single:each":
+            out += [f"single:{cam}" for cam in cameras_of(preset)]
+        elif m in allowed:
+            out.append(m)
+        else:
+            raise c.fail("methods", m, f"names from {', '.join(allowed)}")
+    if len(set(out)) != len(out):
+        raise c.fail("methods", list(raw), "each method once")
+    return tuple(out)
+
+
+def _extension(
+    c: _Checker, raw: Any, methods: Sequence[str], seeds: Sequence[int], steps: int
+) -> Extension | None:
+    if raw is None:
+        return None
+    t = c.table("extend", raw)
+    c.keys(t, _EXTEND_KEYS, "extend.")
+    for key in ("methods", "seed", "below", "steps"):
+        if key not in t:
+            raise ConfigError(f"{c.where}: extend.{key} is missing")
+    ext_methods = c.str_list("extend.methods", t["methods"])
+    for m in ext_methods:
+        if m not in methods:
+            raise c.fail("extend.methods", m, f"methods of the study ({', '.join(methods)})")
+    seed = c.int_("extend.seed", t["seed"], 0)
+    if seed not in seeds:
+        raise c.fail("extend.seed", seed, f"one of the study's seeds {list(seeds)}")
+    ext_steps = c.int_("extend.steps", t["steps"], steps + 1)
+    measure = t.get("measure", "last")
+    if measure not in ("last", "best"):
+        raise c.fail("extend.measure", measure, "'last' or 'best'")
+    below = c.num("extend.below", t["below"], 0.0, 1.0)
+    return Extension(ext_methods, seed, below, ext_steps, measure)
+
+
+# -- the runs' configs and commands ----------------------------------------------------------
+
+
+def _flatten(prefix: str, value: Any) -> list[str]:
+    if isinstance(value, dict):
+        return [s for k, v in value.items() for s in _flatten(f"{prefix}{k}.", v)]
+    if isinstance(value, bool):
+        text = "true" if value else "false"
+    elif isinstance(value, list):
+        text = ",".join(map(str, value))
+    else:
+        text = str(value)
+    return [f"{prefix.rstrip('.')}={text}"]
+
+
+def _named(study: Study, e: Entry, runs_dir: str | Path) -> dict[str, Any]:
+    named: dict[str, Any] = {"run": e.run_id, "seed": e.seed, "steps": e.steps,
+                             "runs_dir": str(runs_dir)}  # fmt: skip
+    if e.method.startswith("single:"):
+        named |= {"method": "single", "cameras": e.method.split(":", 1)[1]}
+    else:
+        named["method"] = METHODS[e.method]["agent.method"]
+    if study.actors is not None:
+        named["actors"] = study.actors
+    if study.eval_every is not None:
+        named["eval_every"] = study.eval_every
+    if study.eval_episodes is not None:
+        named["eval_episodes"] = study.eval_episodes
+    if study.camera_sets is not None:
+        named["evaluators"] = ",".join(study.camera_sets)
+    return named
+
+
+def _sets(study: Study, e: Entry) -> list[str]:
+    extra = {k: v for k, v in METHODS.get(e.method, {}).items() if k != "agent.method"}
+    return [
+        *_flatten("", dict(study.config)),
+        f"agent.threads={study.learner_threads}",
+        *(f"{k}={v}" for k, v in extra.items()),
+    ]
+
+
+def run_config(study: Study, e: Entry, *, runs_dir: str | Path) -> RunConfig:
+    """The resolved config of an entry's run (what `up_args` makes `up` build)."""
+    return o.build_config(study.preset, None, _sets(study, e), **_named(study, e, runs_dir))
+
+
+def up_args(study: Study, e: Entry, *, runs_dir: str | Path, listen: str) -> list[str]:
+    """`mvd-cluster up` arguments of an entry: `up` on an existing run id resumes it."""
+    args = ["--preset", study.preset]
+    for name, value in _named(study, e, runs_dir).items():
+        args += [f"--{name.replace('_', '-')}", str(value)]
+    for item in _sets(study, e):
+        args += ["--set", item]
+    return [*args, "--listen", listen, "--no-live"]
+
+
+def own_camera_set(method: str) -> str:
+    """The eval.csv camera_set a method is judged on: its camera, or 'all'."""
+    return method.split(":", 1)[1] if method.startswith("single:") else "all"
+
+
+# -- the schedule (pure) ---------------------------------------------------------------------
+
+
+def entries(study: Study) -> list[Entry]:
+    """Every entry in order (module doc)."""
+    out: list[Entry] = []
+    ext = study.extend
+    for seed in study.seeds:
+        out += [Entry(study.run_id(m, seed), m, seed, study.steps) for m in study.methods]
+        if ext is not None and ext.seed == seed:
+            out += [
+                Entry(study.run_id(m, seed), m, seed, ext.steps, extension=True)
+                for m in study.methods
+                if m in ext.methods
+            ]
+    return out
+
+
+def target_steps(study: Study, run_id: str, extend: bool | None) -> int:
+    """The budget a run trains to: the extension's when it is decided on, else the study's."""
+    longest = study.steps
+    for e in entries(study):
+        if e.run_id == run_id and (not e.extension or extend):
+            longest = max(longest, e.steps)
+    return longest
+
+
+def extension_inputs(study: Study) -> list[Entry]:
+    """The base entries whose results decide the extension."""
+    ext = study.extend
+    if ext is None:
+        return []
+    return [
+        e
+        for e in entries(study)
+        if not e.extension and e.seed == ext.seed and e.method in ext.methods
+    ]
+
+
+def extension_due(study: Study, views: Mapping[str, RunView], extend: bool | None) -> bool:
+    """True when the extension is undecided and every (non-held) input run is finished."""
+    inputs = extension_inputs(study)
+    if extend is not None or not inputs or any(e.method in study.held for e in inputs):
+        return False
+    return all(views.get(e.run_id, RunView()).finished_at >= e.steps for e in inputs)
+
+
+def plan(
+    study: Study,
+    views: Mapping[str, RunView],
+    extend: bool | None,
+    active: Collection[str] = (),
+) -> list[tuple[Entry, Status]]:
+    """Every entry with its status: done, held, skipped (extension decided off), waiting
+    (behind the extension), running (`active`), ready."""
+    out: list[tuple[Entry, Status]] = []
+    inputs_held = any(e.method in study.held for e in extension_inputs(study))
+    ext_entries = [e for e in entries(study) if e.extension]
+    ext_done = all(views.get(e.run_id, RunView()).finished_at >= e.steps for e in ext_entries)
+    barrier_open = extend is False or inputs_held or (extend is True and ext_done)
+    past_barrier = False
+    for e in entries(study):
+        view = views.get(e.run_id, RunView())
+        status: Status
+        if e.extension:
+            past_barrier = True
+        if e.method in study.held or (e.extension and inputs_held):
+            status = "held"
+        elif e.extension and extend is False:
+            status = "skipped"
+        elif view.finished_at >= e.steps:
+            status = "done"
+        elif (extend is None) if e.extension else (past_barrier and not barrier_open):
+            status = "waiting"  # on the extension decision, or behind the extension runs
+        elif e.run_id in active:
+            status = "running"
+        else:
+            status = "ready"
+        out.append((e, status))
+    # A run has one row that counts: a done base entry of a run still running its extension
+    # stays done; two ready entries of one run (cannot happen with the barrier) would be one.
+    return out
+
+
+def next_runs(
+    study: Study,
+    views: Mapping[str, RunView],
+    extend: bool | None,
+    active: Collection[str],
+    slots: int,
+) -> list[Entry]:
+    """The next entries to start in `slots` free slots (file order; one entry per run)."""
+    out: list[Entry] = []
+    for e, status in plan(study, views, extend, active):
+        if len(out) >= slots:
+            break
+        if status == "ready" and e.run_id not in {x.run_id for x in out}:
+            out.append(e)
+    return out
+
+
+def own_success(
+    rows: Sequence[Mapping[str, str]],
+    camera_set: str,
+    *,
+    up_to: int,
+    eval_every: int,
+    measure: Measure = "last",
+) -> float | None:
+    """Success on `camera_set` at the budget `up_to` from eval.csv rows (rows with a
+    fail_schedule, or past the budget's evaluation bin, are left out): the evaluation at the
+    largest env step ('last'; several rows there are averaged) or the best one; None if none."""
+    points: list[tuple[int, float]] = []
+    for r in rows:
+        if r.get("camera_set") != camera_set or r.get("fail_schedule"):
+            continue
+        try:
+            step, value = int(float(r["env_step"])), float(r["success_rate"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        if step < up_to + eval_every:
+            points.append((step, value))
+    if not points:
+        return None
+    if measure == "best":
+        return max(v for _, v in points)
+    last = max(s for s, _ in points)
+    values = [v for s, v in points if s == last]
+    return sum(values) / len(values)
+
+
+def decide_extension(ext: Extension, successes: Mapping[str, float | None]) -> bool:
+    """Extend iff no input run reached `ext.below` (a run without evaluations did not)."""
+    return all(v is None or v < ext.below for v in successes.values())
+
+
+def resume_action(
+    *, started: bool, trained_under: str | None, current: str, restart: bool
+) -> Action:
+    """What to do with a run about to be launched: `started` = it has a checkpoint;
+    `trained_under` = the code_version() its checkpoints were trained with."""
+    if restart:
+        return "restart"
+    if not started:
+        return "start"
+    if trained_under == current:
+        return "resume"
+    return "refuse"
+
+
+_DURATION = re.compile(r"(?:(\d+(?:\.\d*)?)h)?(?:(\d+(?:\.\d*)?)m)?(?:(\d+(?:\.\d*)?)s?)?")
+
+
+def parse_duration(text: str) -> float:
+    """'150m', '20s', '2h', '1h30m', '90' (seconds) -> seconds; ConfigError otherwise."""
+    m = _DURATION.fullmatch(text.strip().lower())
+    total = 0.0
+    if m is not None:
+        total = sum(float(v) * k for v, k in zip(m.groups(), (3600, 60, 1), strict=True) if v)
+    if m is None or not total > 0:
+        raise ConfigError(
+            f"--for={text!r} is invalid: allowed a duration like 150m, 2h, 1h30m, 20s"
+        )
+    return total
+
+
+__all__ = [
+    "Entry",
+    "Extension",
+    "RunView",
+    "SliceSettings",
+    "Study",
+    "allowed_methods",
+    "decide_extension",
+    "entries",
+    "extension_due",
+    "extension_inputs",
+    "load_study",
+    "next_runs",
+    "own_camera_set",
+    "own_success",
+    "parse_duration",
+    "plan",
+    "resume_action",
+    "run_config",
+    "target_steps",
+    "up_args",
+]

@@ -1,0 +1,289 @@
+"""`mvd-cluster study report`: write `results/<name>/` from a study's state.
+
+    results/<name>/
+      runs/<run_id>/{config.json, eval.csv, progress.csv}   copied from the run folders
+                    (progress.csv thinned to at most MAX_PROGRESS_ROWS rows, the last kept)
+      success.png   the paper's layout (mvd.analysis.plot): success vs env steps, panels
+                    all cameras | each single camera, mean ± std over the seeds done so far
+      README.md     the table (success per camera set per method at the last step all of the
+                    method's runs reached), the runs (steps, wall time, commits, code versions),
+                    held methods, the extension decision, events (restarts, a lost state)
+      study.json    a copy of the state (a new machine continues from it: deploy/study_state.py)
+
+Runs whose folder is not in the state (finished on a machine whose state is gone) keep what
+results/ already holds. The figure and table are computed from results/ itself.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from deploy.study import Study
+from deploy.study_state import (
+    STATE_FILE,
+    StudyState,
+    load_state,
+    now_iso,
+    seconds_between,
+    sync_runs,
+    update_statuses,
+)
+from mvd.analysis.plot import FigureData, collect, draw, pretty_camera_set, save_figure
+from mvd.config import PRESETS
+from mvd.runlog import write_json
+
+MAX_PROGRESS_ROWS = 2000
+FIGURE = "success.png"
+
+
+@dataclass(frozen=True)
+class TableRow:
+    label: str
+    seeds: tuple[int, ...]
+    step: int | None
+    """The last evaluation bin every seed of the method reached in every column (None: none)."""
+    values: Mapping[str, tuple[float, float]]
+    """column -> (mean, std over seeds) at `step`."""
+
+
+@dataclass(frozen=True)
+class Report:
+    folder: Path
+    figure: Path | None
+    rows: list[TableRow]
+    source: str
+
+
+def success_table(data: FigureData, task: str) -> list[TableRow]:
+    """One row per method: the values at the last step that all of its runs reached."""
+    rows = []
+    for label in data.methods(task):
+        cols = [c for c in data.columns(task) if (task, c, label) in data.curves]
+        curves = [data.curves[(task, c, label)] for c in cols]
+        seeds = tuple(sorted({s for c in curves for s in c.seeds}))
+        common: set[int] | None = None
+        for c in curves:
+            full = {int(s) for s, n in zip(c.steps, c.n_seeds, strict=True) if n == len(seeds)}
+            common = full if common is None else common & full
+        step = max(common) if common else None
+        values = {}
+        if step is not None:
+            for col, c in zip(cols, curves, strict=True):
+                k = list(c.steps).index(step)
+                values[col] = (float(c.mean[k]), float(c.std[k]))
+        rows.append(TableRow(label, seeds, step, values))
+    return rows
+
+
+def thin_csv(src: Path, dest: Path, max_rows: int = MAX_PROGRESS_ROWS) -> bool:
+    """Copy a CSV keeping at most `max_rows` rows (evenly spaced, the last kept); True if
+    thinned. Line-based: progress.csv has no quoted newlines."""
+    lines = src.read_text().splitlines()
+    header, body = lines[:1], lines[1:]
+    thinned = len(body) > max_rows
+    if thinned:
+        every = -(-len(body) // max_rows)
+        keep = body[::every]
+        if keep[-1] != body[-1]:
+            keep = [*keep[: max_rows - 1], body[-1]]
+        body = keep
+    dest.write_text("\n".join(header + body) + "\n")
+    return thinned
+
+
+def _copy_runs(study: Study, state: StudyState | None, state_dir: Path, out: Path) -> list[str]:
+    """Copy the run folders' files. With a `state` (the state directory exists), the copies of
+    unfinished runs without a folder (started over: --restart, a lost state) are dropped; the
+    copies of finished runs whose folder is gone are kept."""
+    thinned = []
+    for rid in study.run_ids():
+        src = state_dir / "runs" / rid
+        if not (src / "config.json").is_file():
+            stale = out / "runs" / rid
+            if state is not None and state.runs[rid].finished_at == 0 and stale.is_dir():
+                shutil.rmtree(stale)
+            continue
+        dest = out / "runs" / rid
+        dest.mkdir(parents=True, exist_ok=True)
+        for name in ("config.json", "eval.csv"):
+            if (src / name).is_file():
+                (dest / name).write_bytes((src / name).read_bytes())
+        if (src / "progress.csv").is_file() and thin_csv(
+            src / "progress.csv", dest / "progress.csv"
+        ):
+            thinned.append(rid)
+    return thinned
+
+
+def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
+    state_dir = state_dir.expanduser()
+    state = own = load_state(state_dir)
+    source = f"the state in {state_dir}"
+    if state is None:
+        state = load_state(results_dir)
+        source = f"{results_dir / STATE_FILE} (no state directory {state_dir})"
+    if state is None:
+        state = StudyState(name=study.name, study_file=str(study.path))
+        source = "nothing yet (no state directory, no earlier report)"
+    sync_runs(state, study)
+    update_statuses(state, study, set(), set())
+    results_dir.mkdir(parents=True, exist_ok=True)
+    thinned = _copy_runs(study, own and state, state_dir, results_dir)
+    dirs = [results_dir / "runs" / r for r in study.run_ids()]
+    data = collect([d for d in dirs if (d / "config.json").is_file()])
+    task = PRESETS[study.preset]["env"]["task"]
+    figure = None
+    if data.curves:
+        title = (study.title or study.name) + ": success vs env steps (mean ± std over seeds)"
+        figure = save_figure(draw(data, title=title), results_dir / FIGURE)[0]
+    rows = success_table(data, task)
+    write_json(results_dir / STATE_FILE, state.to_dict())
+    text = readme(study, state, rows, data, figure=figure, source=source, thinned=thinned)
+    (results_dir / "README.md").write_text(text)
+    return Report(results_dir, figure, rows, source)
+
+
+# -- README ---------------------------------------------------------------------------------
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes = round(seconds / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min"
+
+
+def _study_path(study: Study) -> str:
+    p = study.path.resolve()
+    root = p.parent.parent if p.parent.name == "studies" else p.parent
+    try:
+        return str(p.relative_to(root))
+    except ValueError:
+        return str(p)
+
+
+def table_markdown(rows: Sequence[TableRow], columns: Sequence[str]) -> list[str]:
+    head = ["method", "seeds", "env steps", *(pretty_camera_set(c) for c in columns)]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [
+            r.label,
+            ", ".join(map(str, r.seeds)),
+            "-" if r.step is None else f"{r.step:,}",
+            *(f"{r.values[c][0]:.2f} ± {r.values[c][1]:.2f}" if c in r.values else "-"
+              for c in columns),
+        ]  # fmt: skip
+        out.append("| " + " | ".join(cells) + " |")
+    return out
+
+
+def _runs_markdown(study: Study, state: StudyState) -> list[str]:
+    head = ["run", "status", "env steps (target)", "wall time", "slices", "commits",
+            "code version", "notes"]  # fmt: skip
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for rid in study.run_ids():
+        rec = state.runs[rid]
+        commits: dict[str, bool] = {}
+        for s in rec.slices:
+            c = str(s.get("commit", "unknown"))[:10]
+            commits[c] = commits.get(c, False) or bool(s.get("dirty"))
+        versions = sorted({str(s.get("code_version")) for s in rec.slices})
+        notes = []
+        if rec.method in study.held:
+            notes.append(f"held: {study.held[rec.method]}")
+        notes += [f"lost {x['steps']:,} steps with the state dir ({x['time'][:10]}); started "
+                  "over from zero" for x in rec.lost]  # fmt: skip
+        notes += [f"restarted at {x['steps']:,} steps ({x['why']}, {x['time'][:10]})"
+                  for x in rec.restarts]  # fmt: skip
+        cells = [
+            rid, rec.status, f"{rec.steps:,} ({rec.target:,})", _duration(rec.wall_s),
+            str(len(rec.slices)),
+            ", ".join(f"{c}{' (dirty)' if d else ''}" for c, d in commits.items()) or "-",
+            ", ".join(versions) or "-", "; ".join(notes),
+        ]  # fmt: skip
+        out.append("| " + " | ".join(cells) + " |")
+    return out
+
+
+def readme(
+    study: Study,
+    state: StudyState,
+    rows: Sequence[TableRow],
+    data: FigureData,
+    *,
+    figure: Path | None,
+    source: str,
+    thinned: Sequence[str] = (),
+) -> str:
+    task = PRESETS[study.preset]["env"]["task"]
+    columns = data.columns(task) if data.curves else []
+    ext = study.extend
+    lines = [f"# {study.title or study.name}", ""]
+    if study.note:
+        lines += [study.note, ""]
+    extension = (
+        f" ({', '.join(ext.methods)} seed {ext.seed}: {ext.steps:,} if none reached "
+        f"{ext.below} success on its own cameras)"
+        if ext
+        else ""
+    )
+    lines += [
+        f"Study file `{_study_path(study)}`: preset {study.preset}, methods "
+        f"{', '.join(study.methods)}; seeds {', '.join(map(str, study.seeds))}; "
+        f"{study.steps:,} env steps per run{extension}; {study.parallel} run(s) at a time, "
+        f"{study.learner_threads} learner thread(s).",
+        "",
+        f"Written by `mvd-cluster study report` on {now_iso()} from {source}.",
+        "",
+    ]
+    if figure is not None:
+        lines += [f"![success rate vs env steps]({figure.name})", ""]
+    lines += ["## Success rate", ""]
+    if rows:
+        lines += [
+            "Final-step success rate of the deterministic evaluation episodes, mean ± std over "
+            "the seeds done so far, at the last evaluation step that all of a method's runs "
+            "reached (evaluations binned to the evaluation interval).",
+            "",
+            *table_markdown(rows, columns),
+            "",
+        ]
+    else:
+        lines += ["No evaluations yet.", ""]
+    wall = sum(seconds_between(s["start"], s["end"]) for s in state.slices if s.get("end"))
+    lines += [f"## Runs ({len(state.slices)} slice(s), {_duration(wall)} in all)", ""]
+    lines += [*_runs_markdown(study, state), ""]
+    if thinned:
+        lines += [f"progress.csv thinned to at most {MAX_PROGRESS_ROWS} rows: "
+                  f"{', '.join(thinned)}.", ""]  # fmt: skip
+    if study.held:
+        lines += ["## Held methods", ""]
+        lines += [f"- {m}: {why}" for m, why in study.held.items()]
+        lines.append("")
+    if ext is not None:
+        lines += ["## Extension rule", ""]
+        d = state.extension
+        if d is None:
+            lines.append("Not decided yet (the seed's input runs have not finished).")
+        else:
+            shown = ", ".join(
+                f"{k} {'no evaluation' if v is None else f'{v:.2f}'}"
+                for k, v in d["successes"].items()
+            )
+            verdict = f"extended to {ext.steps:,} env steps" if d["extend"] else "not extended"
+            lines.append(
+                f"Decided {d['decided']} ({d['measure']} evaluation on own cameras, below "
+                f"{d['below']}): {shown}: {verdict}."
+            )
+        lines.append("")
+    if state.events:
+        lines += ["## Events", ""]
+        lines += [f"- {e['time']}: {e['what']}" for e in state.events]
+        lines.append("")
+    return "\n".join(lines)
+
+
+__all__ = ["FIGURE", "Report", "TableRow", "success_table", "thin_csv", "write_report"]

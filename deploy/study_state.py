@@ -1,0 +1,260 @@
+"""The state of a study outside the work tree: `<state-dir>/study.json` and the run folders.
+
+    ~/.cache/mvd-cluster/studies/<name>/     (`--state-dir`)
+      study.json        per run: status, steps reached, target, the budget it finished, the
+                        code_version() its trajectory was trained under, every slice (start/end,
+                        commit, dirty, code_version, steps from/to, exit, outcome), restarts and
+                        lost trajectories; per study: the slices, the extension decision, events
+      runs/<run_id>/    `mvd-cluster up` run folders (checkpoints with the replay, CSVs, logs)
+      logs/<run_id>.log the output of each run's `up`
+      discarded/        folders of runs started over (`--restart`, or a start without checkpoint)
+      lock              held by the `study run` in progress
+
+`study report` copies study.json into `results/<name>/`; when the state directory is gone (a
+new machine) `new_state` starts from that copy: finished runs stay finished (their CSVs are in
+results/), unfinished ones start over from zero and their lost steps are recorded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import json
+import os
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from deploy.study import RunView, Study, entries, plan, target_steps
+from mvd.runlog import write_json
+
+STATE_FILE = "study.json"
+ROOT = Path(__file__).resolve().parents[1]
+"""The checkout the code runs from (its commit is recorded with every slice)."""
+
+
+def now_iso() -> str:
+    return dt.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def seconds_between(start: str, end: str) -> float:
+    return (dt.datetime.fromisoformat(end) - dt.datetime.fromisoformat(start)).total_seconds()
+
+
+def default_state_dir(name: str) -> Path:
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "mvd-cluster" / "studies" / name
+
+
+def default_results_dir(study: Study) -> Path:
+    """results/<name>/ of the repo that holds the study file (studies/x.toml -> results/x/)."""
+    folder = study.path.resolve().parent
+    root = folder.parent if folder.name == "studies" else folder
+    return root / "results" / study.name
+
+
+@dataclass
+class RunRecord:
+    run_id: str
+    method: str
+    seed: int
+    status: str = "pending"
+    """pending, running, stopped, waiting, held, done, failed."""
+    steps: int = 0
+    target: int = 0
+    finished_at: int = 0
+    code_version: str | None = None
+    """code_version() the run's current trajectory was trained under (None: not started)."""
+    slices: list[dict[str, Any]] = field(default_factory=list)
+    restarts: list[dict[str, Any]] = field(default_factory=list)
+    """Trajectories dropped by --restart (time, steps, code_version, folder moved to)."""
+    lost: list[dict[str, Any]] = field(default_factory=list)
+    """Trajectories lost with the state directory (time, steps): started over from zero."""
+    note: str = ""
+
+    def view(self) -> RunView:
+        return RunView(finished_at=self.finished_at, steps=self.steps)
+
+    @property
+    def wall_s(self) -> float:
+        return sum(seconds_between(s["start"], s["end"]) for s in self.slices if s.get("end"))
+
+    def reset(self) -> None:
+        """The trajectory starts over from zero (slices go with it)."""
+        self.steps = self.finished_at = 0
+        self.code_version = None
+        self.slices = []
+
+
+@dataclass
+class StudyState:
+    name: str
+    study_file: str
+    created: str = field(default_factory=now_iso)
+    runs: dict[str, RunRecord] = field(default_factory=dict)
+    extension: dict[str, Any] | None = None
+    """The extension decision: {"extend", "successes", "decided", "measure", "below"}."""
+    slices: list[dict[str, Any]] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def extend(self) -> bool | None:
+        return None if self.extension is None else bool(self.extension["extend"])
+
+    def views(self) -> dict[str, RunView]:
+        return {k: r.view() for k, r in self.runs.items()}
+
+    def note(self, what: str) -> None:
+        self.events.append({"time": now_iso(), "what": what})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> StudyState:
+        known = {f.name for f in dataclasses.fields(RunRecord)}
+        runs = {
+            k: RunRecord(**{a: b for a, b in v.items() if a in known})
+            for k, v in data.get("runs", {}).items()
+        }
+        return cls(
+            name=data["name"],
+            study_file=data.get("study_file", ""),
+            created=data.get("created", now_iso()),
+            runs=runs,
+            extension=data.get("extension"),
+            slices=list(data.get("slices", [])),
+            events=list(data.get("events", [])),
+        )
+
+    def save(self, state_dir: Path) -> None:
+        write_json(state_dir / STATE_FILE, self.to_dict())
+
+
+def load_state(folder: Path) -> StudyState | None:
+    """The state in `folder` (a state dir, or results/<name>/ holding its copy), or None."""
+    path = folder / STATE_FILE
+    if not path.is_file():
+        return None
+    return StudyState.from_dict(json.loads(path.read_text()))
+
+
+def new_state(study: Study, snapshot: StudyState | None) -> StudyState:
+    """A state for a missing state directory; from `snapshot` (results/<name>/study.json) when
+    there is one: finished runs stay finished, unfinished ones start over (recorded in `lost`)."""
+    state = StudyState(name=study.name, study_file=str(study.path))
+    if snapshot is None or not snapshot.slices:  # a report written before any slice
+        return sync_runs(state, study)
+    state.extension = snapshot.extension
+    state.slices = snapshot.slices
+    state.events = snapshot.events
+    kept, restarted = [], []
+    for rid, old in snapshot.runs.items():
+        rec = dataclasses.replace(old, slices=list(old.slices), lost=list(old.lost))
+        if rec.finished_at > 0:
+            kept.append(rid)
+        elif rec.steps > 0 or rec.slices:
+            restarted.append(f"{rid} ({rec.steps:,} steps)")
+            rec.lost.append({"time": now_iso(), "steps": rec.steps, "wall_s": rec.wall_s,
+                             "code_version": rec.code_version})  # fmt: skip
+            rec.reset()
+        state.runs[rid] = rec
+    state.note(
+        f"state directory missing: continued from results/{study.name}/{STATE_FILE}; "
+        f"{len(kept)} finished run(s) kept (results in results/), "
+        + (f"restarted from zero: {', '.join(restarted)}" if restarted else "none restarted")
+    )
+    return sync_runs(state, study)
+
+
+def sync_runs(state: StudyState, study: Study) -> StudyState:
+    """A record for every run of the study; targets for the extension decision."""
+    for e in entries(study):
+        if e.run_id not in state.runs:
+            state.runs[e.run_id] = RunRecord(e.run_id, e.method, e.seed)
+    for rid, rec in state.runs.items():
+        rec.target = target_steps(study, rid, state.extend)
+    return state
+
+
+def update_statuses(state: StudyState, study: Study, active: set[str], failed: set[str]) -> None:
+    """Each record's status from the schedule: that of its first entry not done."""
+    first: dict[str, str] = {}
+    for e, status in plan(study, state.views(), state.extend, active):
+        if status not in ("done", "skipped"):
+            first.setdefault(e.run_id, status)
+    ids = {e.run_id for e in entries(study)}
+    for rid, rec in state.runs.items():
+        if rid not in ids:  # a method or seed since taken out of the study file
+            continue
+        s = first.get(rid, "done")
+        if s == "ready":
+            s = "failed" if rid in failed else "stopped" if rec.steps > 0 else "pending"
+        rec.status = s
+
+
+def last_row(path: Path, tail_bytes: int = 16384) -> dict[str, str] | None:
+    """The last row of a CSV (its header read from the first line), reading only its end."""
+    try:
+        with path.open("rb") as f:
+            header = f.readline().decode().strip().split(",")
+            size = f.seek(0, os.SEEK_END)
+            f.seek(max(len(",".join(header)) + 1, size - tail_bytes))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        values = line.split(",")
+        if len(values) == len(header) and values != header:
+            return dict(zip(header, values, strict=True))
+    return None
+
+
+def read_steps(folder: Path) -> int:
+    """Env steps the run's learner reached: the last progress.csv row (0 if none)."""
+    row = last_row(folder / "progress.csv")
+    try:
+        return int(float(row["env_steps"])) if row else 0
+    except (KeyError, ValueError):
+        return 0
+
+
+def has_checkpoint(folder: Path) -> bool:
+    """A learner checkpoint in the run folder (learner/checkpoint.py names; not imported here:
+    it imports torch, which the study process does not need)."""
+    return any((folder / "checkpoints").glob("learner-*.pt"))
+
+
+def git_info(root: Path = ROOT) -> tuple[str, bool]:
+    """(HEAD commit, dirty: tracked files differ from it) of the code's checkout."""
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"],
+                              capture_output=True, text=True, timeout=20)  # fmt: skip
+        status = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=20,
+        )  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown", False
+    if head.returncode != 0:
+        return "unknown", False
+    return head.stdout.strip(), bool(status.stdout.strip())
+
+
+__all__ = [
+    "STATE_FILE",
+    "RunRecord",
+    "StudyState",
+    "default_results_dir",
+    "default_state_dir",
+    "git_info",
+    "has_checkpoint",
+    "last_row",
+    "load_state",
+    "new_state",
+    "now_iso",
+    "read_steps",
+    "sync_runs",
+    "update_statuses",
+]

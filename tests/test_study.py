@@ -1,0 +1,566 @@
+"""Learning studies (issue 14): the study file, the schedule, resume/refuse, the lost-state rule,
+the report, and a real smoke study advanced in two slices."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from cluster_helpers import EXE
+from rich.console import Console
+
+from deploy.study import (
+    Entry,
+    RunView,
+    Study,
+    decide_extension,
+    entries,
+    extension_due,
+    load_study,
+    next_runs,
+    own_success,
+    parse_duration,
+    plan,
+    resume_action,
+    run_config,
+    target_steps,
+)
+from deploy.study_report import success_table, thin_csv, write_report
+from deploy.study_run import SliceRunner, StudyBusyError, run_processes, state_lock
+from deploy.study_state import RunRecord, StudyState, load_state, new_state, read_steps
+from mvd.analysis.plot import collect
+from mvd.config import ConfigError, save_config
+from mvd.runlog import EVAL_COLUMNS, CsvLog
+
+REPO = Path(__file__).resolve().parents[1]
+PANDA = REPO / "studies" / "panda-reach-cpu.toml"
+P = "panda-reach"
+
+SMOKE_STUDY = """
+preset = "smoke"
+steps = {steps}
+seeds = [0]
+methods = ["mvd", "vib"]
+actors = 1
+learner_threads = 1
+nice = 5
+[held]
+vib = "waits for a test"
+[eval]
+every = 200
+episodes = 2
+camera_sets = ["all"]
+[slice]
+stop_margin_s = 6
+min_run_s = 5
+progress_every_s = 5
+"""
+
+
+def panda() -> Study:
+    return load_study(PANDA)
+
+
+def ids(es: list[Entry]) -> list[str]:
+    return [e.run_id for e in es]
+
+
+# -- the study file ---------------------------------------------------------------------------
+
+
+def test_the_panda_study_has_the_issue_settings() -> None:
+    study = panda()
+    cfg = run_config(study, entries(study)[0], runs_dir="x")
+    assert (cfg.run_id, cfg.seed, cfg.total_steps) == ("panda-reach-mvd-s0", 0, 30_000)
+    assert (cfg.env.task, cfg.env.image_size, cfg.env.render) == ("panda-reach", 84, "paper")
+    assert (cfg.agent.method, cfg.agent.batch_size, cfg.agent.threads) == ("mvd", 128, 2)
+    assert (cfg.learner.updates_per_step, cfg.learner.init_steps) == (1.0, 1000)
+    assert cfg.learner.replay_capacity == 100_000
+    ev = cfg.evaluator
+    assert (ev.eval_every, ev.eval_episodes, ev.camera_sets) == (2500, 20, ("all", "each"))
+    single = run_config(study, entries(study)[1], runs_dir="x")
+    assert (single.agent.method, single.env.cameras) == ("single", ("first_person",))
+    assert study.held.get("vib")
+    assert study.extend is not None and study.extend.steps == 60_000
+    assert (study.parallel, study.learner_threads) == (1, 2)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("actors = 1", "actors = 1\nbogus = 1", "unknown key 'bogus'; allowed: name, title"),
+        ('"mvd", "vib"', '"mvd", "dreamer"', "methods='dreamer' is invalid: allowed names from"),
+        ('vib = "waits', 'sac = "x"\nvib = "waits', "held.sac='x' is invalid: allowed a reason"),
+        ("nice = 5", "parallel = 0", "parallel=0 is invalid: allowed an integer >= 1"),
+        ("every = 200", "every = -5", "eval.every=-5 is invalid: allowed an integer >= 1"),
+        ("[slice]", '[config.agent]\nbatch_size = "big"\n[slice]',
+         "config of run smoke-mvd-s0: agent.batch_size='big' is invalid: allowed an integer"),
+        ("[slice]", '[extend]\nmethods = ["mvd"]\nseed = 7\nbelow = 0.5\nsteps = 900\n[slice]',
+         "extend.seed=7 is invalid: allowed one of the study's seeds [0]"),
+        ("stop_margin_s = 6", "margin = 3", "unknown key 'slice.margin'; allowed: stop_margin_s"),
+    ],
+)  # fmt: skip
+def test_bad_study_files_name_the_key_and_what_is_allowed(
+    tmp_path: Path, old: str, new: str, message: str
+) -> None:
+    text = SMOKE_STUDY.format(steps=400)
+    assert old in text
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError) as e:
+        load_study(path)
+    assert message in str(e.value) and str(e.value).startswith("bad.toml: ")
+
+
+def test_cli_bad_study_file_is_one_line_exit_2(tmp_path: Path) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(SMOKE_STUDY.format(steps=400).replace('"mvd", "vib"', '"mvd", "nope"'))
+    out = subprocess.run([str(EXE), "study", "run", str(path), "--for", "10s"],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert "methods='nope' is invalid: allowed names from" in out.stderr
+
+
+def test_study_commands_have_help_and_dry_run_needs_no_duration() -> None:
+    out = subprocess.run([str(EXE), "study", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "run" in out.stdout and "report" in out.stdout
+    dry = subprocess.run(
+        [str(EXE), "study", "run", str(PANDA), "--dry-run", "--state-dir", "/nonexistent/state"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert dry.returncode == 0, dry.stderr
+    assert f"{P}-vib-s0 -> 30,000 steps: held (waits for VIB" in dry.stdout
+    assert (
+        f"next: mvd-cluster up --preset {P} --run {P}-mvd-s0 --seed 0 --steps 30000" in dry.stdout
+    )
+    no_for = subprocess.run([str(EXE), "study", "run", str(PANDA)], capture_output=True,
+                            text=True, timeout=60)  # fmt: skip
+    assert no_for.returncode == 2 and "--for is missing" in no_for.stderr
+
+
+def test_durations() -> None:
+    assert [parse_duration(t) for t in ("150m", "20s", "2h", "1h30m", "90", "1.5h")] == [
+        9000, 20, 7200, 5400, 90, 5400
+    ]  # fmt: skip
+    for bad in ("", "soon", "10x", "-5m", "0s", "m"):
+        with pytest.raises(ConfigError, match="--for="):
+            parse_duration(bad)
+
+
+# -- the schedule -----------------------------------------------------------------------------
+
+
+def test_runs_go_seed_by_seed_in_file_order_and_held_methods_are_skipped() -> None:
+    study = panda()
+    assert study.run_ids()[:5] == [
+        f"{P}-mvd-s0", f"{P}-single-first_person-s0", f"{P}-single-third_person_front-s0",
+        f"{P}-vib-s0", f"{P}-single-third_person_side-s0",
+    ]  # fmt: skip
+    assert study.run_ids()[5:] == [r.replace("-s0", "-s1") for r in study.run_ids()[:5]] + [
+        r.replace("-s0", "-s2") for r in study.run_ids()[:5]
+    ]
+    order: list[str] = []
+    views: dict[str, RunView] = {}
+    for _ in range(4):  # seed 0, one at a time: vib is held, the next run goes on
+        (e,) = next_runs(study, views, None, (), 1)
+        order.append(e.run_id)
+        views[e.run_id] = RunView(e.steps, e.steps)
+    assert order == [r for r in study.run_ids()[:5] if "vib" not in r]
+    statuses = dict((e.run_id, s) for e, s in plan(study, views, None) if not e.extension)
+    assert statuses[f"{P}-vib-s0"] == "held" and statuses[f"{P}-vib-s1"] == "held"
+    # two at a time: the first two ready runs, never one run twice
+    assert ids(next_runs(study, {}, None, (), 2)) == study.run_ids()[:2]
+    assert ids(next_runs(study, {}, None, {f"{P}-mvd-s0"}, 1)) == [study.run_ids()[1]]
+
+
+def test_extension_rule_runs_before_any_seed_1_run() -> None:
+    study = panda()
+    seed0 = [r for r in study.run_ids()[:5] if "vib" not in r]
+    views = {r: RunView(30_000, 30_000) for r in seed0}
+    mvd0, fp0 = f"{P}-mvd-s0", f"{P}-single-first_person-s0"
+    # undecided: nothing of seed 1 may start
+    assert extension_due(study, views, None)
+    assert next_runs(study, views, None, (), 2) == []
+    assert not extension_due(study, {mvd0: views[mvd0]}, None)  # first_person not finished
+    # neither reached 0.5: both seed-0 runs go on to 60k first, then seed 1
+    assert study.extend is not None
+    assert decide_extension(study.extend, {mvd0: 0.3, fp0: None}) is True
+    assert decide_extension(study.extend, {mvd0: 0.3, fp0: 0.5}) is False
+    assert target_steps(study, mvd0, True) == 60_000 and target_steps(study, mvd0, None) == 30_000
+    nxt = next_runs(study, views, True, (), 2)
+    assert [(e.run_id, e.steps) for e in nxt] == [(mvd0, 60_000), (fp0, 60_000)]
+    views[mvd0] = RunView(60_000, 60_000)
+    assert ids(next_runs(study, views, True, {fp0}, 1)) == []  # seed 1 waits for first_person
+    views[fp0] = RunView(60_000, 60_000)
+    assert ids(next_runs(study, views, True, (), 1)) == [f"{P}-mvd-s1"]
+    # one of them reached it: no extension, seed 1 goes on
+    views = {r: RunView(30_000, 30_000) for r in seed0}
+    assert ids(next_runs(study, views, False, (), 1)) == [f"{P}-mvd-s1"]
+    assert {s for e, s in plan(study, views, False) if e.extension} == {"skipped"}
+
+
+def test_own_success_reads_the_budget_evaluation_of_the_own_cameras() -> None:
+    def row(step: int, cams: str, success: float, fail: str = "") -> dict[str, str]:
+        return {"env_step": str(step), "camera_set": cams, "success_rate": str(success),
+                "fail_schedule": fail}  # fmt: skip
+
+    rows = [
+        row(27_500, "all", 0.6), row(30_000, "all", 0.2), row(30_000, "all", 0.4),
+        row(30_000, "first_person", 0.9), row(30_000, "all", 1.0, "first_person@5"),
+        row(35_000, "all", 1.0),  # past the budget's evaluation (an extended run)
+    ]  # fmt: skip
+    kw = {"up_to": 30_000, "eval_every": 2500}
+    assert own_success(rows, "all", **kw) == pytest.approx(0.3)
+    assert own_success(rows, "all", measure="best", **kw) == 0.6
+    assert own_success(rows, "first_person", **kw) == 0.9
+    assert own_success(rows, "third_person_side", **kw) is None
+
+
+def test_resume_is_refused_across_a_code_version_change_unless_restarted() -> None:
+    def act(**kw: object) -> str:
+        base: dict[str, object] = {"started": True, "trained_under": "a", "current": "a",
+                                   "restart": False}  # fmt: skip
+        return resume_action(**{**base, **kw})  # type: ignore[arg-type]
+
+    assert act() == "resume"
+    assert act(current="b") == "refuse"
+    assert act(current="b", restart=True) == "restart"
+    assert act(started=False, current="b") == "start"
+
+
+def _smoke_study(tmp_path: Path, steps: int = 600) -> Study:
+    path = tmp_path / "smoke-study.toml"
+    path.write_text(SMOKE_STUDY.format(steps=steps))
+    return load_study(path)
+
+
+def _fake_started_run(state_dir: Path, study: Study, version: str) -> str:
+    rid = study.run_ids()[0]
+    folder = state_dir / "runs" / rid
+    (folder / "checkpoints").mkdir(parents=True)
+    (folder / "checkpoints" / "learner-0000000010.pt").write_bytes(b"")
+    (folder / "progress.csv").write_text("time,env_steps\n1,120\n")
+    state = new_state(study, None)
+    state.runs[rid].code_version = version
+    state.runs[rid].steps = 120
+    state.save(state_dir)
+    return rid
+
+
+def test_a_code_change_refuses_the_slice_and_restart_starts_the_run_over(tmp_path: Path) -> None:
+    study = _smoke_study(tmp_path)
+    state_dir = tmp_path / "state"
+    rid = _fake_started_run(state_dir, study, version="old000000000")
+    out = subprocess.run(
+        [str(EXE), "study", "run", str(study.path), "--for", "30s", "--state-dir", str(state_dir),
+         "--results-dir", str(tmp_path / "results")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stdout + out.stderr
+    assert f"refusing to resume {rid} (trained under old000000000)" in out.stderr
+    assert "--restart" in out.stderr and not (state_dir / "logs").exists()  # nothing started
+
+    def runner(restart: tuple[str, ...] = ()) -> SliceRunner:
+        return SliceRunner(
+            study,
+            state_dir=state_dir,
+            results_dir=tmp_path / "results",
+            for_s=30,
+            restart=restart,
+            code_version=lambda: "new000000000",
+        )
+
+    with pytest.raises(ConfigError, match="refusing to resume"):
+        runner().prepare()
+    with pytest.raises(ConfigError, match="--restart='nope' is invalid: allowed one of"):
+        runner(restart=("nope",)).prepare()
+    state = runner(restart=(rid,)).prepare()
+    rec = state.runs[rid]
+    assert (rec.steps, rec.code_version, rec.slices) == (0, None, [])
+    assert rec.restarts[0]["steps"] == 120 and rec.restarts[0]["code_version"] == "old000000000"
+    assert not (state_dir / "runs" / rid).exists()
+    assert (Path(rec.restarts[0]["moved_to"]) / "checkpoints" / "learner-0000000010.pt").exists()
+
+
+def test_one_slice_at_a_time_per_state_directory(tmp_path: Path) -> None:
+    study = _smoke_study(tmp_path)
+    runner = SliceRunner(study, state_dir=tmp_path / "state", results_dir=tmp_path / "r",
+                         for_s=5, code_version=lambda: "v")  # fmt: skip
+    with state_lock(tmp_path / "state"), pytest.raises(StudyBusyError, match="holds"):
+        runner.run()
+
+
+def test_a_lost_state_keeps_finished_runs_and_restarts_unfinished_ones(tmp_path: Path) -> None:
+    study = load_study(PANDA)
+    snap = new_state(study, None)
+    mvd0, fp0 = study.run_ids()[:2]
+    snap.runs[mvd0] = RunRecord(mvd0, "mvd", 0, steps=30_000, finished_at=30_000, code_version="a",
+                                slices=[{"start": "2026-01-01T00:00:00+00:00",
+                                         "end": "2026-01-01T09:00:00+00:00"}])  # fmt: skip
+    snap.runs[fp0] = RunRecord(fp0, "single:first_person", 0, steps=12_000, code_version="a",
+                               slices=[{"start": "2026-01-02T00:00:00+00:00",
+                                        "end": "2026-01-02T04:00:00+00:00"}])  # fmt: skip
+    snap.slices = [{"start": "2026-01-01T00:00:00+00:00", "end": "2026-01-02T04:00:00+00:00"}]
+    snap.save(tmp_path)
+    assert new_state(study, StudyState(study.name, "x")).events == []  # a report before any run
+    state = new_state(study, load_state(tmp_path))
+    assert state.runs[mvd0].finished_at == 30_000 and state.runs[mvd0].wall_s == 9 * 3600
+    fp = state.runs[fp0]
+    assert (fp.steps, fp.code_version, fp.slices) == (0, None, [])
+    assert fp.lost[0]["steps"] == 12_000 and fp.lost[0]["wall_s"] == 4 * 3600
+    assert "state directory missing" in state.events[-1]["what"]
+    assert f"{fp0} (12,000 steps)" in state.events[-1]["what"]
+    assert ids(next_runs(study, state.views(), None, (), 1)) == [fp0]
+
+
+EXTENDED_STUDY = (
+    SMOKE_STUDY.replace('"mvd", "vib"', '"mvd", "single:cam_a", "vib"')
+    + """
+[extend]
+methods = ["mvd", "single:cam_a"]
+seed = 0
+below = 0.5
+steps = 900
+"""
+)
+
+
+@pytest.mark.parametrize(("mvd", "cam_a", "extend"), [(0.2, 0.0, True), (0.5, 0.0, False)])
+def test_the_slice_decides_the_extension_from_the_runs_evaluations(
+    tmp_path: Path, mvd: float, cam_a: float, extend: bool
+) -> None:
+    path = tmp_path / "ext.toml"
+    path.write_text(EXTENDED_STUDY.format(steps=600))
+    study = load_study(path)
+    state_dir = tmp_path / "state"
+    state = new_state(study, None)
+    for method, cams, success in (("mvd", "all", mvd), ("single:cam_a", "cam_a", cam_a)):
+        rid = study.run_id(method, 0)
+        state.runs[rid].finished_at = state.runs[rid].steps = 600
+        log = CsvLog(state_dir / "runs" / rid / "eval.csv", EVAL_COLUMNS)
+        for step, value in ((400, 0.9), (600, success)):  # the last evaluation counts
+            log.append({"env_step": step, "camera_set": cams, "success_rate": value})
+    state.save(state_dir)
+    # 10 s < min_run_s + stop_margin_s: the slice decides but starts nothing
+    out = subprocess.run(
+        [str(EXE), "study", "run", str(path), "--for", "10s", "--state-dir", str(state_dir),
+         "--results-dir", str(tmp_path / "results")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    verdict = "extend to 900 steps" if extend else "no extension"
+    assert f"smoke-mvd-s0 {mvd:.2f}, smoke-single-cam_a-s0 {cam_a:.2f}: {verdict}" in out.stdout
+    ended = "no time left for the next run" if extend else "nothing left to run"
+    assert f"slice ended ({ended})" in out.stdout
+    saved = load_state(state_dir)
+    assert saved is not None and saved.extension is not None
+    assert saved.extension["extend"] is extend
+    assert saved.runs["smoke-mvd-s0"].target == (900 if extend else 600)
+    assert saved.runs["smoke-mvd-s0"].status == ("pending" if extend else "done")
+    assert not (state_dir / "logs").exists()
+
+
+FAKE_UP = """#!{python}
+# Stands in for `python -m deploy.cli up ...`: the run reaches its budget at once.
+import sys
+from pathlib import Path
+
+args = sys.argv[1:]
+opt = lambda name: args[args.index(name) + 1]
+run, runs, steps = opt("--run"), Path(opt("--runs-dir")), int(opt("--steps"))
+cams = opt("--cameras") if "--cameras" in args else "all"
+folder = runs / run
+(folder / "checkpoints").mkdir(parents=True, exist_ok=True)
+(folder / "checkpoints" / f"learner-{{steps:010d}}.pt").write_bytes(b"")
+for name, header, row in (
+    ("progress.csv", "time,env_steps", f"0,{{steps}}"),
+    ("eval.csv", "{eval_header}", f"0,{{steps}},1,{{cams}},2,0,0,0.0,0,,0,x"),
+):
+    path = folder / name
+    new = not path.exists()
+    with path.open("a") as f:
+        f.write((header + "\\n" if new else "") + row + "\\n")
+with (runs.parent / "calls.txt").open("a") as f:
+    f.write(f"{{run}} {{steps}}\\n")
+"""
+
+
+def test_a_slice_walks_the_schedule_in_order_with_a_stand_in_for_up(tmp_path: Path) -> None:
+    """Held vib skipped, the extension decided from eval.csv and run before seed 1 (every run
+    here reaches its budget at once: nothing is trained)."""
+    fake = tmp_path / "fake-python"
+    fake.write_text(FAKE_UP.format(python=sys.executable, eval_header=",".join(EVAL_COLUMNS)))
+    fake.chmod(0o755)
+    path = tmp_path / "ext.toml"
+    text = EXTENDED_STUDY.format(steps=600).replace("seeds = [0]", "seeds = [0, 1]")
+    path.write_text(text.replace("stop_margin_s = 6", "stop_margin_s = 1").replace(
+        "min_run_s = 5", "min_run_s = 0"))  # fmt: skip
+    study = load_study(path)
+    out = io.StringIO()
+    runner = SliceRunner(study, state_dir=tmp_path / "state", results_dir=tmp_path / "results",
+                         for_s=60, python=str(fake), console=Console(file=out))  # fmt: skip
+    assert runner.run() == 0
+    calls = (tmp_path / "state" / "calls.txt").read_text().splitlines()
+    assert calls == [
+        "smoke-mvd-s0 600", "smoke-single-cam_a-s0 600",  # seed 0 (vib held)
+        "smoke-mvd-s0 900", "smoke-single-cam_a-s0 900",  # neither reached 0.5: extended
+        "smoke-mvd-s1 600", "smoke-single-cam_a-s1 600",  # then seed 1
+    ]  # fmt: skip
+    state = load_state(tmp_path / "state")
+    assert state is not None and state.extension is not None and state.extension["extend"]
+    assert {r: x.status for r, x in state.runs.items()} == {
+        "smoke-mvd-s0": "done", "smoke-single-cam_a-s0": "done", "smoke-vib-s0": "held",
+        "smoke-mvd-s1": "done", "smoke-single-cam_a-s1": "done", "smoke-vib-s1": "held",
+    }  # fmt: skip
+    mvd0 = state.runs["smoke-mvd-s0"]
+    assert [(s["action"], s["target"], s["outcome"]) for s in mvd0.slices] == [
+        ("start", 600, "done"), ("resume", 900, "done")
+    ]  # fmt: skip
+    assert (mvd0.finished_at, mvd0.target, state.runs["smoke-mvd-s1"].target) == (900, 900, 600)
+    assert state.slices[-1]["ended_by"] == "nothing left to run"
+    assert "extension rule: smoke-mvd-s0 0.00, smoke-single-cam_a-s0 0.00: extend" in out.getvalue()
+
+
+# -- the report -------------------------------------------------------------------------------
+
+
+def _fake_run(study: Study, state_dir: Path, seed: int, last: int) -> str:
+    e = Entry(study.run_id("mvd", seed), "mvd", seed, study.steps)
+    folder = state_dir / "runs" / e.run_id
+    folder.mkdir(parents=True)
+    save_config(run_config(study, e, runs_dir=state_dir / "runs"), folder / "config.json")
+    log = CsvLog(folder / "eval.csv", EVAL_COLUMNS)
+    for step in range(0, last + 1, 200):
+        for cams in ("all", "cam_a", "cam_b"):
+            log.append({"env_step": step, "camera_set": cams, "episodes": 2,
+                        "success_rate": step / 1000 + seed / 10, "mean_return": 0.0})  # fmt: skip
+    (folder / "progress.csv").write_text(
+        "time,env_steps\n" + "".join(f"{k},{k}\n" for k in range(3000)), encoding="utf-8"
+    )
+    return e.run_id
+
+
+def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> None:
+    study = dataclasses.replace(_smoke_study(tmp_path), seeds=(0, 1))
+    state_dir, results = tmp_path / "state", tmp_path / "results"
+    r0, r1 = _fake_run(study, state_dir, 0, 600), _fake_run(study, state_dir, 1, 400)
+    state = new_state(study, None)
+    state.runs[r0].slices = [{"start": "2026-01-01T00:00:00+00:00", "commit": "abc1234567890",
+                              "dirty": True, "code_version": "v1",
+                              "end": "2026-01-01T00:10:00+00:00"}]  # fmt: skip
+    state.save(state_dir)
+    report = write_report(study, state_dir=state_dir, results_dir=results)
+    (row,) = report.rows
+    assert (row.label, row.seeds, row.step) == ("mvd", (0, 1), 400)
+    assert row.values["all"] == pytest.approx((0.45, 0.05))
+    assert set(row.values) == {"all", "cam_a", "cam_b"}
+    assert report.figure is not None and report.figure.stat().st_size > 10_000
+    text = (results / "README.md").read_text()
+    assert "| mvd | 0, 1 | 400 | 0.45 ± 0.05 | 0.45 ± 0.05 | 0.45 ± 0.05 |" in text
+    assert "abc1234567 (dirty)" in text and "v1" in text and "10 min" in text
+    assert "held: waits for a test" in text
+    for rid in (r0, r1):
+        copied = (results / "runs" / rid / "progress.csv").read_text().splitlines()
+        assert len(copied) <= 2001 and copied[-1] == "2999,2999"
+        assert (results / "runs" / rid / "eval.csv").is_file()
+    assert load_state(results) is not None  # the copy a new machine continues from
+    assert success_table(collect([results / "runs" / r0]), "smoke")[0].step == 600
+    shutil.rmtree(state_dir / "runs" / r1)  # seed 1 started over (--restart): its curves go
+    third = write_report(study, state_dir=state_dir, results_dir=results)
+    assert not (results / "runs" / r1).exists() and third.rows[0].seeds == (0,)
+    shutil.rmtree(state_dir)  # a new machine: the report is rebuilt from results/ alone
+    again = write_report(study, state_dir=state_dir, results_dir=results)
+    assert "no state directory" in again.source and again.rows == third.rows
+    assert "abc1234567 (dirty)" in (results / "README.md").read_text()
+
+
+def test_thin_csv_keeps_short_files_whole(tmp_path: Path) -> None:
+    src, dest = tmp_path / "a.csv", tmp_path / "b.csv"
+    src.write_text("h\n1\n2\n3\n")
+    assert not thin_csv(src, dest, max_rows=3) and dest.read_text() == src.read_text()
+    assert thin_csv(src, dest, max_rows=2) and dest.read_text().splitlines() == ["h", "1", "3"]
+
+
+# -- a real study on the smoke task -----------------------------------------------------------
+
+
+def _kill_leftovers(config: Path) -> list[int]:
+    left = run_processes(config)
+    for pid in left:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(pid, signal.SIGKILL)
+    return left
+
+
+def _slice(
+    study: Study, tmp_path: Path, for_: str, timeout: float
+) -> subprocess.CompletedProcess[str]:
+    cmd = [str(EXE), "study", "run", str(study.path), "--for", for_, "--state-dir",
+           str(tmp_path / "state"), "--results-dir", str(tmp_path / "results")]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.timeout(300)
+def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path) -> None:
+    study = _smoke_study(tmp_path, steps=600)
+    rid = study.run_ids()[0]
+    run = tmp_path / "state" / "runs" / rid
+    try:
+        t0 = time.monotonic()
+        first = _slice(study, tmp_path, "20s", timeout=90)
+        took = time.monotonic() - t0
+        assert first.returncode == 0, first.stdout + first.stderr
+        assert took < 20 + 20, f"the slice overran: {took:.0f} s"
+        assert (
+            f"start {rid} at 0 -> 600" in first.stdout and "slice ended (deadline)" in first.stdout
+        )
+        assert not run_processes(run / "config.json")  # every role stopped
+        state = json.loads((tmp_path / "state" / "study.json").read_text())
+        rec = state["runs"][rid]
+        assert rec["status"] in ("stopped", "pending") and rec["slices"][0]["outcome"] == "stopped"
+        assert state["runs"][study.run_ids()[1]]["status"] == "held"
+        assert any((run / "checkpoints").glob("learner-*.pt"))
+        steps_after_first = read_steps(run)
+
+        second = _slice(study, tmp_path, "170s", timeout=240)
+        assert second.returncode == 0, second.stdout + second.stderr
+        assert f"resume {rid} at {steps_after_first:,} -> 600" in second.stdout
+        assert "slice ended (nothing left to run)" in second.stdout
+        assert "resumed from" in (run / "logs" / "learner.log").read_text()
+        state = json.loads((tmp_path / "state" / "study.json").read_text())
+        rec = state["runs"][rid]
+        assert (rec["status"], rec["finished_at"], rec["steps"]) == ("done", 600, 600)
+        assert [s["outcome"] for s in rec["slices"]] == ["stopped", "done"]
+        assert [s["action"] for s in rec["slices"]] == ["start", "resume"]
+        for s in [*rec["slices"], *state["slices"]]:
+            assert len(s["commit"]) == 40 and isinstance(s["dirty"], bool)
+            assert len(s["code_version"]) == 12
+        assert len(state["slices"]) == 2 and all("end" in s for s in state["slices"])
+        steps = [
+            int(float(r["env_steps"])) for r in CsvLog(run / "progress.csv", ["env_steps"]).read()
+        ]
+        assert steps == sorted(steps) and steps[-1] == 600  # resumed, not started over
+
+        report = subprocess.run(
+            [str(EXE), "study", "report", str(study.path), "--state-dir", str(tmp_path / "state"),
+             "--results-dir", str(tmp_path / "results")],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert report.returncode == 0, report.stdout + report.stderr
+        results = tmp_path / "results"
+        assert (results / "success.png").stat().st_size > 10_000
+        text = (results / "README.md").read_text()
+        assert "| mvd | 0 | 600 |" in text and f"| {rid} | done | 600 (600) |" in text
+        assert (results / "runs" / rid / "eval.csv").is_file()
+    finally:
+        assert not _kill_leftovers(run / "config.json")
