@@ -35,6 +35,8 @@ from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
 
 STOP_TIMEOUT_S = 10.0
+LEARNER_STOP_TIMEOUT_S = 180.0
+"""The learner's final checkpoint carries the replay (tens of seconds for a large one)."""
 FINAL_EVAL_TIMEOUT_S = 300.0
 LEARNER_START_TIMEOUT_S = 120.0
 MAX_BACKOFF_S = 30.0
@@ -266,14 +268,16 @@ class Supervisor:
                 c.start()
 
     def stop(self) -> None:
-        """SIGTERM every child, SIGKILL what is left after STOP_TIMEOUT_S."""
+        """SIGTERM every child, SIGKILL what is left after STOP_TIMEOUT_S (the learner, which
+        writes its final checkpoint: LEARNER_STOP_TIMEOUT_S)."""
         for c in self.children:
             c.signal(signal.SIGTERM)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for c in self.children:
+        start = time.monotonic()
+        for c in sorted(self.children, key=lambda c: c.role == "learner"):
             if c.popen is not None:
+                limit = LEARNER_STOP_TIMEOUT_S if c.role == "learner" else STOP_TIMEOUT_S
                 try:
-                    c.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
+                    c.popen.wait(timeout=max(0.1, start + limit - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     c.signal(signal.SIGKILL)
                     c.popen.wait(timeout=5)
