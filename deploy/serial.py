@@ -18,7 +18,6 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from actors.actor import Actor
 from actors.evaluator import Evaluator, eval_row
-from learner.checkpoint import save_checkpoint
 from learner.core import Learner
 from mvd.config import RunConfig, eval_camera_sets, save_config, train_cameras
 from mvd.runlog import EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
@@ -126,12 +125,7 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
     broadcast_weights()
     progress_log.append(learner.progress_row(learner.progress_message({}, done=True)))
     run_evaluations(done=True)
-    save_checkpoint(
-        path / "checkpoints",
-        learner.counters.updates,
-        {**learner.state_dict(), "config": cfg.to_dict()},
-        cfg.learner.keep_checkpoints,
-    )
+    learner.save_checkpoint(path / "checkpoints")  # with the replay when learner.save_replay
     scalars.close()
     bus.close()
     for actor in actors:

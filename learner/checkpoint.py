@@ -1,20 +1,63 @@
 """Learner checkpoints: atomic (temporary file, fsync, rename), the last K kept.
 
 A checkpoint is one `torch.save` of the learner's state dict (tensors, plain numbers, dicts) plus
-the resolved config. Loading uses `weights_only=True`: a checkpoint file is data, never code.
+the resolved config, `learner-<updates>.pt`. Loading uses `weights_only=True`: a checkpoint file
+is data, never code. With a replay (`learner.save_replay`), the replay buffer's state goes into
+a sibling file, written and renamed into place *before* the .pt, which names it with its size and
+SHA-256; so a .pt is only ever visible with its replay complete, and reading a .pt alone stays
+cheap (a policy server never touches the replay). The replay's name carries the start of its
+hash, `learner-<updates>.<sha256[:16]>.replay`: a checkpoint re-written at the same update count
+never overwrites a replay that the older .pt still names.
+
+Replay file, format 1 (no pickle anywhere; every number little-endian):
+
+    MAGIC                                    8 bytes, b"MVDRPLY1"
+    blocks                                   zstd frames (content size + checksum), back to back
+    index                                    UTF-8 JSON, below
+    len(index)                               uint64
+    MAGIC                                    8 bytes
+
+    index = {"format": 1, "arrays": [{"name": "frames_0", "dtype": "|u1",
+              "shape": [F, 3, H, W], "blocks": [[offset, nbytes, rows], ...]}, ...]}
+
+Each array of `ReplayBuffer.state_dict()` is cut along its first axis into blocks of at most
+`BLOCK_BYTES` raw bytes (about 400 frames of one 84x84 camera) compressed independently at zstd
+level `LEVEL` on a few threads; loading decodes the blocks on threads too, straight into the
+replay's frame pool. Dtypes are restricted to bool, integers, floats and fixed-width unicode, so
+an array is always `np.frombuffer` of its bytes. Since blocks are independent, zstd can only
+match content within one block (a few MB): repeated episodes far apart do not compress better.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 import os
+import struct
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, TypeVar
 
+import numpy as np
 import torch
+import zstandard
 
 PREFIX = "learner-"
 SUFFIX = ".pt"
+REPLAY_SUFFIX = ".replay"
+MAGIC = b"MVDRPLY1"
+FORMAT = 1
+LEVEL = 1
+"""zstd level: 1 and 3 give nearly the same size on rendered frames, 1 is faster (BENCHMARKS.md)."""
+BLOCK_BYTES = 8 << 20
+_DTYPE_KINDS = "biufU"
+_TRAILER = struct.Struct("<Q8s")
+_T = TypeVar("_T")
+_R = TypeVar("_R")
 
 
 class CheckpointError(RuntimeError):
@@ -30,9 +73,42 @@ def list_checkpoints(folder: Path) -> list[Path]:
     return sorted(folder.glob(f"{PREFIX}*{SUFFIX}"))
 
 
-def save_checkpoint(folder: Path, updates: int, state: dict[str, Any], keep: int) -> Path:
+def replay_threads() -> int:
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def save_checkpoint(
+    folder: Path,
+    updates: int,
+    state: dict[str, Any],
+    keep: int,
+    *,
+    replay: Mapping[str, np.ndarray] | None = None,
+    level: int = LEVEL,
+    threads: int | None = None,
+) -> Path:
+    """Write `state` (and `replay`, the arrays of `ReplayBuffer.state_dict()`, if given) as the
+    checkpoint at `updates`; then keep only the newest `keep` checkpoints and their replays.
+
+    The replay arrays are read while this runs: they may be views of a live buffer that nothing
+    writes to meanwhile (the learner's loop is single-threaded)."""
     folder.mkdir(parents=True, exist_ok=True)
     path = checkpoint_path(folder, updates)
+    state = {k: v for k, v in state.items() if k != "replay"}
+    if replay is not None:
+        tmp = path.with_suffix(REPLAY_SUFFIX + ".tmp")
+        try:
+            with tmp.open("wb") as f:
+                size, digest = write_replay(f, replay, level=level, threads=threads)
+                f.flush()
+                os.fsync(f.fileno())
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # GBs of a partial file, on a disk that may be full
+            raise
+        name = f"{path.stem}.{digest[:16]}{REPLAY_SUFFIX}"
+        os.replace(tmp, folder / name)
+        _fsync_dir(folder)  # the replay's name is durable before the .pt that names it
+        state["replay"] = {"format": FORMAT, "file": name, "bytes": size, "sha256": digest}
     buf = io.BytesIO()
     torch.save(state, buf)
     tmp = path.with_suffix(".tmp")
@@ -41,17 +117,37 @@ def save_checkpoint(folder: Path, updates: int, state: dict[str, Any], keep: int
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    _fsync_dir(folder)
+    _prune(folder, keep, path, state.get("replay", {}).get("file"))
+    return path
+
+
+def _fsync_dir(folder: Path) -> None:
     dir_fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def _prune(folder: Path, keep: int, newest: Path, newest_replay: str | None) -> None:
+    """Remove all but the newest `keep` checkpoints (the .pt first, so that no .pt is left
+    naming a missing replay), then every replay no kept .pt can name: those of removed
+    checkpoints, those a crash left without their .pt, and the ones the newest .pt replaced.
+    Also stale temporary files of interrupted saves."""
     for old in list_checkpoints(folder)[:-keep]:
         old.unlink(missing_ok=True)
-    return path
+    kept = {p.stem for p in list_checkpoints(folder)}
+    for r in folder.glob(f"{PREFIX}*{REPLAY_SUFFIX}"):
+        stem = r.name.split(".", 1)[0]
+        if stem not in kept or (stem == newest.stem and r.name != newest_replay):
+            r.unlink(missing_ok=True)
+    for t in folder.glob(f"{PREFIX}*.tmp"):
+        t.unlink(missing_ok=True)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
+    """The .pt alone (cheap: its replay, if any, is not read)."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for truncated/corrupt zip archives
@@ -61,11 +157,226 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return state
 
 
-def load_latest(folder: Path, log: Any = print) -> tuple[Path, dict[str, Any]] | None:
-    """The newest readable checkpoint; a corrupt one is reported and the previous one used."""
+def load_latest(
+    folder: Path, log: Any = print, *, replay: bool = False
+) -> tuple[Path, dict[str, Any]] | None:
+    """The newest readable checkpoint; a corrupt one is reported and the previous one used.
+
+    replay=True: a checkpoint that names a replay also needs that file intact (size and SHA-256,
+    one read of the file); one whose replay is missing or corrupt is passed over the same way.
+    """
     for path in reversed(list_checkpoints(folder)):
         try:
-            return path, load_checkpoint(path)
+            state = load_checkpoint(path)
+            if replay:
+                verify_replay(path, state)
+            return path, state
         except CheckpointError as e:
             log(f"{e}; falling back to the previous checkpoint")
     return None
+
+
+# -- the replay file ---------------------------------------------------------------------------
+
+
+def replay_file(path: Path, state: Mapping[str, Any]) -> Path | None:
+    """The replay file a checkpoint names (None: it carries none)."""
+    entry = state.get("replay")
+    if entry is None:
+        return None
+    if not isinstance(entry, Mapping) or not isinstance(entry.get("file"), str):
+        raise CheckpointError(f"checkpoint {path} names its replay in a way this code can't read")
+    name = entry["file"]
+    if Path(name).name != name or not name.startswith(path.stem + "."):
+        raise CheckpointError(f"checkpoint {path} names a replay {name!r} that is not its own")
+    return path.parent / name
+
+
+def verify_replay(path: Path, state: Mapping[str, Any]) -> None:
+    """CheckpointError unless the replay the checkpoint at `path` names (if any) exists with the
+    size and SHA-256 recorded in it."""
+    file = replay_file(path, state)
+    if file is None:
+        return
+    entry = state["replay"]
+    if entry.get("format") != FORMAT:
+        raise CheckpointError(f"replay {file} has format {entry.get('format')}, not {FORMAT}")
+    try:
+        size = file.stat().st_size
+    except OSError as e:
+        raise CheckpointError(f"replay {file} of checkpoint {path} is missing ({e})") from e
+    if size != entry.get("bytes"):
+        raise CheckpointError(f"replay {file} has {size} bytes: expected {entry.get('bytes')}")
+    h = hashlib.sha256()
+    with file.open("rb") as f:
+        while chunk := f.read(8 << 20):
+            h.update(chunk)
+    if h.hexdigest() != entry.get("sha256"):
+        raise CheckpointError(f"replay {file} is corrupt (SHA-256 differs from its checkpoint's)")
+
+
+def read_replay(
+    path: Path, state: Mapping[str, Any], *, threads: int | None = None
+) -> dict[str, np.ndarray | Iterator[np.ndarray]] | None:
+    """The replay arrays of the checkpoint at `path` (None: it carries none), for
+    `ReplayBuffer.load_state_dict`. Arrays of one block are decoded here; larger ones (frames)
+    come as iterators of row blocks, decoded on threads as they are consumed. Call
+    `verify_replay` first (or `load_latest(replay=True)`): this checks structure and zstd
+    checksums, not the file's hash."""
+    file = replay_file(path, state)
+    return None if file is None else read_arrays(file, threads=threads)
+
+
+def write_replay(
+    f: BinaryIO,
+    arrays: Mapping[str, np.ndarray],
+    *,
+    level: int = LEVEL,
+    threads: int | None = None,
+) -> tuple[int, str]:
+    """Write `arrays` to the open binary file `f` in the replay format; (bytes, SHA-256 hex)."""
+    h = hashlib.sha256()
+    size = 0
+
+    def put(b: bytes | memoryview) -> None:
+        nonlocal size
+        f.write(b)
+        h.update(b)
+        size += len(b)
+
+    entries: list[dict[str, Any]] = []
+    jobs: list[tuple[dict[str, Any], np.ndarray]] = []
+    for name, a in arrays.items():
+        a = np.ascontiguousarray(a)
+        if a.ndim < 1 or a.dtype.kind not in _DTYPE_KINDS:
+            raise ValueError(f"replay array {name}: {a.dtype} {a.shape} cannot be stored")
+        entry: dict[str, Any] = {
+            "name": name,
+            "dtype": a.dtype.str,
+            "shape": list(a.shape),
+            "blocks": [],
+        }
+        entries.append(entry)
+        if a.nbytes:
+            step = max(1, BLOCK_BYTES // (a.nbytes // len(a)))
+            jobs += [(entry, a[i : i + step]) for i in range(0, len(a), step)]
+
+    local = threading.local()
+
+    def compress(job: tuple[dict[str, Any], np.ndarray]) -> tuple[dict[str, Any], int, bytes]:
+        if not hasattr(local, "cctx"):  # a ZstdCompressor is not thread-safe: one per thread
+            local.cctx = zstandard.ZstdCompressor(level=level, write_checksum=True)
+        entry, rows = job
+        return entry, len(rows), local.cctx.compress(rows)
+
+    put(MAGIC)
+    for entry, n_rows, blob in _ordered_map(compress, jobs, threads or replay_threads()):
+        entry["blocks"].append([size, len(blob), n_rows])
+        put(blob)
+    index = json.dumps({"format": FORMAT, "arrays": entries}).encode()
+    put(index)
+    put(_TRAILER.pack(len(index), MAGIC))
+    return size, h.hexdigest()
+
+
+def read_arrays(
+    file: Path, *, threads: int | None = None
+) -> dict[str, np.ndarray | Iterator[np.ndarray]]:
+    """Read a replay file (see `read_replay`); CheckpointError naming it if it is malformed."""
+    try:
+        with file.open("rb") as f:
+            entries = _read_index(f, file.stat().st_size)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"replay {file} is unreadable ({type(e).__name__}: {e})") from e
+    out: dict[str, np.ndarray | Iterator[np.ndarray]] = {}
+    for name, dtype, shape, blocks in entries:
+        if not blocks:
+            out[name] = np.zeros(shape, dtype)
+        elif len(blocks) == 1:
+            (out[name],) = _blocks(file, dtype, shape, blocks, 1)
+        else:
+            out[name] = _blocks(file, dtype, shape, blocks, threads or replay_threads())
+    return out
+
+
+Entry = tuple[str, np.dtype[Any], tuple[int, ...], list[tuple[int, int, int]]]
+
+
+def _read_index(f: BinaryIO, size: int) -> list[Entry]:
+    if size < len(MAGIC) + _TRAILER.size or f.read(len(MAGIC)) != MAGIC:
+        raise ValueError("not a replay file (no magic number at its start)")
+    f.seek(size - _TRAILER.size)
+    n_index, magic = _TRAILER.unpack(f.read(_TRAILER.size))
+    data_end = size - _TRAILER.size - n_index
+    if magic != MAGIC or data_end < len(MAGIC):
+        raise ValueError("truncated (no index at its end)")
+    f.seek(data_end)
+    index = json.loads(f.read(n_index))
+    if index.get("format") != FORMAT:
+        raise ValueError(f"format {index.get('format')!r}, expected {FORMAT}")
+    entries: list[Entry] = []
+    for e in index["arrays"]:
+        dtype = np.dtype(str(e["dtype"]))
+        shape = tuple(int(v) for v in e["shape"])
+        if dtype.kind not in _DTYPE_KINDS or not shape or min(shape) < 0:
+            raise ValueError(f"array {e['name']!r} is {dtype} {shape}")
+        blocks = [(int(o), int(n), int(r)) for o, n, r in e["blocks"]]
+        for o, n, r in blocks:
+            if o < len(MAGIC) or n < 0 or o + n > data_end or r < 1:
+                raise ValueError(f"array {e['name']!r} has a block outside the data")
+        rows = sum(r for _, _, r in blocks)
+        if rows != (shape[0] if blocks else 0) or (not blocks and np.prod(shape) > 0):
+            raise ValueError(f"array {e['name']!r}: blocks hold {rows} rows of {shape}")
+        entries.append((str(e["name"]), dtype, shape, blocks))
+    return entries
+
+
+def _blocks(
+    file: Path,
+    dtype: np.dtype[Any],
+    shape: tuple[int, ...],
+    blocks: list[tuple[int, int, int]],
+    threads: int,
+) -> Iterator[np.ndarray]:
+    """An array's row blocks, decoded in order (on `threads` threads, a few blocks ahead)."""
+    row_bytes = dtype.itemsize * int(np.prod(shape[1:]))
+    local = threading.local()
+
+    def decode(job: tuple[bytes, int]) -> np.ndarray:
+        blob, rows = job
+        if not hasattr(local, "dctx"):
+            local.dctx = zstandard.ZstdDecompressor()
+        try:
+            raw = local.dctx.decompress(blob, max_output_size=rows * row_bytes)
+        except zstandard.ZstdError as e:
+            raise CheckpointError(f"replay {file} has a corrupt block ({e})") from e
+        if len(raw) != rows * row_bytes:
+            raise CheckpointError(f"replay {file} has a block of {len(raw)} bytes")
+        return np.frombuffer(raw, dtype).reshape(rows, *shape[1:])
+
+    def read() -> Iterator[tuple[bytes, int]]:
+        with file.open("rb") as f:
+            for offset, n, rows in blocks:
+                f.seek(offset)
+                blob = f.read(n)
+                if len(blob) != n:
+                    raise CheckpointError(f"replay {file} is truncated")
+                yield blob, rows
+
+    return _ordered_map(decode, read(), threads)
+
+
+def _ordered_map(fn: Callable[[_T], _R], items: Iterable[_T], threads: int) -> Iterator[_R]:
+    """fn over items on a thread pool (zstd releases the GIL), results in order, at most
+    2 * threads in flight so that memory stays bounded whatever the consumer's pace."""
+    if threads <= 1:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(threads, thread_name_prefix="replay-zstd") as pool:
+        pending: deque[Future[_R]] = deque()
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= 2 * threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()

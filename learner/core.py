@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from learner.checkpoint import load_latest, read_replay, save_checkpoint
 from learner.rate_limiter import RateLimiter
 from mvd.agents import make_agent
 from mvd.config import RunConfig, decisions_per_episode
@@ -255,6 +258,7 @@ class Learner:
 
     # -- checkpoints -------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
+        """Everything but the replay (which `save_checkpoint` writes beside it)."""
         c = self.counters
         state: dict[str, Any] = {
             "agent": self.agent.state_dict(),
@@ -269,6 +273,10 @@ class Learner:
             },
             "limiter": self.limiter.state_dict(),
             "sample_rng": self.sample_rng.bit_generator.state,
+            # per-actor sequence numbers: chunks lost while the learner is down count as gaps
+            "last_seq": dict(self.last_seq),
+            "acting_version": self.acting_version,
+            "lags": list(self.lags),
         }
         return state
 
@@ -278,3 +286,32 @@ class Learner:
             setattr(self.counters, k, int(v))
         self.limiter.load_state_dict(state["limiter"])
         self.sample_rng.bit_generator.state = state["sample_rng"]
+        # older checkpoints lack these
+        self.last_seq = {str(k): int(v) for k, v in state.get("last_seq", {}).items()}
+        self.acting_version = int(state.get("acting_version", 0))
+        self.lags = deque((int(v) for v in state.get("lags", [])), maxlen=self.lags.maxlen)
+
+    def save_checkpoint(self, folder: Path) -> Path:
+        """Write a checkpoint of this learner (and its replay when `learner.save_replay`) into
+        `folder`, keeping the newest `learner.keep_checkpoints`. Nothing may ingest meanwhile."""
+        state = {**self.state_dict(), "config": self.cfg.to_dict()}
+        replay = self.replay.state_dict(copy=False) if self.cfg.learner.save_replay else None
+        return save_checkpoint(
+            folder, self.counters.updates, state, self.cfg.learner.keep_checkpoints, replay=replay
+        )
+
+    def resume(self, folder: Path, log: Callable[[str], object] = print) -> Path | None:
+        """Restore the newest checkpoint in `folder` whose .pt and replay are intact, passing
+        over corrupt ones with a message (`log`); None, and nothing changed, when there is none.
+        A checkpoint without a replay (save_replay off) resumes with an empty replay."""
+        found = load_latest(folder, log, replay=True)
+        if found is None:
+            return None
+        path, state = found
+        replay = read_replay(path, state)
+        if replay is None:
+            log(f"checkpoint {path} carries no replay: resuming with an empty one")
+        else:
+            self.replay.load_state_dict(replay)
+        self.load_state_dict(state)
+        return path

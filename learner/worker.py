@@ -19,7 +19,6 @@ import time
 
 import torch
 
-from learner.checkpoint import load_latest, save_checkpoint
 from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
 from mvd.envs import make_from_config, obs_spec
@@ -56,11 +55,13 @@ def run_learner(
         torch.set_num_threads(cfg.agent.threads)
     learner = Learner(cfg, learner_spec(cfg))
     if resume:
-        found = load_latest(path / "checkpoints", log=log.warning)
-        if found:
-            ckpt, state = found
-            learner.load_state_dict(state)
-            log.info("resumed from %s at %d updates", ckpt, learner.counters.updates)
+        t0 = time.monotonic()
+        ckpt = learner.resume(path / "checkpoints", log=log.warning)
+        if ckpt:
+            log.info(
+                "resumed from %s at %d updates, replay %d transitions (%.1f s)",
+                ckpt, learner.counters.updates, len(learner.replay), time.monotonic() - t0,
+            )  # fmt: skip
     progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
     scalars = Scalars(path / "tb")
     run = cfg.run_id
@@ -85,10 +86,9 @@ def run_learner(
     done_since: float | None = None
 
     def checkpoint() -> None:
-        state = {**learner.state_dict(), "config": cfg.to_dict()}
-        save_checkpoint(
-            path / "checkpoints", learner.counters.updates, state, cfg.learner.keep_checkpoints
-        )
+        t0 = time.monotonic()
+        saved = learner.save_checkpoint(path / "checkpoints")
+        log.info("checkpoint %s (%.1f s)", saved, time.monotonic() - t0)
 
     try:
         while not stop.is_set():

@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -397,8 +397,15 @@ class ReplayBuffer:
                 out = {k: v.copy() for k, v in out.items()}
             return out
 
-    def load_state_dict(self, state: Mapping[str, np.ndarray]) -> None:
-        """Restore from `state_dict()` (or an np.load of `save`); ValueError if it doesn't fit."""
+    def load_state_dict(self, state: Mapping[str, np.ndarray | Iterable[np.ndarray]]) -> None:
+        """Restore from `state_dict()` (or an np.load of `save`); ValueError if it doesn't fit.
+
+        The large arrays (frames, proprio, refcount, free, frame_idx, action, reward, flags) may
+        also come as iterables of consecutive row blocks: a compressed checkpoint is decoded
+        block by block straight into the frame pool, never held twice. Should anything fail
+        once the buffer is being written (a short block stream, a decode error), the buffer is
+        left empty, never half restored.
+        """
         meta = np.asarray(state["meta"])
         cams = tuple(str(c) for c in np.asarray(state["cameras"]))
         shape = tuple(int(v) for v in np.asarray(state["image_shape"]))
@@ -415,35 +422,39 @@ class ReplayBuffer:
             )
         head, size, n_free, hi, clock, added, dropped, gaps, fevict = (int(v) for v in meta[5:])
         with self._lock:
-            for i, fr in enumerate(self._frames):
-                fr[:hi] = state[f"frames_{i}"]
-            self._proprio_FP[:hi] = state["proprio"]
-            self._refcount_F[:] = state["refcount"]
-            self._free_F[:n_free] = state["free"]
-            for name, arr in (
-                ("frame_idx", self._frame_idx_CS),
-                ("action", self._action_CA),
-                ("reward", self._reward_C),
-                ("terminated", self._terminated_C),
-                ("truncated", self._truncated_C),
-            ):
-                arr[:] = state[name]
-            names = np.asarray(state["stream_names"])
-            ints = np.asarray(state["stream_ints"])
-            hist = np.asarray(state["stream_hist"])
-            self._streams = {
-                str(n): _Stream(
-                    int(e), int(nx), int(b), bool(en), h[h >= 0].astype(np.int32), int(lu)
-                )
-                for n, (e, nx, b, en, lu), h in zip(names, ints, hist, strict=True)
-            }
-            r = [int(v) for v in np.asarray(state["rng"])]
-            self._rng.bit_generator.state = {
-                "bit_generator": "PCG64",
-                "state": {"state": r[0] << 64 | r[1], "inc": r[2] << 64 | r[3]},
-                "has_uint32": r[4],
-                "uinteger": r[5],
-            }
+            try:
+                for i, fr in enumerate(self._frames):
+                    _fill_rows(f"frames_{i}", fr[:hi], state[f"frames_{i}"])
+                _fill_rows("proprio", self._proprio_FP[:hi], state["proprio"])
+                _fill_rows("refcount", self._refcount_F, state["refcount"])
+                _fill_rows("free", self._free_F[:n_free], state["free"])
+                for name, arr in (
+                    ("frame_idx", self._frame_idx_CS),
+                    ("action", self._action_CA),
+                    ("reward", self._reward_C),
+                    ("terminated", self._terminated_C),
+                    ("truncated", self._truncated_C),
+                ):
+                    _fill_rows(name, arr, state[name])
+                names = np.asarray(state["stream_names"])
+                ints = np.asarray(state["stream_ints"])
+                hist = np.asarray(state["stream_hist"])
+                self._streams = {
+                    str(n): _Stream(
+                        int(e), int(nx), int(b), bool(en), h[h >= 0].astype(np.int32), int(lu)
+                    )
+                    for n, (e, nx, b, en, lu), h in zip(names, ints, hist, strict=True)
+                }
+                r = [int(v) for v in np.asarray(state["rng"])]
+                self._rng.bit_generator.state = {
+                    "bit_generator": "PCG64",
+                    "state": {"state": r[0] << 64 | r[1], "inc": r[2] << 64 | r[3]},
+                    "has_uint32": r[4],
+                    "uinteger": r[5],
+                }
+            except BaseException:
+                self._clear()
+                raise
             self._head, self._size, self._n_free, self._frames_high = head, size, n_free, hi
             self._clock, self.env_steps_added, self.dropped = clock, added, dropped
             self.gaps, self.frame_evictions = gaps, fevict
@@ -459,6 +470,24 @@ class ReplayBuffer:
             self.load_state_dict(z)
 
     # -- internals -----------------------------------------------------------------------------
+    def _clear(self) -> None:
+        """Empty the buffer (as constructed; the sampling generator is left as it is)."""
+        F = self.frame_capacity
+        self._refcount_F[:] = 0
+        self._free_F[:] = np.arange(F - 1, -1, -1, dtype=np.int32)
+        self._n_free, self._frames_high = F, 0
+        for arr in (
+            self._frame_idx_CS,
+            self._action_CA,
+            self._reward_C,
+            self._terminated_C,
+            self._truncated_C,
+        ):
+            arr.fill(0)
+        self._head = self._size = self._clock = 0
+        self._streams = {}
+        self.env_steps_added = self.dropped = self.gaps = self.frame_evictions = 0
+
     def _add(self, stream: str, episode_id: int, first_step: int, c: _Chunk) -> int:
         f, T = self._f, c.T
         self._clock += 1
@@ -637,6 +666,22 @@ class ReplayBuffer:
             flags[0],
             flags[1],
         )
+
+
+def _fill_rows(name: str, dst: np.ndarray, src: np.ndarray | Iterable[np.ndarray]) -> None:
+    """dst[:] = src, where src is an array of dst's shape or consecutive blocks of its rows."""
+    blocks = [src] if isinstance(src, np.ndarray) else src
+    at = 0
+    for block in blocks:
+        b = np.asarray(block)
+        if b.shape[1:] != dst.shape[1:] or at + len(b) > len(dst):
+            raise ValueError(
+                f"replay state {name}: rows {b.shape} at row {at} do not fit {dst.shape}"
+            )
+        dst[at : at + len(b)] = b
+        at += len(b)
+    if at != len(dst):
+        raise ValueError(f"replay state {name} holds {at} rows: expected {len(dst)}")
 
 
 def _check_numeric(name: str, x: np.ndarray, shape: tuple[int, ...]) -> None:
