@@ -24,7 +24,7 @@ import torch
 
 from learner.checkpoint import load_latest, read_replay, save_checkpoint
 from learner.rate_limiter import RateLimiter
-from mvd.agents import make_agent
+from mvd.agents import UpdateStats, make_agent
 from mvd.config import RunConfig, decisions_per_episode
 from mvd.replay import ReplayBuffer
 from mvd.types import ObsSpec
@@ -88,7 +88,12 @@ class Learner:
         self.counters = Counters()
         self.last_seq: dict[str, int] = {}
         self.lags: deque[int] = deque(maxlen=1000)
+        self.lags_updates: deque[int] = deque(maxlen=1000)
+        """Updates from the broadcast of a chunk's acting weights to the chunk's ingest."""
+        self._version_updates: dict[int, int] = {}
+        """Update count at each policy version's broadcast."""
         self.last_stats: dict[str, float] = {}
+        self._previous_stats: UpdateStats | None = None
         self.acting_version = 0
         """The newest policy version that chose actions in an ingested chunk."""
         self._rates = _Rates()
@@ -120,11 +125,17 @@ class Learner:
         )
         self.counters.replay_dropped += self.replay.dropped - before
         steps = len(chunk.rewards)
+        steps_before = self.counters.env_steps
         self.counters.env_steps += steps
         self.counters.chunks += 1
         self.acting_version = max(self.acting_version, chunk.policy_version)
-        if chunk.policy_version > 0:  # version 0 = random actions, no policy to be stale
+        # version 0 = random actions, no policy to be stale; the run's first init_steps are
+        # random too, though actors stamp them with the weights they hold
+        if chunk.policy_version > 0 and steps_before >= self.cfg.learner.init_steps:
             self.lags.append(self.counters.policy_version - chunk.policy_version)
+            at = self._version_updates.get(chunk.policy_version)
+            if at is not None:  # None: broadcast before a resume
+                self.lags_updates.append(self.counters.updates - at)
 
     # -- updates -----------------------------------------------------------------------------
     def may_update(self) -> bool:
@@ -140,8 +151,15 @@ class Learner:
         batch = self.replay.sample(self.cfg.agent.batch_size, self.sample_rng)
         stats = self.agent.update(batch)
         self.counters.updates += 1
+        previous, self._previous_stats = self._previous_stats, stats
         if self.counters.updates % self.cfg.learner.log_every == 0:
-            self.last_stats = stats.to_floats()
+            # The actor and α step every other update: the logged row takes their values from
+            # the previous update when this one had none (else actor_loss/entropy were NaN
+            # in every row whenever log_every is even).
+            floats = stats.to_floats()
+            if previous is not None:
+                floats = {**previous.to_floats(), **floats}
+            self.last_stats = floats
             return self.last_stats
         return {}
 
@@ -180,6 +198,7 @@ class Learner:
         """The policy's weights (encoders + actor) as a message; bumps policy_version."""
         if bump:
             self.counters.policy_version += 1
+            self._version_updates[self.counters.policy_version] = self.counters.updates
         tensors = {
             k: v.detach().to("cpu", torch.float32).contiguous().numpy()
             for k, v in self.agent.policy_tensors().items()
@@ -254,6 +273,8 @@ class Learner:
             "mvd_shared": s.get("mvd_shared", float("nan")),
             "mvd_private": s.get("mvd_private", float("nan")),
             "recon_loss": s.get("recon_loss", float("nan")),
+            "policy_lag_updates_avg": float(np.mean(self.lags_updates or [0])),
+            "policy_lag_updates_max": max(self.lags_updates, default=0),
         }
 
     # -- checkpoints -------------------------------------------------------------------------

@@ -48,6 +48,8 @@ PROGRESS_COLUMNS = (
     "mvd_shared",
     "mvd_private",
     "recon_loss",
+    "policy_lag_updates_avg",  # updates from the broadcast of the acting weights to the ingest
+    "policy_lag_updates_max",
 )
 
 EVAL_COLUMNS = (

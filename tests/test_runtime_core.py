@@ -107,3 +107,25 @@ def test_a_learner_resumed_without_its_replay_lets_actors_refill_it(tmp_path) ->
             learner.maybe_update()
     assert len(learner.replay) >= cfg.agent.batch_size and learner.counters.updates > 19
     actor.close()
+
+
+def test_every_logged_row_has_the_actor_step_values(tmp_path) -> None:
+    """The actor and α step every other update; with an even log_every the logged update never
+    holds one: the row takes them from the previous update (progress.csv had NaN in every row)."""
+    cfg = smoke(runs_dir=str(tmp_path), total_steps=300)
+    assert cfg.learner.log_every % cfg.agent.actor_update_every == 0
+    actor = Actor(cfg, 0)
+    learner = Learner(cfg, actor.spec)
+    rows = []
+    while learner.counters.env_steps < cfg.total_steps:
+        chunk = actor.step()
+        if chunk is not None:
+            learner.ingest(chunk)
+        while learner.may_update():
+            stats = learner.maybe_update()
+            if stats:
+                rows.append(learner.progress_row(learner.progress_message({})))
+    assert len(rows) >= 10
+    for row in rows:
+        for col in ("actor_loss", "entropy", "alpha", "critic_loss", "recon_loss"):
+            assert np.isfinite(row[col]), (col, row)
