@@ -11,20 +11,37 @@ cameras still delivering, and the episode plays on to its end (no restart).
 `camera_subset` puts a user's camera list in the run's camera order (the CLI uses it), so that
 `evaluate --cameras b,a` is the set `up --evaluators subsets` calls "a+b" (or "all").
 
+Beside its result, an evaluation leaves artefacts in the run folder (`artefacts=True`, the
+default of the live evaluator): the first episode of every `evaluator.video_every`-th
+evaluation, and of the final one, as an MP4 in runs/<run>/videos/ (actors/video.py), and, for
+an evaluation on every training camera with none failing, the policy evaluated as the run's
+best policy when it beats the best so far (actors/best_policy.py). Neither can fail an
+evaluation: an error is logged once and the evaluation goes on.
+
     ev = Evaluator(cfg, cameras=("third_person_front",), fail_schedule="third_person_front@25")
     ev.on_weights(w); ev.on_progress(p)
     if ev.due(): result = ev.evaluate(); publish(result); eval_csv.append(eval_row(result))
+
+`play` is the episode loop itself; offline evaluation (actors/offline.py) calls it on a
+policy loaded from a checkpoint or an exported folder, with no learner and no network.
 """
 
 from __future__ import annotations
 
+import functools
+import logging
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
 
+from actors.best_policy import offer_best
+from actors.video import EpisodeVideo, VideoInfo
 from mvd.agents import Policy
 from mvd.config import RunConfig, camera_set_name, decisions_per_episode, train_cameras
 from mvd.envs import make, obs_spec
@@ -32,6 +49,20 @@ from mvd.failures import CameraFeed, check_schedule_cameras, parse_schedule
 from protocol.messages import EvalResult, Progress, Weights
 
 EVAL_SEED_OFFSET = 10**6
+log = logging.getLogger("mvd.evaluator")
+_T = TypeVar("_T")
+
+
+@dataclass(frozen=True)
+class Episodes:
+    """What `Evaluator.play` measured: one entry per episode."""
+
+    returns: list[float]
+    final_success: list[bool]
+    """Success at the final step (the paper's metric)."""
+    any_success: list[bool]
+    video: EpisodeVideo | None = None
+    """The first episode's frames (`play(record=True)`), not yet written."""
 
 
 def camera_subset(cameras: tuple[str, ...], all_cameras: tuple[str, ...]) -> tuple[str, ...]:
@@ -54,8 +85,10 @@ class Evaluator:
         *,
         name: str | None = None,
         fail_schedule: str | None = None,
+        artefacts: bool = True,
     ) -> None:
-        """`fail_schedule` None: the config's `evaluator.fail_schedule`."""
+        """`fail_schedule` None: the config's `evaluator.fail_schedule`. `artefacts`: write
+        videos and the best policy into the run folder (see the module docstring)."""
         self.cfg = cfg
         all_cams = train_cameras(cfg)
         camera_subset(cameras, all_cams)  # validated; kept in the given order (process names)
@@ -89,6 +122,11 @@ class Evaluator:
         """Env step of the newest evaluation (None before the first)."""
         self.evaluations = 0
         self.seq = 0
+        self.artefacts = artefacts
+        self.run_folder = Path(cfg.runs_dir) / cfg.run_id
+        self._warned: set[str] = set()
+        self.last_video: VideoInfo | None = None
+        """The newest video this evaluator wrote."""
 
     def on_weights(self, w: Weights) -> None:
         if w.policy_version != self.policy_version:  # the latest received (see Actor)
@@ -113,37 +151,31 @@ class Evaluator:
     ) -> EvalResult:
         """Play the episodes; `on_step` is called after every env step (heartbeats)."""
         assert self.progress is not None
-        env_step = self.progress.env_steps
+        progress = self.progress
+        env_step = progress.env_steps
         n = episodes or self.cfg.evaluator.eval_episodes
         t0 = time.monotonic()
-        returns, final, anyst = [], [], []
         base_seed = self.cfg.seed + EVAL_SEED_OFFSET + 1000 * self.evaluations
-        steps = decisions_per_episode(self.cfg)
-        for k in range(n):
-            obs, info = self.env.reset(seed=base_seed + k)
-            feed = CameraFeed(self.failures.timeline(self.cameras, steps, episode=base_seed + k))
-            ret, done, any_success, success, t = 0.0, False, False, False, 0
-            while not done:
-                seen = feed.observe(t, obs)  # only the cameras delivering at decision t
-                with torch.no_grad():
-                    action = self.policy.act(
-                        seen, seen.get("proprio"), cameras=feed.cameras(t), deterministic=True
-                    )
-                obs, reward, terminated, truncated, info = self.env.step(action)
-                t += 1
-                ret += float(reward)
-                if on_step is not None:
-                    on_step()
-                success = bool(info.get("is_success", False))
-                any_success = any_success or success
-                done = terminated or truncated
-            returns.append(ret)
-            final.append(success)
-            anyst.append(any_success)
+        k = self.cfg.evaluator.video_every
+        record = self.artefacts and k > 0 and (self.evaluations % k == 0 or progress.done)
+        played = self.play(n, base_seed, on_step=on_step, record=record, env_step=env_step)
+        if played.video is not None:
+            path = self.run_folder / "videos" / f"{self.name}-step{env_step:09d}.mp4"
+            self.last_video = self._guarded("video", functools.partial(played.video.write, path))
         self.evaluations += 1
         every = self.cfg.evaluator.eval_every
         self.next_eval_step = (env_step // every + 1) * every
         self.last_eval_step = env_step
+        result = self.result(played, env_step, time.monotonic() - t0)
+        if self.artefacts:
+            self._guarded(
+                "best policy",
+                lambda: offer_best(self.cfg, result, self.policy.tensors, updates=progress.updates),
+            )
+        return result
+
+    def result(self, played: Episodes, env_step: int, wall_s: float) -> EvalResult:
+        """The `EvalResult` of `play`'s episodes (bumps the message sequence number)."""
         self.seq += 1
         return EvalResult(
             run_id=self.cfg.run_id,
@@ -153,14 +185,82 @@ class Evaluator:
             env_step=env_step,
             camera_set=self.camera_set,
             cameras=self.cameras,
-            episodes=n,
-            mean_return=float(np.mean(returns)),
-            std_return=float(np.std(returns)),
-            success_rate=float(np.mean(final)),
-            any_success_rate=float(np.mean(anyst)),
+            episodes=len(played.returns),
+            mean_return=float(np.mean(played.returns)),
+            std_return=float(np.std(played.returns)),
+            success_rate=float(np.mean(played.final_success)),
+            any_success_rate=float(np.mean(played.any_success)),
             fail_schedule=self.fail_schedule,
-            wall_s=time.monotonic() - t0,
+            wall_s=wall_s,
         )
+
+    def play(
+        self,
+        episodes: int,
+        base_seed: int,
+        *,
+        on_step: Callable[[], None] | None = None,
+        record: bool = False,
+        env_step: int | None = None,
+    ) -> Episodes:
+        """`episodes` deterministic episodes on env seeds base_seed, base_seed + 1, ... with the
+        policy held now; `record`: keep the first episode's video frames (`env_step` goes into
+        its title). Writes nothing."""
+        returns, final, anyst = [], [], []
+        steps = decisions_per_episode(self.cfg)
+        first: EpisodeVideo | None = None
+        for k in range(episodes):
+            obs, info = self.env.reset(seed=base_seed + k)
+            feed = CameraFeed(self.failures.timeline(self.cameras, steps, episode=base_seed + k))
+            rec = self._new_video(env_step) if record and k == 0 else None
+            ret, done, any_success, success, t = 0.0, False, False, False, 0
+            while not done:
+                seen = feed.observe(t, obs)  # only the cameras delivering at decision t
+                with torch.no_grad():
+                    action = self.policy.act(
+                        seen, seen.get("proprio"), cameras=feed.cameras(t), deterministic=True
+                    )
+                # the newest frames, copied: the env may reuse its arrays on the next step
+                shown = {c: np.array(obs[c][-3:]) for c in self.cameras} if rec else {}
+                obs, reward, terminated, truncated, info = self.env.step(action)
+                ret += float(reward)
+                if on_step is not None:
+                    on_step()
+                success = bool(info.get("is_success", False))
+                any_success = any_success or success
+                done = terminated or truncated
+                if rec is not None:
+                    rec.add(
+                        shown, feed.cameras(t), step=t, steps=steps, reward=float(reward),
+                        success=success,
+                    )  # fmt: skip
+                t += 1
+            if rec is not None:
+                rec.finish(obs, feed.cameras(t), success=success)
+                first = rec
+            returns.append(ret)
+            final.append(success)
+            anyst.append(any_success)
+        return Episodes(returns, final, anyst, first)
+
+    def _new_video(self, env_step: int | None) -> EpisodeVideo:
+        parts = [self.cfg.run_id, f"cameras {self.camera_set}", f"policy v{self.policy_version}"]
+        if env_step is not None:
+            parts.append(f"env step {env_step:,}")
+        if self.fail_schedule:
+            parts.append(f"failing {self.fail_schedule}")
+        return EpisodeVideo(self.cameras, self.spec.image_shape[-1], title="   ".join(parts))
+
+    def _guarded(self, what: str, fn: Callable[[], _T]) -> _T | None:
+        """`fn()`, or None with one logged error per kind: artefacts never fail an evaluation."""
+        try:
+            return fn()
+        except Exception as e:  # ffmpeg missing, disk full, ...: the evaluation matters more
+            if what not in self._warned:
+                self._warned.add(what)
+                log.error("%s: %s not written (%s: %s); evaluations go on", self.name, what,
+                          type(e).__name__, e)  # fmt: skip
+            return None
 
     def close(self) -> None:
         self.env.close()

@@ -16,6 +16,7 @@ robot-side client or peer connects straight to it), the queryable, a liveliness 
 `mvd/<run>/alive/policy_server/<id>`, a status line, and a clean stop on Ctrl-C / SIGTERM.
 
     loaded = load_policy(Path("runs/reach1"))            # newest readable checkpoint
+    loaded = load_policy(Path("exported/reach1"))        # a folder of `mvd-cluster export`
     server = PolicyServer(loaded.policy, run_id=loaded.cfg.run_id, version=loaded.version)
     reply_bytes = server.handle(request_bytes)           # pure: tests, benchmarks
     run_policy_server(server, ZenohSettings(mode="router", listen=("tcp/0.0.0.0:7448",)), stop)
@@ -39,6 +40,17 @@ from learner.checkpoint import CheckpointError, load_checkpoint, load_latest
 from mvd.agents import Policy
 from mvd.config import RunConfig, train_cameras
 from mvd.envs.specs import task_spec
+from mvd.export import (
+    BEST_POLICY_FILE,
+    CONFIG_FILE,
+    POLICY_FILE,
+    PolicyFileError,
+    Provenance,
+    is_policy_dir,
+    policy_from,
+    read_best_policy,
+    read_policy_dir,
+)
 from mvd.types import ObsSpec
 from protocol import keys
 from protocol.codec import DecodeError, Limits, MiB, decode, encode
@@ -73,9 +85,11 @@ class LoadedPolicy:
     policy: Policy
     cfg: RunConfig
     version: int
-    """The checkpoint's `counters.policy_version`."""
+    """The checkpoint's `counters.policy_version` (the exported or best policy's version)."""
     path: Path | None
-    """The checkpoint file (None when built from a state in memory)."""
+    """The checkpoint file, best-policy file or exported folder (None: a state in memory)."""
+    provenance: Provenance | None = None
+    """Where the weights came from (run, version, env steps, the evaluation that chose them)."""
 
 
 def policy_from_state(state: Mapping[str, Any], path: Path | None = None) -> LoadedPolicy:
@@ -92,8 +106,17 @@ def policy_from_state(state: Mapping[str, Any], path: Path | None = None) -> Loa
         policy.load_tensors(tensors)
     except ValueError as e:
         raise CheckpointError(f"{where} does not match its own config: {e}") from None
-    version = int(state.get("counters", {}).get("policy_version", 0))
-    return LoadedPolicy(policy, cfg, version, path)
+    counters = state.get("counters", {})
+    version = int(counters.get("policy_version", 0))
+    prov = Provenance(
+        source="checkpoint",
+        run_id=cfg.run_id,
+        policy_version=version,
+        env_steps=int(counters.get("env_steps", 0)),
+        updates=int(counters.get("updates", 0)),
+        path=str(path or ""),
+    )
+    return LoadedPolicy(policy, cfg, version, path, prov)
 
 
 def find_checkpoint(path: Path) -> tuple[Path, dict[str, Any]]:
@@ -110,8 +133,38 @@ def find_checkpoint(path: Path) -> tuple[Path, dict[str, Any]]:
     return found
 
 
-def load_policy(path: Path) -> LoadedPolicy:
-    """The policy of a checkpoint file or of a run folder's newest readable checkpoint."""
+LoadError = (CheckpointError, PolicyFileError)
+"""What `load_policy` raises for a path that holds no usable policy (the message says why)."""
+
+
+def best_policy_file(path: Path) -> Path | None:
+    """The best-policy file of a run folder (or of its checkpoints folder), if it has one."""
+    for folder in (path / "checkpoints", path):
+        if (folder / BEST_POLICY_FILE).is_file():
+            return folder / BEST_POLICY_FILE
+    return None
+
+
+def load_policy(path: Path, *, best: bool = False) -> LoadedPolicy:
+    """The policy at `path`: an exported folder (`mvd-cluster export`), a best-policy or
+    checkpoint file, or a run folder (or its checkpoints folder): its best policy with
+    `best=True` when it has one, else its newest readable checkpoint. Raises one of
+    `LoadError` naming the path."""
+    path = Path(path)
+    if is_policy_dir(path):
+        d = read_policy_dir(path)
+        policy = policy_from(d.cfg, d.spec, d.tensors, where=path)
+        return LoadedPolicy(policy, d.cfg, d.provenance.policy_version, path, d.provenance)
+    best_file = best_policy_file(path) if best and path.is_dir() else None
+    if path.suffix == ".safetensors" and path.is_file():
+        best_file = path
+    if best_file is not None:
+        cfg, tensors, prov = read_best_policy(best_file)
+        policy = policy_from(cfg, obs_spec_of(cfg), tensors, where=best_file)
+        return LoadedPolicy(policy, cfg, prov.policy_version, best_file, prov)
+    looks_exported = any((path / n).is_file() for n in (CONFIG_FILE, POLICY_FILE))
+    if path.is_dir() and looks_exported and not (path / "checkpoints").is_dir():
+        read_policy_dir(path)  # half an exported folder: raises, saying what it lacks
     file, state = find_checkpoint(path)
     return policy_from_state(state, file)
 
@@ -308,9 +361,11 @@ def run_policy_server(
 
 __all__ = [
     "DEFAULT_LISTEN",
+    "LoadError",
     "LoadedPolicy",
     "PolicyServer",
     "ServerCounters",
+    "best_policy_file",
     "find_checkpoint",
     "load_policy",
     "obs_spec_of",

@@ -259,24 +259,83 @@ def actor(
         transport.close()
 
 
+SourceHelp = (
+    "A run folder (its best policy, checkpoints/best-policy.safetensors, when it has one; else "
+    "its newest readable checkpoint), a checkpoint file (learner-*.pt), a best-policy file or "
+    "a folder written by `mvd-cluster export`."
+)
+LastOpt = Annotated[
+    bool,
+    typer.Option("--last", help="From a run folder: its newest checkpoint, not its best policy."),
+]
+
+
 @app.command()
 @usage_errors
 def evaluate(
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            help="Evaluate offline, with no cluster and no Zenoh: " + SourceHelp,
+            show_default=False,
+        ),
+    ] = None,
     cameras: Annotated[
-        str | None, typer.Option(help="Camera subset to evaluate, comma separated (default all).")
+        list[str] | None,
+        typer.Option(
+            help="Camera subset to evaluate, comma separated (default all). With --checkpoint: "
+            "repeatable, and 'all', 'each', 'subsets' too (default the run's "
+            "evaluator.camera_sets).",
+            show_default=False,
+        ),
     ] = None,
     preset_name: o.PresetOpt = "panda-reach",
     run: o.RunOpt = None,
     connect: o.ConnectOpt = None,
     follow: Annotated[bool, typer.Option(help="Keep evaluating as the run goes on.")] = False,
     eval_episodes: o.EvalEpisodesOpt = None,
+    episodes: Annotated[
+        int | None,
+        typer.Option(help="Episodes per camera set (as --eval-episodes).", show_default=False),
+    ] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option(
+            help="With --checkpoint: env seed of the first episode (default: the live "
+            "evaluator's first evaluation's, run seed + 1000000).",
+            show_default=False,
+        ),
+    ] = None,
+    csv: Annotated[
+        Path | None,
+        typer.Option(
+            help="With --checkpoint: append the results here (default eval-offline.csv in the "
+            "run folder or the exported folder).",
+            show_default=False,
+        ),
+    ] = None,
+    last: LastOpt = False,
     fail: o.FailOpt = None,
     runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
 ) -> None:
-    """Join a running cluster, fetch the latest weights and evaluate a camera set (any subset
-    of the training cameras), optionally with cameras failing during the episodes (--fail)."""
+    """Evaluate a camera set (any subset of the training cameras), optionally with cameras
+    failing during the episodes (--fail): of a running cluster (join it, fetch the latest
+    weights), or offline from a checkpoint or exported policy (--checkpoint), with the live
+    evaluator's episode loop."""
+    if episodes is not None and episodes < 1:
+        raise ConfigError(f"--episodes={episodes} is invalid: allowed an integer >= 1")
+    if checkpoint is not None:
+        _evaluate_offline(checkpoint, cameras, episodes or eval_episodes, seed, fail, csv, last,
+                          follow=follow)  # fmt: skip
+        return
+    if cameras is not None and len(cameras) > 1:
+        raise ConfigError(
+            f"--cameras={cameras!r} is invalid: allowed one camera subset when joining a live "
+            "run (several with --checkpoint)"
+        )
+    eval_episodes = episodes or eval_episodes
     cfg = _resolve(
         preset_name,
         config_file,
@@ -295,7 +354,7 @@ def evaluate(
             preset_name, None, sets, saved=load_config_file(saved), connect=connect,
             runs_dir=runs_dir, eval_episodes=eval_episodes, fail=fail,
         )  # fmt: skip
-    cams = _check_cameras(cameras, cfg)
+    cams = _check_cameras(cameras[0] if cameras else None, cfg)
     _check_fail_schedule(cfg)
     from actors.worker import run_evaluator
     from learner.process import setup_logging, stop_on_signals
@@ -315,6 +374,95 @@ def evaluate(
     if not results:
         err.print("no evaluation ran: no weights or progress received from the learner")
         raise typer.Exit(1)
+
+
+def _load_source(source: Path, name: str, *, best: bool) -> Any:
+    """`actors.policy_server.load_policy`; a path without a policy is a usage error naming
+    `name` (the argument or option)."""
+    from actors.policy_server import LoadError, load_policy
+
+    if not source.exists():
+        raise ConfigError(f"{name}={str(source)!r} is invalid: no such file or folder")
+    try:
+        return load_policy(source, best=best)
+    except LoadError as e:
+        raise ConfigError(f"{name}={str(source)!r} is invalid: {e}") from None
+
+
+def _describe(loaded: Any) -> str:
+    p = loaded.provenance
+    what = "best policy" if p is not None and p.source == "best" else "policy"
+    at = f" at {p.env_steps:,} env steps" if p is not None else ""
+    return f"{what} v{loaded.version}{at} of run {loaded.cfg.run_id} ({loaded.path})"
+
+
+def _offline_fail(fail: str | None, cfg: RunConfig) -> str | None:
+    if fail is None:
+        return None
+    from mvd.failures import check_schedule_cameras, parse_schedule
+
+    try:
+        check_schedule_cameras(parse_schedule(fail), train_cameras(cfg))
+    except ValueError as e:
+        raise ConfigError(f"--fail={fail!r} is invalid: {e}") from None
+    return fail
+
+
+def _camera_sets(values: list[str] | None, cfg: RunConfig) -> list[tuple[str, ...]]:
+    """--cameras of offline evaluation: camera subsets or 'all' / 'each' / 'subsets'."""
+    from mvd.config import eval_camera_sets, replace
+
+    if not values:
+        return eval_camera_sets(cfg) or [train_cameras(cfg)]
+    out: list[tuple[str, ...]] = []
+    for v in values:
+        if v.strip() in ("all", "each", "subsets"):
+            ev = replace(cfg.evaluator, camera_sets=(v.strip(),))
+            new = eval_camera_sets(replace(cfg, evaluator=ev))
+        else:
+            new = [_check_cameras(v, cfg)]
+        out.extend(c for c in new if c not in out)
+    return out
+
+
+def _evaluate_offline(
+    source: Path,
+    cameras: list[str] | None,
+    episodes: int | None,
+    seed: int | None,
+    fail: str | None,
+    csv: Path | None,
+    last: bool,
+    *,
+    follow: bool,
+) -> None:
+    if follow:
+        raise ConfigError("--follow is invalid with --checkpoint: allowed only for a live run")
+    if seed is not None and seed < 0:
+        raise ConfigError(f"--seed={seed} is invalid: allowed an integer >= 0")
+    if episodes is not None and episodes < 1:
+        raise ConfigError(f"--eval-episodes={episodes} is invalid: allowed an integer >= 1")
+    loaded = _load_source(source, "--checkpoint", best=not last)
+    sets = _camera_sets(cameras, loaded.cfg)
+    schedule = _offline_fail(fail, loaded.cfg)
+    from actors.offline import evaluate_offline, run_folder_of
+
+    folder = run_folder_of(loaded) or (source if source.is_dir() else source.parent)
+    out = csv or folder / "eval-offline.csv"
+    err.print(f"evaluating {_describe(loaded)}", markup=False)
+    results = evaluate_offline(
+        loaded, sets, episodes=episodes, seed=seed, fail_schedule=schedule, csv=out
+    )
+    table = Table(title=f"{loaded.cfg.run_id}: offline evaluation, policy v{loaded.version}")
+    for col in ("camera set", "episodes", "success", "any-step success", "return", "failing"):
+        table.add_column(col)
+    for r in results:
+        table.add_row(
+            r.camera_set, str(r.episodes), f"{r.success_rate:.2f}", f"{r.any_success_rate:.2f}",
+            f"{r.mean_return:.2f} ± {r.std_return:.2f}", r.fail_schedule or "-",
+        )  # fmt: skip
+    Console(width=120).print(table)
+    print(f"wrote {out}")
 
 
 def _check_cameras(cameras: str | None, cfg: RunConfig) -> tuple[str, ...]:
@@ -350,8 +498,9 @@ def serve(
     checkpoint: Annotated[
         Path,
         typer.Argument(
-            help="A checkpoint file (runs/RUN/checkpoints/learner-*.pt) or a run folder "
-            "(its newest readable checkpoint).",
+            help="A checkpoint file (runs/RUN/checkpoints/learner-*.pt), a run folder (its "
+            "newest readable checkpoint), a best-policy file or a folder written by "
+            "`mvd-cluster export`.",
             show_default=False,
         ),
     ],
@@ -393,16 +542,10 @@ def serve(
         )
     except ValueError as e:
         raise ConfigError(f"--listen/--connect is invalid: {e}") from None
-    if not checkpoint.exists():
-        raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: no such file or folder")
-    from actors.policy_server import PolicyServer, load_policy, run_policy_server
-    from learner.checkpoint import CheckpointError
+    from actors.policy_server import PolicyServer, run_policy_server
     from learner.process import setup_logging, stop_on_signals
 
-    try:
-        loaded = load_policy(checkpoint)
-    except CheckpointError as e:
-        raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: {e}") from None
+    loaded = _load_source(checkpoint, "CHECKPOINT", best=False)
     try:
         server = PolicyServer(
             loaded.policy, run_id=run or loaded.cfg.run_id, version=loaded.version
@@ -425,6 +568,86 @@ def serve(
     except RuntimeError as e:  # the listen port is taken, an unreachable router...
         err.print(f"error: {e}", markup=False)
         raise typer.Exit(1) from None
+
+
+@app.command()
+@usage_errors
+def export(
+    source: Annotated[Path, typer.Argument(help=SourceHelp, show_default=False)],
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Folder to write policy.safetensors, config.json and README.md into (created; "
+            "an existing exported folder is overwritten).",
+            show_default=False,
+        ),
+    ],
+    last: LastOpt = False,
+    dtype: Annotated[str, typer.Option(help="Weights dtype: float32 or bfloat16.")] = "float32",
+) -> None:
+    """Export a trained policy (encoders + actor) as safetensors + config.json + a model card,
+    loadable anywhere with `from mvd import Policy; Policy.load(OUT)` (no Zenoh)."""
+    from mvd.export import DTYPES, is_policy_dir
+
+    if dtype not in DTYPES:
+        raise ConfigError(f"--dtype={dtype!r} is invalid: allowed one of {', '.join(DTYPES)}")
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not is_policy_dir(out))):
+        raise ConfigError(
+            f"--out={str(out)!r} is invalid: allowed a new or empty folder, or an exported one"
+        )
+    from actors.offline import export_policy
+
+    _load_source(source, "SOURCE", best=not last)  # a usage error if there is no policy
+    loaded, notes = export_policy(source, out, last=last, dtype=dtype)  # type: ignore[arg-type]
+    for note in notes:
+        err.print(f"note: {note}", markup=False)
+    print(f"exported {_describe(loaded)} to {out} ({dtype})")
+
+
+@app.command()
+@usage_errors
+def video(
+    source: Annotated[Path, typer.Argument(help=SourceHelp, show_default=False)],
+    out: Annotated[Path, typer.Option(help="The MP4 to write.")] = Path("episode.mp4"),
+    cameras: Annotated[
+        str | None,
+        typer.Option(
+            help="Cameras the policy acts on, comma separated (default all).", show_default=False
+        ),
+    ] = None,
+    fail: Annotated[
+        str | None,
+        typer.Option(
+            help="Cameras failing during the episode (grammar of evaluator.fail_schedule, e.g. "
+            "'cam_a@5-12'); shown grey.",
+            show_default=False,
+        ),
+    ] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option(
+            help="Env seed of the episode (default the evaluator's first).", show_default=False
+        ),
+    ] = None,
+    last: LastOpt = False,
+) -> None:
+    """Render one deterministic episode of a trained policy as an MP4: the frames of the cameras
+    it acts on side by side (failed ones grey), step, reward and success drawn on."""
+    if out.suffix != ".mp4":
+        raise ConfigError(f"--out={str(out)!r} is invalid: allowed a file ending .mp4")
+    if seed is not None and seed < 0:
+        raise ConfigError(f"--seed={seed} is invalid: allowed an integer >= 0")
+    loaded = _load_source(source, "SOURCE", best=not last)
+    cams = _check_cameras(cameras, loaded.cfg)
+    schedule = _offline_fail(fail, loaded.cfg)
+    from actors.offline import render_video
+
+    info, r = render_video(loaded, cams, out, seed=seed, fail_schedule=schedule)
+    print(
+        f"wrote {info.path}: {info.frames} frames {info.size[0]}x{info.size[1]} at {info.fps} "
+        f"fps; {_describe(loaded)}, cameras {r.camera_set}: return {r.mean_return:.2f}, "
+        f"success {'yes' if r.success_rate else 'no'}"
+    )
 
 
 @app.command()

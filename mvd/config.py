@@ -303,6 +303,9 @@ class EvaluatorConfig:
     no frames from decision 25 on), 'first_person@25-40,cam_b@10' (back at 40; several events),
     'random:p=0.02,seed=3' (each step each camera fails with probability p and recovers with
     probability r, default p). The last camera is never removed. Grammar: actors/failures.py."""
+    video_every: int = 4
+    """Record the first episode of every k-th evaluation (the 1st, the (k+1)th, ...) and of the
+    final one as runs/<run>/videos/<evaluator>-step<N>.mp4 (0 = no videos)."""
 
     def __post_init__(self) -> None:
         try:
@@ -317,6 +320,8 @@ class EvaluatorConfig:
             _fail("evaluator.eval_every", self.eval_every, "an integer >= 1")
         if not isinstance(self.eval_episodes, int) or self.eval_episodes < 1:
             _fail("evaluator.eval_episodes", self.eval_episodes, "an integer >= 1")
+        if not isinstance(self.video_every, int) or self.video_every < 0:
+            _fail("evaluator.video_every", self.video_every, "an integer >= 0 (0 = no videos)")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,91 @@
+"""The best policy of a run, kept beside its checkpoints by the all-camera evaluator.
+
+Why the evaluator and not the learner: the evaluator holds the very tensors it evaluated (the
+version in its `EvalResult`), while the learner has moved on by the time a result arrives
+(tens of broadcasts later) and would have to keep every recent version in memory to save the
+one evaluated. So after each evaluation on *every* training camera with no camera failing, the
+evaluator offers its policy here; it replaces `runs/<run>/checkpoints/best-policy.safetensors`
+when its final-step success rate is higher than the stored one's, or equal with a higher mean
+return (the first of equals stays). The file's header holds its score, the run config and the
+provenance (`mvd.export.write_best_policy`), so a restarted evaluator, a second evaluator of
+the same set (`evaluate --follow`) or a resumed run compare against it: the compare-and-write
+runs under an exclusive flock of a lock file beside it, and the write is atomic.
+
+Writing never fails an evaluation: an error is logged and the evaluation goes on.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import logging
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+from torch import Tensor
+
+from mvd.config import RunConfig, train_cameras
+from mvd.export import BEST_POLICY_FILE, Provenance, best_score, write_best_policy
+from protocol.messages import EvalResult
+
+log = logging.getLogger("mvd.evaluator")
+
+
+def best_policy_path(cfg: RunConfig) -> Path:
+    return Path(cfg.runs_dir) / cfg.run_id / "checkpoints" / BEST_POLICY_FILE
+
+
+def counts_for_best(cfg: RunConfig, r: EvalResult) -> bool:
+    """An evaluation that ranks policies: every training camera, none failing."""
+    return set(r.cameras) == set(train_cameras(cfg)) and not r.fail_schedule
+
+
+def beats(score: tuple[float, float], best: tuple[float, float] | None) -> bool:
+    return best is None or score > best
+
+
+def offer_best(
+    cfg: RunConfig,
+    result: EvalResult,
+    tensors: Callable[[], Mapping[str, Tensor]],
+    *,
+    updates: int | None = None,
+    path: Path | None = None,
+) -> bool:
+    """Store `tensors()` as the run's best policy if `result` ranks and beats the stored one;
+    True when it was written."""
+    if not counts_for_best(cfg, result):
+        return False
+    path = path or best_policy_path(cfg)
+    score = (result.success_rate, result.mean_return)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.with_name(path.name + ".lock").open("a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if not beats(score, best_score(path)):
+                return False
+            prov = Provenance(
+                source="best",
+                run_id=cfg.run_id,
+                policy_version=result.policy_version,
+                env_steps=result.env_step,
+                updates=updates,
+                evaluation={
+                    "camera_set": result.camera_set,
+                    "episodes": result.episodes,
+                    "success_rate": result.success_rate,
+                    "any_success_rate": result.any_success_rate,
+                    "mean_return": result.mean_return,
+                    "std_return": result.std_return,
+                    "env_step": result.env_step,
+                    "evaluator": result.sender,
+                },
+            )
+            write_best_policy(path, tensors(), cfg, prov)
+    except OSError as e:
+        log.error("best policy not written to %s: %s", path, e)
+        return False
+    log.info(
+        "best policy so far: version %d at %d env steps (success %.2f, return %.2f) -> %s",
+        result.policy_version, result.env_step, result.success_rate, result.mean_return, path,
+    )  # fmt: skip
+    return True

@@ -1,0 +1,150 @@
+"""A trained policy without a cluster: export it, evaluate it, film it. No Zenoh, no learner.
+
+    loaded = load_policy(Path("runs/reach1"), best=True)        # actors.policy_server
+    export_policy(Path("runs/reach1"), Path("exported/reach1"))  # `mvd-cluster export`
+    results = evaluate_offline(loaded, [("cam_a",), ("cam_a", "cam_b")], episodes=10)
+    info = render_video(loaded, ("cam_a", "cam_b"), Path("x.mp4"), fail_schedule="cam_a@5")
+
+Offline evaluation *is* the live evaluator: an `Evaluator` per camera set (the run's env
+settings, z from the set's cameras, the fail-schedule grammar, deterministic actions), whose
+episode loop `Evaluator.play` runs on the loaded weights instead of broadcast ones. Seeds: env
+seeds `seed`, `seed` + 1, ... (default: those of the live evaluator's first evaluation, run
+seed + 10**6); the act generator (which cameras give z's shared and private parts) is the live
+evaluator's, seeded per set. Results go to a CSV with eval.csv's columns plus `seed` and
+`source`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from actors.evaluator import EVAL_SEED_OFFSET, Evaluator, eval_row
+from actors.policy_server import LoadedPolicy, best_policy_file, load_policy
+from actors.video import VideoInfo
+from mvd.config import camera_set_name, train_cameras
+from mvd.export import Dtype, Provenance, code_commit, write_policy_dir
+from mvd.runlog import EVAL_COLUMNS, CsvLog
+from protocol.messages import EvalResult
+
+log = logging.getLogger("mvd.offline")
+OFFLINE_COLUMNS = (*EVAL_COLUMNS, "seed", "source")
+"""eval.csv's columns, the first env seed and the policy's source path."""
+
+
+def run_folder_of(loaded: LoadedPolicy) -> Path | None:
+    """The run folder a checkpoint or best-policy file lies in (None for an exported folder or
+    a file outside a run folder)."""
+    if loaded.path is None or loaded.path.is_dir():
+        return None
+    folder = loaded.path.parent
+    if folder.name == "checkpoints":
+        folder = folder.parent
+    return folder if (folder / "config.json").is_file() else None
+
+
+def export_policy(
+    source: Path, out: Path, *, last: bool = False, dtype: Dtype = "float32"
+) -> tuple[LoadedPolicy, list[str]]:
+    """Export the policy of `source` (a run folder: its best policy, or with `last` its newest
+    checkpoint; a checkpoint or best-policy file; an exported folder) into `out`. Returns the
+    loaded policy and notes for the user (what was chosen and why)."""
+    notes: list[str] = []
+    loaded = load_policy(source, best=not last)
+    if source.is_dir() and not last and best_policy_file(source) is None:
+        notes.append(
+            f"{source} has no best policy (checkpoints/best-policy.safetensors, kept by the "
+            "all-camera evaluator): exported the newest checkpoint"
+        )
+    folder = run_folder_of(loaded)
+    rows = CsvLog(folder / "eval.csv", EVAL_COLUMNS).read() if folder else []
+    prov = loaded.provenance or Provenance(
+        "checkpoint", loaded.cfg.run_id, loaded.version, 0, path=str(loaded.path or "")
+    )
+    d = prov.to_dict()
+    d["commit"] = code_commit() or prov.commit
+    prov = Provenance.from_dict(d)
+    write_policy_dir(
+        out, loaded.policy.tensors(), loaded.cfg, loaded.policy.spec, prov, dtype=dtype,
+        eval_rows=rows,
+    )  # fmt: skip
+    return loaded, notes
+
+
+def _evaluator(loaded: LoadedPolicy, cameras: tuple[str, ...], fail: str | None) -> Evaluator:
+    cams = train_cameras(loaded.cfg)
+    name = f"offline-{camera_set_name(cameras, cams)}"
+    ev = Evaluator(loaded.cfg, cameras, name=name, fail_schedule=fail, artefacts=False)
+    ev.policy.load_tensors(loaded.policy.tensors())
+    ev.policy_version = loaded.version
+    return ev
+
+
+def default_seed(loaded: LoadedPolicy) -> int:
+    """The live evaluator's first evaluation's env seeds."""
+    return loaded.cfg.seed + EVAL_SEED_OFFSET
+
+
+def evaluate_offline(
+    loaded: LoadedPolicy,
+    camera_sets: Sequence[tuple[str, ...]],
+    *,
+    episodes: int | None = None,
+    seed: int | None = None,
+    fail_schedule: str | None = None,
+    csv: Path | None = None,
+) -> list[EvalResult]:
+    """Evaluate `loaded` on each camera set: `episodes` (default the run's eval_episodes)
+    deterministic episodes from env seed `seed` on; rows appended to `csv` when given.
+    `fail_schedule` None: the run's own."""
+    n = episodes or loaded.cfg.evaluator.eval_episodes
+    base = default_seed(loaded) if seed is None else seed
+    env_step = loaded.provenance.env_steps if loaded.provenance else 0
+    out = CsvLog(csv, OFFLINE_COLUMNS) if csv else None
+    results = []
+    for cameras in camera_sets:
+        ev = _evaluator(loaded, cameras, fail_schedule)
+        try:
+            t0 = time.monotonic()
+            r = ev.result(ev.play(n, base), env_step, time.monotonic() - t0)
+        finally:
+            ev.close()
+        results.append(r)
+        if out is not None:
+            out.append({**eval_row(r), "seed": base, "source": str(loaded.path or "")})
+    return results
+
+
+def render_video(
+    loaded: LoadedPolicy,
+    cameras: tuple[str, ...],
+    out: Path,
+    *,
+    seed: int | None = None,
+    fail_schedule: str | None = None,
+) -> tuple[VideoInfo, EvalResult]:
+    """One episode of `loaded` on `cameras` (env seed `seed`) as an MP4 at `out`, drawn as the
+    evaluators draw theirs (actors/video.py)."""
+    base = default_seed(loaded) if seed is None else seed
+    env_step = loaded.provenance.env_steps if loaded.provenance else None
+    ev = _evaluator(loaded, cameras, fail_schedule)
+    try:
+        t0 = time.monotonic()
+        played = ev.play(1, base, record=True, env_step=env_step)
+        result = ev.result(played, env_step or 0, time.monotonic() - t0)
+    finally:
+        ev.close()
+    assert played.video is not None
+    return played.video.write(out), result
+
+
+__all__ = [
+    "OFFLINE_COLUMNS",
+    "default_seed",
+    "evaluate_offline",
+    "export_policy",
+    "render_video",
+    "run_folder_of",
+]

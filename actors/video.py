@@ -1,0 +1,195 @@
+"""Episode videos: every camera the policy uses, side by side, with what happened drawn on.
+
+`EpisodeVideo` collects one episode's frames as the evaluator plays it (`add` once per
+decision with the observation the policy acted on and the step's outcome, then `finish` with
+the final observation) and `write`s an H.264 MP4 (yuv420p: every player and browser shows it)
+through imageio-ffmpeg's bundled ffmpeg binary.
+
+Each frame:
+    title bar     run, camera set, policy version, env step of training (and the fail schedule)
+    panels        each camera's newest frame (the last 3 channels of its stack), upscaled with
+                  nearest neighbours to about `PANEL_PX` (an 84 px frame 4x); a camera that is
+                  not delivering at that decision (`--fail`) is a grey panel saying so
+    labels        the camera names (red "failed" when failed)
+    status bar    decision k/T, the reward of the action taken there, the return so far, and
+                  success (the env's is_success after the step)
+A video of T decisions has T + 1 frames: one per decision and the final observation.
+Width and height are padded to multiples of 16 (what H.264 encoders want).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+PANEL_PX = 336
+"""Target panel side in pixels (84 px frames at 4x)."""
+GAP = 8
+BAR = 26
+FAILED_RGB = (110, 110, 110)
+BACKGROUND = (18, 18, 18)
+TEXT = (235, 235, 235)
+RED = (235, 70, 70)
+GREEN = (90, 220, 110)
+MAX_SECONDS = 20.0
+"""Long episodes play faster: fps = max(`MIN_FPS`, frames / MAX_SECONDS)."""
+MIN_FPS = 10
+
+
+def _font(size: int) -> Any:
+    try:
+        return ImageFont.load_default(size=size)  # FreeType (Pillow >= 10.1)
+    except (TypeError, OSError):
+        return ImageFont.load_default()
+
+
+def _up16(n: int) -> int:
+    return -(-n // 16) * 16
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    path: Path
+    frames: int
+    size: tuple[int, int]
+    """(width, height) in pixels."""
+    fps: int
+
+
+class EpisodeVideo:
+    """The frames of one episode (see the module docstring)."""
+
+    def __init__(
+        self,
+        cameras: Sequence[str],
+        image_side: int,
+        *,
+        title: str,
+        panel_px: int = PANEL_PX,
+    ) -> None:
+        if not cameras:
+            raise ValueError("a video needs at least one camera")
+        self.cameras = tuple(cameras)
+        self.scale = max(1, round(panel_px / image_side))
+        self.side = image_side * self.scale
+        self.title = title
+        n = len(self.cameras)
+        self.width = _up16(n * self.side + (n + 1) * GAP)
+        self.height = _up16(3 * BAR + self.side + GAP)
+        self.frames: list[np.ndarray] = []
+        self.font = _font(15)
+        self.big = _font(max(15, self.side // 10))
+        self.ret = 0.0
+
+    def add(
+        self,
+        obs: Mapping[str, Any],
+        delivering: Sequence[str],
+        *,
+        step: int,
+        steps: int,
+        reward: float,
+        success: bool,
+    ) -> None:
+        """The frame of decision `step` (0-based) of `steps`: `obs` is what the env gave before
+        the action, `reward` and `success` what the step returned."""
+        self.ret += float(reward)
+        status = (
+            f"step {step + 1}/{steps}   reward {reward:+.3f}   return {self.ret:+.2f}   "
+            f"success {'yes' if success else 'no'}"
+        )
+        self.frames.append(self._compose(obs, delivering, status, success))
+
+    def finish(self, obs: Mapping[str, Any], delivering: Sequence[str], *, success: bool) -> None:
+        """The final observation (after the last step)."""
+        status = (
+            f"end of episode ({len(self.frames)} steps)   return {self.ret:+.2f}   "
+            f"success {'yes' if success else 'no'}"
+        )
+        self.frames.append(self._compose(obs, delivering, status, success))
+
+    def _compose(
+        self, obs: Mapping[str, Any], delivering: Sequence[str], status: str, success: bool
+    ) -> np.ndarray:
+        img = Image.new("RGB", (self.width, self.height), BACKGROUND)
+        draw = ImageDraw.Draw(img)
+        draw.text((GAP, 5), self.title, fill=TEXT, font=self.font)
+        top = BAR
+        for k, cam in enumerate(self.cameras):
+            x = GAP + k * (self.side + GAP)
+            failed = cam not in delivering or cam not in obs
+            if failed:
+                draw.rectangle((x, top, x + self.side - 1, top + self.side - 1), fill=FAILED_RGB)
+                msg = "camera failed"
+                w = draw.textlength(msg, font=self.big)
+                draw.text(
+                    (x + (self.side - w) / 2, top + self.side / 2 - self.big.size / 2),
+                    msg,
+                    fill=TEXT,
+                    font=self.big,
+                )
+            else:
+                frame = np.asarray(obs[cam])[-3:].transpose(1, 2, 0)  # newest frame, HWC
+                big = frame.repeat(self.scale, axis=0).repeat(self.scale, axis=1)
+                img.paste(Image.fromarray(np.ascontiguousarray(big)), (x, top))
+            label = f"{cam}" + ("  (failed)" if failed else "")
+            draw.text((x, top + self.side + 4), label, fill=RED if failed else TEXT, font=self.font)
+        draw.text(
+            (GAP, top + self.side + BAR + 4),
+            status,
+            fill=GREEN if success else TEXT,
+            font=self.font,
+        )
+        return np.asarray(img)
+
+    def fps(self) -> int:
+        return max(MIN_FPS, math.ceil(len(self.frames) / MAX_SECONDS))
+
+    def write(self, path: Path) -> VideoInfo:
+        """The frames as an H.264 MP4 at `path` (written to a temporary name, then renamed)."""
+        import imageio_ffmpeg
+
+        if not self.frames:
+            raise ValueError("no frames to write")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+        fps = self.fps()
+        try:
+            writer = imageio_ffmpeg.write_frames(
+                str(tmp),
+                (self.width, self.height),
+                fps=fps,
+                codec="libx264",
+                quality=7,
+                macro_block_size=16,
+                ffmpeg_log_level="error",
+            )
+            writer.send(None)  # start ffmpeg
+            for frame in self.frames:
+                writer.send(np.ascontiguousarray(frame).tobytes())
+            writer.close()
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return VideoInfo(path, len(self.frames), (self.width, self.height), fps)
+
+
+def read_video(path: Path) -> tuple[list[np.ndarray], tuple[int, int], float]:
+    """Decode an MP4: (frames as HxWx3 uint8, (width, height), fps). For tests and stills."""
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = next(reader)
+    w, h = meta["size"]
+    frames = [np.frombuffer(b, np.uint8).reshape(h, w, 3) for b in reader]
+    return frames, (w, h), float(meta["fps"])
+
+
+__all__ = ["EpisodeVideo", "VideoInfo", "read_video"]
