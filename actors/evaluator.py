@@ -13,10 +13,11 @@ cameras still delivering, and the episode plays on to its end (no restart).
 
 Beside its result, an evaluation leaves artefacts in the run folder (`artefacts=True`, the
 default of the live evaluator): the first episode of every `evaluator.video_every`-th
-evaluation, and of the final one, as an MP4 in runs/<run>/videos/ (actors/video.py), and, for
-an evaluation on every training camera with none failing, the policy evaluated as the run's
-best policy when it beats the best so far (actors/best_policy.py). Neither can fail an
-evaluation: an error is logged once and the evaluation goes on.
+evaluation, and of the final one, as an MP4 in runs/<run>/videos/ and an animated GIF in the
+run's TensorBoard (tag video/<evaluator>; actors/video.py); and, for an evaluation on every
+training camera with none failing, the policy evaluated as the run's best policy when it beats
+the best so far (actors/best_policy.py). No artefact can fail an evaluation: an error is
+logged once per kind and the evaluation goes on.
 
     ev = Evaluator(cfg, cameras=("third_person_front",), fail_schedule="third_person_front@25")
     ev.on_weights(w); ev.on_progress(p)
@@ -41,7 +42,7 @@ import numpy as np
 import torch
 
 from actors.best_policy import offer_best
-from actors.video import EpisodeVideo, VideoInfo
+from actors.video import EpisodeVideo, TensorBoardVideos, VideoInfo
 from mvd.agents import Policy
 from mvd.config import RunConfig, camera_set_name, decisions_per_episode, train_cameras
 from mvd.envs import make, obs_spec
@@ -127,6 +128,7 @@ class Evaluator:
         self._warned: set[str] = set()
         self.last_video: VideoInfo | None = None
         """The newest video this evaluator wrote."""
+        self.tensorboard = TensorBoardVideos(self.run_folder / "tb", self.name)
 
     def on_weights(self, w: Weights) -> None:
         if w.policy_version != self.policy_version:  # the latest received (see Actor)
@@ -162,6 +164,9 @@ class Evaluator:
         if played.video is not None:
             path = self.run_folder / "videos" / f"{self.name}-step{env_step:09d}.mp4"
             self.last_video = self._guarded("video", functools.partial(played.video.write, path))
+            tag = f"video/{self.name.removeprefix('eval-')}"
+            add = functools.partial(self.tensorboard.add, tag, played.video, env_step)
+            self._guarded("TensorBoard video", add)
         self.evaluations += 1
         every = self.cfg.evaluator.eval_every
         self.next_eval_step = (env_step // every + 1) * every
@@ -264,6 +269,7 @@ class Evaluator:
 
     def close(self) -> None:
         self.env.close()
+        self.tensorboard.close()
 
 
 def eval_row(r: EvalResult) -> dict[str, object]:

@@ -15,10 +15,13 @@ Each frame:
                   success (the env's is_success after the step)
 A video of T decisions has T + 1 frames: one per decision and the final observation.
 Width and height are padded to multiples of 16 (what H.264 encoders want).
+
+`TensorBoardVideos` puts the same frames, halved and as an animated GIF, into TensorBoard.
 """
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -181,6 +184,56 @@ class EpisodeVideo:
         return VideoInfo(path, len(self.frames), (self.width, self.height), fps)
 
 
+TB_SCALE = 0.5
+TB_MAX_FRAMES = 100
+
+
+def gif_bytes(frames: Sequence[np.ndarray], *, fps: int, scale: float = TB_SCALE) -> bytes:
+    """An animated GIF of `frames` (at most `TB_MAX_FRAMES`, evenly subsampled), `scale`d:
+    what TensorBoard's image dashboard plays as a video."""
+    step = max(1, math.ceil(len(frames) / TB_MAX_FRAMES))
+    picked = list(frames)[::step]
+    h, w = picked[0].shape[:2]
+    size = (max(16, int(w * scale)), max(16, int(h * scale)))
+    images = [Image.fromarray(f).resize(size, Image.Resampling.BILINEAR) for f in picked]
+    buf = io.BytesIO()
+    images[0].save(
+        buf, format="GIF", save_all=True, append_images=images[1:],
+        duration=int(1000 * step / fps), loop=0,
+    )  # fmt: skip
+    return buf.getvalue()
+
+
+class TensorBoardVideos:
+    """Episode videos as animated GIF image summaries in a TensorBoard log folder (the run's
+    tb/, beside the learner's scalars: a file of this writer's own). TensorBoard's `add_video`
+    needs moviepy; a GIF in an image summary is what it writes, done here with PIL."""
+
+    def __init__(self, logdir: Path, suffix: str) -> None:
+        self.logdir = logdir
+        self.suffix = suffix
+        self._writer: Any = None
+
+    def add(self, tag: str, video: EpisodeVideo, step: int) -> None:
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.logdir), filename_suffix=f".{self.suffix}")
+        gif = gif_bytes(video.frames, fps=video.fps())
+        w, h = Image.open(io.BytesIO(gif)).size
+        image = Summary.Image(height=h, width=w, colorspace=3, encoded_image_string=gif)
+        summary = Summary(value=[Summary.Value(tag=tag, image=image)])
+        self._writer.file_writer.add_summary(summary, step)
+        self._writer.flush()
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
 def read_video(path: Path) -> tuple[list[np.ndarray], tuple[int, int], float]:
     """Decode an MP4: (frames as HxWx3 uint8, (width, height), fps). For tests and stills."""
     import imageio_ffmpeg
@@ -192,4 +245,4 @@ def read_video(path: Path) -> tuple[list[np.ndarray], tuple[int, int], float]:
     return frames, (w, h), float(meta["fps"])
 
 
-__all__ = ["EpisodeVideo", "VideoInfo", "read_video"]
+__all__ = ["EpisodeVideo", "TensorBoardVideos", "VideoInfo", "gif_bytes", "read_video"]

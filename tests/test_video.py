@@ -1,0 +1,127 @@
+"""Episode videos: the frame layout, the evaluators' schedule, TensorBoard, and
+`mvd-cluster video`, checked by decoding what was written."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from actors.evaluator import Evaluator
+from actors.offline import export_policy
+from actors.policy_server import obs_spec_of
+from actors.video import FAILED_RGB, EpisodeVideo, read_video
+from learner.checkpoint import save_checkpoint
+from learner.core import Learner
+from mvd.config import RunConfig, decisions_per_episode, preset
+
+EXE = Path(sys.executable).with_name("mvd-cluster")
+RUN = "vid"
+
+
+def smoke(tmp_path: Path, **evaluator: object) -> RunConfig:
+    return preset("smoke", run_id=RUN, runs_dir=str(tmp_path), evaluator=evaluator)
+
+
+def test_frames_show_the_cameras_side_by_side_upscaled_and_a_failed_one_grey() -> None:
+    rng = np.random.default_rng(0)
+    obs = {c: rng.integers(0, 256, (6, 84, 84), dtype=np.uint8) for c in ("a", "b", "c")}
+    v = EpisodeVideo(("a", "b", "c"), 84, title="t")
+    v.add(obs, ("a", "c"), step=0, steps=2, reward=-1.0, success=False)
+    v.finish(obs, ("a", "b", "c"), success=True)
+    assert len(v.frames) == 2 and v.scale == 4 and v.side == 336
+    assert v.width % 16 == 0 and v.height % 16 == 0 and v.width >= 3 * 336
+    f = v.frames[0]
+    assert f.shape == (v.height, v.width, 3)
+    top, x_a = 26, 8
+    newest_a = obs["a"][-3:].transpose(1, 2, 0)  # the newest frame of a stack of two
+    panel_a = f[top : top + 336, x_a : x_a + 336]
+    assert np.array_equal(panel_a[::4, ::4], newest_a)  # 4x nearest neighbour
+    assert np.array_equal(panel_a[3::4, 3::4], newest_a)
+    x_b = x_a + 336 + 8
+    corner_b = f[top : top + 40, x_b : x_b + 40].reshape(-1, 3)
+    assert (corner_b == FAILED_RGB).all()  # b failed at decision 0: grey
+    assert not np.array_equal(v.frames[1][top : top + 40, x_b : x_b + 40], corner_b)
+
+
+def evaluator_with_weights(cfg: RunConfig) -> tuple[Evaluator, Learner]:
+    ev = Evaluator(cfg, ("cam_a", "cam_b"))
+    learner = Learner(cfg, ev.spec)
+    ev.on_weights(learner.weights_message())
+    ev.on_progress(learner.progress_message({}))
+    return ev, learner
+
+
+def test_evaluators_record_every_kth_and_the_final_evaluation(tmp_path: Path) -> None:
+    cfg = smoke(tmp_path, video_every=2)
+    ev, learner = evaluator_with_weights(cfg)
+    p = learner.progress_message({})
+    for k, step in enumerate((0, 200, 400, 600)):
+        ev.on_progress(dataclasses.replace(p, env_steps=step, done=k == 3))
+        ev.evaluate(episodes=1)
+    ev.close()
+    videos = sorted(f.name for f in (tmp_path / RUN / "videos").iterdir())
+    # evaluations 1 and 3 (k = 0, 2) by the schedule, 4 because the run is done
+    assert videos == [f"eval-all-step{s:09d}.mp4" for s in (0, 400, 600)]
+    frames, (w, h), fps = read_video(tmp_path / RUN / "videos" / videos[0])
+    assert len(frames) == decisions_per_episode(cfg) + 1  # every decision and the final obs
+    assert (w, h) == frames[0].shape[1::-1] and w % 16 == 0 and h % 16 == 0 and fps == 10
+    assert ev.last_video is not None and ev.last_video.frames == len(frames)
+    events = list((tmp_path / RUN / "tb").glob("events.out.tfevents.*.eval-all"))
+    assert len(events) == 1 and events[0].stat().st_size > 10_000  # three GIFs
+
+
+def test_video_every_0_records_nothing_and_a_failed_write_fails_no_evaluation(
+    tmp_path: Path,
+) -> None:
+    ev, _ = evaluator_with_weights(smoke(tmp_path / "off", video_every=0))
+    ev.evaluate(episodes=1)
+    ev.close()
+    assert not (tmp_path / "off" / RUN / "videos").exists()
+    ev, _ = evaluator_with_weights(smoke(tmp_path / "bad"))
+    (tmp_path / "bad" / RUN).mkdir(parents=True)
+    (tmp_path / "bad" / RUN / "videos").write_text("a file where the folder should be")
+    r = ev.evaluate(episodes=1)
+    ev.close()
+    assert r.episodes == 1 and ev.last_video is None
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An exported policy of a fresh smoke learner (no training needed to film it)."""
+    runs = tmp_path_factory.mktemp("runs")
+    cfg = smoke(runs)
+    learner = Learner(cfg, obs_spec_of(cfg))
+    state = {**learner.state_dict(), "config": cfg.to_dict()}
+    save_checkpoint(runs / RUN / "checkpoints", 0, state, keep=2)
+    out = runs / "exported"
+    export_policy(runs / RUN, out)
+    return out
+
+
+def test_mvd_cluster_video_renders_one_episode(exported: Path, tmp_path: Path) -> None:
+    out = tmp_path / "x.mp4"
+    r = subprocess.run(
+        [str(EXE), "video", str(exported), "--cameras", "cam_b,cam_a", "--fail", "cam_b@3-10",
+         "--seed", "4", "--out", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    frames, (w, h), _ = read_video(out)
+    assert len(frames) == 21 and f"{len(frames)} frames {w}x{h}" in r.stdout
+    v = EpisodeVideo(("cam_a", "cam_b"), 16, title="")
+    assert (w, h) == (v.width, v.height)
+    x_b, top = 8 + v.side + 8, 26
+    grey = frames[5][top + 20 : top + 60, x_b + 10 : x_b + 60].reshape(-1, 3).astype(float)
+    assert np.abs(grey.mean(0) - FAILED_RGB).max() < 12  # cam_b failed at decision 5 (lossy)
+    live = frames[12][top + 20 : top + 60, x_b + 10 : x_b + 60].reshape(-1, 3).astype(float)
+    assert np.abs(live.mean(0) - FAILED_RGB).max() > 30  # and back at decision 12
+    bad = subprocess.run(
+        [str(EXE), "video", str(exported), "--out", str(tmp_path / "x.gif")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "--out" in bad.stderr
