@@ -845,13 +845,23 @@ def saliency(
     ] = "weighted",
     ig_steps: Annotated[int, typer.Option(help="Integrated Gradients steps.")] = 32,
     nt_samples: Annotated[int, typer.Option(help="SmoothGrad-Squared noise samples.")] = 5,
+    scale: Annotated[
+        str,
+        typer.Option(
+            help="Colour scale: 'row' (raw attribution, Σ|IG| over channels, one scale per row "
+            "so that cameras compare) or 'panel' (each map ÷ its own maximum, as the paper)."
+        ),
+    ] = "row",
 ) -> None:
     """Policy saliency maps through the shared and private representations (paper appendix):
-    Integrated Gradients + SmoothGrad-Squared, per camera, normalised to [0, 1]."""
-    from mvd.analysis.saliency import MODES
+    Integrated Gradients + SmoothGrad-Squared per camera, drawn with a colour bar per row (raw
+    units, or each panel ÷ its maximum with --scale panel); each panel prints its raw maximum."""
+    from mvd.analysis.saliency import MODES, SCALES
 
     if mode not in MODES:
         raise ConfigError(f"--mode={mode!r} is invalid: allowed one of {', '.join(MODES)}")
+    if scale not in SCALES:
+        raise ConfigError(f"--scale={scale!r} is invalid: allowed one of {', '.join(SCALES)}")
     limits = {"--steps": (steps, 0), "--seed": (seed, 0), "--ig-steps": (ig_steps, 1),
               "--nt-samples": (nt_samples, 1)}  # fmt: skip
     for name, (value, low) in limits.items():
@@ -902,7 +912,7 @@ def saliency(
     except ValueError as e:
         raise ConfigError(f"CHECKPOINT={str(path)!r} is invalid: {e}") from None
     title = f"{cfg.run_id} ({cfg.env.task}, {cfg.agent.method}): policy saliency, {path.name}"
-    fig = draw_saliency(obs, raw, title=title)
+    fig = draw_saliency(obs, raw, title=title, scale=scale)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=150)
     for cam, m in raw.items():

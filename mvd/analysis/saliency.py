@@ -19,17 +19,18 @@ mode="direct" (cheaper by D / A): IG + SmoothGrad² of the policy output with re
   dims and channels. Not the paper's procedure: it attributes end to end instead of weighting
   per-dimension attributions.
 
-Maps are abs-summed over channels (every stacked frame), then normalised to [0, 1] per camera
-and representation (the paper shows shared and private on different scales; `raw_saliency`
-keeps the scales for comparing them). SmoothGrad's noise is drawn from a forked, seeded global
-RNG (captum draws from it): the caller's RNG state is untouched.
+Maps are abs-summed over channels (every stacked frame). `saliency_maps` normalises them to
+[0, 1] per camera and representation (the paper's figure); `raw_saliency` keeps the raw values
+for comparing them, and `draw_saliency` draws either (one colour scale per row in raw units, or
+per-panel [0, 1]) with a colour bar saying which. SmoothGrad's noise is drawn from a forked,
+seeded global RNG (captum draws from it): the caller's RNG state is untouched.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -296,21 +297,41 @@ def _frame(img_CHW: np.ndarray) -> np.ndarray:
     return np.asarray(img_CHW[-3:]).transpose(1, 2, 0)
 
 
+Scale = Literal["row", "panel"]
+SCALES: tuple[Scale, ...] = ("row", "panel")
+UNITS = "Σ|IG| over channels"
+"""What a raw map's values are: attributions (IG + SmoothGrad²) summed over channels."""
+
+
 def draw_saliency(
     obs: Mapping[str, np.ndarray],
     raw: Mapping[str, SaliencyMap],
     *,
     title: str = "",
+    scale: Scale = "row",
 ) -> Figure:
-    """The paper's layout: rows images | shared | private, one column per camera; each map is
-    normalised per camera and drawn over the dimmed grey image; its raw maximum is printed."""
+    """The paper's layout: rows images | shared | private, one column per camera, each map over
+    the dimmed grey image, with a colour bar per row that says what the colours mean.
+
+    scale="row": the maps in raw attribution units, one colour scale per row (shared, private)
+    from 0 to that row's maximum over the cameras, so that cameras compare. scale="panel": each
+    map divided by its own maximum (the paper's per-camera normalisation), the colour bar in
+    [0, 1] of the panel's maximum. Either way each panel prints its raw maximum."""
+    if scale not in SCALES:
+        raise ValueError(f"scale={scale!r} is invalid: allowed one of {', '.join(SCALES)}")
     cams = list(raw)
     rows = [("Images", None), ("Shared", 0)]
     if any(m.private is not None for m in raw.values()):
         rows.append(("Private", 1))
-    fig = Figure(figsize=(2.3 * len(cams) + 0.4, 2.3 * len(rows) + 0.5), dpi=120)
+    fig = Figure(figsize=(2.3 * len(cams) + 1.4, 2.3 * len(rows) + 0.6), dpi=120)
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(rows), len(cams), squeeze=False)
+    top: dict[int, float] = {}  # row scale="row": the maximum over the cameras
+    for _, which in rows[1:]:
+        assert which is not None
+        parts = [m[which] for m in raw.values()]
+        top[which] = max((float(p.max()) for p in parts if p is not None), default=0.0)
+    shown: dict[int, Any] = {}
     for k, cam in enumerate(cams):
         rgb = _frame(obs[cam])
         grey = rgb.mean(axis=-1) / 255.0
@@ -330,20 +351,35 @@ def draw_saliency(
                 ax.set_axis_off()
                 continue
             ax.imshow(grey, cmap="gray", vmin=0, vmax=2.5)  # dimmed: the map dominates
-            ax.imshow(normalise(m), cmap="inferno", vmin=0, vmax=1, alpha=0.75)
+            if scale == "row":
+                vmax = top[which] if top[which] > 0 else 1.0
+                shown[r] = ax.imshow(m, cmap="inferno", vmin=0, vmax=vmax, alpha=0.75)
+            else:
+                shown[r] = ax.imshow(normalise(m), cmap="inferno", vmin=0, vmax=1, alpha=0.75)
             ax.text(
                 0.02, 0.02, f"max {m.max():.2g}", transform=ax.transAxes, fontsize=7,
                 color="white", va="bottom",
             )  # fmt: skip
-    fig.suptitle(title or "Policy saliency (IG + SmoothGrad², per-camera [0, 1])", fontsize=10)
-    fig.tight_layout()
+    for r, mappable in shown.items():
+        # an inset of the row's last panel, so that fig.axes stays one axes per panel
+        cax = axes[r][-1].inset_axes((1.06, 0.0, 0.07, 1.0))
+        bar = fig.colorbar(mappable, cax=cax)
+        bar.ax.tick_params(labelsize=7)
+        bar.set_label(UNITS if scale == "row" else "÷ panel max", fontsize=7)
+    what = f"raw {UNITS}, one scale per row" if scale == "row" else "each panel ÷ its max (raw max)"
+    fig.suptitle(title or "Policy saliency (IG + SmoothGrad²)", fontsize=10)
+    note = f"colour: {what}; 'max': the panel's raw maximum"
+    fig.text(0.5, 0.005, note, ha="center", fontsize=7)
+    fig.tight_layout(rect=(0.0, 0.03, 0.9, 0.97))
     return fig
 
 
 __all__ = [
     "MODES",
+    "SCALES",
     "Mode",
     "SaliencyMap",
+    "Scale",
     "agent_from_state",
     "draw_saliency",
     "normalise",
