@@ -65,6 +65,7 @@ from deploy.study_state import (
     sync_runs,
     update_statuses,
 )
+from deploy.supervisor import nice_session
 from mvd.config import ConfigError
 from mvd.runlog import EVAL_COLUMNS, CsvLog
 
@@ -337,6 +338,7 @@ class SliceRunner:
             log.write(f"\n== {now_iso()} study {self.study.name}: {' '.join(cmd)}\n".encode())
             log.flush()
             proc = self._popen(cmd, log)
+        nice_session(proc.pid, self.study.nice)  # `nice` alone ranks it only within its session
         config_path = folder / "config.json"  # what `up` writes and its roles get as --config
         self.active.append(Active(e, proc, record, config_path, time.monotonic()))
         what = "start" if act == "start" else "resume"

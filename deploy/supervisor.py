@@ -54,6 +54,17 @@ CHILD_ENV = {
 }
 
 
+def nice_session(pid: int, nice: int | None = None) -> None:
+    """Give the scheduler autogroup of `pid` (a process that leads a new session) the nice value
+    `nice` (default: this process's). With Linux's autogroup scheduling (on by default) every
+    session is one group that gets an equal share of the CPU whatever its processes' nice
+    values: a study's `nice -n 10` runs got as much CPU as interactive work until their
+    sessions were niced too. Best effort: nothing happens where /proc/PID/autogroup is absent."""
+    value = os.getpriority(os.PRIO_PROCESS, 0) if nice is None else nice
+    with contextlib.suppress(OSError):
+        Path(f"/proc/{pid}/autogroup").write_text(f"{value}\n")
+
+
 @dataclass
 class Child:
     name: str
@@ -79,6 +90,7 @@ class Child:
         self.popen = subprocess.Popen(
             argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
+        nice_session(self.popen.pid)
         log.close()
         self.restart_at = None
 
