@@ -226,7 +226,7 @@ class Evaluator:
                         seen, seen.get("proprio"), cameras=feed.cameras(t), deterministic=True
                     )
                 # the newest frames, copied: the env may reuse its arrays on the next step
-                shown = {c: np.array(obs[c][-3:]) for c in self.cameras} if rec else {}
+                shown = {c: np.array(obs[c][-3:]) for c in self.cameras} if rec is not None else {}
                 obs, reward, terminated, truncated, info = self.env.step(action)
                 ret += float(reward)
                 if on_step is not None:

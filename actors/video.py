@@ -1,9 +1,10 @@
 """Episode videos: every camera the policy uses, side by side, with what happened drawn on.
 
-`EpisodeVideo` collects one episode's frames as the evaluator plays it (`add` once per
-decision with the observation the policy acted on and the step's outcome, then `finish` with
-the final observation) and `write`s an H.264 MP4 (yuv420p: every player and browser shows it)
-through imageio-ffmpeg's bundled ffmpeg binary.
+`EpisodeVideo` collects one episode as the evaluator plays it (`add` once per decision with
+the observation the policy acted on and the step's outcome, then `finish` with the final
+observation) and `write`s an H.264 MP4 (yuv420p: every player and browser shows it) through
+imageio-ffmpeg's bundled ffmpeg binary. It keeps only each camera's newest raw frame per step
+(a 500-step MetaWorld episode: ~20 MB) and draws the video frames one at a time while writing.
 
 Each frame:
     title bar     run, camera set, policy version, env step of training (and the fail schedule)
@@ -58,6 +59,14 @@ def _up16(n: int) -> int:
 
 
 @dataclass(frozen=True)
+class _Step:
+    images: dict[str, np.ndarray]
+    """Newest (3, H, W) frame of each delivering camera (copies)."""
+    status: str
+    success: bool
+
+
+@dataclass(frozen=True)
 class VideoInfo:
     path: Path
     frames: int
@@ -86,7 +95,7 @@ class EpisodeVideo:
         n = len(self.cameras)
         self.width = _up16(n * self.side + (n + 1) * GAP)
         self.height = _up16(3 * BAR + self.side + GAP)
-        self.frames: list[np.ndarray] = []
+        self.steps: list[_Step] = []
         self.font = _font(15)
         self.big = _font(max(15, self.side // 10))
         self.ret = 0.0
@@ -108,26 +117,39 @@ class EpisodeVideo:
             f"step {step + 1}/{steps}   reward {reward:+.3f}   return {self.ret:+.2f}   "
             f"success {'yes' if success else 'no'}"
         )
-        self.frames.append(self._compose(obs, delivering, status, success))
+        self._keep(obs, delivering, status, success)
 
     def finish(self, obs: Mapping[str, Any], delivering: Sequence[str], *, success: bool) -> None:
         """The final observation (after the last step)."""
         status = (
-            f"end of episode ({len(self.frames)} steps)   return {self.ret:+.2f}   "
+            f"end of episode ({len(self.steps)} steps)   return {self.ret:+.2f}   "
             f"success {'yes' if success else 'no'}"
         )
-        self.frames.append(self._compose(obs, delivering, status, success))
+        self._keep(obs, delivering, status, success)
 
-    def _compose(
+    def _keep(
         self, obs: Mapping[str, Any], delivering: Sequence[str], status: str, success: bool
-    ) -> np.ndarray:
+    ) -> None:
+        images = {c: np.array(np.asarray(obs[c])[-3:]) for c in self.cameras if c in delivering}
+        self.steps.append(_Step(images, status, success))
+
+    def __len__(self) -> int:
+        """Frames in the video."""
+        return len(self.steps)
+
+    def frame(self, k: int) -> np.ndarray:
+        """Video frame k, (height, width, 3) uint8."""
+        st = self.steps[k]
+        return self._compose(st.images, st.status, st.success)
+
+    def _compose(self, images: Mapping[str, np.ndarray], status: str, success: bool) -> np.ndarray:
         img = Image.new("RGB", (self.width, self.height), BACKGROUND)
         draw = ImageDraw.Draw(img)
         draw.text((GAP, 5), self.title, fill=TEXT, font=self.font)
         top = BAR
         for k, cam in enumerate(self.cameras):
             x = GAP + k * (self.side + GAP)
-            failed = cam not in delivering or cam not in obs
+            failed = cam not in images
             if failed:
                 draw.rectangle((x, top, x + self.side - 1, top + self.side - 1), fill=FAILED_RGB)
                 msg = "camera failed"
@@ -139,7 +161,7 @@ class EpisodeVideo:
                     font=self.big,
                 )
             else:
-                frame = np.asarray(obs[cam])[-3:].transpose(1, 2, 0)  # newest frame, HWC
+                frame = images[cam].transpose(1, 2, 0)  # HWC
                 big = frame.repeat(self.scale, axis=0).repeat(self.scale, axis=1)
                 img.paste(Image.fromarray(np.ascontiguousarray(big)), (x, top))
             label = f"{cam}" + ("  (failed)" if failed else "")
@@ -153,13 +175,13 @@ class EpisodeVideo:
         return np.asarray(img)
 
     def fps(self) -> int:
-        return max(MIN_FPS, math.ceil(len(self.frames) / MAX_SECONDS))
+        return max(MIN_FPS, math.ceil(len(self) / MAX_SECONDS))
 
     def write(self, path: Path) -> VideoInfo:
         """The frames as an H.264 MP4 at `path` (written to a temporary name, then renamed)."""
         import imageio_ffmpeg
 
-        if not self.frames:
+        if not self.steps:
             raise ValueError("no frames to write")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
@@ -175,31 +197,31 @@ class EpisodeVideo:
                 ffmpeg_log_level="error",
             )
             writer.send(None)  # start ffmpeg
-            for frame in self.frames:
-                writer.send(np.ascontiguousarray(frame).tobytes())
+            for k in range(len(self)):
+                writer.send(np.ascontiguousarray(self.frame(k)).tobytes())
             writer.close()
             os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
-        return VideoInfo(path, len(self.frames), (self.width, self.height), fps)
+        return VideoInfo(path, len(self), (self.width, self.height), fps)
 
 
 TB_SCALE = 0.5
 TB_MAX_FRAMES = 100
 
 
-def gif_bytes(frames: Sequence[np.ndarray], *, fps: int, scale: float = TB_SCALE) -> bytes:
-    """An animated GIF of `frames` (at most `TB_MAX_FRAMES`, evenly subsampled), `scale`d:
-    what TensorBoard's image dashboard plays as a video."""
-    step = max(1, math.ceil(len(frames) / TB_MAX_FRAMES))
-    picked = list(frames)[::step]
+def gif_bytes(video: EpisodeVideo, *, scale: float = TB_SCALE) -> bytes:
+    """An animated GIF of the video's frames (at most `TB_MAX_FRAMES`, evenly subsampled),
+    `scale`d: what TensorBoard's image dashboard plays as a video."""
+    step = max(1, math.ceil(len(video) / TB_MAX_FRAMES))
+    picked = [video.frame(k) for k in range(0, len(video), step)]
     h, w = picked[0].shape[:2]
     size = (max(16, int(w * scale)), max(16, int(h * scale)))
     images = [Image.fromarray(f).resize(size, Image.Resampling.BILINEAR) for f in picked]
     buf = io.BytesIO()
     images[0].save(
         buf, format="GIF", save_all=True, append_images=images[1:],
-        duration=int(1000 * step / fps), loop=0,
+        duration=int(1000 * step / video.fps()), loop=0,
     )  # fmt: skip
     return buf.getvalue()
 
@@ -221,7 +243,7 @@ class TensorBoardVideos:
             from torch.utils.tensorboard import SummaryWriter
 
             self._writer = SummaryWriter(str(self.logdir), filename_suffix=f".{self.suffix}")
-        gif = gif_bytes(video.frames, fps=video.fps())
+        gif = gif_bytes(video)
         w, h = Image.open(io.BytesIO(gif)).size
         image = Summary.Image(height=h, width=w, colorspace=3, encoded_image_string=gif)
         summary = Summary(value=[Summary.Value(tag=tag, image=image)])

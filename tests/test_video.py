@@ -33,19 +33,21 @@ def test_frames_show_the_cameras_side_by_side_upscaled_and_a_failed_one_grey() -
     v = EpisodeVideo(("a", "b", "c"), 84, title="t")
     v.add(obs, ("a", "c"), step=0, steps=2, reward=-1.0, success=False)
     v.finish(obs, ("a", "b", "c"), success=True)
-    assert len(v.frames) == 2 and v.scale == 4 and v.side == 336
+    assert len(v) == 2 and v.scale == 4 and v.side == 336
     assert v.width % 16 == 0 and v.height % 16 == 0 and v.width >= 3 * 336
-    f = v.frames[0]
+    obs["a"][:] = 0  # the video keeps copies of the frames
+    f = v.frame(0)
     assert f.shape == (v.height, v.width, 3)
     top, x_a = 26, 8
-    newest_a = obs["a"][-3:].transpose(1, 2, 0)  # the newest frame of a stack of two
+    newest_a = np.random.default_rng(0).integers(0, 256, (6, 84, 84), dtype=np.uint8)
+    newest_a = newest_a[-3:].transpose(1, 2, 0)  # the newest frame of a stack of two
     panel_a = f[top : top + 336, x_a : x_a + 336]
     assert np.array_equal(panel_a[::4, ::4], newest_a)  # 4x nearest neighbour
     assert np.array_equal(panel_a[3::4, 3::4], newest_a)
     x_b = x_a + 336 + 8
     corner_b = f[top : top + 40, x_b : x_b + 40].reshape(-1, 3)
     assert (corner_b == FAILED_RGB).all()  # b failed at decision 0: grey
-    assert not np.array_equal(v.frames[1][top : top + 40, x_b : x_b + 40], corner_b)
+    assert not np.array_equal(v.frame(1)[top : top + 40, x_b : x_b + 40], corner_b)
 
 
 def evaluator_with_weights(cfg: RunConfig) -> tuple[Evaluator, Learner]:
