@@ -159,7 +159,9 @@ class Evaluator:
         t0 = time.monotonic()
         base_seed = self.cfg.seed + EVAL_SEED_OFFSET + 1000 * self.evaluations
         k = self.cfg.evaluator.video_every
-        record = self.artefacts and k > 0 and (self.evaluations % k == 0 or progress.done)
+        # the final evaluation: done, or due at the budget before `done` was announced
+        final = progress.done or env_step >= self.cfg.total_steps
+        record = self.artefacts and k > 0 and (self.evaluations % k == 0 or final)
         played = self.play(n, base_seed, on_step=on_step, record=record, env_step=env_step)
         if played.video is not None:
             path = self.run_folder / "videos" / f"{self.name}-step{env_step:09d}.mp4"

@@ -59,22 +59,29 @@ def evaluator_with_weights(cfg: RunConfig) -> tuple[Evaluator, Learner]:
 
 
 def test_evaluators_record_every_kth_and_the_final_evaluation(tmp_path: Path) -> None:
-    cfg = smoke(tmp_path, video_every=2)
+    cfg = dataclasses.replace(smoke(tmp_path, video_every=3), total_steps=1000)
     ev, learner = evaluator_with_weights(cfg)
     p = learner.progress_message({})
-    for k, step in enumerate((0, 200, 400, 600)):
-        ev.on_progress(dataclasses.replace(p, env_steps=step, done=k == 3))
+    for step in (0, 200, 400, 600, 800, 1000):
+        ev.on_progress(dataclasses.replace(p, env_steps=step))
         ev.evaluate(episodes=1)
     ev.close()
     videos = sorted(f.name for f in (tmp_path / RUN / "videos").iterdir())
-    # evaluations 1 and 3 (k = 0, 2) by the schedule, 4 because the run is done
-    assert videos == [f"eval-all-step{s:09d}.mp4" for s in (0, 400, 600)]
+    # evaluations 1 and 4 by the schedule, 6 because it is at the budget (the final one)
+    assert videos == [f"eval-all-step{s:09d}.mp4" for s in (0, 600, 1000)]
     frames, (w, h), fps = read_video(tmp_path / RUN / "videos" / videos[0])
     assert len(frames) == decisions_per_episode(cfg) + 1  # every decision and the final obs
     assert (w, h) == frames[0].shape[1::-1] and w % 16 == 0 and h % 16 == 0 and fps == 10
     assert ev.last_video is not None and ev.last_video.frames == len(frames)
     events = list((tmp_path / RUN / "tb").glob("events.out.tfevents.*.eval-all"))
     assert len(events) == 1 and events[0].stat().st_size > 10_000  # three GIFs
+    ev2, learner = evaluator_with_weights(smoke(tmp_path / "done", video_every=5))
+    for step, done in ((0, False), (200, False), (300, True)):
+        ev2.on_progress(dataclasses.replace(p, env_steps=step, done=done))
+        ev2.evaluate(episodes=1)
+    ev2.close()
+    videos = sorted(f.name for f in (tmp_path / "done" / RUN / "videos").iterdir())
+    assert videos == [f"eval-all-step{s:09d}.mp4" for s in (0, 300)]  # the 1st and the done
 
 
 def test_video_every_0_records_nothing_and_a_failed_write_fails_no_evaluation(
