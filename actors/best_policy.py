@@ -11,7 +11,9 @@ provenance (`mvd.export.write_best_policy`), so a restarted evaluator, a second 
 the same set (`evaluate --follow`) or a resumed run compare against it: the compare-and-write
 runs under an exclusive flock of a lock file beside it, and the write is atomic.
 
-Writing never fails an evaluation: an error is logged and the evaluation goes on.
+Writing never fails an evaluation: an error is logged and the evaluation goes on. On several
+hosts the file lies in the run folder of the host the all-camera evaluator runs on, beside the
+eval.csv that evaluator appends to (export reads both from there).
 """
 
 from __future__ import annotations

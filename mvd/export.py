@@ -391,7 +391,8 @@ def model_card(
     chosen = {
         "best": "the best all-camera evaluation of the run so far (final-step success, then "
         "return)",
-        "checkpoint": "the newest learner checkpoint",
+        "checkpoint": "a learner checkpoint's policy",
+        "policy": "a policy written with `Policy.save`",
     }.get(prov.source, prov.source)
     steps = f"{prov.env_steps:,} env steps" + (
         f", {prov.updates:,} updates" if prov.updates is not None else ""

@@ -144,6 +144,15 @@ def test_any_subset_of_the_training_cameras_acts_and_others_are_refused(
         policy.act({"cam_a": obs["cam_a"][:, :8]})
 
 
+def test_policy_save_writes_a_folder_that_loads_back(run: Path, tmp_path: Path) -> None:
+    loaded = load_policy(run)
+    loaded.policy.save(tmp_path / "saved", loaded.cfg, dtype="float32")
+    again = Policy.load(tmp_path / "saved")
+    for k, v in loaded.policy.tensors().items():
+        assert torch.equal(v, again.tensors()[k]), k
+    assert (tmp_path / "saved" / "README.md").is_file()
+
+
 def test_the_best_policy_is_the_best_all_camera_evaluation(run: Path, tmp_path: Path) -> None:
     rows = [r for r in CsvLog(run / "eval.csv", EVAL_COLUMNS).read() if r["camera_set"] == "all"]
     best = max(rows, key=lambda r: (float(r["success_rate"]), float(r["mean_return"])))
