@@ -163,17 +163,17 @@ class Evaluator:
         final = progress.done or env_step >= self.cfg.total_steps
         record = self.artefacts and k > 0 and (self.evaluations % k == 0 or final)
         played = self.play(n, base_seed, on_step=on_step, record=record, env_step=env_step)
+        result = self.result(played, env_step, time.monotonic() - t0)  # wall_s: episodes only
+        self.evaluations += 1
+        every = self.cfg.evaluator.eval_every
+        self.next_eval_step = (env_step // every + 1) * every
+        self.last_eval_step = env_step
         if played.video is not None:
             path = self.run_folder / "videos" / f"{self.name}-step{env_step:09d}.mp4"
             self.last_video = self._guarded("video", functools.partial(played.video.write, path))
             tag = f"video/{self.name.removeprefix('eval-')}"
             add = functools.partial(self.tensorboard.add, tag, played.video, env_step)
             self._guarded("TensorBoard video", add)
-        self.evaluations += 1
-        every = self.cfg.evaluator.eval_every
-        self.next_eval_step = (env_step // every + 1) * every
-        self.last_eval_step = env_step
-        result = self.result(played, env_step, time.monotonic() - t0)
         if self.artefacts:
             self._guarded(
                 "best policy",
