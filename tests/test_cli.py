@@ -11,7 +11,7 @@ import pytest
 EXE = Path(sys.executable).with_name("mvd-cluster")
 SUBCOMMANDS = [
     "up", "learner", "actor", "evaluate", "serve", "serial", "status", "router", "plot",
-    "saliency", "sweep", "presets", "envs", "config", "study",
+    "saliency", "sweep", "presets", "envs", "config", "study", "export", "video",
 ]  # fmt: skip
 
 
