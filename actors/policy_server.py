@@ -15,11 +15,22 @@ by reason. `serve` is the process shell: its own Zenoh session (a router by defa
 robot-side client or peer connects straight to it), the queryable, a liveliness token
 `mvd/<run>/alive/policy_server/<id>`, a status line, and a clean stop on Ctrl-C / SIGTERM.
 
+Following a live run (`mvd-cluster serve --follow RUN`): a `WeightsFollower` on a second session,
+a client of the run's learner as an actor is, takes the learner's latest weights (its queryable)
+and then every broadcast, and `PolicyServer.load_weights` swaps them in *between* requests: they
+are loaded into a spare copy of the networks while requests go on, and only the swap (two
+references and the version) waits for the request in progress, so every request is answered by
+one consistent set of weights and its reply carries that set's version. Weights with unknown
+tensor names or wrong shapes are counted and dropped; the served policy stays as it was.
+
     loaded = load_policy(Path("runs/reach1"))            # newest readable checkpoint
     loaded = load_policy(Path("exported/reach1"))        # a folder of `mvd-cluster export`
     server = PolicyServer(loaded.policy, run_id=loaded.cfg.run_id, version=loaded.version)
     reply_bytes = server.handle(request_bytes)           # pure: tests, benchmarks
     run_policy_server(server, ZenohSettings(mode="router", listen=("tcp/0.0.0.0:7448",)), stop)
+
+    follower = WeightsFollower(server, run_transport, cfg)  # run_transport: client of the learner
+    run_policy_server(server, settings, stop, follower=follower)
 """
 
 from __future__ import annotations
@@ -54,7 +65,8 @@ from mvd.export import (
 from mvd.types import ObsSpec
 from protocol import keys
 from protocol.codec import DecodeError, Limits, MiB, decode, encode
-from protocol.messages import ActReply, ActRequest
+from protocol.messages import ActReply, ActRequest, Weights
+from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
 from protocol.zenoh_transport import ZenohSettings, ZenohTransport
 
@@ -117,6 +129,24 @@ def policy_from_state(state: Mapping[str, Any], path: Path | None = None) -> Loa
         path=str(path or ""),
     )
     return LoadedPolicy(policy, cfg, version, path, prov)
+
+
+def fresh_policy(cfg: RunConfig) -> LoadedPolicy:
+    """A run's policy before its first weights: version 0 (the learner's initial networks are
+    drawn from the same seed, but only its broadcasts say so)."""
+    return LoadedPolicy(Policy(cfg.agent, obs_spec_of(cfg), seed=cfg.seed), cfg, 0, None)
+
+
+def tensor_mismatch(policy: Policy, cfg: RunConfig) -> str:
+    """ "" if the weights of run `cfg` load into `policy` (same tensor names and shapes), else
+    what differs."""
+    want = {k: tuple(v.shape) for k, v in fresh_policy(cfg).policy.tensors().items()}
+    have = {k: tuple(v.shape) for k, v in policy.tensors().items()}
+    if want == have:
+        return ""
+    diff = sorted(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
+    shown = ", ".join(f"{k} {have.get(k, '-')} vs {want.get(k, '-')}" for k in diff[:3])
+    return f"{len(diff)} tensors differ from the run's ({shown}{', ...' if len(diff) > 3 else ''})"
 
 
 def find_checkpoint(path: Path) -> tuple[Path, dict[str, Any]]:
@@ -187,6 +217,12 @@ class ServerCounters:
         default_factory=lambda: collections.deque(maxlen=LATENCY_WINDOW)
     )
     """handle() times of the latest requests."""
+    weights_loaded: int = 0
+    """Weight sets swapped in (`load_weights`)."""
+    weights_dropped: int = 0
+    """Weight sets a `WeightsFollower` received and dropped (undecodable, other tensors)."""
+    following: str = ""
+    """The run whose weights a `WeightsFollower` loads ("" : none)."""
 
     @property
     def error_count(self) -> int:
@@ -225,7 +261,28 @@ class PolicyServer:
             max_payload_bytes=n * max_frame + MiB,
         )
         self._lock = threading.Lock()  # Zenoh may call handle() from several threads
+        self._load_lock = threading.Lock()  # one load into the spare at a time
+        self._spare: Policy | None = None
         self._seq = 0
+
+    def load_weights(self, tensors: Mapping[str, np.ndarray], version: int) -> None:
+        """Serve `tensors` (`Policy.tensors()` names) as policy `version` from the next request.
+
+        They are loaded into a spare copy of the networks while requests go on; only the swap
+        waits for the request in progress (never a request answered by half old, half new
+        weights). ValueError for unknown names or wrong shapes: the served policy is untouched.
+        The act RNG carries on across swaps (the spare takes the served policy's generator).
+        """
+        with self._load_lock:
+            if self._spare is None:
+                p = self.policy
+                self._spare = Policy(p.cfg, self.spec, seed=0, device=p.device)
+            self._spare.load_tensors(tensors)  # checks every name and shape before copying
+            with self._lock:
+                served, self._spare = self._spare, self.policy
+                served.generator = self._spare.generator
+                self.policy, self.version = served, version
+                self.counters.weights_loaded += 1
 
     def handle(self, request: bytes) -> bytes:
         """The encoded `ActReply` to one encoded `ActRequest`; never raises."""
@@ -298,13 +355,107 @@ class PolicyServer:
         return self._reply(action=EMPTY_ACTION, error=message)
 
 
+class WeightsFollower:
+    """Keeps a `PolicyServer` on the newest weights of a live run, as an actor's inbox does.
+
+        follower = WeightsFollower(server, transport, cfg)   # transport: a client of the run
+        while not stop.is_set():
+            follower.poll(wait_s=0.05)                       # or: follower.run(stop), a thread
+
+    Until the first broadcast arrives it asks the learner's latest-weights queryable every
+    `fetch_every_s` (a server started mid-run acts on the current policy at once). Of what
+    arrived it loads the newest only, even with a lower version than the served one (a restarted
+    learner resumes from its checkpoint). Undecodable weights and weights that do not fit the
+    served networks are counted in `counters.dropped` (reasons: the `DecodeError` reasons,
+    "overflow", "bad_tensors") with a log line at most every 10 s per reason.
+    """
+
+    def __init__(
+        self,
+        server: PolicyServer,
+        transport: Transport,
+        cfg: RunConfig,
+        *,
+        fetch_every_s: float = 2.0,
+        fetch_timeout_s: float = 5.0,
+    ) -> None:
+        self.server = server
+        self.transport = transport
+        self.run_id = cfg.run_id
+        self.limits = Limits(cameras=frozenset(train_cameras(cfg)))
+        self.counters = ReceiveCounters()
+        self.fetch_every_s, self.fetch_timeout_s = fetch_every_s, fetch_timeout_s
+        self.broadcast_seen = False
+        self._last_fetch = -float("inf")
+        self.sub = transport.subscribe(keys.weights_key(self.run_id), maxsize=4)
+        server.counters.following = self.run_id
+
+    def poll(self, wait_s: float = 0.0) -> bool:
+        """Load the newest weights received (or fetched); True if a new set was swapped in."""
+        if wait_s and not len(self.sub):
+            time.sleep(wait_s)
+        newest: Weights | None = None
+        for msg in receive(self.sub, self.limits, self.run_id, self.counters, expect=Weights):
+            newest = msg if isinstance(msg, Weights) else newest
+        if newest is not None:
+            self.broadcast_seen = True
+        elif not self.broadcast_seen and time.monotonic() - self._last_fetch >= self.fetch_every_s:
+            self._last_fetch = time.monotonic()
+            newest = self._fetch_latest()
+        loaded = newest is not None and self._load(newest)
+        self.server.counters.weights_dropped = self.counters.total_dropped
+        return loaded
+
+    def _fetch_latest(self) -> Weights | None:
+        payload = self.transport.get(
+            keys.latest_weights_key(self.run_id), timeout=self.fetch_timeout_s
+        )
+        if payload is None:
+            return None  # no learner yet: its first broadcast (or the next fetch) will come
+        try:
+            msg = decode(payload, limits=self.limits, expected_run=self.run_id, expect=Weights)
+        except DecodeError as e:
+            self.counters.drop(e.reason, f"latest weights: {e}")
+            return None
+        return msg if isinstance(msg, Weights) else None
+
+    def _load(self, w: Weights) -> bool:
+        if w.policy_version == self.server.version and self.server.counters.weights_loaded:
+            return False  # the set we serve (a fetch and a broadcast of the same version)
+        try:
+            self.server.load_weights(w.tensors, w.policy_version)
+        except (ValueError, RuntimeError) as e:
+            self.counters.drop("bad_tensors", f"weights v{w.policy_version}: {e}")
+            return False
+        log.info("serving policy v%d of run %s", w.policy_version, self.run_id)
+        return True
+
+    def run(self, stop: threading.Event) -> None:
+        """`poll` until `stop` is set (the body of `serve`'s follower thread)."""
+        while not stop.is_set():
+            try:
+                self.poll(wait_s=0.05)
+            except Exception:  # a bug here must not stop the serving
+                log.exception("weights follower: poll failed")
+                stop.wait(1.0)
+
+    def close(self) -> None:
+        self.sub.close()
+
+
 def status_text(server: PolicyServer, where: str) -> str:
     c = server.counters
     errors = ", ".join(f"{k} {v}" for k, v in sorted(c.errors.items())) or "none"
+    follow = (
+        f"; following {c.following}: {c.weights_loaded} weight sets loaded, "
+        f"{c.weights_dropped} dropped"
+        if c.following
+        else ""
+    )
     return (
         f"policy server {server.run_id} (policy v{server.version}) on {where}: "
         f"{c.requests} requests, {c.replies} actions, errors: {errors}; "
-        f"p50 {c.p50_ms():.2f} ms; last cameras {'+'.join(c.last_cameras) or '-'}"
+        f"p50 {c.p50_ms():.2f} ms; last cameras {'+'.join(c.last_cameras) or '-'}{follow}"
     )
 
 
@@ -315,8 +466,10 @@ def serve(
     *,
     where: str = "",
     console: Any = None,
+    follower: WeightsFollower | None = None,
 ) -> ServerCounters:
-    """Answer `keys.policy_act_key(server.run_id)` on `transport` until `stop` is set.
+    """Answer `keys.policy_act_key(server.run_id)` on `transport` until `stop` is set; with a
+    `follower`, its `run` in a thread meanwhile (weights swapped in between requests).
 
     With a rich `console` on a terminal a live status line is shown; otherwise a log line every
     `LOG_EVERY_S` while requests come in.
@@ -325,6 +478,13 @@ def serve(
     queryable = transport.declare_queryable(key, server.handle)
     token = transport.declare_token(keys.alive_key(server.run_id, "policy_server", server.sender))
     log.info("serving %s (policy v%d) on %s", key, server.version, where or "the transport")
+    follow_stop = threading.Event()
+    thread = None
+    if follower is not None:
+        thread = threading.Thread(
+            target=follower.run, args=(follow_stop,), name="weights-follower", daemon=True
+        )
+        thread.start()
     try:
         if console is not None and console.is_terminal:
             with console.status(status_text(server, where)) as line:
@@ -338,6 +498,10 @@ def serve(
                     log.info(status_text(server, where))
                     last_logged, last_count = now, server.counters.requests
     finally:
+        follow_stop.set()
+        if thread is not None and follower is not None:
+            thread.join(follower.fetch_timeout_s + 5.0)  # a fetch in flight ends by its timeout
+            follower.close()
         queryable.close()
         token.close()
     log.info("stopped: %s", status_text(server, where))
@@ -350,11 +514,14 @@ def run_policy_server(
     stop: threading.Event,
     *,
     console: Any = None,
+    follower: WeightsFollower | None = None,
 ) -> ServerCounters:
-    """Open the session of `settings`, serve until `stop`, close (bounded in time)."""
+    """Open the session of `settings`, serve until `stop`, close (bounded in time). The
+    `follower`'s own transport (a client of the run) is the caller's to close."""
     transport = ZenohTransport(settings)
     try:
-        return serve(server, transport, stop, where=", ".join(settings.listen), console=console)
+        where = ", ".join(settings.listen)
+        return serve(server, transport, stop, where=where, console=console, follower=follower)
     finally:
         transport.close()
 
@@ -365,12 +532,15 @@ __all__ = [
     "LoadedPolicy",
     "PolicyServer",
     "ServerCounters",
+    "WeightsFollower",
     "best_policy_file",
     "find_checkpoint",
+    "fresh_policy",
     "load_policy",
     "obs_spec_of",
     "policy_from_state",
     "run_policy_server",
     "serve",
     "status_text",
+    "tensor_mismatch",
 ]

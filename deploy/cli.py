@@ -496,14 +496,15 @@ def _check_fail_schedule(cfg: RunConfig) -> None:
 @usage_errors
 def serve(
     checkpoint: Annotated[
-        Path,
+        Path | None,
         typer.Argument(
             help="A checkpoint file (runs/RUN/checkpoints/learner-*.pt), a run folder (its "
             "newest readable checkpoint), a best-policy file or a folder written by "
-            "`mvd-cluster export`.",
+            "`mvd-cluster export`. With --follow: the policy to serve until the run's weights "
+            "arrive (default the run folder's newest checkpoint, else version 0).",
             show_default=False,
         ),
-    ],
+    ] = None,
     listen: Annotated[
         str, typer.Option(help="Zenoh endpoint to listen on (robots connect here).")
     ] = "tcp/127.0.0.1:7448",
@@ -520,32 +521,85 @@ def serve(
     connect: Annotated[
         str | None,
         typer.Option(
-            help="Also connect to these Zenoh endpoints (comma separated; a router).",
+            help="Also connect to these Zenoh endpoints (comma separated; a router). With "
+            "--follow: the live run's endpoints instead (default its config's network.connect, "
+            "else network.listen: the learner).",
             show_default=False,
         ),
     ] = None,
+    follow: Annotated[
+        str | None,
+        typer.Option(
+            help="Follow a live run (a run folder, or a run id under --runs-dir): subscribe to "
+            "its weights and swap them in between requests; replies carry the version.",
+            show_default=False,
+        ),
+    ] = None,
+    runs_dir: o.RunsDirOpt = None,
     threads: Annotated[int, typer.Option(help="torch threads for acting.")] = 1,
 ) -> None:
     """Serve a trained policy: robots send the frames of the cameras they have (any subset)
-    and get the deterministic action back (queryable mvd/RUN/policy/act)."""
+    and get the deterministic action back (queryable mvd/RUN/policy/act). With --follow, the
+    policy of a live run, kept on its newest weights."""
     from protocol.zenoh_transport import ZenohSettings
 
     if mode not in ("router", "peer"):
         raise ConfigError(f"--mode={mode!r} is invalid: allowed one of 'router', 'peer'")
     if threads < 1:
         raise ConfigError(f"--threads={threads!r} is invalid: allowed an integer >= 1")
+    if checkpoint is None and follow is None:
+        raise ConfigError(
+            "CHECKPOINT is missing: allowed a checkpoint, run folder or exported folder, "
+            "or --follow RUN"
+        )
     try:
         settings = ZenohSettings(
             mode=mode,  # type: ignore[arg-type]
             listen=(listen,),
-            connect=tuple(e.strip() for e in (connect or "").split(",") if e.strip()),
+            connect=()
+            if follow
+            else tuple(e.strip() for e in (connect or "").split(",") if e.strip()),
         )
     except ValueError as e:
         raise ConfigError(f"--listen/--connect is invalid: {e}") from None
-    from actors.policy_server import PolicyServer, run_policy_server
+    from actors.policy_server import (
+        PolicyServer,
+        WeightsFollower,
+        fresh_policy,
+        run_policy_server,
+        tensor_mismatch,
+    )
     from learner.process import setup_logging, stop_on_signals
 
-    loaded = _load_source(checkpoint, "CHECKPOINT", best=False)
+    loaded = None if checkpoint is None else _load_source(checkpoint, "CHECKPOINT", best=False)
+    follow_cfg = None
+    if follow is not None:
+        from mvd.config import load_config_file
+
+        folder = Path(follow)
+        if not (folder / "config.json").is_file():
+            folder = Path(runs_dir or "runs") / follow
+        saved = folder / "config.json"
+        if saved.is_file():
+            follow_cfg = o.build_config("smoke", saved=load_config_file(saved), connect=connect)
+        elif loaded is not None and loaded.cfg.run_id == follow:  # another host: no run folder
+            follow_cfg = o.build_config("smoke", saved=loaded.cfg.to_dict(), connect=connect)
+        else:
+            raise ConfigError(
+                f"--follow={follow!r} is invalid: allowed a run folder or a run id under "
+                f"--runs-dir with a config.json (no {saved})"
+            )
+        if loaded is None:
+            from actors.policy_server import LoadError, load_policy
+
+            try:
+                loaded = load_policy(folder)  # its newest checkpoint: a good start
+            except LoadError:
+                loaded = fresh_policy(follow_cfg)
+        mismatch = tensor_mismatch(loaded.policy, follow_cfg)
+        if mismatch:
+            raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: {mismatch}")
+    assert loaded is not None
     try:
         server = PolicyServer(
             loaded.policy, run_id=run or loaded.cfg.run_id, version=loaded.version
@@ -557,17 +611,25 @@ def serve(
     torch.set_num_threads(threads)
     setup_logging("policy-server")
     stop = stop_on_signals()
+    run_transport = follower = None
+    if follow_cfg is not None:  # a client of the run, as an actor (waits for its router)
+        run_transport = _open_role_transport(follow_cfg, "policy_server")
+        follower = WeightsFollower(server, run_transport, follow_cfg)
+    source = f"run {follow_cfg.run_id} (live)" if follow_cfg else str(loaded.path)
     err.print(
-        f"serving {loaded.path} (run {server.run_id}, policy v{server.version}, cameras "
+        f"serving {source} (run {server.run_id}, policy v{server.version}, cameras "
         f"{','.join(loaded.policy.spec.cameras)}, frames uint8 {loaded.policy.spec.image_shape}) "
         f"on {listen}; Ctrl-C stops",
         markup=False,
     )
     try:
-        run_policy_server(server, settings, stop, console=err)
+        run_policy_server(server, settings, stop, console=err, follower=follower)
     except RuntimeError as e:  # the listen port is taken, an unreachable router...
         err.print(f"error: {e}", markup=False)
         raise typer.Exit(1) from None
+    finally:
+        if run_transport is not None:
+            run_transport.close()
 
 
 @app.command()
