@@ -13,6 +13,10 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from mvd.analysis.plot import (
+    ALL,
+    MARKERS,
+    Curve,
+    FigureData,
     aggregate,
     collect,
     collect_failures,
@@ -234,6 +238,55 @@ def test_by_failure_uses_the_latest_evaluation_per_schedule(tmp_path: Path) -> N
     assert ("panda-reach", "first_person | first_person fails", "mvd") in data.curves
     assert not collect_failures([tmp_path / "plain"]).curves
     assert not separators(draw(data))  # no separator in the failure view
+
+
+def marked(line: Line2D) -> list[float]:
+    """The x of the points `line` draws a marker on (markevery = (start, step))."""
+    start, step = line.get_markevery()  # type: ignore[misc]
+    return list(np.asarray(line.get_xdata())[start::step])
+
+
+def test_overlapping_curves_keep_their_own_markers_side_by_side() -> None:
+    steps = np.arange(0, 40 * EVERY, EVERY)
+    same = np.ones(len(steps))  # three methods all at success 1.0: the lines coincide
+    curve = Curve(steps, same, np.zeros(len(steps)), np.ones(len(steps), np.int64), (0,))
+    methods = ("mvd", "vib", "single:first_person")
+    data = FigureData("success", {("panda-reach", "first_person", m): curve for m in methods})
+    fig = draw(data)
+    (ax,) = fig.axes
+    lines = {str(ln.get_label()): ln for ln in ax.lines}
+    assert [lines[m].get_marker() for m in methods] == list(MARKERS[:3])  # one each
+    at = {m: set(marked(lines[m])) for m in methods}
+    for m in methods:
+        assert 4 <= len(at[m]) <= 12  # every few points, not every point
+    assert not (at["mvd"] & at["vib"]) and not (at["vib"] & at["single:first_person"])
+    texts, handles = fig.legends[0].get_texts(), fig.legends[0].legend_handles
+    legend = {t.get_text(): h for t, h in zip(texts, handles, strict=True)}
+    assert legend["vib"].get_marker() == MARKERS[1]  # type: ignore[union-attr]  # the legend shows the marker too
+    # a 3-point curve: every point marked
+    short = Curve(steps[:3], same[:3], np.zeros(3), np.ones(3, np.int64), (0,))
+    (line,) = draw(FigureData("success", {("panda-reach", ALL, "mvd"): short})).axes[0].lines
+    assert len(marked(line)) == 3
+
+
+def test_each_warning_is_said_once(tmp_path: Path) -> None:
+    for s in range(3):
+        make_run(tmp_path, f"random-s{s}", seed=s, fail="random:p=0.1", evals=2)
+    make_run(tmp_path, "fixed", fail="first_person@10", evals=1)
+    data = collect_failures([tmp_path])
+    random = [n for n in data.notes if "random" in n]
+    assert len(random) == 1, data.notes  # not one per row (2 evaluations x 4 camera sets x 3)
+    assert all(f"{tmp_path / f'random-s{s}'}," in random[0] for s in range(2))
+    assert random[0].count("random-s") == 3 and random[0].endswith("(24 rows)"), random
+    for name in ("empty-a", "empty-b"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text((tmp_path / "fixed/config.json").read_text())
+    notes = collect([tmp_path]).notes
+    empty = [n for n in notes if "no evaluations yet" in n]
+    assert len(empty) == 1 and "empty-a" in empty[0] and "empty-b" in empty[0], notes
+    out = cli("plot", str(tmp_path), "--by-failure", "--out", str(tmp_path / "f.png"))
+    assert out.returncode == 0, out.stderr
+    assert out.stderr.count("is random") == 1, out.stderr
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:

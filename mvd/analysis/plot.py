@@ -14,6 +14,14 @@ evaluation at env step t is put in the bin ``floor(t / eval_every) * eval_every`
 of one seed in one bin are averaged; mean and std (ddof 0) over the seeds that have the bin.
 ``Curve.n_seeds`` says how many seeds each point averages.
 
+Markers: each method has its own open marker (and colour), drawn on about `MARKERS_PER_LINE`
+points of its line, the points shifted per method, so lines that lie on top of each other (two
+methods both at success 1.0) stay told apart, in print and in grey; on short lines every point
+is marked and open markers on one point still show both.
+
+Warnings (`FigureData.notes`) are said once each: a warning met again (another row, another run
+folder) is folded into the first, which names the folders and counts the rows.
+
 `collect` and `collect_failures` are pure (files in, arrays out) so tests check the numbers
 behind the lines; `draw` turns a `FigureData` into a matplotlib `Figure` (no pyplot state).
 """
@@ -49,6 +57,9 @@ METRICS: dict[str, tuple[str, str]] = {
 }
 """metric -> (eval.csv column, axis label)."""
 ALL = "all"
+MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "<", ">")
+"""One per legend entry (method), in legend order (cycled past ten)."""
+MARKERS_PER_LINE = 8
 _METHOD_ORDER = ("mvd", "mvd_shared_only", "randomised", "vib", "single")
 _MVD_NAMES = {"shared_negatives": "-shared neg", "private_negatives": "-private neg"}
 
@@ -233,13 +244,37 @@ def aggregate(per_seed: Mapping[int, Sequence[tuple[int, float]]], bin_width: in
 Points = dict[tuple[str, str, str], dict[int, list[tuple[int, float]]]]
 
 
-def _load_all(run_dirs: Iterable[str | Path], notes: list[str]) -> list[RunInfo]:
+class _Notes:
+    """Warnings, each said once: `add` of a message already met records where it was met
+    again (a run folder) and counts it; `lines` folds those into one line per message."""
+
+    MAX_NAMED = 4
+
+    def __init__(self) -> None:
+        self._met: dict[tuple[str, str], list[str]] = {}  # (message, unit) -> where, per time
+
+    def add(self, message: str, where: str | Path = "", *, unit: str = "") -> None:
+        """`message` met at `where` (a run folder); `unit` ("row") names what each time is."""
+        self._met.setdefault((message, unit), []).append(str(where))
+
+    def lines(self) -> tuple[str, ...]:
+        out = []
+        for (message, unit), wheres in self._met.items():
+            names = list(dict.fromkeys(w for w in wheres if w))
+            more = len(names) - self.MAX_NAMED
+            named = ", ".join(names[: self.MAX_NAMED]) + (f" and {more} more" if more > 0 else "")
+            count = f" ({len(wheres)} {unit}s)" if unit and len(wheres) > 1 else ""
+            out.append(f"{named}: {message}{count}" if named else f"{message}{count}")
+        return tuple(out)
+
+
+def _load_all(run_dirs: Iterable[str | Path], notes: _Notes) -> list[RunInfo]:
     runs = []
     for path in find_runs(run_dirs):
         try:
             runs.append(load_run(path))
         except (OSError, ValueError) as e:  # ConfigError is a ValueError
-            notes.append(f"{path}: skipped (config.json unreadable: {e})")
+            notes.add(f"skipped (config.json unreadable: {e})", path)
     return runs
 
 
@@ -259,15 +294,16 @@ def _duplicate_seeds(runs: Sequence[RunInfo]) -> list[str]:
 def collect(run_dirs: Iterable[str | Path], metric: Metric = "success") -> FigureData:
     """The curves of the paper's figure from run folders (rows with a fail_schedule excluded)."""
     column, _ = METRICS[metric]
-    notes: list[str] = []
+    notes = _Notes()
     points: Points = defaultdict(lambda: defaultdict(list))
     widths: dict[tuple[str, str, str], int] = {}
     runs = _load_all(run_dirs, notes)
-    notes += _duplicate_seeds(runs)
+    for note in _duplicate_seeds(runs):
+        notes.add(note)
     for run in runs:
         rows = _rows(run)
         if not rows:
-            notes.append(f"{run.path}: no evaluations yet (eval.csv empty or missing)")
+            notes.add("no evaluations yet (eval.csv empty or missing)", run.path)
         cams = train_cameras(run.cfg)
         for row in rows:
             value = _value(row, column)
@@ -278,7 +314,7 @@ def collect(run_dirs: Iterable[str | Path], metric: Metric = "success") -> Figur
             points[key][run.cfg.seed].append((int(step), value))
             widths[key] = max(widths.get(key, 1), run.cfg.evaluator.eval_every)
     curves = {k: aggregate(v, widths[k]) for k, v in points.items()}
-    return FigureData(metric, curves, notes=tuple(notes))
+    return FigureData(metric, curves, notes=notes.lines())
 
 
 class Failure(NamedTuple):
@@ -318,7 +354,7 @@ def collect_failures(run_dirs: Iterable[str | Path], metric: Metric = "success")
     used; mean ± std over seeds at each failure step.
     """
     column, _ = METRICS[metric]
-    notes: list[str] = []
+    notes = _Notes()
     latest: dict[tuple[str, str, str, int, int], tuple[int, list[float]]] = {}
     for run in _load_all(run_dirs, notes):
         cams = train_cameras(run.cfg)
@@ -330,7 +366,7 @@ def collect_failures(run_dirs: Iterable[str | Path], metric: Metric = "success")
             try:
                 failure = parse_fail_schedule(row["fail_schedule"])
             except ValueError as e:
-                notes.append(f"{run.path}: {e}; row skipped")
+                notes.add(f"{e}; rows skipped", run.path, unit="row")
                 continue
             col = "+".join(failure.cameras) + " fails"
             if failure.outage is not None:
@@ -349,7 +385,7 @@ def collect_failures(run_dirs: Iterable[str | Path], metric: Metric = "success")
         points[(task, col, label)][seed].append((fail_step, float(np.mean(values))))
     curves = {k: aggregate(v) for k, v in points.items()}
     return FigureData(
-        metric, curves, x_label="camera failure step", by_failure=True, notes=tuple(notes)
+        metric, curves, x_label="camera failure step", by_failure=True, notes=notes.lines()
     )
 
 
@@ -388,12 +424,20 @@ def _steps_formatter(x: float, _pos: int) -> str:
     return f"{x:g}"
 
 
+def _mark_every(n_points: int, method_index: int) -> tuple[int, int]:
+    """matplotlib `markevery` (start, step): about `MARKERS_PER_LINE` markers on a line of
+    `n_points`; each method starts at another point, so the markers of overlapping lines fall
+    side by side instead of on top of each other (every point when there are few)."""
+    step = max(1, n_points // MARKERS_PER_LINE)
+    return method_index % step, step
+
+
 def draw(data: FigureData, *, title: str | None = None) -> Figure:
     """The figure of `data` (a `matplotlib.figure.Figure`): one axis per (task, column).
 
     ``ax.lines`` of each axis hold one line per method (label = method label, y = mean, in
-    `FigureData.methods(task, column)` order); the dashed separators are `Line2D`s in
-    ``fig.artists``.
+    `FigureData.methods(task, column)` order; its marker is the method's in every axis); the
+    dashed separators are `Line2D`s in ``fig.artists``.
     """
     tasks = data.tasks()
     if not tasks:
@@ -406,6 +450,8 @@ def draw(data: FigureData, *, title: str | None = None) -> Figure:
     legend_keys = list(dict.fromkeys(_colour_key(m) for m in data.methods()))
     cmap = [f"C{k}" for k in range(10)]
     colours = {k: cmap[i % len(cmap)] for i, k in enumerate(legend_keys)}
+    markers = {k: MARKERS[i % len(MARKERS)] for i, k in enumerate(legend_keys)}
+    order = {k: i for i, k in enumerate(legend_keys)}
     width, row_h, title_h = 3.0 * ncols + 0.9, 2.4, 0.6
     legend_h = 0.25 * math.ceil(len(legend_keys) / 4) + 0.2
     height = row_h * len(tasks) + legend_h + title_h
@@ -433,14 +479,15 @@ def draw(data: FigureData, *, title: str | None = None) -> Figure:
             row_axes.append(ax)
             for label in data.methods(task, col):
                 curve = data.curves[(task, col, label)]
-                colour = colours[_colour_key(label)]
-                marker = "o" if data.by_failure or len(curve.steps) == 1 else None
+                key = _colour_key(label)
                 (line,) = ax.plot(
-                    curve.steps, curve.mean, label=label, color=colour, lw=1.6, marker=marker, ms=3
-                )
+                    curve.steps, curve.mean, label=label, color=colours[key], lw=1.6,
+                    marker=markers[key], ms=5, mfc="none", mew=1.2,  # open: two on one point show
+                    markevery=_mark_every(len(curve.steps), order[key]),
+                )  # fmt: skip
                 ax.fill_between(
                     curve.steps, curve.mean - curve.std, curve.mean + curve.std,
-                    color=colour, alpha=0.2, lw=0,
+                    color=colours[key], alpha=0.2, lw=0,
                 )  # fmt: skip
                 handles.setdefault(_colour_key(label), line)
             if r == 0 or columns[task] != columns[tasks[0]]:
@@ -509,6 +556,7 @@ def plot_runs(
 
 __all__ = [
     "ALL",
+    "MARKERS",
     "METRICS",
     "Curve",
     "Failure",
