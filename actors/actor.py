@@ -28,10 +28,23 @@ from mvd.agents import Policy
 from mvd.config import RunConfig
 from mvd.envs import make_from_config, obs_spec
 from protocol.messages import Progress, TransitionChunk, Weights
+from protocol.receive import ReceiveCounters
 
 
 def actor_seed(cfg: RunConfig, index: int) -> int:
     return cfg.seed + 1000 * (index + 1)
+
+
+def load_weights(policy: Policy, w: Weights, refused: ReceiveCounters) -> bool:
+    """Load `w` into `policy`; False, counted as "bad_tensors" in `refused` (the reason
+    `serve --follow` uses), when its tensor names, shapes or dtypes do not fit: the policy keeps
+    its previous weights (`Policy.load_tensors` checks everything before copying)."""
+    try:
+        policy.load_tensors(w.tensors)
+    except (ValueError, RuntimeError) as e:
+        refused.drop("bad_tensors", f"weights v{w.policy_version} from {w.sender}: {e}")
+        return False
+    return True
 
 
 def actor_id(index: int) -> str:
@@ -50,6 +63,8 @@ class Actor:
         self.policy = Policy(cfg.agent, self.spec, seed=self.seed)
         self.policy_version = 0
         """0 until the first weights arrive (the learner's first broadcast is version 1)."""
+        self.refused = ReceiveCounters()
+        """Weights dropped by `on_weights` ("bad_tensors")."""
         # A restarted actor (incarnation k > 0) must neither replay its predecessor's episodes
         # nor reuse its episode ids: both derive from (seed, incarnation).
         self.incarnation = incarnation
@@ -70,10 +85,9 @@ class Actor:
     def on_weights(self, w: Weights) -> None:
         # Weights arrive in order from the one learner, so the last one received is the one to
         # use, even with a lower version: a restarted learner resumes from its checkpoint.
-        if w.policy_version == self.policy_version:
-            return
-        self.policy.load_tensors(w.tensors)
-        self.policy_version = w.policy_version
+        # Weights that do not fit the policy are counted in `refused` and dropped.
+        if w.policy_version != self.policy_version and load_weights(self.policy, w, self.refused):
+            self.policy_version = w.policy_version
 
     def on_progress(self, p: Progress) -> None:
         self.progress = p  # in order from the learner; a restarted one may report fewer steps

@@ -41,6 +41,7 @@ from typing import TypeVar
 import numpy as np
 import torch
 
+from actors.actor import load_weights
 from actors.best_policy import offer_best
 from actors.video import EpisodeVideo, TensorBoardVideos, VideoInfo
 from mvd.agents import Policy
@@ -48,6 +49,7 @@ from mvd.config import RunConfig, camera_set_name, decisions_per_episode, train_
 from mvd.envs import make, obs_spec
 from mvd.failures import CameraFeed, check_schedule_cameras, parse_schedule
 from protocol.messages import EvalResult, Progress, Weights
+from protocol.receive import ReceiveCounters
 
 EVAL_SEED_OFFSET = 10**6
 log = logging.getLogger("mvd.evaluator")
@@ -117,6 +119,8 @@ class Evaluator:
         self.spec = type(spec)(all_cams, spec.image_shape, spec.action_dim, spec.proprio_dim)
         self.policy = Policy(cfg.agent, self.spec, seed=cfg.seed + EVAL_SEED_OFFSET)
         self.policy_version = 0
+        self.refused = ReceiveCounters()
+        """Weights dropped by `on_weights` ("bad_tensors")."""
         self.progress: Progress | None = None
         self.next_eval_step = 0
         self.last_eval_step: int | None = None
@@ -131,8 +135,8 @@ class Evaluator:
         self.tensorboard = TensorBoardVideos(self.run_folder / "tb", self.name)
 
     def on_weights(self, w: Weights) -> None:
-        if w.policy_version != self.policy_version:  # the latest received (see Actor)
-            self.policy.load_tensors(w.tensors)
+        # the latest received (see Actor); weights that do not fit are counted and dropped
+        if w.policy_version != self.policy_version and load_weights(self.policy, w, self.refused):
             self.policy_version = w.policy_version
 
     def on_progress(self, p: Progress) -> None:

@@ -29,8 +29,11 @@ from mvd.config import RunConfig, decisions_per_episode
 from mvd.replay import ReplayBuffer
 from mvd.types import ObsSpec
 from protocol.messages import Progress, TransitionChunk, Weights
+from protocol.receive import ReceiveCounters
 
 LEARNER_ID = "learner"
+MAX_SEQ_JUMP = 10**6
+"""A sequence number further than this past the sender's last one is dropped (`ingest`)."""
 
 
 @dataclass
@@ -86,6 +89,8 @@ class Learner:
             max_ahead=cfg.learner.max_ahead,
         )
         self.counters = Counters()
+        self.refused = ReceiveCounters()
+        """Chunks dropped by `ingest`, by reason (not checkpointed)."""
         self.last_seq: dict[str, int] = {}
         self.lags: deque[int] = deque(maxlen=1000)
         self.lags_updates: deque[int] = deque(maxlen=1000)
@@ -101,9 +106,24 @@ class Learner:
         self._weights_seq = 0
 
     # -- data --------------------------------------------------------------------------------
-    def ingest(self, chunk: TransitionChunk) -> None:
-        """Insert an actor's chunk into the replay; count sequence gaps and policy lag."""
+    def ingest(self, chunk: TransitionChunk) -> bool:
+        """Insert an actor's chunk into the replay; count sequence gaps and policy lag.
+
+        Never raises because of what a chunk holds; a chunk that does not fit is counted in
+        `refused` (shown in the progress message's `drops`) and dropped, the replay unchanged:
+        - "implausible_seq": the sequence number jumped more than `MAX_SEQ_JUMP` past the
+          sender's last one (no actor sends 10**6 chunks while the learner misses them all);
+          the sender's last sequence number stays, so its next real chunk continues normally.
+        - "bad_chunk_cameras" / "bad_chunk_frames" / "bad_chunk_actions" / "bad_chunk_proprio":
+          the camera set, frame shape/dtype, action size or proprio does not match the run's
+          spec; "bad_chunk": anything else the replay refuses (it checks before changing
+          anything). Such a chunk still counts as received for the sequence numbers (no gap).
+        Returns whether the chunk went into the replay.
+        """
         prev = self.last_seq.get(chunk.sender)
+        if prev is not None and chunk.seq > prev + MAX_SEQ_JUMP:
+            self.refused.drop("implausible_seq", f"{chunk.sender}: seq {chunk.seq} after {prev}")
+            return False
         if prev is not None and chunk.seq <= prev:
             # the actor restarted (its sequence begins again): its open episode is lost
             self.counters.sender_restarts += 1
@@ -112,17 +132,21 @@ class Learner:
             self.counters.seq_gaps += chunk.seq - prev - 1
         self.last_seq[chunk.sender] = chunk.seq
         before = self.replay.dropped
-        self.replay.add_chunk(
-            chunk.sender,
-            chunk.episode_id,
-            chunk.first_step,
-            chunk.frames,
-            chunk.actions,
-            chunk.rewards,
-            chunk.terminated,
-            chunk.truncated,
-            chunk.proprio if self.spec.proprio_dim else None,
-        )
+        try:
+            self.replay.add_chunk(
+                chunk.sender,
+                chunk.episode_id,
+                chunk.first_step,
+                chunk.frames,
+                chunk.actions,
+                chunk.rewards,
+                chunk.terminated,
+                chunk.truncated,
+                chunk.proprio if self.spec.proprio_dim else None,
+            )
+        except ValueError as e:
+            self.refused.drop(self._misfit(chunk), f"chunk {chunk.sender}#{chunk.seq}: {e}")
+            return False
         self.counters.replay_dropped += self.replay.dropped - before
         steps = len(chunk.rewards)
         steps_before = self.counters.env_steps
@@ -136,6 +160,25 @@ class Learner:
             at = self._version_updates.get(chunk.policy_version)
             if at is not None:  # None: broadcast before a resume
                 self.lags_updates.append(self.counters.updates - at)
+        return True
+
+    def _misfit(self, chunk: TransitionChunk) -> str:
+        """The reason the replay refused `chunk` (for the counters; the replay says the rest)."""
+        spec = self.spec
+        if set(chunk.frames) != set(spec.cameras):
+            return "bad_chunk_cameras"
+        if any(
+            f.dtype != np.uint8 or f.shape[2:] != spec.image_shape[1:]
+            for f in chunk.frames.values()
+        ):
+            return "bad_chunk_frames"
+        if chunk.actions.shape[1:] != (spec.action_dim,):
+            return "bad_chunk_actions"
+        if spec.proprio_dim and (
+            chunk.proprio is None or chunk.proprio.shape[1:] != (spec.proprio_dim,)
+        ):
+            return "bad_chunk_proprio"
+        return "bad_chunk"
 
     # -- updates -----------------------------------------------------------------------------
     def may_update(self) -> bool:
@@ -239,6 +282,7 @@ class Learner:
             init_steps_done=c.env_steps >= self.cfg.learner.init_steps,
             drops={
                 **drops,
+                **self.refused.dropped,
                 "seq_gaps": c.seq_gaps,
                 "replay_unlinked": c.replay_dropped,
                 "actor_restarts": c.sender_restarts,

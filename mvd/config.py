@@ -16,6 +16,7 @@ import ast
 import dataclasses
 import itertools
 import json
+import re
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -525,24 +526,59 @@ def preset(name: str, **overrides: Any) -> RunConfig:
 
 
 def load_config_file(path: str | Path) -> dict[str, Any]:
-    """Read a TOML (.toml) or YAML (.yaml/.yml) or JSON file into a nested dict."""
+    """Read a TOML (.toml) or YAML (.yaml/.yml) or JSON file into a nested dict.
+
+    A file that does not parse raises `ConfigError` with one line "FILE:LINE:COL: problem"
+    (the CLI prints it and exits 2).
+    """
     p = Path(path)
-    text = p.read_text()
+    try:
+        text = p.read_text()
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {e.start})") from None
     if p.suffix == ".toml":
-        return tomllib.loads(text)
+        try:
+            return tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(_toml_error(p, text, str(e))) from None
     if p.suffix in (".yaml", ".yml"):
         import yaml
 
-        data = yaml.safe_load(text) or {}
+        try:
+            data = yaml.safe_load(text) or {}
+        except yaml.YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            where = f"{p}:{mark.line + 1}:{mark.column + 1}" if mark is not None else str(p)
+            problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+            context = getattr(e, "context", None)
+            raise ConfigError(
+                f"{where}: invalid YAML: {problem}" + (f" ({context})" if context else "")
+            ) from None
         if not isinstance(data, dict):
             raise ConfigError(f"config file {p} must hold a mapping at the top level")
         return data
     if p.suffix == ".json":
-        data = json.loads(text)
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{p}:{e.lineno}:{e.colno}: invalid JSON: {e.msg}") from None
         if not isinstance(data, dict):
             raise ConfigError(f"config file {p} must hold a mapping at the top level")
         return data
     raise ConfigError(f"config file {p}: allowed suffixes .toml, .yaml, .yml, .json")
+
+
+def _toml_error(p: Path, text: str, message: str) -> str:
+    """tomllib (Python 3.11) puts the position into its message only: "... (at line 2, column
+    5)" or "... (at end of document)"."""
+    m = re.fullmatch(r"(.*) \(at line (\d+), column (\d+)\)", message, re.DOTALL)
+    if m:
+        return f"{p}:{m[2]}:{m[3]}: invalid TOML: {m[1]}"
+    m = re.fullmatch(r"(.*) \(at end of document\)", message, re.DOTALL)
+    if m:
+        lines = text.split("\n")
+        return f"{p}:{len(lines)}:{len(lines[-1]) + 1}: invalid TOML: {m[1]} (at end of file)"
+    return f"{p}: invalid TOML: {message}"
 
 
 def apply_overrides(cfg: RunConfig, overrides: Mapping[str, Any]) -> RunConfig:

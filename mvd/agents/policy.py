@@ -147,7 +147,8 @@ class Policy:
         return policy_tensors(self.encoders, self.actor)
 
     def load_tensors(self, tensors: Mapping[str, np.ndarray | Tensor]) -> None:
-        """Load `Agent.policy_tensors()` (tensors or numpy arrays); keys and shapes must match.
+        """Load `Agent.policy_tensors()` (tensors or numpy arrays); keys and shapes must match,
+        dtypes be floating point. Raises ValueError, before changing anything, when they do not.
 
         Read-only arrays (as decoded from the wire) are fine: they are only read from.
         """
@@ -164,7 +165,12 @@ class Policy:
             # torch warns that a non-writable array gives a non-writable tensor: we only read.
             warnings.simplefilter("ignore", UserWarning)
             for name, value in tensors.items():
-                t = torch.as_tensor(value)
+                try:
+                    t = torch.as_tensor(value)
+                except (TypeError, RuntimeError) as e:  # a dtype torch has no tensor for
+                    raise ValueError(f"{name}: {e}") from None
+                if not t.is_floating_point():
+                    raise ValueError(f"{name}: dtype {t.dtype}, expected floating point")
                 if tuple(t.shape) != shapes[name]:
                     raise ValueError(f"{name}: shape {tuple(t.shape)} != {shapes[name]}")
                 prefix, key = name.split(".", 1)
