@@ -259,8 +259,8 @@ class LearnerConfig:
     """Update-to-data ratio after init_steps (the paper: 1)."""
     max_ahead: int = 200
     """Rate limiter: actors pause when env steps run this far ahead of updates / ratio."""
-    weights_every: int = 100
-    """Updates between weight broadcasts."""
+    weights_every: int = 10
+    """Updates between weight broadcasts (actors act on weights about (w - 1) / 2 updates old)."""
     checkpoint_every_s: float = 300.0
     """Seconds between checkpoints."""
     keep_checkpoints: int = 3
