@@ -32,6 +32,7 @@ import json
 import os
 import sys
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +71,7 @@ COLUMNS = (
     "eval_s",  # seconds the evaluation took
     "updates_per_s",  # since the previous row
     "env_steps_per_s",
-    "critic_loss",  # of the last update before the row
+    "critic_loss",  # of the last updates before the row (actor_loss, alpha: the last actor step)
     "actor_loss",
     "alpha",
     "recon_loss",
@@ -201,7 +202,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     budget_s = 60.0 * args.minutes
     step = updates = 0
     ep_return, episodes = 0.0, []  # (return, final success) of finished training episodes
-    last_stats: Any = None
+    # the last updates' stats: the actor and α step every actor_update_every updates only
+    recent_stats: deque[Any] = deque(maxlen=cfg.agent.actor_update_every)
     mark = {"t": t0, "step": 0, "updates": 0, "episodes": 0}
     obs, _ = env.reset(seed=cfg.seed)
 
@@ -209,7 +211,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         now = time.monotonic()
         dt = max(now - mark["t"], 1e-9)
         window = episodes[mark["episodes"] :]
-        stats = last_stats.to_floats() if last_stats is not None else {}
+        stats: dict[str, float] = {}
+        for st in recent_stats:  # newest last: NaN (not computed) entries are left out
+            stats.update(st.to_floats())
         r: dict[str, Any] = {
             "env_step": step,
             "updates": updates,
@@ -262,7 +266,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             # UTD after the random phase, as the cluster's rate limiter: ratio * (steps - init)
             target = int(utd * (step - init_steps) + 1e-9) if step > init_steps else 0
             while updates < target and len(replay) >= batch_size:
-                last_stats = agent.update(replay.sample(batch_size, sample_rng))
+                recent_stats.append(agent.update(replay.sample(batch_size, sample_rng)))
                 updates += 1
             if step % every == 0:
                 row()
