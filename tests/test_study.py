@@ -83,7 +83,7 @@ def test_the_panda_study_has_the_issue_settings() -> None:
     cfg = run_config(study, entries(study)[0], runs_dir="x")
     assert (cfg.run_id, cfg.seed, cfg.total_steps) == ("panda-reach-mvd-s0", 0, 30_000)
     assert (cfg.env.task, cfg.env.image_size, cfg.env.render) == ("panda-reach", 84, "paper")
-    assert (cfg.agent.method, cfg.agent.batch_size, cfg.agent.threads) == ("mvd", 128, 2)
+    assert (cfg.agent.method, cfg.agent.batch_size, cfg.agent.threads) == ("mvd", 128, 1)
     assert (cfg.learner.updates_per_step, cfg.learner.init_steps) == (1.0, 1000)
     assert cfg.learner.replay_capacity == 100_000
     ev = cfg.evaluator
@@ -92,7 +92,7 @@ def test_the_panda_study_has_the_issue_settings() -> None:
     assert (single.agent.method, single.env.cameras) == ("single", ("first_person",))
     assert study.held.get("vib")
     assert study.extend is not None and study.extend.steps == 60_000
-    assert (study.parallel, study.learner_threads) == (1, 2)
+    assert (study.parallel, study.learner_threads) == (2, 1)
 
 
 @pytest.mark.parametrize(
@@ -139,7 +139,7 @@ def test_study_commands_have_help_and_dry_run_needs_no_duration() -> None:
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert dry.returncode == 0, dry.stderr
-    assert f"{P}-vib-s0 -> 30,000 steps: held (waits for VIB" in dry.stdout
+    assert f"{P}-vib-s0 -> 30,000 steps: held (waits for issue 20" in dry.stdout
     assert (
         f"next: mvd-cluster up --preset {P} --run {P}-mvd-s0 --seed 0 --steps 30000" in dry.stdout
     )
