@@ -12,6 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from agent_helpers import CAMS3, TINY, B, make_batch
 from torch import nn
 
 from mvd.agents import Agent, Policy, UpdateStats, make_agent
@@ -31,19 +32,6 @@ def _one_thread() -> Iterator[None]:
     torch.set_num_threads(before)
 
 
-TINY = AgentConfig(
-    hidden_dim=32,
-    feature_dim=8,
-    num_filters=8,
-    num_conv_layers=2,
-    batch_size=8,
-    precision="float32",
-    channels_last=False,
-)
-CAMS3 = ("first_person", "third_person_front", "third_person_side")
-B = 8
-
-
 def tiny(**kw: object) -> AgentConfig:
     mvd = kw.pop("mvd", None)
     cfg = replace(TINY, **kw)  # type: ignore[arg-type]
@@ -55,27 +43,6 @@ def spec_for(
 ) -> ObsSpec:
     cams = cameras[:1] if method == "single" else cameras
     return ObsSpec(cams, (3 * stack, 16, 16), 2, proprio)
-
-
-def make_batch(spec: ObsSpec, seed: int = 0, size: int = B) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-
-    def images() -> dict[str, torch.Tensor]:
-        return {
-            c: torch.randint(0, 256, (size, *spec.image_shape), dtype=torch.uint8, generator=g)
-            for c in spec.cameras
-        }
-
-    P = spec.proprio_dim
-    return Batch(
-        obs=images(),
-        next_obs=images(),
-        action=torch.rand(size, spec.action_dim, generator=g) * 2 - 1,
-        reward=torch.rand(size, 1, generator=g),
-        not_done=torch.ones(size, 1),
-        proprio=torch.rand(size, P, generator=g) if P else None,
-        next_proprio=torch.rand(size, P, generator=g) if P else None,
-    )
 
 
 def obs_of(spec: ObsSpec, seed: int = 0) -> dict[str, np.ndarray]:

@@ -17,22 +17,12 @@ from dataclasses import replace
 
 import pytest
 import torch
+from agent_helpers import CAMS3, TINY, make_batch
 from torch import Tensor, nn
 
 from mvd.agents import Agent, make_agent
-from mvd.config import AgentConfig, MVDConfig
+from mvd.config import MVDConfig
 from mvd.types import Batch, ObsSpec
-
-CAMS3 = ("first_person", "third_person_front", "third_person_side")
-TINY = AgentConfig(
-    hidden_dim=32,
-    feature_dim=8,
-    num_filters=8,
-    num_conv_layers=2,
-    batch_size=8,
-    precision="float32",
-    channels_last=False,
-)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -45,24 +35,6 @@ def _one_thread() -> Iterator[None]:
 
 def _spec(method: str) -> ObsSpec:
     return ObsSpec(CAMS3[:1] if method == "single" else CAMS3, (3, 16, 16), 2)
-
-
-def _batch(spec: ObsSpec, seed: int = 0, size: int = 8) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-
-    def images() -> dict[str, Tensor]:
-        return {
-            c: torch.randint(0, 256, (size, *spec.image_shape), dtype=torch.uint8, generator=g)
-            for c in spec.cameras
-        }
-
-    return Batch(
-        obs=images(),
-        next_obs=images(),
-        action=torch.rand(size, spec.action_dim, generator=g) * 2 - 1,
-        reward=torch.rand(size, 1, generator=g),
-        not_done=torch.ones(size, 1),
-    )
 
 
 def _params(*mods: nn.Module | None) -> list[nn.Parameter]:
@@ -114,7 +86,7 @@ CASES = {
 def test_update_equals_the_separate_optimiser_reference(name: str) -> None:
     cfg = CASES[name]
     spec = _spec(cfg.method)
-    batch = _batch(spec)
+    batch = make_batch(spec)
     agent, ref = make_agent(cfg, spec, seed=3), make_agent(cfg, spec, seed=3)
     agent.update(batch)
     reference_update(ref, batch)
@@ -129,7 +101,7 @@ def test_the_reference_would_catch_one_summed_adam() -> None:
     moves the encoders differently from the reference by a large margin."""
     cfg = CASES["sac_ae single"]
     spec = _spec("single")
-    batch = _batch(spec)
+    batch = make_batch(spec)
     summed, ref = make_agent(cfg, spec, seed=3), make_agent(cfg, spec, seed=3)
     st = summed.state
     terms = summed.loss_terms(batch)
@@ -159,7 +131,7 @@ def test_reconstruction_alone_moves_the_encoders_by_a_full_adam_step(method: str
                 group["lr"] = 0.0
     enc = _params(agent.state.encoders)
     before = [p.detach().clone() for p in enc]
-    agent.update(_batch(spec))
+    agent.update(make_batch(spec))
     conv_w = [
         (p, b)
         for p, b in zip(enc, before, strict=True)
@@ -213,7 +185,7 @@ def test_each_loss_reaches_only_what_its_optimiser_steps(name: str) -> None:
     if reference:
         assert owned["aux"] == ids("encoders", "aux")
 
-    terms = agent.loss_terms(_batch(spec))
+    terms = agent.loss_terms(make_batch(spec))
     assert terms.recon is not None
     assert _reached(agent, terms.critic) == {"critic", "encoders"}
     assert _reached(agent, terms.recon.total) == {"encoders", "decoder"}
