@@ -22,7 +22,9 @@ def test_a_new_session_gets_the_nice_value_of_its_autogroup() -> None:
         nice_session(child.pid, 7)
         text = Path(f"/proc/{child.pid}/autogroup").read_text()
         assert text.strip().endswith("nice 7"), text
-        assert text.split()[0] != AUTOGROUP.read_text().split()[0]  # its own group
+        own = AUTOGROUP.read_text().split()  # empty where this process sits in a cgroup's group
+        if own:
+            assert text.split()[0] != own[0]  # its own group
     finally:
         child.kill()
         child.wait(timeout=10)
