@@ -57,7 +57,7 @@ class Actor:
         self.index = index
         self.name = actor_id(index)
         self.seed = actor_seed(cfg, index)
-        self.env = make_from_config(cfg.env, seed=self.seed)
+        self.env = make_from_config(cfg.env, seed=self.seed, task_seed=cfg.seed)
         self.spec = obs_spec(self.env)
         self.cameras = self.spec.cameras
         self.policy = Policy(cfg.agent, self.spec, seed=self.seed)
@@ -199,7 +199,9 @@ class Actor:
         """Replace a broken or hung env; the episode in progress (and its chunk) is lost."""
         with contextlib.suppress(Exception):  # a crashed simulator may fail to close
             self.env.close()
-        self.env = make_from_config(self.cfg.env, seed=int(self.rng.integers(2**31 - 1)))
+        self.env = make_from_config(
+            self.cfg.env, seed=int(self.rng.integers(2**31 - 1)), task_seed=self.cfg.seed
+        )
         self._start_episode()
 
     def close(self) -> None:

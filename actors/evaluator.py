@@ -114,6 +114,7 @@ class Evaluator:
             seed=cfg.seed + EVAL_SEED_OFFSET,
             proprio=e.proprio,
             render=e.render,
+            task_seed=cfg.seed,
         )
         spec = obs_spec(self.env)
         self.spec = type(spec)(all_cams, spec.image_shape, spec.action_dim, spec.proprio_dim)

@@ -53,7 +53,7 @@ def real_episodes(render: str, n: int) -> tuple[list[dict[str, Any]], float]:
     from mvd.envs import make_from_config
 
     cfg = preset("panda-reach", env={"render": render})
-    env = make_from_config(cfg.env, seed=0)
+    env = make_from_config(cfg.env, seed=0, task_seed=cfg.seed)
     env.action_space.seed(0)
     cams = [c for c in env.observation_space.spaces if c != "proprio"]
     episodes, t0 = [], time.perf_counter()

@@ -148,7 +148,7 @@ def _client(endpoint: str, n: int, q: mp.Queue) -> None:  # type: ignore[type-ar
     from protocol.zenoh_transport import ZenohSettings, ZenohTransport
 
     cfg = preset(TASK, run_id="bench")
-    env = make_from_config(cfg.env, seed=0)
+    env = make_from_config(cfg.env, seed=0, task_seed=cfg.seed)
     policy = Policy(cfg.agent, obs_spec(env), seed=0)
     env.close()
     t = ZenohTransport(ZenohSettings(mode="client", connect=(endpoint,)))

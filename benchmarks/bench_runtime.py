@@ -170,7 +170,7 @@ def _weights_receiver(endpoint: str, task: str, n: int, out: mp.Queue) -> None: 
     from protocol.zenoh_transport import ZenohTransport
 
     cfg = preset(task)
-    env = make_from_config(cfg.env, seed=0)
+    env = make_from_config(cfg.env, seed=0, task_seed=cfg.seed)
     policy = Policy(cfg.agent, obs_spec(env), seed=0)
     env.close()
     t = ZenohTransport(_settings(endpoint, listen=False))
@@ -201,7 +201,7 @@ def weight_latency(task: str, n: int = 5) -> dict[str, float]:
     from protocol.zenoh_transport import ZenohTransport
 
     cfg = preset(task)
-    env = make_from_config(cfg.env, seed=0)
+    env = make_from_config(cfg.env, seed=0, task_seed=cfg.seed)
     agent = make_agent(cfg.agent, obs_spec(env), seed=0)
     env.close()
     tensors = {k: v.detach().float().numpy() for k, v in agent.policy_tensors().items()}

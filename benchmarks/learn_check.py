@@ -94,7 +94,7 @@ def check_config(render: str, seed: int, overrides: dict[str, str]) -> RunConfig
 def evaluate(agent: Any, cfg: RunConfig, episodes: int) -> dict[str, float]:
     """`episodes` deterministic episodes on a fresh env with a fixed seed (the same goals at
     every call)."""
-    env = make_from_config(cfg.env, seed=cfg.seed + EVAL_SEED_OFFSET)
+    env = make_from_config(cfg.env, seed=cfg.seed + EVAL_SEED_OFFSET, task_seed=cfg.seed)
     t0 = time.monotonic()
     returns, success, any_success = [], [], []
     try:
@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     save_config(cfg, out / "config.json")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(args.threads or cfg.agent.threads or os.cpu_count() or 1)
-    env: MultiViewEnv = make_from_config(cfg.env, seed=cfg.seed)
+    env: MultiViewEnv = make_from_config(cfg.env, seed=cfg.seed, task_seed=cfg.seed)
     spec = obs_spec(env)
     agent = make_agent(cfg.agent, spec, seed=cfg.seed)
     replay = ReplayBuffer(

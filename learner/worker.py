@@ -39,7 +39,7 @@ DONE_GRACE_S = 2.0
 
 def learner_spec(cfg: RunConfig) -> ObsSpec:
     """The observation spec, read off one env instance (closed right away)."""
-    env = make_from_config(cfg.env, seed=cfg.seed)
+    env = make_from_config(cfg.env, seed=cfg.seed, task_seed=cfg.seed)
     try:
         return obs_spec(env)
     finally:

@@ -160,9 +160,11 @@ def test_gym_make_with_registered_id() -> None:
 def test_make_from_config_and_defaults() -> None:
     from mvd.config import EnvConfig, preset
 
-    env = envs.make_from_config(EnvConfig(task="smoke", image_size=16, proprio=True), seed=0)
+    env = envs.make_from_config(
+        EnvConfig(task="smoke", image_size=16, proprio=True), seed=0, task_seed=0
+    )
     assert obs_spec(env).proprio_dim == 2 and env.frame_stack == 1
-    env = envs.make_from_config(preset("smoke").env, seed=0)
+    env = envs.make_from_config(preset("smoke").env, seed=0, task_seed=0)
     assert obs_spec(env).image_shape == (3, 16, 16) and not env.use_proprio
     # Defaults of make(): 1 frame and no proprio on Panda/smoke, action repeat 1.
     env = make("smoke")

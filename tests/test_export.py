@@ -52,7 +52,7 @@ def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
 
 
 def observations(cfg: RunConfig, n: int) -> list[dict[str, np.ndarray]]:
-    env = make_from_config(cfg.env, seed=7)
+    env = make_from_config(cfg.env, seed=7, task_seed=cfg.seed)
     obs, _ = env.reset(seed=7)
     out = []
     rng = np.random.default_rng(0)

@@ -91,7 +91,7 @@ def raw_request(frames_map: dict[str, Any], **fields: Any) -> bytes:
 
 def test_spec_from_the_config_matches_the_env(tmp_path: Path) -> None:
     for cfg in (smoke_cfg(tmp_path), smoke_cfg(tmp_path, env={"proprio": True, "frame_stack": 2})):
-        env = make_from_config(cfg.env, seed=0)
+        env = make_from_config(cfg.env, seed=0, task_seed=cfg.seed)
         assert obs_spec_of(cfg) == obs_spec(env)
         env.close()
 

@@ -278,7 +278,7 @@ def observe(
     """An observation of the run's env after `steps` seeded random actions, and its ObsSpec."""
     from mvd.envs import make_from_config, obs_spec
 
-    env = make_from_config(cfg.env, seed=seed)
+    env = make_from_config(cfg.env, seed=seed, task_seed=cfg.seed)
     try:
         obs, _ = env.reset(seed=seed)
         env.action_space.seed(seed)

@@ -42,9 +42,9 @@ class EnvSettings(Protocol):
     def render(self) -> Render: ...
 
 
-def make_from_config(env_cfg: EnvSettings, seed: int) -> MultiViewEnv:
+def make_from_config(env_cfg: EnvSettings, seed: int, *, task_seed: int) -> MultiViewEnv:
     """`make` with every setting from an `mvd.config.EnvConfig` (empty cameras = every
-    camera)."""
+    camera); `task_seed` is the run's seed (`RunConfig.seed`), `seed` this env's."""
     return make(
         env_cfg.task,
         cameras=env_cfg.cameras or None,
@@ -54,6 +54,7 @@ def make_from_config(env_cfg: EnvSettings, seed: int) -> MultiViewEnv:
         seed=seed,
         proprio=env_cfg.proprio,
         render=env_cfg.render,
+        task_seed=task_seed,
     )
 
 

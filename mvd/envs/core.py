@@ -69,7 +69,7 @@ class Simulator(Protocol):
 
 
 # Which class builds each task, as "module:attribute" so that no simulator is imported before it
-# is needed. Each is called as cls(task=..., image_size=..., render=..., seed=...).
+# is needed. Each is called as cls(task=..., image_size=..., render=..., seed=..., task_seed=...).
 _SIMULATORS: dict[str, str] = {
     "panda-reach": "mvd.envs.panda:ReachSim",
     "panda-cube-grasp": "mvd.envs.cube_grasp:CubeGraspSim",
@@ -195,6 +195,7 @@ def make(
     seed: int = 0,
     proprio: bool | None = None,
     render: Render | None = None,
+    task_seed: int = 0,
 ) -> MultiViewEnv:
     """A multi-camera env of `task` (see `mvd.envs.specs.TASKS`).
 
@@ -206,6 +207,8 @@ def make(
     settings at 480x480, area-resized to `image_size`. "fast" is the default because it keeps
     the scene, the views and the colours and is about 9x (Panda) and 25x (MetaWorld) cheaper
     on a CPU (BENCHMARKS.md); in "fast" images are rendered straight at `image_size`.
+    `task_seed` is the run's: what every process of a run must agree on (MetaWorld's set of 50
+    goal configurations); `seed` is this env's (its episodes).
     Unknown task or camera names raise a ValueError that lists the known ones.
     """
     spec = task_spec(task)
@@ -228,7 +231,7 @@ def make(
         raise ValueError(f"task {task!r} offers no proprio (proprio=True asked for it)")
     module, _, attr = _SIMULATORS[task].partition(":")
     sim_cls = getattr(importlib.import_module(module), attr)
-    sim = sim_cls(task=task, image_size=image_size, render=render, seed=seed)
+    sim = sim_cls(task=task, image_size=image_size, render=render, seed=seed, task_seed=task_seed)
     return MultiViewEnv(
         sim,
         spec,

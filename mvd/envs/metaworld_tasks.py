@@ -69,7 +69,9 @@ def gl_backend() -> str:
 class MetaWorldSim:
     """A MetaWorld MT1 task with the paper's two cameras."""
 
-    def __init__(self, *, task: str, image_size: int, render: str, seed: int) -> None:
+    def __init__(
+        self, *, task: str, image_size: int, render: str, seed: int, task_seed: int = 0
+    ) -> None:
         gl_backend()
         import gymnasium as gym
         import metaworld  # noqa: F401  (registers Meta-World/MT1)

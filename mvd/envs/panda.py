@@ -97,8 +97,10 @@ class PandaSim:
 
     block_gripper = True
 
-    def __init__(self, *, task: str, image_size: int, render: str, seed: int) -> None:
-        del task, seed  # all randomness comes per episode in reset()
+    def __init__(
+        self, *, task: str, image_size: int, render: str, seed: int, task_seed: int = 0
+    ) -> None:
+        del task, seed, task_seed  # all randomness comes per episode in reset()
         self.image_size = image_size
         self.render_mode = render
         with c_output_silenced():

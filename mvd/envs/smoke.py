@@ -32,8 +32,10 @@ _GOAL_RGB = (40, 200, 40)
 class SmokeSim:
     """The smoke task's `Simulator`."""
 
-    def __init__(self, *, task: str, image_size: int, render: str, seed: int) -> None:
-        del task, render, seed  # one look, and all randomness comes per episode in reset()
+    def __init__(
+        self, *, task: str, image_size: int, render: str, seed: int, task_seed: int = 0
+    ) -> None:
+        del task, render, seed, task_seed  # one look; all randomness comes per episode in reset()
         self.image_size = image_size
         # World coordinates of each pixel centre: x grows to the right, y grows upwards.
         c = (np.arange(image_size) + 0.5) / image_size * 2.0 - 1.0
