@@ -182,7 +182,9 @@ class Encoder(nn.Module):
             x = conv_relu(cast(nn.Conv2d, conv), x, scale=1.0 / 255.0 if k == 0 else 1.0)
         return x
 
-    def forward(self, obs_BCHW: Tensor) -> Tensor:
+    def conv_features(self, obs_BCHW: Tensor) -> Tensor:
+        """The last conv's activation map (B, F, H', W'), in the dtype and memory layout the
+        convs ran in (the input of `head`, and of any `FeatureHead` on this encoder)."""
         assert obs_BCHW.dim() == 4 and tuple(obs_BCHW.shape[1:]) == self.image_shape, (
             f"Encoder expects (B, {self.image_shape}), got {tuple(obs_BCHW.shape)}"
         )
@@ -192,18 +194,39 @@ class Encoder(nn.Module):
         dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else torch.float32
         fmt = torch.channels_last if self.channels_last else torch.contiguous_format
         # Layout first, on the 1-byte pixels (a no-op for a channels_last batch), then the cast.
-        h = self._trunk(obs_BCHW.contiguous(memory_format=fmt).to(dtype))
-        if h.is_contiguous(memory_format=torch.channels_last) and h.shape[1] > 1:
-            # Flattening NHWC memory in the canonical (C, H, W) order would copy the largest
-            # activation; reorder the head's weight columns to (H, W, C) instead (the same map).
-            c, hh, ww = self.conv_shape
-            w = self.head.weight.view(-1, c, hh, ww).permute(0, 2, 3, 1).reshape(-1, c * hh * ww)
-            h = F.linear(h.permute(0, 2, 3, 1).flatten(1), w, self.head.bias)
-        else:
-            h = self.head(h.flatten(1))
-        # LayerNorm + tanh in fp32 even under a bf16 autocast: the features feed the losses.
-        with torch.autocast(device_type=h.device.type, enabled=False):
-            return torch.tanh(self.norm(h.float()))
+        return self._trunk(obs_BCHW.contiguous(memory_format=fmt).to(dtype))
+
+    def forward(self, obs_BCHW: Tensor) -> Tensor:
+        return linear_norm_tanh(self.conv_features(obs_BCHW), self.head, self.norm)
+
+
+def linear_norm_tanh(h_BFHW: Tensor, linear: nn.Linear, norm: nn.LayerNorm) -> Tensor:
+    """tanh(LayerNorm(linear(flatten(h)))): the encoder head on a conv map, flattened in the
+    canonical (F, H, W) order whatever the map's memory layout; LayerNorm and tanh in fp32."""
+    if h_BFHW.is_contiguous(memory_format=torch.channels_last) and h_BFHW.shape[1] > 1:
+        # Flattening NHWC memory in the canonical (C, H, W) order would copy the largest
+        # activation; reorder the head's weight columns to (H, W, C) instead (the same map).
+        _, c, hh, ww = h_BFHW.shape
+        w = linear.weight.view(-1, c, hh, ww).permute(0, 2, 3, 1).reshape(-1, c * hh * ww)
+        h = F.linear(h_BFHW.permute(0, 2, 3, 1).flatten(1), w, linear.bias)
+    else:
+        h = linear(h_BFHW.flatten(1))
+    # LayerNorm + tanh in fp32 even under a bf16 autocast: the features feed the losses.
+    with torch.autocast(device_type=h.device.type, enabled=False):
+        return torch.tanh(norm(h.float()))
+
+
+class FeatureHead(nn.Module):
+    """A second head on an encoder's conv map: Linear -> LayerNorm -> tanh to `out_dim`, like
+    `Encoder`'s own (the single-camera actor's head; VIB's pre-bottleneck features)."""
+
+    def __init__(self, encoder: Encoder, out_dim: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(math.prod(encoder.conv_shape), out_dim)
+        self.norm = nn.LayerNorm(out_dim)
+
+    def forward(self, h_BFHW: Tensor) -> Tensor:
+        return linear_norm_tanh(h_BFHW, self.linear, self.norm)
 
 
 class Decoder(nn.Module):
@@ -369,9 +392,11 @@ __all__ = [
     "Critic",
     "Decoder",
     "Encoder",
+    "FeatureHead",
     "GaussianHead",
     "conv_relu",
     "init_weights",
+    "linear_norm_tanh",
     "mlp",
     "squash_log_std",
     "tanh_gaussian",
