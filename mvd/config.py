@@ -29,7 +29,8 @@ from mvd.failures import check_schedule_cameras, parse_schedule
 Base = Literal["sac_ae", "drq"]
 Method = Literal["mvd", "mvd_shared_only", "randomised", "single", "vib"]
 Variant = Literal["paper", "reference"]
-Similarity = Literal["cosine", "bilinear"]
+Similarity = Literal["cosine", "bilinear", "bilinear_normalised"]
+ActorHead = Literal["auto", "own", "shared"]
 Render = Literal["fast", "paper"]
 Device = Literal["cpu", "cuda"]
 Precision = Literal["float32", "bfloat16"]
@@ -106,7 +107,9 @@ class MVDConfig:
     temperature: float = 0.1
     """InfoNCE temperature τ."""
     similarity: Similarity = "cosine"
-    """'cosine' (the paper) or 'bilinear' (the ablation, qᵀWk with a learned W)."""
+    """'cosine' (the paper), 'bilinear' (the ablation as CURL: unnormalised qᵀWk with a learned
+    W from a random init) or 'bilinear_normalised' (qᵀWk on unit vectors, W from the identity:
+    starts equal to cosine)."""
     shared_negatives: bool = True
     """Shared loss uses other timesteps' shared keys as negatives (ablation switch)."""
     private_negatives: bool = True
@@ -170,7 +173,16 @@ class AgentConfig:
     hidden_dim: int = 1024
     """Hidden units of actor and critic MLPs."""
     feature_dim: int = 50
-    """Size of each of s and p (MVD); single-camera encoders use 2 * feature_dim."""
+    """Size of each of s and p (MVD) and of each camera's vector in VIB."""
+    shared_only_dim: int = 0
+    """Encoder width of mvd_shared_only and single (z = s): 0 = 2 * feature_dim, so that z is as
+    wide as MVD's (s, p) and as the official single-camera configs' 100; feature_dim makes it
+    as wide as MVD's shared part alone."""
+    actor_head: ActorHead = "auto"
+    """The actor's encoder head: 'own' (the actor has its own Linear + LayerNorm on the critic
+    encoder's detached conv features, trained by the actor loss: SAC-AE's and the official
+    single-camera baseline's), 'shared' (the actor reads the critic's z, detached: the official
+    MVD code), 'auto' = own for single, shared for every multi-camera method."""
     num_filters: int = 32
     """Conv channels of the encoder."""
     num_conv_layers: int = 4
@@ -187,8 +199,8 @@ class AgentConfig:
     """DrQ: augmentations averaged in the target (K)."""
     drq_m: int = 2
     """DrQ: augmentations averaged in the Q loss (M)."""
-    vib_beta: float = 1e-4
-    """VIB: weight of the KL term."""
+    vib_beta: float = 1.0
+    """VIB: weight β of the KL term (Hsu et al.'s `vib_kl_weight`, 1 in their config)."""
     device: Device = "cpu"
     """Torch device of the learner: 'cpu' or 'cuda'."""
     precision: Precision = "bfloat16"
@@ -203,6 +215,10 @@ class AgentConfig:
         _choice("agent.method", self.method, get_args(Method))
         _choice("agent.device", self.device, get_args(Device))
         _choice("agent.precision", self.precision, get_args(Precision))
+        _choice("agent.actor_head", self.actor_head, get_args(ActorHead))
+        if not isinstance(self.shared_only_dim, int) or self.shared_only_dim < 0:
+            _fail("agent.shared_only_dim", self.shared_only_dim, "an integer >= 0")
+        _positive("agent.vib_beta", self.vib_beta, zero_ok=True)
         for name in ("batch_size", "hidden_dim", "feature_dim", "num_filters", "num_conv_layers"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
