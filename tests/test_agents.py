@@ -170,11 +170,12 @@ def test_gradient_flow_vib_and_drq() -> None:
     agent = make_agent(tiny(method="vib", base="drq"), spec, seed=0)
     terms = agent.loss_terms(make_batch(spec))
     assert terms.aux is not None and terms.recon is None
-    assert _reached(agent, terms.aux.loss) == {"encoders.encoder", "encoders.bottleneck"}
+    # the KL reaches only the third-person cameras' encoders (cameras 1 and 2)
+    assert _reached(agent, terms.aux.loss) == {"encoders.view1", "encoders.view2"}
     assert _reached(agent, terms.critic) == {
-        "encoders.encoder",
-        "encoders.bottleneck",
-        "encoders.fusion",
+        "encoders.view0",
+        "encoders.view1",
+        "encoders.view2",
         "critic",
     }
     assert _reached(agent, terms.actor) == {"actor", "critic"}

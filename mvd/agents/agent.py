@@ -472,26 +472,27 @@ class Agent:
         K = self.base.next_views
         need_next_p = do_aux and aux.needs_next_private and rep.has_private
         with self._autocast():
-            # With gradient: o_t for critic, aux and decoder (VIB samples its bottleneck here).
+            # With gradient: o_t for critic, aux and decoder. VIB samples its bottleneck in every
+            # pass here (`noise`), as Hsu et al.'s update; the other methods draw nothing.
             obs = rep.encode(st.encoders, obs_V, noise=gen)
             next_private_grad = None
             if need_next_p:  # L^P's positive p_{t+1} = g_φ(o_{t+1}), with gradient (view 0)
                 next_private_grad = rep.encode(st.encoders, next_V[:B], shared=False).private_BND
             with torch.no_grad():
                 if next_private_grad is None:
-                    next_online = rep.encode(st.encoders, next_V)
+                    next_online = rep.encode(st.encoders, next_V, noise=gen)
                 else:  # reuse the view-0 private part computed above
-                    nxt = rep.encode(st.encoders, next_V, private=False)
+                    nxt = rep.encode(st.encoders, next_V, private=False, noise=gen)
                     rest = [next_private_grad.detach()]
                     if K > 1:
                         later = rep.encode(st.encoders, next_V[B:], shared=False).private_BND
                         assert later is not None
                         rest.append(later)
                     next_online = Features(nxt.shared_BND, torch.cat(rest))
-                next_target = rep.encode(st.target_encoders, next_V)
+                next_target = rep.encode(st.target_encoders, next_V, noise=gen)
                 actor_obs = None
                 if do_actor_obs and self.base.actor_on_unaugmented:
-                    actor_obs = rep.encode(st.encoders, obs_BN)
+                    actor_obs = rep.encode(st.encoders, obs_BN, noise=gen)
                 keys, next_private_keys = None, None
                 if do_aux and aux.needs_keys:
                     key_nets = (

@@ -85,11 +85,12 @@ def representation_of(
     cameras: Sequence[str] | None,
     generator: torch.Generator,
     device: torch.device,
+    deterministic: bool = False,
 ) -> Tensor:
-    """z (1, z_dim) from the selected cameras (fp32)."""
+    """z (1, z_dim) from the selected cameras (fp32); `deterministic`: no sampled noise in z."""
     idx = select_cameras(spec, obs, cameras)
     images = {n: _image(spec, spec.cameras[n], obs[spec.cameras[n]], device) for n in idx}
-    return rep.represent(encoders, images, generator)
+    return rep.represent(encoders, images, generator, deterministic=deterministic)
 
 
 @torch.no_grad()
@@ -108,7 +109,14 @@ def act_with(
 ) -> np.ndarray:
     """One action (action_dim,) float32 in [-1, 1] for one observation."""
     z = representation_of(
-        rep, encoders, spec, obs, cameras=cameras, generator=generator, device=device
+        rep,
+        encoders,
+        spec,
+        obs,
+        cameras=cameras,
+        generator=generator,
+        device=device,
+        deterministic=deterministic,
     )
     if spec.proprio_dim:
         if proprio is None:
@@ -232,7 +240,9 @@ class Policy:
             Path(folder), self.tensors(), run_config, self.spec, prov, dtype=dtype
         )
 
-    def representation(self, obs: Obs, *, cameras: Sequence[str] | None = None) -> Tensor:
+    def representation(
+        self, obs: Obs, *, cameras: Sequence[str] | None = None, deterministic: bool = False
+    ) -> Tensor:
         """z (z_dim,) as the actor would see it (for tests and saliency)."""
         z = representation_of(
             self.rep,
@@ -242,6 +252,7 @@ class Policy:
             cameras=cameras,
             generator=self.generator,
             device=self.device,
+            deterministic=deterministic,
         )
         return z[0]
 

@@ -5,14 +5,22 @@
 - `SharedOnly` (mvd_shared_only, single): one encoder of 2 * feature_dim so that z has the same
   size as MVD's (the single-camera baselines of the official configs use feature_dim 100);
   z = s^{c_i}. `single` is this with N = 1.
-- `VIBFused` (vib, Hsu et al. 2022): one encoder of 2 * feature_dim shared across cameras; the
-  third-person cameras' features pass a Gaussian bottleneck (mu, log_std) -> mu + σ·ε during
-  updates (the mean when acting and in targets); the per-camera vectors are concatenated in
-  camera order and fused by one Linear into z (2 * feature_dim). A camera missing at act time
-  contributes zeros (VIB has no mechanism for it: the paper's point is that it fails then).
-  Third-person = every camera not named "first_person" (all but the first camera if none is).
+- `VIBConcat` (vib, Hsu et al. 2022, as their `meta_drqv2.py`): one encoder per camera, each
+  of feature_dim. A third-person camera's encoder ends in Linear -> LayerNorm -> tanh to
+  2 * feature_dim, split into (mu, log_std), both in (-1, 1) (so σ >= 1/e); its slot of z is
+  mu + σ·ε, sampled in every pass of an update (o_t, and o_{t+1} for the targets) and when
+  acting to explore, the mean when acting deterministically (evaluation). The first-person
+  camera's encoder is a plain encoder. z = the per-camera vectors concatenated in camera order
+  (N * feature_dim). SAC-AE's decoder reconstructs camera n from pre-bottleneck features: a
+  separate Linear -> LayerNorm -> tanh on the third-person conv map (a `FeatureHead`), so the
+  reconstruction shapes the convs without pushing against the bottleneck. Hsu's learned
+  switching of the third-person stream (`SwitchNet`) is their other method, not VIB: left
+  out. A camera missing at act time contributes zeros (VIB has no mechanism for it: the paper's
+  point is that it fails then). Third-person = every camera not named "first_person" (all but
+  the first camera if none is).
 
-Encoders run on (B*N, C, H, W): every camera of a batch in one conv call.
+Shared-weight encoders run on (B*N, C, H, W): every camera of a batch in one conv call (VIB's
+per-camera encoders run one call each).
 """
 
 # Shape-suffixed field names (STYLE.md 15: z_shared_BND):
@@ -23,13 +31,14 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 from torch import Tensor, nn
 
 from mvd.agents.cameras import CameraPick, draw_cameras, gather_cameras
 from mvd.config import AgentConfig
-from mvd.nets import Encoder, GaussianHead
+from mvd.nets import Encoder, FeatureHead, linear_norm_tanh
 from mvd.types import ObsSpec
 
 
@@ -38,13 +47,15 @@ class Features:
     """Per-camera encoder outputs of a batch; parts not computed are None."""
 
     shared_BND: Tensor | None
-    """s (SharedPrivate), the only encoder's output (SharedOnly), the post-bottleneck per-camera
-    vector (VIBFused)."""
+    """s (SharedPrivate), the only encoder's output (SharedOnly), each camera's slot of z
+    (VIBConcat: sampled or mean for the bottlenecked cameras)."""
     private_BND: Tensor | None = None
     """p (SharedPrivate only)."""
     mu_BKD: Tensor | None = None
     """VIB: bottleneck means of the K third-person cameras."""
     log_std_BKD: Tensor | None = None
+    recon_BND: Tensor | None = None
+    """VIB with a decoder: the pre-bottleneck features the decoder reconstructs camera n from."""
 
     def view(self, index: slice) -> Features:
         """The features of a slice of the (view-stacked) batch."""
@@ -53,7 +64,11 @@ class Features:
             return None if t is None else t[index]
 
         return Features(
-            cut(self.shared_BND), cut(self.private_BND), cut(self.mu_BKD), cut(self.log_std_BKD)
+            cut(self.shared_BND),
+            cut(self.private_BND),
+            cut(self.mu_BKD),
+            cut(self.log_std_BKD),
+            cut(self.recon_BND),
         )
 
     def detach(self) -> Features:
@@ -61,7 +76,11 @@ class Features:
             return None if t is None else t.detach()
 
         return Features(
-            d(self.shared_BND), d(self.private_BND), d(self.mu_BKD), d(self.log_std_BKD)
+            d(self.shared_BND),
+            d(self.private_BND),
+            d(self.mu_BKD),
+            d(self.log_std_BKD),
+            d(self.recon_BND),
         )
 
 
@@ -127,8 +146,11 @@ class Representation(ABC):
         nets: nn.ModuleDict,
         images: Mapping[int, Tensor],
         generator: torch.Generator,
+        *,
+        deterministic: bool = False,
     ) -> Tensor:
-        """z (1, z_dim) at act time from the available cameras' images {index: (1, C, H, W)}."""
+        """z (1, z_dim) at act time from the available cameras' images {index: (1, C, H, W)};
+        `deterministic`: no sampled noise in z (VIB's mean; the camera draw stays)."""
 
 
 class SharedPrivate(Representation):
@@ -175,7 +197,12 @@ class SharedPrivate(Representation):
         return torch.cat([s_BD.unsqueeze(1).expand(B, N, D), feats.private_BND], dim=-1)
 
     def represent(
-        self, nets: nn.ModuleDict, images: Mapping[int, Tensor], generator: torch.Generator
+        self,
+        nets: nn.ModuleDict,
+        images: Mapping[int, Tensor],
+        generator: torch.Generator,
+        *,
+        deterministic: bool = False,
     ) -> Tensor:
         avail = sorted(images)
         first = images[avail[0]]
@@ -217,7 +244,12 @@ class SharedOnly(Representation):
         return feats.shared_BND
 
     def represent(
-        self, nets: nn.ModuleDict, images: Mapping[int, Tensor], generator: torch.Generator
+        self,
+        nets: nn.ModuleDict,
+        images: Mapping[int, Tensor],
+        generator: torch.Generator,
+        *,
+        deterministic: bool = False,
     ) -> Tensor:
         avail = sorted(images)
         pick = draw_cameras(1, avail, generator, images[avail[0]].device)
@@ -232,39 +264,47 @@ def bottleneck_cameras(cameras: Sequence[str]) -> list[int]:
     return list(range(1, len(cameras)))
 
 
-class VIBFused(Representation):
-    """vib: per-camera features, Gaussian bottleneck on the third-person ones, Linear fusion."""
+class VIBConcat(Representation):
+    """vib: an encoder per camera, a Gaussian bottleneck on the third-person ones, z their
+    concatenation (Hsu et al. 2022)."""
 
     def __init__(self, cfg: AgentConfig, spec: ObsSpec) -> None:
         super().__init__(cfg, spec)
-        self.view_dim = 2 * cfg.feature_dim
-        self.z_dim = 2 * cfg.feature_dim
-        self.decoder_in_dim = self.view_dim
+        d = cfg.feature_dim
+        self.z_dim = self.num_cameras * d
+        self.decoder_in_dim = d
         self.bottlenecked = bottleneck_cameras(spec.cameras)
+        self.with_decoder = cfg.base == "sac_ae"
 
     def build(self, *, channels_last: bool = False) -> nn.ModuleDict:
-        h = self.view_dim
-        return nn.ModuleDict(
-            {
-                "encoder": self._encoder(h, channels_last),
-                "bottleneck": GaussianHead(h, h),
-                "fusion": nn.Linear(self.num_cameras * h, self.z_dim),
-            }
-        )
+        d = self.cfg.feature_dim
+        nets: dict[str, nn.Module] = {}
+        for n in range(self.num_cameras):
+            if n in self.bottlenecked:
+                nets[f"view{n}"] = enc = self._encoder(2 * d, channels_last)  # (mu, log_std)
+                if self.with_decoder:
+                    nets[f"recon{n}"] = FeatureHead(enc, d)
+            else:
+                nets[f"view{n}"] = self._encoder(d, channels_last)
+        return nn.ModuleDict(nets)
 
-    def _views(self, nets: nn.ModuleDict, h_BNH: Tensor, noise: torch.Generator | None) -> Features:
-        K = self.bottlenecked
-        with torch.autocast(device_type=h_BNH.device.type, enabled=False):  # fp32: feeds the KL
-            mu, log_std = nets["bottleneck"](h_BNH[:, K].float())
-        if noise is None:
-            u_BKH = mu
-        else:
+    def _view(
+        self, nets: nn.ModuleDict, n: int, obs_BCHW: Tensor, noise: torch.Generator | None
+    ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
+        """Camera n's slot of z, its (mu, log_std) if bottlenecked, its decoder features."""
+        enc = nets[f"view{n}"]
+        assert isinstance(enc, Encoder)
+        h = enc.conv_features(obs_BCHW)
+        out = linear_norm_tanh(h, enc.head, enc.norm)
+        if n not in self.bottlenecked:
+            return out, None, None, (out if self.with_decoder else None)
+        mu, log_std = out.chunk(2, dim=-1)
+        slot = mu
+        if noise is not None:
             eps = torch.randn(mu.shape, generator=noise, device=mu.device, dtype=mu.dtype)
-            u_BKH = mu + log_std.exp() * eps
-        slots = [h_BNH[:, n] for n in range(self.num_cameras)]
-        for k, n in enumerate(K):
-            slots[n] = u_BKH[:, k]
-        return Features(torch.stack(slots, dim=1), None, mu, log_std)
+            slot = mu + log_std.exp() * eps
+        recon = nets[f"recon{n}"](h) if self.with_decoder else None
+        return slot, mu, log_std, recon
 
     def encode(
         self,
@@ -275,30 +315,41 @@ class VIBFused(Representation):
         private: bool = True,
         noise: torch.Generator | None = None,
     ) -> Features:
-        return self._views(nets, _encode_cameras(nets["encoder"], obs_BNCHW), noise)
+        views = [self._view(nets, n, obs_BNCHW[:, n], noise) for n in range(self.num_cameras)]
+        K = self.bottlenecked
+        recon = [v[3] for v in views]
+        return Features(
+            torch.stack([v[0] for v in views], dim=1),
+            None,
+            torch.stack([cast(Tensor, views[n][1]) for n in K], dim=1),
+            torch.stack([cast(Tensor, views[n][2]) for n in K], dim=1),
+            None if recon[0] is None else torch.stack(cast(list[Tensor], recon), dim=1),
+        )
 
     def compose(self, nets: nn.ModuleDict, feats: Features, pick: CameraPick) -> Tensor:
         assert feats.shared_BND is not None
-        result: Tensor = nets["fusion"](feats.shared_BND.flatten(1))
-        return result
+        return feats.shared_BND.flatten(1)
 
     def decoder_inputs(self, feats: Features, pick: CameraPick) -> Tensor:
-        assert feats.shared_BND is not None
-        return feats.shared_BND
+        assert feats.recon_BND is not None, "VIB builds decoder features for SAC-AE only"
+        return feats.recon_BND
 
     def represent(
-        self, nets: nn.ModuleDict, images: Mapping[int, Tensor], generator: torch.Generator
+        self,
+        nets: nn.ModuleDict,
+        images: Mapping[int, Tensor],
+        generator: torch.Generator,
+        *,
+        deterministic: bool = False,
     ) -> Tensor:
-        avail = sorted(images)
-        h_1KH = nets["encoder"](torch.cat([images[n] for n in avail])).unsqueeze(0)
-        h_1NH = h_1KH.new_zeros(1, self.num_cameras, self.view_dim)
-        h_1NH[:, avail] = h_1KH
-        views = self._views(nets, h_1NH, None).shared_BND
-        assert views is not None
-        missing = [n for n in range(self.num_cameras) if n not in images]
-        views[:, missing] = 0.0  # an absent camera contributes nothing to the fusion
-        result: Tensor = nets["fusion"](views.flatten(1))
-        return result
+        first = next(iter(images.values()))
+        slots = [
+            self._view(nets, n, images[n], None if deterministic else generator)[0]
+            if n in images
+            else first.new_zeros(1, self.cfg.feature_dim, dtype=torch.float32)
+            for n in range(self.num_cameras)
+        ]  # an absent camera contributes zeros
+        return torch.cat(slots, dim=-1)
 
 
 def make_representation(cfg: AgentConfig, spec: ObsSpec) -> Representation:
@@ -308,7 +359,7 @@ def make_representation(cfg: AgentConfig, spec: ObsSpec) -> Representation:
     if cfg.method in ("mvd_shared_only", "single"):
         return SharedOnly(cfg, spec)
     if cfg.method == "vib":
-        return VIBFused(cfg, spec)
+        return VIBConcat(cfg, spec)
     raise ValueError(f"agent.method={cfg.method!r} has no representation")
 
 
@@ -317,7 +368,7 @@ __all__ = [
     "Representation",
     "SharedOnly",
     "SharedPrivate",
-    "VIBFused",
+    "VIBConcat",
     "bottleneck_cameras",
     "make_representation",
 ]
