@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-Similarity = Literal["cosine", "bilinear"]
+Similarity = Literal["cosine", "bilinear", "bilinear_normalised"]
 Variant = Literal["paper", "reference"]
 
 
@@ -37,9 +37,18 @@ def info_nce(
 ) -> Tensor:
     """-log of eq. 2 (the paper drops the minus sign), averaged over the batch.
 
-    `cosine`: sim(q, k) = qᵀk / (|q||k|) (eq. 1). `bilinear`: sim(q, k) = q̂ᵀ W k̂ on the
-    normalised vectors with the learned `weight` W (D, D); W = I gives the cosine similarity
-    (the paper's bilinear ablation; normalising keeps the logits as bounded as the default's).
+    The logits are sim(q, k) / τ with sim (eq. 1 and the paper's bilinear ablation):
+      `cosine`: q̂ᵀk̂, q̂ = q / |q| (eq. 1, the method);
+      `bilinear`: qᵀWk on the raw vectors, W (D, D) the learned `weight`: CURL's similarity
+        (Laskin et al. 2020, `CURL.compute_logits` in MishaLaskin/curl `curl_sac.py`), which the
+        paper cites for its ablation. CURL divides by no temperature: temperature=1 gives its
+        logits exactly (`MVDAux` passes 1, its docstring says why);
+      `bilinear_normalised`: q̂ᵀWk̂ on unit vectors; W = I gives the cosine similarity.
+    Unnormalised bilinear logits are unbounded. CURL subtracts each row's max before its
+    cross-entropy only as a stabiliser (the loss is invariant to the shift); `logsumexp`
+    subtracts the max itself, so this loss is as stable for any logits without it.
+    Precision: fp32, like every loss here (the encoder heads end outside the bf16 autocast,
+    `nets.linear_norm_tanh`, and the losses run outside it).
     """
     _check(query_BD, 2, "query", "(B, D)")
     _check(negatives_BMD, 3, "negatives", "(B, M, D)")
@@ -47,14 +56,23 @@ def info_nce(
     assert negatives_BMD.shape[0] == query_BD.shape[0], (
         f"negatives {tuple(negatives_BMD.shape)} vs query {tuple(query_BD.shape)}"
     )
-    q = F.normalize(query_BD, dim=-1)
-    if similarity == "bilinear":
-        assert weight is not None, "bilinear similarity needs weight=W (D, D)"
-        q = q @ weight  # q̂ᵀ W k̂ = (q̂ᵀ W) · k̂
-    elif similarity != "cosine":
-        raise ValueError(f"similarity={similarity!r}: allowed 'cosine', 'bilinear'")
-    k_pos = F.normalize(positive_BD, dim=-1)
-    k_neg = F.normalize(negatives_BMD, dim=-1)
+    if similarity in ("cosine", "bilinear_normalised"):
+        q = F.normalize(query_BD, dim=-1)
+        k_pos = F.normalize(positive_BD, dim=-1)
+        k_neg = F.normalize(negatives_BMD, dim=-1)
+    elif similarity == "bilinear":
+        q, k_pos, k_neg = query_BD, positive_BD, negatives_BMD
+    else:
+        raise ValueError(
+            f"similarity={similarity!r}: allowed 'cosine', 'bilinear', 'bilinear_normalised'"
+        )
+    if similarity != "cosine":
+        D = query_BD.shape[1]
+        assert weight is not None, f"{similarity} similarity needs weight=W (D, D)"
+        assert weight.shape == (D, D), (
+            f"weight must be (D, D) = {(D, D)}, got {tuple(weight.shape)}"
+        )
+        q = q @ weight  # qᵀWk = (qᵀW) · k
     pos_B1 = (q * k_pos).sum(-1, keepdim=True)
     neg_BM = torch.einsum("bd,bmd->bm", q, k_neg)
     logits = torch.cat([pos_B1, neg_BM], dim=1) / temperature
@@ -115,7 +133,8 @@ def mvd_loss(
     `shared_negatives=False` drops the in-batch shared negatives and `private_negatives=False`
     the private ones from L^S (the paper's two ablations; in the reference variant each removes
     one of the two averaged CEs). With `private_BND=None` (MVD-SharedOnly) L^P is 0 and the
-    private negatives must be off.
+    private negatives must be off. `similarity`, `weight` (W) and `temperature` are every
+    InfoNCE's (see `info_nce`).
     """
     _check(shared_BND, 3, "shared", "(B, N, D)")
     B, N, D = shared_BND.shape

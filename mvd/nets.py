@@ -21,7 +21,7 @@ sampling of z, the fusion of VIB) lives in `mvd.agents.representation`.
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple, cast
+from typing import Any, Literal, NamedTuple, cast
 
 import torch
 import torch.nn.functional as F
@@ -29,10 +29,13 @@ from torch import Tensor, nn
 
 
 def init_weights(module: nn.Module, generator: torch.Generator) -> None:
-    """SAC-AE initialisation of every Linear / Conv2d / ConvTranspose2d inside `module`."""
+    """SAC-AE initialisation of every Linear / Conv2d / ConvTranspose2d inside `module`; a
+    `Bilinear` W is redrawn by its own init (CURL's U[0, 1) or I) from `generator` too."""
     gain = nn.init.calculate_gain("relu")
     for m in module.modules():
-        if isinstance(m, nn.Linear):
+        if isinstance(m, Bilinear):
+            m.reset_parameters(generator)
+        elif isinstance(m, nn.Linear):
             nn.init.orthogonal_(m.weight, generator=generator)
             nn.init.zeros_(m.bias)
         elif isinstance(m, nn.Conv2d | nn.ConvTranspose2d):
@@ -374,15 +377,31 @@ class GaussianHead(nn.Module):
 
 
 class Bilinear(nn.Module):
-    """The learned W of the bilinear InfoNCE similarity (ablation), initialised to the identity.
+    """The learned W (D, D) of the bilinear InfoNCE similarity qᵀWk (the paper's ablation).
 
-    With W = I the bilinear similarity on normalised vectors equals the cosine one, so the
-    ablation starts where the default method starts and only the learned re-weighting differs.
+    init="uniform": W ~ U[0, 1) entrywise, CURL's `nn.Parameter(torch.rand(z_dim, z_dim))`
+    (MishaLaskin/curl `curl_sac.py`), for its unnormalised qᵀWk. init="identity": W = I, for
+    q̂ᵀWk̂ on unit vectors, which then starts equal to the cosine similarity.
+    The constructor draws from the global RNG, as torch's modules do; `init_weights` redraws W
+    from its explicit generator through `reset_parameters`.
     """
 
-    def __init__(self, dim: int) -> None:
+    def __init__(self, dim: int, init: Literal["uniform", "identity"] = "uniform") -> None:
         super().__init__()
-        self.weight = nn.Parameter(torch.eye(dim))
+        if init not in ("uniform", "identity"):
+            raise ValueError(f"init={init!r}: allowed 'uniform', 'identity'")
+        self.init = init
+        self.weight = nn.Parameter(torch.empty(dim, dim))
+        self.reset_parameters()
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        w = self.weight
+        with torch.no_grad():
+            if self.init == "identity":
+                w.copy_(torch.eye(w.shape[0]))
+            else:
+                dev = w.device if generator is None else generator.device
+                w.copy_(torch.rand(w.shape, generator=generator, device=dev, dtype=w.dtype))
 
 
 __all__ = [

@@ -54,19 +54,69 @@ def test_info_nce_scale_invariant_for_cosine() -> None:
     assert got.item() == pytest.approx(0.1722748663, abs=1e-6)
 
 
+# CURL's bilinear qᵀWk on the raw vectors, τ = 1, W = [[1, 2], [0, 1]] (not symmetric: checks
+# qᵀWk, not kᵀWq = qᵀWᵀk):
+#   row 1: qᵀW = (1, 2): k+ = (1, 0) -> 1, k- = (0, 1) -> 2     -> logits (1, 2)
+#          loss = -1 + log(e^1 + e^2) = log(1 + e^1) = 1.3132616875
+#   row 2: qᵀW = (0, 1): k+ = (1, 1) -> 1, k- = (1, 0) -> 0     -> logits (1, 0)
+#          loss = log(1 + e^-1) = 0.3132616875
+#   mean = 0.8132616875; with 2q every logit doubles (no normalisation): rows (2, 4) and (2, 0),
+#   log(1 + e^2) = 2.1269280110 and log(1 + e^-2) = 0.1269280110, mean 1.1269280110.
+W_CURL = torch.tensor([[1.0, 2.0], [0.0, 1.0]])
+
+
 def test_info_nce_bilinear_by_hand() -> None:
-    # W = diag(2, 1): row 1 q̂ᵀW = (2, 0) -> logits (4, 0) -> log(1 + e^-4) = 0.0181499279;
-    # row 2 q̂ᵀW = (0, 1) -> unchanged 0.2176217216; mean = 0.1178858247.
+    got = info_nce(Q, K_POS, K_NEG, temperature=1.0, similarity="bilinear", weight=W_CURL)
+    assert got.item() == pytest.approx(0.8132616875, abs=1e-7)
+    twice = info_nce(2 * Q, K_POS, K_NEG, temperature=1.0, similarity="bilinear", weight=W_CURL)
+    assert twice.item() == pytest.approx(1.1269280110, abs=1e-7)
+
+
+def _curl_loss(z_a: torch.Tensor, z_pos: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
+    """CURL's `compute_logits` + `nn.CrossEntropyLoss` (MishaLaskin/curl, curl_sac.py)."""
+    Wz = torch.matmul(W, z_pos.T)  # (z_dim, B)
+    logits = torch.matmul(z_a, Wz)  # (B, B)
+    logits = logits - torch.max(logits, 1)[0][:, None]
+    return torch.nn.functional.cross_entropy(logits, torch.arange(logits.shape[0]))
+
+
+@pytest.mark.parametrize("scale", [1.0, 100.0])
+def test_info_nce_bilinear_is_curls_loss(scale: float) -> None:
+    """In-batch negatives: CURL's (B, B) logits; at scale 100 the logits are ~1e4, where a
+    softmax without the max shift would overflow: logsumexp needs no explicit shift."""
+    g = torch.Generator().manual_seed(0)
+    z_a, z_pos = scale * torch.randn(6, 4, generator=g), scale * torch.randn(6, 4, generator=g)
+    W = torch.rand(4, 4, generator=g)
+    ours = info_nce(
+        z_a, z_pos, in_batch_negatives(z_pos), temperature=1.0, similarity="bilinear", weight=W
+    )
+    curl = _curl_loss(z_a, z_pos, W)
+    assert torch.isfinite(ours)
+    assert ours.item() == pytest.approx(curl.item(), rel=1e-5)
+
+
+def test_info_nce_bilinear_normalised_by_hand() -> None:
+    # On unit vectors, W = diag(2, 1): row 1 q̂ᵀW = (2, 0) -> logits (4, 0) -> log(1 + e^-4)
+    # = 0.0181499279; row 2 q̂ᵀW = (0, 1) -> unchanged 0.2176217216; mean = 0.1178858247.
     W = torch.tensor([[2.0, 0.0], [0.0, 1.0]])
-    got = info_nce(Q, K_POS, K_NEG, temperature=0.5, similarity="bilinear", weight=W)
+    sim = "bilinear_normalised"
+    got = info_nce(Q, K_POS, K_NEG, temperature=0.5, similarity=sim, weight=W)
     assert got.item() == pytest.approx(0.1178858247, abs=1e-7)
-    eye = info_nce(Q, K_POS, K_NEG, temperature=0.5, similarity="bilinear", weight=torch.eye(2))
-    assert eye.item() == pytest.approx(0.1722748663, abs=1e-7)
+    eye = info_nce(Q, K_POS, K_NEG, temperature=0.5, similarity=sim, weight=torch.eye(2))
+    assert eye.item() == pytest.approx(0.1722748663, abs=1e-7)  # = cosine
 
 
-def test_info_nce_needs_weight_for_bilinear() -> None:
-    with pytest.raises(AssertionError):
-        info_nce(Q, K_POS, K_NEG, similarity="bilinear")
+@pytest.mark.parametrize("similarity", ["bilinear", "bilinear_normalised"])
+def test_info_nce_needs_a_d_by_d_weight(similarity: str) -> None:
+    with pytest.raises(AssertionError, match="weight"):
+        info_nce(Q, K_POS, K_NEG, similarity=similarity)
+    with pytest.raises(AssertionError, match="weight"):
+        info_nce(Q, K_POS, K_NEG, similarity=similarity, weight=torch.eye(3))
+
+
+def test_info_nce_rejects_an_unknown_similarity() -> None:
+    with pytest.raises(ValueError, match="bilinear_normalised"):
+        info_nce(Q, K_POS, K_NEG, similarity="l2")
 
 
 def test_in_batch_negatives_excludes_self() -> None:
@@ -80,22 +130,26 @@ def test_in_batch_negatives_excludes_self() -> None:
 # -- MVD (eqs. 3-5) against a per-sample python loop ----------------------------------------------
 
 
-def _cos(a: list[float], b: list[float], W: list[list[float]] | None = None) -> float:
-    na = math.sqrt(sum(x * x for x in a))
-    nb = math.sqrt(sum(x * x for x in b))
-    a = [x / na for x in a]
-    b = [x / nb for x in b]
+def _cos(
+    a: list[float], b: list[float], W: list[list[float]] | None = None, unit: bool = True
+) -> float:
+    """q̂ᵀk̂ (W None), q̂ᵀWk̂, or qᵀWk with unit=False."""
+    if unit:
+        na = math.sqrt(sum(x * x for x in a))
+        nb = math.sqrt(sum(x * x for x in b))
+        a = [x / na for x in a]
+        b = [x / nb for x in b]
     if W is not None:
         a = [sum(a[i] * W[i][j] for i in range(len(a))) for j in range(len(a))]
     return sum(x * y for x, y in zip(a, b, strict=True))
 
 
-def _nce(q: list[float], pos: list[float], negs: list[list[float]], tau: float, W=None) -> float:
-    logits = [_cos(q, pos, W) / tau] + [_cos(q, n, W) / tau for n in negs]
+def _nce(q, pos, negs, tau: float, W=None, unit: bool = True) -> float:
+    logits = [_cos(q, pos, W, unit) / tau] + [_cos(q, n, W, unit) / tau for n in negs]
     return -logits[0] + math.log(sum(math.exp(x) for x in logits))
 
 
-def _naive_paper(s, p, pn, *, tau, shared_neg=True, private_neg=True, W=None):
+def _naive_paper(s, p, pn, *, tau, shared_neg=True, private_neg=True, W=None, unit=True):
     B, N = len(s), len(s[0])
     shared = 0.0
     for cq in range(N):
@@ -109,14 +163,14 @@ def _naive_paper(s, p, pn, *, tau, shared_neg=True, private_neg=True, W=None):
                     negs += [s[b2][cp] for b2 in range(B) if b2 != b]
                 if private_neg:
                     negs += [p[b][n] for n in range(N)]
-                total += _nce(s[b][cq], s[b][cp], negs, tau, W)
+                total += _nce(s[b][cq], s[b][cp], negs, tau, W, unit)
             shared += total / B
     private = 0.0
     for cq in range(N):
         total = 0.0
         for b in range(B):
             negs = [p[b][n] for n in range(N) if n != cq]
-            total += _nce(p[b][cq], pn[b][cq], negs, tau, W)
+            total += _nce(p[b][cq], pn[b][cq], negs, tau, W, unit)
         private += total / B
     return shared, private
 
@@ -173,13 +227,23 @@ def test_mvd_paper_matches_naive_loop(feats, shared_neg: bool, private_neg: bool
     assert out.total.item() == pytest.approx(sh + pr, rel=1e-9)
 
 
-def test_mvd_paper_bilinear_matches_naive_loop(feats) -> None:
+@pytest.mark.parametrize(
+    ("similarity", "tau"), [("bilinear", 1.0), ("bilinear", 0.1), ("bilinear_normalised", 0.1)]
+)
+def test_mvd_paper_bilinear_matches_naive_loop(feats, similarity: str, tau: float) -> None:
     f = feats
     W = torch.eye(5, dtype=torch.float64) + 0.3 * torch.randn(
         5, 5, generator=torch.Generator().manual_seed(1), dtype=torch.float64
     )
-    out = mvd_loss(f["s"], f["p"], f["pn"], similarity="bilinear", weight=W)
-    sh, pr = _naive_paper(f["s"].tolist(), f["p"].tolist(), f["pn"].tolist(), tau=0.1, W=W.tolist())
+    out = mvd_loss(f["s"], f["p"], f["pn"], temperature=tau, similarity=similarity, weight=W)
+    sh, pr = _naive_paper(
+        f["s"].tolist(),
+        f["p"].tolist(),
+        f["pn"].tolist(),
+        tau=tau,
+        W=W.tolist(),
+        unit=similarity == "bilinear_normalised",
+    )
     assert out.shared.item() == pytest.approx(sh, rel=1e-9)
     assert out.private.item() == pytest.approx(pr, rel=1e-9)
 

@@ -4,15 +4,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from dataclasses import replace
 
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812
+from agent_helpers import CAMS3, TINY, make_batch
 from torch import nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
+from mvd.agents import Agent, make_agent
+from mvd.agents.aux import AuxInputs, MVDAux
+from mvd.agents.representation import Features
+from mvd.config import MVDConfig, Variant
+from mvd.losses import mvd_loss
 from mvd.nets import (
     Actor,
+    Bilinear,
     Critic,
     Decoder,
     Encoder,
@@ -22,6 +30,7 @@ from mvd.nets import (
     squash_log_std,
     tanh_gaussian,
 )
+from mvd.types import ObsSpec
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -216,3 +225,98 @@ def test_gaussian_head_bounded() -> None:
     assert mu.shape == log_std.shape == (2, 5, 3)
     assert log_std.min() >= -10 and log_std.max() <= 2
     assert math.isfinite(log_std.exp().sum().item())
+
+
+# -- Bilinear: the W of the bilinear similarity (the paper's ablation, as CURL's) ----------------
+
+
+def test_bilinear_init_is_curls_uniform_from_the_given_generator() -> None:
+    m = Bilinear(5)
+    global_state = torch.random.get_rng_state()
+    init_weights(m, torch.Generator().manual_seed(3))
+    assert torch.equal(torch.random.get_rng_state(), global_state)
+    # CURL: nn.Parameter(torch.rand(z_dim, z_dim)), U[0, 1) entrywise
+    assert torch.equal(m.weight, torch.rand(5, 5, generator=torch.Generator().manual_seed(3)))
+    assert m.weight.requires_grad and [n for n, _ in m.named_parameters()] == ["weight"]
+
+
+def test_bilinear_normalised_init_is_the_identity() -> None:
+    m = Bilinear(4, init="identity")
+    init_weights(m, torch.Generator().manual_seed(0))
+    assert torch.equal(m.weight, torch.eye(4))
+
+
+D_AUX = 6
+
+
+def _mvd_aux_loss(mvd: MVDConfig) -> tuple[torch.Tensor, nn.Module | None, list[torch.Tensor]]:
+    """MVDAux's paper-variant L^MVD on fixed features, its W initialised from seed 0."""
+    g = torch.Generator().manual_seed(7)
+    s, p, pn = (torch.tanh(torch.randn(4, 3, D_AUX, generator=g)) for _ in range(3))
+    aux = MVDAux(mvd, D_AUX)
+    module = aux.build()
+    if module is not None:
+        init_weights(module, torch.Generator().manual_seed(0))
+    inputs = AuxInputs(feats=Features(s, p), next_private_BND=pn)
+    return aux.loss(inputs, module, torch.Generator().manual_seed(0)).loss, module, [s, p, pn]
+
+
+def test_bilinear_differs_from_cosine_at_init_and_bilinear_normalised_does_not() -> None:
+    cosine, none, _ = _mvd_aux_loss(MVDConfig())
+    assert none is None
+    normalised, _, _ = _mvd_aux_loss(MVDConfig(similarity="bilinear_normalised"))
+    torch.testing.assert_close(normalised, cosine, rtol=1e-6, atol=0)
+    curl, _, _ = _mvd_aux_loss(MVDConfig(similarity="bilinear"))
+    assert not torch.isclose(curl, cosine, rtol=1e-2)
+
+
+def test_bilinear_uses_no_temperature() -> None:
+    """CURL's logits qᵀWk are not divided by τ: `mvd.temperature` leaves "bilinear" unchanged."""
+    loss, module, (s, p, pn) = _mvd_aux_loss(MVDConfig(similarity="bilinear"))
+    assert isinstance(module, Bilinear)
+    other, _, _ = _mvd_aux_loss(MVDConfig(similarity="bilinear", temperature=0.5))
+    assert torch.equal(loss, other)
+    by_hand = mvd_loss(s, p, pn, temperature=1.0, similarity="bilinear", weight=module.weight)
+    torch.testing.assert_close(loss, by_hand.total, rtol=1e-6, atol=0)
+
+
+def _bilinear_agent(variant: Variant, *, seed: int = 0) -> tuple[Agent, ObsSpec]:
+    """A tiny 3-camera MVD agent (tests/agent_helpers.py) with CURL's bilinear similarity."""
+    spec = ObsSpec(CAMS3, (3, 16, 16), 2, 0)
+    cfg = replace(TINY, mvd=MVDConfig(similarity="bilinear", variant=variant))
+    return make_agent(cfg, spec, seed=seed), spec
+
+
+@pytest.mark.parametrize(("variant", "optimiser"), [("paper", "critic"), ("reference", "aux")])
+def test_bilinear_w_is_stepped_by_the_optimiser_of_l_mvd(variant: Variant, optimiser: str) -> None:
+    """Paper: the critic Adam sums L^MVD into L_Q (eq. 6); reference: the separate aux Adam."""
+    agent, spec = _bilinear_agent(variant)
+    module = agent.state.aux
+    assert isinstance(module, Bilinear)
+    W = module.weight
+    owners = [
+        name
+        for name, opt in agent.state.optimizers.items()
+        if any(q is W for group in opt.param_groups for q in group["params"])
+    ]
+    assert owners == [optimiser]
+    before = W.detach().clone()
+    agent.update(make_batch(spec))
+    assert not torch.equal(W.detach(), before)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="mvd/agents/agent.py _build_state must run init_weights(aux, init) after "
+    "self.aux.build(); drop this marker with that change",
+)
+def test_bilinear_init_is_reproducible_from_the_agent_seed() -> None:
+    def w(seed: int, global_seed: int) -> torch.Tensor:
+        torch.manual_seed(global_seed)  # the global RNG must not matter
+        agent, _ = _bilinear_agent("paper", seed=seed)
+        assert isinstance(agent.state.aux, Bilinear)
+        return agent.state.aux.weight.detach().clone()
+
+    first = w(0, 1)
+    assert torch.equal(first, w(0, 2))
+    assert not torch.equal(first, w(1, 1))

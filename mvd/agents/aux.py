@@ -93,7 +93,22 @@ class NoAux(Auxiliary):
 
 
 class MVDAux(Auxiliary):
-    """L^MVD (eqs. 3-5), either variant; `shared_only` = MVD-SharedOnly."""
+    """L^MVD (eqs. 3-5), either variant; `shared_only` = MVD-SharedOnly.
+
+    `mvd.similarity` (the paper's ablation swaps sim(q, k) of eq. 2, citing CURL):
+      "cosine": the method, τ = `mvd.temperature`;
+      "bilinear": CURL's logits qᵀWk, unnormalised, W (D, D) learned from CURL's U[0, 1) init
+        (`nets.Bilinear`), with **no temperature** (τ = 1, `mvd.temperature` unused), as CURL.
+        Why: CURL, the formulation cited, has none; with a learned unnormalised W a τ is only a
+        reparameterisation (qᵀ(W/τ)k) that scales the init and, under Adam (steps of ~lr per
+        entry whatever W's scale), the logits' learning rate by 1/τ; and at τ = 0.1 CURL's init
+        would start saturated (random tanh(LayerNorm) features, D = 50, batch 128: logit std ~6
+        at τ = 1 and ~60 at τ = 0.1, InfoNCE ~15 vs ~140, a near one-hot softmax);
+      "bilinear_normalised": q̂ᵀWk̂ on unit vectors, W from I (starts equal to "cosine"), τ =
+        `mvd.temperature`.
+    W belongs to `build()`'s module: stepped with L^MVD (the critic Adam in the paper variant,
+    the aux Adam in the reference one); `init_weights(module, generator)` draws its init.
+    """
 
     def __init__(self, cfg: MVDConfig, dim: int, *, shared_only: bool = False) -> None:
         self.cfg = cfg
@@ -105,7 +120,10 @@ class MVDAux(Auxiliary):
         self.separate_optimizer = cfg.variant == "reference"
 
     def build(self) -> nn.Module | None:
-        return Bilinear(self.dim) if self.cfg.similarity == "bilinear" else None
+        s = self.cfg.similarity
+        if s == "cosine":
+            return None
+        return Bilinear(self.dim, init="uniform" if s == "bilinear" else "identity")
 
     def loss(
         self, inputs: AuxInputs, module: nn.Module | None, generator: torch.Generator
@@ -125,7 +143,7 @@ class MVDAux(Auxiliary):
             None if self.shared_only else f.private_BND,
             None if self.shared_only else inputs.next_private_BND,
             variant=c.variant,
-            temperature=c.temperature,
+            temperature=1.0 if c.similarity == "bilinear" else c.temperature,  # CURL: no τ
             positive_camera=positive,
             shared_keys_BND=None if keys is None else keys.shared_BND,
             private_keys_BND=None if keys is None or self.shared_only else keys.private_BND,
