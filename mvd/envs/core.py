@@ -6,12 +6,17 @@ bookkeeping); `MultiViewEnv` turns it into a gymnasium env whose observation is 
 (float32) when the run uses it.
 
 Episode protocol, the same for every task:
-- No task *terminates*: an episode always runs `TaskSpec.episode_steps` env steps and is then
-  truncated (the paper's protocol: Panda does not end on success, MetaWorld never terminates).
+- An episode runs `TaskSpec.episode_steps` env steps and is then truncated, unless the task ends
+  on success (`TaskSpec.ends_on_success`: Panda Cube Grasping, as in Hsu et al.'s env): the env
+  step that succeeds then returns terminated=True and the episode is over. Panda Reach does not
+  end on success (the paper's protocol), MetaWorld never terminates. As gymnasium's TimeLimit, a
+  success on the last allowed step is both terminated and truncated.
 - ``info["is_success"]`` is the success flag of the last env step (the paper's metric is this flag
-  at the final step); ``info["any_success"]`` is True once any env step of the episode succeeded.
+  at the final step, so an episode that ended on success counts as a success);
+  ``info["any_success"]`` is True once any env step of the episode succeeded.
 - Action repeat k applies each action k times: rewards are summed and success is checked after
-  every inner step. The presets use k = 1: the paper's "action repeat 2" for MetaWorld only
+  every inner step; the repeat stops at the step that terminates the episode or reaches
+  `episode_steps`. The presets use k = 1: the paper's "action repeat 2" for MetaWorld only
   relabelled the x-axis in the official code (`mvd.config.PRESETS`), so a real repeat would halve
   the decisions per episode and change what the agent learns from.
 - Seeding: ``make(..., seed=s)`` and ``reset(seed=s)`` seed the env's generator; every reset draws
@@ -73,6 +78,7 @@ class Simulator(Protocol):
 _SIMULATORS: dict[str, str] = {
     "panda-reach": "mvd.envs.panda:ReachSim",
     "panda-cube-grasp": "mvd.envs.cube_grasp:CubeGraspSim",
+    "panda-cube-grasp-shaped": "mvd.envs.cube_grasp:CubeGraspSim",
     "metaworld-soccer": "mvd.envs.metaworld_tasks:MetaWorldSim",
     "metaworld-basketball": "mvd.envs.metaworld_tasks:MetaWorldSim",
     "metaworld-pick-place": "mvd.envs.metaworld_tasks:MetaWorldSim",
@@ -130,6 +136,7 @@ class MultiViewEnv(gym.Env[dict[str, Any], NDArray[np.float32]]):
             cam: np.zeros((3 * frame_stack, image_size, image_size), np.uint8) for cam in cameras
         }
         self._t = -1  # env steps this episode; -1 before the first reset
+        self._over = False  # terminated or truncated: step() needs a reset first
         self._any_success = False
 
     def reset(
@@ -140,6 +147,7 @@ class MultiViewEnv(gym.Env[dict[str, Any], NDArray[np.float32]]):
             self.action_space.seed(seed)
         self.sim.reset(int(self.np_random.integers(0, 2**31 - 1)))
         self._t = 0
+        self._over = False
         self._any_success = False
         for cam in self.cameras:
             # The stack starts as copies of the first frame (DrQ/SAC-AE convention).
@@ -151,26 +159,26 @@ class MultiViewEnv(gym.Env[dict[str, Any], NDArray[np.float32]]):
     ) -> tuple[dict[str, NDArray[Any]], float, bool, bool, dict[str, Any]]:
         if self._t < 0:
             raise RuntimeError("call reset() before step()")
-        if self._t >= self.task.episode_steps:
-            raise RuntimeError(
-                f"episode over after {self.task.episode_steps} env steps: call reset()"
-            )
+        if self._over:
+            raise RuntimeError(f"episode over after {self._t} env steps: call reset()")
         a = np.clip(np.asarray(action, np.float32).reshape(self.action_space.shape), -1.0, 1.0)
-        reward, success = 0.0, False
+        reward, success, terminated = 0.0, False, False
         for _ in range(self.action_repeat):
             r, success = self.sim.step(a)
             reward += r
             self._any_success |= success
             self._t += 1
-            if self._t >= self.task.episode_steps:
+            terminated = success and self.task.ends_on_success
+            if terminated or self._t >= self.task.episode_steps:
                 break
         for cam in self.cameras:
             stack = self._stacks[cam]
             stack[:-3] = stack[3:]  # drop the oldest frame (numpy handles the overlap)
             stack[-3:] = self._frame(cam)
         truncated = self._t >= self.task.episode_steps
+        self._over = terminated or truncated
         info = {"is_success": bool(success), "any_success": self._any_success}
-        return self._obs(), float(reward), False, truncated, info
+        return self._obs(), float(reward), bool(terminated), truncated, info
 
     def close(self) -> None:
         self.sim.close()

@@ -29,13 +29,36 @@ class TaskSpec:
     """Size of the proprioceptive vector when the task uses it (0: never offered)."""
     family: str
     """"panda", "metaworld" or "smoke": which simulator module builds it."""
+    ends_on_success: bool = False
+    """The step that succeeds ends the episode (terminated); otherwise every episode runs
+    `episode_steps` env steps and is truncated."""
 
 
 TASKS: dict[str, TaskSpec] = {
     spec.name: spec
     for spec in (
         TaskSpec("panda-reach", "mvd/PandaReach-v0", PANDA_CAMERAS, 50, 3, 0, "panda"),
-        TaskSpec("panda-cube-grasp", "mvd/PandaCubeGrasp-v0", PANDA_CAMERAS, 50, 4, 0, "panda"),
+        # Hsu et al. 2022's task: 40 steps, ends on success (mvd.envs.cube_grasp).
+        TaskSpec(
+            "panda-cube-grasp",
+            "mvd/PandaCubeGrasp-v0",
+            PANDA_CAMERAS,
+            40,
+            4,
+            0,
+            "panda",
+            ends_on_success=True,
+        ),
+        # Our earlier shaped variant: 50 steps, no termination.
+        TaskSpec(
+            "panda-cube-grasp-shaped",
+            "mvd/PandaCubeGraspShaped-v0",
+            PANDA_CAMERAS,
+            50,
+            4,
+            0,
+            "panda",
+        ),
         TaskSpec(
             "metaworld-soccer", "mvd/MetaWorldSoccer-v0", METAWORLD_CAMERAS, 500, 4, 4, "metaworld"
         ),
