@@ -1,4 +1,4 @@
-"""mvd.envs on MetaWorld (MuJoCo, EGL): goals, proprio, seeding, cameras, render modes.
+"""mvd.envs on MetaWorld (MuJoCo, EGL): the run's goal set, proprio, seeding, cameras, render modes.
 
 The contract on every MetaWorld task is in test_envs.py; each env here is built once per module
 where the tests allow it (a build takes about a second).
@@ -7,13 +7,19 @@ where the tests allow it (a build takes about a second).
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import pickle
+from collections.abc import Iterable, Iterator
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
 from mvd.envs import MultiViewEnv, make
+from mvd.envs.metaworld_tasks import N_GOALS, task_set
 from mvd.envs.specs import TASKS
+
+if TYPE_CHECKING:
+    from metaworld.types import Task  # not at run time: metaworld must wait for MUJOCO_GL
 
 METAWORLD = tuple(t for t, s in TASKS.items() if s.family == "metaworld")
 
@@ -35,6 +41,65 @@ def test_mt1_goal_changes_between_resets(soccer: MultiViewEnv) -> None:
         soccer.reset()
         goals.append(soccer.sim.goal())
     assert len({g.round(6).tobytes() for g in goals}) >= 3
+
+
+def soccer_goals(tasks: Iterable[Task]) -> set[bytes]:
+    """The goals of a soccer task set: the last three entries of each configuration's rand_vec
+    (SawyerSoccerEnvV3.reset_model puts the goal there), rounded to compare as bytes."""
+    return {_key(pickle.loads(t.data)["rand_vec"][3:]) for t in tasks}
+
+
+def _key(goal: np.ndarray) -> bytes:
+    return np.asarray(goal, np.float64).round(6).tobytes()
+
+
+def episode_goals(env: MultiViewEnv, n: int) -> list[bytes]:
+    goals = []
+    for _ in range(n):
+        env.reset()
+        goals.append(_key(env.sim.goal()))
+    return goals
+
+
+def test_same_task_seed_and_episode_seed_give_the_same_goal() -> None:
+    # Different env seeds, as an actor's and an evaluator's: only the episode seed matters.
+    a = make("metaworld-soccer", seed=1, task_seed=5, cameras=["first_person"], image_size=16)
+    b = make("metaworld-soccer", seed=2, task_seed=5, cameras=["first_person"], image_size=16)
+    try:
+        for episode_seed in (0, 1, 2):
+            a.reset(seed=episode_seed)
+            b.reset(seed=episode_seed)
+            assert a.sim.task_index == b.sim.task_index
+            np.testing.assert_array_equal(a.sim.goal(), b.sim.goal())
+    finally:
+        a.close()
+        b.close()
+
+
+def test_actor_and_evaluator_goals_come_from_the_run_set() -> None:
+    run_set = soccer_goals(task_set("metaworld-soccer", 5))
+    assert len(run_set) == N_GOALS
+    actor = make("metaworld-soccer", seed=11, task_seed=5, cameras=["first_person"], image_size=16)
+    evaluator = make(
+        "metaworld-soccer", seed=10_011, task_seed=5, cameras=["first_person"], image_size=16
+    )
+    try:
+        seen = episode_goals(actor, 6) + episode_goals(evaluator, 6)
+    finally:
+        actor.close()
+        evaluator.close()
+    assert set(seen) <= run_set
+    assert len(set(seen)) >= 6  # a new draw each episode, not one configuration per env
+
+
+def test_a_different_task_seed_gives_a_different_set() -> None:
+    set_5, set_6 = task_set("metaworld-soccer", 5), task_set("metaworld-soccer", 6)
+    assert soccer_goals(set_5).isdisjoint(soccer_goals(set_6))
+    other = make("metaworld-soccer", seed=11, task_seed=6, cameras=["first_person"], image_size=16)
+    try:
+        assert set(episode_goals(other, 4)).isdisjoint(soccer_goals(set_5))
+    finally:
+        other.close()
 
 
 def test_proprio_is_hand_and_gripper_of_the_same_step(soccer: MultiViewEnv) -> None:
