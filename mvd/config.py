@@ -105,7 +105,7 @@ class MVDConfig:
     """'paper' (eqs. 3-6 as written) or 'reference' (what the official code does: EMA keys,
     one random positive camera, mean over the others)."""
     temperature: float = 0.1
-    """InfoNCE temperature τ."""
+    """InfoNCE temperature τ (not applied with similarity='bilinear': CURL's logits have none)."""
     similarity: Similarity = "cosine"
     """'cosine' (the paper), 'bilinear' (the ablation as CURL: unnormalised qᵀWk with a learned
     W from a random init) or 'bilinear_normalised' (qᵀWk on unit vectors, W from the identity:
@@ -216,6 +216,13 @@ class AgentConfig:
         _choice("agent.device", self.device, get_args(Device))
         _choice("agent.precision", self.precision, get_args(Precision))
         _choice("agent.actor_head", self.actor_head, get_args(ActorHead))
+        if self.actor_head == "own" and self.method not in ("single", "mvd_shared_only"):
+            _fail(
+                "agent.actor_head",
+                self.actor_head,
+                "'shared' or 'auto' for a method whose z has two parts (own: single, "
+                "mvd_shared_only)",
+            )
         if not isinstance(self.shared_only_dim, int) or self.shared_only_dim < 0:
             _fail("agent.shared_only_dim", self.shared_only_dim, "an integer >= 0")
         _positive("agent.vib_beta", self.vib_beta, zero_ok=True)

@@ -305,11 +305,6 @@ def test_bilinear_w_is_stepped_by_the_optimiser_of_l_mvd(variant: Variant, optim
     assert not torch.equal(W.detach(), before)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="mvd/agents/agent.py _build_state must run init_weights(aux, init) after "
-    "self.aux.build(); drop this marker with that change",
-)
 def test_bilinear_init_is_reproducible_from_the_agent_seed() -> None:
     def w(seed: int, global_seed: int) -> torch.Tensor:
         torch.manual_seed(global_seed)  # the global RNG must not matter

@@ -106,13 +106,15 @@ def test_the_reference_would_catch_one_summed_adam() -> None:
     st = summed.state
     terms = summed.loss_terms(batch)
     assert terms.recon is not None
-    enc, crit = _params(st.encoders), _params(st.critic)
+    enc, crit = summed.parameter_groups()["encoders"], _params(st.critic)
     g = torch.autograd.grad(terms.critic + terms.recon.total, crit + enc)
     _adam_step(crit + enc, g, lr=cfg.lr)
     reference_update(ref, batch)
     diff = max(
         float((p - q).detach().abs().max())
-        for p, q in zip(_params(st.encoders), _params(ref.state.encoders), strict=True)
+        for p, q in zip(
+            summed.parameter_groups()["encoders"], ref.parameter_groups()["encoders"], strict=True
+        )
     )
     assert diff > 0.5 * cfg.lr
 
@@ -179,7 +181,7 @@ def test_each_loss_reaches_only_what_its_optimiser_steps(name: str) -> None:
     assert owned["critic"] == ids("critic", "encoders")
     assert owned["encoder"] == ids("encoders")
     assert owned["decoder"] == ids("decoder")
-    assert owned["actor"] == ids("actor")
+    assert owned["actor"] == ids("actor", "actor_head")  # single: its own encoder head
     reference = cfg.method == "mvd" and cfg.mvd.variant == "reference"
     assert ("aux" in owned) == reference
     if reference:
@@ -189,7 +191,9 @@ def test_each_loss_reaches_only_what_its_optimiser_steps(name: str) -> None:
     assert terms.recon is not None
     assert _reached(agent, terms.critic) == {"critic", "encoders"}
     assert _reached(agent, terms.recon.total) == {"encoders", "decoder"}
-    assert _reached(agent, terms.actor) == {"actor", "critic"}  # never the encoders (detached)
+    # never the critic's encoders (detached); single: the actor's own head on detached convs
+    own = {"actor_head"} if cfg.method == "single" else set()
+    assert _reached(agent, terms.actor) == {"actor", "critic"} | own
     assert _reached(agent, terms.alpha) == {"log_alpha"}
     if cfg.method == "mvd":
         assert terms.aux is not None

@@ -142,7 +142,7 @@ def test_drq_builds_no_decoder_heads_and_beta_defaults_to_hsu() -> None:
     agent = make_agent(vib(base="drq"), SPEC, seed=0)
     terms = agent.loss_terms(make_batch(SPEC))
     assert terms.aux is not None and terms.aux.vib_kl is not None
-    assert float(terms.aux.loss.detach()) == float(terms.aux.vib_kl)  # β = 1: the KL itself
+    assert float(terms.aux.loss.detach()) == float(terms.aux.vib_kl.detach())  # β = 1: the KL
 
 
 def test_missing_cameras_contribute_zeros() -> None:

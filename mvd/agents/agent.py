@@ -23,7 +23,10 @@ One update, in paper order (DrQ-v2's `update` shape). Equation numbers are the p
      the MVD loss: its gradients are taken one Adam step later; Adam steps are additive, so
      the order of the steps themselves does not matter);
   6. every `actor_update_every`: the "actor" Adam steps L_π (eq. 8) on detached features
-     against the just-updated critic, then the "alpha" Adam steps α's loss. L_π uses the
+     against the just-updated critic, then the "alpha" Adam steps α's loss. With an own actor
+     head (`agent.actor_head`, single camera: SAC-AE's and the official baseline's actor) the
+     actor reads that head on the detached convs and the actor Adam steps the head too; Q in
+     L_π reads the critic's z. L_π uses the
      online critic Q (usual SAC practice, and the official code) where the paper writes Q̄;
   7. every `target_update_every`: Polyak of the target critic (τ_Q) and encoders (τ_enc).
 
@@ -73,7 +76,10 @@ class _Forward:
     aux: AuxOutput | None
     recon: ReconLoss | None
     z_actor_BZ: Tensor
-    """Detached actor input (z ++ proprio) of the unaugmented / first view of o_t."""
+    """The actor's input (z ++ proprio) of the unaugmented / first view of o_t: the critic's z
+    detached, or the actor's own head (gradient into that head only)."""
+    z_critic_BZ: Tensor
+    """The critic's input for the same samples, detached (L_π's Q(z, a))."""
 
 
 def make_base(cfg: AgentConfig) -> BaseAlgorithm:
@@ -103,6 +109,11 @@ def _adam(params: Sequence[Tensor], **kw: Any) -> torch.optim.Adam:
 
 def _params(*mods: nn.Module | None) -> list[nn.Parameter]:
     return [p for m in mods if m is not None for p in m.parameters()]
+
+
+def _without(params: list[nn.Parameter], *mods: nn.Module) -> list[nn.Parameter]:
+    drop = {id(p) for m in mods for p in m.parameters()}
+    return [p for p in params if id(p) not in drop]
 
 
 def _step_with(
@@ -168,6 +179,8 @@ class Agent:
             if decoder is not None:
                 init_weights(decoder, init)
             aux = self.aux.build()
+            if aux is not None:  # the bilinear W: drawn from the seed's generator, built last
+                init_weights(aux, init)
         for m in (encoders, actor, critic, decoder, aux):
             if m is not None:
                 m.to(dev)
@@ -178,20 +191,23 @@ class Agent:
             key_encoders = copy.deepcopy(encoders).requires_grad_(False)
         log_alpha = torch.tensor(math.log(cfg.init_temperature), device=dev).requires_grad_(True)
 
-        joint = _params(critic, encoders) + ([] if self.aux.separate_optimizer else _params(aux))
+        # The actor's own encoder head (single camera) is the actor Adam's, no other's.
+        actor_heads = self.rep.actor_modules(encoders)
+        enc = _without(_params(encoders), *actor_heads)
+        joint = _params(critic) + enc + ([] if self.aux.separate_optimizer else _params(aux))
         optimizers: dict[str, torch.optim.Optimizer] = {
             "critic": _adam(joint, lr=cfg.lr),
-            "actor": _adam(_params(actor), lr=cfg.lr),
+            "actor": _adam(_params(actor, *actor_heads), lr=cfg.lr),
             "alpha": _adam([log_alpha], lr=cfg.alpha_lr, betas=cfg.alpha_betas),
         }
         if decoder is not None:
             # SAC-AE: the reconstruction has its own encoder Adam (not the critic's).
-            optimizers["encoder"] = _adam(_params(encoders), lr=cfg.lr)
+            optimizers["encoder"] = _adam(enc, lr=cfg.lr)
             optimizers["decoder"] = _adam(
                 _params(decoder), lr=cfg.lr, weight_decay=cfg.decoder_weight_decay
             )
         if self.aux.separate_optimizer:
-            optimizers["aux"] = _adam(_params(encoders, aux), lr=cfg.lr, betas=(0.9, 0.999))
+            optimizers["aux"] = _adam(enc + _params(aux), lr=cfg.lr, betas=(0.9, 0.999))
         return TrainingState(
             encoders=encoders,
             target_encoders=target_encoders,
@@ -221,7 +237,7 @@ class Agent:
         fwd = self._forward(batch, step=step)
 
         # Every gradient at θ_t, from the one encoding, before any optimiser steps.
-        enc_params = _params(st.encoders)
+        enc_params = _without(_params(st.encoders), *self.rep.actor_modules(st.encoders))
         rec_grads: list[Tensor | None] | None = None
         if fwd.recon is not None:  # L_rec -> encoder and decoder Adams
             rec_params = enc_params + _params(st.decoder)
@@ -252,7 +268,7 @@ class Agent:
         nan = torch.full((), _NAN, device=self.device)
         a_loss, al_loss, entropy = nan, nan, nan
         if do_actor:
-            a_loss, al_loss, entropy = self._actor_and_alpha_step(fwd.z_actor_BZ)
+            a_loss, al_loss, entropy = self._actor_and_alpha_step(fwd.z_actor_BZ, fwd.z_critic_BZ)
         if step % cfg.target_update_every == 0:
             self._update_targets()
         if aux_grads is not None:
@@ -283,7 +299,7 @@ class Agent:
         """
         fwd = self._forward(batch, step=self.state.step, force_all=True)
         out = self.state.actor.sample(fwd.z_actor_BZ, self.state.update_generator)
-        q1, q2 = self.state.critic(fwd.z_actor_BZ, out.action_BA)
+        q1, q2 = self.state.critic(fwd.z_critic_BZ, out.action_BA)
         alpha = self.state.log_alpha.exp()
         return LossTerms(
             critic=fwd.critic_loss,
@@ -296,10 +312,13 @@ class Agent:
         )
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
-        """Parameters by role (for gradient-flow tests and parameter counts)."""
+        """Parameters by role (for gradient-flow tests and parameter counts); "encoders" are
+        the critic's, "actor_head" the actor's own encoder head (single camera)."""
         st = self.state
+        heads = self.rep.actor_modules(st.encoders)
         groups = {
-            "encoders": _params(st.encoders),
+            "encoders": _without(_params(st.encoders), *heads),
+            "actor_head": _params(*heads),
             "target_encoders": _params(st.target_encoders),
             "critic": _params(st.critic),
             "critic_target": _params(st.critic_target),
@@ -392,8 +411,10 @@ class Agent:
 
         # 3. Critic: y = r + γ (min Q̄(z̄', a') - α log π(a'|z')), a' ~ π(z'), mean over K views.
         with torch.no_grad():
-            z_next = self._with_proprio(
-                rep.compose(st.encoders, enc.next_online, pick.repeat(K)), batch.next_proprio, K
+            z_next = self._with_proprio(  # the actor's z' (a' ~ π(z'))
+                rep.compose_actor(st.encoders, enc.next_online, pick.repeat(K)),
+                batch.next_proprio,
+                K,
             )
             z_next_target = self._with_proprio(
                 rep.compose(st.target_encoders, enc.next_target, pick.repeat(K)),
@@ -442,12 +463,19 @@ class Agent:
             dec_in = rep.decoder_inputs(enc.obs.view(slice(0, B)), pick)
             recon = base.reconstruction(st.decoder, dec_in, obs_BN, gen, self._autocast)
 
-        # The actor's input: detached (the actor loss never reaches the encoders).
+        # The actor's input: the critic's z detached (the actor loss never reaches the
+        # encoders), or the actor's own head on detached convs.
         if enc.actor_obs is not None:
-            z_actor = rep.compose(st.encoders, enc.actor_obs, pick).detach()
-            z_actor = self._with_proprio(z_actor, batch.proprio, 1)
+            z_critic = rep.compose(st.encoders, enc.actor_obs, pick).detach()
+            z_critic = self._with_proprio(z_critic, batch.proprio, 1)
         else:
-            z_actor = z_VB[:B].detach()
+            z_critic = z_VB[:B].detach()
+        z_actor = z_critic
+        if rep.own_actor_head:
+            seen = enc.actor_obs if enc.actor_obs is not None else enc.obs.view(slice(0, B))
+            z_actor = self._with_proprio(
+                rep.compose_actor(st.encoders, seen, pick), batch.proprio, 1
+            )
         return _Forward(
             critic_loss=loss_critic,
             q1=q1.detach().mean(),
@@ -456,6 +484,7 @@ class Agent:
             aux=aux_out,
             recon=recon,
             z_actor_BZ=z_actor,
+            z_critic_BZ=z_critic,
         )
 
     def _encode(
@@ -489,7 +518,7 @@ class Agent:
                         assert later is not None
                         rest.append(later)
                     next_online = Features(nxt.shared_BND, torch.cat(rest))
-                next_target = rep.encode(st.target_encoders, next_V, noise=gen)
+                next_target = rep.encode(st.target_encoders, next_V, noise=gen, actor=False)
                 actor_obs = None
                 if do_actor_obs and self.base.actor_on_unaugmented:
                     actor_obs = rep.encode(st.encoders, obs_BN, noise=gen)
@@ -498,7 +527,7 @@ class Agent:
                     key_nets = (
                         st.key_encoders if st.key_encoders is not None else st.target_encoders
                     )
-                    keys = rep.encode(key_nets, obs_V[:B])
+                    keys = rep.encode(key_nets, obs_V[:B], actor=False)
                     if st.key_encoders is None:
                         next_private_keys = next_target.view(slice(0, B)).private_BND
                     else:
@@ -509,14 +538,17 @@ class Agent:
             obs, next_online, next_target, next_private_grad, actor_obs, keys, next_private_keys
         )
 
-    def _actor_and_alpha_step(self, z_BZ: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _actor_and_alpha_step(
+        self, z_actor_BZ: Tensor, z_critic_BZ: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
         st = self.state
         opt = st.optimizers
-        out = st.actor.sample(z_BZ, st.update_generator)
-        q1, q2 = st.critic(z_BZ, out.action_BA)  # the critic after this update's step
+        out = st.actor.sample(z_actor_BZ, st.update_generator)
+        q1, q2 = st.critic(z_critic_BZ, out.action_BA)  # the critic after this update's step
         a_loss = actor_loss(out.log_pi_B1, q1, q2, alpha=st.log_alpha.detach().exp())
         opt["actor"].zero_grad(set_to_none=True)
-        a_loss.backward(inputs=list(st.actor.parameters()))  # no gradient into the critic
+        mine = _params(st.actor, *self.rep.actor_modules(st.encoders))
+        a_loss.backward(inputs=mine)  # no gradient into the critic or the critic's encoders
         opt["actor"].step()
         al_loss = alpha_loss(st.log_alpha, out.log_pi_B1, target_entropy=self.target_entropy)
         opt["alpha"].zero_grad(set_to_none=True)

@@ -176,7 +176,7 @@ def make_auxiliary(cfg: AgentConfig) -> Auxiliary:
     if cfg.method == "mvd":
         return MVDAux(cfg.mvd, cfg.feature_dim)
     if cfg.method == "mvd_shared_only":
-        return MVDAux(cfg.mvd, 2 * cfg.feature_dim, shared_only=True)
+        return MVDAux(cfg.mvd, cfg.shared_only_dim or 2 * cfg.feature_dim, shared_only=True)
     if cfg.method == "vib":
         return VIBAux(cfg.vib_beta)
     return NoAux()

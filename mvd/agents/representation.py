@@ -2,9 +2,11 @@
 
 - `SharedPrivate` (mvd, randomised): a shared encoder f_θ and a private encoder g_φ, each of
   feature_dim, weights shared across cameras; z = (s^{c_i}, p^{c_j}) (section 4.3).
-- `SharedOnly` (mvd_shared_only, single): one encoder of 2 * feature_dim so that z has the same
-  size as MVD's (the single-camera baselines of the official configs use feature_dim 100);
-  z = s^{c_i}. `single` is this with N = 1.
+- `SharedOnly` (mvd_shared_only, single): one encoder of `shared_only_dim` (default
+  2 * feature_dim, so that z has the same size as MVD's; the single-camera baselines of the
+  official configs use feature_dim 100); z = s^{c_i}. `single` is this with N = 1, and its
+  actor has its own Linear + LayerNorm head on the encoder's detached convs (the official
+  single-camera baseline, as SAC-AE; `agent.actor_head`).
 - `VIBConcat` (vib, Hsu et al. 2022, as their `meta_drqv2.py`): one encoder per camera, each
   of feature_dim. A third-person camera's encoder ends in Linear -> LayerNorm -> tanh to
   2 * feature_dim, split into (mu, log_std), both in (-1, 1) (so σ >= 1/e); its slot of z is
@@ -56,6 +58,9 @@ class Features:
     log_std_BKD: Tensor | None = None
     recon_BND: Tensor | None = None
     """VIB with a decoder: the pre-bottleneck features the decoder reconstructs camera n from."""
+    actor_BND: Tensor | None = None
+    """The actor's own head on the detached conv map (`agent.actor_head` 'own'): gradient
+    into that head only."""
 
     def view(self, index: slice) -> Features:
         """The features of a slice of the (view-stacked) batch."""
@@ -69,6 +74,7 @@ class Features:
             cut(self.mu_BKD),
             cut(self.log_std_BKD),
             cut(self.recon_BND),
+            cut(self.actor_BND),
         )
 
     def detach(self) -> Features:
@@ -81,6 +87,7 @@ class Features:
             d(self.mu_BKD),
             d(self.log_std_BKD),
             d(self.recon_BND),
+            d(self.actor_BND),
         )
 
 
@@ -97,11 +104,22 @@ class Representation(ABC):
     decoder_in_dim: int
     """Size of the per-camera vector the SAC-AE decoder reconstructs camera n from."""
     has_private: bool = False
+    own_actor_head: bool = False
+    """The actor reads its own head (module "actor_head") instead of the critic's z."""
 
     def __init__(self, cfg: AgentConfig, spec: ObsSpec) -> None:
         self.cfg = cfg
         self.spec = spec
         self.num_cameras = len(spec.cameras)
+
+    def actor_modules(self, nets: nn.ModuleDict) -> list[nn.Module]:
+        """Encoder modules trained by the actor loss (its own head), none by the critic's."""
+        return [nets["actor_head"]] if self.own_actor_head else []
+
+    def compose_actor(self, nets: nn.ModuleDict, feats: Features, pick: CameraPick) -> Tensor:
+        """The actor's z: the critic's z, detached (the actor loss never reaches the
+        encoders), or its own head's (gradient into that head only)."""
+        return self.compose(nets, feats, pick).detach()
 
     def _encoder(self, dim: int, channels_last: bool) -> Encoder:
         return Encoder(
@@ -125,8 +143,10 @@ class Representation(ABC):
         shared: bool = True,
         private: bool = True,
         noise: torch.Generator | None = None,
+        actor: bool = True,
     ) -> Features:
-        """Encode every camera of a batch; `noise` = sample the VIB bottleneck with it."""
+        """Encode every camera of a batch; `noise` = sample the VIB bottleneck with it;
+        `actor` = also the actor's own head (where there is one)."""
 
     def draw(self, batch: int, generator: torch.Generator, device: torch.device) -> CameraPick:
         """The per-sample cameras of an update (all cameras available)."""
@@ -177,6 +197,7 @@ class SharedPrivate(Representation):
         shared: bool = True,
         private: bool = True,
         noise: torch.Generator | None = None,
+        actor: bool = True,
     ) -> Features:
         s = _encode_cameras(nets["shared"], obs_BNCHW) if shared else None
         p = _encode_cameras(nets["private"], obs_BNCHW) if private else None
@@ -212,15 +233,25 @@ class SharedPrivate(Representation):
 
 
 class SharedOnly(Representation):
-    """mvd_shared_only / single: one encoder of 2 * feature_dim; z = s^{c_i}."""
+    """mvd_shared_only / single: one encoder of `shared_only_dim` (default 2 * feature_dim);
+    z = s^{c_i}. With an own actor head (single by default, as the official baseline and
+    SAC-AE) the actor reads tanh(LayerNorm(W h)) of the encoder's detached conv map h."""
 
     def __init__(self, cfg: AgentConfig, spec: ObsSpec) -> None:
         super().__init__(cfg, spec)
-        self.z_dim = 2 * cfg.feature_dim
-        self.decoder_in_dim = 2 * cfg.feature_dim
+        self.width = cfg.shared_only_dim or 2 * cfg.feature_dim
+        self.z_dim = self.width
+        self.decoder_in_dim = self.width
+        self.own_actor_head = cfg.actor_head == "own" or (
+            cfg.actor_head == "auto" and cfg.method == "single"
+        )
 
     def build(self, *, channels_last: bool = False) -> nn.ModuleDict:
-        return nn.ModuleDict({"shared": self._encoder(2 * self.cfg.feature_dim, channels_last)})
+        enc = self._encoder(self.width, channels_last)
+        nets: dict[str, nn.Module] = {"shared": enc}
+        if self.own_actor_head:
+            nets["actor_head"] = FeatureHead(enc, self.width)
+        return nn.ModuleDict(nets)
 
     def encode(
         self,
@@ -230,12 +261,29 @@ class SharedOnly(Representation):
         shared: bool = True,
         private: bool = True,
         noise: torch.Generator | None = None,
+        actor: bool = True,
     ) -> Features:
-        return Features(_encode_cameras(nets["shared"], obs_BNCHW) if shared else None)
+        if not shared:
+            return Features(None)
+        if not (self.own_actor_head and actor):
+            return Features(_encode_cameras(nets["shared"], obs_BNCHW))
+        B, N = obs_BNCHW.shape[:2]
+        enc = nets["shared"]
+        assert isinstance(enc, Encoder)
+        h = enc.conv_features(obs_BNCHW.reshape(B * N, *obs_BNCHW.shape[2:]))
+        s = linear_norm_tanh(h, enc.head, enc.norm).view(B, N, -1)
+        a = nets["actor_head"](h.detach()).view(B, N, -1)
+        return Features(s, actor_BND=a)
 
     def compose(self, nets: nn.ModuleDict, feats: Features, pick: CameraPick) -> Tensor:
         assert feats.shared_BND is not None
         return gather_cameras(feats.shared_BND, pick.shared_B)
+
+    def compose_actor(self, nets: nn.ModuleDict, feats: Features, pick: CameraPick) -> Tensor:
+        if not self.own_actor_head:
+            return super().compose_actor(nets, feats, pick)
+        assert feats.actor_BND is not None, "encode(..., actor=True) computes the actor's head"
+        return gather_cameras(feats.actor_BND, pick.shared_B)
 
     def decoder_inputs(self, feats: Features, pick: CameraPick) -> Tensor:
         # Without a private part camera n is reconstructed from its own s^{c_n}: a foreign
@@ -253,7 +301,13 @@ class SharedOnly(Representation):
     ) -> Tensor:
         avail = sorted(images)
         pick = draw_cameras(1, avail, generator, images[avail[0]].device)
-        result: Tensor = nets["shared"](images[int(pick.shared_B[0])])
+        image = images[int(pick.shared_B[0])]
+        if self.own_actor_head:  # the actor's own head on the encoder's conv map
+            enc = nets["shared"]
+            assert isinstance(enc, Encoder)
+            head: Tensor = nets["actor_head"](enc.conv_features(image))
+            return head
+        result: Tensor = nets["shared"](image)
         return result
 
 
@@ -314,6 +368,7 @@ class VIBConcat(Representation):
         shared: bool = True,
         private: bool = True,
         noise: torch.Generator | None = None,
+        actor: bool = True,
     ) -> Features:
         views = [self._view(nets, n, obs_BNCHW[:, n], noise) for n in range(self.num_cameras)]
         K = self.bottlenecked
