@@ -49,7 +49,7 @@ from mvd.agents import make_agent  # noqa: E402
 from mvd.config import (  # noqa: E402
     RunConfig,
     apply_overrides,
-    decisions_per_episode,
+    min_decisions_per_episode,
     preset,
     save_config,
 )
@@ -178,7 +178,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         cfg.learner.replay_capacity,
         seed=cfg.seed,
         device=cfg.agent.device,
-        min_episode_len=decisions_per_episode(cfg),
+        min_episode_len=min_decisions_per_episode(cfg),
     )
     sample_rng = np.random.default_rng(cfg.seed)
     env.action_space.seed(cfg.seed)

@@ -49,6 +49,10 @@ METHODS: dict[str, dict[str, str]] = {
     "vib": {"agent.method": "vib"},
     "mvd:reference": {"agent.method": "mvd", "agent.mvd.variant": "reference"},
     "mvd:bilinear": {"agent.method": "mvd", "agent.mvd.similarity": "bilinear"},
+    "mvd:bilinear_normalised": {
+        "agent.method": "mvd",
+        "agent.mvd.similarity": "bilinear_normalised",
+    },
     "mvd:no_shared_neg": {"agent.method": "mvd", "agent.mvd.shared_negatives": "false"},
     "mvd:no_private_neg": {"agent.method": "mvd", "agent.mvd.private_negatives": "false"},
 }

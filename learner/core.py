@@ -25,7 +25,7 @@ import torch
 from learner.checkpoint import load_latest, read_replay, save_checkpoint
 from learner.rate_limiter import RateLimiter
 from mvd.agents import UpdateStats, make_agent
-from mvd.config import RunConfig, decisions_per_episode
+from mvd.config import RunConfig, min_decisions_per_episode
 from mvd.replay import ReplayBuffer
 from mvd.types import ObsSpec
 from protocol.messages import Progress, TransitionChunk, Weights
@@ -79,7 +79,7 @@ class Learner:
             cfg.learner.replay_capacity,
             seed=cfg.seed,
             device=cfg.agent.device,
-            min_episode_len=decisions_per_episode(cfg),
+            min_episode_len=min_decisions_per_episode(cfg),
             max_streams=max(16, 2 * cfg.actor.num_actors),
         )
         self.sample_rng = np.random.default_rng(cfg.seed)

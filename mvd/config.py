@@ -66,8 +66,9 @@ def _unit(field_name: str, value: float) -> None:
 @dataclass(frozen=True)
 class EnvConfig:
     task: str = "panda-reach"
-    """Task name: panda-reach, panda-cube-grasp, metaworld-soccer, metaworld-basketball,
-    metaworld-pick-place, metaworld-peg-insert, smoke."""
+    """Task name: panda-reach, panda-cube-grasp (Hsu et al.'s), panda-cube-grasp-shaped (our
+    earlier variant), metaworld-soccer, metaworld-basketball, metaworld-pick-place,
+    metaworld-peg-insert, smoke."""
     cameras: tuple[str, ...] = ()
     """Cameras the run trains on, comma separated; empty = every camera of the task."""
     image_size: int = 84
@@ -479,14 +480,28 @@ def camera_set_name(cameras: tuple[str, ...], all_cameras: tuple[str, ...]) -> s
 
 
 def decisions_per_episode(cfg: RunConfig) -> int:
-    """Agent decisions per episode after action repeat."""
+    """Agent decisions per episode after action repeat (the most, for a task that ends on
+    success)."""
     return task_spec(cfg.env.task).episode_steps // cfg.env.action_repeat
+
+
+SHORTEST_SUCCESS_EPISODE = 10
+"""Decisions the replay may assume at least in an episode of a task that ends on success
+(sizes its frame pool; a scripted Cube Grasping success takes 22-26 steps)."""
+
+
+def min_decisions_per_episode(cfg: RunConfig) -> int:
+    """A lower bound of an episode's decisions: the full length, unless the task can end early."""
+    full = decisions_per_episode(cfg)
+    if task_spec(cfg.env.task).ends_on_success:
+        return min(full, SHORTEST_SUCCESS_EPISODE)
+    return full
 
 
 # -- presets: the paper's hyperparameter table ---------------------------------------------------
 
 _METAWORLD: dict[str, Any] = {
-    "env": {"frame_stack": 3, "action_repeat": 1, "proprio": True},
+    "env": {"frame_stack": 3, "action_repeat": 1, "proprio": True, "render": "paper"},
     "agent": {"base": "drq"},
     "evaluator": {"eval_every": 20_000},
     "total_steps": 2_000_000,
@@ -494,8 +509,13 @@ _METAWORLD: dict[str, Any] = {
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Panda: SAC with a decoder, 3 cameras, no frame stack, no proprio, 250k steps, eval every 5k.
-    "panda-reach": {"env": {"task": "panda-reach"}, "total_steps": 250_000},
-    "panda-cube-grasp": {"env": {"task": "panda-cube-grasp"}, "total_steps": 250_000},
+    # Presets that reproduce the paper render its look (`render="paper"`); "fast" is for
+    # demos and tests (`--set env.render=fast`).
+    "panda-reach": {"env": {"task": "panda-reach", "render": "paper"}, "total_steps": 250_000},
+    "panda-cube-grasp": {
+        "env": {"task": "panda-cube-grasp", "render": "paper"},
+        "total_steps": 250_000,
+    },
     # MetaWorld: DrQ, 2 cameras, frame stack 3, proprio. The paper's "action repeat 2" only
     # relabelled the x-axis in the official code (reference-code.md section 7): the presets use a
     # real action repeat of 1 and count env steps, which is what the official runs did.
@@ -737,6 +757,7 @@ __all__ = [
     "eval_camera_sets",
     "field_doc",
     "load_config_file",
+    "min_decisions_per_episode",
     "preset",
     "replace",
     "save_config",

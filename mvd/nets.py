@@ -1,7 +1,8 @@
-"""Networks of MVD (paper appendix B.1) and its baselines: encoder, decoder, actor, critic, VIB.
+"""Networks of MVD (paper appendix B.1) and its baselines: encoder (+ extra heads), decoder, actor,
+critic, the bilinear W.
 
 Every module takes and returns plain tensors; which encoder output goes where (the camera
-sampling of z, the fusion of VIB) lives in `mvd.agents.representation`.
+sampling of z, VIB's bottleneck) lives in `mvd.agents.representation`.
 
 - Images enter the encoder as uint8 and are scaled to [0, 1] (as the official MVD code, DrQ and
   SAC-AE's encoder do). SAC-AE's [-0.5, 0.5] 5-bit range is used only for the decoder's
@@ -361,21 +362,6 @@ class Critic(nn.Module):
         return self.q1(x), self.q2(x)
 
 
-class GaussianHead(nn.Module):
-    """VIB bottleneck: features (..., D) -> (mu, log_std), each (..., out_dim).
-
-    log_std is softly bounded to [-10, 2] like the actor's, so exp() never overflows.
-    """
-
-    def __init__(self, in_dim: int, out_dim: int) -> None:
-        super().__init__()
-        self.linear = nn.Linear(in_dim, 2 * out_dim)
-
-    def forward(self, h: Tensor) -> tuple[Tensor, Tensor]:
-        mu, raw = self.linear(h).chunk(2, dim=-1)
-        return mu, squash_log_std(raw, -10.0, 2.0)
-
-
 class Bilinear(nn.Module):
     """The learned W (D, D) of the bilinear InfoNCE similarity qᵀWk (the paper's ablation).
 
@@ -412,7 +398,6 @@ __all__ = [
     "Decoder",
     "Encoder",
     "FeatureHead",
-    "GaussianHead",
     "conv_relu",
     "init_weights",
     "linear_norm_tanh",

@@ -19,12 +19,13 @@ import mvd.envs as envs
 from mvd.envs import MultiViewEnv, make, obs_spec
 from mvd.envs.specs import TASKS, task_spec
 
-PANDA = ("panda-reach", "panda-cube-grasp")
+PANDA = ("panda-reach", "panda-cube-grasp", "panda-cube-grasp-shaped")
 METAWORLD = tuple(t for t, s in TASKS.items() if s.family == "metaworld")
 # A region of each task's third-person image that only ever shows background, and the camera.
 BACKGROUND = {
     "panda-reach": ("third_person_front", np.s_[:, 0:10, 0:10]),
     "panda-cube-grasp": ("third_person_front", np.s_[:, 0:10, 0:10]),
+    "panda-cube-grasp-shaped": ("third_person_front", np.s_[:, 0:10, 0:10]),
     **{t: ("third_person", np.s_[:, -12:, 0:12]) for t in METAWORLD},
 }
 
@@ -241,7 +242,7 @@ def test_reach_scripted_controller_succeeds_and_random_policy_does_not() -> None
 def test_cube_grasp_scripted_policy_grasps_lifts_and_succeeds() -> None:
     from mvd.envs.cube_grasp import GRASP_BONUS, LIFT_BONUS
 
-    env = make("panda-cube-grasp", cameras=["first_person"], image_size=16, seed=0)
+    env = make("panda-cube-grasp-shaped", cameras=["first_person"], image_size=16, seed=0)
     sim = env.sim
     try:
         for _ in range(2):
@@ -278,7 +279,7 @@ def test_cube_grasp_scripted_policy_grasps_lifts_and_succeeds() -> None:
 
 
 def test_cube_grasp_random_policy_does_not_lift() -> None:
-    env = make("panda-cube-grasp", cameras=["first_person"], image_size=16, seed=1)
+    env = make("panda-cube-grasp-shaped", cameras=["first_person"], image_size=16, seed=1)
     try:
         env.reset()
         done = False

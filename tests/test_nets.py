@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from dataclasses import replace
 
@@ -24,7 +23,6 @@ from mvd.nets import (
     Critic,
     Decoder,
     Encoder,
-    GaussianHead,
     conv_relu,
     init_weights,
     squash_log_std,
@@ -217,14 +215,6 @@ def test_critic_double_q() -> None:
     assert not torch.equal(q1, q2)
     for q in (critic.q1, critic.q2):
         assert [m.out_features for m in q if isinstance(m, nn.Linear)] == [16, 16, 1]
-
-
-def test_gaussian_head_bounded() -> None:
-    head = GaussianHead(4, 3)
-    mu, log_std = head(torch.randn(2, 5, 4) * 100)
-    assert mu.shape == log_std.shape == (2, 5, 3)
-    assert log_std.min() >= -10 and log_std.max() <= 2
-    assert math.isfinite(log_std.exp().sum().item())
 
 
 # -- Bilinear: the W of the bilinear similarity (the paper's ablation, as CURL's) ----------------

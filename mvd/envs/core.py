@@ -49,7 +49,7 @@ class Simulator(Protocol):
 
         sim.reset(episode_seed)
         frames = {cam: sim.render(cam) for cam in cameras}
-        while not truncated:
+        while not (terminated or truncated):
             reward, success = sim.step(action)      # k times under action repeat
             frames = {cam: sim.render(cam) for cam in cameras}
     """
