@@ -71,6 +71,15 @@ def panda() -> Study:
     return load_study(PANDA)
 
 
+def panda_vib_held(tmp_path: Path) -> Study:
+    """The Panda study with its VIB runs held (as it was until issue 20): the schedule rules."""
+    text = PANDA.read_text()
+    assert "\n[held]\n" in text
+    path = tmp_path / PANDA.name
+    path.write_text(text.replace("\n[held]\n", '\n[held]\nvib = "waits for a test"\n', 1))
+    return load_study(path)
+
+
 def ids(es: list[Entry]) -> list[str]:
     return [e.run_id for e in es]
 
@@ -90,7 +99,7 @@ def test_the_panda_study_has_the_issue_settings() -> None:
     assert (ev.eval_every, ev.eval_episodes, ev.camera_sets) == (2500, 20, ("all", "each"))
     single = run_config(study, entries(study)[1], runs_dir="x")
     assert (single.agent.method, single.env.cameras) == ("single", ("first_person",))
-    assert study.held.get("vib")
+    assert not study.held  # VIB is Hsu et al.'s since issue 20: nothing waits
     assert study.extend is not None and study.extend.steps == 60_000
     assert (study.parallel, study.learner_threads) == (2, 1)
 
@@ -139,7 +148,7 @@ def test_study_commands_have_help_and_dry_run_needs_no_duration() -> None:
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert dry.returncode == 0, dry.stderr
-    assert f"{P}-vib-s0 -> 30,000 steps: held (waits for issue 20" in dry.stdout
+    assert f"{P}-vib-s0 -> 30,000 steps: ready" in dry.stdout
     assert (
         f"next: mvd-cluster up --preset {P} --run {P}-mvd-s0 --seed 0 --steps 30000" in dry.stdout
     )
@@ -160,8 +169,8 @@ def test_durations() -> None:
 # -- the schedule -----------------------------------------------------------------------------
 
 
-def test_runs_go_seed_by_seed_in_file_order_and_held_methods_are_skipped() -> None:
-    study = panda()
+def test_runs_go_seed_by_seed_in_file_order_and_held_methods_are_skipped(tmp_path: Path) -> None:
+    study = panda_vib_held(tmp_path)
     assert study.run_ids()[:5] == [
         f"{P}-mvd-s0", f"{P}-single-first_person-s0", f"{P}-single-third_person_front-s0",
         f"{P}-vib-s0", f"{P}-single-third_person_side-s0",
@@ -183,8 +192,8 @@ def test_runs_go_seed_by_seed_in_file_order_and_held_methods_are_skipped() -> No
     assert ids(next_runs(study, {}, None, {f"{P}-mvd-s0"}, 1)) == [study.run_ids()[1]]
 
 
-def test_extension_rule_runs_before_any_seed_1_run() -> None:
-    study = panda()
+def test_extension_rule_runs_before_any_seed_1_run(tmp_path: Path) -> None:
+    study = panda_vib_held(tmp_path)
     seed0 = [r for r in study.run_ids()[:5] if "vib" not in r]
     views = {r: RunView(30_000, 30_000) for r in seed0}
     mvd0, fp0 = f"{P}-mvd-s0", f"{P}-single-first_person-s0"
