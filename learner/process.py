@@ -16,9 +16,14 @@ from typing import Literal
 import zenoh
 
 from mvd.config import ConfigError, NetworkConfig
+from protocol import access as acl
 from protocol.zenoh_transport import ZenohSettings, ZenohTransport
 
 Role = Literal["learner", "actor", "evaluator", "supervisor", "status", "policy_server"]
+
+ACCESS_ENV = "MVD_ACCESS_DIR"
+"""Environment variable naming a run's access folder (`protocol.access`), used by
+`open_transport` when no `access=` is given: how a supervisor switches its children on."""
 
 
 def setup_logging(name: str) -> None:
@@ -42,7 +47,14 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def open_transport(net: NetworkConfig, role: Role, *, wait_s: float = 120.0) -> ZenohTransport:
+def open_transport(
+    net: NetworkConfig,
+    role: Role,
+    *,
+    wait_s: float = 120.0,
+    access: str | os.PathLike[str] | None = None,
+    process_id: str | None = None,
+) -> ZenohTransport:
     """A Zenoh session for `role`. The learner listens on `net.listen` in `net.learner_mode`
     (a router by default: Zenoh peers do not forward for each other without scouting, so on
     one machine the learner's session routes between the clients), connecting to
@@ -50,7 +62,13 @@ def open_transport(net: NetworkConfig, role: Role, *, wait_s: float = 120.0) -> 
     client needs no listener, and one on `net.listen` would take a router's port on the same
     host). Every other role is a `net.mode` session (client) connected to `net.connect`, else
     to the `net.config_file`'s connect endpoints, else to the learner's listen endpoints.
-    Multicast scouting is always off. Raises ConfigError for endpoints that cannot work."""
+    Multicast scouting is always off. Raises ConfigError for endpoints that cannot work.
+
+    Access control (opt-in): with `access` (a folder written by
+    `protocol.access.write_credentials`; default: the `MVD_ACCESS_DIR` environment variable,
+    unset = no access control, as before) the session authenticates as `role` (actors as
+    `process_id`, e.g. "actor0"), and the learner's router session requires every other
+    session to authenticate and applies the per-role rules generated from `keys.wiring()`."""
     if net.config_file and not os.path.isfile(net.config_file):
         raise ConfigError(
             f"network.config_file={net.config_file!r} is invalid: no such file (a relative "
@@ -74,6 +92,7 @@ def open_transport(net: NetworkConfig, role: Role, *, wait_s: float = 120.0) -> 
             listen=listen,
             connect=connect,
             config_file=net.config_file or None,
+            overrides=access_overrides(role, mode, access, process_id),
         )
     except ValueError as e:
         raise ConfigError(f"network: {e}") from None
@@ -93,6 +112,25 @@ def open_transport(net: NetworkConfig, role: Role, *, wait_s: float = 120.0) -> 
                 waiting = True
             logging.getLogger("mvd").debug("waiting for the learner/router: %s", e)
             time.sleep(0.5)
+
+
+def access_overrides(
+    role: str,
+    mode: str,
+    access: str | os.PathLike[str] | None = None,
+    process_id: str | None = None,
+) -> tuple[tuple[str, str], ...]:
+    """The Zenoh config overrides of a `role` session in `mode` under access control: none
+    without an access folder (`access` or `MVD_ACCESS_DIR`); a router requires the folder's
+    users and applies its rules (and presents the role's own credentials, for a router it
+    connects to). ValueError when the folder lacks what is needed."""
+    folder = access if access is not None else os.environ.get(ACCESS_ENV) or None
+    if folder is None:
+        return ()
+    if role == "actor" and process_id is None:
+        raise ValueError("an actor's session under access control needs its process_id")
+    own = acl.client_overrides(folder, acl.principal_for(role, process_id))
+    return (*own, *acl.router_overrides(folder)) if mode == "router" else own
 
 
 def _file_endpoints(config_file: str, what: str, mode: str) -> tuple[str, ...]:

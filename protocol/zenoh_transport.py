@@ -19,7 +19,7 @@ import json
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -60,10 +60,14 @@ class ZenohSettings:
     """`transport/link/tx/lease`: how soon a frozen peer is declared dead (Zenoh: 10 s)."""
     close_timeout_s: float = 5.0
     """`close()` gives up waiting for Zenoh after this long."""
+    overrides: tuple[tuple[str, str], ...] = field(default=(), repr=False)
+    """(config path, json5 value) pairs inserted last: credentials and access control
+    (`protocol.access.client_overrides` / `router_overrides`). Not in repr (passwords)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "listen", tuple(self.listen))
         object.__setattr__(self, "connect", tuple(self.connect))
+        object.__setattr__(self, "overrides", tuple((str(k), str(v)) for k, v in self.overrides))
         if self.mode is not None and self.mode not in ("peer", "client", "router"):
             raise ValueError(f"mode {self.mode!r} is not one of peer, client, router")
         for what in ("listen", "connect"):
@@ -102,6 +106,8 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     if settings.lease_ms is not None:
         config.insert_json5("transport/link/tx/lease", json.dumps(int(settings.lease_ms)))
+    for path, value in settings.overrides:
+        config.insert_json5(path, value)
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
     return config
