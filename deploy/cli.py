@@ -5,6 +5,7 @@ Bad values exit with status 2 and one line naming the option or field and what i
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from collections.abc import Callable
@@ -114,6 +115,17 @@ def config(
     print(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
 
 
+JoinPresetOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--preset",
+        help="Only for a run on another host (no run folder here): its task preset. A run "
+        "found under --runs-dir is joined with its own saved config and endpoints.",
+        show_default=False,
+    ),
+]
+
+
 def _resolve(
     preset_name: str, config_file: Path | None, sets: list[str] | None, **kw: Any
 ) -> RunConfig:
@@ -150,48 +162,103 @@ def up(
     runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
-    no_live: Annotated[bool, typer.Option("--no-live", help="No live table (logs only).")] = False,
+    no_live: Annotated[
+        bool,
+        typer.Option(
+            "--no-live",
+            help="No live table: one progress line every --log-every seconds (as when the "
+            "output is not a terminal).",
+        ),
+    ] = False,
+    log_every: Annotated[
+        float, typer.Option(help="Seconds between progress lines without a live table.")
+    ] = 10.0,
+    new: Annotated[
+        bool,
+        typer.Option(
+            "--new",
+            help="Start the run over: an existing run folder of this name is moved to "
+            "<runs-dir>/replaced/<run>-<time>/ first.",
+        ),
+    ] = False,
 ) -> None:
     """Launch a whole cluster on this machine: learner, N actors, evaluators per camera set.
 
+    With no --listen the learner takes a free port, written to runs/<run>/endpoints.json (every
+    command that joins the run by name reads it), so any number of runs share a machine.
     `--run NAME` on an existing run resumes it from its last checkpoint (counters, policy
-    version, optimiser state); pass a larger `--steps` to train on."""
-    saved = Path(runs_dir or "runs") / (run or "") / "config.json"
-    saved_cfg = None
-    if run and preset_name is None and saved.exists():
-        from mvd.config import load_config_file
+    version, optimiser state, replay) with its saved config; options that would change what it
+    learns (task, cameras, method, agent, seed) are refused; pass a larger --steps to train a
+    finished run on, or --new to start over."""
+    if not log_every > 0:
+        raise ConfigError(f"--log-every={log_every!r} is invalid: allowed a number > 0")
+    from deploy import runs as r
 
-        saved_cfg = load_config_file(saved)
-        err.print(f"resuming run {run} from {saved.parent}")
     if run is None:
         run = f"{preset_name or 'panda-reach'}-{time.strftime('%Y%m%d-%H%M%S')}"
-    cfg = o.build_config(
-        preset_name or "panda-reach",
-        config_file,
-        sets,
-        saved=saved_cfg,
-        actors=actors,
-        evaluators=evaluators,
-        steps=steps,
-        run=run,
-        seed=seed,
-        method=method,
-        base=base,
-        cameras=cameras,
-        device=device,
-        precision=precision,
-        init_steps=init_steps,
-        utd=utd,
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        fail=fail,
-        listen=listen,
+    named = dict(
+        actors=actors, evaluators=evaluators, steps=steps, run=run, seed=seed, method=method,
+        base=base, cameras=cameras, device=device, precision=precision, init_steps=init_steps,
+        utd=utd, eval_every=eval_every, eval_episodes=eval_episodes, fail=fail, listen=listen,
         runs_dir=runs_dir,
-    )
-    _check_fail_schedule(cfg)
-    from deploy.supervisor import Supervisor
+    )  # fmt: skip
+    if not r.listen_given(listen, sets, config_file):
+        named["listen"] = r.free_listen()
+    folder = r.folder_of(runs_dir or "runs", run)
+    try:
+        with contextlib.ExitStack() as held:
+            held.enter_context(r.hold(folder, run))
+            if new and r.exists(folder):
+                held.close()
+                aside = r.replace_aside(folder)
+                err.print(f"--new: moved the old run {run} to {aside}", markup=False)
+                held.enter_context(r.hold(folder, run))
+            cfg = _up_config(folder, preset_name, config_file, sets, named)
+            from deploy.supervisor import Supervisor
 
-    raise typer.Exit(Supervisor(cfg).run(live=not no_live))
+            code = Supervisor(cfg).run(live=not no_live, log_every_s=log_every)
+    except r.RunBusyError as e:
+        err.print(f"error: {e}", markup=False)
+        raise typer.Exit(2) from None
+    raise typer.Exit(code)
+
+
+def _up_config(
+    folder: Path,
+    preset_name: str | None,
+    config_file: Path | None,
+    sets: list[str] | None,
+    named: dict[str, Any],
+) -> RunConfig:
+    """A new run's config, or an existing run's saved one with the options over it (refusing
+    contradictions and a finished run without a larger budget: exit 2)."""
+    from deploy import runs as r
+
+    run = named["run"]
+    if (folder / "config.json").is_file():
+        cfg = r.resume_config(folder, preset_name, config_file, sets, **named)
+        point = r.resume_point(folder)
+        if point is None:
+            err.print(f"run {run}: no checkpoint in {folder / 'checkpoints'}; starting it from "
+                      "step 0 with its saved config", markup=False)  # fmt: skip
+        elif point.env_steps >= cfg.total_steps:
+            raise ConfigError(r.finished_message(run, point, cfg.total_steps))
+        else:
+            err.print(point.line(run), markup=False)
+    else:
+        cfg = o.build_config(preset_name or "panda-reach", config_file, sets, **named)
+    _check_up(cfg)
+    return cfg
+
+
+def _check_up(cfg: RunConfig) -> None:
+    """What the config allows but a cluster cannot do."""
+    if cfg.actor.num_actors < 1:
+        raise ConfigError(
+            f"--actors (actor.num_actors)={cfg.actor.num_actors} is invalid: allowed an integer "
+            "in [1, 256] for `up` (the learner would wait for data forever)"
+        )
+    _check_fail_schedule(cfg)
 
 
 @app.command()
@@ -289,7 +356,7 @@ def evaluate(
             show_default=False,
         ),
     ] = None,
-    preset_name: o.PresetOpt = "panda-reach",
+    preset_name: JoinPresetOpt = None,
     run: o.RunOpt = None,
     connect: o.ConnectOpt = None,
     follow: Annotated[bool, typer.Option(help="Keep evaluating as the run goes on.")] = False,
@@ -336,26 +403,13 @@ def evaluate(
             "run (several with --checkpoint)"
         )
     eval_episodes = episodes or eval_episodes
-    cfg = _resolve(
-        preset_name,
-        config_file,
-        sets,
-        run=run,
-        connect=connect,
-        eval_episodes=eval_episodes,
-        fail=fail,
-        runs_dir=runs_dir,
-    )
-    saved = Path(cfg.runs_dir) / cfg.run_id / "config.json"
-    if saved.exists() and config_file is None:  # the run's own config (networks, task)
-        from mvd.config import load_config_file
+    from deploy.runs import join_config
 
-        cfg = o.build_config(
-            preset_name, None, sets, saved=load_config_file(saved), connect=connect,
-            runs_dir=runs_dir, eval_episodes=eval_episodes, fail=fail,
-        )  # fmt: skip
+    cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect,
+                      eval_episodes=eval_episodes, fail=fail)  # fmt: skip
     cams = _check_cameras(cameras[0] if cameras else None, cfg)
     _check_fail_schedule(cfg)
+    _check_fail_leaves_camera(cfg.evaluator.fail_schedule, cams)
     from actors.worker import run_evaluator
     from learner.process import setup_logging, stop_on_signals
 
@@ -482,6 +536,23 @@ def _check_cameras(cameras: str | None, cfg: RunConfig) -> tuple[str, ...]:
         ) from None
 
 
+def _check_fail_leaves_camera(schedule: str, cams: tuple[str, ...]) -> None:
+    """A fixed schedule under which no camera of the evaluated set ever stops would report a
+    failure that never happens: it names only other cameras, or all of the set's (mvd/failures.py:
+    the last camera is never removed)."""
+    from mvd.failures import parse_schedule
+
+    parsed = parse_schedule(schedule)
+    if not parsed.text or parsed.text.startswith("random:"):
+        return
+    if all(len(a) == len(cams) for a in parsed.timeline(cams, steps=10_000, episode=0)):
+        raise ConfigError(
+            f"--fail={schedule!r} is invalid with cameras {','.join(cams)}: no camera of the set "
+            "ever stops under it (the last camera is never removed, cameras outside the set are "
+            "ignored: mvd/failures.py); allowed a schedule that fails some but not all of them"
+        )
+
+
 def _check_fail_schedule(cfg: RunConfig) -> None:
     """The full check of evaluator.fail_schedule (the config checks its syntax only)."""
     from mvd.failures import check_schedule_cameras, parse_schedule
@@ -581,7 +652,13 @@ def serve(
             folder = Path(runs_dir or "runs") / follow
         saved = folder / "config.json"
         if saved.is_file():
-            follow_cfg = o.build_config("smoke", saved=load_config_file(saved), connect=connect)
+            from deploy.runs import read_endpoints
+
+            eps = None if connect else read_endpoints(folder)  # the live run's own port
+            follow_cfg = o.build_config(
+                "smoke", saved=load_config_file(saved),
+                connect=connect or (",".join(eps) if eps else None),
+            )  # fmt: skip
         elif loaded is not None and loaded.cfg.run_id == follow:  # another host: no run folder
             follow_cfg = o.build_config("smoke", saved=loaded.cfg.to_dict(), connect=connect)
         else:
@@ -730,8 +807,23 @@ def serial(
     runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
+    new: Annotated[
+        bool,
+        typer.Option(
+            "--new",
+            help="Start over when the run exists: its folder is moved to "
+            "<runs-dir>/replaced/<run>-<time>/ first (serial runs do not resume).",
+        ),
+    ] = False,
 ) -> None:
-    """Train and evaluate in one process, deterministically for a seed (the debugging story)."""
+    """Train and evaluate in one process, deterministically for a seed (the debugging story).
+
+    Serial runs do not resume: on an existing run name it refuses (exit 2) unless --new, so that
+    one folder never holds two experiments."""
+    from deploy import runs as r
+
+    if run is None:
+        run = f"serial-{preset_name}-{time.strftime('%Y%m%d-%H%M%S')}"
     cfg = _resolve(
         preset_name,
         config_file,
@@ -751,7 +843,24 @@ def serial(
     )
     from deploy.serial import run_serial
 
-    run_serial(cfg)
+    folder = r.folder_of(cfg.runs_dir, cfg.run_id)
+    try:
+        with contextlib.ExitStack() as held:
+            held.enter_context(r.hold(folder, run))
+            if r.exists(folder):
+                if not new:
+                    raise ConfigError(
+                        f"--run={run!r} is invalid: run {run} exists in {folder} and serial runs "
+                        "do not resume; allowed a new name, or --new to start over (the old "
+                        "folder is moved aside)"
+                    )
+                held.close()
+                err.print(f"--new: moved the old run {run} to {r.replace_aside(folder)}")
+                held.enter_context(r.hold(folder, run))
+            run_serial(cfg)
+    except r.RunBusyError as e:
+        err.print(f"error: {e}", markup=False)
+        raise typer.Exit(2) from None
 
 
 @app.command()
@@ -759,16 +868,25 @@ def serial(
 def status(
     run: o.RunOpt = None,
     connect: o.ConnectOpt = None,
-    preset_name: o.PresetOpt = "panda-reach",
+    preset_name: JoinPresetOpt = None,
     wait: Annotated[float, typer.Option(help="Seconds to wait for the learner's progress.")] = 5.0,
+    runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
 ) -> None:
-    """One-shot view of a live run from any shell (or host: --connect, and --set
+    """One-shot view of a run: live (its endpoints from runs/<run>/endpoints.json), or what its
+    folder says when it is not running; from another host: --preset and --connect (and --set
     network.config_file=deploy/zenoh/client-tls.json5 behind a TLS router)."""
-    from deploy.status import show_status
+    from deploy.runs import folder_of, holder
+    from deploy.status import show_finished, show_status
 
-    cfg = _resolve(preset_name, config_file, sets, run=run, connect=connect)
+    if run is None:
+        raise ConfigError("--run is missing: allowed the name of a run (a folder under --runs-dir)")
+    cfg = _join(runs_dir, run, preset_name, config_file, sets, connect)
+    folder = folder_of(runs_dir or "runs", run)
+    if connect is None and (folder / "config.json").is_file() and holder(folder) is None:
+        show_finished(cfg, folder)  # no live supervisor holds the run: say what it left
+        return
     try:
         ok = show_status(cfg, wait_s=wait)
     except RuntimeError as e:  # nothing answers at the endpoints, or credentials refused
@@ -776,6 +894,19 @@ def status(
         raise typer.Exit(1) from None
     if not ok:
         raise typer.Exit(1)
+
+
+def _join(
+    runs_dir: str | None,
+    run: str | None,
+    preset_name: str | None,
+    config_file: Path | None,
+    sets: list[str] | None,
+    connect: str | None,
+) -> RunConfig:
+    from deploy.runs import join_config
+
+    return join_config(runs_dir, run, preset_name, config_file, sets, connect=connect)
 
 
 @app.command()

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
 from learner.process import open_transport
 from mvd.config import RunConfig
+from mvd.runlog import EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog
 from protocol import keys
 from protocol.messages import EvalResult, Progress
 from protocol.receive import ReceiveCounters, receive
@@ -38,14 +40,18 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
                 progress = msg
             time.sleep(0.05)
         evals = {
-            m.camera_set: m
+            (m.camera_set, m.fail_schedule or ""): m
             for m in receive(eval_sub, None, run, counters)
             if isinstance(m, EvalResult)
         }
     finally:
         transport.close()
     if progress is None:
-        console.print(f"run {run}: no progress received within {wait_s:.0f} s (is it running?)")
+        eps = ", ".join(cfg.network.connect or cfg.network.listen)
+        console.print(
+            f"run {run}: no progress received within {wait_s:.0f} s from {eps} (is it running? "
+            "check --run, --runs-dir and --connect)"
+        )
         return False
     t = Table(title=f"run {run}")
     t.add_column("field")
@@ -59,10 +65,41 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
     console.print(t)
     if evals:
         e = Table(title="latest evaluations")
-        for col in ("camera set", "env step", "success", "return"):
+        for col in ("camera set", "cameras failing", "env step", "success", "return"):
             e.add_column(col)
-        for name, r in sorted(evals.items()):
-            e.add_row(name, str(r.env_step), f"{r.success_rate:.2f}", f"{r.mean_return:.1f}")
+        for (name, fail), r in sorted(evals.items()):
+            e.add_row(name, fail or "-", str(r.env_step), f"{r.success_rate:.2f}",
+                      f"{r.mean_return:.1f}")  # fmt: skip
         console.print(e)
     console.print("processes alive: " + ", ".join(sorted(f"{r}/{p}" for r, p in alive)))
     return True
+
+
+def show_finished(cfg: RunConfig, folder: Path, *, console: Console | None = None) -> None:
+    """What a run that is not running left in its folder: steps, the latest and best success
+    per camera set and failure schedule, how to go on."""
+    console = console or Console(highlight=False, soft_wrap=True)
+    rows = CsvLog(folder / "progress.csv", PROGRESS_COLUMNS).read()
+    steps = int(float(rows[-1]["env_steps"])) if rows else 0
+    state = "finished" if steps >= cfg.total_steps else "stopped"
+    console.print(
+        f"run {cfg.run_id} is not running (no live supervisor holds {folder / 'supervisor.lock'})"
+        f": {state} at {steps:,}/{cfg.total_steps:,} env steps; folder {folder}"
+    )
+    last: dict[tuple[str, str], dict[str, str]] = {}
+    best: dict[tuple[str, str], dict[str, str]] = {}
+    for r in CsvLog(folder / "eval.csv", EVAL_COLUMNS).read():
+        key = (r["camera_set"], r.get("fail_schedule") or "")
+        last[key] = r
+        if key not in best or float(r["success_rate"]) > float(best[key]["success_rate"]):
+            best[key] = r
+    for key in sorted(last):
+        name = key[0] + (f" (failing {key[1]})" if key[1] else "")
+        b, la = best[key], last[key]
+        console.print(
+            f"  {name}: best success {float(b['success_rate']):.2f} at {b['env_step']} steps, "
+            f"last {float(la['success_rate']):.2f} at {la['env_step']}"
+        )
+    go_on = f"mvd-cluster up --run {cfg.run_id} --runs-dir {cfg.runs_dir}"
+    more = f" --steps {2 * cfg.total_steps}" if state == "finished" else ""
+    console.print(f"{'train on' if more else 'resume'}: {go_on}{more}")

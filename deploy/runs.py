@@ -1,0 +1,305 @@
+"""Run names: the run folder as the one place a run is found, protected and resumed from.
+
+    runs/<run>/
+      config.json        the resolved config (written by `up`/`serial`, rewritten on resume)
+      endpoints.json     where the run's learner listens (`up` writes it at start): every
+                         command that joins a run by name connects there
+      supervisor.lock    flock(2)-held by the live `up`/`serial` of the run (pid inside)
+
+- `up` with no `--listen` takes a free port (`free_port`, the study's helper), so any number of
+  runs share one machine; `endpoints.json` says which.
+- A live run (its lock held) cannot be started twice (`RunBusyError`, one line).
+- `up` on an existing run resumes it: `resume_config` checks that the options do not contradict
+  the run's saved config on the fields that make the experiment (`IDENTITY`), and
+  `resume_point` reads what the newest checkpoint holds; a finished run needs a larger budget.
+- `--new` moves the old folder to `<runs-dir>/replaced/<run>-<time>/` (one level deeper than run
+  folders, so `plot runs/` does not pick it up) and starts over.
+- Joining commands (`evaluate`, `status`, `serve --follow`) take the run's config from its
+  folder (`join_config`): `--preset` is never assumed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from deploy import options as o
+from mvd.config import ConfigError, RunConfig, apply_overrides, load_config_file
+from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
+
+ENDPOINTS = "endpoints.json"
+LOCK = "supervisor.lock"
+REPLACED = "replaced"
+
+IDENTITY = ("seed", "env.", "agent.")
+"""Dotted-field prefixes that make the experiment: a resume must not change them."""
+SALIENT = ("env.task", "agent.method", "env.cameras", "agent.base", "seed", "env.image_size")
+"""The fields named first when several contradict."""
+MAY_CHANGE = ("agent.device", "agent.threads", "agent.precision")
+"""Fields under IDENTITY that a resume may change (where and how fast, not what is learnt)."""
+
+
+class RunBusyError(RuntimeError):
+    """The run's lock is held by a live process (the message names it)."""
+
+
+def folder_of(runs_dir: str | Path, run: str) -> Path:
+    return Path(runs_dir) / run
+
+
+def exists(folder: Path) -> bool:
+    """The folder holds a run (its config, results or checkpoints), not only empty folders."""
+    return (folder / "config.json").is_file() or any(
+        (folder / name).exists() for name in ("progress.csv", "eval.csv")
+    )
+
+
+# -- free ports and endpoints ------------------------------------------------------------------
+
+
+def free_listen() -> str:
+    """A learner endpoint on a free loopback port (the study's `free_port`)."""
+    from deploy.study_run import free_port  # imported late: study_run imports the supervisor
+
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def listen_given(listen: str | None, sets: Sequence[str] | None, config_file: Path | None) -> bool:
+    """The user chose the learner's endpoints (--listen, --set network.listen=, a --config file
+    with network.listen)."""
+    if listen is not None or any(s.strip().startswith("network.listen") for s in sets or ()):
+        return True
+    if config_file is not None and config_file.is_file():
+        return "listen" in (load_config_file(config_file).get("network") or {})
+    return False
+
+
+def client_endpoints(cfg: RunConfig) -> tuple[str, ...]:
+    """Where the other roles of the run connect (learner.process.open_transport's rule)."""
+    return cfg.network.connect or cfg.network.listen
+
+
+def write_endpoints(folder: Path, cfg: RunConfig) -> None:
+    write_json(
+        folder / ENDPOINTS,
+        {
+            "run_id": cfg.run_id,
+            "listen": list(cfg.network.listen),
+            "connect": list(client_endpoints(cfg)),
+            "learner_mode": cfg.network.learner_mode,
+            "pid": os.getpid(),
+            "written": time.time(),
+        },
+    )
+
+
+def read_endpoints(folder: Path) -> tuple[str, ...] | None:
+    """The endpoints a joining client connects to (None: no readable endpoints.json)."""
+    try:
+        data = json.loads((folder / ENDPOINTS).read_text())
+        eps = tuple(str(e) for e in data["connect"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return eps or None
+
+
+# -- the lock ----------------------------------------------------------------------------------
+
+
+def holder(folder: Path) -> int | None:
+    """The pid holding the run's lock (0 if it is held but the pid is unreadable), or None."""
+    path = folder / LOCK
+    if not path.is_file():
+        return None
+    with path.open("a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            text = f.read().strip()
+            return int(text) if text.isdigit() else 0
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return None
+
+
+@contextlib.contextmanager
+def hold(folder: Path, run: str) -> Iterator[None]:
+    """Hold the run's lock while the body runs; RunBusyError when a live process holds it.
+    The lock goes with the process (flock): a killed supervisor leaves no stale lock."""
+    folder.mkdir(parents=True, exist_ok=True)
+    f: IO[str] = (folder / LOCK).open("a+")
+    try:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            pid = f.read().strip() or "?"
+            raise RunBusyError(
+                f"run {run} is live (pid {pid} holds {folder / LOCK}): pick another --run, or "
+                f"join it (mvd-cluster status --run {run} --runs-dir {folder.parent})"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        yield
+    finally:
+        f.close()
+
+
+def replace_aside(folder: Path) -> Path:
+    """`--new`: move the old run folder to <runs-dir>/replaced/<run>-<unix time>/."""
+    dest = folder.parent / REPLACED / f"{folder.name}-{int(time.time())}"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    folder.rename(dest)
+    return dest
+
+
+# -- resume ------------------------------------------------------------------------------------
+
+
+def _flat(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        if isinstance(v, Mapping):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def contradictions(saved: RunConfig, wanted: RunConfig) -> list[tuple[str, Any, Any]]:
+    """(field, saved value, wanted value) for every experiment field (IDENTITY) that differs."""
+    a, b = _flat(saved.to_dict()), _flat(wanted.to_dict())
+    bad = [
+        (k, a.get(k), b.get(k))
+        for k in sorted(set(a) | set(b))
+        if k.startswith(IDENTITY) and not k.startswith(MAY_CHANGE) and a.get(k) != b.get(k)
+    ]
+    first = {k: n for n, k in enumerate(SALIENT)}
+    return sorted(bad, key=lambda x: first.get(x[0], len(first)))
+
+
+def _show(v: Any) -> str:
+    return ",".join(map(str, v)) if isinstance(v, tuple) else repr(v)
+
+
+def resume_config(
+    folder: Path,
+    preset: str | None,
+    config_file: Path | None,
+    sets: list[str] | None,
+    **named: Any,
+) -> RunConfig:
+    """The config of a resumed run: its saved config with the given options over it.
+
+    ConfigError (one line, the first contradicting field with both values) when the options, or
+    the preset with them, would change what the run learns (IDENTITY)."""
+    saved_dict = load_config_file(folder / "config.json")
+    saved = RunConfig.from_dict(saved_dict)
+    cfg = o.build_config("smoke", config_file, sets, saved=saved_dict, **named)
+    checks: list[tuple[str | None, RunConfig]] = [(None, cfg)]
+    if preset is not None:
+        checks.insert(0, (f"--preset {preset}", o.build_config(preset, config_file, sets, **named)))
+    for what, wanted in checks:
+        bad = contradictions(saved, wanted)
+        if bad:
+            key, old, new = bad[0]
+            option = o.name_options(key + "=").removesuffix("=")
+            if what is None and option == key:
+                given = any(x.strip().startswith(key + "=") for x in sets or ())
+                what = f"--set {key}" if given else f"--config {config_file}"
+            by = what or option
+            more = f" (and {len(bad) - 1} more field(s))" if len(bad) > 1 else ""
+            raise ConfigError(
+                f"{by} contradicts run {saved.run_id}'s saved config: {key} is {_show(old)} in "
+                f"the run, {_show(new)} with {by}{more}; resume without {by} or start over with "
+                "--new"
+            )
+    return cfg
+
+
+@dataclass(frozen=True)
+class ResumePoint:
+    checkpoint: Path
+    updates: int
+    env_steps: int
+    replay: int | None
+    """Transitions the checkpoint's replay holds (None: it carries none)."""
+
+    def line(self, run: str) -> str:
+        replay = "no replay" if self.replay is None else f"replay {self.replay:,} transitions"
+        return (
+            f"resuming run {run} from checkpoint {self.updates} at {self.env_steps:,} steps; "
+            f"{replay}"
+        )
+
+
+def resume_point(folder: Path) -> ResumePoint | None:
+    """What a resume starts from: the newest readable checkpoint (None: there is none)."""
+    from learner.checkpoint import load_latest  # torch: only when there is a run to resume
+
+    found = load_latest(folder / "checkpoints", log=lambda _m: None)
+    if found is None:
+        return None
+    path, state = found
+    c = state["counters"]
+    replay = None
+    if state.get("replay") is not None:
+        replay = 0
+        for row in reversed(CsvLog(folder / "progress.csv", PROGRESS_COLUMNS).read()):
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                if int(float(row["env_steps"])) <= int(c["env_steps"]):
+                    replay = int(float(row["replay_size"]))
+                    break
+    return ResumePoint(path, int(c["updates"]), int(c["env_steps"]), replay)
+
+
+def finished_message(run: str, point: ResumePoint, total_steps: int) -> str:
+    return (
+        f"run {run} is finished: {point.env_steps:,} env steps of a budget of {total_steps:,}; "
+        f"pass --steps above {point.env_steps} to train on, or --new to start over"
+    )
+
+
+# -- joining a run -----------------------------------------------------------------------------
+
+
+def join_config(
+    runs_dir: str | None,
+    run: str | None,
+    preset: str | None,
+    config_file: Path | None,
+    sets: list[str] | None,
+    *,
+    connect: str | None = None,
+    **named: Any,
+) -> RunConfig:
+    """The config a command that joins run `run` works with: the run folder's config.json and
+    endpoints.json when the folder is here; else `--preset` (a run on another host, with
+    --connect). ConfigError when neither is there."""
+    if run is not None:
+        folder = folder_of(runs_dir or "runs", run)
+        if (folder / "config.json").is_file():
+            saved = load_config_file(folder / "config.json")
+            cfg = o.build_config("smoke", config_file, sets, saved=saved, runs_dir=runs_dir,
+                                 connect=connect, **named)  # fmt: skip
+            eps = read_endpoints(folder) if connect is None else None
+            if eps is not None:
+                cfg = apply_overrides(cfg, {"network.connect": ",".join(eps)})
+            return cfg
+    if preset is None:
+        where = f"{folder_of(runs_dir or 'runs', run)}/config.json" if run else "--run"
+        raise ConfigError(
+            f"--run={run!r} is invalid: no run folder here ({where} is missing); pass "
+            "--runs-dir to find it, or --preset and --connect to join a run on another host"
+        )
+    return o.build_config(preset, config_file, sets, run=run, runs_dir=runs_dir, connect=connect,
+                          **named)  # fmt: skip
