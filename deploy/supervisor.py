@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,8 +26,10 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
+from deploy.runs import write_endpoints
 from learner.process import open_transport
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
+from mvd.failures import parse_schedule
 from mvd.runlog import run_dir
 from protocol import keys
 from protocol.codec import Limits
@@ -41,6 +44,7 @@ FINAL_EVAL_TIMEOUT_S = 300.0
 LEARNER_START_TIMEOUT_S = 120.0
 MAX_BACKOFF_S = 30.0
 STALE_AFTER_S = 15.0
+RATE_WINDOW_S = 30.0
 
 CHILD_ENV = {
     # glibc maps/unmaps each >32 MB activation on every op without these (feasibility.md §5).
@@ -105,14 +109,49 @@ class Child:
                 os.killpg(self.popen.pid, sig)
 
 
+EvalKey = tuple[str, str]
+"""(camera set, failure schedule): a joined `evaluate --fail` has a row of its own."""
+
+
 @dataclass
 class LiveState:
     progress: Progress | None = None
-    evals: dict[str, EvalResult] = field(default_factory=dict)
+    evals: dict[EvalKey, EvalResult] = field(default_factory=dict)
+    """The latest result per camera set and failure schedule."""
+    best: dict[EvalKey, EvalResult] = field(default_factory=dict)
+    """The best final-step success per camera set and failure schedule (the earliest on ties)."""
+    rate: StepRate = field(default_factory=lambda: StepRate())
     alive: set[str] = field(default_factory=set)
     heartbeats: dict[str, float] = field(default_factory=dict)
     """process id -> monotonic time of its last heartbeat."""
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class StepRate:
+    """Env steps per second over the last `window_s` seconds of progress (never a spurious 0
+    between two progress messages that carried no new chunk)."""
+
+    def __init__(self, window_s: float = RATE_WINDOW_S) -> None:
+        self.window_s = window_s
+        self.points: deque[tuple[float, int]] = deque()
+
+    def add(self, t: float, env_steps: int) -> None:
+        if self.points and env_steps < self.points[-1][1]:
+            self.points.clear()  # a learner that resumed from an older checkpoint
+        self.points.append((t, env_steps))
+        while len(self.points) > 2 and t - self.points[1][0] >= self.window_s:
+            self.points.popleft()
+
+    def per_s(self) -> float | None:
+        """None until two points span at least a second."""
+        if len(self.points) < 2:
+            return None
+        (t0, s0), (t1, s1) = self.points[0], self.points[-1]
+        return (s1 - s0) / (t1 - t0) if t1 - t0 >= 1.0 else None
+
+
+def eval_key(r: EvalResult) -> EvalKey:
+    return (r.camera_set, r.fail_schedule or "")
 
 
 class Supervisor:
@@ -121,7 +160,10 @@ class Supervisor:
         self.path = run_dir(cfg.runs_dir, cfg.run_id)
         self.config_path = self.path / "config.json"
         save_config(cfg, self.config_path)
-        self.console = console or Console()
+        write_endpoints(self.path, cfg)
+        if console is None:  # logs (no terminal): wide enough for the final table
+            console = Console() if Console().is_terminal else Console(width=150)
+        self.console = console
         self.state = LiveState()
         self.stopping = threading.Event()
         py = sys.executable
@@ -159,23 +201,35 @@ class Supervisor:
         return [self.learner, *self.actors, *self.evaluators]
 
     # -- lifecycle ---------------------------------------------------------------------------
-    def run(self, *, live: bool = True) -> int:
-        """Run the cluster to the end of its budget (or Ctrl-C); returns an exit status."""
+    def run(self, *, live: bool = True, log_every_s: float = 10.0) -> int:
+        """Run the cluster to the end of its budget (or Ctrl-C); returns an exit status.
+
+        With `live` and a terminal: the live table; otherwise (piped output, `--no-live`) one
+        progress line every `log_every_s`. At the end, and after Ctrl-C, the final table (after
+        every child stopped) and a summary: run folder, steps, best and last success per camera
+        set, the command that resumes the run."""
         previous = signal.signal(signal.SIGINT, lambda *_: self.stopping.set())
         signal.signal(signal.SIGTERM, lambda *_: self.stopping.set())
         transport = None
+        code = 1
+        started = False
         try:
             self.learner.start()
             transport = open_transport(
                 self.cfg.network, "supervisor", wait_s=LEARNER_START_TIMEOUT_S
             )
             self._watch(transport)
-            return self._loop(live)
+            started = True
+            code = self._loop(live and self.console.is_terminal, log_every_s)
+            return code
         finally:
             self.stop()
             if transport is not None:
                 transport.close()
             signal.signal(signal.SIGINT, previous)
+            if started:
+                self.console.print(self._table())
+                self.console.print(self.summary(), highlight=False, soft_wrap=True)
 
     def _watch(self, transport: Transport) -> None:
         run = self.cfg.run_id
@@ -204,12 +258,17 @@ class Supervisor:
         with self.state.lock:
             if isinstance(msg, Progress):
                 self.state.progress = msg
+                self.state.rate.add(time.monotonic(), msg.env_steps)
             elif isinstance(msg, EvalResult):
-                self.state.evals[msg.camera_set] = msg
+                key = eval_key(msg)
+                self.state.evals[key] = msg
+                best = self.state.best.get(key)
+                if best is None or msg.success_rate > best.success_rate:
+                    self.state.best[key] = msg
             elif isinstance(msg, Heartbeat):
                 self.state.heartbeats[msg.process_id] = time.monotonic()
 
-    def _loop(self, live: bool) -> int:
+    def _loop(self, live: bool, log_every_s: float) -> int:
         t0 = time.monotonic()
         while "learner" not in self.state.alive:
             self._drain()
@@ -222,7 +281,12 @@ class Supervisor:
         for c in (*self.actors, *self.evaluators):
             c.start()
         learner_done_at: float | None = None
-        view = Live(self._table(), console=self.console, refresh_per_second=2) if live else None
+        view = (
+            Live(self._table(), console=self.console, refresh_per_second=2, transient=True)
+            if live
+            else None
+        )
+        next_line = time.monotonic() + log_every_s
         with view or contextlib.nullcontext():
             while not self.stopping.is_set():
                 self._drain()
@@ -238,12 +302,11 @@ class Supervisor:
                         break
                 if view:
                     view.update(self._table())
+                elif time.monotonic() >= next_line:
+                    self.console.print(self.progress_line(), highlight=False, soft_wrap=True)
+                    next_line += log_every_s
                 time.sleep(0.2)
             self._drain()
-            if view:
-                view.update(self._table())
-        if not live:
-            self.console.print(self._table())
         return 0 if self.learner.finished else 130
 
     def _tend(self) -> None:
@@ -294,6 +357,80 @@ class Supervisor:
                     c.signal(signal.SIGKILL)
                     c.popen.wait(timeout=5)
 
+    def _process_state(self, c: Child, alive: set[str]) -> str:
+        code = None if c.popen is None else c.popen.returncode
+        if c.finished:
+            return "done"
+        if c.stale:
+            return "SILENT"
+        if c.alive:
+            return "yes" if c.name in alive else "starting"
+        if code is not None and c.restart_at is None:
+            return f"stopped ({code})"  # after Ctrl-C / the end: never "yes"
+        return "no"
+
+    # -- what people and logs see ------------------------------------------------------------
+    def _eta(self, p: Progress) -> tuple[float | None, str]:
+        """(env steps per second over the window, the time left to the budget as text)."""
+        with self.state.lock:
+            rate = self.state.rate.per_s()
+        left = self.cfg.total_steps - p.env_steps
+        if p.done or left <= 0:
+            return rate, "done"
+        if not rate:
+            return rate, "-"
+        s = left / rate
+        return (
+            rate,
+            f"{s / 3600:.1f} h" if s >= 3600 else f"{s / 60:.0f} min" if s >= 60 else f"{s:.0f} s",
+        )
+
+    def progress_line(self) -> str:
+        """One line for logs (no terminal): steps, rate, ETA, updates, latest success per set."""
+        with self.state.lock:
+            p = self.state.progress
+            evals = dict(self.state.evals)
+        if p is None:
+            return f"run {self.cfg.run_id}: waiting for the learner's first progress"
+        rate, eta = self._eta(p)
+        pct = 100.0 * min(p.env_steps, self.cfg.total_steps) / self.cfg.total_steps
+        ev = ", ".join(f"{_label(k)} {r.success_rate:.2f}" for k, r in sorted(evals.items()))
+        return (
+            f"run {self.cfg.run_id}: env steps {p.env_steps:,}/{self.cfg.total_steps:,} "
+            f"({pct:.0f} %), {'-' if rate is None else f'{rate:.1f}'} steps/s, ETA {eta}, "
+            f"updates {p.updates:,}, policy v{p.policy_version}" + (f"; success {ev}" if ev else "")
+        )
+
+    def summary(self) -> str:
+        """The end-of-run (or Ctrl-C) summary: where the results are, what they say, how to go
+        on."""
+        with self.state.lock:
+            p = self.state.progress
+            evals = dict(self.state.evals)
+            best = dict(self.state.best)
+        steps = 0 if p is None else p.env_steps
+        done = self.learner.finished
+        how = "finished" if done else "stopped (resume it with the command below)"
+        lines = [
+            f"run {self.cfg.run_id} {how}: {steps:,}/{self.cfg.total_steps:,} env steps, "
+            f"{0 if p is None else p.updates:,} updates",
+            f"run folder: {self.path} (progress.csv, eval.csv, checkpoints/, logs/, tb/)",
+        ]
+        for k in sorted(evals):
+            last, top = evals[k], best[k]
+            lines.append(
+                f"  {_label(k)}: best success {top.success_rate:.2f} at {top.env_step:,} steps, "
+                f"last {last.success_rate:.2f} at {last.env_step:,}"
+            )
+        if not evals:
+            lines.append("  no evaluation received")
+        resume = f"mvd-cluster up --run {self.cfg.run_id} --runs-dir {self.cfg.runs_dir}"
+        if done:
+            lines.append(f"train on: {resume} --steps {2 * self.cfg.total_steps}")
+        else:
+            lines.append(f"resume: {resume}")
+        return "\n".join(lines)
+
     # -- the live table ----------------------------------------------------------------------
     def _table(self) -> Group:
         with self.state.lock:
@@ -301,13 +438,18 @@ class Supervisor:
             evals = dict(self.state.evals)
             alive = set(self.state.alive)
         top = Table(title=f"mvd-cluster run {self.cfg.run_id} ({self.cfg.env.task})", expand=False)
-        for col in ("env steps", "env steps/s", "updates", "updates/s", "UTD", "policy lag",
-                    "replay", "dropped"):  # fmt: skip
+        for col in ("env steps", "progress", "ETA", "env steps/s", "updates", "updates/s", "UTD",
+                    "policy lag", "replay", "dropped"):  # fmt: skip
             top.add_column(col, justify="right")
         if p is not None:
+            rate, eta = self._eta(p)
+            frac = min(1.0, p.env_steps / self.cfg.total_steps)
+            bar = "#" * round(20 * frac) + "." * (20 - round(20 * frac))
             top.add_row(
                 f"{p.env_steps:,}/{self.cfg.total_steps:,}",
-                f"{p.ingest_steps_per_s:.1f}",
+                f"{bar} {100 * frac:.0f} %",
+                eta,
+                "-" if rate is None else f"{rate:.1f}",
                 f"{p.updates:,}",
                 f"{p.updates_per_s:.2f}",
                 f"{p.utd:.2f}",
@@ -316,25 +458,24 @@ class Supervisor:
                 str(sum(p.drops.values())),
             )
         ev = Table(title="evaluation (final-step success)")
-        for col in ("camera set", "env step", "policy", "success", "return"):
+        for col in ("camera set", "cameras failing", "env step", "policy", "success", "return"):
             ev.add_column(col)
         all_cams = train_cameras(self.cfg)
-        for cams in eval_camera_sets(self.cfg):
-            name = camera_set_name(cams, all_cams)
-            r = evals.get(name)
-            ev.add_row(name, *(("-",) * 4 if r is None else (
+        own = parse_schedule(self.cfg.evaluator.fail_schedule).text or ""
+        keys_ = [(camera_set_name(cams, all_cams), own) for cams in eval_camera_sets(self.cfg)]
+        keys_ += sorted(k for k in evals if k not in keys_)  # joined evaluators
+        for key in keys_:
+            r = evals.get(key)
+            ev.add_row(key[0], key[1] or "-", *(("-",) * 4 if r is None else (
                 f"{r.env_step:,}", str(r.policy_version), f"{r.success_rate:.2f}",
                 f"{r.mean_return:.1f}")))  # fmt: skip
         procs = Table(title="processes")
         for col in ("process", "alive", "restarts"):
             procs.add_column(col)
         for c in self.children:
-            state = (
-                "done" if c.finished
-                else "SILENT" if c.stale
-                else "yes" if c.name in alive and c.alive
-                else "starting" if c.alive
-                else "no"
-            )  # fmt: skip
-            procs.add_row(c.name, state, str(c.restarts))
+            procs.add_row(c.name, self._process_state(c, alive), str(c.restarts))
         return Group(top, ev, procs)
+
+
+def _label(key: EvalKey) -> str:
+    return key[0] + (f" (failing {key[1]})" if key[1] else "")
