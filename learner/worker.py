@@ -13,20 +13,23 @@ and evaluators see it) or when `stop` is set (SIGINT/SIGTERM), writing a final c
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
+from collections import deque
+from dataclasses import dataclass, field
 
 import torch
 
 from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
 from mvd.envs import make_from_config, obs_spec
-from mvd.runlog import PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
+from mvd.runlog import EPISODE_COLUMNS, PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
 from mvd.types import ObsSpec
 from protocol import encode, keys
 from protocol.codec import Limits
-from protocol.messages import EvalResult, Heartbeat, TransitionChunk
+from protocol.messages import EvalResult, Heartbeat, Progress, TransitionChunk
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
 
@@ -35,6 +38,75 @@ log = logging.getLogger("mvd.learner")
 PROGRESS_EVERY_S = 0.5
 HEARTBEAT_EVERY_S = 1.0
 DONE_GRACE_S = 2.0
+RATE_WINDOW_S = 30.0
+RECENT_EPISODES = 10
+
+
+@dataclass
+class _Open:
+    episode_id: int
+    steps: int = 0
+    ret: float = 0.0
+
+
+@dataclass
+class TrainingEpisodes:
+    """Training-episode return and success per actor, from the chunks the learner ingests (an
+    episode is seen whole only when every one of its chunks arrived: a gap, or an actor's
+    restart, drops the open one). `add` returns the `EPISODE_COLUMNS` row of an episode that
+    ended; `columns` are progress.csv's episode columns."""
+
+    recent: deque[tuple[float, bool]] = field(default_factory=lambda: deque(maxlen=RECENT_EPISODES))
+    ended: int = 0
+    _open: dict[str, _Open] = field(default_factory=dict)
+    _next_step: dict[str, int] = field(default_factory=dict)
+
+    def add(self, chunk: TransitionChunk, env_steps: int) -> dict[str, float | int | str] | None:
+        sender = chunk.sender
+        ep = self._open.get(sender)
+        if chunk.first_step == 0 or ep is None or ep.episode_id != chunk.episode_id:
+            ep = _Open(chunk.episode_id) if chunk.first_step == 0 else None
+        elif self._next_step.get(sender) != chunk.first_step:
+            ep = None  # a lost chunk: this episode's return is unknown
+        if ep is None:
+            self._open.pop(sender, None)
+            return None
+        ep.steps += len(chunk.rewards)
+        ep.ret += float(chunk.rewards.sum())
+        self._open[sender] = ep
+        self._next_step[sender] = chunk.first_step + len(chunk.rewards)
+        if not (bool(chunk.terminated[-1]) or bool(chunk.truncated[-1])):
+            return None
+        del self._open[sender]
+        success = bool(chunk.success[-1])
+        self.recent.append((ep.ret, success))
+        self.ended += 1
+        return {"time": time.time(), "env_steps": env_steps, "actor": sender,
+                "episode_id": ep.episode_id, "steps": ep.steps, "return": ep.ret,
+                "success": int(success), "policy_version": chunk.policy_version}  # fmt: skip
+
+    def columns(self) -> dict[str, float | int]:
+        n = len(self.recent)
+        return {
+            "episodes": self.ended,
+            "episode_return": sum(r for r, _ in self.recent) / n if n else math.nan,
+            "episode_success": sum(s for _, s in self.recent) / n if n else math.nan,
+        }
+
+
+class WindowRate:
+    """Env steps per second over the last `window_s` seconds (monotonic clock)."""
+
+    def __init__(self, window_s: float = RATE_WINDOW_S) -> None:
+        self.window_s = window_s
+        self.points: deque[tuple[float, int]] = deque()
+
+    def add(self, t: float, steps: int) -> float:
+        self.points.append((t, steps))
+        while len(self.points) > 2 and t - self.points[1][0] >= self.window_s:
+            self.points.popleft()
+        (t0, s0), (t1, s1) = self.points[0], self.points[-1]
+        return (s1 - s0) / (t1 - t0) if t1 - t0 > 0 else math.nan
 
 
 def learner_spec(cfg: RunConfig) -> ObsSpec:
@@ -63,7 +135,18 @@ def run_learner(
                 ckpt, learner.counters.updates, len(learner.replay), time.monotonic() - t0,
             )  # fmt: skip
     progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
+    episode_log = CsvLog(path / "episodes.csv", EPISODE_COLUMNS)
+    episodes = TrainingEpisodes()
+    rate = WindowRate()
     scalars = Scalars(path / "tb")
+
+    def row(p: Progress) -> dict[str, float | int]:
+        return {
+            **learner.progress_row(p),
+            "ingest_steps_per_s_window": rate.add(time.monotonic(), p.env_steps),
+            **episodes.columns(),
+        }
+
     run = cfg.run_id
     limits = Limits(cameras=frozenset(train_cameras(cfg)))
     counters = ReceiveCounters()
@@ -93,8 +176,17 @@ def run_learner(
     try:
         while not stop.is_set():
             for msg in receive(chunks_sub, limits, run, counters):
-                if isinstance(msg, TransitionChunk):
-                    learner.ingest(msg)
+                if isinstance(msg, TransitionChunk) and learner.ingest(msg):
+                    ended = episodes.add(msg, learner.counters.env_steps)
+                    if ended is not None:
+                        episode_log.append(ended)
+                        scalars.add(
+                            {"charts/episodic_return": float(ended["return"]),
+                             "charts/episodic_success": float(ended["success"]),
+                             f"charts/{msg.sender}/episodic_return": float(ended["return"]),
+                             f"charts/{msg.sender}/episodic_success": float(ended["success"])},
+                            learner.counters.env_steps,
+                        )  # fmt: skip
             for msg in receive(eval_sub, limits, run, eval_counters):
                 if isinstance(msg, EvalResult):
                     scalars.add(
@@ -117,7 +209,7 @@ def run_learner(
                 p = learner.progress_message(dict(counters.dropped))
                 transport.publish(keys.progress_key(run), encode(p))
                 if stats or now - last_progress >= 5 * PROGRESS_EVERY_S:
-                    progress_log.append(learner.progress_row(p))
+                    progress_log.append(row(p))
                 last_progress = now
             if now - last_heartbeat >= HEARTBEAT_EVERY_S:
                 hb_seq += 1
@@ -143,7 +235,7 @@ def run_learner(
     finally:
         final = learner.progress_message(dict(counters.dropped), done=learner.done)
         transport.publish(keys.progress_key(run), encode(final))
-        progress_log.append(learner.progress_row(final))
+        progress_log.append(row(final))
         checkpoint()
         scalars.close()
         token.close()

@@ -3,13 +3,16 @@
     runs/<run_id>/
       config.json      the resolved RunConfig (+ project version)
       progress.csv     one row per learner log interval (PROGRESS_COLUMNS)
+      episodes.csv     one row per training episode of any actor, as the learner ingested it
+                       (EPISODE_COLUMNS)
       eval.csv         one row per evaluation of one camera set (EVAL_COLUMNS), appended by every
                        evaluator process (one write() per row under an exclusive flock)
       tb/              TensorBoard events of the learner
       checkpoints/     learner state
       figures/
 
-CSV files are only ever appended to, so a resumed run continues them.
+CSV files are only ever appended to, so a resumed run continues them; a file begun by older
+code with fewer columns keeps its header (rows are written in the file's columns).
 """
 
 from __future__ import annotations
@@ -50,6 +53,23 @@ PROGRESS_COLUMNS = (
     "recon_loss",
     "policy_lag_updates_avg",  # updates from the broadcast of the acting weights to the ingest
     "policy_lag_updates_max",
+    "ingest_steps_per_s_window",  # env steps ingested per second over the last 30 s (never a
+    # spurious 0 between two bursts of chunks; ingest_steps_per_s is the last interval's)
+    "episodes",  # training episodes ended (all actors) since this learner process started
+    "episode_return",  # mean return of the last 10 training episodes (all actors; CleanRL's
+    # charts/episodic_return); per actor: episodes.csv and TensorBoard charts/<actor>/...
+    "episode_success",  # final-step success rate of the same episodes
+)
+
+EPISODE_COLUMNS = (
+    "time",  # unix seconds when the learner ingested the episode's last chunk
+    "env_steps",  # learner env steps then
+    "actor",  # process id of the actor
+    "episode_id",
+    "steps",  # decisions in the episode
+    "return",  # sum of its rewards
+    "success",  # 1 if info["is_success"] after its last step, else 0
+    "policy_version",  # the version that chose the last chunk's first action
 )
 
 EVAL_COLUMNS = (
@@ -81,22 +101,29 @@ class CsvLog:
     def __init__(self, path: str | Path, columns: Sequence[str]) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
+        self._header: tuple[str, ...] | None = None
+        """The file's own header, when it was begun with other columns (older code)."""
 
     def append(self, row: Mapping[str, Any]) -> None:
         unknown = set(row) - set(self.columns)
         if unknown:
             raise ValueError(f"{self.path.name}: unknown columns {sorted(unknown)}")
-        buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=self.columns, lineterminator="\n")
-        writer.writerow({k: _fmt(v) for k, v in row.items()})
-        line = buf.getvalue().encode()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
             if os.fstat(fd).st_size == 0:
                 os.write(fd, (",".join(self.columns) + "\n").encode())
-            os.write(fd, line)
+                self._header = self.columns
+            elif self._header is None:
+                first = os.pread(fd, 1 << 16, 0).split(b"\n", 1)[0].decode()
+                self._header = tuple(next(csv.reader([first]), ())) or self.columns
+            buf = io.StringIO()
+            writer = csv.DictWriter(
+                buf, fieldnames=self._header, lineterminator="\n", extrasaction="ignore"
+            )
+            writer.writerow({k: _fmt(v) for k, v in row.items()})
+            os.write(fd, buf.getvalue().encode())
         finally:
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)
