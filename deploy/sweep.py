@@ -13,12 +13,13 @@ folder is first moved to ``<runs-dir>/partial/`` (`set_aside_partial`) and the r
 
 Methods (`METHODS`, plus ``single:<camera>`` and ``single:each`` = one single-camera run per
 camera of the task) map onto config fields; ``--set`` overrides are applied to every run first,
-the method's fields after them. Parallel ``up`` runs get their own learner port
-(tcp/127.0.0.1:7447 + slot).
+the method's fields after them. Every ``up`` run takes a free learner port of its own (written
+to its ``endpoints.json``), so parallel runs and other runs on the machine never collide.
 
 The sweep ends by drawing ``<runs-dir>/figures/sweep.png`` (mvd.analysis.plot) and writes
-``<runs-dir>/sweep.json``: every run with its status (done, skipped, failed, interrupted),
-exit code, wall time, command and log file.
+``<runs-dir>/sweeps/sweep-<start time>.json``, one record per invocation (every run with its
+status: done, skipped, failed, interrupted; exit code, wall time, command and log file), and
+``<runs-dir>/sweep.json``, a copy of the latest invocation's.
 """
 
 from __future__ import annotations
@@ -58,7 +59,6 @@ METHODS: dict[str, dict[str, str]] = {
 }
 """Method name -> dotted config overrides (agent.method goes on the command line as --method)."""
 DONE = "DONE"
-BASE_PORT = 7447
 POLL_S = 0.5
 
 
@@ -171,12 +171,13 @@ def plan(
 
 
 def command(run: SweepRun, *, serial: bool, slot: int = 0, parallel: int = 1) -> list[str]:
-    """The subprocess command of a run (`up` gets --no-live and, in parallel, its own port)."""
+    """The subprocess command of a run. `up` gets --no-live and takes a free port on its own
+    (unless --set network.listen= says otherwise), so parallel runs never share one; `serial`
+    gets --new (the sweep starts a serial run only when it is unfinished, its partial folder set
+    aside already: `set_aside_partial`)."""
+    del slot, parallel  # kept for callers: ports are no longer per slot
     cmd = [sys.executable, "-m", "deploy.cli", "serial" if serial else "up", *run.args]
-    if not serial:
-        cmd.append("--no-live")
-        if parallel > 1:
-            cmd += ["--listen", f"tcp/127.0.0.1:{BASE_PORT + slot}"]
+    cmd.append("--new" if serial else "--no-live")
     return cmd
 
 
@@ -254,6 +255,13 @@ def run_sweep(
     records = [RunRecord(r.run_id, r.task, r.method, r.seed) for r in runs]
     started = time.time()
     summary = root / "sweep.json"
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(started))
+    record = root / "sweeps" / f"sweep-{stamp}.json"
+    n = 1
+    while record.exists():  # two sweeps started in one second
+        n += 1
+        record = root / "sweeps" / f"sweep-{stamp}-{n}.json"
+    record.parent.mkdir(parents=True, exist_ok=True)
 
     def save(figure: str = "") -> None:
         data = {
@@ -261,8 +269,10 @@ def run_sweep(
             "started": started,
             "wall_s": round(time.time() - started, 3),
             "figure": figure,
+            "record": str(record),
             "runs": [vars(r) for r in records],
         }
+        write_json(record, data)
         write_json(summary, data)
 
     pending: deque[tuple[SweepRun, RunRecord]] = deque()
@@ -314,7 +324,7 @@ def run_sweep(
         raise
     figure = _figure(runs, root / "figures" / "sweep.png", console)
     save(figure)
-    console.print(f"summary: {summary}")
+    console.print(f"summary: {record} (latest also in {summary})")
     return records
 
 

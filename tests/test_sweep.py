@@ -55,10 +55,11 @@ def test_commands_resolve_to_the_planned_config() -> None:
     (run,) = plan(["smoke"], ["mvd:no_private_neg"], 1, steps=300, sets=["agent.lr=1e-4"])
     up = command(run, serial=False, slot=1, parallel=2)
     assert up[:4] == [sys.executable, "-m", "deploy.cli", "up"]
-    assert "--no-live" in up and up[-2:] == ["--listen", "tcp/127.0.0.1:7448"]
-    assert "--listen" not in command(run, serial=False)  # one at a time: the default port
+    # every `up` takes a free port of its own (issue 16: no fixed 7447 + slot)
+    assert "--no-live" in up and "--listen" not in up
     serial = command(run, serial=True)
     assert serial[3] == "serial" and "--no-live" not in serial
+    assert "--new" in serial  # the sweep set the partial folder aside already
     joined = " ".join(serial)
     for part in ("--run smoke-mvd-no_private_neg-s0", "--steps 300", "--method mvd",
                  "--set agent.lr=1e-4", "--set agent.mvd.private_negatives=false"):  # fmt: skip
@@ -119,6 +120,10 @@ def test_a_smoke_sweep_runs_then_skips_finished_runs(tmp_path: Path) -> None:
     summary = json.loads((tmp_path / "sweep.json").read_text())
     assert [r["status"] for r in summary["runs"]] == ["skipped", "skipped"]
     assert {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files} == before
+    # every invocation keeps its record (issue 16: the second no longer overwrites the first)
+    records = sorted((tmp_path / "sweeps").glob("sweep-*.json"))
+    statuses = [[r["status"] for r in json.loads(p.read_text())["runs"]] for p in records]
+    assert statuses == [["done", "done"], ["skipped", "skipped"]]
 
 
 def test_cli_bad_method_exits_2() -> None:
