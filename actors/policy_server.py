@@ -3,10 +3,12 @@
 A robot sends the frames of whichever cameras it has right now (any subset of the training
 cameras) in an `ActRequest` to the queryable `keys.policy_act_key(run)` and gets an `ActReply`:
 the action, the policy version and the cameras used. z is built from exactly those cameras
-(DESIGN.md section 3: one camera -> (s_c, p_c); several -> i, j drawn from them afresh on every
-request, the paper's act-time rule, from the policy's generator seeded by the run seed, so a
-sequence of requests is answered reproducibly). `deterministic` (the default) acts with the
-actor's mean; `deterministic=False` samples.
+(DESIGN.md section 3: one camera -> (s_c, p_c); several -> i, j drawn from them, the paper's
+act-time rule). `deterministic` (the default) acts with the actor's mean, and draws i, j from a
+generator seeded by a hash of the request's frames and proprio (`request_generator`): the same
+frames always give the same action, whatever came before. `deterministic=False` samples the
+action and draws i, j from the policy's own generator (seeded by the run seed, carried on across
+requests and weight swaps), so a sequence of requests is answered reproducibly.
 
 `PolicyServer.handle(request bytes) -> reply bytes` is pure (no network) and never raises: a
 bad request (not decodable, another run, an unknown camera, a wrong shape or dtype, proprio
@@ -36,6 +38,7 @@ tensor names or wrong shapes are counted and dropped; the served policy stays as
 from __future__ import annotations
 
 import collections
+import hashlib
 import logging
 import threading
 import time
@@ -232,6 +235,22 @@ class ServerCounters:
         return float(np.median(self.latencies_ms)) if self.latencies_ms else 0.0
 
 
+def request_generator(
+    frames: Mapping[str, np.ndarray], proprio: np.ndarray | None, *, device: torch.device
+) -> torch.Generator:
+    """A generator seeded by a hash (BLAKE2b) of the cameras' names and frames and the proprio:
+    a deterministic request's camera pair is a function of what it carries."""
+    h = hashlib.blake2b(digest_size=8)
+    for cam in sorted(frames):
+        h.update(cam.encode() + b"\0")
+        h.update(np.ascontiguousarray(frames[cam]).tobytes())
+    if proprio is not None:
+        h.update(np.ascontiguousarray(proprio, np.float32).tobytes())
+    g = torch.Generator(device=device)
+    g.manual_seed(int.from_bytes(h.digest(), "little") & (2**63 - 1))
+    return g
+
+
 class PolicyServer:
     """Answers `ActRequest` payloads with `ActReply` payloads (see the module docstring)."""
 
@@ -331,10 +350,16 @@ class PolicyServer:
         # decoded arrays are read-only views of the payload: torch wants writable ones
         frames = {c: np.array(f) for c, f in req.frames.items()}
         proprio = None if req.proprio is None else np.array(req.proprio)
-        with torch.no_grad():
-            action = self.policy.act(
-                frames, proprio, cameras=cameras, deterministic=req.deterministic
-            )
+        own = self.policy.generator
+        if req.deterministic:  # the same frames, the same camera pair, the same action
+            self.policy.generator = request_generator(frames, proprio, device=own.device)
+        try:
+            with torch.no_grad():
+                action = self.policy.act(
+                    frames, proprio, cameras=cameras, deterministic=req.deterministic
+                )
+        finally:
+            self.policy.generator = own
         return np.asarray(action, np.float32), cameras
 
     def _reply(self, **fields: Any) -> bytes:

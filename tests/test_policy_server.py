@@ -19,9 +19,11 @@ import pytest
 from actors.policy_server import (
     LoadedPolicy,
     PolicyServer,
+    fresh_policy,
     load_policy,
     obs_spec_of,
     policy_from_state,
+    request_generator,
 )
 from learner.checkpoint import CheckpointError, save_checkpoint
 from mvd.agents import make_agent
@@ -120,6 +122,43 @@ def same(served: np.ndarray, local: np.ndarray) -> None:
     np.testing.assert_allclose(served, local, rtol=0, atol=1e-5)
 
 
+def act_as_served(
+    loaded: LoadedPolicy, f: dict[str, np.ndarray], cams: tuple[str, ...] | None = None
+) -> np.ndarray:
+    """The local action of a deterministic request: the camera pair drawn from the generator
+    the server seeds with the request's frames (`request_generator`)."""
+    p = loaded.policy
+    own, p.generator = p.generator, request_generator(f, None, device=p.generator.device)
+    try:
+        return p.act(f, cameras=cams or tuple(c for c in p.spec.cameras if c in f),
+                     deterministic=True)  # fmt: skip
+    finally:
+        p.generator = own
+
+
+def test_deterministic_requests_give_the_same_action_for_the_same_frames() -> None:
+    # three cameras: the pair i, j is a real draw (issue 16: it came from one generator shared
+    # by every request, so the same frames got another action after other requests)
+    cfg = preset("panda-reach", run_id=RUN, env={"image_size": 48})
+    loaded = fresh_policy(cfg)
+    spec = loaded.policy.spec
+    assert len(spec.cameras) == 3
+    rng = np.random.default_rng(0)
+
+    def some_frames() -> dict[str, np.ndarray]:
+        return {c: rng.integers(0, 256, spec.image_shape, dtype=np.uint8) for c in spec.cameras}
+
+    server = PolicyServer(loaded.policy, run_id=RUN, version=0)
+    f = some_frames()
+    first = reply_of(server.handle(request(f))).action
+    for _ in range(6):
+        again = reply_of(server.handle(request(f))).action
+        np.testing.assert_array_equal(again, first)
+        server.handle(request(some_frames()))  # other requests in between change nothing
+    other = PolicyServer(fresh_policy(cfg).policy, run_id=RUN, version=0)
+    np.testing.assert_array_equal(reply_of(other.handle(request(f))).action, first)
+
+
 def fresh(run_folder: Path) -> LoadedPolicy:
     """A policy loaded from the checkpoint (its act generator at its seeded start)."""
     return load_policy(run_folder)
@@ -132,7 +171,7 @@ def test_handle_gives_the_local_action_for_any_subset(run_folder: Path) -> None:
         f = frames(seed, cams)
         r = reply_of(server.handle(request(f)))
         assert r.error == "" and r.policy_version == VERSION and r.cameras_used == cams
-        want = local.policy.act(f, cameras=cams, deterministic=True)
+        want = act_as_served(local, f, cams)
         np.testing.assert_array_equal(r.action, want)
     assert server.counters.replies == 4 and server.counters.error_count == 0
 
@@ -204,7 +243,7 @@ def test_client_over_an_in_process_transport(run_folder: Path) -> None:
         assert client.wait_for_server(1.0)
         f = frames(0, ("cam_b",))
         r = client.act(f)
-        np.testing.assert_array_equal(r.action, local.policy.act(f, deterministic=True))
+        np.testing.assert_array_equal(r.action, act_as_served(local, f))
         with pytest.raises(PolicyReplyError, match="cam_z") as e:
             client.act({"cam_z": f["cam_b"]})
         assert e.value.reply.policy_version == VERSION
@@ -242,11 +281,11 @@ def test_serve_answers_another_process_over_zenoh(run_folder: Path) -> None:
             both = frames(10)
             r = client.act(both, timeout=10.0)
             assert r.cameras_used == ("cam_a", "cam_b") and r.policy_version == VERSION
-            same(r.action, local.policy.act(both, deterministic=True))
+            same(r.action, act_as_served(local, both))
             one = frames(11, ("cam_b",))
             r = client.act(one, timeout=10.0)
             assert r.cameras_used == ("cam_b",)
-            same(r.action, local.policy.act(one, deterministic=True))
+            same(r.action, act_as_served(local, one))
             # bad requests: an error reply each, and the server keeps serving
             with pytest.raises(PolicyReplyError, match="cam_z"):
                 client.act({"cam_z": one["cam_b"]}, timeout=10.0)
@@ -255,7 +294,7 @@ def test_serve_answers_another_process_over_zenoh(run_folder: Path) -> None:
             raw = client.transport.get(keys.policy_act_key(RUN), b"\x00garbage", timeout=10.0)
             assert raw is not None and "header" in reply_of(raw).error
             r = client.act(both, timeout=10.0)
-            same(r.action, local.policy.act(both, deterministic=True))
+            same(r.action, act_as_served(local, both))
         example = subprocess.run(
             [sys.executable, str(REPO / "examples" / "robot_client.py"), "--connect", endpoint,
              "--run", RUN, "--cameras", "cam_a", "--size", "16", "--steps", "2"],
