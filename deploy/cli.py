@@ -141,8 +141,8 @@ def up(
         str | None,
         typer.Option(
             "--preset",
-            help="Task preset (default panda-reach). With --run naming an existing run and no "
-            "--preset, the run's saved config is used and the run resumes.",
+            help="Task preset of a new run (default panda-reach). An existing run (--run) resumes "
+            "with its saved config: a --preset that contradicts it is refused.",
         ),
     ] = None,
     steps: o.StepsOpt = None,
@@ -410,6 +410,7 @@ def evaluate(
     cams = _check_cameras(cameras[0] if cameras else None, cfg)
     _check_fail_schedule(cfg)
     _check_fail_leaves_camera(cfg.evaluator.fail_schedule, cams)
+    _check_live(cfg, connect)
     from actors.worker import run_evaluator
     from learner.process import setup_logging, stop_on_signals
 
@@ -427,6 +428,23 @@ def evaluate(
         )
     if not results:
         err.print("no evaluation ran: no weights or progress received from the learner")
+        raise typer.Exit(1)
+
+
+def _check_live(cfg: RunConfig, connect: str | None) -> None:
+    """A run joined by name whose folder is here but that no live supervisor holds is not
+    running: say so at once (exit 1) instead of waiting for its learner."""
+    from deploy.runs import folder_of, holder
+
+    folder = folder_of(cfg.runs_dir, cfg.run_id)
+    if connect is None and (folder / "config.json").is_file() and holder(folder) is None:
+        err.print(
+            f"error: run {cfg.run_id} is not running (no live supervisor holds "
+            f"{folder / 'supervisor.lock'}); see mvd-cluster status --run {cfg.run_id} "
+            f"--runs-dir {cfg.runs_dir}, or resume it with mvd-cluster up --run {cfg.run_id} "
+            f"--runs-dir {cfg.runs_dir}",
+            markup=False,
+        )
         raise typer.Exit(1)
 
 
@@ -702,7 +720,13 @@ def serve(
     try:
         run_policy_server(server, settings, stop, console=err, follower=follower)
     except RuntimeError as e:  # the listen port is taken, an unreachable router...
-        err.print(f"error: {e}", markup=False)
+        from deploy.runs import one_line
+
+        err.print(
+            f"error: {one_line(e)}; check that {listen} is free (--listen) and that "
+            f"{', '.join(settings.connect) or 'no --connect'} answers",
+            markup=False,
+        )
         raise typer.Exit(1) from None
     finally:
         if run_transport is not None:
@@ -890,7 +914,9 @@ def status(
     try:
         ok = show_status(cfg, wait_s=wait)
     except RuntimeError as e:  # nothing answers at the endpoints, or credentials refused
-        err.print(f"error: {e}", markup=False)
+        from deploy.runs import client_endpoints, connection_error
+
+        err.print(f"error: {connection_error(e, client_endpoints(cfg), run)}", markup=False)
         raise typer.Exit(1) from None
     if not ok:
         raise typer.Exit(1)
@@ -956,12 +982,14 @@ def router(
 def _open_role_transport(cfg: RunConfig, role: Any) -> Any:
     """`open_transport` for a role command; 'cannot open' (nothing answers at the endpoints
     after the wait, a busy port, credentials refused) is one line on stderr and exit 1."""
+    from deploy.runs import client_endpoints, connection_error
     from learner.process import open_transport
 
     try:
         return open_transport(cfg.network, role)
     except RuntimeError as e:
-        err.print(f"error: {e}", markup=False)
+        eps = cfg.network.listen if role == "learner" else client_endpoints(cfg)
+        err.print(f"error: {connection_error(e, eps, cfg.run_id)}", markup=False)
         raise typer.Exit(1) from None
 
 
@@ -1141,7 +1169,8 @@ def sweep(
     ] = False,
 ) -> None:
     """Run the paper's grid (tasks x methods x seeds), skipping finished runs, then draw
-    <runs-dir>/figures/sweep.png and write <runs-dir>/sweep.json."""
+    <runs-dir>/figures/sweep.png and write <runs-dir>/sweeps/sweep-<time>.json (every
+    invocation its own; <runs-dir>/sweep.json is the latest)."""
     from deploy.sweep import command, plan, run_sweep, skipped_combinations
 
     if parallel < 1:
@@ -1293,6 +1322,20 @@ def study_report(
         at = "-" if r.step is None else f"{r.step:,}"
         print(f"{r.label} (seeds {', '.join(map(str, r.seeds))}) at {at}: {cells or '-'}")
     print(f"wrote {report.folder} (from {report.source})")
+
+
+def _short_helps(*apps: typer.Typer) -> None:
+    """The command list shows each command's first paragraph as one line (a docstring wraps
+    lines; Typer's list would break them mid-phrase)."""
+    for a in apps:
+        for info in a.registered_commands:
+            text = info.help or (info.callback.__doc__ if info.callback else None) or ""
+            first = text.strip().split("\n\n")[0]
+            if info.short_help is None and first:
+                info.short_help = " ".join(first.split())
+
+
+_short_helps(app, envs_app, study_app)
 
 
 if __name__ == "__main__":  # pragma: no cover

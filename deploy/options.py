@@ -90,11 +90,48 @@ SetOpt = Annotated[
 ]
 
 
+# Where a field's docstring says something wrong or incomplete for the command line (the
+# docstrings live in mvd/config.py: the fix belongs there too, see issue 16's report).
+_HELP_FIXES = {
+    "actors/failures.py": "mvd/failures.py",
+    " (AMX on this CPU)": " (bfloat16 is fast only where the CPU has AMX or the GPU bf16 units)",
+    "the run folder is runs/<run_id>/": "the run folder is <runs-dir>/<run>/ (--runs-dir, "
+    f"default {Path('runs').absolute()})",
+    "mvd/<run_id>/": "mvd/<run>/",
+}
+_DEFAULT_NOTES = {
+    "run": "<preset>-<date>-<time>",
+    "runs_dir": "runs",
+    "listen": "for `up` a free port on 127.0.0.1, written to <runs-dir>/<run>/endpoints.json; "
+    "for `learner` the config's network.listen",
+    "connect": "the run's endpoints.json, else the learner's network.listen",
+}
+
+
+def default_note(name: str) -> str:
+    """'(default: ...)' of an option whose None means 'the preset's value' (shown for the
+    panda-reach preset), or the note of `_DEFAULT_NOTES`."""
+    if name in _DEFAULT_NOTES:
+        return f" (default: {_DEFAULT_NOTES[name]})"
+    value: Any = RunConfig.from_dict(PRESETS["panda-reach"]).to_dict()
+    for part in OPTION_FIELDS[name].split("."):
+        value = value[part]
+    if isinstance(value, list | tuple):
+        value = ",".join(map(str, value)) or "all"
+    shown = f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else value
+    return f" (default: the preset's; panda-reach: {shown if shown != '' else chr(39) * 2})"
+
+
+def help_of(name: str) -> str:
+    text = doc(OPTION_FIELDS[name])
+    for wrong, right in _HELP_FIXES.items():
+        text = text.replace(wrong, right)
+    return text + default_note(name)
+
+
 def _opt(name: str, tp: Any) -> Any:
     flag = "--" + name.replace("_", "-")
-    return Annotated[
-        tp | None, typer.Option(flag, help=doc(OPTION_FIELDS[name]), show_default=False)
-    ]
+    return Annotated[tp | None, typer.Option(flag, help=help_of(name), show_default=False)]
 
 
 RunOpt = _opt("run", str)

@@ -24,6 +24,7 @@ import contextlib
 import fcntl
 import json
 import os
+import re
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -303,3 +304,25 @@ def join_config(
         )
     return o.build_config(preset, config_file, sets, run=run, runs_dir=runs_dir, connect=connect,
                           **named)  # fmt: skip
+
+
+# -- messages ----------------------------------------------------------------------------------
+
+
+def one_line(e: BaseException | str) -> str:
+    """An error's text on one line, without the Rust source location Zenoh appends."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(e))
+    return " ".join(text.split())
+
+
+def connection_error(e: BaseException, endpoints: Sequence[str], run: str | None = None) -> str:
+    """One line for a session that could not open: which endpoint, why (Zenoh's reason without
+    its Rust source location), what to check."""
+    why = str(e).split(": ", 1)[-1] if "cannot open" in str(e) else str(e)
+    why = one_line(why).rstrip(".!")
+    where = ", ".join(endpoints) or "the configured endpoints"
+    check = f"mvd-cluster status --run {run}" if run else "that the learner or router runs"
+    return (
+        f"cannot reach {where} ({why}); check that it is up ({check}), the address and port "
+        "(--connect), and a TLS/auth network.config_file if the router uses one"
+    )

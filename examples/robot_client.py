@@ -54,9 +54,23 @@ def main() -> int:
     args = ap.parse_args()
     cameras = [c for c in args.cameras.split(",") if c]
     settings = ZenohSettings(mode=args.mode, connect=(args.connect,))
-    with PolicyClient(settings, args.run) as policy:
+    try:
+        client = PolicyClient(settings, args.run)
+    except RuntimeError as e:  # nothing listens there: one line, not a traceback
+        reason = str(e).split(" at /", 1)[0].split(": ", 1)[-1].strip()
+        print(
+            f"cannot reach the policy server at {args.connect} ({reason}); check that "
+            "`mvd-cluster serve` runs there and its --listen matches --connect",
+            file=sys.stderr,
+        )
+        return 1
+    with client as policy:
         if not policy.wait_for_server(10.0):
-            print(f"no policy server for run {args.run!r} at {args.connect}", file=sys.stderr)
+            print(
+                f"no policy server for run {args.run!r} at {args.connect}: check the server's "
+                "run id (its --run, printed when it starts)",
+                file=sys.stderr,
+            )
             return 1
         for step in range(args.steps):
             frames = read_cameras(cameras, step, args.size, args.stack)
