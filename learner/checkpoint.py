@@ -1,4 +1,10 @@
-"""Learner checkpoints: atomic (temporary file, fsync, rename), the last K kept.
+"""Learner checkpoints: atomic (temporary file, fsync, rename), the last K readable kept.
+
+Never losing the good one (issue 17): a new checkpoint is read back before anything is pruned;
+pruning deletes only checkpoints that read (`check_readable`) and keeps at least the newest;
+unreadable ones are renamed `*.corrupt`, never deleted; a write error (disk full) removes the
+save's temporary files, touches nothing older and raises `CheckpointWriteError` (the learner
+reports it and retries at the next checkpoint).
 
 A checkpoint is one `torch.save` of the learner's state dict (tensors, plain numbers, dicts) plus
 the resolved config, `learner-<updates>.pt`. Loading uses `weights_only=True`: a checkpoint file
@@ -36,6 +42,8 @@ import json
 import os
 import struct
 import threading
+import zipfile
+import zlib
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -64,6 +72,20 @@ class CheckpointError(RuntimeError):
     """A checkpoint file is missing, truncated or corrupt (the message names it)."""
 
 
+class CheckpointWriteError(CheckpointError):
+    """A checkpoint could not be written (disk full, I/O error): its temporary files are gone
+    and nothing older was touched; the message names the file and the OS error."""
+
+
+class NoReadableCheckpointError(CheckpointError):
+    """A run folder holds checkpoints but none is readable: starting over would silently throw
+    the run away, so the learner refuses unless told to (`Learner.resume(fresh=True)`)."""
+
+
+CORRUPT_SUFFIX = ".corrupt"
+"""Appended to a checkpoint (and its replay) that does not read back: kept, never deleted."""
+
+
 def checkpoint_path(folder: Path, updates: int) -> Path:
     return folder / f"{PREFIX}{updates:010d}{SUFFIX}"
 
@@ -71,6 +93,65 @@ def checkpoint_path(folder: Path, updates: int) -> Path:
 def list_checkpoints(folder: Path) -> list[Path]:
     """Checkpoints in a folder, oldest first."""
     return sorted(folder.glob(f"{PREFIX}*{SUFFIX}"))
+
+
+def corrupt_checkpoints(folder: Path) -> list[Path]:
+    """Checkpoints moved aside as unreadable (`learner-*.pt.corrupt`), oldest first."""
+    return sorted(folder.glob(f"{PREFIX}*{SUFFIX}{CORRUPT_SUFFIX}"))
+
+
+def move_aside(path: Path, *, replay_only: bool = False) -> list[Path]:
+    """Rename the checkpoint `path` and its replay file(s) to `*.corrupt` (only the replays
+    with `replay_only`); the new paths. Never deletes: a person may still rescue them."""
+    files = [] if replay_only else [path]
+    files += sorted(path.parent.glob(f"{path.stem}.*{REPLAY_SUFFIX}"))
+    moved = []
+    for f in files:
+        target = f.with_name(f.name + CORRUPT_SUFFIX)
+        try:
+            os.replace(f, target)
+        except FileNotFoundError:
+            continue
+        moved.append(target)
+    return moved
+
+
+def check_readable(path: Path, verified: set[tuple[str, int, int]] | None = None) -> None:
+    """CheckpointError unless the checkpoint at `path` reads: every member of its zip archive
+    passes its CRC, it holds a learner state (loaded memory-mapped: no tensor is read), and the
+    replay it names (if any) is there with its recorded size (not hashed). About 0.25 s for a
+    194 MB .pt, little memory; cheap enough for every prune. `verified`: (name, size, mtime)
+    of files already checked, skipped and added to (a learner's saves share one)."""
+    try:
+        st = path.stat()
+    except OSError as e:
+        raise CheckpointError(f"checkpoint {path} is missing ({e})") from e
+    stamp = (path.name, st.st_size, st.st_mtime_ns)
+    if verified is not None and stamp in verified:
+        return
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (OSError, zipfile.BadZipFile, zlib.error, EOFError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}: {e})") from e
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path} is corrupt (CRC of {bad} differs)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:  # torch raises many types for damaged archives
+        raise CheckpointError(f"checkpoint {path} is unreadable ({type(e).__name__}: {e})") from e
+    if not isinstance(state, dict) or "counters" not in state:
+        raise CheckpointError(f"checkpoint {path} does not hold a learner state")
+    file = replay_file(path, state)
+    if file is not None:
+        try:
+            size = file.stat().st_size
+        except OSError as e:
+            raise CheckpointError(f"replay {file} of checkpoint {path} is missing ({e})") from e
+        if size != state["replay"].get("bytes"):
+            raise CheckpointError(f"replay {file} has {size} bytes: expected {state['replay']}")
+    if verified is not None:
+        verified.add(stamp)
 
 
 def replay_threads() -> int:
@@ -86,39 +167,67 @@ def save_checkpoint(
     replay: Mapping[str, np.ndarray] | None = None,
     level: int = LEVEL,
     threads: int | None = None,
+    log: Callable[[str], object] = print,
+    opener: Callable[[Path], BinaryIO] | None = None,
+    verified: set[tuple[str, int, int]] | None = None,
 ) -> Path:
     """Write `state` (and `replay`, the arrays of `ReplayBuffer.state_dict()`, if given) as the
-    checkpoint at `updates`; then keep only the newest `keep` checkpoints and their replays.
+    checkpoint at `updates`, read the new .pt back, then prune (`_prune`: the newest `keep`
+    readable checkpoints stay, unreadable ones are moved aside, `log` says so).
 
+    A write error (disk full...) raises `CheckpointWriteError` after removing this save's
+    temporary files; nothing older is touched or pruned. `opener` opens a file for binary
+    writing (default `Path.open("wb")`; tests inject a failing one). `verified`: see
+    `check_readable` (a learner passes one set to all its saves: each file is checked once).
     The replay arrays are read while this runs: they may be views of a live buffer that nothing
     writes to meanwhile (the learner's loop is single-threaded)."""
+    open_wb = opener or (lambda p: p.open("wb"))
     folder.mkdir(parents=True, exist_ok=True)
     path = checkpoint_path(folder, updates)
     state = {k: v for k, v in state.items() if k != "replay"}
-    if replay is not None:
-        tmp = path.with_suffix(REPLAY_SUFFIX + ".tmp")
-        try:
-            with tmp.open("wb") as f:
+    new_replay: Path | None = None
+    tmps = [path.with_suffix(REPLAY_SUFFIX + ".tmp"), path.with_suffix(".tmp")]
+    try:
+        if replay is not None:
+            with open_wb(tmps[0]) as f:
                 size, digest = write_replay(f, replay, level=level, threads=threads)
                 f.flush()
                 os.fsync(f.fileno())
-        except BaseException:
-            tmp.unlink(missing_ok=True)  # GBs of a partial file, on a disk that may be full
-            raise
-        name = f"{path.stem}.{digest[:16]}{REPLAY_SUFFIX}"
-        os.replace(tmp, folder / name)
-        _fsync_dir(folder)  # the replay's name is durable before the .pt that names it
-        state["replay"] = {"format": FORMAT, "file": name, "bytes": size, "sha256": digest}
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("wb") as f:
-        f.write(buf.getbuffer())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(folder)
-    _prune(folder, keep, path, state.get("replay", {}).get("file"))
+            name = f"{path.stem}.{digest[:16]}{REPLAY_SUFFIX}"
+            # the same name already there is the same content, named by an older .pt: keep it
+            new_replay = None if (folder / name).exists() else folder / name
+            os.replace(tmps[0], folder / name)
+            _fsync_dir(folder)  # the replay's name is durable before the .pt that names it
+            state["replay"] = {"format": FORMAT, "file": name, "bytes": size, "sha256": digest}
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        with open_wb(tmps[1]) as f:
+            f.write(buf.getbuffer())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmps[1], path)
+        _fsync_dir(folder)
+    except OSError as e:
+        for t in tmps:  # GBs of a partial file, on a disk that may be full
+            t.unlink(missing_ok=True)
+        if new_replay is not None and not path.exists():
+            new_replay.unlink(missing_ok=True)
+        raise CheckpointWriteError(
+            f"checkpoint {path} not written ({type(e).__name__}: {e}); older checkpoints kept"
+        ) from e
+    except BaseException:
+        for t in tmps:
+            t.unlink(missing_ok=True)
+        raise
+    try:
+        check_readable(path, verified)
+    except CheckpointError as e:
+        moved = move_aside(path)
+        raise CheckpointWriteError(
+            f"checkpoint {path} does not read back ({e}); moved aside as "
+            f"{', '.join(p.name for p in moved)}; older checkpoints kept"
+        ) from e
+    _prune(folder, keep, path, state.get("replay", {}).get("file"), log, verified)
     return path
 
 
@@ -130,17 +239,39 @@ def _fsync_dir(folder: Path) -> None:
         os.close(dir_fd)
 
 
-def _prune(folder: Path, keep: int, newest: Path, newest_replay: str | None) -> None:
-    """Remove all but the newest `keep` checkpoints (the .pt first, so that no .pt is left
-    naming a missing replay), then every replay no kept .pt can name: those of removed
-    checkpoints, those a crash left without their .pt, and the ones the newest .pt replaced.
-    Also stale temporary files of interrupted saves."""
-    for old in list_checkpoints(folder)[:-keep]:
-        old.unlink(missing_ok=True)
-    kept = {p.stem for p in list_checkpoints(folder)}
+def _prune(
+    folder: Path,
+    keep: int,
+    newest: Path,
+    newest_replay: str | None,
+    log: Callable[[str], object],
+    verified: set[tuple[str, int, int]] | None,
+) -> None:
+    """Keep `newest` (just written and read back) and the next `keep - 1` readable checkpoints
+    (by update count); move the unreadable ones met aside (`*.corrupt`, reported); delete only
+    readable ones beyond those (the .pt first, so that no .pt is left naming a missing replay).
+    So a corrupt or higher-numbered file never costs a good checkpoint and at least one
+    readable checkpoint always stays. Then every replay no kept .pt can name goes: those of
+    removed checkpoints, those a crash left without their .pt, and the ones the newest .pt
+    replaced; and stale temporary files of interrupted saves."""
+    kept = 1
+    for old in reversed(list_checkpoints(folder)):
+        if old == newest:
+            continue
+        try:
+            check_readable(old, verified)
+        except CheckpointError as e:
+            moved = move_aside(old)
+            log(f"{e}; moved aside as {', '.join(p.name for p in moved)}")
+            continue
+        if kept < keep:
+            kept += 1
+        else:
+            old.unlink(missing_ok=True)
+    names = {p.stem for p in list_checkpoints(folder)}
     for r in folder.glob(f"{PREFIX}*{REPLAY_SUFFIX}"):
         stem = r.name.split(".", 1)[0]
-        if stem not in kept or (stem == newest.stem and r.name != newest_replay):
+        if stem not in names or (stem == newest.stem and r.name != newest_replay):
             r.unlink(missing_ok=True)
     for t in folder.glob(f"{PREFIX}*.tmp"):
         t.unlink(missing_ok=True)
@@ -158,21 +289,32 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 def load_latest(
-    folder: Path, log: Any = print, *, replay: bool = False
+    folder: Path, log: Any = print, *, replay: bool = False, quarantine: bool = False
 ) -> tuple[Path, dict[str, Any]] | None:
     """The newest readable checkpoint; a corrupt one is reported and the previous one used.
 
     replay=True: a checkpoint that names a replay also needs that file intact (size and SHA-256,
     one read of the file); one whose replay is missing or corrupt is passed over the same way.
+    quarantine=True (the learner's resume, never a reader such as a policy server): what is
+    passed over is moved aside as `*.corrupt`, so that pruning never counts it (a .pt that
+    loads but whose replay does not keeps its .pt; only the replay is moved aside).
     """
     for path in reversed(list_checkpoints(folder)):
         try:
             state = load_checkpoint(path)
+        except CheckpointError as e:
+            moved = move_aside(path) if quarantine else []
+            aside = f" (moved aside as {', '.join(p.name for p in moved)})" if moved else ""
+            log(f"{e}{aside}; falling back to the previous checkpoint")
+            continue
+        try:
             if replay:
                 verify_replay(path, state)
             return path, state
         except CheckpointError as e:
-            log(f"{e}; falling back to the previous checkpoint")
+            moved = move_aside(path, replay_only=True) if quarantine else []
+            aside = f" (moved aside as {', '.join(p.name for p in moved)})" if moved else ""
+            log(f"{e}{aside}; falling back to the previous checkpoint")
     return None
 
 

@@ -12,6 +12,7 @@ A test or the serial mode steps it directly.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import deque
 from collections.abc import Callable
@@ -22,7 +23,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from learner.checkpoint import load_latest, read_replay, save_checkpoint
+from learner.checkpoint import (
+    CheckpointWriteError,
+    NoReadableCheckpointError,
+    corrupt_checkpoints,
+    list_checkpoints,
+    load_latest,
+    read_replay,
+    save_checkpoint,
+)
 from learner.rate_limiter import RateLimiter
 from mvd.agents import UpdateStats, make_agent
 from mvd.config import RunConfig, min_decisions_per_episode
@@ -32,6 +41,7 @@ from protocol.messages import Progress, TransitionChunk, Weights
 from protocol.receive import ReceiveCounters
 
 LEARNER_ID = "learner"
+log = logging.getLogger("mvd.learner")
 MAX_SEQ_JUMP = 10**6
 """A sequence number further than this past the sender's last one is dropped (`ingest`)."""
 
@@ -97,6 +107,13 @@ class Learner:
         """Updates from the broadcast of a chunk's acting weights to the chunk's ingest."""
         self._version_updates: dict[int, int] = {}
         """Update count at each policy version's broadcast."""
+        self.checkpoint_write_errors = 0
+        """Checkpoints that could not be written (`save_checkpoint`; in the progress drops)."""
+        self.last_checkpoint_error = ""
+        self._verified: set[tuple[str, int, int]] = set()
+        """Checkpoint files this learner found readable (each is checked once)."""
+        self.resume_report: list[str] = []
+        """What `resume` passed over or fell back to, one line each (for the console)."""
         self.last_stats: dict[str, float] = {}
         self._previous_stats: UpdateStats | None = None
         self.acting_version = 0
@@ -255,6 +272,10 @@ class Learner:
             tensors=tensors,
         )
 
+    def _write_errors(self) -> dict[str, int]:
+        n = self.checkpoint_write_errors
+        return {"checkpoint_write_errors": n} if n else {}
+
     def progress_message(self, drops: dict[str, int], *, done: bool | None = None) -> Progress:
         c = self.counters
         ingest_rate, update_rate = self._rates.rates(c.env_steps, c.updates)
@@ -286,6 +307,7 @@ class Learner:
                 "seq_gaps": c.seq_gaps,
                 "replay_unlinked": c.replay_dropped,
                 "actor_restarts": c.sender_restarts,
+                **self._write_errors(),
             },
             done=self.done if done is None else done,
         )
@@ -356,27 +378,72 @@ class Learner:
         self.acting_version = int(state.get("acting_version", 0))
         self.lags = deque((int(v) for v in state.get("lags", [])), maxlen=self.lags.maxlen)
 
-    def save_checkpoint(self, folder: Path) -> Path:
+    def save_checkpoint(
+        self, folder: Path, *, report: Callable[[str], object] = log.warning, **kw: Any
+    ) -> Path | None:
         """Write a checkpoint of this learner (and its replay when `learner.save_replay`) into
-        `folder`, keeping the newest `learner.keep_checkpoints`. Nothing may ingest meanwhile."""
+        `folder`, keeping the newest `learner.keep_checkpoints` readable ones. Nothing may ingest
+        meanwhile. A write error (disk full) is reported (`report`, `checkpoint_write_errors`
+        in the progress drops, `last_checkpoint_error`) and returns None: training goes on and
+        the next call tries again; nothing written before is lost. `kw` goes to
+        `checkpoint.save_checkpoint` (tests inject a failing `opener`)."""
         state = {**self.state_dict(), "config": self.cfg.to_dict()}
         replay = self.replay.state_dict(copy=False) if self.cfg.learner.save_replay else None
-        return save_checkpoint(
-            folder, self.counters.updates, state, self.cfg.learner.keep_checkpoints, replay=replay
-        )
+        try:
+            return save_checkpoint(
+                folder, self.counters.updates, state, self.cfg.learner.keep_checkpoints,
+                replay=replay, log=report, verified=self._verified, **kw,
+            )  # fmt: skip
+        except CheckpointWriteError as e:
+            self.checkpoint_write_errors += 1
+            self.last_checkpoint_error = str(e)
+            report(f"{e} (write error {self.checkpoint_write_errors}; training goes on, "
+                   "the next checkpoint tries again)")  # fmt: skip
+            return None
 
-    def resume(self, folder: Path, log: Callable[[str], object] = print) -> Path | None:
-        """Restore the newest checkpoint in `folder` whose .pt and replay are intact, passing
-        over corrupt ones with a message (`log`); None, and nothing changed, when there is none.
-        A checkpoint without a replay (save_replay off) resumes with an empty replay."""
-        found = load_latest(folder, log, replay=True)
+    def resume(
+        self, folder: Path, log: Callable[[str], object] = print, *, fresh: bool = False
+    ) -> Path | None:
+        """Restore the newest checkpoint in `folder` whose .pt and replay are intact, moving
+        corrupt ones aside (`*.corrupt`) with a message (`log`, also kept in `resume_report`);
+        None, and nothing changed, when the folder has no checkpoint. Falls back to the newest
+        readable .pt with an empty replay when no replay is intact (reported).
+
+        A folder with checkpoints none of which is readable raises
+        `NoReadableCheckpointError` (starting from 0 would silently lose the run) unless
+        `fresh` (the CLI's `--fresh`): then it says so and returns None."""
+        self.resume_report = []
+
+        def say(msg: str) -> None:
+            self.resume_report.append(msg)
+            log(msg)
+
+        found = load_latest(folder, say, replay=True, quarantine=True)
+        replay_lost = False
         if found is None:
+            found = load_latest(folder, say, replay=False)
+            replay_lost = found is not None
+        if found is None:
+            aside = corrupt_checkpoints(folder)
+            if aside and not fresh:
+                raise NoReadableCheckpointError(
+                    f"{folder} holds {len(aside)} checkpoint(s), none readable (moved aside: "
+                    f"{', '.join(p.name for p in aside)}): refusing to start the run over; "
+                    "start it fresh on purpose with fresh=True (mvd-cluster up --fresh)"
+                )
+            if aside:
+                say(f"no readable checkpoint in {folder} ({len(aside)} kept as *.corrupt): "
+                    "starting over from 0 (fresh)")  # fmt: skip
             return None
         path, state = found
-        replay = read_replay(path, state)
-        if replay is None:
+        replay = None if replay_lost else read_replay(path, state)
+        if replay_lost:
+            say(f"checkpoint {path}: no intact replay left: resuming with an empty one")
+        elif replay is None:
             log(f"checkpoint {path} carries no replay: resuming with an empty one")
         else:
             self.replay.load_state_dict(replay)
         self.load_state_dict(state)
+        if len(list_checkpoints(folder)) and self.resume_report:
+            say(f"resumed from {path.name} (a fallback: see the lines above)")
         return path

@@ -14,7 +14,15 @@ import pytest
 import torch
 
 from actors.actor import Actor
-from learner.checkpoint import CheckpointError, list_checkpoints, load_checkpoint, load_latest
+from learner.checkpoint import (
+    CheckpointError,
+    NoReadableCheckpointError,
+    corrupt_checkpoints,
+    list_checkpoints,
+    load_checkpoint,
+    load_latest,
+    save_checkpoint,
+)
 from learner.core import Learner
 from mvd.config import RunConfig, preset
 from protocol import decode, encode
@@ -218,3 +226,132 @@ def test_a_replay_load_that_fails_midway_leaves_the_buffer_empty(tmp_path: Path)
     assert len(target.replay) == 0 and len(target.replay.state_dict()["frames_0"]) == 0
     target.replay.load_state_dict(state)  # and usable: a good state loads into it
     assert_replays_equal(target.replay.state_dict(), state)
+
+
+# -- never losing the good one (issue 17) ------------------------------------------------------
+
+
+def _tiny(updates: int) -> dict[str, object]:
+    return {"counters": {"updates": updates}, "agent": {"w": torch.full((3,), float(updates))}}
+
+
+def test_pruning_never_deletes_the_good_checkpoint_for_a_corrupt_or_higher_numbered_one(
+    tmp_path: Path,
+) -> None:
+    said: list[str] = []
+    save_checkpoint(tmp_path, 1, _tiny(1), keep=1, log=said.append)
+    # garbage that sorts after every real checkpoint (the issue: pruned by name, it survived)
+    (tmp_path / "learner-9999999999.pt").write_bytes(b"not a checkpoint")
+    newest = save_checkpoint(tmp_path, 2, _tiny(2), keep=1, log=said.append)
+    assert list_checkpoints(tmp_path) == [newest]
+    assert corrupt_checkpoints(tmp_path) == [tmp_path / "learner-9999999999.pt.corrupt"]
+    assert any("moved aside as learner-9999999999.pt.corrupt" in m for m in said)
+    found = load_latest(tmp_path)
+    assert found is not None and found[0] == newest
+
+
+def test_a_corrupt_older_checkpoint_is_moved_aside_not_counted(tmp_path: Path) -> None:
+    first = save_checkpoint(tmp_path, 1, _tiny(1), keep=2)
+    save_checkpoint(tmp_path, 2, _tiny(2), keep=2)
+    (tmp_path / "learner-0000000002.pt").write_bytes(b"\0" * 50)  # corrupt after the fact
+    third = save_checkpoint(tmp_path, 3, _tiny(3), keep=2, log=lambda _m: None)
+    assert list_checkpoints(tmp_path) == [first, third]  # two readable kept, corrupt aside
+    assert [p.name for p in corrupt_checkpoints(tmp_path)] == ["learner-0000000002.pt.corrupt"]
+
+
+def test_a_write_error_removes_the_tmp_keeps_everything_and_training_retries(
+    tmp_path: Path,
+) -> None:
+    cfg = smoke(tmp_path)
+    learner = Learner(cfg, Actor(cfg, 0).spec)
+    drive(learner, actor_chunks(cfg, 4))
+    folder = tmp_path / "ckpt"
+    learner.counters.updates = 1
+    good = learner.save_checkpoint(folder)
+    before = sorted((p.name, p.read_bytes()) for p in folder.iterdir())
+
+    class DiskFull:
+        def __init__(self, path: Path) -> None:
+            self.f = path.open("wb")
+
+        def __enter__(self) -> DiskFull:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            self.f.close()
+
+        def write(self, b: object) -> int:
+            self.f.write(b"partial")
+            raise OSError(28, "No space left on device")
+
+        def flush(self) -> None: ...
+
+        def fileno(self) -> int:
+            return self.f.fileno()
+
+    said: list[str] = []
+    learner.counters.updates = 2
+    assert learner.save_checkpoint(folder, report=said.append, opener=DiskFull) is None
+    assert "No space left on device" in said[0] and "older checkpoints kept" in said[0]
+    assert sorted((p.name, p.read_bytes()) for p in folder.iterdir()) == before  # no .tmp
+    drops = learner.progress_message({}).drops
+    assert drops["checkpoint_write_errors"] == 1
+    learner.counters.updates = 3  # the disk has room again: the next save works
+    newer = learner.save_checkpoint(folder)
+    assert newer is not None and list_checkpoints(folder) == [good, newer]
+
+
+def test_no_readable_checkpoint_refuses_to_start_over_unless_fresh(tmp_path: Path) -> None:
+    cfg = smoke(tmp_path)
+    spec = Actor(cfg, 0).spec
+    learner = Learner(cfg, spec)
+    drive(learner, actor_chunks(cfg, 3))
+    folder = tmp_path / "ckpt"
+    for u in (1, 2):
+        learner.counters.updates = u
+        path = learner.save_checkpoint(folder)
+        assert path is not None
+        path.write_bytes(path.read_bytes()[:200])  # both truncated
+    said: list[str] = []
+    with pytest.raises(NoReadableCheckpointError, match="refusing to start the run over"):
+        Learner(cfg, spec).resume(folder, log=said.append)
+    # the second save already moved the first aside (it no longer read back): one line here
+    assert len(said) == 1 and "moved aside" in said[0]
+    assert list_checkpoints(folder) == [] and len(corrupt_checkpoints(folder)) == 2
+    with pytest.raises(NoReadableCheckpointError):  # a restart refuses again: nothing was lost
+        Learner(cfg, spec).resume(folder, log=said.append)
+    fresh = Learner(cfg, spec)
+    assert fresh.resume(folder, log=said.append, fresh=True) is None
+    assert "starting over from 0 (fresh)" in fresh.resume_report[-1]
+    assert fresh.counters.updates == 0
+
+
+def test_a_checkpoint_whose_replay_is_gone_resumes_with_an_empty_replay(tmp_path: Path) -> None:
+    cfg = smoke(tmp_path)
+    spec = Actor(cfg, 0).spec
+    learner = Learner(cfg, spec)
+    drive(learner, actor_chunks(cfg, 3))
+    learner.counters.updates = 7
+    path = learner.save_checkpoint(tmp_path / "ckpt")
+    assert path is not None
+    (tmp_path / "ckpt" / load_checkpoint(path)["replay"]["file"]).write_bytes(b"x")
+    b = Learner(cfg, spec)
+    assert b.resume(tmp_path / "ckpt", log=lambda _m: None) == path
+    assert b.counters.updates == 7 and len(b.replay) == 0
+    assert any("resuming with an empty one" in m for m in b.resume_report)
+
+
+def test_an_old_checkpoint_without_the_newer_keys_still_resumes(tmp_path: Path) -> None:
+    cfg = smoke(tmp_path)
+    spec = Actor(cfg, 0).spec
+    learner = Learner(cfg, spec)
+    drive(learner, actor_chunks(cfg, 4))
+    path = learner.save_checkpoint(tmp_path / "ckpt")
+    assert path is not None
+    state = load_checkpoint(path)
+    for k in ("last_seq", "acting_version", "lags"):  # what older checkpoints lack
+        state.pop(k)
+    torch.save(state, path)
+    b = Learner(cfg, spec)
+    assert b.resume(tmp_path / "ckpt") == path
+    assert b.counters == learner.counters and b.last_seq == {}
