@@ -5,7 +5,6 @@ Bad values exit with status 2 and one line naming the option or field and what i
 
 from __future__ import annotations
 
-import contextlib
 import sys
 import time
 from collections.abc import Callable
@@ -206,16 +205,17 @@ def up(
         named["listen"] = r.free_listen()
     folder = r.folder_of(runs_dir or "runs", run)
     try:
-        with contextlib.ExitStack() as held:
-            held.enter_context(r.hold(folder, run))
-            if new and r.exists(folder):
-                held.close()
-                aside = r.replace_aside(folder)
-                err.print(f"--new: moved the old run {run} to {aside}", markup=False)
-                held.enter_context(r.hold(folder, run))
+        r.check_not_live(folder, run)  # nothing is created before the config is valid
+        if new and r.exists(folder):
+            cfg = o.build_config(preset_name or "panda-reach", config_file, sets, **named)
+            _check_up(cfg)
+            aside = r.replace_aside(folder)
+            err.print(f"--new: moved the old run {run} to {aside}", markup=False)
+        else:
             cfg = _up_config(folder, preset_name, config_file, sets, named)
-            from deploy.supervisor import Supervisor
+        from deploy.supervisor import Supervisor
 
+        with r.hold(folder, run):
             code = Supervisor(cfg).run(live=not no_live, log_every_s=log_every)
     except r.RunBusyError as e:
         err.print(f"error: {e}", markup=False)
@@ -869,18 +869,16 @@ def serial(
 
     folder = r.folder_of(cfg.runs_dir, cfg.run_id)
     try:
-        with contextlib.ExitStack() as held:
-            held.enter_context(r.hold(folder, run))
-            if r.exists(folder):
-                if not new:
-                    raise ConfigError(
-                        f"--run={run!r} is invalid: run {run} exists in {folder} and serial runs "
-                        "do not resume; allowed a new name, or --new to start over (the old "
-                        "folder is moved aside)"
-                    )
-                held.close()
-                err.print(f"--new: moved the old run {run} to {r.replace_aside(folder)}")
-                held.enter_context(r.hold(folder, run))
+        r.check_not_live(folder, run)
+        if r.exists(folder):
+            if not new:
+                raise ConfigError(
+                    f"--run={run!r} is invalid: run {run} exists in {folder} and serial runs "
+                    "do not resume; allowed a new name, or --new to start over (the old "
+                    "folder is moved aside)"
+                )
+            err.print(f"--new: moved the old run {run} to {r.replace_aside(folder)}")
+        with r.hold(folder, run):
             run_serial(cfg)
     except r.RunBusyError as e:
         err.print(f"error: {e}", markup=False)

@@ -130,6 +130,20 @@ def holder(folder: Path) -> int | None:
     return None
 
 
+def _busy(folder: Path, run: str, pid: object) -> RunBusyError:
+    return RunBusyError(
+        f"run {run} is live (pid {pid} holds {folder / LOCK}): pick another --run, or join it "
+        f"(mvd-cluster status --run {run} --runs-dir {folder.parent})"
+    )
+
+
+def check_not_live(folder: Path, run: str) -> None:
+    """RunBusyError when a live process holds the run's lock (creates nothing)."""
+    pid = holder(folder)
+    if pid is not None:
+        raise _busy(folder, run, pid or "?")
+
+
 @contextlib.contextmanager
 def hold(folder: Path, run: str) -> Iterator[None]:
     """Hold the run's lock while the body runs; RunBusyError when a live process holds it.
@@ -141,11 +155,7 @@ def hold(folder: Path, run: str) -> Iterator[None]:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             f.seek(0)
-            pid = f.read().strip() or "?"
-            raise RunBusyError(
-                f"run {run} is live (pid {pid} holds {folder / LOCK}): pick another --run, or "
-                f"join it (mvd-cluster status --run {run} --runs-dir {folder.parent})"
-            ) from None
+            raise _busy(folder, run, f.read().strip() or "?") from None
         f.seek(0)
         f.truncate()
         f.write(f"{os.getpid()}\n")

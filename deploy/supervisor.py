@@ -228,7 +228,7 @@ class Supervisor:
                 transport.close()
             signal.signal(signal.SIGINT, previous)
             if started:
-                self.console.print(self._table())
+                self.console.print(self.table())
                 self.console.print(self.summary(), highlight=False, soft_wrap=True)
 
     def _watch(self, transport: Transport) -> None:
@@ -252,9 +252,10 @@ class Supervisor:
     def _drain(self) -> None:
         for sub in self._subs:
             for m in receive(sub, *self._receive):
-                self._record(m)
+                self.record(m)
 
-    def _record(self, msg: object) -> None:
+    def record(self, msg: object) -> None:
+        """Take one received message into the live state (progress, evaluations, heartbeats)."""
         with self.state.lock:
             if isinstance(msg, Progress):
                 self.state.progress = msg
@@ -282,7 +283,7 @@ class Supervisor:
             c.start()
         learner_done_at: float | None = None
         view = (
-            Live(self._table(), console=self.console, refresh_per_second=2, transient=True)
+            Live(self.table(), console=self.console, refresh_per_second=2, transient=True)
             if live
             else None
         )
@@ -301,7 +302,7 @@ class Supervisor:
                     ):
                         break
                 if view:
-                    view.update(self._table())
+                    view.update(self.table())
                 elif time.monotonic() >= next_line:
                     self.console.print(self.progress_line(), highlight=False, soft_wrap=True)
                     next_line += log_every_s
@@ -432,7 +433,8 @@ class Supervisor:
         return "\n".join(lines)
 
     # -- the live table ----------------------------------------------------------------------
-    def _table(self) -> Group:
+    def table(self) -> Group:
+        """The live table: progress with bar and ETA, evaluations, processes."""
         with self.state.lock:
             p = self.state.progress
             evals = dict(self.state.evals)

@@ -1,0 +1,108 @@
+"""Issue 16 end to end: two `up` smoke runs at once on one machine without --listen, joined by
+name with no preset, a live name refused, a finished run refused without a larger budget, then
+resumed with one (three real `up` runs, ~1.5 min on 2 cores)."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+from pathlib import Path
+
+import pytest
+from cluster_helpers import EXE, pids, rows, wait_for
+
+
+def up(runs: Path, run: str, *extra: str) -> subprocess.Popen[str]:
+    """`up` with no --listen and piped output (no terminal: progress lines)."""
+    return subprocess.Popen(
+        [str(EXE), "up", "--run", run, "--runs-dir", str(runs), "--actors", "1",
+         "--log-every", "2", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+
+
+def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout)
+
+
+def stop(proc: subprocess.Popen[str]) -> None:
+    """Ctrl-C (the supervisor stops its children), then kill if it overruns."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def output(proc: subprocess.Popen[str], timeout: float) -> str:
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        stop(proc)
+        raise AssertionError("the run did not finish in time") from None
+    return out
+
+
+def no_nan_columns(path: Path) -> list[str]:
+    """Columns of a CSV that never hold a number."""
+    table = rows(path)
+    assert table, path
+
+    def number(v: str) -> bool:
+        try:
+            return not math.isnan(float(v))
+        except ValueError:
+            return False
+
+    return [k for k in table[0] if not any(number(row[k]) for row in table)]
+
+
+@pytest.mark.timeout(420)
+def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    a = up(runs, "a", "--preset", "smoke", "--steps", "900")
+    b = up(runs, "b", "--preset", "smoke", "--steps", "300")
+    try:
+        wait_for(lambda: len(rows(runs / "a" / "progress.csv")) >= 2, 150, "run a's progress")
+        eps = {n: json.loads((runs / n / "endpoints.json").read_text())["connect"] for n in "ab"}
+        assert eps["a"] != eps["b"], eps  # each took a free port of its own
+        # the same name while it is live: one line, exit 2
+        again = cli("up", "--run", "a", "--runs-dir", str(runs), "--preset", "smoke")
+        assert again.returncode == 2 and "run a is live" in again.stderr, again.stderr
+        # joined by name: the run's config and endpoints, no --preset, no --connect
+        ev = cli("evaluate", "--run", "a", "--runs-dir", str(runs), "--cameras", "cam_b",
+                 "--eval-episodes", "1")  # fmt: skip
+        assert ev.returncode == 0, ev.stdout + ev.stderr
+        assert "cam_b: env step" in ev.stdout
+        out_b = output(b, 240)
+        out_a = output(a, 240)
+    finally:
+        stop(a)
+        stop(b)
+    assert a.returncode == 0, out_a
+    assert b.returncode == 0, out_b
+    assert "run b: env steps" in out_b  # progress lines with no terminal
+    assert f"run folder: {runs / 'b'}" in out_b and "all: best success" in out_b
+    assert f"train on: mvd-cluster up --run b --runs-dir {runs} --steps 600" in out_b
+    for n in "ab":
+        assert no_nan_columns(runs / n / "progress.csv") == []
+        assert {r["actor"] for r in rows(runs / n / "episodes.csv")} == {"actor0"}
+    assert not pids(str(runs / "a" / "config.json")) and not pids(str(runs / "b" / "config.json"))
+
+    # finished without a larger budget: says so, exit 2, nothing starts
+    done = cli("up", "--run", "b", "--runs-dir", str(runs), timeout=60)
+    assert done.returncode == 2 and "run b is finished" in done.stderr, done.stderr
+    # a larger budget resumes it and says from where
+    c = up(runs, "b", "--steps", "500")
+    try:
+        out_c = output(c, 240)
+    finally:
+        stop(c)
+    assert c.returncode == 0, out_c
+    assert "resuming run b from checkpoint" in out_c and "replay" in out_c
+    assert int(rows(runs / "b" / "progress.csv")[-1]["env_steps"]) >= 500
+    assert not pids(str(runs / "b" / "config.json"))
