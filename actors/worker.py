@@ -25,6 +25,7 @@ from protocol.codec import DecodeError, Limits
 from protocol.messages import Heartbeat, Progress, TransitionChunk, Weights
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Subscription, Transport
+from protocol.trust import learner_message_ok
 
 log = logging.getLogger("mvd.actors")
 HEARTBEAT_EVERY_S = 1.0
@@ -33,10 +34,12 @@ MAX_ENV_FAILURES = 3
 
 
 class _Inbox:
-    """Weights and progress subscriptions of a role, decoded and counted."""
+    """Weights and progress subscriptions of a role, decoded, checked against the run
+    (`protocol.trust`: from the learner only, no `done` before the budget) and counted."""
 
     def __init__(self, cfg: RunConfig, transport: Transport) -> None:
         self.run = cfg.run_id
+        self.total_steps = cfg.total_steps
         self.transport = transport
         self.limits = Limits(cameras=frozenset(train_cameras(cfg)))
         self.counters = ReceiveCounters()
@@ -53,7 +56,16 @@ class _Inbox:
             self.counters.drop(e.reason, str(e))
             log.warning("latest weights dropped: %s", e)
             return None
-        return msg if isinstance(msg, Weights) else None
+        if not isinstance(msg, Weights) or not self._trusted(msg):
+            return None
+        return msg
+
+    def drops(self) -> dict[str, int]:
+        """What this inbox dropped, by reason (`dropped_<reason>`, for heartbeats)."""
+        return {f"dropped_{k}": v for k, v in self.counters.dropped.items()}
+
+    def _trusted(self, msg: Weights | Progress) -> bool:
+        return learner_message_ok(msg, self.counters, total_steps=self.total_steps)
 
     def poll(self, role: Any, wait_s: float = 0.0) -> None:
         """Deliver new weights (the newest only) and progress to `role`."""
@@ -61,12 +73,12 @@ class _Inbox:
             time.sleep(wait_s)
         newest: Weights | None = None
         for msg in receive(self.weights, self.limits, self.run, self.counters):
-            if isinstance(msg, Weights):
+            if isinstance(msg, Weights) and self._trusted(msg):
                 newest = msg  # the last received is the newest
         if newest is not None:
             role.on_weights(newest)
         for msg in receive(self.progress, self.limits, self.run, self.counters):
-            if isinstance(msg, Progress):
+            if isinstance(msg, Progress) and self._trusted(msg):
                 role.on_progress(msg)
 
 
@@ -152,13 +164,15 @@ def run_actor(
             if p is not None and p.done:
                 break
             if p is None or actor.paused() or actor.waiting_for_weights():
-                beats.beat("paused" if p else "waiting", {"env_steps": actor.env_steps})
+                beats.beat("paused" if p else "waiting",
+                           {"env_steps": actor.env_steps, **inbox.drops()})  # fmt: skip
                 inbox.poll(actor, wait_s=0.05)
                 continue
             chunk = _step_bounded(actor, cfg.actor.step_timeout_s)
             if chunk is not None:
                 transport.publish(key, encode(chunk, codec=cfg.network.codec))
-            beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes})
+            beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes,
+                                   **inbox.drops()})  # fmt: skip
     finally:
         beats.close()
         actor.close()
@@ -206,7 +220,7 @@ def run_evaluator(
                     break
             if ev.progress is not None and ev.progress.done and not ev.due():
                 break
-            beats.beat("idle", {"evaluations": ev.evaluations})
+            beats.beat("idle", {"evaluations": ev.evaluations, **inbox.drops()})
     finally:
         beats.close()
         ev.close()

@@ -39,8 +39,9 @@ from mvd.replay import ReplayBuffer
 from mvd.types import ObsSpec
 from protocol.messages import Progress, TransitionChunk, Weights
 from protocol.receive import ReceiveCounters
+from protocol.trust import LEARNER_SENDER
 
-LEARNER_ID = "learner"
+LEARNER_ID = LEARNER_SENDER
 log = logging.getLogger("mvd.learner")
 MAX_SEQ_JUMP = 10**6
 """A sequence number further than this past the sender's last one is dropped (`ingest`)."""

@@ -32,7 +32,10 @@ class ReceiveCounters:
     decoded: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
     log_every_s: float = 10.0
-    _overflow_seen: int = field(default=0, repr=False)
+    _overflow_seen: dict[int, tuple[Subscription, int]] = field(default_factory=dict, repr=False)
+    """Per subscription (by id, the subscription held so the id stays its own): the overflow
+    count already added. One counter may serve several subscriptions (a role's weights and
+    progress): a single number here multiplied the overflow figure (issue 17)."""
     _last_log: dict[str, tuple[float, int]] = field(default_factory=dict, repr=False)
 
     def drop(self, reason: str, detail: str = "") -> None:
@@ -70,9 +73,11 @@ def receive(
     expect: type[Any] | tuple[type[Any], ...] | None = None,
 ) -> list[Message]:
     """Decode what `sub` holds now (up to `max_items`), count every drop, return the good ones."""
-    counters.add_drops("overflow", sub.dropped_overflow - counters._overflow_seen,
+    _, seen = counters._overflow_seen.get(id(sub), (sub, 0))
+    overflow = sub.dropped_overflow
+    counters.add_drops("overflow", overflow - seen,
                        f"subscription {sub.key_expr} full ({sub.maxsize})")  # fmt: skip
-    counters._overflow_seen = sub.dropped_overflow
+    counters._overflow_seen[id(sub)] = (sub, overflow)
     out: list[Message] = []
     for sample in sub.drain(max_items):
         counters.received += 1

@@ -1,0 +1,88 @@
+"""What a role receives is checked against the run before use (issue 17): weights and progress
+only from the learner, no `done` before the budget; per-subscription overflow counts."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from actors.actor import Actor
+from actors.worker import run_actor
+from learner.core import Learner
+from mvd.config import RunConfig, preset
+from protocol import InProcessBus, InProcessTransport, ReceiveCounters, encode, keys, receive
+from protocol.messages import Progress
+from protocol.transport import Sample, Subscription
+from protocol.trust import learner_message_ok
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def smoke(tmp_path: Path) -> RunConfig:
+    return preset("smoke", runs_dir=str(tmp_path), total_steps=500)
+
+
+def progress(cfg: RunConfig, **change: object) -> Progress:
+    p = Learner(cfg, Actor(cfg, 0).spec).progress_message({})
+    return dataclasses.replace(p, **change)  # type: ignore[arg-type]
+
+
+def test_one_counter_over_two_subscriptions_counts_each_overflow_once() -> None:
+    subs = [Subscription(f"mvd/r/x{i}", maxsize=2) for i in range(2)]
+    for sub in subs:
+        for k in range(5):  # 3 lost to overflow in each
+            sub.push(Sample(sub.key_expr, b"%d" % k))
+    counters = ReceiveCounters()
+    for _ in range(4):  # a role polls both in turn, again and again
+        for sub in subs:
+            receive(sub, None, "r", counters)
+    assert counters.dropped["overflow"] == 6  # not a multiple of it (53,635 for 17 seen)
+
+
+def test_progress_and_weights_only_from_the_learner_and_done_only_at_the_budget(
+    tmp_path: Path,
+) -> None:
+    cfg = smoke(tmp_path)
+    counters = ReceiveCounters()
+    real = progress(cfg)
+    assert learner_message_ok(real, counters, total_steps=cfg.total_steps)
+    assert not learner_message_ok(
+        dataclasses.replace(real, sender="actor0"), counters, total_steps=cfg.total_steps
+    )
+    fake_done = dataclasses.replace(real, done=True, env_steps=100)
+    assert not learner_message_ok(fake_done, counters, total_steps=cfg.total_steps)
+    at_budget = dataclasses.replace(real, done=True, env_steps=cfg.total_steps)
+    assert learner_message_ok(at_budget, counters, total_steps=cfg.total_steps)
+    assert counters.dropped == {"not_from_learner": 1, "implausible_done": 1}
+
+
+def test_a_fake_done_does_not_stop_an_actor(tmp_path: Path) -> None:
+    cfg = smoke(tmp_path)
+    bus = InProcessBus()
+    transport, attacker = InProcessTransport(bus), InProcessTransport(bus)
+    stop = threading.Event()
+    chunks = attacker.subscribe(keys.transitions_all_key(cfg.run_id), maxsize=10_000)
+    out: list[Actor] = []
+    t = threading.Thread(target=lambda: out.append(run_actor(cfg, 0, transport, stop)))
+    t.start()
+    try:
+        real = progress(cfg)
+        attacker.publish(keys.progress_key(cfg.run_id), encode(real))
+        fakes = [
+            dataclasses.replace(real, done=True, seq=99),
+            dataclasses.replace(real, sender="evil", done=True, env_steps=500),
+        ]
+        for fake in fakes:
+            attacker.publish(keys.progress_key(cfg.run_id), encode(fake))
+        time.sleep(1.0)
+        assert t.is_alive()  # a trusted `done` would have ended run_actor
+        assert len(chunks) > 0  # it stepped on the real progress
+    finally:
+        stop.set()
+        t.join(30)
+    assert not t.is_alive()
+    assert out and out[0].progress is not None and not out[0].progress.done
