@@ -434,13 +434,13 @@ def evaluate(
 def _check_live(cfg: RunConfig, connect: str | None) -> None:
     """A run joined by name whose folder is here but that no live supervisor holds is not
     running: say so at once (exit 1) instead of waiting for its learner."""
-    from deploy.runs import folder_of, holder
+    from deploy.runs import folder_of, is_live
 
     folder = folder_of(cfg.runs_dir, cfg.run_id)
-    if connect is None and (folder / "config.json").is_file() and holder(folder) is None:
+    if connect is None and (folder / "config.json").is_file() and not is_live(folder):
         err.print(
-            f"error: run {cfg.run_id} is not running (no live supervisor holds "
-            f"{folder / 'supervisor.lock'}); see mvd-cluster status --run {cfg.run_id} "
+            f"error: run {cfg.run_id} is not running (no live supervisor or learner holds "
+            f"its lock in {folder}); see mvd-cluster status --run {cfg.run_id} "
             f"--runs-dir {cfg.runs_dir}, or resume it with mvd-cluster up --run {cfg.run_id} "
             f"--runs-dir {cfg.runs_dir}",
             markup=False,
@@ -629,7 +629,12 @@ def serve(
 ) -> None:
     """Serve a trained policy: robots send the frames of the cameras they have (any subset)
     and get the deterministic action back (queryable mvd/RUN/policy/act). With --follow, the
-    policy of a live run, kept on its newest weights."""
+    policy of a live run, kept on its newest weights.
+
+    Deterministic requests (the default): the same frames give the same action. With several
+    cameras, the pair i, j that builds z is drawn from a generator seeded by a hash of the
+    request's frames and proprio, never from state shared between requests. deterministic=False
+    requests sample the action, their pair drawn from the policy's generator (run seed)."""
     from protocol.zenoh_transport import ZenohSettings
 
     if mode not in ("router", "peer"):
@@ -899,14 +904,14 @@ def status(
     """One-shot view of a run: live (its endpoints from runs/<run>/endpoints.json), or what its
     folder says when it is not running; from another host: --preset and --connect (and --set
     network.config_file=deploy/zenoh/client-tls.json5 behind a TLS router)."""
-    from deploy.runs import folder_of, holder
+    from deploy.runs import folder_of, is_live
     from deploy.status import show_finished, show_status
 
     if run is None:
         raise ConfigError("--run is missing: allowed the name of a run (a folder under --runs-dir)")
     cfg = _join(runs_dir, run, preset_name, config_file, sets, connect)
     folder = folder_of(runs_dir or "runs", run)
-    if connect is None and (folder / "config.json").is_file() and holder(folder) is None:
+    if connect is None and (folder / "config.json").is_file() and not is_live(folder):
         show_finished(cfg, folder)  # no live supervisor holds the run: say what it left
         return
     try:

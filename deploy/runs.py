@@ -21,7 +21,6 @@
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 import re
@@ -29,11 +28,18 @@ import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from deploy import options as o
 from mvd.config import ConfigError, RunConfig, apply_overrides, load_config_file
-from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
+from mvd.runlog import (
+    LEARNER_LOCK,
+    PROGRESS_COLUMNS,
+    CsvLog,
+    lock_holder,
+    try_lock,
+    write_json,
+)
 
 ENDPOINTS = "endpoints.json"
 LOCK = "supervisor.lock"
@@ -116,18 +122,13 @@ def read_endpoints(folder: Path) -> tuple[str, ...] | None:
 
 def holder(folder: Path) -> int | None:
     """The pid holding the run's lock (0 if it is held but the pid is unreadable), or None."""
-    path = folder / LOCK
-    if not path.is_file():
-        return None
-    with path.open("a+") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.seek(0)
-            text = f.read().strip()
-            return int(text) if text.isdigit() else 0
-        fcntl.flock(f, fcntl.LOCK_UN)
-    return None
+    return lock_holder(folder / LOCK)
+
+
+def is_live(folder: Path) -> bool:
+    """A live supervisor or learner holds the run (a learner started alone, multi-host, holds
+    learner.lock only)."""
+    return holder(folder) is not None or lock_holder(folder / LEARNER_LOCK) is not None
 
 
 def _busy(folder: Path, run: str, pid: object) -> RunBusyError:
@@ -149,17 +150,10 @@ def hold(folder: Path, run: str) -> Iterator[None]:
     """Hold the run's lock while the body runs; RunBusyError when a live process holds it.
     The lock goes with the process (flock): a killed supervisor leaves no stale lock."""
     folder.mkdir(parents=True, exist_ok=True)
-    f: IO[str] = (folder / LOCK).open("a+")
+    f = try_lock(folder / LOCK)
+    if f is None:
+        raise _busy(folder, run, holder(folder) or "?")
     try:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.seek(0)
-            raise _busy(folder, run, f.read().strip() or "?") from None
-        f.seek(0)
-        f.truncate()
-        f.write(f"{os.getpid()}\n")
-        f.flush()
         yield
     finally:
         f.close()

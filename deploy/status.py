@@ -83,8 +83,8 @@ def show_finished(cfg: RunConfig, folder: Path, *, console: Console | None = Non
     steps = int(float(rows[-1]["env_steps"])) if rows else 0
     state = "finished" if steps >= cfg.total_steps else "stopped"
     console.print(
-        f"run {cfg.run_id} is not running (no live supervisor holds {folder / 'supervisor.lock'})"
-        f": {state} at {steps:,}/{cfg.total_steps:,} env steps; folder {folder}"
+        f"run {cfg.run_id} is not running (no live supervisor or learner holds its lock in "
+        f"{folder}): {state} at {steps:,}/{cfg.total_steps:,} env steps; folder {folder}"
     )
     last: dict[tuple[str, str], dict[str, str]] = {}
     best: dict[tuple[str, str], dict[str, str]] = {}

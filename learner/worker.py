@@ -19,13 +19,22 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 
 from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
 from mvd.envs import make_from_config, obs_spec
-from mvd.runlog import EPISODE_COLUMNS, PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
+from mvd.runlog import (
+    EPISODE_COLUMNS,
+    LEARNER_LOCK,
+    PROGRESS_COLUMNS,
+    CsvLog,
+    Scalars,
+    run_dir,
+    try_lock,
+)
 from mvd.types import ObsSpec
 from protocol import encode, keys
 from protocol.codec import Limits
@@ -122,6 +131,19 @@ def run_learner(
     cfg: RunConfig, transport: Transport, stop: threading.Event, *, resume: bool = True
 ) -> Learner:
     path = run_dir(cfg.runs_dir, cfg.run_id)
+    lock = try_lock(path / LEARNER_LOCK)  # says "live" to status/evaluate (deploy/runs.py)
+    if lock is None:
+        log.warning("another live learner holds %s", path / LEARNER_LOCK)
+    try:
+        return _run_learner(cfg, transport, stop, path, resume=resume)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _run_learner(
+    cfg: RunConfig, transport: Transport, stop: threading.Event, path: Path, *, resume: bool
+) -> Learner:
     save_config(cfg, path / "config.json")
     if cfg.agent.threads:
         torch.set_num_threads(cfg.agent.threads)

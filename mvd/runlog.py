@@ -9,6 +9,7 @@
                        evaluator process (one write() per row under an exclusive flock)
       tb/              TensorBoard events of the learner
       checkpoints/     learner state
+      learner.lock     flock(2)-held by the run's live learner (its pid inside)
       figures/
 
 CSV files are only ever appended to, so a resumed run continues them; a file begun by older
@@ -24,7 +25,7 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 PROGRESS_COLUMNS = (
     "time",  # unix seconds
@@ -86,6 +87,42 @@ EVAL_COLUMNS = (
     "wall_s",  # seconds the evaluation took
     "evaluator",  # process id of the evaluator
 )
+
+
+LEARNER_LOCK = "learner.lock"
+
+
+def try_lock(path: str | Path) -> IO[str] | None:
+    """Take the flock(2) of `path` (created) and write this pid into it; the open file holds the
+    lock until it is closed or the process ends (so a killed holder leaves no stale lock).
+    None when another process holds it."""
+    f = Path(path).open("a+")  # noqa: SIM115 (kept open: it holds the lock)
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def lock_holder(path: str | Path) -> int | None:
+    """The pid holding the flock of `path` (0 if unreadable), or None when nobody holds it."""
+    p = Path(path)
+    if not p.is_file():
+        return None
+    with p.open("a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            text = f.read().strip()
+            return int(text) if text.isdigit() else 0
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return None
 
 
 def run_dir(runs_dir: str | Path, run_id: str) -> Path:

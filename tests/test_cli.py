@@ -61,3 +61,16 @@ def test_presets_prints_key_values() -> None:
     assert out.returncode == 0
     for text in ("panda-reach", "metaworld-soccer", "third_person_front", "250,000", "drq"):
         assert text in out.stdout
+
+
+def test_help_texts_name_defaults_and_the_right_files() -> None:
+    """Issue 16's list: defaults in --help, --fail points at mvd/failures.py, --run names the
+    real runs folder, status has --runs-dir, no 'AMX on this CPU'."""
+    up = run("up", "--help").stdout
+    flat = " ".join(up.replace("│", " ").split())
+    assert "(default: the preset's; panda-reach: 2)" in flat  # --actors
+    assert "mvd/failures.py" in flat and "actors/failures.py" not in flat
+    assert "AMX on this CPU" not in flat
+    assert "<runs-dir>/<run>/" in flat and "runs/<run_id>/" not in flat
+    assert "--runs-dir" in run("status", "--help").stdout
+    assert "same frames give the same action" in " ".join(run("serve", "--help").stdout.split())
