@@ -19,11 +19,13 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from actors.actor import Actor
 from actors.evaluator import Evaluator, eval_row
 from learner.core import Learner
+from learner.worker import TrainingEpisodes, WindowRate
 from mvd.config import RunConfig, eval_camera_sets, save_config, train_cameras
-from mvd.runlog import EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
+from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
 from protocol import encode, keys
 from protocol.codec import Limits
 from protocol.messages import EvalResult
+from protocol.messages import Progress as ProgressMsg
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import InProcessBus, InProcessTransport
 
@@ -60,6 +62,9 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
     save_config(cfg, path / "config.json")
     progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
     eval_log = CsvLog(path / "eval.csv", EVAL_COLUMNS)
+    episode_log = CsvLog(path / "episodes.csv", EPISODE_COLUMNS)
+    episodes = TrainingEpisodes()
+    rate = WindowRate()
     scalars = Scalars(path / "tb")
     bus = Wire(cfg)
     run = cfg.run_id
@@ -68,6 +73,11 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
     learner = Learner(cfg, actors[0].spec)
     evaluators = [Evaluator(cfg, cams) for cams in eval_camera_sets(cfg)]
     results: list[EvalResult] = []
+
+    def row(p: ProgressMsg) -> dict[str, float | int]:
+        return {**learner.progress_row(p),
+                "ingest_steps_per_s_window": rate.add(time.monotonic(), p.env_steps),
+                **episodes.columns()}  # fmt: skip
 
     def broadcast_weights() -> None:
         w = bus.send(keys.weights_key(run), learner.weights_message())
@@ -110,20 +120,24 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
                     break
                 chunk = actor.step()
                 if chunk is not None:
-                    learner.ingest(bus.send(keys.transitions_key(run, actor.name), chunk))
+                    received = bus.send(keys.transitions_key(run, actor.name), chunk)
+                    if learner.ingest(received):
+                        ended = episodes.add(received, learner.counters.env_steps)
+                        if ended is not None:
+                            episode_log.append(ended)
             while learner.may_update():
                 stats = learner.maybe_update()
                 if learner.weights_due():
                     broadcast_weights()
                 if stats:
                     p = learner.progress_message({})
-                    progress_log.append(learner.progress_row(p))
+                    progress_log.append(row(p))
                     scalars.add(stats, learner.counters.updates, prefix="train/")
             bar.update(task, completed=learner.counters.env_steps)
         while learner.may_update():  # finish the updates the budget allows
             learner.maybe_update()
     broadcast_weights()
-    progress_log.append(learner.progress_row(learner.progress_message({}, done=True)))
+    progress_log.append(row(learner.progress_message({}, done=True)))
     run_evaluations(done=True)
     learner.save_checkpoint(path / "checkpoints")  # with the replay when learner.save_replay
     scalars.close()

@@ -274,3 +274,24 @@ def test_a_csv_begun_by_older_code_keeps_its_header(tmp_path: Path) -> None:
     path.write_text("time,env_steps\n1,10\n")
     CsvLog(path, PROGRESS_COLUMNS).append({"time": 2, "env_steps": 20, "episodes": 3})
     assert path.read_text() == "time,env_steps\n1,10\n2,20\n"
+
+
+def test_a_serial_run_has_no_nan_columns_and_its_name_is_not_reused(tmp_path: Path) -> None:
+    from deploy.serial import run_serial
+
+    cfg = preset("smoke", run_id="s1", runs_dir=str(tmp_path), total_steps=200)
+    run_serial(cfg, show_progress=False)
+    table = CsvLog(tmp_path / "s1" / "progress.csv", PROGRESS_COLUMNS).read()
+
+    def number(v: str) -> bool:
+        try:
+            return not math.isnan(float(v))
+        except ValueError:
+            return False
+
+    assert [k for k in PROGRESS_COLUMNS if not any(number(row[k]) for row in table)] == []
+    assert CsvLog(tmp_path / "s1" / "episodes.csv", ()).read()
+    n = len(table)
+    line = one_line_exit_2(cli("serial", "--run", "s1", "--runs-dir", str(tmp_path)))
+    assert "serial runs do not resume" in line  # issue 16: it appended a second experiment
+    assert len(CsvLog(tmp_path / "s1" / "progress.csv", PROGRESS_COLUMNS).read()) == n
