@@ -133,14 +133,16 @@ def is_live(folder: Path) -> bool:
 
 def _busy(folder: Path, run: str, pid: object) -> RunBusyError:
     return RunBusyError(
-        f"run {run} is live (pid {pid} holds {folder / LOCK}): pick another --run, or join it "
-        f"(mvd-cluster status --run {run} --runs-dir {folder.parent})"
+        f"run {run} is live (pid {pid} holds its lock in {folder}): pick another --run, or join "
+        f"it (mvd-cluster status --run {run} --runs-dir {folder.parent})"
     )
 
 
 def check_not_live(folder: Path, run: str) -> None:
-    """RunBusyError when a live process holds the run's lock (creates nothing)."""
+    """RunBusyError when a live supervisor or learner holds the run (creates nothing)."""
     pid = holder(folder)
+    if pid is None:
+        pid = lock_holder(folder / LEARNER_LOCK)
     if pid is not None:
         raise _busy(folder, run, pid or "?")
 

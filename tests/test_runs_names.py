@@ -65,7 +65,7 @@ def test_a_live_run_cannot_be_started_twice(tmp_path: Path) -> None:
             pass
         # the console script: one line, exit 2, before anything starts
         line = one_line_exit_2(cli("up", "--run", "a", "--runs-dir", str(tmp_path)))
-        assert "run a is live" in line and "supervisor.lock" in line
+        assert "run a is live" in line and "holds its lock" in line
         line = one_line_exit_2(cli("serial", "--run", "a", "--runs-dir", str(tmp_path)))
         assert "run a is live" in line
     assert r.holder(folder) is None  # released with its holder
@@ -295,3 +295,18 @@ def test_a_serial_run_has_no_nan_columns_and_its_name_is_not_reused(tmp_path: Pa
     line = one_line_exit_2(cli("serial", "--run", "s1", "--runs-dir", str(tmp_path)))
     assert "serial runs do not resume" in line  # issue 16: it appended a second experiment
     assert len(CsvLog(tmp_path / "s1" / "progress.csv", PROGRESS_COLUMNS).read()) == n
+
+
+def test_a_learner_started_alone_makes_its_run_live(tmp_path: Path) -> None:
+    from mvd.runlog import LEARNER_LOCK, try_lock
+
+    folder = smoke_run(tmp_path)
+    lock = try_lock(folder / LEARNER_LOCK)  # as learner/worker.py holds it
+    assert lock is not None
+    try:
+        assert r.is_live(folder) and r.holder(folder) is None
+        with pytest.raises(r.RunBusyError, match="run a is live"):
+            r.check_not_live(folder, "a")
+    finally:
+        lock.close()
+    assert not r.is_live(folder)
