@@ -57,10 +57,12 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
     t.add_column("field")
     t.add_column("value", justify="right")
     for name in ("env_steps", "updates", "policy_version", "replay_size", "utd",
-                 "ingest_steps_per_s", "updates_per_s", "policy_lag_avg", "learner_wait_s",
-                 "done"):  # fmt: skip
+                 "updates_per_s", "policy_lag_avg", "learner_wait_s", "done"):  # fmt: skip
         v = getattr(progress, name)
         t.add_row(name, f"{v:.3g}" if isinstance(v, float) else str(v))
+    window = _windowed_rate(Path(cfg.runs_dir) / run / "progress.csv")
+    if window is not None:  # the message's own rate is over its last 0.5 s: often 0
+        t.add_row("env steps/s (30 s)", f"{window:.3g}")
     t.add_row("dropped", ", ".join(f"{k}={v}" for k, v in progress.drops.items()) or "0")
     console.print(t)
     if evals:
@@ -73,6 +75,24 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
         console.print(e)
     console.print("processes alive: " + ", ".join(sorted(f"{r}/{p}" for r, p in alive)))
     return True
+
+
+def _windowed_rate(path: Path) -> float | None:
+    """progress.csv's latest windowed ingest rate, where the run folder is on this host."""
+    if not path.is_file():
+        return None
+    with path.open("rb") as f:  # the last rows only: a long run's file is large
+        f.seek(max(0, f.seek(0, 2) - 8192))
+        tail = f.read().decode(errors="replace").splitlines()
+        f.seek(0)
+        header = f.readline().decode().strip().split(",")
+    if "ingest_steps_per_s_window" not in header or len(tail) < 2:
+        return None
+    value = tail[-1].split(",")[header.index("ingest_steps_per_s_window")]
+    try:
+        return float(value)
+    except ValueError:
+        return None
 
 
 def show_finished(cfg: RunConfig, folder: Path, *, console: Console | None = None) -> None:
