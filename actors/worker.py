@@ -12,6 +12,7 @@ import os
 import signal
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import torch
@@ -25,12 +26,14 @@ from protocol.codec import DecodeError, Limits
 from protocol.messages import Heartbeat, Progress, TransitionChunk, Weights
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Subscription, Transport
-from protocol.trust import learner_message_ok
+from protocol.trust import LEARNER_SENDER, learner_message_ok
 
 log = logging.getLogger("mvd.actors")
 HEARTBEAT_EVERY_S = 1.0
 MAX_ENV_FAILURES = 3
 """Consecutive failed steps after which an actor gives up and exits (to be restarted)."""
+MAX_HELD_CHUNKS = 1000
+"""Chunks an actor keeps while the learner is gone (it stops stepping, so few are needed)."""
 
 
 class _Inbox:
@@ -107,6 +110,69 @@ class _Heartbeats:
         self.token.close()
 
 
+class LearnerWatch:
+    """Whether the learner is reachable, from its liveliness token: `gone()` once a token seen
+    has vanished (a crash, a stop, a frozen learner after the lease) until one is back. Never
+    seen (a transport without a learner, as in tests): not gone, as before."""
+
+    def __init__(self, transport: Transport, run: str) -> None:
+        self.seen = False
+        self.alive = False
+        self.losses = 0
+        self.back_at = 0.0
+        key = keys.alive_key(run, "learner", LEARNER_SENDER)
+        self.handle = transport.watch_liveliness(key, self._on_change)
+
+    def _on_change(self, _key: str, alive: bool) -> None:
+        if alive and not self.alive:
+            self.back_at = time.monotonic()
+        elif not alive and self.alive:
+            self.losses += 1
+        self.seen = self.seen or alive
+        self.alive = alive
+
+    def gone(self) -> bool:
+        return self.seen and not self.alive
+
+    def close(self) -> None:
+        self.handle.close()
+
+
+class HeldChunks:
+    """Encoded chunks not sent while the learner is gone: kept in order (at most `limit`, the
+    oldest dropped beyond and counted in `dropped`) and sent when a learner is back."""
+
+    def __init__(self, limit: int = MAX_HELD_CHUNKS) -> None:
+        self.queue: deque[bytes] = deque()
+        self.limit = limit
+        self.held = 0
+        """Chunks held in all."""
+        self.sent = 0
+        self.dropped = 0
+
+    def hold(self, payload: bytes) -> None:
+        if len(self.queue) >= self.limit:
+            self.queue.popleft()
+            self.dropped += 1
+        self.queue.append(payload)
+        self.held += 1
+
+    def send(self, transport: Transport, key: str) -> int:
+        """Publish every held chunk (oldest first) once the learner subscribes; the number sent."""
+        if not self.queue or not transport.wait_for_subscribers(key, 5.0):
+            return 0
+        n = 0
+        while self.queue:
+            transport.publish(key, self.queue.popleft())
+            n += 1
+        self.sent += n
+        return n
+
+    def counters(self) -> dict[str, int]:
+        return {"chunks_held": self.held, "chunks_held_sent": self.sent,
+                "chunks_held_dropped": self.dropped}  # fmt: skip
+
+
 class StepTimeoutError(Exception):
     """An env step took longer than `actor.step_timeout_s`."""
 
@@ -154,6 +220,8 @@ def run_actor(
     inbox = _Inbox(cfg, transport)
     beats = _Heartbeats(cfg, transport, "actor", actor.name)
     key = keys.transitions_key(cfg.run_id, actor.name)
+    watch = LearnerWatch(transport, cfg.run_id)
+    held = HeldChunks()
     w = inbox.fetch_latest_weights(timeout=10.0)
     if w is not None:
         actor.on_weights(w)
@@ -163,6 +231,15 @@ def run_actor(
             p = actor.progress
             if p is not None and p.done:
                 break
+            if watch.gone():  # no step while nobody ingests it: it would be lost
+                beats.beat("learner_unreachable", {"env_steps": actor.env_steps,
+                                                   **held.counters(), **inbox.drops()})  # fmt: skip
+                inbox.poll(actor, wait_s=0.05)
+                continue
+            if held.queue:
+                n = held.send(transport, key)
+                if n:
+                    log.info("%s: learner back: sent %d held chunk(s)", actor.name, n)
             if p is None or actor.paused() or actor.waiting_for_weights():
                 beats.beat("paused" if p else "waiting",
                            {"env_steps": actor.env_steps, **inbox.drops()})  # fmt: skip
@@ -170,10 +247,18 @@ def run_actor(
                 continue
             chunk = _step_bounded(actor, cfg.actor.step_timeout_s)
             if chunk is not None:
-                transport.publish(key, encode(chunk, codec=cfg.network.codec))
+                payload = encode(chunk, codec=cfg.network.codec)
+                # the learner went while this chunk was stepped, or its subscription is
+                # gone already (it closes before the token's loss reaches us): keep it
+                if watch.gone() or (watch.seen and not transport.wait_for_subscribers(key, 0)):
+                    held.hold(payload)
+                    log.warning("%s: learner unreachable: holding chunks", actor.name)
+                else:
+                    transport.publish(key, payload)
             beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes,
-                                   **inbox.drops()})  # fmt: skip
+                                   **held.counters(), **inbox.drops()})  # fmt: skip
     finally:
+        watch.close()
         beats.close()
         actor.close()
     return actor

@@ -1,0 +1,100 @@
+"""No env step lost across a learner restart (issue 17): an actor notices the learner's
+liveliness token go, stops stepping, holds what it has not sent and sends it to the next
+learner. Real Zenoh on 127.0.0.1: the test plays the learner (a router session with the
+learner's token, a chunk subscription and progress), closes it and opens another on the port."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from protocol_helpers import free_port, wait_until
+
+from actors.actor import Actor
+from actors.worker import run_actor
+from learner.core import Learner
+from mvd.config import NetworkConfig, RunConfig, preset
+from protocol import ZenohSettings, ZenohTransport, decode, encode, keys
+from protocol.messages import Progress, TransitionChunk
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def smoke(tmp_path: Path, port: int) -> RunConfig:
+    net = NetworkConfig(listen=(f"tcp/127.0.0.1:{port}",))
+    return preset("smoke", runs_dir=str(tmp_path), total_steps=10**6, network=net)
+
+
+class FakeLearner:
+    """A learner's session as the actors see it: token, chunk subscription, progress."""
+
+    def __init__(self, cfg: RunConfig, progress: Progress) -> None:
+        ep = cfg.network.listen[0]
+        self.t = ZenohTransport(ZenohSettings(mode="router", listen=(ep,)))
+        self.chunks = self.t.subscribe(keys.transitions_all_key(cfg.run_id), maxsize=100_000)
+        self.token = self.t.declare_token(keys.alive_key(cfg.run_id, "learner", "learner"))
+        self.stop = threading.Event()
+        key = keys.progress_key(cfg.run_id)
+        self.beat = threading.Thread(target=self._progress, args=(key, progress), daemon=True)
+        self.beat.start()
+
+    def _progress(self, key: str, p: Progress) -> None:
+        while not self.stop.wait(0.1):
+            self.t.publish(key, encode(p))
+
+    def seqs(self) -> list[int]:
+        out = []
+        for s in self.chunks.drain():
+            msg = decode(s.payload)
+            assert isinstance(msg, TransitionChunk)
+            out.append(msg.seq)
+        return out
+
+    def close(self) -> None:
+        self.stop.set()
+        self.beat.join(5)
+        self.t.close()
+
+
+def test_an_actor_holds_its_chunks_while_the_learner_is_gone(tmp_path: Path) -> None:
+    port = free_port()
+    cfg = smoke(tmp_path, port)
+    p = Learner(cfg, Actor(cfg, 0).spec).progress_message({})
+    p = dataclasses.replace(p, allowed_env_steps=10**6, actors_should_pause=False)
+    first = FakeLearner(cfg, p)
+    client = ZenohTransport(ZenohSettings(mode="client", connect=cfg.network.listen))
+    stop = threading.Event()
+    out: list[Actor] = []
+    t = threading.Thread(target=lambda: out.append(run_actor(cfg, 0, client, stop)))
+    t.start()
+    second = None
+    try:
+        assert wait_until(lambda: len(first.chunks) >= 5, 30)
+        first.close()  # the learner goes (its token with it)
+        time.sleep(2.0)
+        got_first = first.seqs()
+        second = FakeLearner(cfg, p)
+        assert wait_until(lambda: len(second.chunks) >= 5, 30)
+        stop.set()
+        t.join(30)
+        time.sleep(0.5)
+        got_second = second.seqs()
+    finally:
+        stop.set()
+        t.join(30)
+        if second is not None:
+            second.close()
+        client.close()
+    assert not t.is_alive()
+    actor = out[0]
+    seqs = got_first + got_second
+    # in order, none twice; the actor did not step while no learner was there (2 s: some 100
+    # chunks of the smoke task), so at most the chunk in flight when the learner closed is
+    # missing (what its socket held dies with it; counted as a gap by the next learner)
+    assert seqs == sorted(set(seqs)) and seqs[-1] == actor.seq
+    missing = set(range(seqs[0], seqs[-1] + 1)) - set(seqs)
+    assert len(missing) <= 1, sorted(missing)
+    assert got_second[0] <= got_first[-1] + 2
