@@ -177,7 +177,8 @@ def up(
         typer.Option(
             "--new",
             help="Start the run over: an existing run folder of this name is moved to "
-            "<runs-dir>/replaced/<run>-<time>/ first.",
+            "<runs-dir>/replaced/<run>-<time>/ first; its saved config is used unless --preset "
+            "is given.",
         ),
     ] = False,
 ) -> None:
@@ -207,10 +208,20 @@ def up(
     try:
         r.check_not_live(folder, run)  # nothing is created before the config is valid
         if new and r.exists(folder):
-            cfg = o.build_config(preset_name or "panda-reach", config_file, sets, **named)
+            saved = folder / "config.json"
+            if preset_name is None and saved.is_file():  # the same experiment, from step 0
+                from mvd.config import load_config_file
+
+                base = "its saved config"
+                cfg = o.build_config("smoke", config_file, sets, saved=load_config_file(saved),
+                                     **named)  # fmt: skip
+            else:
+                base = f"preset {preset_name or 'panda-reach'}"
+                cfg = o.build_config(preset_name or "panda-reach", config_file, sets, **named)
             _check_up(cfg)
             aside = r.replace_aside(folder)
-            err.print(f"--new: moved the old run {run} to {aside}", markup=False)
+            err.print(f"--new: moved the old run {run} to {aside}; starting it over from {base}",
+                      markup=False)  # fmt: skip
         else:
             cfg = _up_config(folder, preset_name, config_file, sets, named)
         from deploy.supervisor import Supervisor

@@ -1,6 +1,6 @@
 """Issue 16 end to end: two `up` smoke runs at once on one machine without --listen, joined by
 name with no preset, a live name refused, a finished run refused without a larger budget, then
-resumed with one (three real `up` runs, ~1.5 min on 2 cores)."""
+resumed with one, then started over with --new (four real `up` runs, ~1.5 min on 2 cores)."""
 
 from __future__ import annotations
 
@@ -106,3 +106,15 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
     assert "resuming run b from checkpoint" in out_c and "replay" in out_c
     assert int(rows(runs / "b" / "progress.csv")[-1]["env_steps"]) >= 500
     assert not pids(str(runs / "b" / "config.json"))
+
+    # --new: the old folder aside, the same experiment (its saved config) from step 0
+    d = up(runs, "b", "--new", "--steps", "200")
+    try:
+        out_d = output(d, 240)
+    finally:
+        stop(d)
+    assert d.returncode == 0, out_d
+    assert "--new: moved the old run b to" in out_d and "from its saved config" in out_d
+    (aside,) = (runs / "replaced").iterdir()
+    assert int(rows(aside / "progress.csv")[-1]["env_steps"]) >= 500
+    assert int(rows(runs / "b" / "progress.csv")[0]["env_steps"]) < 200  # started over

@@ -132,6 +132,9 @@ def test_a_fail_schedule_that_fails_nothing_in_the_set_is_refused(tmp_path: Path
 
 def test_new_moves_the_old_folder_aside(tmp_path: Path) -> None:
     folder = smoke_run(tmp_path, done=310)
+    # a refused --new moves nothing
+    one_line_exit_2(cli("up", "--run", "a", "--runs-dir", str(tmp_path), "--new", "--actors", "0"))
+    assert (folder / "config.json").is_file() and not (tmp_path / r.REPLACED).exists()
     aside = r.replace_aside(folder)
     assert aside.parent == tmp_path / r.REPLACED and (aside / "config.json").is_file()
     assert not folder.exists()
