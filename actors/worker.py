@@ -94,9 +94,11 @@ class _Heartbeats:
         self.last = 0.0
         self.seq = 0
 
-    def beat(self, status: str, counters: dict[str, int]) -> None:
+    def beat(self, status: str, counters: dict[str, int], *, force: bool = False) -> None:
+        """Publish a heartbeat, at most one per `HEARTBEAT_EVERY_S` unless `force` (the last
+        one, on exit: its counters are the process's final ones)."""
         now = time.monotonic()
-        if now - self.last < HEARTBEAT_EVERY_S:
+        if now - self.last < HEARTBEAT_EVERY_S and not force:
             return
         self.last, self.seq = now, self.seq + 1
         run, role, pid_name = self.args
@@ -258,6 +260,11 @@ def run_actor(
             beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes,
                                    **held.counters(), **inbox.drops()})  # fmt: skip
     finally:
+        try:  # the final counts (the fault suite compares produced with ingested steps)
+            beats.beat("stopped", {"env_steps": actor.env_steps, "episodes": actor.episodes,
+                                   **held.counters(), **inbox.drops()}, force=True)  # fmt: skip
+        except Exception:
+            log.warning("%s: final heartbeat not sent", actor.name, exc_info=True)
         watch.close()
         beats.close()
         actor.close()

@@ -1,0 +1,368 @@
+"""Fault suite (issue 17): each fault on a smoke run, and what came of it. Minutes, not part of
+`make test` (the fast cases are tests: tests/test_faults.py, test_trust_*.py, test_access.py).
+
+Run: .venv/bin/python benchmarks/faults.py [--steps 800] [--only learner-sigkill,...] [--write]
+
+Every case runs `mvd-cluster up --preset smoke --actors 2 --evaluators none` on its own free
+port in a temporary runs folder, with checkpoints every 2 s, and (from this process, a Zenoh
+client of the run) counts the env steps the actors report in their heartbeats (per process,
+the last count each sent: a process's own steps; a final heartbeat on exit). Columns:
+- produced: env steps the actor processes took; ingested: the learner's final env-step
+  count (steps in its replay, carried across restarts by the checkpoint); lost = the
+  difference (steps of chunks that died with a learner, or were taken after the budget).
+- seq gaps: chunks the learner counted as missing; restarts: the supervisor's restart lines;
+  recovery: seconds from the fault until the learner's updates rose again.
+`--write` replaces the "## Fault suite (benchmarks/faults.py)" section of BENCHMARKS.md.
+Processes are found by their run folder in the command line (pgrep -f), never by name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.common import free_port, machine, write_section  # noqa: E402
+from protocol import ZenohSettings, ZenohTransport, decode, encode, keys  # noqa: E402
+from protocol.messages import Heartbeat, Progress  # noqa: E402
+
+SECTION = "## Fault suite (benchmarks/faults.py)"
+EXE = Path(sys.executable).with_name("mvd-cluster")
+RUN_TIMEOUT_S = 240.0
+
+
+@dataclass
+class Case:
+    name: str
+    fault: str
+    """What is done to the run (for the table)."""
+    inject: Callable[[Cluster], float | None] | None = None
+    """Does the fault; returns its time (monotonic) for the recovery column, or None."""
+    access: bool = False
+
+
+@dataclass
+class Result:
+    case: str
+    fault: str
+    outcome: str
+    produced: int = 0
+    ingested: int = 0
+    seq_gaps: int = 0
+    restarts: int = 0
+    recovery_s: float | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+class Cluster:
+    """One `mvd-cluster up` of the smoke preset and a client session watching it."""
+
+    def __init__(self, runs: Path, run: str, steps: int, access: bool) -> None:
+        self.runs, self.run = runs, run
+        self.folder = runs / run
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        env = dict(os.environ)
+        self.access = None
+        if access:
+            from protocol.access import run_principals, write_credentials
+
+            self.access = write_credentials(runs / f"{run}-access", run, run_principals(2))
+            env["MVD_ACCESS_DIR"] = str(self.access)
+        self.proc = subprocess.Popen(
+            [str(EXE), "up", "--preset", "smoke", "--run", run, "--runs-dir", str(runs),
+             "--listen", self.endpoint, "--no-live", "--actors", "2", "--evaluators", "none",
+             "--steps", str(steps), "--set", "learner.checkpoint_every_s=2"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        )  # fmt: skip
+        self.output: list[str] = []
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+        self.steps: dict[int, int] = {}  # actor pid -> its last reported env steps
+        self.progress: Progress | None = None
+        self.watcher: ZenohTransport | None = None
+        self._stop = threading.Event()
+        self.poller = threading.Thread(target=self._watch, daemon=True)
+        self.poller.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.output.append(line)
+
+    def _watch(self) -> None:
+        overrides: tuple[tuple[str, str], ...] = ()
+        if self.access is not None:
+            from protocol.access import Principal, client_overrides
+
+            overrides = client_overrides(self.access, Principal("supervisor"))
+        settings = ZenohSettings(mode="client", connect=(self.endpoint,), overrides=overrides)
+        deadline = time.monotonic() + 60
+        while self.watcher is None and not self._stop.is_set():
+            try:
+                self.watcher = ZenohTransport(settings)
+            except RuntimeError:
+                if time.monotonic() > deadline:
+                    return
+                time.sleep(0.5)
+        if self.watcher is None:
+            return
+        hb = self.watcher.subscribe(keys.heartbeat_all_key(self.run), maxsize=10_000)
+        prog = self.watcher.subscribe(keys.progress_key(self.run), maxsize=100)
+        while not self._stop.wait(0.1):
+            for s in hb.drain():
+                m = decode(s.payload)
+                if isinstance(m, Heartbeat) and m.role == "actor":
+                    self.steps[m.pid] = max(self.steps.get(m.pid, 0), m.counters["env_steps"])
+            for s in prog.drain():
+                m = decode(s.payload)
+                if isinstance(m, Progress):
+                    self.progress = m
+
+    def updates(self) -> int:
+        path = self.folder / "progress.csv"
+        if not path.exists():
+            return 0
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
+        return int(rows[-1]["updates"]) if rows else 0
+
+    def pids(self, what: str) -> list[int]:
+        pattern = {
+            "learner": f"m learner --config {self.folder}/config.json",
+            "actor0": f"actors actor --config {self.folder}/config.json --index 0",
+        }[what]
+        out = subprocess.run(["pgrep", "-f", "--", pattern], capture_output=True, text=True)
+        return [int(p) for p in out.stdout.split()]
+
+    def wait(self, cond: Callable[[], object], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if cond():
+                return True
+            if self.proc.poll() is not None:
+                return bool(cond())
+            time.sleep(0.2)
+        return False
+
+    def finish(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def close(self) -> None:
+        if self.proc.poll() is None:  # ours: Ctrl-C first (a final checkpoint), then kill
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._stop.set()
+        self.poller.join(10)
+        self.reader.join(10)
+        if self.watcher is not None:
+            self.watcher.close()
+
+
+# -- the faults ----------------------------------------------------------------------------------
+
+
+def _kill(c: Cluster, what: str, sig: int) -> float | None:
+    if not c.wait(lambda: c.updates() > 30 and c.pids(what), 120):
+        return None
+    if what == "learner" and not c.wait(lambda: any(c.folder.glob("checkpoints/*.pt")), 60):
+        return None
+    (pid,) = c.pids(what)[:1]
+    os.kill(pid, sig)
+    return time.monotonic()
+
+
+def sigkill_actor(c: Cluster) -> float | None:
+    return _kill(c, "actor0", signal.SIGKILL)
+
+
+def sigkill_learner(c: Cluster) -> float | None:
+    return _kill(c, "learner", signal.SIGKILL)
+
+
+def sigstop_learner(c: Cluster) -> float | None:
+    t = _kill(c, "learner", signal.SIGSTOP)
+    if t is not None:
+        time.sleep(12.0)  # past Zenoh's 10 s lease: every client sees the router go
+        for pid in c.pids("learner"):
+            os.kill(pid, signal.SIGCONT)
+    return t
+
+
+def _rogue(c: Cluster, overrides: tuple[tuple[str, str], ...] = ()) -> ZenohTransport | None:
+    try:
+        return ZenohTransport(
+            ZenohSettings(mode="client", connect=(c.endpoint,), overrides=overrides)
+        )
+    except RuntimeError:
+        return None
+
+
+def fake_done_and_weights(c: Cluster) -> float | None:
+    """A client of the run (no access control) puts a `done` progress and foreign weights."""
+    if not c.wait(lambda: c.progress is not None and c.updates() > 30, 120):
+        return None
+    rogue = _rogue(c)
+    if rogue is None:
+        return None
+    p = c.progress
+    assert p is not None
+    t = time.monotonic()
+    for k in range(20):
+        rogue.publish(keys.progress_key(c.run), encode(replace(p, done=True, seq=p.seq + k)))
+        rogue.publish(
+            keys.progress_key(c.run), encode(replace(p, sender="evil", done=True, seq=k + 1))
+        )
+        time.sleep(0.05)
+    rogue.close()
+    return t
+
+
+def rogue_with_access(c: Cluster) -> float | None:
+    """Access control on: a client without credentials tries to join; an actor's credentials
+    try to publish a `done` progress."""
+    if not c.wait(lambda: c.progress is not None and c.updates() > 30, 120):
+        return None
+    from protocol.access import Principal, client_overrides
+
+    t = time.monotonic()
+    anon = _rogue(c)
+    c_notes.append("unauthenticated client " + ("JOINED" if anon else "refused"))
+    if anon is not None:
+        anon.close()
+    assert c.access is not None and c.progress is not None
+    actor = _rogue(c, client_overrides(c.access, Principal("actor", "actor1")))
+    if actor is not None:
+        done = replace(c.progress, done=True, env_steps=10**9)  # passes protocol.trust
+        for _ in range(20):
+            actor.publish(keys.progress_key(c.run), encode(done))
+            time.sleep(0.05)
+        actor.close()
+    return t
+
+
+c_notes: list[str] = []
+
+CASES = [
+    Case("none", "no fault (baseline)"),
+    Case("actor-sigkill", "SIGKILL actor0 mid-run", sigkill_actor),
+    Case("learner-sigkill", "SIGKILL the learner after a checkpoint", sigkill_learner),
+    Case("learner-sigstop", "SIGSTOP the learner 12 s, then SIGCONT", sigstop_learner),
+    Case("fake-done", "a client puts done=True progress (no access control)",
+         fake_done_and_weights),
+    Case("access-control", "access on: anonymous join; actor creds put done progress",
+         rogue_with_access, access=True),
+]  # fmt: skip
+
+
+def run_case(case: Case, steps: int, runs: Path) -> Result:
+    res = Result(case.name, case.fault, "?")
+    c_notes.clear()
+    c = Cluster(runs, case.name, steps, case.access)
+    try:
+        t_fault = case.inject(c) if case.inject else None
+        if case.inject and t_fault is None:
+            res.notes.append("fault not injected")
+        if t_fault is not None:
+            before = c.updates()
+            if c.wait(lambda: c.updates() > before + 5, 120):
+                res.recovery_s = time.monotonic() - t_fault
+        rc = c.finish(RUN_TIMEOUT_S)
+        time.sleep(1.5)  # the last heartbeats
+        res.outcome = (
+            "finished (exit 0)"
+            if rc == 0
+            else f"exit {rc}"
+            if rc is not None
+            else (f"did not finish in {RUN_TIMEOUT_S:.0f} s")
+        )
+    finally:
+        c.close()
+    out = "".join(c.output)
+    res.restarts = len(re.findall(r"restarting \S+ \(restart", out))
+    res.produced = sum(c.steps.values())
+    p = c.progress
+    if p is not None:
+        res.ingested = p.env_steps
+        res.seq_gaps = int(p.drops.get("seq_gaps", 0))
+        if not p.done:
+            res.notes.append("no done progress seen")
+    res.notes += c_notes
+    return res
+
+
+def table(results: list[Result]) -> list[str]:
+    lines = [
+        "| fault | outcome | produced | ingested | lost | seq gaps | restarts | recovery (s) "
+        "| notes |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        rec = f"{r.recovery_s:.1f}" if r.recovery_s is not None else "-"
+        lines.append(
+            f"| {r.fault} | {r.outcome} | {r.produced:,} | {r.ingested:,} | "
+            f"{r.produced - r.ingested:,} | {r.seq_gaps} | {r.restarts} | {rec} | "
+            f"{'; '.join(r.notes) or '-'} |"
+        )
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=800)
+    ap.add_argument("--only", default="", help="comma-separated case names")
+    ap.add_argument("--write", action="store_true", help="write the BENCHMARKS.md section")
+    args = ap.parse_args()
+    only = {s for s in args.only.split(",") if s}
+    runs = Path(tempfile.mkdtemp(prefix="mvd-faults-"))
+    results = []
+    t0 = time.monotonic()
+    try:
+        for case in CASES:
+            if only and case.name not in only:
+                continue
+            r = run_case(case, args.steps, runs)
+            results.append(r)
+            print("\n".join(table([r])[2:]), flush=True)
+    finally:
+        shutil.rmtree(runs, ignore_errors=True)
+    lines = [
+        SECTION,
+        "",
+        f"`.venv/bin/python benchmarks/faults.py --write` ({time.monotonic() - t0:.0f} s): "
+        f"each fault on `mvd-cluster up --preset smoke --actors 2 --evaluators none --steps "
+        f"{args.steps}` (checkpoints every 2 s). produced = env steps the actor processes "
+        "report (heartbeats, per process); ingested = the learner's final env-step count; "
+        "lost = the difference; recovery = fault to updates rising again.",
+        "",
+        *table(results),
+        "",
+        f"Machine: {machine()}.",
+    ]
+    if args.write:
+        write_section(ROOT / "BENCHMARKS.md", SECTION, "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
