@@ -26,7 +26,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from deploy.runs import write_endpoints
+from deploy.runs import one_line, write_endpoints
 from learner.process import open_transport
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
 from mvd.failures import parse_schedule
@@ -215,9 +215,19 @@ class Supervisor:
         started = False
         try:
             self.learner.start()
-            transport = open_transport(
-                self.cfg.network, "supervisor", wait_s=LEARNER_START_TIMEOUT_S
-            )
+            try:
+                transport = open_transport(
+                    self.cfg.network, "supervisor", wait_s=LEARNER_START_TIMEOUT_S
+                )
+            except RuntimeError as e:  # the learner never listened (a busy port, a crash)
+                why = _last_error(self.learner.log_path)
+                eps = ", ".join(self.cfg.network.connect or self.cfg.network.listen)
+                self.console.print(
+                    f"error: cannot reach the learner at {eps} ({one_line(e).split(': ')[-1]})"
+                    f"{f'; its log says: {why}' if why else ''}; see {self.learner.log_path}",
+                    style="red", markup=False, highlight=False, soft_wrap=True,
+                )  # fmt: skip
+                return 1
             self._watch(transport)
             started = True
             code = self._loop(live and self.console.is_terminal, log_every_s)
@@ -274,7 +284,14 @@ class Supervisor:
         while "learner" not in self.state.alive:
             self._drain()
             if not self.learner.alive:
-                self.console.print(f"[red]learner exited at start; see {self.learner.log_path}")
+                why = _last_error(self.learner.log_path)
+                self.console.print(
+                    f"learner exited at start{f' ({why})' if why else ''}; see "
+                    f"{self.learner.log_path}",
+                    style="red",
+                    markup=False,
+                    highlight=False,
+                )
                 return 1
             if time.monotonic() - t0 > LEARNER_START_TIMEOUT_S or self.stopping.is_set():
                 return 1
@@ -481,3 +498,15 @@ class Supervisor:
 
 def _label(key: EvalKey) -> str:
     return key[0] + (f" (failing {key[1]})" if key[1] else "")
+
+
+def _last_error(log: Path) -> str:
+    """The last line of a log that names an error (the cause under a traceback), on one line."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()[-200:]
+    except OSError:
+        return ""
+    for line in reversed(lines):
+        if "Error" in line or "error" in line or "Address already in use" in line:
+            return one_line(line.strip())[:300]
+    return ""

@@ -2,6 +2,8 @@
 
     runs/<run_id>/
       config.json      the resolved RunConfig (+ project version)
+      endpoints.json   where the run's learner listens (written by `up`; deploy/runs.py)
+      supervisor.lock  flock(2)-held by the run's live `up`/`serial` (deploy/runs.py)
       progress.csv     one row per learner log interval (PROGRESS_COLUMNS)
       episodes.csv     one row per training episode of any actor, as the learner ingested it
                        (EPISODE_COLUMNS)
