@@ -291,6 +291,7 @@ class Supervisor:
                     style="red",
                     markup=False,
                     highlight=False,
+                    soft_wrap=True,
                 )
                 return 1
             if time.monotonic() - t0 > LEARNER_START_TIMEOUT_S or self.stopping.is_set():
