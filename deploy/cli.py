@@ -270,6 +270,9 @@ def _check_up(cfg: RunConfig) -> None:
             "in [1, 256] for `up` (the learner would wait for data forever)"
         )
     _check_fail_schedule(cfg)
+    from mvd.config import eval_camera_sets
+
+    _check_fail_leaves_camera(cfg.evaluator.fail_schedule, *eval_camera_sets(cfg))
 
 
 @app.command()
@@ -528,6 +531,8 @@ def _evaluate_offline(
     loaded = _load_source(source, "--checkpoint", best=not last)
     sets = _camera_sets(cameras, loaded.cfg)
     schedule = _offline_fail(fail, loaded.cfg)
+    if schedule:
+        _check_fail_leaves_camera(schedule, *sets)
     from actors.offline import evaluate_offline, run_folder_of
 
     folder = run_folder_of(loaded) or (source if source.is_dir() else source.parent)
@@ -565,19 +570,24 @@ def _check_cameras(cameras: str | None, cfg: RunConfig) -> tuple[str, ...]:
         ) from None
 
 
-def _check_fail_leaves_camera(schedule: str, cams: tuple[str, ...]) -> None:
-    """A fixed schedule under which no camera of the evaluated set ever stops would report a
-    failure that never happens: it names only other cameras, or all of the set's (mvd/failures.py:
-    the last camera is never removed)."""
+def _fails_nothing(schedule: str, cams: tuple[str, ...]) -> bool:
+    """A fixed schedule under which no camera of `cams` ever stops (it names only other cameras,
+    or all of the set's: mvd/failures.py never removes the last camera)."""
     from mvd.failures import parse_schedule
 
     parsed = parse_schedule(schedule)
     if not parsed.text or parsed.text.startswith("random:"):
-        return
-    if all(len(a) == len(cams) for a in parsed.timeline(cams, steps=10_000, episode=0)):
+        return False
+    return all(len(a) == len(cams) for a in parsed.timeline(cams, steps=10_000, episode=0))
+
+
+def _check_fail_leaves_camera(schedule: str, *sets: tuple[str, ...]) -> None:
+    """Refuse a schedule that would report a failure that never happens in any of `sets`."""
+    if sets and all(_fails_nothing(schedule, cams) for cams in sets):
+        shown = " | ".join(",".join(c) for c in sets)
         raise ConfigError(
-            f"--fail={schedule!r} is invalid with cameras {','.join(cams)}: no camera of the set "
-            "ever stops under it (the last camera is never removed, cameras outside the set are "
+            f"--fail={schedule!r} is invalid with cameras {shown}: no camera of the set ever "
+            "stops under it (the last camera is never removed, cameras outside the set are "
             "ignored: mvd/failures.py); allowed a schedule that fails some but not all of them"
         )
 

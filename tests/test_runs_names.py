@@ -128,6 +128,12 @@ def test_a_fail_schedule_that_fails_nothing_in_the_set_is_refused(tmp_path: Path
     args = ("evaluate", "--run", "a", "--runs-dir", str(tmp_path), "--cameras", "cam_b")
     line = one_line_exit_2(cli(*args, "--fail", "cam_b@5"))
     assert "no camera of the set ever stops" in line and "mvd/failures.py" in line
+    up = ("up", "--preset", "smoke", "--run", "z", "--runs-dir", str(tmp_path))
+    line = one_line_exit_2(
+        cli(*up, "--method", "single", "--cameras", "cam_b", "--fail", "cam_b@5")
+    )
+    assert "no camera of the set ever stops" in line
+    assert not (tmp_path / "z").exists()
 
 
 def test_new_moves_the_old_folder_aside(tmp_path: Path) -> None:
