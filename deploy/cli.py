@@ -23,6 +23,11 @@ F = TypeVar("F", bound=Callable[..., Any])
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
+def _say(line: str) -> None:
+    """One plain line on stderr (no markup)."""
+    err.print(line, markup=False)
+
+
 class _OneLineErrors(typer.Typer):
     """A Typer app whose usage errors are one line on stderr (exit 2), never a box or traceback."""
 
@@ -218,12 +223,12 @@ def up(
             else:
                 base = f"preset {preset_name or 'panda-reach'}"
                 cfg = o.build_config(preset_name or "panda-reach", config_file, sets, **named)
-            _check_up(cfg)
+            o.check_up(cfg)
             aside = r.replace_aside(folder)
             err.print(f"--new: moved the old run {run} to {aside}; starting it over from {base}",
                       markup=False)  # fmt: skip
         else:
-            cfg = _up_config(folder, preset_name, config_file, sets, named)
+            cfg = r.up_config(folder, preset_name, config_file, sets, named, say=_say)
         from deploy.supervisor import Supervisor
 
         with r.hold(folder, run):
@@ -232,47 +237,6 @@ def up(
         err.print(f"error: {e}", markup=False)
         raise typer.Exit(2) from None
     raise typer.Exit(code)
-
-
-def _up_config(
-    folder: Path,
-    preset_name: str | None,
-    config_file: Path | None,
-    sets: list[str] | None,
-    named: dict[str, Any],
-) -> RunConfig:
-    """A new run's config, or an existing run's saved one with the options over it (refusing
-    contradictions and a finished run without a larger budget: exit 2)."""
-    from deploy import runs as r
-
-    run = named["run"]
-    if (folder / "config.json").is_file():
-        cfg = r.resume_config(folder, preset_name, config_file, sets, **named)
-        point = r.resume_point(folder)
-        if point is None:
-            err.print(f"run {run}: no checkpoint in {folder / 'checkpoints'}; starting it from "
-                      "step 0 with its saved config", markup=False)  # fmt: skip
-        elif point.env_steps >= cfg.total_steps:
-            raise ConfigError(r.finished_message(run, point, cfg.total_steps))
-        else:
-            err.print(point.line(run), markup=False)
-    else:
-        cfg = o.build_config(preset_name or "panda-reach", config_file, sets, **named)
-    _check_up(cfg)
-    return cfg
-
-
-def _check_up(cfg: RunConfig) -> None:
-    """What the config allows but a cluster cannot do."""
-    if cfg.actor.num_actors < 1:
-        raise ConfigError(
-            f"--actors (actor.num_actors)={cfg.actor.num_actors} is invalid: allowed an integer "
-            "in [1, 256] for `up` (the learner would wait for data forever)"
-        )
-    _check_fail_schedule(cfg)
-    from mvd.config import eval_camera_sets
-
-    _check_fail_leaves_camera(cfg.evaluator.fail_schedule, *eval_camera_sets(cfg))
 
 
 @app.command()
@@ -422,8 +386,8 @@ def evaluate(
     cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect,
                       eval_episodes=eval_episodes, fail=fail)  # fmt: skip
     cams = _check_cameras(cameras[0] if cameras else None, cfg)
-    _check_fail_schedule(cfg)
-    _check_fail_leaves_camera(cfg.evaluator.fail_schedule, cams)
+    o.check_fail_schedule(cfg)
+    o.check_fail_leaves_camera(cfg.evaluator.fail_schedule, cams)
     _check_live(cfg, connect)
     from actors.worker import run_evaluator
     from learner.process import setup_logging, stop_on_signals
@@ -532,7 +496,7 @@ def _evaluate_offline(
     sets = _camera_sets(cameras, loaded.cfg)
     schedule = _offline_fail(fail, loaded.cfg)
     if schedule:
-        _check_fail_leaves_camera(schedule, *sets)
+        o.check_fail_leaves_camera(schedule, *sets)
     from actors.offline import evaluate_offline, run_folder_of
 
     folder = run_folder_of(loaded) or (source if source.is_dir() else source.parent)
@@ -568,38 +532,6 @@ def _check_cameras(cameras: str | None, cfg: RunConfig) -> tuple[str, ...]:
             f"--cameras={cameras!r} is invalid: allowed a comma-separated subset of "
             + ",".join(known)
         ) from None
-
-
-def _fails_nothing(schedule: str, cams: tuple[str, ...]) -> bool:
-    """A fixed schedule under which no camera of `cams` ever stops (it names only other cameras,
-    or all of the set's: mvd/failures.py never removes the last camera)."""
-    from mvd.failures import parse_schedule
-
-    parsed = parse_schedule(schedule)
-    if not parsed.text or parsed.text.startswith("random:"):
-        return False
-    return all(len(a) == len(cams) for a in parsed.timeline(cams, steps=10_000, episode=0))
-
-
-def _check_fail_leaves_camera(schedule: str, *sets: tuple[str, ...]) -> None:
-    """Refuse a schedule that would report a failure that never happens in any of `sets`."""
-    if sets and all(_fails_nothing(schedule, cams) for cams in sets):
-        shown = " | ".join(",".join(c) for c in sets)
-        raise ConfigError(
-            f"--fail={schedule!r} is invalid with cameras {shown}: no camera of the set ever "
-            "stops under it (the last camera is never removed, cameras outside the set are "
-            "ignored: mvd/failures.py); allowed a schedule that fails some but not all of them"
-        )
-
-
-def _check_fail_schedule(cfg: RunConfig) -> None:
-    """The full check of evaluator.fail_schedule (the config checks its syntax only)."""
-    from mvd.failures import check_schedule_cameras, parse_schedule
-
-    try:
-        check_schedule_cameras(parse_schedule(cfg.evaluator.fail_schedule), train_cameras(cfg))
-    except ValueError as e:
-        raise ConfigError(f"--fail (evaluator.fail_schedule) is invalid: {e}") from None
 
 
 @app.command()
@@ -930,7 +862,9 @@ def status(
 
     if run is None:
         raise ConfigError("--run is missing: allowed the name of a run (a folder under --runs-dir)")
-    cfg = _join(runs_dir, run, preset_name, config_file, sets, connect)
+    from deploy.runs import join_config
+
+    cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect)
     folder = folder_of(runs_dir or "runs", run)
     if connect is None and (folder / "config.json").is_file() and not is_live(folder):
         show_finished(cfg, folder)  # no live supervisor holds the run: say what it left
@@ -944,19 +878,6 @@ def status(
         raise typer.Exit(1) from None
     if not ok:
         raise typer.Exit(1)
-
-
-def _join(
-    runs_dir: str | None,
-    run: str | None,
-    preset_name: str | None,
-    config_file: Path | None,
-    sets: list[str] | None,
-    connect: str | None,
-) -> RunConfig:
-    from deploy.runs import join_config
-
-    return join_config(runs_dir, run, preset_name, config_file, sets, connect=connect)
 
 
 @app.command()

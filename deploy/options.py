@@ -23,9 +23,11 @@ from mvd.config import (
     NetworkConfig,
     RunConfig,
     apply_overrides,
+    eval_camera_sets,
     field_doc,
     load_config_file,
     merge_dicts,
+    train_cameras,
 )
 
 _SECTIONS: dict[str, type] = {
@@ -197,3 +199,49 @@ def name_options(message: str) -> str:
         if message.startswith(dotted + "="):
             return f"--{option.replace('_', '-')} ({dotted})" + message[len(dotted) :]
     return message
+
+
+# -- combinations the config allows but a command cannot do ---------------------------------------
+
+
+def check_up(cfg: RunConfig) -> None:
+    """What the config allows but a cluster (`up`) cannot do: ConfigError naming the field."""
+    if cfg.actor.num_actors < 1:
+        raise ConfigError(
+            f"--actors (actor.num_actors)={cfg.actor.num_actors} is invalid: allowed an integer "
+            "in [1, 256] for `up` (the learner would wait for data forever)"
+        )
+    check_fail_schedule(cfg)
+    check_fail_leaves_camera(cfg.evaluator.fail_schedule, *eval_camera_sets(cfg))
+
+
+def check_fail_schedule(cfg: RunConfig) -> None:
+    """The full check of evaluator.fail_schedule (the config checks its syntax only)."""
+    from mvd.failures import check_schedule_cameras, parse_schedule
+
+    try:
+        check_schedule_cameras(parse_schedule(cfg.evaluator.fail_schedule), train_cameras(cfg))
+    except ValueError as e:
+        raise ConfigError(f"--fail (evaluator.fail_schedule) is invalid: {e}") from None
+
+
+def fails_nothing(schedule: str, cams: tuple[str, ...]) -> bool:
+    """A fixed schedule under which no camera of `cams` ever stops (it names only other cameras,
+    or all of the set's: mvd/failures.py never removes the last camera)."""
+    from mvd.failures import parse_schedule
+
+    parsed = parse_schedule(schedule)
+    if not parsed.text or parsed.text.startswith("random:"):
+        return False
+    return all(len(a) == len(cams) for a in parsed.timeline(cams, steps=10_000, episode=0))
+
+
+def check_fail_leaves_camera(schedule: str, *sets: tuple[str, ...]) -> None:
+    """Refuse a schedule that would report a failure that never happens in any of `sets`."""
+    if sets and all(fails_nothing(schedule, cams) for cams in sets):
+        shown = " | ".join(",".join(c) for c in sets)
+        raise ConfigError(
+            f"--fail={schedule!r} is invalid with cameras {shown}: no camera of the set ever "
+            "stops under it (the last camera is never removed, cameras outside the set are "
+            "ignored: mvd/failures.py); allowed a schedule that fails some but not all of them"
+        )

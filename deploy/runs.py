@@ -25,7 +25,7 @@ import json
 import os
 import re
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -267,6 +267,36 @@ def resume_point(folder: Path) -> ResumePoint | None:
                     replay = int(float(row["replay_size"]))
                     break
     return ResumePoint(path, int(c["updates"]), int(c["env_steps"]), replay)
+
+
+def up_config(
+    folder: Path,
+    preset: str | None,
+    config_file: Path | None,
+    sets: list[str] | None,
+    named: dict[str, Any],
+    *,
+    say: Callable[[str], object] = print,
+) -> RunConfig:
+    """`up`'s config: a new run's (preset, default panda-reach), or an existing run's saved one
+    with the options over it, saying where it resumes from (`say`). ConfigError for options
+    that contradict the run, a finished run without a larger budget, and what a cluster
+    cannot do (`options.check_up`)."""
+    run = named["run"]
+    if (folder / "config.json").is_file():
+        cfg = resume_config(folder, preset, config_file, sets, **named)
+        point = resume_point(folder)
+        if point is None:
+            say(f"run {run}: no checkpoint in {folder / 'checkpoints'}; starting it from step 0 "
+                "with its saved config")  # fmt: skip
+        elif point.env_steps >= cfg.total_steps:
+            raise ConfigError(finished_message(run, point, cfg.total_steps))
+        else:
+            say(point.line(run))
+    else:
+        cfg = o.build_config(preset or "panda-reach", config_file, sets, **named)
+    o.check_up(cfg)
+    return cfg
 
 
 def finished_message(run: str, point: ResumePoint, total_steps: int) -> str:
