@@ -95,11 +95,8 @@ SetOpt = Annotated[
 # Where a field's docstring says something wrong or incomplete for the command line (the
 # docstrings live in mvd/config.py: the fix belongs there too, see issue 16's report).
 _HELP_FIXES = {
-    "actors/failures.py": "mvd/failures.py",
-    " (AMX on this CPU)": " (bfloat16 is fast only where the CPU has AMX or the GPU bf16 units)",
-    "the run folder is runs/<run_id>/": "the run folder is <runs-dir>/<run>/ (--runs-dir, "
+    "the run folder is <runs-dir>/<run>/": "the run folder is <runs-dir>/<run>/ (--runs-dir, "
     f"default {Path('runs').absolute()})",
-    "mvd/<run_id>/": "mvd/<run>/",
 }
 _DEFAULT_NOTES = {
     "run": "<preset>-<date>-<time>",

@@ -205,7 +205,8 @@ class AgentConfig:
     device: Device = "cpu"
     """Torch device of the learner: 'cpu' or 'cuda'."""
     precision: Precision = "bfloat16"
-    """Autocast dtype of the conv/linear passes: 'float32' or 'bfloat16' (AMX on this CPU)."""
+    """Autocast dtype of the conv/linear passes: 'float32' or 'bfloat16' (bfloat16 is fast only
+    where the CPU has AMX or the GPU bf16 units)."""
     channels_last: bool = True
     """Keep images and convs in channels_last memory format."""
     threads: int = 0
@@ -327,7 +328,7 @@ class EvaluatorConfig:
     """Camera failures during each episode: '' (none), 'first_person@25' (first_person delivers
     no frames from decision 25 on), 'first_person@25-40,cam_b@10' (back at 40; several events),
     'random:p=0.02,seed=3' (each step each camera fails with probability p and recovers with
-    probability r, default p). The last camera is never removed. Grammar: actors/failures.py."""
+    probability r, default p). The last camera is never removed. Grammar: mvd/failures.py."""
     video_every: int = 4
     """Record the first episode of every k-th evaluation (the 1st, the (k+1)th, ...) and of the
     final one as runs/<run>/videos/<evaluator>-step<N>.mp4 (0 = no videos)."""
@@ -378,7 +379,7 @@ class NetworkConfig:
 @dataclass(frozen=True)
 class RunConfig:
     run_id: str = "run"
-    """Run name: the run folder is runs/<run_id>/ and the key prefix mvd/<run_id>/."""
+    """Run name: the run folder is <runs-dir>/<run>/ and the key prefix mvd/<run>/."""
     seed: int = 0
     """Run seed; actor k uses seed + 1000 * (k + 1), evaluators seed + 10**6."""
     total_steps: int = 250_000
