@@ -10,7 +10,7 @@ that allows each user exactly what `wiring()` gives its role, everything else de
     actor0 = ZenohSettings(mode="client", connect=...,
                            overrides=client_overrides(folder, Principal("actor", "actor0")))
 
-One user per process role, and one per actor (`actor.actor0`, ...): an actor may put only its
+One user per process role, and one per actor (`actor-actor0`, ...): an actor may put only its
 own transitions, heartbeats and liveliness token; evaluators share the user `evaluator` (they
 may put any `eval/<camera_set>`); `status` puts nothing. What a rule allows, per `Wire` kind:
 
@@ -37,7 +37,7 @@ import secrets
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from protocol.keys import check_name, check_role, wiring
 
@@ -70,8 +70,9 @@ class Principal:
 
     @property
     def user(self) -> str:
-        """The Zenoh username: the role, or `role.process_id` ('.' never occurs in a role)."""
-        return self.role if self.process_id is None else f"{self.role}.{self.process_id}"
+        """The Zenoh username and certificate name: the role, or `role-process_id` ('-' never
+        occurs in a role; `deploy/zenoh/make_certs.sh --clients` accepts the name)."""
+        return self.role if self.process_id is None else f"{self.role}-{self.process_id}"
 
 
 def run_principals(n_actors: int, actor_ids: Sequence[str] | None = None) -> tuple[Principal, ...]:
@@ -132,9 +133,16 @@ def grants(run: str, p: Principal) -> list[_Grant]:
     return list(dict.fromkeys(out))  # unique, in wiring order
 
 
-def access_control(run: str, principals: Iterable[Principal]) -> dict[str, Any]:
+Match = Literal["usernames", "cert_common_names"]
+
+
+def access_control(
+    run: str, principals: Iterable[Principal], *, match: Match = "usernames"
+) -> dict[str, Any]:
     """Zenoh's `access_control` config: default deny, one rule per (principal, flow, message)
-    with the key expressions `grants` gives, one subject and one policy per principal."""
+    with the key expressions `grants` gives, one subject and one policy per principal. A
+    subject is the principal's usrpwd user, or with `match="cert_common_names"` (mutual TLS, a
+    certificate per role) the common name of its certificate, which must be `Principal.user`."""
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -148,7 +156,7 @@ def access_control(run: str, principals: Iterable[Principal]) -> dict[str, Any]:
             rules.append({"id": rid, "permission": "allow", "flows": [flow],
                           "messages": [message], "key_exprs": key_exprs})  # fmt: skip
             ids.append(rid)
-        subjects.append({"id": p.user, "usernames": [p.user]})
+        subjects.append({"id": p.user, match: [p.user]})
         policies.append({"id": p.user, "rules": ids, "subjects": [p.user]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}  # fmt: skip
@@ -234,11 +242,14 @@ def client_overrides(folder: str | Path, principal: Principal) -> tuple[tuple[st
     )
 
 
-def router_overrides(folder: str | Path) -> tuple[tuple[str, str], ...]:
+def router_overrides(
+    folder: str | Path, *, match: Match = "usernames"
+) -> tuple[tuple[str, str], ...]:
     """`ZenohSettings.overrides` for the router: require a user of the dictionary and apply
-    the policy of every principal of the folder (regenerated from `wiring()` here)."""
+    the policy of every principal of the folder (regenerated from `wiring()` here); `match`:
+    see `access_control` (TLS certificates also need the router's TLS config file)."""
     access = AccessFolder.load(folder)
-    acl = access_control(access.run_id, access.principals)
+    acl = access_control(access.run_id, access.principals, match=match)
     return (
         ("transport/auth/usrpwd/dictionary_file", json.dumps(str(access.path / DICTIONARY_FILE))),
         ("access_control", json.dumps(acl)),

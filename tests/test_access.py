@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import stat
+import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,7 +23,7 @@ from protocol_helpers import free_port, wait_until
 
 from learner.process import ACCESS_ENV, access_overrides, open_transport
 from mvd.config import ConfigError, NetworkConfig
-from protocol import ZenohTransport, keys
+from protocol import ZenohSettings, ZenohTransport, keys
 from protocol.access import (
     DICTIONARY_FILE,
     MANIFEST_FILE,
@@ -35,6 +37,7 @@ from protocol.access import (
 
 pytestmark = pytest.mark.timeout(60)
 RUN = "acl-run"
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
@@ -156,14 +159,14 @@ def test_no_access_folder_is_todays_behaviour(monkeypatch: pytest.MonkeyPatch) -
 def test_env_variable_switches_it_on(monkeypatch: pytest.MonkeyPatch, folder: Path) -> None:
     monkeypatch.setenv(ACCESS_ENV, str(folder))
     client = dict(access_overrides("actor", "client", process_id="actor0"))
-    assert json.loads(client["transport/auth/usrpwd/user"]) == "actor.actor0"
+    assert json.loads(client["transport/auth/usrpwd/user"]) == "actor-actor0"
     router = dict(access_overrides("learner", "router"))
     assert json.loads(router["access_control"])["default_permission"] == "deny"
 
 
 def test_unknown_principal_or_folder_is_a_config_error(tmp_path: Path, folder: Path) -> None:
     net = NetworkConfig(listen=(f"tcp/127.0.0.1:{free_port()}",))
-    with pytest.raises(ConfigError, match=r"no credentials for 'actor\.actor7'"):
+    with pytest.raises(ConfigError, match="no credentials for 'actor-actor7'"):
         open_transport(net, "actor", access=folder, process_id="actor7", wait_s=0.0)
     with pytest.raises(ConfigError, match="unusable"):
         open_transport(net, "status", access=tmp_path / "nowhere", wait_s=0.0)
@@ -178,7 +181,7 @@ def test_credentials_are_private_and_kept(tmp_path: Path) -> None:
     write_credentials(folder, RUN, run_principals(3))  # a resume with more actors
     after = AccessFolder.load(folder).passwords
     assert {u: after[u] for u in before} == before
-    assert "actor.actor2" in after
+    assert "actor-actor2" in after
     lines = (folder / DICTIONARY_FILE).read_text().splitlines()
     assert sorted(line.split(":")[0] for line in lines) == sorted(after)
     write_credentials(folder, "another-run", run_principals(1))  # never reuse across runs
@@ -210,5 +213,49 @@ def test_policy_is_the_wiring_table() -> None:
         for role in wire.publishers:
             p = Principal(role, "actor0" if role == "actor" else None)
             assert any(k.split("/")[2] == wire.key.split("/")[2] for _, _, k in grants(RUN, p))
+    by_cert = access_control(RUN, run_principals(1), match="cert_common_names")
+    assert by_cert["subjects"][0] == {"id": "actor-actor0", "cert_common_names": ["actor-actor0"]}
     with pytest.raises(ValueError, match="process id"):
         Principal("actor")
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl for the certificates")
+def test_mutual_tls_with_a_certificate_per_role_applies_the_same_rules(tmp_path: Path) -> None:
+    certs = tmp_path / "certs"
+    subprocess.run(
+        ["bash", str(REPO / "deploy/zenoh/make_certs.sh"), "--out", str(certs),
+         "--clients", "actor-actor0"],
+        check=True, capture_output=True, timeout=60,
+    )  # fmt: skip
+
+    def tls(**files: str) -> tuple[tuple[str, str], ...]:
+        conf: dict[str, object] = {k: str(certs / v) for k, v in files.items()}
+        conf |= {"root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True,
+                 "verify_name_on_connect": True}  # fmt: skip
+        return (("transport/link/tls", json.dumps(conf)),)
+
+    ep = f"tls/localhost:{free_port()}"
+    acl = access_control(RUN, run_principals(1), match="cert_common_names")
+    router = ZenohTransport(ZenohSettings(
+        mode="router", listen=(ep,),
+        overrides=(*tls(listen_private_key="router.key", listen_certificate="router.pem"),
+                   ("access_control", json.dumps(acl))),
+    ))  # fmt: skip
+    try:
+        chunks = router.subscribe(keys.transitions_all_key(RUN))
+        progress = router.subscribe(keys.progress_key(RUN))
+        actor = ZenohTransport(ZenohSettings(
+            mode="client", connect=(ep,),
+            overrides=tls(connect_private_key="actor-actor0.key",
+                          connect_certificate="actor-actor0.pem"),
+        ))  # fmt: skip
+        try:
+            assert actor.wait_for_subscribers(keys.transitions_key(RUN, "actor0"), 5.0)
+            actor.publish(keys.progress_key(RUN), b"fake done")
+            actor.publish(keys.transitions_key(RUN, "actor0"), b"own chunk")
+            assert wait_until(lambda: len(chunks) >= 1, 5.0)
+            assert _quiet(progress) == []
+        finally:
+            actor.close()
+    finally:
+        router.close()
