@@ -927,11 +927,15 @@ def router(
 def _open_role_transport(cfg: RunConfig, role: Any) -> Any:
     """`open_transport` for a role command; 'cannot open' (nothing answers at the endpoints
     after the wait, a busy port, credentials refused) is one line on stderr and exit 1."""
-    from deploy.runs import client_endpoints, connection_error
+    from deploy.runs import access_of, client_endpoints, connection_error, folder_of
     from learner.process import open_transport
 
+    # A joining process authenticates with the run's credentials where it has them (learner
+    # and actor commands started by hand take MVD_ACCESS_DIR, see learner.process).
+    joining = role in ("evaluator", "policy_server")
+    access = access_of(folder_of(cfg.runs_dir, cfg.run_id)) if joining else None
     try:
-        return open_transport(cfg.network, role)
+        return open_transport(cfg.network, role, access=access)
     except RuntimeError as e:
         eps = cfg.network.listen if role == "learner" else client_endpoints(cfg)
         err.print(f"error: {connection_error(e, eps, cfg.run_id)}", markup=False)

@@ -107,6 +107,27 @@ def write_endpoints(folder: Path, cfg: RunConfig) -> None:
     )
 
 
+ACCESS_FOLDER = "access"
+"""<run>/access/: the run's credentials when `network.access_control` is on."""
+
+
+def write_access(folder: Path, cfg: RunConfig) -> Path:
+    """The run's credentials (protocol.access: mode 0600, kept across resumes)."""
+    from protocol.access import run_principals, write_credentials
+
+    return write_credentials(
+        folder / ACCESS_FOLDER, cfg.run_id, run_principals(cfg.actor.num_actors)
+    )
+
+
+def access_of(folder: Path) -> Path | None:
+    """The run's credentials folder, if it has one (what a joining command authenticates with)."""
+    from protocol.access import MANIFEST_FILE
+
+    path = folder / ACCESS_FOLDER
+    return path if (path / MANIFEST_FILE).exists() else None
+
+
 def read_endpoints(folder: Path) -> tuple[str, ...] | None:
     """The endpoints a joining client connects to (None: no readable endpoints.json)."""
     try:

@@ -8,6 +8,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from deploy.runs import access_of, folder_of
 from learner.process import open_transport
 from mvd.config import RunConfig
 from mvd.runlog import EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog
@@ -20,7 +21,9 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
     """Print the latest progress, evaluations and live processes; False if nothing answered."""
     console = console or Console()
     run = cfg.run_id
-    transport = open_transport(cfg.network, "status", wait_s=wait_s)
+    transport = open_transport(
+        cfg.network, "status", wait_s=wait_s, access=access_of(folder_of(cfg.runs_dir, run))
+    )
     alive: set[tuple[str, str]] = set()
     try:
         progress_sub = transport.subscribe(keys.progress_key(run), maxsize=4)

@@ -26,8 +26,8 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from deploy.runs import one_line, write_endpoints
-from learner.process import open_transport
+from deploy.runs import one_line, write_access, write_endpoints
+from learner.process import ACCESS_ENV, open_transport
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
 from mvd.failures import parse_schedule
 from mvd.runlog import run_dir
@@ -76,6 +76,8 @@ class Child:
     argv: list[str]
     log_path: Path
     threads: int
+    env: dict[str, str] = field(default_factory=dict)
+    """Extra environment of the process (the run's access folder)."""
     popen: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     backoff_s: float = 1.0
@@ -87,7 +89,7 @@ class Child:
     """Alive but no heartbeat for STALE_AFTER_S."""
 
     def start(self) -> None:
-        env = {**os.environ, **CHILD_ENV, "OMP_NUM_THREADS": str(self.threads)}
+        env = {**os.environ, **CHILD_ENV, **self.env, "OMP_NUM_THREADS": str(self.threads)}
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = self.log_path.open("ab")
         argv = self.argv + (["--incarnation", str(self.restarts)] if self.role == "actor" else [])
@@ -161,6 +163,9 @@ class Supervisor:
         self.config_path = self.path / "config.json"
         save_config(cfg, self.config_path)
         write_endpoints(self.path, cfg)
+        # Access control: the run's credentials; every child authenticates with them (through
+        # MVD_ACCESS_DIR) and the learner's router admits nobody else.
+        self.access = write_access(self.path, cfg) if cfg.network.access_control else None
         if console is None:  # logs (no terminal): wide enough for the final table
             console = Console() if Console().is_terminal else Console(width=150)
         self.console = console
@@ -196,6 +201,10 @@ class Supervisor:
             for cams in eval_camera_sets(cfg)
         ]
 
+        if self.access is not None:
+            for child in [self.learner, *self.actors, *self.evaluators]:
+                child.env[ACCESS_ENV] = str(self.access)
+
     @property
     def children(self) -> list[Child]:
         return [self.learner, *self.actors, *self.evaluators]
@@ -217,7 +226,10 @@ class Supervisor:
             self.learner.start()
             try:
                 transport = open_transport(
-                    self.cfg.network, "supervisor", wait_s=LEARNER_START_TIMEOUT_S
+                    self.cfg.network,
+                    "supervisor",
+                    wait_s=LEARNER_START_TIMEOUT_S,
+                    access=self.access,
                 )
             except RuntimeError as e:  # the learner never listened (a busy port, a crash)
                 why = _last_error(self.learner.log_path)

@@ -1,0 +1,49 @@
+"""`up` with `network.access_control`: the run's credentials in its folder (mode 0600), every
+child and the joining commands authenticate with them, an anonymous client cannot join."""
+
+from __future__ import annotations
+
+import json
+import stat
+import subprocess
+from pathlib import Path
+
+import pytest
+from cluster_helpers import EXE, rows, wait_for
+
+from learner.process import open_transport
+from mvd.config import NetworkConfig
+
+
+@pytest.mark.timeout(300)
+def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    proc = subprocess.Popen(
+        [str(EXE), "up", "--run", "acl", "--runs-dir", str(runs), "--preset", "smoke",
+         "--actors", "1", "--steps", "600", "--set", "network.access_control=true",
+         "--log-every", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        folder = runs / "acl"
+        wait_for(lambda: len(rows(folder / "progress.csv")) >= 2, 150, "the run's progress")
+        access = folder / "access"
+        assert stat.S_IMODE(access.stat().st_mode) == 0o700
+        assert all(stat.S_IMODE(f.stat().st_mode) == 0o600 for f in access.iterdir())
+        connect = tuple(json.loads((folder / "endpoints.json").read_text())["connect"])
+        with pytest.raises(RuntimeError, match="cannot open"):  # no credentials: not admitted
+            open_transport(NetworkConfig(connect=connect), "status", wait_s=0.0)
+        status = subprocess.run(  # joins by name with the run's credentials
+            [str(EXE), "status", "--run", "acl", "--runs-dir", str(runs)],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert status.returncode == 0, status.stdout + status.stderr
+        assert "learner" in status.stdout
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert proc.returncode == 0, out
+    assert rows(folder / "eval.csv"), "no evaluation reached the run"  # evaluators admitted
+    assert int(rows(folder / "progress.csv")[-1]["env_steps"]) >= 600
