@@ -27,7 +27,7 @@ from rich.live import Live
 from rich.table import Table
 
 from deploy.runs import one_line, write_access, write_endpoints
-from learner.process import ACCESS_ENV, open_transport
+from learner.process import ACCESS_ENV, PARENT_ENV, open_transport
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
 from mvd.failures import parse_schedule
 from mvd.runlog import run_dir
@@ -89,7 +89,13 @@ class Child:
     """Alive but no heartbeat for STALE_AFTER_S."""
 
     def start(self) -> None:
-        env = {**os.environ, **CHILD_ENV, **self.env, "OMP_NUM_THREADS": str(self.threads)}
+        env = {
+            **os.environ,
+            **CHILD_ENV,
+            **self.env,
+            "OMP_NUM_THREADS": str(self.threads),
+            PARENT_ENV: str(os.getpid()),  # the child dies with this supervisor (SIGKILL too)
+        }
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = self.log_path.open("ab")
         argv = self.argv + (["--incarnation", str(self.restarts)] if self.role == "actor" else [])

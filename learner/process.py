@@ -26,7 +26,32 @@ ACCESS_ENV = "MVD_ACCESS_DIR"
 `open_transport` when no `access=` is given: how a supervisor switches its children on."""
 
 
+PARENT_ENV = "MVD_PARENT_PID"
+"""Set by the supervisor: its pid, which its children die with (`die_with_parent`)."""
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """SIGTERM this process when the supervisor named by MVD_PARENT_PID dies, SIGKILL included
+    (Linux `prctl(PR_SET_PDEATHSIG)`): no orphan trains on, holding the run's port. The role
+    stops as on Ctrl-C (the learner writes its final checkpoint). A parent already gone before
+    the call is handled too. Nothing happens without the variable, or off Linux."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not parent.isdigit():
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # the supervisor died before the prctl
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def setup_logging(name: str) -> None:
+    die_with_parent()  # every role process starts here
     logging.basicConfig(
         level=os.environ.get("MVD_LOG_LEVEL", "INFO"),
         format=f"%(asctime)s {name} %(levelname)s %(message)s",
