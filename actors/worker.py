@@ -280,11 +280,14 @@ def run_evaluator(
     follow: bool = True,
     write_csv: bool = True,
     fail_schedule: str | None = None,
+    name: str | None = None,
 ) -> list[Any]:
     """Evaluate `cameras` whenever due; with `follow=False`, once on the latest weights.
-    `fail_schedule` (None: `cfg.evaluator.fail_schedule`): cameras failing during episodes."""
+    `fail_schedule` (None: `cfg.evaluator.fail_schedule`): cameras failing during episodes.
+    `name` (None: `eval-<camera set>`, what `up`'s supervisor expects of its own evaluators):
+    the sender id in heartbeats, liveliness and eval.csv."""
     torch.set_num_threads(cfg.actor.threads)
-    ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule)
+    ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule, name=name)
     inbox = _Inbox(cfg, transport)
     beats = _Heartbeats(cfg, transport, "evaluator", ev.name)
     eval_log = CsvLog(run_dir(cfg.runs_dir, cfg.run_id) / "eval.csv", EVAL_COLUMNS)

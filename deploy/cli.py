@@ -5,6 +5,7 @@ Bad values exit with status 2 and one line naming the option or field and what i
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -17,7 +18,7 @@ from rich.console import Console
 from rich.table import Table
 
 from deploy import options as o
-from mvd.config import PRESETS, ConfigError, RunConfig, preset, train_cameras
+from mvd.config import PRESETS, ConfigError, RunConfig, camera_set_name, preset, train_cameras
 
 F = TypeVar("F", bound=Callable[..., Any])
 err = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -395,7 +396,10 @@ def evaluate(
     setup_logging("evaluate")
     transport = _open_role_transport(cfg, "evaluator")
     try:
-        results = run_evaluator(cfg, cams, transport, stop_on_signals(), follow=follow)
+        # A joined evaluator has an id of its own: its rows never pass for (or overwrite)
+        # those of the run's evaluator of the same camera set.
+        name = f"eval-{camera_set_name(cams, train_cameras(cfg))}-joined{os.getpid()}"
+        results = run_evaluator(cfg, cams, transport, stop_on_signals(), follow=follow, name=name)
     finally:
         transport.close()
     for r in results:

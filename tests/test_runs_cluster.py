@@ -78,6 +78,10 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
                  "--eval-episodes", "1")  # fmt: skip
         assert ev.returncode == 0, ev.stdout + ev.stderr
         assert "cam_b: env step" in ev.stdout
+        joined = [
+            r["evaluator"] for r in rows(runs / "a" / "eval.csv") if "joined" in r["evaluator"]
+        ]
+        assert joined and joined[0].startswith("eval-cam_b-joined"), joined  # an id of its own
         out_b = output(b, 240)
         out_a = output(a, 240)
     finally:
