@@ -187,6 +187,15 @@ def up(
             "is given.",
         ),
     ] = False,
+    fresh: Annotated[
+        bool,
+        typer.Option(
+            "--fresh",
+            help="Start the run over from step 0 when it has checkpoints but none of them reads "
+            "(without it the learner refuses and the run stops; unreadable checkpoints are kept "
+            "as *.corrupt).",
+        ),
+    ] = False,
 ) -> None:
     """Launch a whole cluster on this machine: learner, N actors, evaluators per camera set.
 
@@ -233,7 +242,7 @@ def up(
         from deploy.supervisor import Supervisor
 
         with r.hold(folder, run):
-            code = Supervisor(cfg).run(live=not no_live, log_every_s=log_every)
+            code = Supervisor(cfg, fresh=fresh).run(live=not no_live, log_every_s=log_every)
     except r.RunBusyError as e:
         err.print(f"error: {e}", markup=False)
         raise typer.Exit(2) from None

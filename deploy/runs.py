@@ -307,8 +307,12 @@ def up_config(
     if (folder / "config.json").is_file():
         cfg = resume_config(folder, preset, config_file, sets, **named)
         point = resume_point(folder)
-        if point is None:
-            say(f"run {run}: no checkpoint in {folder / 'checkpoints'}; starting it from step 0 "
+        ckpts = folder / "checkpoints"
+        if point is None and (any(ckpts.glob("*.pt")) or any(ckpts.glob("*.corrupt"))):
+            say(f"run {run}: no checkpoint in {ckpts} reads; the learner starts the run over "
+                "only with --fresh")  # fmt: skip
+        elif point is None:
+            say(f"run {run}: no checkpoint in {ckpts}; starting it from step 0 "
                 "with its saved config")  # fmt: skip
         elif point.env_steps >= cfg.total_steps:
             raise ConfigError(finished_message(run, point, cfg.total_steps))

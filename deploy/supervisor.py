@@ -27,7 +27,12 @@ from rich.live import Live
 from rich.table import Table
 
 from deploy.runs import one_line, write_access, write_endpoints
-from learner.process import ACCESS_ENV, PARENT_ENV, open_transport
+from learner.process import (
+    ACCESS_ENV,
+    EXIT_NO_READABLE_CHECKPOINT,
+    PARENT_ENV,
+    open_transport,
+)
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
 from mvd.failures import parse_schedule
 from mvd.runlog import run_dir
@@ -163,7 +168,9 @@ def eval_key(r: EvalResult) -> EvalKey:
 
 
 class Supervisor:
-    def __init__(self, cfg: RunConfig, *, console: Console | None = None) -> None:
+    def __init__(
+        self, cfg: RunConfig, *, console: Console | None = None, fresh: bool = False
+    ) -> None:
         self.cfg = cfg
         self.path = run_dir(cfg.runs_dir, cfg.run_id)
         self.config_path = self.path / "config.json"
@@ -182,7 +189,8 @@ class Supervisor:
         logs = self.path / "logs"
         learner_threads = max(1, cfg.agent.threads or os.cpu_count() or 1)
         self.learner = Child(
-            "learner", "learner", [py, "-m", "learner", *cfg_arg], logs / "learner.log",
+            "learner", "learner", [py, "-m", "learner", *cfg_arg, *(["--fresh"] if fresh else [])],
+            logs / "learner.log",
             threads=learner_threads,
         )  # fmt: skip
         self.actors = [
@@ -297,11 +305,27 @@ class Supervisor:
             elif isinstance(msg, Heartbeat):
                 self.state.heartbeats[msg.process_id] = time.monotonic()
 
+    def _no_readable_checkpoint(self) -> bool:
+        """The learner refused to start the run over (its checkpoints exist, none reads): one
+        line that says how to go on; True if so."""
+        popen = self.learner.popen
+        if popen is None or popen.poll() != EXIT_NO_READABLE_CHECKPOINT:
+            return False
+        self.console.print(
+            f"error: run {self.cfg.run_id} has checkpoints but none reads (moved aside as "
+            f"*.corrupt); `mvd-cluster up --run {self.cfg.run_id} --fresh` starts it over from "
+            f"step 0; see {self.learner.log_path}",
+            style="red", markup=False, highlight=False, soft_wrap=True,
+        )  # fmt: skip
+        return True
+
     def _loop(self, live: bool, log_every_s: float) -> int:
         t0 = time.monotonic()
         while "learner" not in self.state.alive:
             self._drain()
             if not self.learner.alive:
+                if self._no_readable_checkpoint():
+                    return 2
                 why = _last_error(self.learner.log_path)
                 self.console.print(
                     f"learner exited at start{f' ({why})' if why else ''}; see "
@@ -368,6 +392,10 @@ class Supervisor:
                 c.exit_codes.append(code)
                 if code == 0:
                     c.finished = True
+                    continue
+                if c is self.learner and self._no_readable_checkpoint():
+                    c.finished = True
+                    self.stopping.set()
                     continue
                 c.restart_at = now + c.backoff_s
                 self.console.log(

@@ -26,6 +26,10 @@ ACCESS_ENV = "MVD_ACCESS_DIR"
 `open_transport` when no `access=` is given: how a supervisor switches its children on."""
 
 
+EXIT_NO_READABLE_CHECKPOINT = 3
+"""The learner's exit status when its run has checkpoints but none reads (not restarted:
+`up --fresh` starts the run over)."""
+
 PARENT_ENV = "MVD_PARENT_PID"
 """Set by the supervisor: its pid, which its children die with (`die_with_parent`)."""
 _PR_SET_PDEATHSIG = 1

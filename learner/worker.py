@@ -128,21 +128,34 @@ def learner_spec(cfg: RunConfig) -> ObsSpec:
 
 
 def run_learner(
-    cfg: RunConfig, transport: Transport, stop: threading.Event, *, resume: bool = True
+    cfg: RunConfig,
+    transport: Transport,
+    stop: threading.Event,
+    *,
+    resume: bool = True,
+    fresh: bool = False,
 ) -> Learner:
+    """The learner process's loop. `fresh`: start over when the run has checkpoints but none
+    reads (else `NoReadableCheckpointError`)."""
     path = run_dir(cfg.runs_dir, cfg.run_id)
     lock = try_lock(path / LEARNER_LOCK)  # says "live" to status/evaluate (deploy/runs.py)
     if lock is None:
         log.warning("another live learner holds %s", path / LEARNER_LOCK)
     try:
-        return _run_learner(cfg, transport, stop, path, resume=resume)
+        return _run_learner(cfg, transport, stop, path, resume=resume, fresh=fresh)
     finally:
         if lock is not None:
             lock.close()
 
 
 def _run_learner(
-    cfg: RunConfig, transport: Transport, stop: threading.Event, path: Path, *, resume: bool
+    cfg: RunConfig,
+    transport: Transport,
+    stop: threading.Event,
+    path: Path,
+    *,
+    resume: bool,
+    fresh: bool,
 ) -> Learner:
     save_config(cfg, path / "config.json")
     if cfg.agent.threads:
@@ -150,7 +163,7 @@ def _run_learner(
     learner = Learner(cfg, learner_spec(cfg))
     if resume:
         t0 = time.monotonic()
-        ckpt = learner.resume(path / "checkpoints", log=log.warning)
+        ckpt = learner.resume(path / "checkpoints", log=log.warning, fresh=fresh)
         if ckpt:
             log.info(
                 "resumed from %s at %d updates, replay %d transitions (%.1f s)",
