@@ -155,7 +155,7 @@ def wiring(run: str) -> tuple[Wire, ...]:
         # Actors stream new frames + actions to the learner's replay; loss would leave holes.
         Wire(t_key, transitions_all_key(run), "put", "TransitionChunk",
              ("actor",), ("learner",), "block"),
-        # The learner broadcasts encoders + actor every `weights_every` updates (~37 MB).
+        # The learner broadcasts encoders + actor every `weights_every` updates (20.5 MB Panda MVD).
         Wire(weights_key(run), weights_key(run), "put", "Weights",
              ("learner",), ("actor", "evaluator", "policy_server"), "block"),
         # Late joiners `get` the newest weights instead of waiting for the next broadcast.
