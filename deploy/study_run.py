@@ -371,7 +371,9 @@ class SliceRunner:
         if a.killed:  # the roles may linger without their supervisor
             _signal_tree(a.proc.pid, a.config_path, signal.SIGKILL)
         a.record.update(end=now_iso(), steps_to=rec.steps, exit=code)
-        if code == 0 and rec.steps >= a.entry.steps:
+        # 2: `up` refused to resume a run already at its budget (stopped there by the end of
+        # the last slice): nothing is left to do.
+        if code in (0, 2) and rec.steps >= a.entry.steps:
             rec.finished_at = max(rec.finished_at, a.entry.steps)
             outcome = "done"
         elif a.stop_sent is not None:

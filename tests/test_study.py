@@ -519,9 +519,14 @@ def _slice(
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
+SMOKE_STEPS = 1200
+
+
 @pytest.mark.timeout(300)
 def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path) -> None:
-    study = _smoke_study(tmp_path, steps=600)
+    # A budget the first 20 s slice cannot reach, so that the second one resumes a learner.
+    n = SMOKE_STEPS
+    study = _smoke_study(tmp_path, steps=n)
     rid = study.run_ids()[0]
     run = tmp_path / "state" / "runs" / rid
     try:
@@ -531,7 +536,8 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         assert first.returncode == 0, first.stdout + first.stderr
         assert took < 20 + 20, f"the slice overran: {took:.0f} s"
         assert (
-            f"start {rid} at 0 -> 600" in first.stdout and "slice ended (deadline)" in first.stdout
+            f"start {rid} at 0 -> {n:,}" in first.stdout
+            and "slice ended (deadline)" in first.stdout
         )
         assert not run_processes(run / "config.json")  # every role stopped
         state = json.loads((tmp_path / "state" / "study.json").read_text())
@@ -540,15 +546,16 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         assert state["runs"][study.run_ids()[1]]["status"] == "held"
         assert any((run / "checkpoints").glob("learner-*.pt"))
         steps_after_first = read_steps(run)
+        assert steps_after_first < SMOKE_STEPS  # the second slice resumes a learner
 
         second = _slice(study, tmp_path, "170s", timeout=240)
         assert second.returncode == 0, second.stdout + second.stderr
-        assert f"resume {rid} at {steps_after_first:,} -> 600" in second.stdout
+        assert f"resume {rid} at {steps_after_first:,} -> {SMOKE_STEPS:,}" in second.stdout
         assert "slice ended (nothing left to run)" in second.stdout
         assert "resumed from" in (run / "logs" / "learner.log").read_text()
         state = json.loads((tmp_path / "state" / "study.json").read_text())
         rec = state["runs"][rid]
-        assert (rec["status"], rec["finished_at"], rec["steps"]) == ("done", 600, 600)
+        assert (rec["status"], rec["finished_at"], rec["steps"]) == ("done", n, n)
         assert [s["outcome"] for s in rec["slices"]] == ["stopped", "done"]
         assert [s["action"] for s in rec["slices"]] == ["start", "resume"]
         for s in [*rec["slices"], *state["slices"]]:
@@ -558,7 +565,7 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         steps = [
             int(float(r["env_steps"])) for r in CsvLog(run / "progress.csv", ["env_steps"]).read()
         ]
-        assert steps == sorted(steps) and steps[-1] == 600  # resumed, not started over
+        assert steps == sorted(steps) and steps[-1] == SMOKE_STEPS  # resumed, not started over
 
         report = subprocess.run(
             [str(EXE), "study", "report", str(study.path), "--state-dir", str(tmp_path / "state"),
@@ -569,7 +576,7 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         results = tmp_path / "results"
         assert (results / "success.png").stat().st_size > 10_000
         text = (results / "README.md").read_text()
-        assert "| mvd | 0 | 600 |" in text and f"| {rid} | done | 600 (600) |" in text
+        assert f"| mvd | 0 | {n:,} |" in text and f"| {rid} | done | {n:,} ({n:,}) |" in text
         assert (results / "runs" / rid / "eval.csv").is_file()
     finally:
         assert not _kill_leftovers(run / "config.json")
