@@ -200,8 +200,12 @@ class Encoder(nn.Module):
         # Layout first, on the 1-byte pixels (a no-op for a channels_last batch), then the cast.
         return self._trunk(obs_BCHW.contiguous(memory_format=fmt).to(dtype))
 
+    def project(self, h_BFHW: Tensor) -> Tensor:
+        """This encoder's head on a conv map from `conv_features`."""
+        return linear_norm_tanh(h_BFHW, self.head, self.norm)
+
     def forward(self, obs_BCHW: Tensor) -> Tensor:
-        return linear_norm_tanh(self.conv_features(obs_BCHW), self.head, self.norm)
+        return self.project(self.conv_features(obs_BCHW))
 
 
 def linear_norm_tanh(h_BFHW: Tensor, linear: nn.Linear, norm: nn.LayerNorm) -> Tensor:

@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from mvd.agents.cameras import CameraPick, draw_cameras, gather_cameras
 from mvd.config import AgentConfig
-from mvd.nets import Encoder, FeatureHead, linear_norm_tanh
+from mvd.nets import Encoder, FeatureHead
 from mvd.types import ObsSpec
 
 
@@ -271,7 +271,7 @@ class SharedOnly(Representation):
         enc = nets["shared"]
         assert isinstance(enc, Encoder)
         h = enc.conv_features(obs_BNCHW.reshape(B * N, *obs_BNCHW.shape[2:]))
-        s = linear_norm_tanh(h, enc.head, enc.norm).view(B, N, -1)
+        s = enc.project(h).view(B, N, -1)
         a = nets["actor_head"](h.detach()).view(B, N, -1)
         return Features(s, actor_BND=a)
 
@@ -349,7 +349,7 @@ class VIBConcat(Representation):
         enc = nets[f"view{n}"]
         assert isinstance(enc, Encoder)
         h = enc.conv_features(obs_BCHW)
-        out = linear_norm_tanh(h, enc.head, enc.norm)
+        out = enc.project(h)
         if n not in self.bottlenecked:
             return out, None, None, (out if self.with_decoder else None)
         mu, log_std = out.chunk(2, dim=-1)
