@@ -216,7 +216,7 @@ class Supervisor:
         ]
 
         if self.access is not None:
-            for child in [self.learner, *self.actors, *self.evaluators]:
+            for child in self.children:
                 child.env[ACCESS_ENV] = str(self.access)
 
     @property
