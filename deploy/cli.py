@@ -124,8 +124,10 @@ JoinPresetOpt = Annotated[
     str | None,
     typer.Option(
         "--preset",
-        help="Only for a run on another host (no run folder here): its task preset. A run "
-        "found under --runs-dir is joined with its own saved config and endpoints.",
+        help="Only for a run on another host whose learner does not serve its config (an "
+        "older version): its task preset. A run found under --runs-dir is joined with its own "
+        "saved config and endpoints; with --connect and no run folder here, with the config "
+        "its learner serves (refused where --preset contradicts it).",
         show_default=False,
     ),
 ]
@@ -394,7 +396,7 @@ def evaluate(
     from deploy.runs import join_config
 
     cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect,
-                      eval_episodes=eval_episodes, fail=fail)  # fmt: skip
+                      role="evaluator", eval_episodes=eval_episodes, fail=fail)  # fmt: skip
     cams = _check_cameras(cameras[0] if cameras else None, cfg)
     o.check_fail_schedule(cfg)
     o.check_fail_leaves_camera(cfg.evaluator.fail_schedule, cams)
@@ -650,10 +652,16 @@ def serve(
             )  # fmt: skip
         elif loaded is not None and loaded.cfg.run_id == follow:  # another host: no run folder
             follow_cfg = o.build_config("smoke", saved=loaded.cfg.to_dict(), connect=connect)
+        elif connect is not None:  # another host: the run's learner serves its config
+            from deploy.runs import join_config
+
+            follow_cfg = join_config(runs_dir, follow, None, None, None, connect=connect,
+                                     role="policy_server")  # fmt: skip
         else:
             raise ConfigError(
                 f"--follow={follow!r} is invalid: allowed a run folder or a run id under "
-                f"--runs-dir with a config.json (no {saved})"
+                f"--runs-dir with a config.json (no {saved}), or a run id with --connect (its "
+                "learner serves the config)"
             )
         if loaded is None:
             from actors.policy_server import LoadError, load_policy
@@ -868,8 +876,9 @@ def status(
     sets: o.SetOpt = None,
 ) -> None:
     """One-shot view of a run: live (its endpoints from runs/<run>/endpoints.json), or what its
-    folder says when it is not running; from another host: --preset and --connect (and --set
-    network.config_file=deploy/zenoh/client-tls.json5 behind a TLS router)."""
+    folder says when it is not running; from another host: --connect (the run's config comes
+    from its learner; --set network.config_file=deploy/zenoh/client-tls.json5 behind a TLS
+    router)."""
     from deploy.runs import folder_of, is_live
     from deploy.status import show_finished, show_status
 
@@ -877,7 +886,8 @@ def status(
         raise ConfigError("--run is missing: allowed the name of a run (a folder under --runs-dir)")
     from deploy.runs import join_config
 
-    cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect)
+    cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect,
+                      role="status")  # fmt: skip
     folder = folder_of(runs_dir or "runs", run)
     if connect is None and (folder / "config.json").is_file() and not is_live(folder):
         show_finished(cfg, folder)  # no live supervisor holds the run: say what it left

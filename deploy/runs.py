@@ -15,7 +15,8 @@
 - `--new` moves the old folder to `<runs-dir>/replaced/<run>-<time>/` (one level deeper than run
   folders, so `plot runs/` does not pick it up) and starts over.
 - Joining commands (`evaluate`, `status`, `serve --follow`) take the run's config from its
-  folder (`join_config`): `--preset` is never assumed.
+  folder, or on another host from its learner (queryable `mvd/<run>/config`, `RunInfo`):
+  `join_config`; `--preset` is never assumed.
 """
 
 from __future__ import annotations
@@ -24,11 +25,12 @@ import contextlib
 import json
 import os
 import re
+import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from deploy import options as o
 from mvd.config import ConfigError, RunConfig, apply_overrides, load_config_file
@@ -40,6 +42,9 @@ from mvd.runlog import (
     try_lock,
     write_json,
 )
+
+if TYPE_CHECKING:
+    from protocol.messages import RunInfo
 
 ENDPOINTS = "endpoints.json"
 LOCK = "supervisor.lock"
@@ -342,11 +347,14 @@ def join_config(
     sets: list[str] | None,
     *,
     connect: str | None = None,
+    role: str = "status",
     **named: Any,
 ) -> RunConfig:
-    """The config a command that joins run `run` works with: the run folder's config.json and
-    endpoints.json when the folder is here; else `--preset` (a run on another host, with
-    --connect). ConfigError when neither is there."""
+    """The config a command that joins run `run` works with, as role `role`: the run folder's
+    config.json and endpoints.json when the folder is here; else, with --connect (a run on
+    another host), the config its learner serves (`fetch_run_config`). `--preset` is used only
+    when the learner does not answer, and refused where it contradicts what the learner says.
+    ConfigError when none of them is there."""
     if run is not None:
         folder = folder_of(runs_dir or "runs", run)
         if (folder / "config.json").is_file():
@@ -357,14 +365,130 @@ def join_config(
             if eps is not None:
                 cfg = apply_overrides(cfg, {"network.connect": ",".join(eps)})
             return cfg
+        if connect is not None:
+            return _join_remote(runs_dir, run, preset, config_file, sets, connect, role, named)
     if preset is None:
         where = f"{folder_of(runs_dir or 'runs', run)}/config.json" if run else "--run"
         raise ConfigError(
             f"--run={run!r} is invalid: no run folder here ({where} is missing); pass "
-            "--runs-dir to find it, or --preset and --connect to join a run on another host"
+            "--runs-dir to find it, or --connect to join a run on another host"
         )
     return o.build_config(preset, config_file, sets, run=run, runs_dir=runs_dir, connect=connect,
                           **named)  # fmt: skip
+
+
+JOIN_WAIT_S = 30.0
+"""Seconds a joining command waits for the learner to answer with the config (it may be
+starting: a loaded 2-core machine takes tens of seconds to build the networks)."""
+REMOTE_DROPPED = ("network", "runs_dir")
+"""What a joiner never takes from a learner's config: how it reaches the run (its own
+--connect, --set network.*) and where it keeps files are this host's business."""
+
+
+def fetch_run_config(
+    cfg: RunConfig, role: str, *, wait_s: float = 30.0, timeout_s: float = 5.0
+) -> RunInfo | None:
+    """Ask run `cfg.run_id`'s learner (at `cfg.network`'s endpoints, as `role`) for its config.
+
+    Asks again every half second for `wait_s` (a learner that is starting declares the
+    queryable only after its networks are built), saying so once on stderr. None when nothing
+    answered `keys.config_key` in that time (no such run there, or a learner older than the
+    queryable); RuntimeError when nothing answers at the endpoints after `wait_s`. A reply that
+    does not decode as this run's `RunInfo` is never taken for the run's config."""
+    from learner.process import open_transport
+    from protocol import keys
+    from protocol.codec import DecodeError, decode
+    from protocol.messages import RunInfo
+
+    deadline = time.monotonic() + wait_s
+    transport = open_transport(cfg.network, role, wait_s=wait_s)  # type: ignore[arg-type]
+    said = False
+    try:
+        while True:
+            payload = transport.get(keys.config_key(cfg.run_id), timeout=timeout_s)
+            if payload is not None:
+                try:
+                    info = decode(payload, expected_run=cfg.run_id, expect=RunInfo)
+                except DecodeError:
+                    pass  # not this run's config: ask again until the deadline
+                else:
+                    assert isinstance(info, RunInfo)
+                    return info
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            if not said:
+                print(f"waiting up to {wait_s:.0f} s for run {cfg.run_id}'s learner to send its "
+                      "config", file=sys.stderr)  # fmt: skip
+                said = True
+            time.sleep(min(0.5, left))
+    finally:
+        transport.close()
+
+
+def _join_remote(
+    runs_dir: str | None,
+    run: str,
+    preset: str | None,
+    config_file: Path | None,
+    sets: list[str] | None,
+    connect: str,
+    role: str,
+    named: dict[str, Any],
+) -> RunConfig:
+    """`join_config` for a run whose folder is on another host: its learner's config, this
+    host's network settings and runs dir, the given options over it."""
+    from mvd.golden import code_version
+
+    # How to reach the learner: this command's own network options (the preset does not matter).
+    probe = o.build_config(preset or "smoke", config_file, sets, run=run, connect=connect)
+    try:
+        info = fetch_run_config(probe, role, wait_s=JOIN_WAIT_S)
+    except RuntimeError as e:
+        if preset is None:
+            why = connection_error(e, probe.network.connect, run)
+            raise ConfigError(f"--run={run!r} is invalid: no run folder here, and {why}") from None
+        info = None
+    if info is None:
+        if preset is None:
+            raise ConfigError(
+                f"--run={run!r} is invalid: no run folder here, and nothing at {connect} serves "
+                f"run {run}'s config (mvd/{run}/config: is the run live there, with this "
+                "version of mvd-cluster?); pass --preset to join with a preset's settings"
+            )
+        print(
+            f"warning: run {run}'s learner at {connect} did not send its config; joining with "
+            f"--preset {preset}",
+            file=sys.stderr,
+        )
+        return o.build_config(preset, config_file, sets, run=run, runs_dir=runs_dir,
+                              connect=connect, **named)  # fmt: skip
+    remote = {k: v for k, v in info.config_dict().items() if k not in REMOTE_DROPPED}
+    try:
+        saved = RunConfig.from_dict(remote)
+        cfg = o.build_config("smoke", config_file, sets, saved=remote, runs_dir=runs_dir,
+                             connect=connect, **named)  # fmt: skip
+    except ConfigError as e:
+        raise ConfigError(
+            f"run {run}'s config from its learner at {connect} does not load here ({e}); is "
+            "mvd-cluster the same version on both hosts?"
+        ) from None
+    if preset is not None:
+        bad = contradictions(saved, o.build_config(preset, config_file, sets, **named))
+        if bad:
+            key, theirs, ours = bad[0]
+            raise ConfigError(
+                f"--preset {preset} contradicts run {run}'s config (from its learner at "
+                f"{connect}): {key} is {_show(theirs)} in the run, {_show(ours)} in the "
+                "preset; join without --preset"
+            )
+    if info.code_version != code_version():
+        print(
+            f"warning: run {run}'s learner runs update code {info.code_version}, this host "
+            f"{code_version()} (mvd.golden.code_version): the two installs differ",
+            file=sys.stderr,
+        )
+    return cfg
 
 
 # -- messages ----------------------------------------------------------------------------------

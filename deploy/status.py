@@ -59,6 +59,7 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
     t = Table(title=f"run {run}")
     t.add_column("field")
     t.add_column("value", justify="right")
+    t.add_row("task, method", f"{cfg.env.task}, {cfg.agent.method} ({cfg.agent.base})")
     for name in ("env_steps", "updates", "policy_version", "replay_size", "utd",
                  "updates_per_s", "policy_lag_avg", "learner_wait_s", "done"):  # fmt: skip
         v = getattr(progress, name)

@@ -153,9 +153,10 @@ def access_overrides(
     without an access folder (`access` or `MVD_ACCESS_DIR`); a router requires the folder's
     users and applies its rules (and presents the role's own credentials, for a router it
     connects to). ValueError when the folder lacks what is needed."""
-    folder = access if access is not None else os.environ.get(ACCESS_ENV) or None
-    if folder is None:
+    given = access if access is not None else os.environ.get(ACCESS_ENV) or None
+    if given is None:
         return ()
+    folder = os.fspath(given)
     if role == "actor" and process_id is None:
         raise ValueError("an actor's session under access control needs its process_id")
     own = acl.client_overrides(folder, acl.principal_for(role, process_id))

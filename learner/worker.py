@@ -12,6 +12,7 @@ and evaluators see it) or when `stop` is set (SIGINT/SIGTERM), writing a final c
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -26,6 +27,7 @@ import torch
 from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
 from mvd.envs import make_from_config, obs_spec
+from mvd.golden import code_version
 from mvd.runlog import (
     EPISODE_COLUMNS,
     LEARNER_LOCK,
@@ -38,7 +40,7 @@ from mvd.runlog import (
 from mvd.types import ObsSpec
 from protocol import encode, keys
 from protocol.codec import Limits
-from protocol.messages import EvalResult, Heartbeat, Progress, TransitionChunk
+from protocol.messages import EvalResult, Heartbeat, Progress, RunInfo, TransitionChunk
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
 
@@ -192,6 +194,10 @@ def _run_learner(
 
     latest = {"payload": encode(learner.weights_message())}
     transport.serve_latest(keys.latest_weights_key(run), lambda: latest["payload"])
+    # Joining commands on hosts without the run folder take the config from here.
+    info = encode(RunInfo(run_id=run, sender=LEARNER_ID, seq=0, code_version=code_version(),
+                          config=json.dumps(cfg.to_dict())))  # fmt: skip
+    transport.serve_latest(keys.config_key(run), lambda: info)
 
     def publish_weights() -> None:
         latest["payload"] = encode(learner.weights_message())

@@ -34,6 +34,7 @@ from protocol.messages import (
     Heartbeat,
     Message,
     Progress,
+    RunInfo,
     TransitionChunk,
     Weights,
     check_camera,
@@ -121,6 +122,7 @@ _SCHEMAS: Final[dict[type[Any], tuple[int, dict[str, str]]]] = {
     ActReply: (7, {
         "action": "array", "policy_version": "int", "cameras_used": "cameras", "error": "str",
     }),
+    RunInfo: (8, {"config": "str", "code_version": "str"}),
 }  # fmt: skip
 _FIELDS: Final = {t: {**_HEADER_FIELDS, **s} for t, (_, s) in _SCHEMAS.items()}
 _BY_TAG: Final = {tag: t for t, (tag, _) in _SCHEMAS.items()}

@@ -73,6 +73,11 @@ def latest_weights_key(run: str) -> str:
     return _key(run, "weights", "latest")
 
 
+def config_key(run: str) -> str:
+    """mvd/<run>/config: the learner's queryable serving the run's config (`RunInfo`)."""
+    return _key(run, "config")
+
+
 def progress_key(run: str) -> str:
     """mvd/<run>/progress: the learner's `Progress` (also the actors' rate limiter)."""
     return _key(run, "progress")
@@ -161,6 +166,9 @@ def wiring(run: str) -> tuple[Wire, ...]:
         # Late joiners `get` the newest weights instead of waiting for the next broadcast.
         Wire(latest_weights_key(run), latest_weights_key(run), "queryable", "Weights",
              ("learner",), ("actor", "evaluator", "policy_server"), "block"),
+        # Commands joining from a host without the run folder ask the learner for the config.
+        Wire(config_key(run), config_key(run), "queryable", "RunInfo",
+             ("learner",), ("evaluator", "status", "policy_server"), "block"),
         # Counters + the rate limiter: actors pause while env steps > allowed_env_steps.
         Wire(progress_key(run), progress_key(run), "put", "Progress",
              ("learner",), ("actor", "evaluator", *watchers), "drop"),

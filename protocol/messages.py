@@ -16,6 +16,7 @@ Messages holding arrays compare by identity (`eq=False`).
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -29,6 +30,8 @@ SCHEMA_VERSION: Final = 1
 FRAME_CHANNELS: Final = 3
 """Transition frames are single RGB frames (stacks are rebuilt by the replay buffer)."""
 MAX_TEXT_LEN: Final = 4096
+MAX_CONFIG_LEN: Final = 64 * 1024
+"""Characters of `RunInfo.config` (a resolved run config is about 2 KB of JSON)."""
 
 _CAMERA_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,63}")
 _TENSOR_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-/:]{0,255}")
@@ -414,7 +417,43 @@ class ActReply(_Header):
         _text(self, "error")
 
 
-Message = TransitionChunk | Weights | Progress | EvalResult | Heartbeat | ActRequest | ActReply
+@dataclass(frozen=True, kw_only=True, slots=True)
+class RunInfo(_Header):
+    """The run's resolved config, answered by its learner (queryable `mvd/<run>/config`), so
+    that a command on a host without the run folder joins with the run's settings.
+
+    `config` is the JSON object of the run's config.json (at most MAX_CONFIG_LEN characters;
+    what a receiver keeps of it is its own business: `deploy.runs.join_config` drops the
+    learner's network settings and paths). `code_version` is the learner's
+    `mvd.golden.code_version()`: a joiner whose update math differs can say so.
+    """
+
+    config: str
+    code_version: str
+
+    def __post_init__(self) -> None:
+        self._check_header()
+        if not isinstance(self.config, str) or len(self.config) > MAX_CONFIG_LEN:
+            raise ValueError(f"config must be a str of at most {MAX_CONFIG_LEN} characters")
+        try:
+            parsed = json.loads(self.config)
+        except (ValueError, RecursionError) as e:
+            raise ValueError(f"config is not JSON: {type(e).__name__}: {e}") from None
+        if not isinstance(parsed, dict):
+            raise ValueError(f"config must be a JSON object, got a {type(parsed).__name__}")
+        _text(self, "code_version")
+        if len(self.code_version) > 64:
+            raise ValueError(f"code_version is {len(self.code_version)} characters, at most 64")
+
+    def config_dict(self) -> dict[str, Any]:
+        """The config as a dict (validated as a JSON object at construction)."""
+        parsed: dict[str, Any] = json.loads(self.config)
+        return parsed
+
+
+Message = (
+    TransitionChunk | Weights | Progress | EvalResult | Heartbeat | ActRequest | ActReply | RunInfo
+)
 MESSAGE_TYPES: Final[tuple[type[Any], ...]] = (
-    TransitionChunk, Weights, Progress, EvalResult, Heartbeat, ActRequest, ActReply
+    TransitionChunk, Weights, Progress, EvalResult, Heartbeat, ActRequest, ActReply, RunInfo
 )  # fmt: skip

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import multiprocessing as mp
 import os
 import socket
@@ -24,6 +25,7 @@ from protocol import (
     Heartbeat,
     Message,
     Progress,
+    RunInfo,
     TransitionChunk,
     Weights,
     ZenohSettings,
@@ -152,6 +154,10 @@ def all_messages(run: str = "test-run", seed: int = 0) -> list[Message]:
             run_id=run, sender="policy", seq=0, action=np.asarray([0.1, -0.2, 0.3], np.float32),
             policy_version=4, cameras_used=("first_person",), error="",
         ),
+        RunInfo(
+            run_id=run, sender="learner", seq=0, code_version="60b2343cb37d",
+            config=json.dumps({"run_id": run, "seed": 3, "env": {"cameras": list(CAMERAS)}}),
+        ),
     ]  # fmt: skip
 
 
@@ -168,6 +174,8 @@ def key_for(msg: Message) -> str:
         return keys.eval_key(run, msg.camera_set)
     if isinstance(msg, Heartbeat):
         return keys.heartbeat_key(run, msg.role, msg.process_id)
+    if isinstance(msg, RunInfo):
+        return keys.config_key(run)
     return keys.policy_act_key(run)
 
 

@@ -18,6 +18,7 @@ from protocol import (
     CODECS,
     DecodeError,
     Limits,
+    RunInfo,
     TransitionChunk,
     Weights,
     decode,
@@ -313,6 +314,30 @@ def test_deep_nesting_and_huge_containers() -> None:
     assert reason(good[:4] + b"\xc7\x01\x05x") == "malformed"  # an ext type
     assert reason(good[:4] + msgpack.packb({1: 2})) == "malformed"  # non-str map key
     assert reason(good[:4] + b"\x81\xa1\xff\x01") == "malformed"  # invalid utf-8 key
+
+
+def test_run_info_holds_a_bounded_json_object() -> None:
+    (info,) = [m for m in all_messages(RUN) if isinstance(m, RunInfo)]
+    assert info.config_dict()["seed"] == 3
+    payload = encode(info)
+    back = decode(payload, expect=RunInfo)
+    assert isinstance(back, RunInfo) and back.config == info.config
+    obj = body(payload)
+    bad = {
+        "[1, 2]": "must be a JSON object",
+        "{'seed': 1}": "not JSON",
+        "[" * 100_000 + "]" * 100_000: "config must be a str of at most",
+        "[" * 30_000 + "]" * 30_000: "not JSON",  # nesting past the recursion limit
+        '{"x": "' + "y" * (64 * 1024) + '"}': "at most",
+    }
+    for text, why in bad.items():
+        with pytest.raises(DecodeError) as e:
+            decode(repack(payload, {**obj, "config": text}))
+        assert e.value.reason == "malformed" and why in str(e.value), (text[:20], e.value)
+    with pytest.raises(DecodeError, match="code_version is 65 characters"):
+        decode(repack(payload, {**obj, "code_version": "x" * 65}))
+    # a joiner asking for the config gets nothing else in its place
+    assert reason(encode(all_messages(RUN)[5]), expect=RunInfo) == "wrong_type"
 
 
 def test_chunk_encode_decode_speed() -> None:

@@ -22,6 +22,7 @@ def test_keys_are_the_documented_strings() -> None:
     assert keys.alive_key(r, "evaluator", "eval-all") == "mvd/run-1/alive/evaluator/eval-all"
     assert keys.alive_all_key(r) == "mvd/run-1/alive/*/*"
     assert keys.policy_act_key(r) == "mvd/run-1/policy/act"
+    assert keys.config_key(r) == "mvd/run-1/config"
 
 
 @pytest.mark.parametrize(

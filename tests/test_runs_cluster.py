@@ -1,6 +1,7 @@
 """Issue 16 end to end: two `up` smoke runs at once on one machine without --listen, joined by
-name with no preset, a live name refused, a finished run refused without a larger budget, then
-resumed with one, then started over with --new (four real `up` runs, ~1.5 min on 2 cores)."""
+name with no preset (and as from another host: --connect only), a live name refused, a
+finished run refused without a larger budget, then resumed with one, then started over with
+--new (four real `up` runs, ~1.5 min on 2 cores)."""
 
 from __future__ import annotations
 
@@ -82,6 +83,14 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
             r["evaluator"] for r in rows(runs / "a" / "eval.csv") if "joined" in r["evaluator"]
         ]
         assert joined and joined[0].startswith("eval-cam_b-joined"), joined  # an id of its own
+        # from "another host": no run folder, only --connect; the learner serves the config
+        far = tmp_path / "other-host"
+        st = cli("status", "--run", "a", "--runs-dir", str(far), "--connect", eps["a"][0])
+        assert st.returncode == 0 and "smoke" in st.stdout, st.stdout + st.stderr
+        ev = cli("evaluate", "--run", "a", "--runs-dir", str(far), "--connect", eps["a"][0],
+                 "--cameras", "cam_a", "--eval-episodes", "1")  # fmt: skip
+        assert ev.returncode == 0 and "cam_a: env step" in ev.stdout, ev.stdout + ev.stderr
+        assert "warning" not in ev.stderr, ev.stderr  # same install: same code version
         out_b = output(b, 240)
         out_a = output(a, 240)
     finally:

@@ -195,7 +195,10 @@ def stop_process(proc: subprocess.Popen[str], timeout: float) -> str:
 
 
 @pytest.mark.timeout(300)
-def test_serve_follows_a_live_smoke_cluster(tmp_path: Path) -> None:
+@pytest.mark.parametrize("join", ["folder", "another_host"])
+def test_serve_follows_a_live_smoke_cluster(tmp_path: Path, join: str) -> None:
+    """`join`: by the run folder here, or as from another host (`--connect` to the learner and
+    no run folder: the config comes from the learner's queryable)."""
     learner_ep, serve_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     popen: dict[str, Any] = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                  start_new_session=True)  # fmt: skip
@@ -211,9 +214,12 @@ def test_serve_follows_a_live_smoke_cluster(tmp_path: Path) -> None:
         while not (tmp_path / RUN / "config.json").is_file():
             assert up.poll() is None and time.monotonic() < deadline, "up wrote no config.json"
             time.sleep(0.2)
+        here = ["--runs-dir", str(tmp_path)]
+        far = ["--runs-dir", str(tmp_path / "elsewhere"), "--connect", learner_ep]
+        where = here if join == "folder" else far
         server = subprocess.Popen(
-            [str(EXE), "serve", "--follow", RUN, "--runs-dir", str(tmp_path), "--listen",
-             serve_ep], **popen, env={**os.environ, "MVD_LOG_LEVEL": "INFO"},
+            [str(EXE), "serve", "--follow", RUN, *where, "--listen", serve_ep], **popen,
+            env={**os.environ, "MVD_LOG_LEVEL": "INFO"},
         )  # fmt: skip
         settings = ZenohSettings(mode="client", connect=(serve_ep,), close_timeout_s=5.0)
         client = None
