@@ -928,15 +928,36 @@ def router(
         ),
     ] = None,
     interval: Annotated[float, typer.Option(help="Seconds between status lines.")] = 10.0,
+    run: Annotated[
+        str | None,
+        typer.Option(
+            help="Also connect to this run's learner (its runs/RUN/endpoints.json): a run that "
+            "`up` started on loopback, opened to other hosts by this router's --listen.",
+            show_default=False,
+        ),
+    ] = None,
+    runs_dir: o.RunsDirOpt = None,
 ) -> None:
     """Run a Zenoh router in this process: the hub of a multi-host cluster (deploy/README.md).
-    The learner (--mode client), actors, evaluators and status connect to it. Ctrl-C stops."""
+    The learner (--mode client), actors, evaluators and status connect to it; with --run it
+    bridges to a running run's learner instead. Ctrl-C stops."""
     from deploy.router import router_settings, run_router, split_endpoints
     from learner.process import setup_logging, stop_on_signals
 
     if not interval > 0:
         raise ConfigError(f"--interval={interval!r} is invalid: allowed a number > 0")
-    settings = router_settings(split_endpoints(listen), split_endpoints(connect), zenoh_config)
+    peers = split_endpoints(connect)
+    if run is not None:
+        from deploy.runs import folder_of, read_endpoints
+
+        eps = read_endpoints(folder_of(runs_dir or "runs", run))
+        if eps is None:
+            raise ConfigError(
+                f"--run={run!r} is invalid: {folder_of(runs_dir or 'runs', run)}/endpoints.json "
+                "is missing (a run `up` started here writes it; pass --runs-dir to find it)"
+            )
+        peers = (*peers, *eps)
+    settings = router_settings(split_endpoints(listen), peers, zenoh_config)
     setup_logging("router")
     stop = stop_on_signals()
     try:

@@ -5,6 +5,9 @@ on loopback standing in for the learner's router."""
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,6 +21,7 @@ from mvd.golden import code_version
 from protocol import RunInfo, ZenohSettings, ZenohTransport, encode, keys
 
 pytestmark = pytest.mark.timeout(90)
+EXE = Path(sys.executable).with_name("mvd-cluster")
 
 
 @pytest.fixture
@@ -108,3 +112,31 @@ def test_nothing_at_the_endpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     ep = endpoint(free_port())
     with pytest.raises(ConfigError, match=f"no run folder here, and cannot reach {ep}"):
         r.join_config(str(tmp_path), "far", None, None, None, connect=ep)
+
+
+def test_a_router_bridges_a_loopback_run_to_other_hosts(
+    tmp_path: Path, learner: tuple[str, dict[str, bytes]]
+) -> None:
+    """`router --run far` connects to the run's learner from its endpoints.json; a client of the
+    router (the other host's side) gets the config through it."""
+    ep, served = learner
+    served["far"] = info("far", far_config())
+    folder = tmp_path / "far"
+    folder.mkdir()
+    r.write_endpoints(folder, apply_overrides(preset("smoke"), {"network.listen": ep}))
+    bridge = endpoint(free_port())
+    router = subprocess.Popen(
+        [str(EXE), "router", "--run", "far", "--runs-dir", str(tmp_path), "--listen", bridge],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        cfg = r.join_config(str(tmp_path / "other-host"), "far", None, None, None,
+                            connect=bridge)  # fmt: skip
+        assert cfg.seed == 7 and cfg.network.connect == (bridge,)
+    finally:
+        router.send_signal(signal.SIGINT)
+        out, _ = router.communicate(timeout=30)
+    assert router.returncode == 0, out
+    missing = subprocess.run([str(EXE), "router", "--run", "nope", "--runs-dir", str(tmp_path)],
+                             capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert missing.returncode == 2 and "nope/endpoints.json is missing" in missing.stderr
