@@ -41,6 +41,7 @@ from protocol.codec import Limits
 from protocol.messages import EvalResult, Heartbeat, Progress
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
+from protocol.trust import learner_message_ok
 
 STOP_TIMEOUT_S = 10.0
 LEARNER_STOP_TIMEOUT_S = 180.0
@@ -184,6 +185,11 @@ class Supervisor:
         self.console = console
         self.state = LiveState()
         self.stopping = threading.Event()
+        self.refused = ReceiveCounters()
+        """Progress messages dropped by the trust check (not from the learner, a fake done)."""
+        self._restarted_at: float | None = None
+        """When the learner was last restarted, until its first progress says where it is."""
+        self._progress_at = 0.0
         py = sys.executable
         cfg_arg = ["--config", str(self.config_path)]
         logs = self.path / "logs"
@@ -291,10 +297,17 @@ class Supervisor:
                 self.record(m)
 
     def record(self, msg: object) -> None:
-        """Take one received message into the live state (progress, evaluations, heartbeats)."""
+        """Take one received message into the live state (progress, evaluations, heartbeats).
+        Progress counts only from the learner (`protocol.trust.learner_message_ok`: a fake
+        `done` or another sender is counted in `self.refused` and dropped)."""
+        if isinstance(msg, Progress) and not learner_message_ok(
+            msg, self.refused, total_steps=self.cfg.total_steps
+        ):
+            return
         with self.state.lock:
             if isinstance(msg, Progress):
                 self.state.progress = msg
+                self._progress_at = time.monotonic()
                 self.state.rate.add(time.monotonic(), msg.env_steps)
             elif isinstance(msg, EvalResult):
                 key = eval_key(msg)
@@ -372,18 +385,41 @@ class Supervisor:
 
     def _tend(self) -> None:
         """Restart crashed children with backoff; note the ones that finished; report the
-        ones alive but silent (no heartbeat for STALE_AFTER_S: hung, or frozen by SIGSTOP)."""
+        ones alive but silent (no heartbeat for STALE_AFTER_S: hung, or frozen by SIGSTOP).
+
+        The learner's session is the run's router: while it is silent nothing reaches the
+        supervisor from anyone, so that is one line, "learner unreachable", not one per child;
+        "learner reachable again" and, after a learner restart, "learner resumed at env step S"
+        say when the run goes on."""
         now = time.monotonic()
         with self.state.lock:
             beats = dict(self.state.heartbeats)
-        for c in self.children:
+            progress = self.state.progress
+        for c in sorted(self.children, key=lambda c: c is not self.learner):  # learner first
             last = beats.get(c.name)
             if c.alive and last is not None and now - last > STALE_AFTER_S:
-                if not c.stale:
-                    self.console.log(f"{c.name} stopped heartbeating {now - last:.0f} s ago")
+                if not c.stale and (c is self.learner or not self.learner.stale):
+                    if c is self.learner:
+                        self.console.log(
+                            f"learner unreachable: no heartbeat for {now - last:.0f} s (every "
+                            "process's messages pass through its router; the others' state "
+                            "is unknown until it is back)"
+                        )
+                    else:
+                        self.console.log(f"{c.name} stopped heartbeating {now - last:.0f} s ago")
                 c.stale = True
             elif last is not None:
+                if c.stale and c is self.learner:
+                    steps = f" at env step {progress.env_steps}" if progress else ""
+                    self.console.log(f"learner reachable again{steps}: the run goes on")
                 c.stale = False
+        back = self._restarted_at is not None and beats.get("learner", 0.0) > self._restarted_at
+        if back and progress is not None and self._progress_at > (self._restarted_at or 0.0):
+            self.console.log(
+                f"learner resumed (restart {self.learner.restarts}) at env step "
+                f"{progress.env_steps}, update {progress.updates}"
+            )
+            self._restarted_at = None
         for c in self.children:
             if c.popen is None or c.alive or c.finished:
                 continue
@@ -406,6 +442,8 @@ class Supervisor:
                 c.restarts += 1
                 self.console.log(f"restarting {c.name} (restart {c.restarts})")
                 c.start()
+                if c is self.learner:
+                    self._restarted_at = now
 
     def stop(self) -> None:
         """SIGTERM every child, SIGKILL what is left after STOP_TIMEOUT_S (the learner, which

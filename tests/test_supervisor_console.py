@@ -1,0 +1,106 @@
+"""What the supervisor believes and says (issue 17), without a cluster: progress only from the
+learner, one "learner unreachable" line when its router goes silent (not one per child), and
+"reachable again" / "resumed" when the run goes on."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from rich.console import Console
+
+from deploy.supervisor import STALE_AFTER_S, Supervisor
+from mvd.config import preset
+from protocol.messages import Heartbeat, Progress
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def progress(env_steps: int, *, sender: str = "learner", done: bool = False) -> Progress:
+    return Progress(
+        run_id="a", sender=sender, seq=env_steps, policy_version=2, env_steps=env_steps,
+        updates=env_steps // 2, replay_size=env_steps, replay_bytes=0, utd=1.0,
+        policy_lag_min=0, policy_lag_avg=0.0, policy_lag_max=0, ingest_steps_per_s=0.0,
+        updates_per_s=0.0, learner_waiting=False, learner_wait_s=0.0, actors_should_pause=False,
+        allowed_env_steps=1000, init_steps_done=True, drops={}, done=done,
+    )  # fmt: skip
+
+
+def beat(name: str) -> Heartbeat:
+    role = "learner" if name == "learner" else "actor" if name.startswith("actor") else "evaluator"
+    return Heartbeat(run_id="a", sender=name, seq=0, role=role, process_id=name, pid=1,
+                     status="running")  # fmt: skip
+
+
+@pytest.fixture
+def sup(tmp_path: Path) -> Iterator[tuple[Supervisor, Path]]:
+    """A supervisor whose children are stand-in processes (alive, never heartbeating by
+    themselves), its console written to a file."""
+    cfg = preset("smoke", run_id="a", runs_dir=str(tmp_path), total_steps=300)
+    screen = tmp_path / "screen.txt"
+    console = Console(width=200, file=open(screen, "w"))  # noqa: SIM115
+    s = Supervisor(cfg, console=console)
+    for c in s.children:
+        c.popen = subprocess.Popen(["sleep", "60"])  # type: ignore[assignment]
+    try:
+        yield s, screen
+    finally:
+        for c in s.children:
+            assert c.popen is not None
+            c.popen.kill()
+            c.popen.wait(timeout=10)
+        console.file.close()
+
+
+def said(screen: Path, console: Console) -> str:
+    console.file.flush()
+    return screen.read_text()
+
+
+def test_progress_counts_only_from_the_learner(sup: tuple[Supervisor, Path]) -> None:
+    s, _ = sup
+    s.record(progress(100, sender="actor0"))  # a rogue session posing as the learner
+    s.record(progress(120, done=True))  # "done" before the budget: would end the run
+    assert s.state.progress is None
+    assert s.refused.dropped == {"not_from_learner": 1, "implausible_done": 1}
+    s.record(progress(150))
+    s.record(progress(300, done=True))  # the real end
+    assert s.state.progress is not None and s.state.progress.done
+
+
+def test_a_silent_learner_is_one_line_then_its_return(sup: tuple[Supervisor, Path]) -> None:
+    s, screen = sup
+    s.record(progress(150))
+    for c in s.children:
+        s.record(beat(c.name))
+    old = time.monotonic() - STALE_AFTER_S - 5
+    s.state.heartbeats = dict.fromkeys(s.state.heartbeats, old)  # everyone silent at once
+    s._tend()
+    text = said(screen, s.console)
+    assert text.count("learner unreachable: no heartbeat") == 1, text
+    assert "stopped heartbeating" not in text  # not one line per child
+    s._tend()
+    assert said(screen, s.console).count("learner unreachable") == 1  # said once
+    for c in s.children:  # the router is back: everyone's heartbeats arrive again
+        s.record(beat(c.name))
+    s._tend()
+    assert "learner reachable again at env step 150: the run goes on" in said(screen, s.console)
+    actor = s.actors[0]
+    s.state.heartbeats[actor.name] = old  # one actor hangs, the learner does not
+    s._tend()
+    assert f"{actor.name} stopped heartbeating" in said(screen, s.console)
+
+
+def test_a_restarted_learner_says_where_it_resumed(sup: tuple[Supervisor, Path]) -> None:
+    s, screen = sup
+    s.record(progress(150))
+    s._restarted_at = time.monotonic()  # as _tend sets it when it restarts the learner
+    s.record(beat("learner"))
+    s._tend()
+    assert "resumed" not in said(screen, s.console)  # no progress from the new learner yet
+    s.record(progress(140))  # the checkpoint it resumed from
+    s._tend()
+    assert "learner resumed (restart 0) at env step 140, update 70" in said(screen, s.console)
