@@ -71,6 +71,7 @@ from protocol.codec import DecodeError, Limits, MiB, decode, encode
 from protocol.messages import ActReply, ActRequest, Weights
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
+from protocol.trust import learner_message_ok
 from protocol.zenoh_transport import ZenohSettings, ZenohTransport
 
 log = logging.getLogger("mvd.policy_server")
@@ -391,8 +392,9 @@ class WeightsFollower:
     `fetch_every_s` (a server started mid-run acts on the current policy at once). Of what
     arrived it loads the newest only, even with a lower version than the served one (a restarted
     learner resumes from its checkpoint). Undecodable weights and weights that do not fit the
-    served networks are counted in `counters.dropped` (reasons: the `DecodeError` reasons,
-    "overflow", "bad_tensors") with a log line at most every 10 s per reason.
+    served networks, and weights not sent by the learner, are counted in `counters.dropped`
+    (reasons: the `DecodeError` reasons, "overflow", "bad_tensors", "not_from_learner") with a
+    log line at most every 10 s per reason.
     """
 
     def __init__(
@@ -407,6 +409,7 @@ class WeightsFollower:
         self.server = server
         self.transport = transport
         self.run_id = cfg.run_id
+        self.total_steps = cfg.total_steps
         self.limits = Limits(cameras=frozenset(train_cameras(cfg)))
         self.counters = ReceiveCounters()
         self.fetch_every_s, self.fetch_timeout_s = fetch_every_s, fetch_timeout_s
@@ -421,7 +424,8 @@ class WeightsFollower:
             time.sleep(wait_s)
         newest: Weights | None = None
         for msg in receive(self.sub, self.limits, self.run_id, self.counters, expect=Weights):
-            newest = msg if isinstance(msg, Weights) else newest
+            if isinstance(msg, Weights) and self._trusted(msg):
+                newest = msg
         if newest is not None:
             self.broadcast_seen = True
         elif not self.broadcast_seen and time.monotonic() - self._last_fetch >= self.fetch_every_s:
@@ -442,7 +446,11 @@ class WeightsFollower:
         except DecodeError as e:
             self.counters.drop(e.reason, f"latest weights: {e}")
             return None
-        return msg if isinstance(msg, Weights) else None
+        return msg if isinstance(msg, Weights) and self._trusted(msg) else None
+
+    def _trusted(self, w: Weights) -> bool:
+        """Only the learner's weights are served ("not_from_learner" otherwise, counted)."""
+        return learner_message_ok(w, self.counters, total_steps=self.total_steps)
 
     def _load(self, w: Weights) -> bool:
         if w.policy_version == self.server.version and self.server.counters.weights_loaded:

@@ -168,8 +168,13 @@ def test_weights_that_do_not_fit_are_counted_and_dropped(tmp_path: Path) -> None
                         tensors=good.tensors)  # fmt: skip
     bus.publish(keys.weights_key(RUN), encode(other_run))
     assert not follower.poll()
+    rogue = Weights(run_id=RUN, sender="actor0", seq=1, policy_version=99,
+                    tensors=good.tensors)  # fmt: skip
+    bus.publish(keys.weights_key(RUN), encode(rogue))  # fits, but not from the learner
+    assert not follower.poll()
     assert follower.counters.dropped["bad_tensors"] == 2
-    assert follower.counters.total_dropped == 4 and server.counters.weights_dropped == 4
+    assert follower.counters.dropped["not_from_learner"] == 1
+    assert follower.counters.total_dropped == 5 and server.counters.weights_dropped == 5
     r = ask(server, f)  # still serving, with the weights it had
     assert r.policy_version == 1
     np.testing.assert_array_equal(r.action, local_action(start, f))
