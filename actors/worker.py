@@ -315,7 +315,8 @@ def run_evaluator(
                     break
             if ev.progress is not None and ev.progress.done and not ev.due():
                 break
-            beats.beat("idle", {"evaluations": ev.evaluations, **inbox.drops()})
+            errors = {"csv_write_errors": eval_log.write_errors} if eval_log.write_errors else {}
+            beats.beat("idle", {"evaluations": ev.evaluations, **inbox.drops(), **errors})
     finally:
         beats.close()
         ev.close()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import os
 import re
 import shutil
@@ -53,6 +54,10 @@ class Case:
     inject: Callable[[Cluster], float | None] | None = None
     """Does the fault; returns its time (monotonic) for the recovery column, or None."""
     access: bool = False
+    disk_mb: int = 0
+    """> 0: the run folder lives on a tmpfs of this size (the disk-full case; needs root)."""
+    steps: int | None = None
+    """The budget when the case needs a longer run than --steps (None: --steps)."""
 
 
 @dataclass
@@ -261,6 +266,39 @@ def rogue_with_access(c: Cluster) -> float | None:
     return t
 
 
+def disk_full(c: Cluster) -> float | None:
+    """Fill the run's disk (its own tmpfs) to the last byte for 20 s (ten checkpoint
+    intervals, many progress rows), then free it."""
+    if not c.wait(lambda: c.updates() > 30 and any(c.folder.glob("checkpoints/*.pt")), 120):
+        return None
+    ballast = c.runs / "ballast"
+    fd = os.open(ballast, os.O_WRONLY | os.O_CREAT)
+    try:
+        while True:
+            os.write(fd, b"\0" * (1 << 16))
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    t = time.monotonic()
+    time.sleep(20.0)
+    ballast.unlink()
+    said = any("cannot write its files" in line for line in c.output)
+    c_notes.append("console said 'cannot write its files'" if said else "console said NOTHING")
+    return t
+
+
+def csv_intact(path: Path) -> str:
+    """Whether every row of a CSV has all its columns and env_steps never goes back."""
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    broken = [r for r in rows if None in r.values() or None in r]
+    steps = [int(r["env_steps"]) for r in rows if r.get("env_steps")]
+    ordered = all(a <= b for a, b in itertools.pairwise(steps))
+    ok = not broken and ordered
+    return f"{path.name}: {len(rows)} rows, " + ("intact" if ok else f"{len(broken)} BROKEN")
+
+
 c_notes: list[str] = []
 
 CASES = [
@@ -272,13 +310,20 @@ CASES = [
          fake_done_and_weights),
     Case("access-control", "access on: anonymous join; actor creds put done progress",
          rogue_with_access, access=True),
+    Case("disk-full", "the run's disk full for 20 s (a 64 MB tmpfs filled), 2,000 steps",
+         disk_full, disk_mb=64, steps=2000),
 ]  # fmt: skip
 
 
 def run_case(case: Case, steps: int, runs: Path) -> Result:
     res = Result(case.name, case.fault, "?")
     c_notes.clear()
-    c = Cluster(runs, case.name, steps, case.access)
+    if case.disk_mb:
+        runs = runs / f"{case.name}-disk"
+        runs.mkdir()
+        subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={case.disk_mb}m", "tmpfs",
+                        str(runs)], check=True, timeout=30)  # fmt: skip
+    c = Cluster(runs, case.name, case.steps or steps, case.access)
     try:
         t_fault = case.inject(c) if case.inject else None
         if case.inject and t_fault is None:
@@ -308,6 +353,12 @@ def run_case(case: Case, steps: int, runs: Path) -> Result:
         if not p.done:
             res.notes.append("no done progress seen")
     res.notes += c_notes
+    if case.disk_mb:
+        res.notes.append(csv_intact(c.folder / "progress.csv"))
+        pts = list((c.folder / "checkpoints").glob("*.pt"))
+        bad = list((c.folder / "checkpoints").glob("*.corrupt"))
+        res.notes.append(f"checkpoints after: {len(pts)}, corrupt {len(bad)}")
+        subprocess.run(["umount", "-l", str(runs)], check=False, timeout=30)
     return res
 
 

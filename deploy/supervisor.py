@@ -190,6 +190,8 @@ class Supervisor:
         self._restarted_at: float | None = None
         """When the learner was last restarted, until its first progress says where it is."""
         self._progress_at = 0.0
+        self._write_errors: dict[str, tuple[dict[str, int], float]] = {}
+        """process id -> (its write-error counters when last said, when)."""
         py = sys.executable
         cfg_arg = ["--config", str(self.config_path)]
         logs = self.path / "logs"
@@ -317,6 +319,22 @@ class Supervisor:
                     self.state.best[key] = msg
             elif isinstance(msg, Heartbeat):
                 self.state.heartbeats[msg.process_id] = time.monotonic()
+                self._note_write_errors(msg)
+
+    def _note_write_errors(self, hb: Heartbeat) -> None:
+        """Say on the console when a process cannot write its files (disk full: its own log may
+        be on the same disk), again whenever the count grows but at most every 30 s."""
+        errors = {k: v for k, v in hb.counters.items() if k.endswith("write_errors") and v}
+        seen, said_at = self._write_errors.get(hb.process_id, ({}, -float("inf")))
+        grew = any(v > seen.get(k, 0) for k, v in errors.items())
+        if grew and time.monotonic() - said_at >= 30.0:
+            what = ", ".join(f"{k} {v}" for k, v in sorted(errors.items()))
+            self.console.print(
+                f"{hb.process_id} cannot write its files ({what}; disk full?): it goes on and "
+                f"retries, holding what it could not write; check the disk of {self.path}",
+                style="red", markup=False, highlight=False, soft_wrap=True,
+            )  # fmt: skip
+            self._write_errors[hb.process_id] = (errors, time.monotonic())
 
     def _no_readable_checkpoint(self) -> bool:
         """The learner refused to start the run over (its checkpoints exist, none reads): one

@@ -9,9 +9,10 @@ import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
-from typing import Literal
+from typing import Any, Literal, TextIO
 
 import zenoh
 
@@ -54,8 +55,38 @@ def die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+class LossyStream:
+    """A text stream whose writes never raise: on a full disk a process loses log lines, not
+    its life (a role's stdout and stderr are its log file, written unbuffered). `failed`
+    counts the writes that did not reach the file."""
+
+    def __init__(self, raw: TextIO) -> None:
+        self.raw = raw
+        self.failed = 0
+
+    def write(self, text: str) -> int:
+        try:
+            return self.raw.write(text)
+        except OSError:
+            self.failed += 1
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self.raw.flush()
+        except OSError:
+            self.failed += 1
+
+    def __getattr__(self, name: str) -> Any:  # fileno, isatty, encoding...
+        return getattr(self.raw, name)
+
+
 def setup_logging(name: str) -> None:
     die_with_parent()  # every role process starts here
+    for stream in ("stdout", "stderr"):
+        raw = getattr(sys, stream)
+        if raw is not None and not isinstance(raw, LossyStream) and not raw.isatty():
+            setattr(sys, stream, LossyStream(raw))
     logging.basicConfig(
         level=os.environ.get("MVD_LOG_LEVEL", "INFO"),
         format=f"%(asctime)s {name} %(levelname)s %(message)s",

@@ -49,6 +49,7 @@ log = logging.getLogger("mvd.learner")
 PROGRESS_EVERY_S = 0.5
 HEARTBEAT_EVERY_S = 1.0
 DONE_GRACE_S = 2.0
+FINAL_CHECKPOINT_RETRY_S = 60.0
 RATE_WINDOW_S = 30.0
 RECENT_EPISODES = 10
 
@@ -177,6 +178,13 @@ def _run_learner(
     rate = WindowRate()
     scalars = Scalars(path / "tb")
 
+    def write_errors() -> dict[str, int]:
+        """Failed writes so far (disk full...), for the supervisor's console (heartbeats)."""
+        n = {"csv_write_errors": progress_log.write_errors + episode_log.write_errors,
+             "tensorboard_write_errors": scalars.write_errors,
+             "checkpoint_write_errors": learner.checkpoint_write_errors}  # fmt: skip
+        return {k: v for k, v in n.items() if v}
+
     def row(p: Progress) -> dict[str, float | int]:
         return {
             **learner.progress_row(p),
@@ -209,10 +217,20 @@ def _run_learner(
     hb_seq = 0
     done_since: float | None = None
 
-    def checkpoint() -> None:
+    def checkpoint() -> bool:
         t0 = time.monotonic()
         saved = learner.save_checkpoint(path / "checkpoints")
         log.info("checkpoint %s (%.1f s)", saved, time.monotonic() - t0)
+        return saved is not None
+
+    def final_checkpoint() -> None:
+        """The last checkpoint holds everything since the one before: on a write error (disk
+        full) it is tried again every 5 s for FINAL_CHECKPOINT_RETRY_S when the run ended on
+        its own; once only when stopped by a signal (the supervisor's SIGKILL would come next)."""
+        deadline = time.monotonic() + FINAL_CHECKPOINT_RETRY_S
+        while not checkpoint() and not stop.is_set() and time.monotonic() < deadline:
+            log.warning("the final checkpoint failed; trying again in 5 s")
+            time.sleep(5.0)
 
     try:
         while not stop.is_set():
@@ -259,7 +277,7 @@ def _run_learner(
                     process_id=LEARNER_ID, pid=os.getpid(),
                     status="done" if learner.done else "running",
                     counters={"updates": learner.counters.updates,
-                              "env_steps": learner.counters.env_steps},
+                              "env_steps": learner.counters.env_steps, **write_errors()},
                 )  # fmt: skip
                 transport.publish(keys.heartbeat_key(run, "learner", LEARNER_ID), encode(hb))
                 last_heartbeat = now
@@ -277,7 +295,7 @@ def _run_learner(
         final = learner.progress_message(dict(counters.dropped), done=learner.done)
         transport.publish(keys.progress_key(run), encode(final))
         progress_log.append(row(final))
-        checkpoint()
+        final_checkpoint()
         scalars.close()
         token.close()
     return learner

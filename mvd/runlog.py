@@ -20,14 +20,19 @@ code with fewer columns keeps its header (rows are written in the file's columns
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import fcntl
 import io
 import json
+import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
+
+log = logging.getLogger("mvd.runlog")
 
 PROGRESS_COLUMNS = (
     "time",  # unix seconds
@@ -135,34 +140,73 @@ def run_dir(runs_dir: str | Path, run_id: str) -> Path:
 
 
 class CsvLog:
-    """Append-only CSV with a fixed header; safe for several processes appending at once."""
+    """Append-only CSV with a fixed header; safe for several processes appending at once.
 
-    def __init__(self, path: str | Path, columns: Sequence[str]) -> None:
+    A write that fails (disk full, I/O error) never raises and never leaves half a row: the
+    file is cut back to where the row began, the row is held (at most `max_pending`; older
+    ones beyond that are counted in `lost`) and written before the next row, so once the disk
+    has room again nothing is missing. `write_errors` counts the failures (the learner and
+    evaluators put it in their heartbeats; the supervisor's console says so)."""
+
+    def __init__(self, path: str | Path, columns: Sequence[str], *, max_pending: int = 100_000):
         self.path = Path(path)
         self.columns = tuple(columns)
         self._header: tuple[str, ...] | None = None
         """The file's own header, when it was begun with other columns (older code)."""
+        self.pending: deque[Mapping[str, Any]] = deque()
+        self.max_pending = max_pending
+        self.write_errors = 0
+        self.lost = 0
+        self.last_error = ""
 
-    def append(self, row: Mapping[str, Any]) -> None:
+    def append(self, row: Mapping[str, Any]) -> bool:
+        """Write `row` (after any rows held by earlier failures); False if it is held."""
         unknown = set(row) - set(self.columns)
         if unknown:
             raise ValueError(f"{self.path.name}: unknown columns {sorted(unknown)}")
+        self.pending.append(row)
+        if len(self.pending) > self.max_pending:
+            self.pending.popleft()
+            self.lost += 1
+        try:
+            self._write(self.pending)
+        except OSError as e:
+            self.write_errors += 1
+            self.last_error = f"{self.path}: {e.strerror or e}"
+            if self.write_errors == 1 or self.write_errors % 100 == 0:
+                log.warning("cannot write %s (%d rows held, retried with the next row)",
+                            self.last_error, len(self.pending))  # fmt: skip
+            return False
+        self.pending.clear()
+        return True
+
+    def _write(self, rows: Iterable[Mapping[str, Any]]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
-            if os.fstat(fd).st_size == 0:
-                os.write(fd, (",".join(self.columns) + "\n").encode())
+            size = os.fstat(fd).st_size
+            buf = io.StringIO()
+            if size == 0:
+                buf.write(",".join(self.columns) + "\n")
                 self._header = self.columns
             elif self._header is None:
                 first = os.pread(fd, 1 << 16, 0).split(b"\n", 1)[0].decode()
                 self._header = tuple(next(csv.reader([first]), ())) or self.columns
-            buf = io.StringIO()
             writer = csv.DictWriter(
                 buf, fieldnames=self._header, lineterminator="\n", extrasaction="ignore"
             )
-            writer.writerow({k: _fmt(v) for k, v in row.items()})
-            os.write(fd, buf.getvalue().encode())
+            for row in rows:
+                writer.writerow({k: _fmt(v) for k, v in row.items()})
+            data = buf.getvalue().encode()
+            try:
+                written = 0
+                while written < len(data):  # os.write may write part of it
+                    written += os.write(fd, data[written:])
+            except OSError:
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, size)  # no half row: the file ends where it did
+                raise
         finally:
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)
@@ -195,22 +239,41 @@ def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
 
 
 class Scalars:
-    """TensorBoard scalars, opened lazily (tensorboard's import costs ~1 s)."""
+    """TensorBoard scalars, opened lazily (tensorboard's import costs ~1 s).
+
+    A write error (disk full) never raises: the writer is dropped, `write_errors` counted, and
+    the next `add` opens a new event file (TensorBoard reads every file of the folder); the
+    scalars of the failed writes are in progress.csv, which holds its rows until it can."""
 
     def __init__(self, logdir: str | Path) -> None:
         self.logdir = str(logdir)
         self._writer: Any = None
+        self.write_errors = 0
 
     def add(self, values: Mapping[str, float], step: int, prefix: str = "") -> None:
-        if self._writer is None:
-            from torch.utils.tensorboard import SummaryWriter
+        try:
+            if self._writer is None:
+                from torch.utils.tensorboard import SummaryWriter
 
-            self._writer = SummaryWriter(self.logdir)
-        for k, v in values.items():
-            self._writer.add_scalar(prefix + k, v, step)
+                self._writer = SummaryWriter(self.logdir)
+            for k, v in values.items():
+                self._writer.add_scalar(prefix + k, v, step)
+        except OSError as e:
+            self.write_errors += 1
+            log.warning("cannot write TensorBoard scalars to %s: %s", self.logdir, e)
+            self._drop_writer()
+
+    def _drop_writer(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            with contextlib.suppress(Exception):
+                writer.close()
 
     def close(self) -> None:
         if self._writer is not None:
-            self._writer.flush()
-            self._writer.close()
-            self._writer = None
+            try:
+                self._writer.flush()
+            except OSError as e:
+                self.write_errors += 1
+                log.warning("cannot write TensorBoard scalars to %s: %s", self.logdir, e)
+            self._drop_writer()

@@ -7,6 +7,7 @@ from __future__ import annotations
 import subprocess
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -104,3 +105,14 @@ def test_a_restarted_learner_says_where_it_resumed(sup: tuple[Supervisor, Path])
     s.record(progress(140))  # the checkpoint it resumed from
     s._tend()
     assert "learner resumed (restart 0) at env step 140, update 70" in said(screen, s.console)
+
+
+def test_a_process_that_cannot_write_its_files_is_said(sup: tuple[Supervisor, Path]) -> None:
+    s, screen = sup
+    hb = beat("learner")
+    s.record(hb)
+    s.record(replace(hb, counters={"updates": 5, "csv_write_errors": 2}))
+    text = said(screen, s.console)
+    assert "learner cannot write its files (csv_write_errors 2; disk full?)" in text
+    s.record(replace(hb, counters={"csv_write_errors": 3}))  # again within 30 s: not repeated
+    assert said(screen, s.console).count("cannot write its files") == 1
