@@ -53,7 +53,8 @@ class Case:
     """What is done to the run (for the table)."""
     inject: Callable[[Cluster], float | None] | None = None
     """Does the fault; returns its time (monotonic) for the recovery column, or None."""
-    access: bool = False
+    access: bool = True
+    """Access control on (up's default); off only where a rogue client must get in."""
     disk_mb: int = 0
     """> 0: the run folder lives on a tmpfs of this size (the disk-full case; needs root)."""
     steps: int | None = None
@@ -80,18 +81,15 @@ class Cluster:
         self.runs, self.run = runs, run
         self.folder = runs / run
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        env = dict(os.environ)
-        self.access = None
-        if access:
-            from protocol.access import run_principals, write_credentials
-
-            self.access = write_credentials(runs / f"{run}-access", run, run_principals(2))
-            env["MVD_ACCESS_DIR"] = str(self.access)
+        # access control (up's default) writes the run's credentials into its folder; the
+        # watcher joins with them, as `status` does
+        self.access = self.folder / "access" if access else None
         self.proc = subprocess.Popen(
             [str(EXE), "up", "--preset", "smoke", "--run", run, "--runs-dir", str(runs),
              "--listen", self.endpoint, "--no-live", "--actors", "2", "--evaluators", "none",
-             "--steps", str(steps), "--set", "learner.checkpoint_every_s=2"],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+             "--steps", str(steps), "--set", "learner.checkpoint_every_s=2",
+             "--set", f"network.access_control={str(access).lower()}"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
         self.output: list[str] = []
         self.reader = threading.Thread(target=self._read, daemon=True)
@@ -111,8 +109,11 @@ class Cluster:
     def _watch(self) -> None:
         overrides: tuple[tuple[str, str], ...] = ()
         if self.access is not None:
-            from protocol.access import Principal, client_overrides
+            from protocol.access import MANIFEST_FILE, Principal, client_overrides
 
+            deadline = time.monotonic() + 60
+            while not (self.access / MANIFEST_FILE).exists() and time.monotonic() < deadline:
+                time.sleep(0.2)
             overrides = client_overrides(self.access, Principal("supervisor"))
         settings = ZenohSettings(mode="client", connect=(self.endpoint,), overrides=overrides)
         deadline = time.monotonic() + 60
@@ -306,10 +307,10 @@ CASES = [
     Case("actor-sigkill", "SIGKILL actor0 mid-run", sigkill_actor),
     Case("learner-sigkill", "SIGKILL the learner after a checkpoint", sigkill_learner),
     Case("learner-sigstop", "SIGSTOP the learner 12 s, then SIGCONT", sigstop_learner),
-    Case("fake-done", "a client puts done=True progress (no access control)",
-         fake_done_and_weights),
-    Case("access-control", "access on: anonymous join; actor creds put done progress",
-         rogue_with_access, access=True),
+    Case("fake-done", "a client puts done=True progress (access control off)",
+         fake_done_and_weights, access=False),
+    Case("access-control", "access on (the default): anonymous join; actor creds put done "
+         "progress", rogue_with_access),
     Case("disk-full", "the run's disk full for 20 s (a 64 MB tmpfs filled), 2,000 steps",
          disk_full, disk_mb=64, steps=2000),
 ]  # fmt: skip

@@ -363,11 +363,13 @@ class NetworkConfig:
     """Endpoints the other roles connect to (default: the learner's listen endpoints)."""
     codec: Codec = "zstd"
     """Frame compression on the wire: 'zstd' (level 1), 'lz4', 'none'. Always lossless."""
-    access_control: bool = False
+    access_control: bool = True
     """Per-role access control on one machine: `up` writes per-run credentials into
     <run>/access/ (mode 0600) and the learner's router admits only them, each role allowed
     exactly what protocol/keys.wiring() gives it (protocol/access.py); status, evaluate and
-    serve --follow read them from the run folder. Off by default for now (issue 17)."""
+    serve --follow read them from the run folder (from another host: MVD_ACCESS_DIR, a copy of
+    that folder). `false`: anyone who reaches the port may join and publish (a trusted
+    network only). Processes started by hand (`learner`, `actor`) use MVD_ACCESS_DIR."""
     config_file: str = ""
     """A Zenoh json5 config file (TLS, auth: deploy/zenoh/); listen/connect above, when set,
     replace its endpoints (deploy/README.md). A relative path is from the working directory."""

@@ -142,7 +142,10 @@ def _rogue(endpoint: str, run: str, n: int) -> None:
 @pytest.mark.timeout(300)
 def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    up, endpoint = start_up(runs, "rogue", "--actors", "2", "--steps", "800", "--evaluators", "all")
+    # access control off: the garbage must reach the processes (with it on, Zenoh refuses the
+    # rogue session before anything is decoded; tests/test_runs_access.py)
+    up, endpoint = start_up(runs, "rogue", "--actors", "2", "--steps", "800", "--evaluators",
+                            "all", "--set", "network.access_control=false")  # fmt: skip
     run = runs / "rogue"
     try:
         wait_for(lambda: updates(run) > 10, 120, "training to start")

@@ -1,5 +1,6 @@
-"""`up` with `network.access_control`: the run's credentials in its folder (mode 0600), every
-child and the joining commands authenticate with them, an anonymous client cannot join."""
+"""`up` with `network.access_control` (the default): the run's credentials in its folder (mode
+0600), every child and the joining commands authenticate with them, an anonymous client cannot
+join; `--set network.access_control=false` opts out."""
 
 from __future__ import annotations
 
@@ -20,8 +21,7 @@ def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Pat
     runs = tmp_path / "runs"
     proc = subprocess.Popen(
         [str(EXE), "up", "--run", "acl", "--runs-dir", str(runs), "--preset", "smoke",
-         "--actors", "1", "--steps", "600", "--set", "network.access_control=true",
-         "--log-every", "2"],
+         "--actors", "1", "--steps", "600", "--log-every", "2"],  # access control: the default
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:

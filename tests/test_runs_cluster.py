@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 from pathlib import Path
@@ -24,8 +25,11 @@ def up(runs: Path, run: str, *extra: str) -> subprocess.Popen[str]:
     )  # fmt: skip
 
 
-def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout)
+def cli(
+    *args: str, timeout: float = 120, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, **(env or {})})  # fmt: skip
 
 
 def stop(proc: subprocess.Popen[str]) -> None:
@@ -83,12 +87,14 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
             r["evaluator"] for r in rows(runs / "a" / "eval.csv") if "joined" in r["evaluator"]
         ]
         assert joined and joined[0].startswith("eval-cam_b-joined"), joined  # an id of its own
-        # from "another host": no run folder, only --connect; the learner serves the config
-        far = tmp_path / "other-host"
-        st = cli("status", "--run", "a", "--runs-dir", str(far), "--connect", eps["a"][0])
+        # from "another host": no run folder, only --connect and the run's credentials (a
+        # copy of runs/a/access); the learner serves the config
+        far, creds = tmp_path / "other-host", {"MVD_ACCESS_DIR": str(runs / "a" / "access")}
+        st = cli("status", "--run", "a", "--runs-dir", str(far), "--connect", eps["a"][0],
+                 env=creds)  # fmt: skip
         assert st.returncode == 0 and "smoke" in st.stdout, st.stdout + st.stderr
         ev = cli("evaluate", "--run", "a", "--runs-dir", str(far), "--connect", eps["a"][0],
-                 "--cameras", "cam_a", "--eval-episodes", "1")  # fmt: skip
+                 "--cameras", "cam_a", "--eval-episodes", "1", env=creds)  # fmt: skip
         assert ev.returncode == 0 and "cam_a: env step" in ev.stdout, ev.stdout + ev.stderr
         assert "warning" not in ev.stderr, ev.stderr  # same install: same code version
         out_b = output(b, 240)

@@ -216,15 +216,16 @@ def test_serve_follows_a_live_smoke_cluster(tmp_path: Path, join: str) -> None:
     versions: list[int] = []
     try:
         deadline = time.monotonic() + 120
-        while not (tmp_path / RUN / "config.json").is_file():
-            assert up.poll() is None and time.monotonic() < deadline, "up wrote no config.json"
+        access = tmp_path / RUN / "access"  # the run's credentials (access control: the default)
+        while not (access / "access.json").is_file():
+            assert up.poll() is None and time.monotonic() < deadline, "up wrote no credentials"
             time.sleep(0.2)
         here = ["--runs-dir", str(tmp_path)]
         far = ["--runs-dir", str(tmp_path / "elsewhere"), "--connect", learner_ep]
-        where = here if join == "folder" else far
+        where, creds = (here, {}) if join == "folder" else (far, {"MVD_ACCESS_DIR": str(access)})
         server = subprocess.Popen(
             [str(EXE), "serve", "--follow", RUN, *where, "--listen", serve_ep], **popen,
-            env={**os.environ, "MVD_LOG_LEVEL": "INFO"},
+            env={**os.environ, "MVD_LOG_LEVEL": "INFO", **creds},
         )  # fmt: skip
         settings = ZenohSettings(mode="client", connect=(serve_ep,), close_timeout_s=5.0)
         client = None
