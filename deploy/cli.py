@@ -73,11 +73,6 @@ def usage_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-def not_implemented(command: str, issue: int) -> None:
-    err.print(f"mvd-cluster {command}: not implemented yet (tracked in issue {issue})")
-    raise typer.Exit(1)
-
-
 @app.command()
 def presets() -> None:
     """List the task presets with their key values."""

@@ -53,7 +53,8 @@ STALE_AFTER_S = 15.0
 RATE_WINDOW_S = 30.0
 
 CHILD_ENV = {
-    # glibc maps/unmaps each >32 MB activation on every op without these (feasibility.md §5).
+    # glibc maps/unmaps each >32 MB activation on every op without these (replay sampling is
+    # 2-4x slower with glibc's defaults: BENCHMARKS.md, replay).
     "MALLOC_MMAP_MAX_": "0",
     "MALLOC_TRIM_THRESHOLD_": "100000000000",
     "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),

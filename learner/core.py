@@ -44,6 +44,9 @@ from protocol.trust import LEARNER_SENDER
 LEARNER_ID = LEARNER_SENDER
 log = logging.getLogger("mvd.learner")
 MAX_SEQ_JUMP = 10**6
+NOT_MESSAGES = frozenset(["seq_gaps", "replay_unlinked", "actor_restarts",
+                          "checkpoint_write_errors"])  # fmt: skip
+"""Progress `drops` entries that count something else than dropped messages."""
 """A sequence number further than this past the sender's last one is dropped (`ingest`)."""
 
 
@@ -330,8 +333,10 @@ class Learner:
             "ingest_steps_per_s": p.ingest_steps_per_s,
             "updates_per_s": p.updates_per_s,
             "learner_wait_s": p.learner_wait_s,
-            "dropped": sum(v for k, v in p.drops.items() if k not in ("seq_gaps",)),
+            "dropped": sum(v for k, v in p.drops.items() if k not in NOT_MESSAGES),
             "seq_gaps": self.counters.seq_gaps,
+            "replay_unlinked": self.counters.replay_dropped,
+            "actor_restarts": self.counters.sender_restarts,
             "critic_loss": s.get("critic_loss", float("nan")),
             "actor_loss": s.get("actor_loss", float("nan")),
             "alpha": s.get("alpha", float("nan")),

@@ -525,7 +525,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "total_steps": 250_000,
     },
     # MetaWorld: DrQ, 2 cameras, frame stack 3, proprio. The paper's "action repeat 2" only
-    # relabelled the x-axis in the official code (reference-code.md section 7): the presets use a
+    # relabelled the x-axis in the official code (its runs stepped every frame): the presets use a
     # real action repeat of 1 and count env steps, which is what the official runs did.
     "metaworld-soccer": {**_METAWORLD, "env": {**_METAWORLD["env"], "task": "metaworld-soccer"}},
     "metaworld-basketball": {

@@ -125,7 +125,7 @@ def mvd_loss(
       L^P = Σ_q InfoNCE(p_t^q, p_{t+1}^q, {p_t^n}_{n≠q}).
       Sums, not means, over pairs and cameras: the equations sum and the text says "we sum the
       loss over each camera in a single update step".
-    variant="reference" (the official code, reference-code.md 2.2): one `positive_camera` +, the
+    variant="reference" (what the official MVD code computes): one `positive_camera` +, the
       other cameras a are the queries and the result is the *mean* over them;
       L^S(a) = ½ [InfoNCE(s^a, s'^+, in-batch s'^+) + InfoNCE(s^a, s'^+, {p'^n}_{n=1..N})],
       L^P(a) = InfoNCE(p^a, p'^a_{t+1}, {p'^+}) (the positive camera's private part only).

@@ -49,7 +49,7 @@ PROGRESS_COLUMNS = (
     "ingest_steps_per_s",  # env steps ingested per second over the last interval
     "updates_per_s",  # updates per second over the last interval
     "learner_wait_s",  # cumulative seconds the learner waited for data (rate limiter)
-    "dropped",  # messages dropped (all reasons)
+    "dropped",  # messages dropped: undecodable, foreign, refused by the learner (all reasons)
     "seq_gaps",  # transitions chunks missing (sequence gaps over all actors)
     "critic_loss",
     "actor_loss",
@@ -67,6 +67,8 @@ PROGRESS_COLUMNS = (
     "episode_return",  # mean return of the last 10 training episodes (all actors; CleanRL's
     # charts/episodic_return); per actor: episodes.csv and TensorBoard charts/<actor>/...
     "episode_success",  # final-step success rate of the same episodes
+    "replay_unlinked",  # transitions the replay dropped (an episode's chunks out of order)
+    "actor_restarts",  # actor sequences that began again (a restarted actor)
 )
 
 EPISODE_COLUMNS = (

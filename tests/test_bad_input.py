@@ -118,6 +118,11 @@ def test_an_implausible_sequence_jump_is_dropped_not_counted_as_gaps(tmp_path) -
     # a plausible gap is still a gap; the actor's real chunks go on
     assert learner.ingest(dataclasses.replace(c3, seq=c1.seq + MAX_SEQ_JUMP))
     assert learner.counters.seq_gaps == MAX_SEQ_JUMP - 1
+    # progress.csv counts each in its own unit: messages, missing chunks, restarts
+    learner.ingest(dataclasses.replace(c1, seq=0))  # the actor's sequence begins again
+    row = learner.progress_row(learner.progress_message({"malformed": 3}))
+    assert row["dropped"] == 1 + 3  # the implausible chunk and three undecodable messages
+    assert (row["seq_gaps"], row["actor_restarts"]) == (MAX_SEQ_JUMP - 1, 1)
     actor.close()
 
 

@@ -5,7 +5,8 @@ filled from the learner's broadcast with `load_tensors`, or read from an exporte
 `Policy.load(folder)` (safetensors + config.json, `mvd.export`). `Agent.act` runs the same code
 on the learner's own modules. Acting is fp32, one observation at a time.
 
-Cameras at act time (section 4.3 and reference-code.md 3.2): one camera c -> z = (s_c, p_c);
+Cameras at act time (the paper's section 4.3; the official code's acting does the same): one
+camera c -> z = (s_c, p_c);
 a subset -> i, j drawn uniformly from the subset with the policy's act generator on every call
 (a fresh draw each env step); 'all cameras' is the same with the full set.
 """

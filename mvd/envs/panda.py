@@ -1,6 +1,6 @@
 """Panda tasks on panda-gym 3.0.7 (PyBullet DIRECT, TinyRenderer) and their three cameras.
 
-Cameras (the official code's, `reference-code.md` section 5.1), all fov 60, near 0.01, far 1000,
+Cameras (the official MVD code's placements), all fov 60, near 0.01, far 1000,
 rendered straight at the image size with ``ER_NO_SEGMENTATION_MASK``:
 - ``first_person`` rides on the ``panda_grasptarget`` link: eye = pos - 0.08 z - 0.15 x,
   target = pos + 0.1 z, up = x of the link frame (the fingers show at the top of the image).
