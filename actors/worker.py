@@ -106,7 +106,7 @@ class _Heartbeats:
             run_id=run, sender=pid_name, seq=self.seq, role=role, process_id=pid_name,
             pid=os.getpid(), status=status, counters=counters,
         )  # fmt: skip
-        self.transport.publish(self.key, encode(hb), congestion="drop")
+        self.transport.publish(self.key, encode(hb))
 
     def close(self) -> None:
         self.token.close()

@@ -11,6 +11,7 @@ leading `@` (Zenoh's verbatim chunks, which wildcards never match). So `"all"` a
 from __future__ import annotations
 
 import functools
+import re
 from dataclasses import dataclass
 from typing import Literal
 
@@ -169,9 +170,10 @@ def wiring(run: str) -> tuple[Wire, ...]:
         # Commands joining from a host without the run folder ask the learner for the config.
         Wire(config_key(run), config_key(run), "queryable", "RunInfo",
              ("learner",), ("evaluator", "status", "policy_server"), "block"),
-        # Counters + the rate limiter: actors pause while env steps > allowed_env_steps.
+        # Counters + the rate limiter: actors pause while env steps > allowed_env_steps. Block:
+        # the pause and the final `done` must arrive (a few hundred bytes every 0.5 s).
         Wire(progress_key(run), progress_key(run), "put", "Progress",
-             ("learner",), ("actor", "evaluator", *watchers), "drop"),
+             ("learner",), ("actor", "evaluator", *watchers), "block"),
         # Evaluators report return and success per camera set; the learner logs them.
         Wire(set_key, eval_all_key(run), "put", "EvalResult",
              ("evaluator",), ("learner", *watchers), "block"),
@@ -216,3 +218,26 @@ def key_intersects(a: str, b: str) -> bool:
         return (x[i] == y[j] or x[i] == "*" or y[j] == "*") and match(i + 1, j + 1)
 
     return match(0, 0)
+
+
+_PLACEHOLDER = re.compile(r"<[a-z_]+>")
+
+
+@functools.lru_cache(maxsize=4096)
+def wire_for(key: str) -> Wire | None:
+    """The `wiring()` row a concrete key is put or queried on (None: not a key of a run, or a
+    liveliness token). What a publisher declares is taken from here (`congestion_for`)."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != PREFIX:
+        return None
+    for w in wiring(parts[1]):
+        if w.kind != "liveliness" and key_intersects(_PLACEHOLDER.sub("*", w.key), key):
+            return w
+    return None
+
+
+def congestion_for(key: str) -> Literal["block", "drop"]:
+    """The congestion control of a put on `key`: its wiring row's ("block" for keys outside
+    the wiring, e.g. a benchmark's own)."""
+    w = wire_for(key)
+    return "drop" if w is not None and w.congestion == "drop" else "block"

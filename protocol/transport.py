@@ -145,8 +145,9 @@ class Subscription:
 class Transport(Protocol):
     """Publish/subscribe, query and liveliness over some bus (see the module docstring)."""
 
-    def publish(self, key: str, payload: bytes, *, congestion: Congestion = "block") -> None:
-        """Put `payload` on `key` (a concrete key, no wildcards)."""
+    def publish(self, key: str, payload: bytes, *, congestion: Congestion | None = None) -> None:
+        """Put `payload` on `key` (a concrete key, no wildcards), with the congestion control
+        `keys.wiring()` gives the key unless `congestion` says otherwise."""
         ...
 
     def subscribe(self, key_expr: str, *, maxsize: int = DEFAULT_MAXSIZE) -> Subscription:
@@ -226,7 +227,7 @@ class InProcessTransport(Transport):
         if self._closed:
             raise RuntimeError("transport is closed")
 
-    def publish(self, key: str, payload: bytes, *, congestion: Congestion = "block") -> None:
+    def publish(self, key: str, payload: bytes, *, congestion: Congestion | None = None) -> None:
         self._check_open()
         check_key_expr(key)
         sample = Sample(key, bytes(payload))

@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from protocol.keys import check_key_expr
+from protocol.keys import check_key_expr, congestion_for
 from protocol.transport import (
     DEFAULT_MAXSIZE,
     Congestion,
@@ -164,9 +164,9 @@ class ZenohTransport(Transport):
                 self._publishers[(key, congestion)] = pub
             return pub
 
-    def publish(self, key: str, payload: bytes, *, congestion: Congestion = "block") -> None:
+    def publish(self, key: str, payload: bytes, *, congestion: Congestion | None = None) -> None:
         self._check_open()
-        self._publisher(key, congestion).put(payload)
+        self._publisher(key, congestion or congestion_for(key)).put(payload)
 
     def subscribe(self, key_expr: str, *, maxsize: int = DEFAULT_MAXSIZE) -> Subscription:
         self._check_open()

@@ -107,6 +107,12 @@ def test_wiring_lists_every_key_with_a_known_message() -> None:
     # the transitions and weights are the messages that must never be silently dropped
     assert {w.message: w.congestion for w in wires}["TransitionChunk"] == "block"
     assert {w.message: w.congestion for w in wires}["Weights"] == "block"
+    # a publisher's congestion control is its key's row (tests/test_wiring_runtime.py: per role)
+    assert keys.congestion_for(keys.heartbeat_key("r", "actor", "a0")) == "drop"
+    assert keys.congestion_for(keys.transitions_key("r", "actor0")) == "block"
+    assert keys.congestion_for("bench/anything") == "block"  # outside the wiring
+    assert keys.wire_for(keys.latest_weights_key("r")).kind == "queryable"  # type: ignore[union-attr]
+    assert keys.wire_for(keys.alive_key("r", "actor", "a0")) is None  # liveliness: no puts
 
 
 def test_protocol_imports_neither_torch_nor_mvd() -> None:
