@@ -19,7 +19,6 @@ import torch.nn.functional as F
 from torch import Tensor
 
 Similarity = Literal["cosine", "bilinear", "bilinear_normalised"]
-Variant = Literal["paper", "reference"]
 
 
 def _check(t: Tensor, dims: int, name: str, shape: str) -> None:
@@ -97,108 +96,129 @@ class MVDLoss(NamedTuple):
     """L^P (eq. 4); 0 when there is no private representation (MVD-SharedOnly)."""
 
 
-def mvd_loss(
-    shared_BND: Tensor,
-    private_BND: Tensor | None,
-    next_private_BND: Tensor | None,
+def _check_mvd(
+    s_BND: Tensor, others: dict[str, Tensor | None], shared_negatives: bool, private_negatives: bool
+) -> int:
+    """N (cameras) after the checks both MVD losses share."""
+    _check(s_BND, 3, "s", "(B, N, D)")
+    N = s_BND.shape[1]
+    assert N >= 2, f"the MVD loss needs >= 2 cameras, got s {tuple(s_BND.shape)}"
+    if not (shared_negatives or private_negatives):
+        raise ValueError("the shared loss needs shared or private negatives")
+    if others.get("p") is None and private_negatives:
+        raise ValueError("private_negatives=True needs the private parts p")
+    for name, t in others.items():
+        assert t is None or t.shape == s_BND.shape, (
+            f"{name} {tuple(t.shape)} vs s {tuple(s_BND.shape)}"
+        )
+    return N
+
+
+def mvd_loss_paper(
+    s_BND: Tensor,
+    p_BND: Tensor | None,
+    p_next_BND: Tensor | None,
     *,
-    variant: Variant = "paper",
-    temperature: float = 0.1,
-    positive_camera: int | None = None,
-    shared_keys_BND: Tensor | None = None,
-    private_keys_BND: Tensor | None = None,
-    next_private_keys_BND: Tensor | None = None,
+    tau: float = 0.1,
     shared_negatives: bool = True,
     private_negatives: bool = True,
     similarity: Similarity = "cosine",
-    weight: Tensor | None = None,
+    W: Tensor | None = None,
 ) -> MVDLoss:
-    """The MVD auxiliary loss L^MVD = L^S + L^P (eqs. 3-5) for N >= 2 cameras.
+    """L^MVD = L^S + L^P as the paper writes it (eqs. 3-5), for N >= 2 cameras:
 
-    Queries are `shared_BND` / `private_BND` (s_t, p_t); keys come from the `*_keys_BND` tensors,
-    which default to the query-side tensors (the paper: the same encoders compute queries and
-    keys; `next_private_BND` = p_{t+1} is then the private positive).
-
-    variant="paper" (eqs. 3 and 4 as written):
-      L^S = Σ_{ordered pairs q≠+} InfoNCE(s_t^q, s_t^+, {s_t'^+}_{t'≠t} ∪ {p_t^n}_{n=1..N}), one
-            softmax over the union of the B-1 in-batch and N private negatives;
+      L^S = Σ_{ordered pairs q≠+} InfoNCE(s_t^q, s_t^+, {s_t'^+}_{t'≠t} ∪ {p_t^n}_{n=1..N}),
+            one softmax over the union of the B-1 in-batch and the N private negatives;
       L^P = Σ_q InfoNCE(p_t^q, p_{t+1}^q, {p_t^n}_{n≠q}).
-      Sums, not means, over pairs and cameras: the equations sum and the text says "we sum the
-      loss over each camera in a single update step".
-    variant="reference" (what the official MVD code computes): one `positive_camera` +, the
-      other cameras a are the queries and the result is the *mean* over them;
-      L^S(a) = ½ [InfoNCE(s^a, s'^+, in-batch s'^+) + InfoNCE(s^a, s'^+, {p'^n}_{n=1..N})],
-      L^P(a) = InfoNCE(p^a, p'^a_{t+1}, {p'^+}) (the positive camera's private part only).
 
-    `shared_negatives=False` drops the in-batch shared negatives and `private_negatives=False`
-    the private ones from L^S (the paper's two ablations; in the reference variant each removes
-    one of the two averaged CEs). With `private_BND=None` (MVD-SharedOnly) L^P is 0 and the
-    private negatives must be off. `similarity`, `weight` (W) and `temperature` are every
-    InfoNCE's (see `info_nce`).
+    s_t = `s_BND`, p_t = `p_BND`, p_{t+1} = `p_next_BND` (the same encoders compute queries and
+    keys). Sums, not means, over pairs and cameras: the equations sum and the text says "we
+    sum the loss over each camera in a single update step". `shared_negatives=False` drops the
+    in-batch s_t'^+ and `private_negatives=False` the p_t^n from L^S (the paper's two
+    ablations). With `p_BND=None` (MVD-SharedOnly) L^P is 0 and the private negatives must be
+    off. `tau`, `similarity` and `W` are every InfoNCE's (see `info_nce`).
     """
-    _check(shared_BND, 3, "shared", "(B, N, D)")
-    B, N, D = shared_BND.shape
-    assert N >= 2, f"the MVD loss needs >= 2 cameras, got shared {tuple(shared_BND.shape)}"
-    if not (shared_negatives or private_negatives):
-        raise ValueError("the shared loss needs shared or private negatives")
-    if private_BND is None and private_negatives:
-        raise ValueError("private_negatives=True needs private_BND")
-    for name, t in (("private", private_BND), ("next_private", next_private_BND)):
-        assert t is None or t.shape == shared_BND.shape, (
-            f"{name} {tuple(t.shape) if t is not None else None} vs shared {(B, N, D)}"
-        )
-    s_key = shared_BND if shared_keys_BND is None else shared_keys_BND
-    p_key = private_BND if private_keys_BND is None else private_keys_BND
-    np_key = next_private_BND if next_private_keys_BND is None else next_private_keys_BND
-    sim = {"temperature": temperature, "similarity": similarity, "weight": weight}
-    zero = shared_BND.new_zeros(())
+    N = _check_mvd(s_BND, {"p": p_BND, "p_next": p_next_BND}, shared_negatives,
+                   private_negatives)  # fmt: skip
+    zero = s_BND.new_zeros(())
 
     def nce(q: Tensor, k: Tensor, negs: list[Tensor]) -> Tensor:
-        return info_nce(q, k, torch.cat(negs, dim=1), **sim)  # type: ignore[arg-type]
+        return info_nce(q, k, torch.cat(negs, dim=1), temperature=tau, similarity=similarity,
+                        weight=W)  # fmt: skip
 
-    if variant == "paper":
-        shared = zero
-        for cq in range(N):
-            for cp in range(N):
-                if cq == cp:
-                    continue
-                negs = []
-                if shared_negatives:
-                    negs.append(in_batch_negatives(s_key[:, cp]))
-                if private_negatives:
-                    assert p_key is not None
-                    negs.append(p_key)
-                shared = shared + nce(shared_BND[:, cq], s_key[:, cp], negs)
-        private = zero
-        if private_BND is not None:
-            assert p_key is not None and np_key is not None, "L^P needs p_{t+1}"
-            for cq in range(N):
-                others = [n for n in range(N) if n != cq]
-                private = private + nce(private_BND[:, cq], np_key[:, cq], [p_key[:, others]])
-        return MVDLoss(shared + private, shared, private)
+    L_S = zero
+    for q in range(N):
+        for pos in range(N):
+            if q == pos:
+                continue
+            negs = []
+            if shared_negatives:
+                negs.append(in_batch_negatives(s_BND[:, pos]))
+            if private_negatives:
+                assert p_BND is not None
+                negs.append(p_BND)
+            L_S = L_S + nce(s_BND[:, q], s_BND[:, pos], negs)
+    L_P = zero
+    if p_BND is not None:
+        assert p_next_BND is not None, "L^P needs p_{t+1}"
+        for q in range(N):
+            others = [n for n in range(N) if n != q]
+            L_P = L_P + nce(p_BND[:, q], p_next_BND[:, q], [p_BND[:, others]])
+    return MVDLoss(L_S + L_P, L_S, L_P)
 
-    if variant != "reference":
-        raise ValueError(f"variant={variant!r}: allowed 'paper', 'reference'")
-    if positive_camera is None or not 0 <= positive_camera < N:
-        raise ValueError(
-            f"reference variant needs positive_camera in [0, {N}), got {positive_camera}"
-        )
-    cp = positive_camera
-    queries = [a for a in range(N) if a != cp]
-    shared, private = zero, zero
-    for cq in queries:
+
+def mvd_loss_reference(
+    s_BND: Tensor,
+    p_BND: Tensor | None,
+    s_key_BND: Tensor,
+    p_key_BND: Tensor | None,
+    p_next_key_BND: Tensor | None,
+    *,
+    positive: int,
+    tau: float = 0.1,
+    shared_negatives: bool = True,
+    private_negatives: bool = True,
+    similarity: Similarity = "cosine",
+    W: Tensor | None = None,
+) -> MVDLoss:
+    """L^MVD as the official MVD code computes it: one positive camera + (`positive`), the other
+    cameras a are the queries, and the result is the *mean* over them:
+
+      L^S(a) = ½ [InfoNCE(s^a, s'^+, in-batch s'^+) + InfoNCE(s^a, s'^+, {p'^n}_{n=1..N})],
+      L^P(a) = InfoNCE(p^a, p'^a_{t+1}, {p'^+}) (the positive camera's private part only),
+
+    queries s, p from the online encoders (`s_BND`, `p_BND`), keys s', p', p'_{t+1} from the
+    key (momentum) encoders (`s_key_BND`, `p_key_BND`, `p_next_key_BND`). Each ablation
+    switch removes one of the two averaged cross-entropies of L^S; `p_BND=None`
+    (MVD-SharedOnly) makes L^P 0 and needs `private_negatives=False`.
+    """
+    N = _check_mvd(s_BND, {"p": p_BND, "s_key": s_key_BND, "p_key": p_key_BND,
+                           "p_next_key": p_next_key_BND}, shared_negatives,
+                   private_negatives)  # fmt: skip
+    if not 0 <= positive < N:
+        raise ValueError(f"positive={positive}: allowed a camera index in [0, {N})")
+    zero = s_BND.new_zeros(())
+
+    def nce(q: Tensor, k: Tensor, negs: list[Tensor]) -> Tensor:
+        return info_nce(q, k, torch.cat(negs, dim=1), temperature=tau, similarity=similarity,
+                        weight=W)  # fmt: skip
+
+    queries = [a for a in range(N) if a != positive]
+    L_S, L_P = zero, zero
+    for a in queries:
         parts = []
         if shared_negatives:
-            parts.append(nce(shared_BND[:, cq], s_key[:, cp], [in_batch_negatives(s_key[:, cp])]))
+            parts.append(nce(s_BND[:, a], s_key_BND[:, positive],
+                             [in_batch_negatives(s_key_BND[:, positive])]))  # fmt: skip
         if private_negatives:
-            assert p_key is not None
-            parts.append(nce(shared_BND[:, cq], s_key[:, cp], [p_key]))
-        shared = shared + sum(parts, zero) / len(parts)
-        if private_BND is not None:
-            assert p_key is not None and np_key is not None, "L^P needs p_{t+1}"
-            private = private + nce(private_BND[:, cq], np_key[:, cq], [p_key[:, [cp]]])
-    shared, private = shared / len(queries), private / len(queries)
-    return MVDLoss(shared + private, shared, private)
+            assert p_key_BND is not None
+            parts.append(nce(s_BND[:, a], s_key_BND[:, positive], [p_key_BND]))
+        L_S = L_S + sum(parts, zero) / len(parts)
+        if p_BND is not None:
+            assert p_key_BND is not None and p_next_key_BND is not None, "L^P needs p'_{t+1}"
+            L_P = L_P + nce(p_BND[:, a], p_next_key_BND[:, a], [p_key_BND[:, [positive]]])
+    L_S, L_P = L_S / len(queries), L_P / len(queries)
+    return MVDLoss(L_S + L_P, L_S, L_P)
 
 
 class VIBLoss(NamedTuple):
@@ -295,7 +315,8 @@ __all__ = [
     "critic_target",
     "in_batch_negatives",
     "info_nce",
-    "mvd_loss",
+    "mvd_loss_paper",
+    "mvd_loss_reference",
     "reconstruction_loss",
     "vib_loss",
 ]

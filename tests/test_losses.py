@@ -15,7 +15,8 @@ from mvd.losses import (
     critic_target,
     in_batch_negatives,
     info_nce,
-    mvd_loss,
+    mvd_loss_paper,
+    mvd_loss_reference,
     reconstruction_loss,
     vib_loss,
 )
@@ -206,14 +207,10 @@ def feats() -> dict[str, torch.Tensor]:
 )
 def test_mvd_paper_matches_naive_loop(feats, shared_neg: bool, private_neg: bool) -> None:
     f = feats
-    out = mvd_loss(
-        f["s"],
-        f["p"],
-        f["pn"],
-        temperature=0.1,
-        shared_negatives=shared_neg,
+    out = mvd_loss_paper(
+        f["s"], f["p"], f["pn"], tau=0.1, shared_negatives=shared_neg,
         private_negatives=private_neg,
-    )
+    )  # fmt: skip
     sh, pr = _naive_paper(
         f["s"].tolist(),
         f["p"].tolist(),
@@ -235,7 +232,7 @@ def test_mvd_paper_bilinear_matches_naive_loop(feats, similarity: str, tau: floa
     W = torch.eye(5, dtype=torch.float64) + 0.3 * torch.randn(
         5, 5, generator=torch.Generator().manual_seed(1), dtype=torch.float64
     )
-    out = mvd_loss(f["s"], f["p"], f["pn"], temperature=tau, similarity=similarity, weight=W)
+    out = mvd_loss_paper(f["s"], f["p"], f["pn"], tau=tau, similarity=similarity, W=W)
     sh, pr = _naive_paper(
         f["s"].tolist(),
         f["p"].tolist(),
@@ -254,18 +251,10 @@ def test_mvd_paper_bilinear_matches_naive_loop(feats, similarity: str, tau: floa
 @pytest.mark.parametrize("positive", [0, 2])
 def test_mvd_reference_matches_naive_loop(feats, positive, shared_neg, private_neg) -> None:
     f = feats
-    out = mvd_loss(
-        f["s"],
-        f["p"],
-        None,
-        variant="reference",
-        positive_camera=positive,
-        shared_keys_BND=f["sk"],
-        private_keys_BND=f["pk"],
-        next_private_keys_BND=f["pnk"],
-        shared_negatives=shared_neg,
-        private_negatives=private_neg,
-    )
+    out = mvd_loss_reference(
+        f["s"], f["p"], f["sk"], f["pk"], f["pnk"], positive=positive,
+        shared_negatives=shared_neg, private_negatives=private_neg,
+    )  # fmt: skip
     sh, pr = _naive_reference(
         *(f[n].tolist() for n in ("s", "p", "sk", "pk", "pnk")),
         positive,
@@ -279,9 +268,9 @@ def test_mvd_reference_matches_naive_loop(feats, positive, shared_neg, private_n
 
 def test_ablation_switches_change_only_the_shared_term(feats) -> None:
     f = feats
-    full = mvd_loss(f["s"], f["p"], f["pn"])
-    no_shared = mvd_loss(f["s"], f["p"], f["pn"], shared_negatives=False)
-    no_private = mvd_loss(f["s"], f["p"], f["pn"], private_negatives=False)
+    full = mvd_loss_paper(f["s"], f["p"], f["pn"])
+    no_shared = mvd_loss_paper(f["s"], f["p"], f["pn"], shared_negatives=False)
+    no_private = mvd_loss_paper(f["s"], f["p"], f["pn"], private_negatives=False)
     for ablated in (no_shared, no_private):
         assert ablated.private.item() == full.private.item()
         assert ablated.shared.item() != full.shared.item()
@@ -289,17 +278,16 @@ def test_ablation_switches_change_only_the_shared_term(feats) -> None:
         assert ablated.shared.item() < full.shared.item()
     # Moving the private parts changes the full shared loss but not the no-private-negatives one.
     p2 = f["p"] + 1.0
-    assert mvd_loss(f["s"], p2, f["pn"], private_negatives=False).shared.item() == pytest.approx(
-        no_private.shared.item(), rel=1e-12
-    )
-    assert mvd_loss(f["s"], p2, f["pn"]).shared.item() != pytest.approx(full.shared.item())
+    moved = mvd_loss_paper(f["s"], p2, f["pn"], private_negatives=False)
+    assert moved.shared.item() == pytest.approx(no_private.shared.item(), rel=1e-12)
+    assert mvd_loss_paper(f["s"], p2, f["pn"]).shared.item() != pytest.approx(full.shared.item())
 
     # Without shared negatives the batch items do not interact: the loss is the mean of the
     # one-sample losses; with them it is not.
     def per_sample(**kw: bool) -> float:
         return (
             sum(
-                mvd_loss(
+                mvd_loss_paper(
                     f["s"][b : b + 1], f["p"][b : b + 1], f["pn"][b : b + 1], **kw
                 ).shared.item()
                 for b in range(4)
@@ -311,40 +299,41 @@ def test_ablation_switches_change_only_the_shared_term(feats) -> None:
     assert per_sample(private_negatives=True) != pytest.approx(full.shared.item())
 
 
-def test_mvd_keys_default_to_queries(feats) -> None:
-    f = feats
-    a = mvd_loss(f["s"], f["p"], f["pn"])
-    b = mvd_loss(
-        f["s"],
-        f["p"],
-        None,
-        shared_keys_BND=f["s"],
-        private_keys_BND=f["p"],
-        next_private_keys_BND=f["pn"],
-    )
-    assert a.total.item() == pytest.approx(b.total.item(), rel=1e-12)
+def test_the_variants_agree_where_they_should(feats) -> None:
+    """Keys equal to the queries, N = 2, private negatives only: the paper's L^S sums its two
+    ordered pairs (q, +); the reference's, with positive camera +, is the one pair (other, +):
+    over both choices of + they are the same sum."""
+    s2, p2, pn2 = (feats[n][:, :2] for n in ("s", "p", "pn"))
+    ref = [
+        mvd_loss_reference(s2, p2, s2, p2, pn2, positive=pos, shared_negatives=False).shared
+        for pos in (0, 1)
+    ]
+    paper = mvd_loss_paper(s2, p2, pn2, shared_negatives=False).shared
+    assert (ref[0] + ref[1]).item() == pytest.approx(paper.item(), rel=1e-12)
+    with pytest.raises(ValueError, match="positive=2: allowed a camera index in"):
+        mvd_loss_reference(s2, p2, s2, p2, pn2, positive=2)
 
 
 def test_mvd_shared_only_has_no_private_term(feats) -> None:
     f = feats
-    out = mvd_loss(f["s"], None, None, private_negatives=False)
+    out = mvd_loss_paper(f["s"], None, None, private_negatives=False)
     assert out.private.item() == 0.0
     sh, _ = _naive_paper(
         f["s"].tolist(), f["p"].tolist(), f["pn"].tolist(), tau=0.1, private_neg=False
     )
     assert out.shared.item() == pytest.approx(sh, rel=1e-9)
     with pytest.raises(ValueError):
-        mvd_loss(f["s"], None, None)  # private negatives need private parts
+        mvd_loss_paper(f["s"], None, None)  # private negatives need private parts
 
 
 def test_mvd_rejects_bad_arguments(feats) -> None:
     f = feats
     with pytest.raises(ValueError):
-        mvd_loss(f["s"], f["p"], f["pn"], shared_negatives=False, private_negatives=False)
-    with pytest.raises(ValueError):
-        mvd_loss(f["s"], f["p"], f["pn"], variant="reference")  # no positive camera
+        mvd_loss_paper(f["s"], f["p"], f["pn"], shared_negatives=False, private_negatives=False)
+    with pytest.raises(ValueError, match="needs the private parts"):
+        mvd_loss_reference(f["s"], None, f["sk"], None, None, positive=0)
     with pytest.raises(AssertionError):
-        mvd_loss(f["s"][:, :1], f["p"][:, :1], f["pn"][:, :1])  # one camera
+        mvd_loss_paper(f["s"][:, :1], f["p"][:, :1], f["pn"][:, :1])  # one camera
 
 
 # -- VIB and SAC ----------------------------------------------------------------------------------

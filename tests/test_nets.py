@@ -16,7 +16,7 @@ from mvd.agents import Agent, make_agent
 from mvd.agents.aux import AuxInputs, MVDAux
 from mvd.agents.representation import Features
 from mvd.config import MVDConfig, Variant
-from mvd.losses import mvd_loss
+from mvd.losses import mvd_loss_paper
 from mvd.nets import (
     Actor,
     Bilinear,
@@ -266,7 +266,7 @@ def test_bilinear_uses_no_temperature() -> None:
     assert isinstance(module, Bilinear)
     other, _, _ = _mvd_aux_loss(MVDConfig(similarity="bilinear", temperature=0.5))
     assert torch.equal(loss, other)
-    by_hand = mvd_loss(s, p, pn, temperature=1.0, similarity="bilinear", weight=module.weight)
+    by_hand = mvd_loss_paper(s, p, pn, tau=1.0, similarity="bilinear", W=module.weight)
     torch.testing.assert_close(loss, by_hand.total, rtol=1e-6, atol=0)
 
 

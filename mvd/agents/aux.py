@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from mvd.agents.representation import Features
 from mvd.config import AgentConfig, MVDConfig
-from mvd.losses import mvd_loss, vib_loss
+from mvd.losses import mvd_loss_paper, mvd_loss_reference, vib_loss
 from mvd.nets import Bilinear
 
 
@@ -132,27 +132,25 @@ class MVDAux(Auxiliary):
         f = inputs.feats
         assert f.shared_BND is not None
         N = f.shared_BND.shape[1]
-        weight = module.weight if isinstance(module, Bilinear) else None
-        positive = None
-        keys = inputs.keys
-        if c.variant == "reference":
-            assert keys is not None, "the reference variant needs key features"
+        tau = 1.0 if c.similarity == "bilinear" else c.temperature  # CURL: no τ
+        W = module.weight if isinstance(module, Bilinear) else None
+        shn, prn = c.shared_negatives, c.private_negatives and not self.shared_only
+        p = None if self.shared_only else f.private_BND
+        if c.variant == "paper":
+            p_next = None if self.shared_only else inputs.next_private_BND
+            out = mvd_loss_paper(f.shared_BND, p, p_next, tau=tau, shared_negatives=shn,
+                                 private_negatives=prn, similarity=c.similarity, W=W)  # fmt: skip
+        else:
+            keys = inputs.keys
+            assert keys is not None and keys.shared_BND is not None, "the keys' features"
             positive = int(torch.randint(N, (1,), generator=generator, device=generator.device))
-        out = mvd_loss(
-            f.shared_BND,
-            None if self.shared_only else f.private_BND,
-            None if self.shared_only else inputs.next_private_BND,
-            variant=c.variant,
-            temperature=1.0 if c.similarity == "bilinear" else c.temperature,  # CURL: no τ
-            positive_camera=positive,
-            shared_keys_BND=None if keys is None else keys.shared_BND,
-            private_keys_BND=None if keys is None or self.shared_only else keys.private_BND,
-            next_private_keys_BND=None if self.shared_only else inputs.next_private_keys_BND,
-            shared_negatives=c.shared_negatives,
-            private_negatives=c.private_negatives and not self.shared_only,
-            similarity=c.similarity,
-            weight=weight,
-        )
+            out = mvd_loss_reference(
+                f.shared_BND, p, keys.shared_BND,
+                None if self.shared_only else keys.private_BND,
+                None if self.shared_only else inputs.next_private_keys_BND,
+                positive=positive, tau=tau, shared_negatives=shn, private_negatives=prn,
+                similarity=c.similarity, W=W,
+            )  # fmt: skip
         return AuxOutput(c.weight * out.total, mvd_shared=out.shared, mvd_private=out.private)
 
 
