@@ -71,11 +71,10 @@ class Case:
 
 
 def _setup(case: Case) -> tuple[Any, Any, Any]:
-    import torch
 
     from mvd.agents import make_agent
     from mvd.config import AgentConfig, MVDConfig
-    from mvd.types import Batch, ObsSpec
+    from mvd.types import ObsSpec, random_batch
 
     if case.task == "panda":
         cams = ("first_person", "third_person_front", "third_person_side")
@@ -93,24 +92,7 @@ def _setup(case: Case) -> tuple[Any, Any, Any]:
         channels_last=case.mode == "fused",
     )
     agent = make_agent(cfg, spec, seed=0)
-    g = torch.Generator().manual_seed(0)
-
-    def images() -> dict[str, Any]:
-        return {
-            c: torch.randint(0, 256, (128, *spec.image_shape), dtype=torch.uint8, generator=g)
-            for c in spec.cameras
-        }
-
-    P = spec.proprio_dim
-    batch = Batch(
-        obs=images(),
-        next_obs=images(),
-        action=torch.rand(128, spec.action_dim, generator=g) * 2 - 1,
-        reward=torch.rand(128, 1, generator=g),
-        not_done=torch.ones(128, 1),
-        proprio=torch.rand(128, P, generator=g) if P else None,
-        next_proprio=torch.rand(128, P, generator=g) if P else None,
-    )
+    batch = random_batch(spec, 128, 0)
     return agent, batch, naive_update if case.mode == "naive" else type(agent).update
 
 

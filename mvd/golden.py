@@ -73,26 +73,9 @@ def _configs() -> dict[str, tuple[Any, Any]]:
 
 
 def _batch(spec: Any, seed: int) -> Any:
-    from mvd.types import Batch
+    from mvd.types import random_batch
 
-    g = torch.Generator().manual_seed(seed)
-
-    def images() -> dict[str, torch.Tensor]:
-        return {
-            c: torch.randint(0, 256, (BATCH, *spec.image_shape), dtype=torch.uint8, generator=g)
-            for c in spec.cameras
-        }
-
-    P = spec.proprio_dim
-    return Batch(
-        obs=images(),
-        next_obs=images(),
-        action=torch.rand(BATCH, spec.action_dim, generator=g) * 2 - 1,
-        reward=torch.rand(BATCH, 1, generator=g) - 1,
-        not_done=torch.ones(BATCH, 1),
-        proprio=torch.rand(BATCH, P, generator=g) if P else None,
-        next_proprio=torch.rand(BATCH, P, generator=g) if P else None,
-    )
+    return random_batch(spec, BATCH, seed, reward_shift=-1.0)  # rewards in [-1, 0): Reach's
 
 
 def _run(cfg: Any, spec: Any) -> dict[str, Any]:

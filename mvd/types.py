@@ -47,3 +47,27 @@ class Batch:
     @property
     def size(self) -> int:
         return int(self.action.shape[0])
+
+
+def random_batch(spec: ObsSpec, size: int, seed: int, *, reward_shift: float = 0.0) -> Batch:
+    """A batch of `size` random transitions of `spec` from a seeded generator (tests, benchmarks
+    and the golden update): uint8 images, actions in [-1, 1), rewards in [shift, shift + 1),
+    nothing terminated. The same arguments give the same tensors."""
+    g = torch.Generator().manual_seed(seed)
+
+    def images() -> dict[str, torch.Tensor]:
+        return {
+            c: torch.randint(0, 256, (size, *spec.image_shape), dtype=torch.uint8, generator=g)
+            for c in spec.cameras
+        }
+
+    P = spec.proprio_dim
+    return Batch(
+        obs=images(),
+        next_obs=images(),
+        action=torch.rand(size, spec.action_dim, generator=g) * 2 - 1,
+        reward=torch.rand(size, 1, generator=g) + reward_shift,
+        not_done=torch.ones(size, 1),
+        proprio=torch.rand(size, P, generator=g) if P else None,
+        next_proprio=torch.rand(size, P, generator=g) if P else None,
+    )

@@ -6,7 +6,6 @@ import hashlib
 import io
 import math
 import warnings
-from collections.abc import Iterator
 from dataclasses import replace
 
 import numpy as np
@@ -21,15 +20,7 @@ from mvd.agents.drq import random_shift
 from mvd.config import AgentConfig, ConfigError, MVDConfig
 from mvd.types import Batch, ObsSpec
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> Iterator[None]:
-    """Tiny nets gain nothing from 2 threads, and on a shared 2-core machine OpenMP's
-    spin-waiting makes them 10x slower under load; restored afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny(**kw: object) -> AgentConfig:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import replace
 
 import pytest
@@ -30,15 +29,7 @@ from mvd.nets import (
 )
 from mvd.types import ObsSpec
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> Iterator[None]:
-    """Tiny nets gain nothing from 2 threads, and on a shared 2-core machine OpenMP's
-    spin-waiting makes them 10x slower under load; restored afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _images(n: int, shape: tuple[int, int, int], seed: int = 0) -> torch.Tensor:

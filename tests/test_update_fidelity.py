@@ -12,7 +12,6 @@ The agent's single update must give the same encoder, decoder and critic paramet
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import replace
 
 import pytest
@@ -24,13 +23,7 @@ from mvd.agents import Agent, make_agent
 from mvd.config import MVDConfig
 from mvd.types import Batch, ObsSpec
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _spec(method: str) -> ObsSpec:
