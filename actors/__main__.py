@@ -6,8 +6,9 @@ import argparse
 
 from actors.actor import actor_id
 from actors.worker import run_actor, run_evaluator
-from learner.process import open_transport, setup_logging, stop_on_signals
 from mvd.config import RunConfig, load_config_file
+from mvd.process import setup_logging, stop_on_signals
+from protocol.session import open_transport
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -50,8 +50,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from learner.checkpoint import CheckpointError, load_checkpoint, load_latest
 from mvd.agents import Policy
+from mvd.checkpoint import CheckpointError, load_checkpoint, load_latest
 from mvd.config import RunConfig, train_cameras
 from mvd.envs.specs import task_spec
 from mvd.export import (

@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.common import machine, write_section  # noqa: E402
 
-SECTION = "## Checkpoints with the replay (learner/checkpoint.py)"
+SECTION = "## Checkpoints with the replay (mvd/checkpoint.py)"
 CHUNK = 10
 
 
@@ -127,7 +127,7 @@ def fill(replay: Any, episodes: list[dict[str, Any]], steps: int) -> int:
 
 def frames_ratio(frames: list[np.ndarray], level: int) -> float:
     """Raw / compressed bytes of the cameras' frames, cut into the checkpoint's blocks."""
-    from learner.checkpoint import write_replay
+    from mvd.checkpoint import write_replay
 
     class Count:
         n = 0
@@ -153,7 +153,9 @@ def main() -> None:
 
     import torch
 
-    from learner.checkpoint import (
+    from learner.core import Learner
+    from learner.worker import learner_spec
+    from mvd.checkpoint import (
         LEVEL,
         read_arrays,
         read_replay,
@@ -161,8 +163,6 @@ def main() -> None:
         verify_replay,
         write_replay,
     )
-    from learner.core import Learner
-    from learner.worker import learner_spec
     from mvd.config import preset
 
     if args.cache and args.cache.exists():

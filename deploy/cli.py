@@ -59,6 +59,13 @@ envs_app = typer.Typer(help="Look at the multi-camera simulators.", no_args_is_h
 app.add_typer(envs_app, name="envs")
 
 
+def _usage_error_types() -> tuple[type[ValueError], ...]:
+    """Config errors, and network settings that cannot work (`protocol.session`, imported only
+    by the commands that open a session: the CLI starts without Zenoh)."""
+    session = sys.modules.get("protocol.session")
+    return (ConfigError, session.SessionConfigError) if session else (ConfigError,)
+
+
 def usage_errors(fn: F) -> F:
     """Turn config validation errors into one line on stderr and exit status 2."""
 
@@ -66,7 +73,9 @@ def usage_errors(fn: F) -> F:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
-        except ConfigError as e:
+        except ValueError as e:
+            if not isinstance(e, _usage_error_types()):
+                raise
             err.print(f"error: {o.name_options(str(e))}", markup=False)
             raise typer.Exit(2) from None
 
@@ -273,8 +282,8 @@ def learner(
         device=device,
         runs_dir=runs_dir,
     )
-    from learner.process import setup_logging, stop_on_signals
     from learner.worker import run_learner
+    from mvd.process import setup_logging, stop_on_signals
 
     setup_logging("learner")
     transport = _open_role_transport(cfg, "learner")
@@ -301,7 +310,7 @@ def actor(
         preset_name, config_file, sets, run=run, connect=connect, mode=mode, runs_dir=runs_dir
     )
     from actors.worker import run_actor
-    from learner.process import setup_logging, stop_on_signals
+    from mvd.process import setup_logging, stop_on_signals
 
     setup_logging(f"actor{index}")
     transport = _open_role_transport(cfg, "actor")
@@ -397,7 +406,7 @@ def evaluate(
     o.check_fail_leaves_camera(cfg.evaluator.fail_schedule, cams)
     _check_live(cfg, connect)
     from actors.worker import run_evaluator
-    from learner.process import setup_logging, stop_on_signals
+    from mvd.process import setup_logging, stop_on_signals
 
     setup_logging("evaluate")
     transport = _open_role_transport(cfg, "evaluator")
@@ -626,7 +635,7 @@ def serve(
         run_policy_server,
         tensor_mismatch,
     )
-    from learner.process import setup_logging, stop_on_signals
+    from mvd.process import setup_logging, stop_on_signals
 
     loaded = None if checkpoint is None else _load_source(checkpoint, "CHECKPOINT", best=False)
     follow_cfg = None
@@ -937,7 +946,7 @@ def router(
     The learner (--mode client), actors, evaluators and status connect to it; with --run it
     bridges to a running run's learner instead. Ctrl-C stops."""
     from deploy.router import router_settings, run_router, split_endpoints
-    from learner.process import setup_logging, stop_on_signals
+    from mvd.process import setup_logging, stop_on_signals
 
     if not interval > 0:
         raise ConfigError(f"--interval={interval!r} is invalid: allowed a number > 0")
@@ -967,10 +976,10 @@ def _open_role_transport(cfg: RunConfig, role: Any) -> Any:
     """`open_transport` for a role command; 'cannot open' (nothing answers at the endpoints
     after the wait, a busy port, credentials refused) is one line on stderr and exit 1."""
     from deploy.runs import access_of, client_endpoints, connection_error, folder_of
-    from learner.process import open_transport
+    from protocol.session import open_transport
 
     # A joining process authenticates with the run's credentials where it has them (learner
-    # and actor commands started by hand take MVD_ACCESS_DIR, see learner.process).
+    # and actor commands started by hand take MVD_ACCESS_DIR, see protocol.session).
     joining = role in ("evaluator", "policy_server")
     access = access_of(folder_of(cfg.runs_dir, cfg.run_id)) if joining else None
     try:
@@ -1078,7 +1087,7 @@ def saliency(
             raise ConfigError(f"{name}={value} is invalid: allowed an integer >= {low}")
     if out.suffix not in (".png", ".pdf", ".svg"):
         raise ConfigError(f"--out={str(out)!r} is invalid: allowed a file ending .png, .pdf, .svg")
-    from learner.checkpoint import CheckpointError, load_checkpoint, load_latest
+    from mvd.checkpoint import CheckpointError, load_checkpoint, load_latest
     from mvd.config import load_config_file
 
     try:

@@ -94,7 +94,7 @@ def listen_given(listen: str | None, sets: Sequence[str] | None, config_file: Pa
 
 
 def client_endpoints(cfg: RunConfig) -> tuple[str, ...]:
-    """Where the other roles of the run connect (learner.process.open_transport's rule)."""
+    """Where the other roles of the run connect (protocol.session.open_transport's rule)."""
     return cfg.network.connect or cfg.network.listen
 
 
@@ -277,7 +277,7 @@ class ResumePoint:
 
 def resume_point(folder: Path) -> ResumePoint | None:
     """What a resume starts from: the newest readable checkpoint (None: there is none)."""
-    from learner.checkpoint import load_latest  # torch: only when there is a run to resume
+    from mvd.checkpoint import load_latest  # torch: only when there is a run to resume
 
     found = load_latest(folder / "checkpoints", log=lambda _m: None)
     if found is None:
@@ -395,10 +395,10 @@ def fetch_run_config(
     answered `keys.config_key` in that time (no such run there, or a learner older than the
     queryable); RuntimeError when nothing answers at the endpoints after `wait_s`. A reply that
     does not decode as this run's `RunInfo` is never taken for the run's config."""
-    from learner.process import open_transport
     from protocol import keys
     from protocol.codec import DecodeError, decode
     from protocol.messages import RunInfo
+    from protocol.session import open_transport
 
     deadline = time.monotonic() + wait_s
     transport = open_transport(cfg.network, role, wait_s=wait_s)  # type: ignore[arg-type]

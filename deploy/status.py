@@ -9,12 +9,12 @@ from rich.console import Console
 from rich.table import Table
 
 from deploy.runs import access_of, folder_of
-from learner.process import open_transport
 from mvd.config import RunConfig
 from mvd.runlog import EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog
 from protocol import keys
 from protocol.messages import EvalResult, Progress
 from protocol.receive import ReceiveCounters, receive
+from protocol.session import open_transport
 
 
 def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None = None) -> bool:

@@ -221,7 +221,7 @@ def read_steps(folder: Path) -> int:
 
 
 def has_checkpoint(folder: Path) -> bool:
-    """A learner checkpoint in the run folder (learner/checkpoint.py names; not imported here:
+    """A learner checkpoint in the run folder (mvd/checkpoint.py names; not imported here:
     it imports torch, which the study process does not need)."""
     return any((folder / "checkpoints").glob("learner-*.pt"))
 

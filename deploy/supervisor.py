@@ -27,19 +27,15 @@ from rich.live import Live
 from rich.table import Table
 
 from deploy.runs import one_line, write_access, write_endpoints
-from learner.process import (
-    ACCESS_ENV,
-    EXIT_NO_READABLE_CHECKPOINT,
-    PARENT_ENV,
-    open_transport,
-)
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
 from mvd.failures import parse_schedule
+from mvd.process import EXIT_NO_READABLE_CHECKPOINT, PARENT_ENV
 from mvd.runlog import run_dir
 from protocol import keys
 from protocol.codec import Limits
 from protocol.messages import EvalResult, Heartbeat, Progress
 from protocol.receive import ReceiveCounters, receive
+from protocol.session import ACCESS_ENV, open_transport
 from protocol.transport import Transport
 from protocol.trust import learner_message_ok
 

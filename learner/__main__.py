@@ -5,15 +5,11 @@ from __future__ import annotations
 import argparse
 import logging
 
-from learner.checkpoint import NoReadableCheckpointError
-from learner.process import (
-    EXIT_NO_READABLE_CHECKPOINT,
-    open_transport,
-    setup_logging,
-    stop_on_signals,
-)
 from learner.worker import run_learner
+from mvd.checkpoint import NoReadableCheckpointError
 from mvd.config import RunConfig, load_config_file
+from mvd.process import EXIT_NO_READABLE_CHECKPOINT, setup_logging, stop_on_signals
+from protocol.session import open_transport
 
 
 def main(argv: list[str] | None = None) -> int:

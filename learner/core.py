@@ -23,7 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from learner.checkpoint import (
+from learner.rate_limiter import RateLimiter
+from mvd.agents import UpdateStats, make_agent
+from mvd.checkpoint import (
     CheckpointWriteError,
     NoReadableCheckpointError,
     corrupt_checkpoints,
@@ -32,8 +34,6 @@ from learner.checkpoint import (
     read_replay,
     save_checkpoint,
 )
-from learner.rate_limiter import RateLimiter
-from mvd.agents import UpdateStats, make_agent
 from mvd.config import RunConfig, min_decisions_per_episode
 from mvd.replay import ReplayBuffer
 from mvd.types import ObsSpec

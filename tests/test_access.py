@@ -21,8 +21,7 @@ from pathlib import Path
 import pytest
 from protocol_helpers import free_port, wait_until
 
-from learner.process import ACCESS_ENV, access_overrides, open_transport
-from mvd.config import ConfigError, NetworkConfig
+from mvd.config import NetworkConfig
 from protocol import ZenohSettings, ZenohTransport, keys
 from protocol.access import (
     DICTIONARY_FILE,
@@ -34,6 +33,7 @@ from protocol.access import (
     run_principals,
     write_credentials,
 )
+from protocol.session import ACCESS_ENV, SessionConfigError, access_overrides, open_transport
 
 pytestmark = pytest.mark.timeout(60)
 RUN = "acl-run"
@@ -166,9 +166,9 @@ def test_env_variable_switches_it_on(monkeypatch: pytest.MonkeyPatch, folder: Pa
 
 def test_unknown_principal_or_folder_is_a_config_error(tmp_path: Path, folder: Path) -> None:
     net = NetworkConfig(listen=(f"tcp/127.0.0.1:{free_port()}",))
-    with pytest.raises(ConfigError, match="no credentials for 'actor-actor7'"):
+    with pytest.raises(SessionConfigError, match="no credentials for 'actor-actor7'"):
         open_transport(net, "actor", access=folder, process_id="actor7", wait_s=0.0)
-    with pytest.raises(ConfigError, match="unusable"):
+    with pytest.raises(SessionConfigError, match="unusable"):
         open_transport(net, "status", access=tmp_path / "nowhere", wait_s=0.0)
 
 

@@ -14,7 +14,8 @@ import pytest
 import torch
 
 from actors.actor import Actor
-from learner.checkpoint import (
+from learner.core import Learner
+from mvd.checkpoint import (
     CheckpointError,
     NoReadableCheckpointError,
     corrupt_checkpoints,
@@ -23,7 +24,6 @@ from learner.checkpoint import (
     load_latest,
     save_checkpoint,
 )
-from learner.core import Learner
 from mvd.config import RunConfig, preset
 from protocol import decode, encode
 from protocol.messages import TransitionChunk
@@ -192,7 +192,7 @@ def test_save_replay_false_writes_no_replay_and_resumes_empty(tmp_path: Path) ->
 
 
 def test_a_replay_file_is_checked_and_never_unpickled(tmp_path: Path) -> None:
-    from learner.checkpoint import read_arrays, write_replay
+    from mvd.checkpoint import read_arrays, write_replay
 
     arrays = {
         "a": np.arange(12, dtype=np.int64).reshape(3, 4),

@@ -17,9 +17,9 @@ from actors.best_policy import offer_best
 from actors.offline import OFFLINE_COLUMNS, evaluate_offline, export_policy
 from actors.policy_server import PolicyServer, load_policy
 from deploy.serial import run_serial
-from learner.checkpoint import load_latest
 from mvd import Policy
 from mvd.agents import make_agent
+from mvd.checkpoint import load_latest
 from mvd.config import RunConfig, preset
 from mvd.envs import make_from_config
 from mvd.export import (

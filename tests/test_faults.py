@@ -14,7 +14,7 @@ import pytest
 import torch
 from cluster_helpers import EXE, finish, free_port, pids, rows, start_up, wait_for
 
-from learner.checkpoint import list_checkpoints, load_latest, save_checkpoint
+from mvd.checkpoint import list_checkpoints, load_latest, save_checkpoint
 
 FAST_CKPT = ["--set", "learner.checkpoint_every_s=2"]
 

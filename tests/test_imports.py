@@ -1,5 +1,6 @@
 """Import directions (DESIGN.md section 1), checked on the source: mvd imports neither protocol
-nor zenoh; protocol imports no torch (and no mvd); nothing imports deploy."""
+nor zenoh; protocol imports no torch (and no mvd); actors and learner import neither each other
+(what every process shares lives in mvd/ and protocol/); nothing imports deploy."""
 
 from __future__ import annotations
 
@@ -30,8 +31,8 @@ def sources(package: str) -> list[Path]:
 FORBIDDEN = {
     "mvd": {"protocol", "zenoh", "deploy", "actors", "learner"},
     "protocol": {"torch", "mvd", "deploy", "actors", "learner"},
-    "actors": {"deploy"},
-    "learner": {"deploy"},
+    "actors": {"deploy", "learner"},
+    "learner": {"deploy", "actors"},
 }
 
 

@@ -25,9 +25,9 @@ import zenoh
 from cluster_helpers import EXE, free_port, rows, wait_for
 
 from deploy.router import DEFAULT_LISTEN, router_settings
-from learner.process import open_transport
-from mvd.config import ConfigError, NetworkConfig
+from mvd.config import NetworkConfig
 from protocol import keys
+from protocol.session import SessionConfigError, open_transport
 from protocol.transport import Subscription
 from protocol.zenoh_transport import ZenohSettings, ZenohTransport, zenoh_config
 
@@ -227,7 +227,7 @@ def test_a_learner_behind_a_router_does_not_listen(tmp_path: Path, procs: Procs)
                         connect=(f"tcp/127.0.0.1:{port}",))  # fmt: skip
     with open_transport(net, "learner") as t:  # listening on the router's port would fail
         assert [str(x.whatami) for x in t.session.info.transports()] == ["router"]
-    with pytest.raises(ConfigError, match=r"network\.connect"):
+    with pytest.raises(SessionConfigError, match=r"network\.connect"):
         open_transport(NetworkConfig(learner_mode="client"), "learner")
     cfg = variant("client.json5", tmp_path / "c.json5", **{"7447": str(port)})
     net = NetworkConfig(config_file=str(cfg), listen=("tcp/127.0.0.1:1",))
@@ -422,7 +422,7 @@ def test_default_sessions_listen_on_loopback_only(
 ) -> None:
     """On host A, the default learner session and the default router accept host A's own
     connections on 127.0.0.1:7447 but refuse host B's at A's address."""
-    code = ("from learner.process import open_transport; from mvd.config import NetworkConfig; "
+    code = ("from protocol.session import open_transport; from mvd.config import NetworkConfig; "
             "import time; t = open_transport(NetworkConfig(), 'learner'); print('up', flush=True);"
             " time.sleep(60)")  # fmt: skip
     learner = procs.start("learner", [*hosts.on(hosts.a), PY, "-c", code], cwd=REPO)

@@ -25,8 +25,8 @@ from actors.policy_server import (
     policy_from_state,
     request_generator,
 )
-from learner.checkpoint import CheckpointError, save_checkpoint
 from mvd.agents import make_agent
+from mvd.checkpoint import CheckpointError, save_checkpoint
 from mvd.config import RunConfig, preset
 from mvd.envs import make_from_config, obs_spec
 from protocol import ActReply, ActRequest, InProcessTransport, ZenohSettings, decode, encode, keys

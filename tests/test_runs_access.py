@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from cluster_helpers import EXE, rows, wait_for
 
-from learner.process import open_transport
 from mvd.config import NetworkConfig
+from protocol.session import open_transport
 
 
 @pytest.mark.timeout(300)

@@ -16,8 +16,8 @@ from rich.console import Console
 
 from deploy import runs as r
 from deploy.supervisor import StepRate, Supervisor
-from learner.checkpoint import save_checkpoint
 from learner.worker import TrainingEpisodes, WindowRate
+from mvd.checkpoint import save_checkpoint
 from mvd.config import ConfigError, RunConfig, preset, save_config
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog
 from protocol.messages import EvalResult, Progress, TransitionChunk

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from deploy.serial import run_serial
-from learner.checkpoint import list_checkpoints, load_checkpoint
 from mvd.agents import Policy
 from mvd.analysis.saliency import (
     MODES,
@@ -20,6 +19,7 @@ from mvd.analysis.saliency import (
     raw_saliency,
     saliency_maps,
 )
+from mvd.checkpoint import list_checkpoints, load_checkpoint
 from mvd.config import RunConfig, preset
 from mvd.types import ObsSpec
 

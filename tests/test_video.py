@@ -15,8 +15,8 @@ from actors.evaluator import Evaluator
 from actors.offline import export_policy
 from actors.policy_server import obs_spec_of
 from actors.video import FAILED_RGB, EpisodeVideo, read_video
-from learner.checkpoint import save_checkpoint
 from learner.core import Learner
+from mvd.checkpoint import save_checkpoint
 from mvd.config import RunConfig, decisions_per_episode, preset
 
 EXE = Path(sys.executable).with_name("mvd-cluster")

@@ -1,6 +1,8 @@
-"""What every role process does the same way: logging, stop signals, opening its transport.
+"""Opening a role's Zenoh session from the run's network settings (`open_transport`), with
+per-role access control when the run has credentials (`protocol.access`).
 
-Used by the learner, actor and evaluator entry points (`python -m learner`, `python -m actors`).
+`net` is anything shaped like `mvd.config.NetworkConfig` (`NetworkSettings`): protocol does not
+import mvd. Bad settings raise `SessionConfigError` (a ValueError naming the field).
 """
 
 from __future__ import annotations
@@ -8,107 +10,41 @@ from __future__ import annotations
 import json
 import logging
 import os
-import signal
-import sys
-import threading
 import time
-from typing import Any, Literal, TextIO
+from typing import Protocol, cast
 
 import zenoh
 
-from mvd.config import ConfigError, NetworkConfig
 from protocol import access as acl
-from protocol.zenoh_transport import ZenohSettings, ZenohTransport
-
-Role = Literal["learner", "actor", "evaluator", "supervisor", "status", "policy_server"]
+from protocol.keys import Role
+from protocol.zenoh_transport import Mode, ZenohSettings, ZenohTransport
 
 ACCESS_ENV = "MVD_ACCESS_DIR"
 """Environment variable naming a run's access folder (`protocol.access`), used by
 `open_transport` when no `access=` is given: how a supervisor switches its children on."""
 
 
-EXIT_NO_READABLE_CHECKPOINT = 3
-"""The learner's exit status when its run has checkpoints but none reads (not restarted:
-`up --fresh` starts the run over)."""
-
-PARENT_ENV = "MVD_PARENT_PID"
-"""Set by the supervisor: its pid, which its children die with (`die_with_parent`)."""
-_PR_SET_PDEATHSIG = 1
+class SessionConfigError(ValueError):
+    """Network settings that cannot work (the message names the field)."""
 
 
-def die_with_parent() -> None:
-    """SIGTERM this process when the supervisor named by MVD_PARENT_PID dies, SIGKILL included
-    (Linux `prctl(PR_SET_PDEATHSIG)`): no orphan trains on, holding the run's port. The role
-    stops as on Ctrl-C (the learner writes its final checkpoint). A parent already gone before
-    the call is handled too. Nothing happens without the variable, or off Linux."""
-    parent = os.environ.get(PARENT_ENV)
-    if not parent or not parent.isdigit():
-        return
-    try:
-        import ctypes
+class NetworkSettings(Protocol):
+    """What `open_transport` reads of a run's network settings (`mvd.config.NetworkConfig`)."""
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != int(parent):  # the supervisor died before the prctl
-        os.kill(os.getpid(), signal.SIGTERM)
-
-
-class LossyStream:
-    """A text stream whose writes never raise: on a full disk a process loses log lines, not
-    its life (a role's stdout and stderr are its log file, written unbuffered). `failed`
-    counts the writes that did not reach the file."""
-
-    def __init__(self, raw: TextIO) -> None:
-        self.raw = raw
-        self.failed = 0
-
-    def write(self, text: str) -> int:
-        try:
-            return self.raw.write(text)
-        except OSError:
-            self.failed += 1
-            return len(text)
-
-    def flush(self) -> None:
-        try:
-            self.raw.flush()
-        except OSError:
-            self.failed += 1
-
-    def __getattr__(self, name: str) -> Any:  # fileno, isatty, encoding...
-        return getattr(self.raw, name)
-
-
-def setup_logging(name: str) -> None:
-    die_with_parent()  # every role process starts here
-    for stream in ("stdout", "stderr"):
-        raw = getattr(sys, stream)
-        if raw is not None and not isinstance(raw, LossyStream) and not raw.isatty():
-            setattr(sys, stream, LossyStream(raw))
-    logging.basicConfig(
-        level=os.environ.get("MVD_LOG_LEVEL", "INFO"),
-        format=f"%(asctime)s {name} %(levelname)s %(message)s",
-        datefmt="%H:%M:%S",
-    )
-
-
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM: loops check it and shut down cleanly."""
-    stop = threading.Event()
-
-    def handler(signum: int, _frame: object) -> None:
-        logging.getLogger("mvd").info("received signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-    return stop
+    @property
+    def learner_mode(self) -> str: ...
+    @property
+    def mode(self) -> str: ...
+    @property
+    def listen(self) -> tuple[str, ...]: ...
+    @property
+    def connect(self) -> tuple[str, ...]: ...
+    @property
+    def config_file(self) -> str: ...
 
 
 def open_transport(
-    net: NetworkConfig,
+    net: NetworkSettings,
     role: Role,
     *,
     wait_s: float = 120.0,
@@ -122,7 +58,7 @@ def open_transport(
     client needs no listener, and one on `net.listen` would take a router's port on the same
     host). Every other role is a `net.mode` session (client) connected to `net.connect`, else
     to the `net.config_file`'s connect endpoints, else to the learner's listen endpoints.
-    Multicast scouting is always off. Raises ConfigError for endpoints that cannot work.
+    Multicast scouting is always off. Raises SessionConfigError for endpoints that cannot work.
 
     Access control (opt-in): with `access` (a folder written by
     `protocol.access.write_credentials`; default: the `MVD_ACCESS_DIR` environment variable,
@@ -130,7 +66,7 @@ def open_transport(
     `process_id`, e.g. "actor0"), and the learner's router session requires every other
     session to authenticate and applies the per-role rules generated from `keys.wiring()`."""
     if net.config_file and not os.path.isfile(net.config_file):
-        raise ConfigError(
+        raise SessionConfigError(
             f"network.config_file={net.config_file!r} is invalid: no such file (a relative "
             f"path is from the working directory, {os.getcwd()})"
         )
@@ -139,7 +75,7 @@ def open_transport(
         if mode == "client":
             listen = ()
             if not connect and not _file_endpoints(net.config_file, "connect", mode):
-                raise ConfigError(
+                raise SessionConfigError(
                     "network.connect=() is invalid: allowed the router's endpoints (e.g. "
                     "--connect tcp/HOST:7447) when network.learner_mode='client'"
                 )
@@ -148,14 +84,14 @@ def open_transport(
         connect = net.connect or _file_endpoints(net.config_file, "connect", mode) or net.listen
     try:
         settings = ZenohSettings(
-            mode=mode,
+            mode=cast(Mode, mode),  # validated by ZenohSettings
             listen=listen,
             connect=connect,
             config_file=net.config_file or None,
             overrides=access_overrides(role, mode, access, process_id),
         )
     except ValueError as e:
-        raise ConfigError(f"network: {e}") from None
+        raise SessionConfigError(f"network: {e}") from None
     # A client cannot open before its router (the learner) is up: retry for `wait_s`.
     deadline = time.monotonic() + (0.0 if role == "learner" else wait_s)
     waiting = False
@@ -201,7 +137,7 @@ def _file_endpoints(config_file: str, what: str, mode: str) -> tuple[str, ...]:
     try:
         value = json.loads(zenoh.Config.from_file(config_file).get_json(f"{what}/endpoints"))
     except (zenoh.ZError, ValueError) as e:
-        raise ConfigError(f"network.config_file={config_file!r} is invalid: {e}") from None
+        raise SessionConfigError(f"network.config_file={config_file!r} is invalid: {e}") from None
     if isinstance(value, dict):  # per-mode endpoints: {router: [...], peer: [...]}
         value = value.get(mode)
     return tuple(value or ())
