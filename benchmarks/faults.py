@@ -379,6 +379,22 @@ def table(results: list[Result]) -> list[str]:
     return lines
 
 
+READING = (
+    "Reading it: lost includes the actors' partial chunks when the budget ends (never sent, up "
+    "to a chunk per actor: the baseline's). A SIGKILLed learner loses what it ingested after "
+    "its last checkpoint, counted as seq gaps on resume (0-2 chunks, by where the kill falls); "
+    "a frozen learner (SIGSTOP past Zenoh's 10 s lease) loses nothing more: the actors watch "
+    "its liveliness token, stop stepping and hold their chunks. Fake `done` progress, from a "
+    "client with access control off or with an actor's credentials, does not stop the run "
+    "(protocol/trust.py; with access control on, the router refuses it first); an "
+    "unauthenticated client cannot join (access control is `up`'s default). On a full disk the "
+    "run goes on: CSV rows are held and written once there is room (no row lost, none half "
+    "written), a failed checkpoint is retried, the supervisor's console says so; its recovery "
+    "is the time the disk was full (the column reads progress.csv, whose rows are held "
+    "meanwhile)."
+)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=800)
@@ -408,6 +424,8 @@ def main() -> None:
         "lost = the difference; recovery = fault to updates rising again.",
         "",
         *table(results),
+        "",
+        READING,
         "",
         f"Machine: {machine()}.",
     ]
