@@ -60,8 +60,9 @@ def test_killing_up_with_sigkill_stops_its_children(tmp_path: Path) -> None:
     config = str(runs / "orphan" / "config.json")
     try:
         wait_for(lambda: len(rows(runs / "orphan" / "progress.csv")) >= 1, 120, "progress")
-        children = pids(config)
-        assert len(children) >= 3, children  # learner, actor, evaluator(s)
+        # the supervisor starts the actor and evaluators once it sees the learner's token,
+        # which may be after the learner's first progress row
+        wait_for(lambda: len(pids(config)) >= 3, 60, "the learner, actor and evaluator(s)")
         up.kill()
         up.wait(timeout=10)
         wait_for(lambda: not pids(config), 60, "every child of the killed supervisor to exit")
