@@ -424,7 +424,7 @@ class Supervisor:
                         self.console.log(f"{c.name} stopped heartbeating {now - last:.0f} s ago")
                 c.stale = True
             elif last is not None:
-                if c.stale and c is self.learner:
+                if c.stale and c is self.learner and c.alive:  # (a dead one: its restart says)
                     steps = f" at env step {progress.env_steps}" if progress else ""
                     self.console.log(f"learner reachable again{steps}: the run goes on")
                 c.stale = False

@@ -93,6 +93,14 @@ def test_a_silent_learner_is_one_line_then_its_return(sup: tuple[Supervisor, Pat
     s.state.heartbeats[actor.name] = old  # one actor hangs, the learner does not
     s._tend()
     assert f"{actor.name} stopped heartbeating" in said(screen, s.console)
+    s.state.heartbeats["learner"] = old  # silent again, then it dies: not "reachable again"
+    s._tend()
+    assert s.learner.popen is not None
+    s.learner.popen.kill()
+    s.learner.popen.wait(timeout=10)
+    s.learner.restart_at = time.monotonic() + 3600  # (its restart is not this test's)
+    s._tend()
+    assert said(screen, s.console).count("reachable again") == 1
 
 
 def test_a_restarted_learner_says_where_it_resumed(sup: tuple[Supervisor, Path]) -> None:
