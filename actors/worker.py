@@ -8,7 +8,6 @@ holds a liveliness token and heartbeats once a second.
 from __future__ import annotations
 
 import logging
-import os
 import signal
 import threading
 import time
@@ -23,13 +22,13 @@ from mvd.config import RunConfig, train_cameras
 from mvd.runlog import EVAL_COLUMNS, CsvLog, run_dir
 from protocol import decode, encode, keys
 from protocol.codec import DecodeError, Limits
-from protocol.messages import Heartbeat, Progress, TransitionChunk, Weights
+from protocol.heartbeat import Heartbeats
+from protocol.messages import Progress, TransitionChunk, Weights
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Subscription, Transport
 from protocol.trust import LEARNER_SENDER, learner_message_ok
 
 log = logging.getLogger("mvd.actors")
-HEARTBEAT_EVERY_S = 1.0
 MAX_ENV_FAILURES = 3
 """Consecutive failed steps after which an actor gives up and exits (to be restarted)."""
 MAX_HELD_CHUNKS = 1000
@@ -83,33 +82,6 @@ class _Inbox:
         for msg in receive(self.progress, self.limits, self.run, self.counters):
             if isinstance(msg, Progress) and self._trusted(msg):
                 role.on_progress(msg)
-
-
-class _Heartbeats:
-    def __init__(self, cfg: RunConfig, transport: Transport, role: str, process_id: str) -> None:
-        self.args = (cfg.run_id, role, process_id)
-        self.transport = transport
-        self.key = keys.heartbeat_key(*self.args)
-        self.token = transport.declare_token(keys.alive_key(*self.args))
-        self.last = 0.0
-        self.seq = 0
-
-    def beat(self, status: str, counters: dict[str, int], *, force: bool = False) -> None:
-        """Publish a heartbeat, at most one per `HEARTBEAT_EVERY_S` unless `force` (the last
-        one, on exit: its counters are the process's final ones)."""
-        now = time.monotonic()
-        if now - self.last < HEARTBEAT_EVERY_S and not force:
-            return
-        self.last, self.seq = now, self.seq + 1
-        run, role, pid_name = self.args
-        hb = Heartbeat(
-            run_id=run, sender=pid_name, seq=self.seq, role=role, process_id=pid_name,
-            pid=os.getpid(), status=status, counters=counters,
-        )  # fmt: skip
-        self.transport.publish(self.key, encode(hb))
-
-    def close(self) -> None:
-        self.token.close()
 
 
 class LearnerWatch:
@@ -220,7 +192,7 @@ def run_actor(
     torch.set_num_threads(cfg.actor.threads)
     actor = Actor(cfg, index, incarnation=incarnation)
     inbox = _Inbox(cfg, transport)
-    beats = _Heartbeats(cfg, transport, "actor", actor.name)
+    beats = Heartbeats(transport, cfg.run_id, "actor", actor.name)
     key = keys.transitions_key(cfg.run_id, actor.name)
     watch = LearnerWatch(transport, cfg.run_id)
     held = HeldChunks()
@@ -289,7 +261,7 @@ def run_evaluator(
     torch.set_num_threads(cfg.actor.threads)
     ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule, name=name)
     inbox = _Inbox(cfg, transport)
-    beats = _Heartbeats(cfg, transport, "evaluator", ev.name)
+    beats = Heartbeats(transport, cfg.run_id, "evaluator", ev.name)
     eval_log = CsvLog(run_dir(cfg.runs_dir, cfg.run_id) / "eval.csv", EVAL_COLUMNS)
     results = []
     w = inbox.fetch_latest_weights(timeout=10.0)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -40,14 +39,14 @@ from mvd.runlog import (
 from mvd.types import ObsSpec
 from protocol import encode, keys
 from protocol.codec import Limits
-from protocol.messages import EvalResult, Heartbeat, Progress, RunInfo, TransitionChunk
+from protocol.heartbeat import Heartbeats
+from protocol.messages import EvalResult, Progress, RunInfo, TransitionChunk
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
 
 log = logging.getLogger("mvd.learner")
 
 PROGRESS_EVERY_S = 0.5
-HEARTBEAT_EVERY_S = 1.0
 DONE_GRACE_S = 2.0
 FINAL_CHECKPOINT_RETRY_S = 60.0
 RATE_WINDOW_S = 30.0
@@ -198,7 +197,7 @@ def _run_learner(
     eval_counters = ReceiveCounters()
     chunks_sub = transport.subscribe(keys.transitions_all_key(run), maxsize=4096)
     eval_sub = transport.subscribe(keys.eval_all_key(run), maxsize=256)
-    token = transport.declare_token(keys.alive_key(run, "learner", LEARNER_ID))
+    beats = Heartbeats(transport, run, "learner", LEARNER_ID)  # the liveliness token, at once
 
     latest = {"payload": encode(learner.weights_message())}
     transport.serve_latest(keys.latest_weights_key(run), lambda: latest["payload"])
@@ -212,9 +211,8 @@ def _run_learner(
         transport.publish(keys.weights_key(run), latest["payload"])
 
     transport.publish(keys.weights_key(run), latest["payload"])
-    last_progress = last_heartbeat = 0.0
+    last_progress = 0.0
     last_ckpt = time.monotonic()
-    hb_seq = 0
     done_since: float | None = None
 
     def checkpoint() -> bool:
@@ -270,17 +268,9 @@ def _run_learner(
                 if stats or now - last_progress >= 5 * PROGRESS_EVERY_S:
                     progress_log.append(row(p))
                 last_progress = now
-            if now - last_heartbeat >= HEARTBEAT_EVERY_S:
-                hb_seq += 1
-                hb = Heartbeat(
-                    run_id=run, sender=LEARNER_ID, seq=hb_seq, role="learner",
-                    process_id=LEARNER_ID, pid=os.getpid(),
-                    status="done" if learner.done else "running",
-                    counters={"updates": learner.counters.updates,
-                              "env_steps": learner.counters.env_steps, **write_errors()},
-                )  # fmt: skip
-                transport.publish(keys.heartbeat_key(run, "learner", LEARNER_ID), encode(hb))
-                last_heartbeat = now
+            beats.beat("done" if learner.done else "running",
+                       {"updates": learner.counters.updates,
+                        "env_steps": learner.counters.env_steps, **write_errors()})  # fmt: skip
             if now - last_ckpt >= cfg.learner.checkpoint_every_s:
                 checkpoint()
                 last_ckpt = now
@@ -297,5 +287,5 @@ def _run_learner(
         progress_log.append(row(final))
         final_checkpoint()
         scalars.close()
-        token.close()
+        beats.close()
     return learner

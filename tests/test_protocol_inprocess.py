@@ -166,3 +166,23 @@ def test_receive_counts_and_drops_with_one_log_line_per_reason(
     assert len(receive(sub, None, RUN, counters)) == 40
     assert counters.as_dict()["dropped_overflow"] == 10
     t.close()
+
+
+def test_heartbeats_hold_the_token_and_are_rate_limited() -> None:
+    from protocol.heartbeat import Heartbeats
+
+    t = InProcessTransport()
+    sub = t.subscribe(keys.heartbeat_all_key(RUN))
+    beats = Heartbeats(t, RUN, "actor", "actor0", every_s=60.0)
+    alive = keys.alive_key(RUN, "actor", "actor0")
+    assert t.bus.tokens[alive] == 1  # declared at once, before any beat
+    beats.beat("running", {"env_steps": 1})
+    beats.beat("running", {"env_steps": 2})  # within every_s: not sent
+    beats.beat("stopped", {"env_steps": 3}, force=True)  # the last one always goes
+    got = [decode(s.payload) for s in sub.drain()]
+    assert [(m.seq, m.status, m.counters["env_steps"]) for m in got] == [  # type: ignore[union-attr]
+        (1, "running", 1), (2, "stopped", 3)]  # fmt: skip
+    assert all(isinstance(m, Heartbeat) and m.process_id == "actor0" for m in got)
+    beats.close()
+    assert t.bus.tokens[alive] == 0
+    t.close()
