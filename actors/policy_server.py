@@ -53,7 +53,7 @@ import torch
 from mvd.agents import Policy
 from mvd.checkpoint import CheckpointError, load_checkpoint, load_latest
 from mvd.config import RunConfig, train_cameras
-from mvd.envs.specs import task_spec
+from mvd.envs import obs_spec_of
 from mvd.export import (
     BEST_POLICY_FILE,
     CONFIG_FILE,
@@ -65,7 +65,6 @@ from mvd.export import (
     read_best_policy,
     read_policy_dir,
 )
-from mvd.types import ObsSpec
 from protocol import keys
 from protocol.codec import DecodeError, Limits, MiB, decode, encode
 from protocol.messages import ActReply, ActRequest, Weights
@@ -81,19 +80,6 @@ STATUS_EVERY_S = 0.5
 LOG_EVERY_S = 30.0
 LATENCY_WINDOW = 1000
 EMPTY_ACTION = np.zeros(0, np.float32)
-
-
-def obs_spec_of(cfg: RunConfig) -> ObsSpec:
-    """The observation spec a run's policy was built for (what `obs_spec(env)` gives the
-    learner), from the config alone: no simulator is started."""
-    t = task_spec(cfg.env.task)
-    side = cfg.env.image_size
-    return ObsSpec(
-        cameras=train_cameras(cfg),
-        image_shape=(3 * cfg.env.frame_stack, side, side),
-        action_dim=t.action_dim,
-        proprio_dim=t.proprio_dim if cfg.env.proprio else 0,
-    )
 
 
 @dataclass(frozen=True)
@@ -116,7 +102,7 @@ def policy_from_state(state: Mapping[str, Any], path: Path | None = None) -> Loa
         raise CheckpointError(f"{where} lacks 'config' or 'agent': not a learner checkpoint")
     cfg = RunConfig.from_dict(state["config"])
     modules = state["agent"]["modules"]
-    policy = Policy(cfg.agent, obs_spec_of(cfg), seed=cfg.seed)
+    policy = Policy(cfg.agent, obs_spec_of(cfg.env), seed=cfg.seed)
     tensors = {f"{part}.{k}": v for part in ("encoders", "actor") for k, v in modules[part].items()}
     try:
         policy.load_tensors(tensors)
@@ -138,7 +124,7 @@ def policy_from_state(state: Mapping[str, Any], path: Path | None = None) -> Loa
 def fresh_policy(cfg: RunConfig) -> LoadedPolicy:
     """A run's policy before its first weights: version 0 (the learner's initial networks are
     drawn from the same seed, but only its broadcasts say so)."""
-    return LoadedPolicy(Policy(cfg.agent, obs_spec_of(cfg), seed=cfg.seed), cfg, 0, None)
+    return LoadedPolicy(Policy(cfg.agent, obs_spec_of(cfg.env), seed=cfg.seed), cfg, 0, None)
 
 
 def tensor_mismatch(policy: Policy, cfg: RunConfig) -> str:
@@ -194,7 +180,7 @@ def load_policy(path: Path, *, best: bool = False) -> LoadedPolicy:
         best_file = path
     if best_file is not None:
         cfg, tensors, prov = read_best_policy(best_file)
-        policy = policy_from(cfg, obs_spec_of(cfg), tensors, where=best_file)
+        policy = policy_from(cfg, obs_spec_of(cfg.env), tensors, where=best_file)
         return LoadedPolicy(policy, cfg, prov.policy_version, best_file, prov)
     looks_exported = any((path / n).is_file() for n in (CONFIG_FILE, POLICY_FILE))
     if path.is_dir() and looks_exported and not (path / "checkpoints").is_dir():
@@ -570,7 +556,6 @@ __all__ = [
     "find_checkpoint",
     "fresh_policy",
     "load_policy",
-    "obs_spec_of",
     "policy_from_state",
     "run_policy_server",
     "serve",

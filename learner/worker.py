@@ -25,7 +25,7 @@ import torch
 
 from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
-from mvd.envs import make_from_config, obs_spec
+from mvd.envs import obs_spec_of
 from mvd.golden import code_version
 from mvd.runlog import (
     EPISODE_COLUMNS,
@@ -36,7 +36,6 @@ from mvd.runlog import (
     run_dir,
     try_lock,
 )
-from mvd.types import ObsSpec
 from protocol import encode, keys
 from protocol.codec import Limits
 from protocol.heartbeat import Heartbeats
@@ -120,15 +119,6 @@ class WindowRate:
         return (s1 - s0) / (t1 - t0) if t1 - t0 > 0 else math.nan
 
 
-def learner_spec(cfg: RunConfig) -> ObsSpec:
-    """The observation spec, read off one env instance (closed right away)."""
-    env = make_from_config(cfg.env, seed=cfg.seed, task_seed=cfg.seed)
-    try:
-        return obs_spec(env)
-    finally:
-        env.close()
-
-
 def run_learner(
     cfg: RunConfig,
     transport: Transport,
@@ -162,7 +152,7 @@ def _run_learner(
     save_config(cfg, path / "config.json")
     if cfg.agent.threads:
         torch.set_num_threads(cfg.agent.threads)
-    learner = Learner(cfg, learner_spec(cfg))
+    learner = Learner(cfg, obs_spec_of(cfg.env))  # no simulator needed
     if resume:
         t0 = time.monotonic()
         ckpt = learner.resume(path / "checkpoints", log=log.warning, fresh=fresh)

@@ -21,14 +21,13 @@ from actors.policy_server import (
     PolicyServer,
     fresh_policy,
     load_policy,
-    obs_spec_of,
     policy_from_state,
     request_generator,
 )
 from mvd.agents import make_agent
 from mvd.checkpoint import CheckpointError, save_checkpoint
-from mvd.config import RunConfig, preset
-from mvd.envs import make_from_config, obs_spec
+from mvd.config import PRESETS, RunConfig, apply_overrides, preset
+from mvd.envs import make_from_config, obs_spec, obs_spec_of
 from protocol import ActReply, ActRequest, InProcessTransport, ZenohSettings, decode, encode, keys
 from protocol.policy_client import PolicyClient, PolicyReplyError, PolicyTimeoutError
 
@@ -49,7 +48,7 @@ def smoke_cfg(tmp_path: Path, **over: Any) -> RunConfig:
 
 
 def checkpoint_state(cfg: RunConfig) -> dict[str, Any]:
-    agent = make_agent(cfg.agent, obs_spec_of(cfg), seed=cfg.seed)
+    agent = make_agent(cfg.agent, obs_spec_of(cfg.env), seed=cfg.seed)
     return {
         "agent": agent.state_dict(),
         "counters": {"env_steps": 0, "updates": 0, "policy_version": VERSION},
@@ -92,9 +91,14 @@ def raw_request(frames_map: dict[str, Any], **fields: Any) -> bytes:
 
 
 def test_spec_from_the_config_matches_the_env(tmp_path: Path) -> None:
-    for cfg in (smoke_cfg(tmp_path), smoke_cfg(tmp_path, env={"proprio": True, "frame_stack": 2})):
+    """The learner and the policy server size their networks from the config alone: for the
+    smoke variants and every paper preset (small frames: the spec does not depend on them)."""
+    cfgs = [smoke_cfg(tmp_path), smoke_cfg(tmp_path, env={"proprio": True, "frame_stack": 2})]
+    cfgs += [apply_overrides(preset(name), {"env.image_size": 16, "env.render": "fast"})
+             for name in PRESETS if name != "smoke"]  # fmt: skip
+    for cfg in cfgs:
         env = make_from_config(cfg.env, seed=0, task_seed=cfg.seed)
-        assert obs_spec_of(cfg) == obs_spec(env)
+        assert obs_spec_of(cfg.env) == obs_spec(env), cfg.env.task
         env.close()
 
 

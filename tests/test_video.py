@@ -13,11 +13,11 @@ import pytest
 
 from actors.evaluator import Evaluator
 from actors.offline import export_policy
-from actors.policy_server import obs_spec_of
 from actors.video import FAILED_RGB, EpisodeVideo, read_video
 from learner.core import Learner
 from mvd.checkpoint import save_checkpoint
 from mvd.config import RunConfig, decisions_per_episode, preset
+from mvd.envs import obs_spec_of
 
 EXE = Path(sys.executable).with_name("mvd-cluster")
 RUN = "vid"
@@ -104,7 +104,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An exported policy of a fresh smoke learner (no training needed to film it)."""
     runs = tmp_path_factory.mktemp("runs")
     cfg = smoke(runs)
-    learner = Learner(cfg, obs_spec_of(cfg))
+    learner = Learner(cfg, obs_spec_of(cfg.env))
     state = {**learner.state_dict(), "config": cfg.to_dict()}
     save_checkpoint(runs / RUN / "checkpoints", 0, state, keep=2)
     out = runs / "exported"

@@ -73,6 +73,22 @@ def obs_spec(env: gym.Env[Any, Any]) -> ObsSpec:
     )
 
 
+def obs_spec_of(env_cfg: EnvSettings) -> ObsSpec:
+    """The `ObsSpec` of the env `make_from_config(env_cfg, ...)` builds, from the settings
+    alone: no simulator is started (the learner and the policy server size their networks
+    with it; tests/test_policy_server.py checks it against `obs_spec` for every preset)."""
+    from mvd.types import ObsSpec
+
+    t = task_spec(env_cfg.task)
+    side = env_cfg.image_size
+    return ObsSpec(
+        cameras=tuple(env_cfg.cameras) or t.cameras,
+        image_shape=(3 * env_cfg.frame_stack, side, side),
+        action_dim=t.action_dim,
+        proprio_dim=t.proprio_dim if env_cfg.proprio else 0,
+    )
+
+
 for _spec in TASKS.values():
     if _spec.gym_id not in registry:
         # episode_steps is enforced by the env itself (it counts env steps, not decisions).
@@ -89,5 +105,6 @@ __all__ = [
     "make",
     "make_from_config",
     "obs_spec",
+    "obs_spec_of",
     "task_spec",
 ]
