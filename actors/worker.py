@@ -14,11 +14,10 @@ import time
 from collections import deque
 from typing import Any
 
-import torch
-
 from actors.actor import Actor
 from actors.evaluator import Evaluator, eval_row
 from mvd.config import RunConfig, train_cameras
+from mvd.process import torch_threads
 from mvd.runlog import EVAL_COLUMNS, CsvLog, run_dir
 from protocol import decode, encode, keys
 from protocol.codec import DecodeError, Limits
@@ -189,7 +188,7 @@ def run_actor(
     *,
     incarnation: int = 0,
 ) -> Actor:
-    torch.set_num_threads(cfg.actor.threads)
+    torch_threads(cfg.actor.threads)
     actor = Actor(cfg, index, incarnation=incarnation)
     inbox = _Inbox(cfg, transport)
     beats = Heartbeats(transport, cfg.run_id, "actor", actor.name)
@@ -258,7 +257,7 @@ def run_evaluator(
     `fail_schedule` (None: `cfg.evaluator.fail_schedule`): cameras failing during episodes.
     `name` (None: `eval-<camera set>`, what `up`'s supervisor expects of its own evaluators):
     the sender id in heartbeats, liveliness and eval.csv."""
-    torch.set_num_threads(cfg.actor.threads)
+    torch_threads(cfg.actor.threads)
     ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule, name=name)
     inbox = _Inbox(cfg, transport)
     beats = Heartbeats(transport, cfg.run_id, "evaluator", ev.name)

@@ -71,6 +71,7 @@ class Case:
 
 
 def _setup(case: Case) -> tuple[Any, Any, Any]:
+    import torch
 
     from mvd.agents import make_agent
     from mvd.config import AgentConfig, MVDConfig
@@ -91,6 +92,7 @@ def _setup(case: Case) -> tuple[Any, Any, Any]:
         # The naive update mirrors the official code: NCHW fp32.
         channels_last=case.mode == "fused",
     )
+    torch.set_num_threads(case.threads or os.cpu_count() or 1)  # as the learner process does
     agent = make_agent(cfg, spec, seed=0)
     batch = random_batch(spec, 128, 0)
     return agent, batch, naive_update if case.mode == "naive" else type(agent).update

@@ -635,7 +635,7 @@ def serve(
         run_policy_server,
         tensor_mismatch,
     )
-    from mvd.process import setup_logging, stop_on_signals
+    from mvd.process import setup_logging, stop_on_signals, torch_threads
 
     loaded = None if checkpoint is None else _load_source(checkpoint, "CHECKPOINT", best=False)
     follow_cfg = None
@@ -684,9 +684,7 @@ def serve(
         )
     except ValueError as e:
         raise ConfigError(f"--run={run!r} is invalid: {e}") from None
-    import torch
-
-    torch.set_num_threads(threads)
+    torch_threads(threads)
     setup_logging("policy-server")
     stop = stop_on_signals()
     run_transport = follower = None

@@ -21,6 +21,7 @@ from actors.evaluator import Evaluator, eval_row
 from learner.core import Learner
 from learner.worker import TrainingEpisodes, WindowRate
 from mvd.config import RunConfig, eval_camera_sets, save_config, train_cameras
+from mvd.process import torch_threads
 from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, PROGRESS_COLUMNS, CsvLog, Scalars, run_dir
 from protocol import encode, keys
 from protocol.codec import Limits
@@ -56,8 +57,7 @@ class Wire:
 def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult]:
     """Train `cfg.total_steps` env steps and evaluate every camera set; returns the results."""
     torch.manual_seed(cfg.seed)
-    if cfg.agent.threads:
-        torch.set_num_threads(cfg.agent.threads)
+    torch_threads(cfg.agent.threads)
     path = run_dir(cfg.runs_dir, cfg.run_id)
     save_config(cfg, path / "config.json")
     progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)

@@ -85,8 +85,6 @@ class Learner:
     def __init__(self, cfg: RunConfig, spec: ObsSpec) -> None:
         self.cfg = cfg
         self.spec = spec
-        if cfg.agent.threads:
-            torch.set_num_threads(cfg.agent.threads)
         self.agent = make_agent(cfg.agent, spec, seed=cfg.seed)
         self.replay = ReplayBuffer(
             spec,

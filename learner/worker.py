@@ -21,12 +21,11 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
-
 from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
 from mvd.envs import obs_spec_of
 from mvd.golden import code_version
+from mvd.process import torch_threads
 from mvd.runlog import (
     EPISODE_COLUMNS,
     LEARNER_LOCK,
@@ -150,8 +149,7 @@ def _run_learner(
     fresh: bool,
 ) -> Learner:
     save_config(cfg, path / "config.json")
-    if cfg.agent.threads:
-        torch.set_num_threads(cfg.agent.threads)
+    torch_threads(cfg.agent.threads)
     learner = Learner(cfg, obs_spec_of(cfg.env))  # no simulator needed
     if resume:
         t0 = time.monotonic()

@@ -82,6 +82,16 @@ def setup_logging(name: str) -> None:
     )
 
 
+def torch_threads(n: int) -> None:
+    """Set this process's torch intra-op threads (`agent.threads`, `actor.threads`, `serve
+    --threads`); 0 leaves torch's default (all cores). The one place a role sets them: a
+    library object (an Agent, a Learner) never changes a process-wide setting."""
+    if n > 0:
+        import torch
+
+        torch.set_num_threads(n)
+
+
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM: loops check it and shut down cleanly."""
     stop = threading.Event()

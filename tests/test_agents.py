@@ -20,8 +20,6 @@ from mvd.agents.drq import random_shift
 from mvd.config import AgentConfig, ConfigError, MVDConfig
 from mvd.types import Batch, ObsSpec
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 def tiny(**kw: object) -> AgentConfig:
     mvd = kw.pop("mvd", None)

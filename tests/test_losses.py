@@ -20,9 +20,6 @@ from mvd.losses import (
     vib_loss,
 )
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 # -- InfoNCE (eq. 2) by hand ----------------------------------------------------------------------
 
 # Two queries in 2-D, one negative each, τ = 0.5:

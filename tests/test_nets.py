@@ -29,8 +29,6 @@ from mvd.nets import (
 )
 from mvd.types import ObsSpec
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 def _images(n: int, shape: tuple[int, int, int], seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)

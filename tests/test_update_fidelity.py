@@ -23,8 +23,6 @@ from mvd.agents import Agent, make_agent
 from mvd.config import MVDConfig
 from mvd.types import Batch, ObsSpec
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 def _spec(method: str) -> ObsSpec:
     return ObsSpec(CAMS3[:1] if method == "single" else CAMS3, (3, 16, 16), 2)

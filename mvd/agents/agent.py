@@ -150,8 +150,6 @@ class Agent:
         self.cfg = cfg
         self.spec = spec
         self.device = torch.device(cfg.device)
-        if cfg.threads > 0:
-            torch.set_num_threads(cfg.threads)
         self.rep: Representation = make_representation(cfg, spec)
         self.base: BaseAlgorithm = make_base(cfg)
         self.aux: Auxiliary = make_auxiliary(cfg)
