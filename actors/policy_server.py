@@ -51,7 +51,7 @@ import numpy as np
 import torch
 
 from mvd.agents import Policy
-from mvd.checkpoint import CheckpointError, load_checkpoint, load_latest
+from mvd.checkpoint import CheckpointError, find_checkpoint
 from mvd.config import RunConfig, train_cameras
 from mvd.envs import obs_spec_of
 from mvd.export import (
@@ -139,20 +139,6 @@ def tensor_mismatch(policy: Policy, cfg: RunConfig) -> str:
     return f"{len(diff)} tensors differ from the run's ({shown}{', ...' if len(diff) > 3 else ''})"
 
 
-def find_checkpoint(path: Path) -> tuple[Path, dict[str, Any]]:
-    """A checkpoint file, or the newest readable one of a run folder (runs/<run>) or of a
-    checkpoints folder. CheckpointError naming the path otherwise."""
-    if path.is_file():
-        return path, load_checkpoint(path)
-    if not path.is_dir():
-        raise CheckpointError(f"{path} is neither a checkpoint file nor a run folder")
-    folder = path / "checkpoints" if (path / "checkpoints").is_dir() else path
-    found = load_latest(folder, log=log.warning)
-    if found is None:
-        raise CheckpointError(f"no readable checkpoint (learner-*.pt) in {folder}")
-    return found
-
-
 LoadError = (CheckpointError, PolicyFileError)
 """What `load_policy` raises for a path that holds no usable policy (the message says why)."""
 
@@ -185,7 +171,7 @@ def load_policy(path: Path, *, best: bool = False) -> LoadedPolicy:
     looks_exported = any((path / n).is_file() for n in (CONFIG_FILE, POLICY_FILE))
     if path.is_dir() and looks_exported and not (path / "checkpoints").is_dir():
         read_policy_dir(path)  # half an exported folder: raises, saying what it lacks
-    file, state = find_checkpoint(path)
+    file, state = find_checkpoint(path, log=log.warning)
     return policy_from_state(state, file)
 
 
@@ -553,7 +539,6 @@ __all__ = [
     "ServerCounters",
     "WeightsFollower",
     "best_policy_file",
-    "find_checkpoint",
     "fresh_policy",
     "load_policy",
     "policy_from_state",

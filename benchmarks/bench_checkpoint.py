@@ -154,7 +154,6 @@ def main() -> None:
     import torch
 
     from learner.core import Learner
-    from learner.worker import learner_spec
     from mvd.checkpoint import (
         LEVEL,
         read_arrays,
@@ -164,6 +163,7 @@ def main() -> None:
         write_replay,
     )
     from mvd.config import preset
+    from mvd.envs import obs_spec_of
 
     if args.cache and args.cache.exists():
         with np.load(args.cache, allow_pickle=False) as z:
@@ -200,7 +200,7 @@ def main() -> None:
         learner={"replay_capacity": args.steps, "keep_checkpoints": 1},
         runs_dir=tempfile.gettempdir(),
     )
-    spec = learner_spec(cfg)
+    spec = obs_spec_of(cfg.env)
     assert spec.cameras == cams and spec.image_shape == (3, side, side), spec
     learner = Learner(cfg, spec)
     t0 = time.perf_counter()

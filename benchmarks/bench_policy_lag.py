@@ -176,13 +176,13 @@ def broadcast_cost(n: int = 10) -> dict[str, float]:
     import dataclasses
 
     from learner.core import Learner
-    from learner.worker import learner_spec
     from mvd.config import preset
+    from mvd.envs import obs_spec_of
     from protocol import encode, keys
     from protocol.zenoh_transport import ZenohSettings, ZenohTransport
 
     cfg = preset(TASK, run_id="bench", learner={"replay_capacity": 1000})
-    learner = Learner(cfg, learner_spec(cfg))
+    learner = Learner(cfg, obs_spec_of(cfg.env))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     t = ZenohTransport(ZenohSettings(mode="router", listen=(endpoint,)))
     ctx = mp.get_context("spawn")

@@ -50,13 +50,13 @@ CODECS = ("zstd", "none")
 def build_policy() -> Any:
     import torch
 
-    from actors.policy_server import obs_spec_of
     from mvd.agents import Policy
     from mvd.config import preset
+    from mvd.envs import obs_spec_of
 
     torch.set_num_threads(1)
     cfg = preset("panda-reach", run_id=RUN)
-    return Policy(cfg.agent, obs_spec_of(cfg), seed=0)
+    return Policy(cfg.agent, obs_spec_of(cfg.env), seed=0)
 
 
 def serve_child(endpoint: str, ready: Any, stop: Any) -> None:

@@ -1085,23 +1085,15 @@ def saliency(
             raise ConfigError(f"{name}={value} is invalid: allowed an integer >= {low}")
     if out.suffix not in (".png", ".pdf", ".svg"):
         raise ConfigError(f"--out={str(out)!r} is invalid: allowed a file ending .png, .pdf, .svg")
-    from mvd.checkpoint import CheckpointError, load_checkpoint, load_latest
+    from mvd.checkpoint import CheckpointError, find_checkpoint
     from mvd.config import load_config_file
 
-    try:
-        if checkpoint.is_dir():
-            folder = checkpoint / "checkpoints"
-            folder = folder if folder.is_dir() else checkpoint
-            found = load_latest(folder, log=lambda m: err.print(m, markup=False))
-            if found is None:
-                raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: no checkpoint in it")
-            path, state = found
-        elif checkpoint.is_file():
-            path, state = checkpoint, load_checkpoint(checkpoint)
-        else:
-            raise ConfigError(
-                f"CHECKPOINT={str(checkpoint)!r} is invalid: allowed a checkpoint or a run folder"
-            )
+    if not checkpoint.exists():
+        raise ConfigError(
+            f"CHECKPOINT={str(checkpoint)!r} is invalid: allowed a checkpoint or a run folder"
+        )
+    try:  # as `serve` and `export` find it
+        path, state = find_checkpoint(checkpoint, log=lambda m: err.print(m, markup=False))
     except CheckpointError as e:
         err.print(f"mvd-cluster saliency: {e}", markup=False)
         raise typer.Exit(1) from None

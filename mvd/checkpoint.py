@@ -288,6 +288,22 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return state
 
 
+def find_checkpoint(path: Path, log: Any = print) -> tuple[Path, dict[str, Any]]:
+    """A checkpoint file, or the newest readable one (`load_latest`) of a run folder
+    (runs/<run>) or of a checkpoints folder: what a reader (policy server, export, saliency)
+    takes from a path a user gave. CheckpointError naming the path otherwise."""
+    path = Path(path)
+    if path.is_file():
+        return path, load_checkpoint(path)
+    if not path.is_dir():
+        raise CheckpointError(f"{path} is neither a checkpoint file nor a run folder")
+    folder = path / "checkpoints" if (path / "checkpoints").is_dir() else path
+    found = load_latest(folder, log=log)
+    if found is None:
+        raise CheckpointError(f"no readable checkpoint (learner-*.pt) in {folder}")
+    return found
+
+
 def load_latest(
     folder: Path, log: Any = print, *, replay: bool = False, quarantine: bool = False
 ) -> tuple[Path, dict[str, Any]] | None:

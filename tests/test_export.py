@@ -192,9 +192,9 @@ def test_offer_best_keeps_the_better_of_all_camera_evaluations_only(tmp_path: Pa
 
 
 def load_policy_spec(cfg: RunConfig) -> Any:
-    from actors.policy_server import obs_spec_of
+    from mvd.envs import obs_spec_of
 
-    return obs_spec_of(cfg)
+    return obs_spec_of(cfg.env)
 
 
 def test_serve_accepts_an_exported_folder(run: Path, tmp_path: Path) -> None:
