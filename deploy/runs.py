@@ -386,7 +386,7 @@ REMOTE_DROPPED = ("network", "runs_dir")
 
 
 def fetch_run_config(
-    cfg: RunConfig, role: str, *, wait_s: float = 30.0, timeout_s: float = 5.0
+    cfg: RunConfig, role: str, *, wait_s: float = JOIN_WAIT_S, timeout_s: float = 5.0
 ) -> RunInfo | None:
     """Ask run `cfg.run_id`'s learner (at `cfg.network`'s endpoints, as `role`) for its config.
 

@@ -12,6 +12,7 @@ Shapes: B batch, N cameras, D feature size, M negatives, A action size.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal, NamedTuple
 
 import torch
@@ -114,6 +115,19 @@ def _check_mvd(
     return N
 
 
+def _nce(
+    tau: float, similarity: Similarity, W: Tensor | None
+) -> Callable[[Tensor, Tensor, list[Tensor]], Tensor]:
+    """`info_nce(q, k, negatives)` with the MVD losses' τ, similarity and W, the negatives
+    given as a list of (B, M_i, D) tensors (concatenated along M)."""
+
+    def nce(q: Tensor, k: Tensor, negs: list[Tensor]) -> Tensor:
+        return info_nce(q, k, torch.cat(negs, dim=1), temperature=tau, similarity=similarity,
+                        weight=W)  # fmt: skip
+
+    return nce
+
+
 def mvd_loss_paper(
     s_BND: Tensor,
     p_BND: Tensor | None,
@@ -142,9 +156,7 @@ def mvd_loss_paper(
                    private_negatives)  # fmt: skip
     zero = s_BND.new_zeros(())
 
-    def nce(q: Tensor, k: Tensor, negs: list[Tensor]) -> Tensor:
-        return info_nce(q, k, torch.cat(negs, dim=1), temperature=tau, similarity=similarity,
-                        weight=W)  # fmt: skip
+    nce = _nce(tau, similarity, W)
 
     L_S = zero
     for q in range(N):
@@ -199,9 +211,7 @@ def mvd_loss_reference(
         raise ValueError(f"positive={positive}: allowed a camera index in [0, {N})")
     zero = s_BND.new_zeros(())
 
-    def nce(q: Tensor, k: Tensor, negs: list[Tensor]) -> Tensor:
-        return info_nce(q, k, torch.cat(negs, dim=1), temperature=tau, similarity=similarity,
-                        weight=W)  # fmt: skip
+    nce = _nce(tau, similarity, W)
 
     queries = [a for a in range(N) if a != positive]
     L_S, L_P = zero, zero

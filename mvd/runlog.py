@@ -261,9 +261,13 @@ class Scalars:
             for k, v in values.items():
                 self._writer.add_scalar(prefix + k, v, step)
         except OSError as e:
-            self.write_errors += 1
-            log.warning("cannot write TensorBoard scalars to %s: %s", self.logdir, e)
-            self._drop_writer()
+            self._failed(e)
+
+    def _failed(self, e: OSError) -> None:
+        """A write error: counted, said, and the writer dropped (the next `add` reopens)."""
+        self.write_errors += 1
+        log.warning("cannot write TensorBoard scalars to %s: %s", self.logdir, e)
+        self._drop_writer()
 
     def _drop_writer(self) -> None:
         writer, self._writer = self._writer, None
@@ -276,6 +280,5 @@ class Scalars:
             try:
                 self._writer.flush()
             except OSError as e:
-                self.write_errors += 1
-                log.warning("cannot write TensorBoard scalars to %s: %s", self.logdir, e)
+                self._failed(e)
             self._drop_writer()
