@@ -45,6 +45,8 @@ from protocol.transport import Transport
 log = logging.getLogger("mvd.learner")
 
 PROGRESS_EVERY_S = 0.5
+ROW_EVERY_S = 2.5
+"""progress.csv gets a row this often, and with every update's logged stats."""
 DONE_GRACE_S = 2.0
 FINAL_CHECKPOINT_RETRY_S = 60.0
 RATE_WINDOW_S = 30.0
@@ -199,7 +201,7 @@ def _run_learner(
         transport.publish(keys.weights_key(run), latest["payload"])
 
     transport.publish(keys.weights_key(run), latest["payload"])
-    last_progress = 0.0
+    last_progress = last_row = 0.0
     last_ckpt = time.monotonic()
     done_since: float | None = None
 
@@ -253,8 +255,9 @@ def _run_learner(
             if now - last_progress >= PROGRESS_EVERY_S or stats:
                 p = learner.progress_message(dict(counters.dropped))
                 transport.publish(keys.progress_key(run), encode(p))
-                if stats or now - last_progress >= 5 * PROGRESS_EVERY_S:
+                if stats or now - last_row >= ROW_EVERY_S:
                     progress_log.append(row(p))
+                    last_row = now
                 last_progress = now
             beats.beat("done" if learner.done else "running",
                        {"updates": learner.counters.updates,
