@@ -1,5 +1,8 @@
 """Actor and evaluator processes: thin shells around `Actor` and `Evaluator`.
 
+`ActorLoop` and `EvaluatorLoop` are the loop bodies (one `tick()` per iteration); the processes
+(`run_actor`, `run_evaluator`) and serial mode (deploy/serial.py) drive the same ticks.
+
 Each owns its transport: it subscribes to weights and progress, fetches the latest weights from
 the learner's queryable on start (a late joiner acts at once), publishes its chunks or results,
 holds a liveliness token and heartbeats once a second.
@@ -188,58 +191,92 @@ def run_actor(
     *,
     incarnation: int = 0,
 ) -> Actor:
+    """The actor process's loop: `ActorLoop.tick()` until the learner says `done` or `stop`."""
     torch_threads(cfg.actor.threads)
-    actor = Actor(cfg, index, incarnation=incarnation)
-    inbox = _Inbox(cfg, transport)
-    beats = Heartbeats(transport, cfg.run_id, "actor", actor.name)
-    key = keys.transitions_key(cfg.run_id, actor.name)
-    watch = LearnerWatch(transport, cfg.run_id)
-    held = HeldChunks()
-    w = inbox.fetch_latest_weights(timeout=10.0)
-    if w is not None:
-        actor.on_weights(w)
+    loop = ActorLoop(cfg, index, transport, incarnation=incarnation)
     try:
-        while not stop.is_set():
-            inbox.poll(actor)
-            p = actor.progress
-            if p is not None and p.done:
-                break
-            if watch.gone():  # no step while nobody ingests it: it would be lost
-                beats.beat("learner_unreachable", {"env_steps": actor.env_steps,
-                                                   **held.counters(), **inbox.drops()})  # fmt: skip
-                inbox.poll(actor, wait_s=0.05)
-                continue
-            if held.queue:
-                n = held.send(transport, key)
-                if n:
-                    log.info("%s: learner back: sent %d held chunk(s)", actor.name, n)
-            if p is None or actor.paused() or actor.waiting_for_weights():
-                beats.beat("paused" if p else "waiting",
-                           {"env_steps": actor.env_steps, **inbox.drops()})  # fmt: skip
-                inbox.poll(actor, wait_s=0.05)
-                continue
-            chunk = _step_bounded(actor, cfg.actor.step_timeout_s)
-            if chunk is not None:
-                payload = encode(chunk, codec=cfg.network.codec)
-                # the learner went while this chunk was stepped, or its subscription is
-                # gone already (it closes before the token's loss reaches us): keep it
-                if watch.gone() or (watch.seen and not transport.wait_for_subscribers(key, 0)):
-                    held.hold(payload)
-                    log.warning("%s: learner unreachable: holding chunks", actor.name)
-                else:
-                    transport.publish(key, payload)
-            beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes,
-                                   **held.counters(), **inbox.drops()})  # fmt: skip
+        while not stop.is_set() and loop.tick():
+            pass
     finally:
+        loop.close()
+    return loop.actor
+
+
+class ActorLoop:
+    """An actor's loop body over a transport: `tick()` polls weights and progress, then steps
+    one chunk unless paused (the rate limiter), waiting for weights or the learner is gone
+    (chunks stepped meanwhile are held and sent when it is back). `wait_s`: how long a tick
+    that cannot step waits for messages (serial mode: 0, deterministic)."""
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        index: int,
+        transport: Transport,
+        *,
+        incarnation: int = 0,
+        wait_s: float = 0.05,
+    ) -> None:
+        self.cfg, self.transport, self.wait_s = cfg, transport, wait_s
+        self.actor = actor = Actor(cfg, index, incarnation=incarnation)
+        self.inbox = _Inbox(cfg, transport)
+        self.beats = Heartbeats(transport, cfg.run_id, "actor", actor.name)
+        self.key = keys.transitions_key(cfg.run_id, actor.name)
+        self.watch = LearnerWatch(transport, cfg.run_id)
+        self.held = HeldChunks()
+        w = self.inbox.fetch_latest_weights(timeout=10.0)
+        if w is not None:
+            actor.on_weights(w)
+
+    def tick(self) -> bool:
+        """One iteration; False once the learner has said `done` (the actor's work is over)."""
+        actor, inbox, beats, held = self.actor, self.inbox, self.beats, self.held
+        inbox.poll(actor)
+        p = actor.progress
+        if p is not None and p.done:
+            return False
+        if self.watch.gone():  # no step while nobody ingests it: it would be lost
+            beats.beat("learner_unreachable", {"env_steps": actor.env_steps,
+                                               **held.counters(), **inbox.drops()})  # fmt: skip
+            inbox.poll(actor, wait_s=self.wait_s)
+            return True
+        if held.queue:
+            n = held.send(self.transport, self.key)
+            if n:
+                log.info("%s: learner back: sent %d held chunk(s)", actor.name, n)
+        if p is None or actor.paused() or actor.waiting_for_weights():
+            beats.beat("paused" if p else "waiting",
+                       {"env_steps": actor.env_steps, **inbox.drops()})  # fmt: skip
+            inbox.poll(actor, wait_s=self.wait_s)
+            return True
+        chunk = _step_bounded(actor, self.cfg.actor.step_timeout_s)
+        if chunk is not None:
+            payload = encode(chunk, codec=self.cfg.network.codec)
+            # the learner went while this chunk was stepped, or its subscription is gone
+            # already (it closes before the token's loss reaches us): keep it
+            watch = self.watch
+            if watch.gone() or (
+                watch.seen and not self.transport.wait_for_subscribers(self.key, 0)
+            ):
+                held.hold(payload)
+                log.warning("%s: learner unreachable: holding chunks", actor.name)
+            else:
+                self.transport.publish(self.key, payload)
+        beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes,
+                               **held.counters(), **inbox.drops()})  # fmt: skip
+        return True
+
+    def close(self) -> None:
+        actor = self.actor
         try:  # the final counts (the fault suite compares produced with ingested steps)
-            beats.beat("stopped", {"env_steps": actor.env_steps, "episodes": actor.episodes,
-                                   **held.counters(), **inbox.drops()}, force=True)  # fmt: skip
+            self.beats.beat("stopped", {"env_steps": actor.env_steps, "episodes": actor.episodes,
+                                        **self.held.counters(), **self.inbox.drops()},
+                            force=True)  # fmt: skip
         except Exception:
             log.warning("%s: final heartbeat not sent", actor.name, exc_info=True)
-        watch.close()
-        beats.close()
+        self.watch.close()
+        self.beats.close()
         actor.close()
-    return actor
 
 
 def run_evaluator(
@@ -258,37 +295,70 @@ def run_evaluator(
     `name` (None: `eval-<camera set>`, what `up`'s supervisor expects of its own evaluators):
     the sender id in heartbeats, liveliness and eval.csv."""
     torch_threads(cfg.actor.threads)
-    ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule, name=name)
-    inbox = _Inbox(cfg, transport)
-    beats = Heartbeats(transport, cfg.run_id, "evaluator", ev.name)
-    eval_log = CsvLog(run_dir(cfg.runs_dir, cfg.run_id) / "eval.csv", EVAL_COLUMNS)
-    results = []
-    w = inbox.fetch_latest_weights(timeout=10.0)
-    if w is not None:
-        ev.on_weights(w)
+    loop = EvaluatorLoop(cfg, cameras, transport, follow=follow, write_csv=write_csv,
+                         fail_schedule=fail_schedule, name=name)  # fmt: skip
     try:
-        while not stop.is_set():
-            inbox.poll(ev, wait_s=0.1)
-            if ev.due() or (not follow and ev.policy_version > 0 and ev.progress is not None):
-                beats.beat("evaluating", {"evaluations": ev.evaluations})
-                r = ev.evaluate(
-                    on_step=lambda: beats.beat("evaluating", {"evaluations": ev.evaluations})
-                )
-                results.append(r)
-                transport.publish(keys.eval_key(cfg.run_id, ev.camera_set), encode(r))
-                if write_csv:
-                    eval_log.append(eval_row(r))
-                log.info(
-                    "%s at %d env steps: success %.2f, return %.2f",
-                    ev.camera_set, r.env_step, r.success_rate, r.mean_return,
-                )  # fmt: skip
-                if not follow:
-                    break
-            if ev.progress is not None and ev.progress.done and not ev.due():
-                break
-            errors = {"csv_write_errors": eval_log.write_errors} if eval_log.write_errors else {}
-            beats.beat("idle", {"evaluations": ev.evaluations, **inbox.drops(), **errors})
+        while not stop.is_set() and loop.tick():
+            pass
     finally:
-        beats.close()
-        ev.close()
-    return results
+        loop.close()
+    return loop.results
+
+
+class EvaluatorLoop:
+    """An evaluator's loop body over a transport: `tick()` polls weights and progress (waiting
+    up to `wait_s` for them; serial mode: 0) and evaluates when due (`run_evaluator`)."""
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        cameras: tuple[str, ...],
+        transport: Transport,
+        *,
+        follow: bool = True,
+        write_csv: bool = True,
+        fail_schedule: str | None = None,
+        name: str | None = None,
+        wait_s: float = 0.1,
+    ) -> None:
+        self.cfg, self.transport = cfg, transport
+        self.follow, self.write_csv, self.wait_s = follow, write_csv, wait_s
+        self.ev = ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule, name=name)
+        self.inbox = _Inbox(cfg, transport)
+        self.beats = Heartbeats(transport, cfg.run_id, "evaluator", ev.name)
+        self.eval_log = CsvLog(run_dir(cfg.runs_dir, cfg.run_id) / "eval.csv", EVAL_COLUMNS)
+        self.results: list[Any] = []
+        w = self.inbox.fetch_latest_weights(timeout=10.0)
+        if w is not None:
+            ev.on_weights(w)
+
+    def tick(self) -> bool:
+        """One iteration; False when its work is over (the final evaluation is done, or the one
+        evaluation of `follow=False`)."""
+        ev, beats = self.ev, self.beats
+        self.inbox.poll(ev, wait_s=self.wait_s)
+        if ev.due() or (not self.follow and ev.policy_version > 0 and ev.progress is not None):
+            beats.beat("evaluating", {"evaluations": ev.evaluations})
+            r = ev.evaluate(
+                on_step=lambda: beats.beat("evaluating", {"evaluations": ev.evaluations})
+            )
+            self.results.append(r)
+            self.transport.publish(keys.eval_key(self.cfg.run_id, ev.camera_set), encode(r))
+            if self.write_csv:
+                self.eval_log.append(eval_row(r))
+            log.info(
+                "%s at %d env steps: success %.2f, return %.2f",
+                ev.camera_set, r.env_step, r.success_rate, r.mean_return,
+            )  # fmt: skip
+            if not self.follow:
+                return False
+        if ev.progress is not None and ev.progress.done and not ev.due():
+            return False
+        log_errors = self.eval_log.write_errors
+        errors = {"csv_write_errors": log_errors} if log_errors else {}
+        beats.beat("idle", {"evaluations": ev.evaluations, **self.inbox.drops(), **errors})
+        return True
+
+    def close(self) -> None:
+        self.beats.close()
+        self.ev.close()

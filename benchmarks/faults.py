@@ -148,8 +148,8 @@ class Cluster:
 
     def pids(self, what: str) -> list[int]:
         pattern = {
-            "learner": f"m learner --config {self.folder}/config.json",
-            "actor0": f"actors actor --config {self.folder}/config.json --index 0",
+            "learner": f"roles learner --config {self.folder}/config.json",
+            "actor0": f"roles actor --config {self.folder}/config.json --index 0",
         }[what]
         out = subprocess.run(["pgrep", "-f", "--", pattern], capture_output=True, text=True)
         return [int(p) for p in out.stdout.split()]

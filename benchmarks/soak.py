@@ -42,7 +42,7 @@ def children(config: Path) -> dict[str, int]:
     procs: dict[str, int] = {}
     for line in out.stdout.splitlines():
         pid, _, cmd = line.partition(" ")
-        if " -m learner " in f" {cmd} ":
+        if " learner " in f" {cmd} ":
             procs["learner"] = int(pid)
         elif " actor " in cmd:
             procs["actor" + cmd.split("--index ")[1].split()[0]] = int(pid)

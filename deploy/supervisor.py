@@ -1,12 +1,13 @@
 """`mvd-cluster up`: spawn the learner, N actors and the evaluators, watch them, show a live table.
 
-Children are separate interpreters (`python -m learner`, `python -m actors ...`: spawned, never
-forked from a process holding a Zenoh session), each with its log in `runs/<run>/logs/`. The
-learner starts first; the others once its liveliness token is up. A crashed actor or evaluator is
-restarted with exponential backoff (1 s doubling to 30 s), a crashed learner too (it resumes from
-its last checkpoint). The run ends when the learner exits after spending the step budget; the
-evaluators get a bounded time for their final round. Ctrl-C stops everything within a bounded
-time (SIGTERM, then SIGKILL after `STOP_TIMEOUT_S`), the learner writing a final checkpoint.
+Children are separate interpreters (`python -m deploy.roles learner|actor|evaluator ...`:
+spawned, never forked from a process holding a Zenoh session), each with its log in
+`runs/<run>/logs/`. The learner starts first; the others once its liveliness token is up. A
+crashed actor or evaluator is restarted with exponential backoff (1 s doubling to 30 s), a
+crashed learner too (it resumes from its last checkpoint). The run ends when the learner exits
+after spending the step budget; the evaluators get a bounded time for their final round. Ctrl-C
+stops everything within a bounded time (SIGTERM, then SIGKILL after `STOP_TIMEOUT_S`), the
+learner writing a final checkpoint.
 """
 
 from __future__ import annotations
@@ -193,8 +194,9 @@ class Supervisor:
         cfg_arg = ["--config", str(self.config_path)]
         logs = self.path / "logs"
         learner_threads = max(1, cfg.agent.threads or os.cpu_count() or 1)
+        role = [py, "-m", "deploy.roles"]
         self.learner = Child(
-            "learner", "learner", [py, "-m", "learner", *cfg_arg, *(["--fresh"] if fresh else [])],
+            "learner", "learner", [*role, "learner", *cfg_arg, *(["--fresh"] if fresh else [])],
             logs / "learner.log",
             threads=learner_threads,
         )  # fmt: skip
@@ -202,7 +204,7 @@ class Supervisor:
             Child(
                 f"actor{k}",
                 "actor",
-                [py, "-m", "actors", "actor", *cfg_arg, "--index", str(k)],
+                [*role, "actor", *cfg_arg, "--index", str(k)],
                 logs / f"actor{k}.log",
                 threads=cfg.actor.threads,
             )
@@ -213,7 +215,7 @@ class Supervisor:
             Child(
                 f"eval-{camera_set_name(cams, all_cams)}",
                 "evaluator",
-                [py, "-m", "actors", "evaluator", *cfg_arg, "--cameras", ",".join(cams)],
+                [*role, "evaluator", *cfg_arg, "--cameras", ",".join(cams)],
                 logs / f"eval-{camera_set_name(cams, all_cams)}.log",
                 threads=1,
             )

@@ -6,6 +6,8 @@ heartbeats), the run folder (progress.csv, TensorBoard, checkpoints) and the loo
     ingest every chunk that arrived -> update if the rate limiter allows, else wait for data
     -> broadcast weights every `weights_every` updates -> progress every 0.5 s -> checkpoint timer
 
+one `LearnerLoop.tick()` per iteration (serial mode drives the same ticks, deploy/serial.py).
+
 It stops when the budget is spent (after announcing `done` for a grace period, so that actors
 and evaluators see it) or when `stop` is set (SIGINT/SIGTERM), writing a final checkpoint.
 """
@@ -19,7 +21,6 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
@@ -130,153 +131,195 @@ def run_learner(
 ) -> Learner:
     """The learner process's loop. `fresh`: start over when the run has checkpoints but none
     reads (else `NoReadableCheckpointError`)."""
-    path = run_dir(cfg.runs_dir, cfg.run_id)
-    lock = try_lock(path / LEARNER_LOCK)  # says "live" to status/evaluate (deploy/runs.py)
-    if lock is None:
-        log.warning("another live learner holds %s", path / LEARNER_LOCK)
-    try:
-        return _run_learner(cfg, transport, stop, path, resume=resume, fresh=fresh)
-    finally:
-        if lock is not None:
-            lock.close()
-
-
-def _run_learner(
-    cfg: RunConfig,
-    transport: Transport,
-    stop: threading.Event,
-    path: Path,
-    *,
-    resume: bool,
-    fresh: bool,
-) -> Learner:
-    save_config(cfg, path / "config.json")
     torch_threads(cfg.agent.threads)
-    learner = Learner(cfg, obs_spec_of(cfg.env))  # no simulator needed
-    if resume:
-        t0 = time.monotonic()
-        ckpt = learner.resume(path / "checkpoints", log=log.warning, fresh=fresh)
-        if ckpt:
-            log.info(
-                "resumed from %s at %d updates, replay %d transitions (%.1f s)",
-                ckpt, learner.counters.updates, len(learner.replay), time.monotonic() - t0,
-            )  # fmt: skip
-    progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
-    episode_log = CsvLog(path / "episodes.csv", EPISODE_COLUMNS)
-    episodes = TrainingEpisodes()
-    rate = WindowRate()
-    scalars = Scalars(path / "tb")
+    loop = LearnerLoop(cfg, transport, resume=resume, fresh=fresh)
+    try:
+        while not stop.is_set() and not loop.finished:
+            loop.tick()
+    finally:
+        loop.close(stop)
+    return loop.learner
 
-    def write_errors() -> dict[str, int]:
-        """Failed writes so far (disk full...), for the supervisor's console (heartbeats)."""
-        n = {"csv_write_errors": progress_log.write_errors + episode_log.write_errors,
-             "tensorboard_write_errors": scalars.write_errors,
-             "checkpoint_write_errors": learner.checkpoint_write_errors}  # fmt: skip
-        return {k: v for k, v in n.items() if v}
 
-    def row(p: Progress) -> dict[str, float | int]:
+class LearnerLoop:
+    """The learner's loop body over a transport (module doc): `tick()` is one iteration; the
+    process (`run_learner`) and serial mode (`deploy.serial`) drive the same ticks.
+
+    `progress_every_s` and `idle_s` are the process's pacing: serial mode passes 0 for both
+    (progress after every tick, so that actors see the learner's step at once, and no sleep
+    while waiting for data), which makes a serial run deterministic for a seed.
+    `updates_per_tick`: the process does one update per tick, then reads the wire again;
+    serial mode (None) every update the rate limiter allows. `done_grace_s`: ticks go on this
+    long after the budget is spent, announcing `done`, before `finished`."""
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        transport: Transport,
+        *,
+        resume: bool = True,
+        fresh: bool = False,
+        progress_every_s: float = PROGRESS_EVERY_S,
+        idle_s: float = 0.005,
+        updates_per_tick: int | None = 1,
+        done_grace_s: float = DONE_GRACE_S,
+    ) -> None:
+        self.cfg, self.transport = cfg, transport
+        self.progress_every_s, self.idle_s = progress_every_s, idle_s
+        self.updates_per_tick, self.done_grace_s = updates_per_tick, done_grace_s
+        self.path = path = run_dir(cfg.runs_dir, cfg.run_id)
+        self.lock = try_lock(path / LEARNER_LOCK)  # says "live" to status/evaluate (deploy/runs.py)
+        if self.lock is None:
+            log.warning("another live learner holds %s", path / LEARNER_LOCK)
+        save_config(cfg, path / "config.json")
+        self.learner = learner = Learner(cfg, obs_spec_of(cfg.env))  # no simulator needed
+        if resume:
+            t0 = time.monotonic()
+            ckpt = learner.resume(path / "checkpoints", log=log.warning, fresh=fresh)
+            if ckpt:
+                log.info(
+                    "resumed from %s: %d updates, %d transitions in the replay (%.1f s)",
+                    ckpt, learner.counters.updates, len(learner.replay), time.monotonic() - t0,
+                )  # fmt: skip
+        self.progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
+        self.episode_log = CsvLog(path / "episodes.csv", EPISODE_COLUMNS)
+        self.episodes = TrainingEpisodes()
+        self.rate = WindowRate()
+        self.scalars = Scalars(path / "tb")
+        self.run = run = cfg.run_id
+        self.limits = Limits(cameras=frozenset(train_cameras(cfg)))
+        self.counters = ReceiveCounters()
+        self.eval_counters = ReceiveCounters()
+        self.chunks_sub = transport.subscribe(keys.transitions_all_key(run), maxsize=4096)
+        self.eval_sub = transport.subscribe(keys.eval_all_key(run), maxsize=256)
+        self.beats = Heartbeats(transport, run, "learner", LEARNER_ID)  # the liveliness token
+        self.latest = encode(learner.weights_message())
+        transport.serve_latest(keys.latest_weights_key(run), lambda: self.latest)
+        # Joining commands on hosts without the run folder take the config from here.
+        info = encode(RunInfo(run_id=run, sender=LEARNER_ID, seq=0, code_version=code_version(),
+                              config=json.dumps(cfg.to_dict())))  # fmt: skip
+        transport.serve_latest(keys.config_key(run), lambda: info)
+        transport.publish(keys.weights_key(run), self.latest)
+        self.last_progress = self.last_row = 0.0
+        self.last_ckpt = time.monotonic()
+        self.done_since: float | None = None
+
+    @property
+    def finished(self) -> bool:
+        """The budget is spent and `done` was announced for `done_grace_s`."""
+        return self.done_since is not None and (
+            time.monotonic() - self.done_since >= self.done_grace_s
+        )
+
+    def tick(self) -> bool:
+        """One iteration: ingest what arrived, update (or wait for data), broadcast, progress,
+        heartbeat, checkpoint timer. True if it updated."""
+        learner, run = self.learner, self.run
+        self._receive()
+        updated = logged = False
+        n = 0
+        while self.updates_per_tick is None or n < self.updates_per_tick:
+            stats = learner.maybe_update()
+            if stats is None:
+                break
+            n += 1
+            updated = True
+            if learner.weights_due():
+                self._publish_weights()
+            if stats:
+                logged = True
+                self.scalars.add(stats, learner.counters.updates, prefix="train/")
+        if not updated and self.idle_s:
+            time.sleep(self.idle_s)  # the rate limiter says wait for data
+            if not learner.done:
+                learner.limiter.note_wait(self.idle_s)
+        now = time.monotonic()
+        if now - self.last_progress >= self.progress_every_s or logged:
+            p = learner.progress_message(dict(self.counters.dropped))
+            self.transport.publish(keys.progress_key(run), encode(p))
+            if logged or now - self.last_row >= ROW_EVERY_S:
+                self.progress_log.append(self._row(p))
+                self.last_row = now
+            self.last_progress = now
+        self.beats.beat("done" if learner.done else "running",
+                        {"updates": learner.counters.updates,
+                         "env_steps": learner.counters.env_steps,
+                         **self._write_errors()})  # fmt: skip
+        if now - self.last_ckpt >= self.cfg.learner.checkpoint_every_s:
+            self._checkpoint()
+            self.last_ckpt = now
+        if learner.done and self.done_since is None:
+            self._publish_weights()
+            self.done_since = now
+            log.info("budget reached: %d env steps", learner.counters.env_steps)
+        return updated
+
+    def close(self, stop: threading.Event | None = None) -> None:
+        """The final progress (with `done` if the budget is spent), row and checkpoint."""
+        try:
+            learner = self.learner
+            final = learner.progress_message(dict(self.counters.dropped), done=learner.done)
+            self.transport.publish(keys.progress_key(self.run), encode(final))
+            self.progress_log.append(self._row(final))
+            self._final_checkpoint(stop or threading.Event())
+        finally:
+            self.scalars.close()
+            self.beats.close()
+            if self.lock is not None:
+                self.lock.close()
+
+    # -- the parts ---------------------------------------------------------------------------------
+    def _receive(self) -> None:
+        learner, run = self.learner, self.run
+        for msg in receive(self.chunks_sub, self.limits, run, self.counters):
+            if isinstance(msg, TransitionChunk) and learner.ingest(msg):
+                ended = self.episodes.add(msg, learner.counters.env_steps)
+                if ended is not None:
+                    self.episode_log.append(ended)
+                    self.scalars.add(
+                        {"charts/episodic_return": float(ended["return"]),
+                         "charts/episodic_success": float(ended["success"]),
+                         f"charts/{msg.sender}/episodic_return": float(ended["return"]),
+                         f"charts/{msg.sender}/episodic_success": float(ended["success"])},
+                        learner.counters.env_steps,
+                    )  # fmt: skip
+        for msg in receive(self.eval_sub, self.limits, run, self.eval_counters):
+            if isinstance(msg, EvalResult):
+                self.scalars.add(
+                    {f"eval/{msg.camera_set}/success": msg.success_rate,
+                     f"eval/{msg.camera_set}/return": msg.mean_return},
+                    msg.env_step,
+                )  # fmt: skip
+
+    def _publish_weights(self) -> None:
+        self.latest = encode(self.learner.weights_message())
+        self.transport.publish(keys.weights_key(self.run), self.latest)
+
+    def _row(self, p: Progress) -> dict[str, float | int]:
         return {
-            **learner.progress_row(p),
-            "ingest_steps_per_s_window": rate.add(time.monotonic(), p.env_steps),
-            **episodes.columns(),
+            **self.learner.progress_row(p),
+            "ingest_steps_per_s_window": self.rate.add(time.monotonic(), p.env_steps),
+            **self.episodes.columns(),
         }
 
-    run = cfg.run_id
-    limits = Limits(cameras=frozenset(train_cameras(cfg)))
-    counters = ReceiveCounters()
-    eval_counters = ReceiveCounters()
-    chunks_sub = transport.subscribe(keys.transitions_all_key(run), maxsize=4096)
-    eval_sub = transport.subscribe(keys.eval_all_key(run), maxsize=256)
-    beats = Heartbeats(transport, run, "learner", LEARNER_ID)  # the liveliness token, at once
+    def _write_errors(self) -> dict[str, int]:
+        """Failed writes so far (disk full...), for the supervisor's console (heartbeats)."""
+        n = {"csv_write_errors": self.progress_log.write_errors + self.episode_log.write_errors,
+             "tensorboard_write_errors": self.scalars.write_errors,
+             "checkpoint_write_errors": self.learner.checkpoint_write_errors}  # fmt: skip
+        return {k: v for k, v in n.items() if v}
 
-    latest = {"payload": encode(learner.weights_message())}
-    transport.serve_latest(keys.latest_weights_key(run), lambda: latest["payload"])
-    # Joining commands on hosts without the run folder take the config from here.
-    info = encode(RunInfo(run_id=run, sender=LEARNER_ID, seq=0, code_version=code_version(),
-                          config=json.dumps(cfg.to_dict())))  # fmt: skip
-    transport.serve_latest(keys.config_key(run), lambda: info)
-
-    def publish_weights() -> None:
-        latest["payload"] = encode(learner.weights_message())
-        transport.publish(keys.weights_key(run), latest["payload"])
-
-    transport.publish(keys.weights_key(run), latest["payload"])
-    last_progress = last_row = 0.0
-    last_ckpt = time.monotonic()
-    done_since: float | None = None
-
-    def checkpoint() -> bool:
+    def _checkpoint(self) -> bool:
         t0 = time.monotonic()
-        saved = learner.save_checkpoint(path / "checkpoints")
+        saved = self.learner.save_checkpoint(self.path / "checkpoints")
         log.info("checkpoint %s (%.1f s)", saved, time.monotonic() - t0)
         return saved is not None
 
-    def final_checkpoint() -> None:
+    def _final_checkpoint(self, stop: threading.Event) -> None:
         """The last checkpoint holds everything since the one before: on a write error (disk
         full) it is tried again every 5 s for FINAL_CHECKPOINT_RETRY_S when the run ended on
         its own; once only when stopped by a signal (the supervisor's SIGKILL would come next)."""
         deadline = time.monotonic() + FINAL_CHECKPOINT_RETRY_S
-        while not checkpoint() and not stop.is_set() and time.monotonic() < deadline:
+        while not self._checkpoint() and not stop.is_set() and time.monotonic() < deadline:
             log.warning("the final checkpoint failed; trying again in 5 s")
             time.sleep(5.0)
-
-    try:
-        while not stop.is_set():
-            for msg in receive(chunks_sub, limits, run, counters):
-                if isinstance(msg, TransitionChunk) and learner.ingest(msg):
-                    ended = episodes.add(msg, learner.counters.env_steps)
-                    if ended is not None:
-                        episode_log.append(ended)
-                        scalars.add(
-                            {"charts/episodic_return": float(ended["return"]),
-                             "charts/episodic_success": float(ended["success"]),
-                             f"charts/{msg.sender}/episodic_return": float(ended["return"]),
-                             f"charts/{msg.sender}/episodic_success": float(ended["success"])},
-                            learner.counters.env_steps,
-                        )  # fmt: skip
-            for msg in receive(eval_sub, limits, run, eval_counters):
-                if isinstance(msg, EvalResult):
-                    scalars.add(
-                        {f"eval/{msg.camera_set}/success": msg.success_rate,
-                         f"eval/{msg.camera_set}/return": msg.mean_return},
-                        msg.env_step,
-                    )  # fmt: skip
-            stats = learner.maybe_update()
-            if stats is None:
-                time.sleep(0.005)  # the rate limiter says wait for data
-                if not learner.done:
-                    learner.limiter.note_wait(0.005)
-            else:
-                if learner.weights_due():
-                    publish_weights()
-                if stats:
-                    scalars.add(stats, learner.counters.updates, prefix="train/")
-            now = time.monotonic()
-            if now - last_progress >= PROGRESS_EVERY_S or stats:
-                p = learner.progress_message(dict(counters.dropped))
-                transport.publish(keys.progress_key(run), encode(p))
-                if stats or now - last_row >= ROW_EVERY_S:
-                    progress_log.append(row(p))
-                    last_row = now
-                last_progress = now
-            beats.beat("done" if learner.done else "running",
-                       {"updates": learner.counters.updates,
-                        "env_steps": learner.counters.env_steps, **write_errors()})  # fmt: skip
-            if now - last_ckpt >= cfg.learner.checkpoint_every_s:
-                checkpoint()
-                last_ckpt = now
-            if learner.done:
-                if done_since is None:
-                    publish_weights()
-                    done_since = now
-                    log.info("budget reached: %d env steps", learner.counters.env_steps)
-                elif now - done_since >= DONE_GRACE_S:
-                    break
-    finally:
-        final = learner.progress_message(dict(counters.dropped), done=learner.done)
-        transport.publish(keys.progress_key(run), encode(final))
-        progress_log.append(row(final))
-        final_checkpoint()
-        scalars.close()
-        beats.close()
-    return learner

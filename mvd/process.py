@@ -1,9 +1,9 @@
 """What every role process does the same way: logging that survives a full disk, stop
 signals, dying with its supervisor, and the exit statuses the supervisor reads.
 
-Every role entry point (`python -m learner`, `python -m actors`, the `mvd-cluster` role
-commands) calls `setup_logging` first and loops until `stop_on_signals()`'s event is set.
-The role's Zenoh session is `protocol.session.open_transport`.
+Every role process starts through `deploy.roles.run_role` (what `up` spawns and the
+`mvd-cluster` role commands): `setup_logging` first, then its loop until `stop_on_signals()`'s
+event is set. The role's Zenoh session is `protocol.session.open_transport`.
 """
 
 from __future__ import annotations

@@ -1,12 +1,17 @@
-"""The CLI as a user runs it: real subprocesses of the installed console script."""
+"""The CLI as a user runs it: the installed console script in real subprocesses (the top-level
+help, one bad value, the presets), and the same app in this process for the rest (what is
+printed and the exit status are the same; a subprocess per help page only costs start-up)."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
+
+from deploy.cli import app
 
 EXE = Path(sys.executable).with_name("mvd-cluster")
 SUBCOMMANDS = [
@@ -19,6 +24,16 @@ def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout)
 
 
+def run_here(capsys: pytest.CaptureFixture[str], *args: str) -> SimpleNamespace:
+    """`mvd-cluster ARGS` in this process: (returncode, stdout, stderr) as `run` gives them."""
+    with pytest.raises(SystemExit) as e:
+        app(list(args), prog_name="mvd-cluster")
+    out = capsys.readouterr()
+    code = e.value.code
+    return SimpleNamespace(returncode=code if isinstance(code, int) else 1, stdout=out.out,
+                           stderr=out.err)  # fmt: skip
+
+
 def test_top_level_help_lists_the_subcommands() -> None:
     out = run("--help")
     assert out.returncode == 0
@@ -27,14 +42,14 @@ def test_top_level_help_lists_the_subcommands() -> None:
 
 
 @pytest.mark.parametrize("cmd", SUBCOMMANDS)
-def test_every_subcommand_has_help(cmd: str) -> None:
-    out = run(cmd, "--help")
+def test_every_subcommand_has_help(cmd: str, capsys: pytest.CaptureFixture[str]) -> None:
+    out = run_here(capsys, cmd, "--help")
     assert out.returncode == 0, out.stderr
     assert "Usage" in out.stdout
 
 
-def test_help_text_comes_from_the_config_docstrings() -> None:
-    out = run("up", "--help")
+def test_help_text_comes_from_the_config_docstrings(capsys: pytest.CaptureFixture[str]) -> None:
+    out = run_here(capsys, "up", "--help")
     assert "Actor processes (one env each)" in out.stdout
 
 
@@ -48,8 +63,10 @@ def test_help_text_comes_from_the_config_docstrings() -> None:
         (["up", "--set", "agent.lr=-1"], "agent.lr"),
     ],
 )
-def test_bad_values_exit_2_with_one_line(args: list[str], option: str) -> None:
-    out = run(*args)
+def test_bad_values_exit_2_with_one_line(
+    args: list[str], option: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = run(*args) if args[0] == "serial" else run_here(capsys, *args)
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
@@ -63,14 +80,15 @@ def test_presets_prints_key_values() -> None:
         assert text in out.stdout
 
 
-def test_help_texts_name_defaults_and_the_right_files() -> None:
+def test_help_texts_name_defaults_and_the_right_files(capsys: pytest.CaptureFixture[str]) -> None:
     """Issue 16's list: defaults in --help, --fail points at mvd/failures.py, --run names the
     real runs folder, status has --runs-dir, no 'AMX on this CPU'."""
-    up = run("up", "--help").stdout
+    up = run_here(capsys, "up", "--help").stdout
     flat = " ".join(up.replace("│", " ").split())
     assert "(default: the preset's; panda-reach: 2)" in flat  # --actors
     assert "mvd/failures.py" in flat and "actors/failures.py" not in flat
     assert "AMX on this CPU" not in flat
     assert "<runs-dir>/<run>/" in flat and "runs/<run_id>/" not in flat
-    assert "--runs-dir" in run("status", "--help").stdout
-    assert "same frames give the same action" in " ".join(run("serve", "--help").stdout.split())
+    assert "--runs-dir" in run_here(capsys, "status", "--help").stdout
+    serve = run_here(capsys, "serve", "--help").stdout
+    assert "same frames give the same action" in " ".join(serve.split())

@@ -29,7 +29,7 @@ def test_sigkilled_actor_is_restarted_and_the_run_finishes(tmp_path: Path) -> No
     runs = tmp_path / "runs"
     up, _ = start_up(runs, "killactor", "--actors", "2", "--steps", "1500", "--evaluators", "none")
     run = runs / "killactor"
-    pattern = f"actors actor --config {run}/config.json --index 0"
+    pattern = f"roles actor --config {run}/config.json --index 0"
     try:
         wait_for(lambda: updates(run) > 20, 120, "the learner to update")
         (victim,) = pids(pattern)
@@ -57,7 +57,7 @@ def test_sigkilled_learner_resumes_from_its_checkpoint(tmp_path: Path) -> None:
         runs, "killlearner", "--actors", "1", "--steps", "3000", "--evaluators", "none", *FAST_CKPT
     )
     run = runs / "killlearner"
-    pattern = f"m learner --config {run}/config.json"
+    pattern = f"roles learner --config {run}/config.json"
     try:
         wait_for(lambda: len(list_checkpoints(run / "checkpoints")) >= 1 and updates(run) > 50,
                  120, "a checkpoint")  # fmt: skip

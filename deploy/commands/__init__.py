@@ -1,0 +1,1 @@
+"""The `mvd-cluster` commands, by theme; `deploy/cli.py` registers them."""

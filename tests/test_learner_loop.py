@@ -1,0 +1,70 @@
+"""The learner's loop body (`learner.worker.LearnerLoop`) ticked in-process, on a clock the test
+moves: what the process does between updates, without a process."""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from learner import worker
+from learner.worker import PROGRESS_EVERY_S, ROW_EVERY_S, LearnerLoop
+from mvd.config import preset
+from protocol import keys
+from protocol.transport import InProcessTransport
+
+
+class Clock:
+    """`time` for learner.worker: monotonic time moves only when the test (or a sleep) says."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.now += s
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture
+def clock(monkeypatch: pytest.MonkeyPatch) -> Clock:
+    c = Clock()
+    fake = SimpleNamespace(monotonic=c.monotonic, sleep=c.sleep, time=time.time)
+    monkeypatch.setattr(worker, "time", fake)
+    return c
+
+
+def test_progress_rows_keep_coming_when_every_tick_is_slower_than_the_publish_period(
+    tmp_path: Path, clock: Clock
+) -> None:
+    """Every tick takes 0.6 s (> PROGRESS_EVERY_S, as a 1 s update does): progress goes out on
+    every tick, and progress.csv still gets a row every ROW_EVERY_S (the publish used to reset
+    the row timer, so slow updates wrote rows only with logged stats)."""
+    cfg = preset("smoke", runs_dir=str(tmp_path), run_id="r")
+    transport = InProcessTransport()
+    sub = transport.subscribe(keys.progress_key("r"), maxsize=1000)
+    loop = LearnerLoop(cfg, transport, resume=False)
+    tick_s = 0.6
+    assert tick_s > PROGRESS_EVERY_S
+    ticks = 25
+    try:
+        for _ in range(ticks):
+            loop.tick()  # no data: no update, a 5 ms wait
+            clock.now += tick_s
+    finally:
+        loop.close()
+    span = ticks * (tick_s + loop.idle_s)
+    written = rows(tmp_path / "r" / "progress.csv")
+    # one row per ROW_EVERY_S of the span, plus the final row of close()
+    assert len(written) >= int(span / ROW_EVERY_S), (len(written), span)
+    assert len(written) <= int(span / ROW_EVERY_S) + 2
+    assert len(sub) >= ticks  # progress was published on every tick
