@@ -258,7 +258,9 @@ def run_up(s: Setting, seconds: float, log_dir: Path) -> dict[str, Any]:
 
 def _markdown(results: dict[str, Any]) -> str:
     by = {r["name"]: r for r in results["settings"]}
-    bare = by.get("bare-2t", {}).get("total_updates_per_s")
+    # The bare idle speed: the fastest bare 2-thread setting measured (whatever its OpenMP).
+    bare = max((r["total_updates_per_s"] for r in results["settings"]
+                if r["kind"] == "bare" and r["threads"] == 2), default=None)  # fmt: skip
     one = by.get("up1-2t", {}).get("total_updates_per_s")
     lines = [
         SECTION,
@@ -269,8 +271,8 @@ def _markdown(results: dict[str, Any]) -> str:
         f"no evaluation in the window), {results['seconds']:.0f} s per setting after the first",
         f"update + {WARMUP_S:.0f} s. One run of each setting, in the order of the table.",
         "",
-        "| setting | what | OpenMP | updates/s per run | together | vs bare 2 threads | vs one "
-        "run (`up1-2t`) | env steps/s per run |",
+        "| setting | what | OpenMP | updates/s per run | together | vs the fastest bare 2 "
+        "threads | vs one run (`up1-2t`) | env steps/s per run |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in results["settings"]:
