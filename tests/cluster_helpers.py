@@ -1,8 +1,11 @@
-"""Helpers for tests that run real clusters: free ports, CSV rows, finding child processes."""
+"""Helpers for tests that run real clusters: free ports, CSV rows, finding child processes, the
+command line in this process."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import socket
 import subprocess
 import sys
@@ -11,6 +14,24 @@ from collections.abc import Callable
 from pathlib import Path
 
 EXE = Path(sys.executable).with_name("mvd-cluster")
+
+
+def cli_here(*args: str) -> subprocess.CompletedProcess[str]:
+    """`mvd-cluster ARGS` in this process: the app the console script runs, with its exit status,
+    stdout and stderr, as a subprocess would give them but without one (no interpreter start).
+    Only for commands that stop before they start anything (help, usage errors, refusals): a
+    command that runs would run in the test process."""
+    from deploy.cli import app
+
+    out, err = io.StringIO(), io.StringIO()
+    code: int
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            app(list(args), prog_name="mvd-cluster")
+            code = 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    return subprocess.CompletedProcess(["mvd-cluster", *args], code, out.getvalue(), err.getvalue())
 
 
 def free_port() -> int:

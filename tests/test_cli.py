@@ -7,11 +7,10 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
+from typing import Any
 
 import pytest
-
-from deploy.cli import app
+from cluster_helpers import cli_here
 
 EXE = Path(sys.executable).with_name("mvd-cluster")
 SUBCOMMANDS = [
@@ -24,14 +23,8 @@ def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout)
 
 
-def run_here(capsys: pytest.CaptureFixture[str], *args: str) -> SimpleNamespace:
-    """`mvd-cluster ARGS` in this process: (returncode, stdout, stderr) as `run` gives them."""
-    with pytest.raises(SystemExit) as e:
-        app(list(args), prog_name="mvd-cluster")
-    out = capsys.readouterr()
-    code = e.value.code
-    return SimpleNamespace(returncode=code if isinstance(code, int) else 1, stdout=out.out,
-                           stderr=out.err)  # fmt: skip
+def run_here(_capsys: pytest.CaptureFixture[str], *args: str) -> Any:
+    return cli_here(*args)
 
 
 def test_top_level_help_lists_the_subcommands() -> None:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from cluster_helpers import EXE, free_port, rows, wait_for
+from cluster_helpers import EXE, cli_here, free_port, rows, wait_for
 
 from deploy.router import DEFAULT_LISTEN, router_settings
 from mvd.config import NetworkConfig
@@ -263,7 +263,7 @@ def test_router_usage_errors_are_one_line(tmp_path: Path) -> None:
              (["--config", str(ZDIR / "client.json5")], "router config"),
              (["--interval", "0"], "--interval")]  # fmt: skip
     for args, needle in cases:
-        r = subprocess.run([str(EXE), "router", *args], capture_output=True, text=True, timeout=30)
+        r = cli_here("router", *args)
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 

@@ -15,6 +15,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+from cluster_helpers import cli_here
 
 from actors.policy_server import (
     LoadedPolicy,
@@ -323,6 +324,6 @@ def test_serve_rejects_bad_arguments_in_one_line(tmp_path: Path) -> None:
         ([str(tmp_path), "--listen", "7448"], "--listen"),
         ([str(tmp_path), "--mode", "client"], "--mode"),
     ]:
-        out = subprocess.run([str(EXE), "serve", *args], capture_output=True, text=True, timeout=60)
+        out = cli_here("serve", *args)
         lines = out.stderr.strip().splitlines()
         assert out.returncode == 2 and len(lines) == 1 and what in lines[0], out.stderr

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cluster_helpers import cli_here
 from rich.console import Console
 
 from deploy import runs as r
@@ -26,6 +27,7 @@ EXE = Path(sys.executable).with_name("mvd-cluster")
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """The console script in a subprocess (the lock test: the lock's holder is this process)."""
     return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=60)
 
 
@@ -87,7 +89,7 @@ def test_options_or_a_preset_that_contradict_the_run_are_refused(tmp_path: Path)
     cfg = r.resume_config(folder, "smoke", None, None, steps=900, listen="tcp/127.0.0.1:1", **named)
     assert cfg.total_steps == 900 and cfg.network.listen == ("tcp/127.0.0.1:1",)
     line = one_line_exit_2(
-        cli("up", "--run", "a", "--runs-dir", str(tmp_path), "--preset", "panda-reach")
+        cli_here("up", "--run", "a", "--runs-dir", str(tmp_path), "--preset", "panda-reach")
     )
     assert "--preset panda-reach contradicts run a's saved config: env.task" in line
     saved = RunConfig.from_dict(__import__("json").loads((folder / "config.json").read_text()))
@@ -101,7 +103,7 @@ def test_a_finished_run_needs_a_larger_budget(tmp_path: Path) -> None:
     assert point.line("a") == (
         "resuming run a from checkpoint 260 at 310 steps; replay 310 transitions"
     )
-    line = one_line_exit_2(cli("up", "--run", "a", "--runs-dir", str(tmp_path)))
+    line = one_line_exit_2(cli_here("up", "--run", "a", "--runs-dir", str(tmp_path)))
     assert line == (
         "error: run a is finished: 310 env steps of a budget of 300; pass --steps above 310 to "
         "train on, or --new to start over"
@@ -110,14 +112,16 @@ def test_a_finished_run_needs_a_larger_budget(tmp_path: Path) -> None:
 
 def test_serial_on_an_existing_run_is_refused_unless_new(tmp_path: Path) -> None:
     folder = smoke_run(tmp_path, done=310)
-    line = one_line_exit_2(cli("serial", "--run", "a", "--runs-dir", str(tmp_path)))
+    line = one_line_exit_2(cli_here("serial", "--run", "a", "--runs-dir", str(tmp_path)))
     assert "serial runs do not resume" in line and "--new" in line
     assert len(CsvLog(folder / "progress.csv", PROGRESS_COLUMNS).read()) == 1  # nothing added
 
 
 def test_impossible_up_options_exit_2_naming_the_field(tmp_path: Path) -> None:
     line = one_line_exit_2(
-        cli("up", "--preset", "smoke", "--actors", "0", "--run", "z", "--runs-dir", str(tmp_path))
+        cli_here(
+            "up", "--preset", "smoke", "--actors", "0", "--run", "z", "--runs-dir", str(tmp_path)
+        )
     )
     assert "--actors (actor.num_actors)=0 is invalid: allowed an integer in [1, 256]" in line
     assert not (tmp_path / "z").exists()  # nothing created for a refused run
@@ -126,11 +130,11 @@ def test_impossible_up_options_exit_2_naming_the_field(tmp_path: Path) -> None:
 def test_a_fail_schedule_that_fails_nothing_in_the_set_is_refused(tmp_path: Path) -> None:
     smoke_run(tmp_path)
     args = ("evaluate", "--run", "a", "--runs-dir", str(tmp_path), "--cameras", "cam_b")
-    line = one_line_exit_2(cli(*args, "--fail", "cam_b@5"))
+    line = one_line_exit_2(cli_here(*args, "--fail", "cam_b@5"))
     assert "no camera of the set ever stops" in line and "mvd/failures.py" in line
     up = ("up", "--preset", "smoke", "--run", "z", "--runs-dir", str(tmp_path))
     line = one_line_exit_2(
-        cli(*up, "--method", "single", "--cameras", "cam_b", "--fail", "cam_b@5")
+        cli_here(*up, "--method", "single", "--cameras", "cam_b", "--fail", "cam_b@5")
     )
     assert "no camera of the set ever stops" in line
     assert not (tmp_path / "z").exists()
@@ -139,7 +143,9 @@ def test_a_fail_schedule_that_fails_nothing_in_the_set_is_refused(tmp_path: Path
 def test_new_moves_the_old_folder_aside(tmp_path: Path) -> None:
     folder = smoke_run(tmp_path, done=310)
     # a refused --new moves nothing
-    one_line_exit_2(cli("up", "--run", "a", "--runs-dir", str(tmp_path), "--new", "--actors", "0"))
+    one_line_exit_2(
+        cli_here("up", "--run", "a", "--runs-dir", str(tmp_path), "--new", "--actors", "0")
+    )
     assert (folder / "config.json").is_file() and not (tmp_path / r.REPLACED).exists()
     aside = r.replace_aside(folder)
     assert aside.parent == tmp_path / r.REPLACED and (aside / "config.json").is_file()
@@ -165,9 +171,9 @@ def test_joining_takes_the_runs_config_and_endpoints(tmp_path: Path) -> None:
 
 def test_a_joined_evaluate_of_a_run_that_is_not_running_says_so(tmp_path: Path) -> None:
     smoke_run(tmp_path)
-    out = cli("evaluate", "--run", "a", "--runs-dir", str(tmp_path), "--eval-episodes", "1")
+    out = cli_here("evaluate", "--run", "a", "--runs-dir", str(tmp_path), "--eval-episodes", "1")
     assert out.returncode == 1 and "run a is not running" in out.stderr, out.stderr
-    out = cli("status", "--run", "a", "--runs-dir", str(tmp_path))
+    out = cli_here("status", "--run", "a", "--runs-dir", str(tmp_path))
     assert out.returncode == 0 and "run a is not running" in out.stdout, out.stdout + out.stderr
 
 
@@ -301,7 +307,7 @@ def test_a_serial_run_has_no_nan_columns_and_its_name_is_not_reused(tmp_path: Pa
     assert [k for k in PROGRESS_COLUMNS if not any(number(row[k]) for row in table)] == []
     assert CsvLog(tmp_path / "s1" / "episodes.csv", ()).read()
     n = len(table)
-    line = one_line_exit_2(cli("serial", "--run", "s1", "--runs-dir", str(tmp_path)))
+    line = one_line_exit_2(cli_here("serial", "--run", "s1", "--runs-dir", str(tmp_path)))
     assert "serial runs do not resume" in line  # issue 16: it appended a second experiment
     assert len(CsvLog(tmp_path / "s1" / "progress.csv", PROGRESS_COLUMNS).read()) == n
 

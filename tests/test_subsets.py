@@ -4,7 +4,6 @@ CLI refuses cameras the run does not have."""
 
 from __future__ import annotations
 
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -12,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from cluster_helpers import cli_here
 
 from actors.evaluator import Evaluator, camera_subset
 from deploy.supervisor import Supervisor
@@ -143,6 +143,6 @@ def test_cli_rejects_bad_cameras_and_schedules_in_one_line(
     tmp_path: Path, args: list[str], option: str
 ) -> None:
     common = ["--preset", "smoke", "--run", "nope", "--runs-dir", str(tmp_path)]
-    out = subprocess.run([str(EXE), *args, *common], capture_output=True, text=True, timeout=60)
+    out = cli_here(*args, *common)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and option in lines[0], out.stderr
