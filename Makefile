@@ -33,8 +33,10 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy protocol/ mvd/
 
+# Two workers: the cluster tests (tests/conftest.py CLUSTER_MODULES) one at a time on one of
+# them, the in-process tests on the other.
 test: install lint
-	$(BIN)/pytest -q -m "not slow"
+	$(BIN)/pytest -q -m "not slow" -n 2 --dist loadgroup
 
 test-slow: install
 	$(BIN)/pytest -q -m slow

@@ -8,6 +8,22 @@ from collections.abc import Iterator
 import pytest
 import torch
 
+CLUSTER_MODULES = frozenset({
+    "test_cluster", "test_faults", "test_multihost", "test_niceness", "test_runs_access",
+    "test_runs_cluster", "test_runs_fresh", "test_runs_join_remote", "test_runs_orphans",
+    "test_serve_follow", "test_study", "test_sweep",
+})  # fmt: skip
+"""Modules whose tests run whole clusters of processes (`up`, routers, studies)."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """`make test` runs on two pytest-xdist workers with `--dist loadgroup`: the cluster tests
+    are one group, so they run one at a time on one worker (each already keeps both cores
+    busy and waits on wall-clock timeouts) while the other worker takes the in-process tests."""
+    for item in items:
+        if item.module is not None and item.module.__name__ in CLUSTER_MODULES:
+            item.add_marker(pytest.mark.xdist_group("clusters"))
+
 
 @pytest.fixture(scope="session", autouse=True)
 def one_torch_thread() -> Iterator[None]:
