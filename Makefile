@@ -33,8 +33,8 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy protocol/ mvd/
 
-# Two workers: the cluster tests (tests/conftest.py CLUSTER_MODULES) one at a time on one of
-# them, the in-process tests on the other.
+# Two workers, each with one group of cluster tests run one at a time (tests/conftest.py
+# CLUSTER_GROUPS); the in-process tests fill in around them.
 test: install lint
 	$(BIN)/pytest -q -m "not slow" -n 2 --dist loadgroup
 

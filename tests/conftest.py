@@ -8,21 +8,25 @@ from collections.abc import Iterator
 import pytest
 import torch
 
-CLUSTER_MODULES = frozenset({
-    "test_cluster", "test_faults", "test_multihost", "test_niceness", "test_runs_access",
-    "test_runs_cluster", "test_runs_fresh", "test_runs_join_remote", "test_runs_orphans",
-    "test_serve_follow", "test_study", "test_sweep",
-})  # fmt: skip
-"""Modules whose tests run whole clusters of processes (`up`, routers, studies)."""
+CLUSTER_GROUPS = {
+    "clusters-a": ("test_cluster", "test_multihost", "test_niceness", "test_runs_cluster",
+                   "test_runs_fresh"),
+    "clusters-b": ("test_faults", "test_runs_access", "test_runs_join_remote",
+                   "test_runs_orphans", "test_serve_follow", "test_study", "test_sweep"),
+}  # fmt: skip
+"""Modules whose tests run whole clusters of processes (`up`, routers, studies), in two groups
+of about equal time (measured with --durations)."""
+GROUP_OF = {m: g for g, mods in CLUSTER_GROUPS.items() for m in mods}
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """`make test` runs on two pytest-xdist workers with `--dist loadgroup`: the cluster tests
-    are one group, so they run one at a time on one worker (each already keeps both cores
-    busy and waits on wall-clock timeouts) while the other worker takes the in-process tests."""
+    """`make test` runs on two pytest-xdist workers with `--dist loadgroup`: each worker takes
+    one group of cluster tests, one test at a time (never two clusters of a group at once),
+    and the in-process tests fill in around them."""
     for item in items:
-        if item.module is not None and item.module.__name__ in CLUSTER_MODULES:
-            item.add_marker(pytest.mark.xdist_group("clusters"))
+        group = GROUP_OF.get(item.module.__name__) if item.module is not None else None
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.fixture(scope="session", autouse=True)
