@@ -31,7 +31,7 @@ demo: install
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy protocol/ mvd/
+	$(BIN)/mypy protocol/ mvd/ learner/ actors/ deploy/
 
 # Two workers, each with one group of cluster tests run one at a time (tests/conftest.py
 # CLUSTER_GROUPS); the in-process tests fill in around them.
