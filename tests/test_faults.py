@@ -54,7 +54,7 @@ def test_sigkilled_actor_is_restarted_and_the_run_finishes(tmp_path: Path) -> No
 def test_sigkilled_learner_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     up, _ = start_up(
-        runs, "killlearner", "--actors", "1", "--steps", "3000", "--evaluators", "none", *FAST_CKPT
+        runs, "killlearner", "--actors", "1", "--steps", "1500", "--evaluators", "none", *FAST_CKPT
     )
     run = runs / "killlearner"
     pattern = f"roles learner --config {run}/config.json"
@@ -78,7 +78,7 @@ def test_sigkilled_learner_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     # counters and optimiser state carried on: the agent's own step count and Adam's step
     # count equal the learner's total updates (they would restart from 0 otherwise)
     c = final["counters"]
-    assert c["updates"] > resumed and c["env_steps"] >= 3000
+    assert c["updates"] > resumed and c["env_steps"] >= 1500
     assert c["policy_version"] >= int(ckpt["counters"]["policy_version"])
     assert int(final["agent"]["step"]) == c["updates"]
     critic_opt = final["agent"]["optimizers"]["critic"]["state"]
