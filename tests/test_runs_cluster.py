@@ -13,7 +13,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from cluster_helpers import EXE, pids, rows, wait_for
+from cluster_helpers import EXE, cli_here, pids, rows, wait_for
 
 
 def up(runs: Path, run: str, *extra: str) -> subprocess.Popen[str]:
@@ -76,7 +76,7 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
         eps = {n: json.loads((runs / n / "endpoints.json").read_text())["connect"] for n in "ab"}
         assert eps["a"] != eps["b"], eps  # each took a free port of its own
         # the same name while it is live: one line, exit 2
-        again = cli("up", "--run", "a", "--runs-dir", str(runs), "--preset", "smoke")
+        again = cli_here("up", "--run", "a", "--runs-dir", str(runs), "--preset", "smoke")
         assert again.returncode == 2 and "run a is live" in again.stderr, again.stderr
         # joined by name: the run's config and endpoints, no --preset, no --connect
         ev = cli("evaluate", "--run", "a", "--runs-dir", str(runs), "--cameras", "cam_b",
@@ -113,7 +113,7 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
     assert not pids(str(runs / "a" / "config.json")) and not pids(str(runs / "b" / "config.json"))
 
     # finished without a larger budget: says so, exit 2, nothing starts
-    done = cli("up", "--run", "b", "--runs-dir", str(runs), timeout=60)
+    done = cli_here("up", "--run", "b", "--runs-dir", str(runs))
     assert done.returncode == 2 and "run b is finished" in done.stderr, done.stderr
     # a larger budget resumes it and says from where
     c = up(runs, "b", "--steps", "500")
