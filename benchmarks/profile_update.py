@@ -83,10 +83,9 @@ PHASES = [
 
 
 def instrument(agent: Any) -> None:
-    """Mark the update's phases (module doc) on this agent and the torch entry points."""
+    """Mark the update's phases (module doc) on this agent, and torch's two backward entry
+    points process-wide (this script runs nothing else)."""
     import torch
-
-    from mvd.agents import agent as agent_mod
 
     _mark(agent, "_encode", PHASES[0])
     _mark(agent, "_actor_and_alpha_step", PHASES[6])
@@ -100,7 +99,7 @@ def instrument(agent: Any) -> None:
         with torch.profiler.record_function(PHASES[3]):
             return grad(*a, **kw)
 
-    agent_mod.torch.autograd.grad = marked_grad  # type: ignore[assignment]
+    torch.autograd.grad = marked_grad
     backward = torch.Tensor.backward
 
     def marked_backward(self: Any, *a: Any, **kw: Any) -> Any:

@@ -34,16 +34,9 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
     bus = InProcessBus()
     learner = LearnerLoop(cfg, InProcessTransport(bus), resume=False, progress_every_s=0.0,
                           idle_s=0.0, updates_per_tick=None, done_grace_s=0.0)  # fmt: skip
-    actors = [
-        ActorLoop(cfg, k, InProcessTransport(bus), wait_s=0.0)
-        for k in range(max(1, cfg.actor.num_actors))
-    ]
-    evaluators = [
-        EvaluatorLoop(cfg, cams, InProcessTransport(bus), wait_s=0.0)
-        for cams in eval_camera_sets(cfg)
-    ]
+    actors: list[ActorLoop] = []
+    evaluators: list[EvaluatorLoop] = []
     results: list[EvalResult] = []
-    live_evals, live_actors = list(evaluators), list(actors)
 
     def tick_evaluators() -> None:
         for ev in list(live_evals):
@@ -60,7 +53,12 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
         disable=not show_progress,
     )
     t0 = time.monotonic()
-    try:
+    try:  # every role built is closed, the learner last (its final checkpoint)
+        for k in range(max(1, cfg.actor.num_actors)):
+            actors.append(ActorLoop(cfg, k, InProcessTransport(bus), wait_s=0.0))
+        for cams in eval_camera_sets(cfg):
+            evaluators.append(EvaluatorLoop(cfg, cams, InProcessTransport(bus), wait_s=0.0))
+        live_evals, live_actors = list(evaluators), list(actors)
         with bar:
             task = bar.add_task(cfg.run_id, total=cfg.total_steps)
             # Past the budget the learner announces `done`: actors stop, evaluators make their

@@ -171,16 +171,22 @@ class LearnerLoop:
         self.lock = try_lock(path / LEARNER_LOCK)  # says "live" to status/evaluate (deploy/runs.py)
         if self.lock is None:
             log.warning("another live learner holds %s", path / LEARNER_LOCK)
-        save_config(cfg, path / "config.json")
-        self.learner = learner = Learner(cfg, obs_spec_of(cfg.env))  # no simulator needed
-        if resume:
-            t0 = time.monotonic()
-            ckpt = learner.resume(path / "checkpoints", log=log.warning, fresh=fresh)
-            if ckpt:
-                log.info(
-                    "resumed from %s: %d updates, %d transitions in the replay (%.1f s)",
-                    ckpt, learner.counters.updates, len(learner.replay), time.monotonic() - t0,
-                )  # fmt: skip
+        try:
+            save_config(cfg, path / "config.json")
+            self.learner = learner = Learner(cfg, obs_spec_of(cfg.env))  # no simulator needed
+            if resume:
+                t0 = time.monotonic()
+                ckpt = learner.resume(path / "checkpoints", log=log.warning, fresh=fresh)
+                if ckpt:
+                    log.info(
+                        "resumed from %s: %d updates, %d transitions in the replay (%.1f s)",
+                        ckpt, learner.counters.updates, len(learner.replay),
+                        time.monotonic() - t0,
+                    )  # fmt: skip
+        except BaseException:  # no checkpoint reads (NoReadableCheckpointError), ...: not live
+            if self.lock is not None:
+                self.lock.close()
+            raise
         self.progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
         self.episode_log = CsvLog(path / "episodes.csv", EPISODE_COLUMNS)
         self.episodes = TrainingEpisodes()

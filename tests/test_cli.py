@@ -5,14 +5,10 @@ printed and the exit status are the same; a subprocess per help page only costs 
 from __future__ import annotations
 
 import subprocess
-import sys
-from pathlib import Path
-from typing import Any
 
 import pytest
-from cluster_helpers import cli_here
+from cluster_helpers import EXE, cli_here
 
-EXE = Path(sys.executable).with_name("mvd-cluster")
 SUBCOMMANDS = [
     "up", "learner", "actor", "evaluate", "serve", "serial", "status", "router", "plot",
     "saliency", "sweep", "presets", "envs", "config", "study", "export", "video",
@@ -23,10 +19,6 @@ def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout)
 
 
-def run_here(_capsys: pytest.CaptureFixture[str], *args: str) -> Any:
-    return cli_here(*args)
-
-
 def test_top_level_help_lists_the_subcommands() -> None:
     out = run("--help")
     assert out.returncode == 0
@@ -35,14 +27,14 @@ def test_top_level_help_lists_the_subcommands() -> None:
 
 
 @pytest.mark.parametrize("cmd", SUBCOMMANDS)
-def test_every_subcommand_has_help(cmd: str, capsys: pytest.CaptureFixture[str]) -> None:
-    out = run_here(capsys, cmd, "--help")
+def test_every_subcommand_has_help(cmd: str) -> None:
+    out = cli_here(cmd, "--help")
     assert out.returncode == 0, out.stderr
     assert "Usage" in out.stdout
 
 
-def test_help_text_comes_from_the_config_docstrings(capsys: pytest.CaptureFixture[str]) -> None:
-    out = run_here(capsys, "up", "--help")
+def test_help_text_comes_from_the_config_docstrings() -> None:
+    out = cli_here("up", "--help")
     assert "Actor processes (one env each)" in out.stdout
 
 
@@ -56,10 +48,8 @@ def test_help_text_comes_from_the_config_docstrings(capsys: pytest.CaptureFixtur
         (["up", "--set", "agent.lr=-1"], "agent.lr"),
     ],
 )
-def test_bad_values_exit_2_with_one_line(
-    args: list[str], option: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    out = run(*args) if args[0] == "serial" else run_here(capsys, *args)
+def test_bad_values_exit_2_with_one_line(args: list[str], option: str) -> None:
+    out = run(*args) if args[0] == "serial" else cli_here(*args)
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
@@ -73,15 +63,15 @@ def test_presets_prints_key_values() -> None:
         assert text in out.stdout
 
 
-def test_help_texts_name_defaults_and_the_right_files(capsys: pytest.CaptureFixture[str]) -> None:
+def test_help_texts_name_defaults_and_the_right_files() -> None:
     """Issue 16's list: defaults in --help, --fail points at mvd/failures.py, --run names the
     real runs folder, status has --runs-dir, no 'AMX on this CPU'."""
-    up = run_here(capsys, "up", "--help").stdout
+    up = cli_here("up", "--help").stdout
     flat = " ".join(up.replace("│", " ").split())
     assert "(default: the preset's; panda-reach: 2)" in flat  # --actors
     assert "mvd/failures.py" in flat and "actors/failures.py" not in flat
     assert "AMX on this CPU" not in flat
     assert "<runs-dir>/<run>/" in flat and "runs/<run_id>/" not in flat
-    assert "--runs-dir" in run_here(capsys, "status", "--help").stdout
-    serve = run_here(capsys, "serve", "--help").stdout
+    assert "--runs-dir" in cli_here("status", "--help").stdout
+    serve = cli_here("serve", "--help").stdout
     assert "same frames give the same action" in " ".join(serve.split())

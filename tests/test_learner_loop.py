@@ -68,3 +68,21 @@ def test_progress_rows_keep_coming_when_every_tick_is_slower_than_the_publish_pe
     assert len(written) >= int(span / ROW_EVERY_S), (len(written), span)
     assert len(written) <= int(span / ROW_EVERY_S) + 2
     assert len(sub) >= ticks  # progress was published on every tick
+
+
+def test_a_learner_that_cannot_start_releases_the_run_lock(tmp_path: Path) -> None:
+    """No checkpoint of the run reads: the start fails and the run is not left "live" (its
+    learner.lock is free again for status, evaluate and the next start), at once, not when
+    the half-built loop is collected (the traceback kept here still refers to it)."""
+    from mvd.checkpoint import NoReadableCheckpointError
+    from mvd.runlog import LEARNER_LOCK, try_lock
+
+    cfg = preset("smoke", runs_dir=str(tmp_path), run_id="r")
+    ckpts = tmp_path / "r" / "checkpoints"
+    ckpts.mkdir(parents=True)
+    (ckpts / "learner-0000000010.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(NoReadableCheckpointError) as failed:
+        LearnerLoop(cfg, InProcessTransport(), resume=True)
+    lock = try_lock(tmp_path / "r" / LEARNER_LOCK)
+    assert lock is not None, failed.traceback[-1]
+    lock.close()
