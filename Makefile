@@ -33,8 +33,8 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy protocol/ mvd/ learner/ actors/ deploy/
 
-# Two workers, each with one group of cluster tests run one at a time (tests/conftest.py
-# CLUSTER_GROUPS); the in-process tests fill in around them.
+# Two workers; each test module runs whole on one of them, in file order, and the cluster
+# modules are two groups, one per worker (tests/conftest.py).
 test: install lint
 	$(BIN)/pytest -q -m "not slow" -n 2 --dist loadgroup
 

@@ -20,13 +20,14 @@ GROUP_OF = {m: g for g, mods in CLUSTER_GROUPS.items() for m in mods}
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """`make test` runs on two pytest-xdist workers with `--dist loadgroup`: each worker takes
-    one group of cluster tests, one test at a time (never two clusters of a group at once),
-    and the in-process tests fill in around them."""
+    """`make test` runs on two pytest-xdist workers with `--dist loadgroup`. Each group runs on
+    one worker, its tests one at a time in file order: every module is a group of its own, as
+    a serial run sees it (module fixtures such as an env that several tests reset in turn, or a
+    Zenoh hub, keep their order), and the cluster modules are two groups, one per worker, so
+    that never two clusters of a group start at once."""
     for item in items:
-        group = GROUP_OF.get(item.module.__name__) if item.module is not None else None
-        if group is not None:
-            item.add_marker(pytest.mark.xdist_group(group))
+        module = item.module.__name__ if item.module is not None else item.nodeid
+        item.add_marker(pytest.mark.xdist_group(GROUP_OF.get(module, module)))
 
 
 @pytest.fixture(scope="session", autouse=True)
