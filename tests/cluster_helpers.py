@@ -15,6 +15,11 @@ from pathlib import Path
 
 EXE = Path(sys.executable).with_name("mvd-cluster")
 
+QUICK = ("--set", "learner.updates_per_step=0.25")
+"""For clusters that test processes rather than learning: a smoke run is learner-bound (about 75
+env steps/s at the preset's one update per step, measured), at a quarter update per step its
+actors run about 4x faster and a test's step budget passes in a quarter of the time."""
+
 
 def cli_here(*args: str) -> subprocess.CompletedProcess[str]:
     """`mvd-cluster ARGS` in this process: the app the console script runs, with its exit status,
@@ -63,12 +68,15 @@ def wait_for(cond: Callable[[], object], timeout: float, what: str, poll: float 
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-def start_up(runs: Path, run: str, *extra: str) -> tuple[subprocess.Popen[str], str]:
-    """`mvd-cluster up` on the smoke preset on a free port; returns (process, endpoint)."""
+def start_up(
+    runs: Path, run: str, *extra: str, quick: bool = True
+) -> tuple[subprocess.Popen[str], str]:
+    """`mvd-cluster up` on the smoke preset (`QUICK` unless not `quick`) on a free port:
+    (process, endpoint)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
         [str(EXE), "up", "--preset", "smoke", "--run", run, "--runs-dir", str(runs),
-         "--listen", endpoint, "--no-live", *extra],
+         "--listen", endpoint, "--no-live", *(QUICK if quick else ()), *extra],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     return proc, endpoint

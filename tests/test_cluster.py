@@ -18,6 +18,9 @@ def leftover_processes(marker: str) -> list[int]:
     return pids(marker)
 
 
+STEPS = 1000
+
+
 @pytest.mark.timeout(400)
 def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     port = free_port()
@@ -25,7 +28,7 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     common = ["--preset", "smoke", "--run", "e2e", "--runs-dir", str(runs)]
     up = subprocess.Popen(
-        [str(EXE), "up", "--actors", "2", "--steps", "1500", "--listen", endpoint, "--no-live",
+        [str(EXE), "up", "--actors", "2", "--steps", str(STEPS), "--listen", endpoint, "--no-live",
          *common],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
@@ -53,14 +56,14 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     run = runs / "e2e"
     prog = rows(run / "progress.csv")
     last = prog[-1]
-    assert int(last["env_steps"]) >= 1500
+    assert int(last["env_steps"]) >= STEPS
     init = preset("smoke").learner.init_steps
     assert int(last["updates"]) == pytest.approx(int(last["env_steps"]) - init, rel=0.1)
     assert float(last["utd"]) == pytest.approx(1.0, rel=0.1)
     assert int(last["acting_policy_version"]) > 1, "actors never acted with newer weights"
     evals = rows(run / "eval.csv")
     assert {r["camera_set"] for r in evals} == {"all", "cam_a", "cam_b"}
-    assert max(int(r["env_step"]) for r in evals) >= 1500
+    assert max(int(r["env_step"]) for r in evals) >= STEPS
     assert (run / "config.json").exists() and list((run / "checkpoints").glob("*.pt"))
     assert not leftover_processes(str(run / "config.json"))
 

@@ -133,9 +133,10 @@ def test_third_person_is_upright(soccer: MultiViewEnv) -> None:
     obs, _ = soccer.reset()
     img = obs["third_person"][-3:].astype(float)
     # corner2 renders upside down; once rotated, the wooden table (red-brown) fills the bottom
-    # half and the grey floor/wall the top.
+    # half and the grey floor/wall the top. Measured over seeds and resets: bottom half 28-31,
+    # top half 20-21 (the ball and goal move, so the margin varies from reset to reset).
     redness = img[0] - img[2]
-    assert redness[42:].mean() > redness[:20].mean() + 10
+    assert redness[42:].mean() > redness[:42].mean() + 5
 
 
 def test_same_seed_same_observations_and_different_seeds_differ() -> None:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from cluster_helpers import cli_here
 
 from actors.best_policy import offer_best
 from actors.offline import OFFLINE_COLUMNS, evaluate_offline, export_policy
@@ -235,7 +236,7 @@ def test_bad_folders_give_a_clear_error(run: Path, tmp_path: Path) -> None:
         ["export", str(run), "--out", str(tmp_path / "o"), "--dtype", "float16"],
         ["serve", str(broken)],
     ):
-        r = cli(*args)
+        r = cli_here(*args)  # each refused before anything starts
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
 
@@ -267,11 +268,11 @@ def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_pa
     assert [row["camera_set"] for row in rows] == ["all", "cam_b"]
     assert all(row["seed"] == "5" and row["episodes"] == "2" for row in rows)
     assert list(rows[0]) == list(OFFLINE_COLUMNS)
-    bad = cli("evaluate", "--checkpoint", str(run), "--cameras", "cam_z")
+    bad = cli_here("evaluate", "--checkpoint", str(run), "--cameras", "cam_z")
     assert bad.returncode == 2 and "--cameras" in bad.stderr
 
 
 @pytest.mark.parametrize("cmd", ["export", "video", "evaluate"])
 def test_new_commands_have_help(cmd: str) -> None:
-    r = cli(cmd, "--help")
+    r = cli_here(cmd, "--help")
     assert r.returncode == 0 and "Usage" in r.stdout

@@ -1,5 +1,6 @@
-"""Faults a running cluster must survive (issue 8): killed actors and learners, resumed runs,
-garbage on the wire, Ctrl-C, corrupt checkpoints. Real processes over Zenoh on loopback."""
+"""Faults a running cluster must survive (issue 8): killed actors and learners, garbage on the
+wire, Ctrl-C, corrupt checkpoints (a finished run resumed: tests/test_runs_cluster.py). Real
+processes over Zenoh on loopback."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from cluster_helpers import EXE, finish, free_port, pids, rows, start_up, wait_for
+from cluster_helpers import finish, pids, rows, start_up, wait_for
 
 from mvd.checkpoint import list_checkpoints, load_latest, save_checkpoint
 
@@ -25,51 +26,39 @@ def updates(run: Path) -> int:
 
 
 @pytest.mark.timeout(300)
-def test_sigkilled_actor_is_restarted_and_the_run_finishes(tmp_path: Path) -> None:
+def test_a_sigkilled_actor_is_restarted_a_sigkilled_learner_resumes_and_the_run_finishes(
+    tmp_path: Path,
+) -> None:
     runs = tmp_path / "runs"
-    up, _ = start_up(runs, "killactor", "--actors", "2", "--steps", "1500", "--evaluators", "none")
-    run = runs / "killactor"
-    pattern = f"roles actor --config {run}/config.json --index 0"
+    up, _ = start_up(runs, "kill", "--actors", "2", "--steps", "1500", "--evaluators", "none",
+                     *FAST_CKPT)  # fmt: skip
+    run = runs / "kill"
+    actor0 = f"roles actor --config {run}/config.json --index 0"
+    learner = f"roles learner --config {run}/config.json"
     try:
+        # an actor killed: the supervisor starts a new one at once and training goes on
         wait_for(lambda: updates(run) > 20, 120, "the learner to update")
-        (victim,) = pids(pattern)
+        (victim,) = pids(actor0)
         before = updates(run)
         t0 = time.monotonic()
         subprocess.run(["kill", "-KILL", str(victim)], check=True)
-        new = wait_for(lambda: [p for p in pids(pattern) if p != victim], 10, "a new actor0")
+        new = wait_for(lambda: [p for p in pids(actor0) if p != victim], 10, "a new actor0")
         back_s = time.monotonic() - t0
         assert new and back_s < 10
         wait_for(lambda: updates(run) > before + 20, 60, "updates to keep rising")
-        out = finish(up, 240)
-    finally:
-        if up.poll() is None:
-            up.kill()
-    assert up.returncode == 0, out
-    assert "actor0 exited with status -9" in out
-    last = rows(run / "progress.csv")[-1]
-    assert int(last["env_steps"]) >= 1500
-
-
-@pytest.mark.timeout(300)
-def test_sigkilled_learner_resumes_from_its_checkpoint(tmp_path: Path) -> None:
-    runs = tmp_path / "runs"
-    up, _ = start_up(
-        runs, "killlearner", "--actors", "1", "--steps", "1500", "--evaluators", "none", *FAST_CKPT
-    )
-    run = runs / "killlearner"
-    pattern = f"roles learner --config {run}/config.json"
-    try:
+        # the learner killed: a new one resumes from the newest checkpoint
         wait_for(lambda: len(list_checkpoints(run / "checkpoints")) >= 1 and updates(run) > 50,
                  120, "a checkpoint")  # fmt: skip
-        (victim,) = pids(pattern)
+        (victim,) = pids(learner)
         subprocess.run(["kill", "-KILL", str(victim)], check=True)
         ckpt_path, ckpt = load_latest(run / "checkpoints")  # type: ignore[misc]
-        wait_for(lambda: [p for p in pids(pattern) if p != victim], 20, "a new learner")
+        wait_for(lambda: [p for p in pids(learner) if p != victim], 20, "a new learner")
         out = finish(up, 240)
     finally:
         if up.poll() is None:
             up.kill()
     assert up.returncode == 0, out
+    assert "actor0 exited with status -9" in out and "learner exited with status -9" in out
     log = (run / "logs" / "learner.log").read_text()
     resumed = int(ckpt["counters"]["updates"])
     assert f"at {resumed} updates" in log or "resumed from" in log
@@ -79,36 +68,12 @@ def test_sigkilled_learner_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     # count equal the learner's total updates (they would restart from 0 otherwise)
     c = final["counters"]
     assert c["updates"] > resumed and c["env_steps"] >= 1500
+    assert int(rows(run / "progress.csv")[-1]["env_steps"]) >= 1500
     assert c["policy_version"] >= int(ckpt["counters"]["policy_version"])
     assert int(final["agent"]["step"]) == c["updates"]
     critic_opt = final["agent"]["optimizers"]["critic"]["state"]
     adam_steps = {int(torch.as_tensor(s["step"]).item()) for s in critic_opt.values()}
     assert adam_steps == {c["updates"]}
-
-
-@pytest.mark.timeout(300)
-def test_resuming_a_finished_run_continues_counters_and_appends_csvs(tmp_path: Path) -> None:
-    runs = tmp_path / "runs"
-    up, _ = start_up(runs, "resume", "--actors", "1", "--steps", "300")
-    assert finish(up, 200) and up.returncode == 0
-    run = runs / "resume"
-    first_progress, first_eval = rows(run / "progress.csv"), rows(run / "eval.csv")
-    assert int(first_progress[-1]["env_steps"]) == 300
-    # same run, no --preset: its saved config is used, the budget raised
-    again = subprocess.run(
-        [str(EXE), "up", "--run", "resume", "--runs-dir", str(runs), "--steps", "500",
-         "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-live"],
-        capture_output=True, text=True, timeout=200,
-    )  # fmt: skip
-    assert again.returncode == 0, again.stdout + again.stderr
-    assert "resuming run resume" in again.stderr
-    progress, evals = rows(run / "progress.csv"), rows(run / "eval.csv")
-    assert progress[: len(first_progress)] == first_progress  # appended, not rewritten
-    assert evals[: len(first_eval)] == first_eval and len(evals) > len(first_eval)
-    steps = [int(r["env_steps"]) for r in progress[len(first_progress) :]]
-    assert min(steps) >= 300 and max(steps) >= 500
-    updates_after = [int(r["updates"]) for r in progress[len(first_progress) :]]
-    assert min(updates_after) >= int(first_progress[-1]["updates"])
 
 
 def _rogue(endpoint: str, run: str, n: int) -> None:
@@ -144,8 +109,10 @@ def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     # access control off: the garbage must reach the processes (with it on, Zenoh refuses the
     # rogue session before anything is decoded; tests/test_runs_access.py)
+    # full pace (not QUICK): the run outlasts the rogue's 10,000 messages
     up, endpoint = start_up(runs, "rogue", "--actors", "2", "--steps", "800", "--evaluators",
-                            "all", "--set", "network.access_control=false")  # fmt: skip
+                            "all", "--set", "network.access_control=false",
+                            quick=False)  # fmt: skip
     run = runs / "rogue"
     try:
         wait_for(lambda: updates(run) > 10, 120, "training to start")

@@ -1,7 +1,7 @@
 """Issue 16 end to end: two `up` smoke runs at once on one machine without --listen, joined by
 name with no preset (and as from another host: --connect only), a live name refused, a
-finished run refused without a larger budget, then resumed with one, then started over with
---new (four real `up` runs, ~1.5 min on 2 cores)."""
+finished run refused without a larger budget, then resumed with one (its CSVs appended, its
+counters going on), then started over with --new (four real `up` runs, ~1 min on 2 cores)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from cluster_helpers import EXE, cli_here, pids, rows, wait_for
+from cluster_helpers import EXE, QUICK, cli_here, pids, rows, wait_for
 
 
 def up(runs: Path, run: str, *extra: str) -> subprocess.Popen[str]:
@@ -70,7 +70,7 @@ def no_nan_columns(path: Path) -> list[str]:
 def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     a = up(runs, "a", "--preset", "smoke", "--steps", "900")
-    b = up(runs, "b", "--preset", "smoke", "--steps", "300")
+    b = up(runs, "b", "--preset", "smoke", "--steps", "300", *QUICK)  # a stays live at full pace
     try:
         wait_for(lambda: len(rows(runs / "a" / "progress.csv")) >= 2, 150, "run a's progress")
         eps = {n: json.loads((runs / n / "endpoints.json").read_text())["connect"] for n in "ab"}
@@ -115,7 +115,9 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
     # finished without a larger budget: says so, exit 2, nothing starts
     done = cli_here("up", "--run", "b", "--runs-dir", str(runs))
     assert done.returncode == 2 and "run b is finished" in done.stderr, done.stderr
-    # a larger budget resumes it and says from where
+    # a larger budget resumes it (its saved config, no --preset) and says from where
+    first_progress, first_eval = rows(runs / "b" / "progress.csv"), rows(runs / "b" / "eval.csv")
+    assert int(first_progress[-1]["env_steps"]) == 300
     c = up(runs, "b", "--steps", "500")
     try:
         out_c = output(c, 240)
@@ -123,7 +125,14 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
         stop(c)
     assert c.returncode == 0, out_c
     assert "resuming run b from checkpoint" in out_c and "replay" in out_c
-    assert int(rows(runs / "b" / "progress.csv")[-1]["env_steps"]) >= 500
+    # the CSVs appended, not rewritten; counters go on from where they were
+    progress, evals = rows(runs / "b" / "progress.csv"), rows(runs / "b" / "eval.csv")
+    assert progress[: len(first_progress)] == first_progress
+    assert evals[: len(first_eval)] == first_eval and len(evals) > len(first_eval)
+    steps = [int(r["env_steps"]) for r in progress[len(first_progress) :]]
+    assert min(steps) >= 300 and max(steps) >= 500
+    updates_after = [int(r["updates"]) for r in progress[len(first_progress) :]]
+    assert min(updates_after) >= int(first_progress[-1]["updates"])
     assert not pids(str(runs / "b" / "config.json"))
 
     # --new: the old folder aside, the same experiment (its saved config) from step 0

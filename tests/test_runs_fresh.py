@@ -7,7 +7,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from cluster_helpers import EXE
+from cluster_helpers import EXE, QUICK
 
 
 def up(runs: Path, *extra: str) -> subprocess.CompletedProcess[str]:
@@ -21,7 +21,7 @@ def up(runs: Path, *extra: str) -> subprocess.CompletedProcess[str]:
 @pytest.mark.timeout(420)
 def test_unreadable_checkpoints_refuse_a_restart_until_fresh(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    first = up(runs, "--preset", "smoke", "--steps", "300")
+    first = up(runs, "--preset", "smoke", "--steps", "300", "--evaluators", "none", *QUICK)
     assert first.returncode == 0, first.stdout + first.stderr
     ckpts = sorted((runs / "f" / "checkpoints").glob("*.pt"))
     assert ckpts

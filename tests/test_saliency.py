@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cluster_helpers import cli_here
 
 from deploy.serial import run_serial
 from mvd.agents import Policy
@@ -98,7 +99,5 @@ def test_cli_saliency(trained: tuple[RunConfig, Path], tmp_path: Path) -> None:
     )
     assert done.returncode == 0, done.stderr
     assert out.stat().st_size > 1000 and "cam_a: shared max" in done.stdout
-    bad = subprocess.run(
-        [str(EXE), "saliency", str(ckpt), "--mode", "lime"], capture_output=True, text=True
-    )
+    bad = cli_here("saliency", str(ckpt), "--mode", "lime")
     assert bad.returncode == 2 and "--mode" in bad.stderr and "weighted" in bad.stderr

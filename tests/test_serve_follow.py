@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cluster_helpers import cli_here
 
 from actors.policy_server import PolicyServer, WeightsFollower, fresh_policy
 from mvd.agents import Policy
@@ -266,6 +267,6 @@ def test_serve_follow_rejects_bad_arguments_in_one_line(tmp_path: Path) -> None:
         (["--follow", "nope", "--runs-dir", str(tmp_path)], "--follow"),
         ([str(exported), "--follow", str(tmp_path / "wide")], "tensors differ"),
     ]:
-        out = subprocess.run([str(EXE), "serve", *args], capture_output=True, text=True, timeout=60)
+        out = cli_here("serve", *args)  # each refused before anything starts
         lines = out.stderr.strip().splitlines()
         assert out.returncode == 2 and len(lines) == 1 and what in lines[0], out.stderr

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cluster_helpers import cli_here
 
 from actors.evaluator import Evaluator
 from actors.offline import export_policy
@@ -129,8 +130,5 @@ def test_mvd_cluster_video_renders_one_episode(exported: Path, tmp_path: Path) -
     assert np.abs(grey.mean(0) - FAILED_RGB).max() < 12  # cam_b failed at decision 5 (lossy)
     live = frames[12][top + 20 : top + 60, x_b + 10 : x_b + 60].reshape(-1, 3).astype(float)
     assert np.abs(live.mean(0) - FAILED_RGB).max() > 30  # and back at decision 12
-    bad = subprocess.run(
-        [str(EXE), "video", str(exported), "--out", str(tmp_path / "x.gif")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+    bad = cli_here("video", str(exported), "--out", str(tmp_path / "x.gif"))
     assert bad.returncode == 2 and "--out" in bad.stderr
