@@ -2,7 +2,7 @@
 
 Every `eval_every` env steps of learner progress (and once more when the run is done) it plays
 `eval_episodes` deterministic episodes on fresh seeds, with z built only from its cameras
-(DESIGN.md section 3: one camera -> (s_c, p_c); a subset -> i, j drawn from the subset), and
+(one camera -> (s_c, p_c); a subset -> i, j drawn from the subset, the paper's act-time rule), and
 reports return, final-step success (the paper's metric) and any-step success.
 
 With a fail schedule (`evaluator.fail_schedule`, grammar in `mvd.failures`) cameras stop

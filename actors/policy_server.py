@@ -3,7 +3,7 @@
 A robot sends the frames of whichever cameras it has right now (any subset of the training
 cameras) in an `ActRequest` to the queryable `keys.policy_act_key(run)` and gets an `ActReply`:
 the action, the policy version and the cameras used. z is built from exactly those cameras
-(DESIGN.md section 3: one camera -> (s_c, p_c); several -> i, j drawn from them, the paper's
+(one camera -> (s_c, p_c); several -> i, j drawn from them, the paper's
 act-time rule). `deterministic` (the default) acts with the actor's mean, and draws i, j from a
 generator seeded by a hash of the request's frames and proprio (`request_generator`): the same
 frames always give the same action, whatever came before. `deterministic=False` samples the

@@ -13,7 +13,7 @@ Cases (batch 128, random uint8 pixels, 84x84):
   them, every loss re-encoding the batch (18 encoder passes per even Panda step with the
   reference MVD) with its own backward and optimiser step;
 - the reference-variant config (MVD every 2 updates, EMA keys), the closest to the official code
-  whose Panda update takes 12.8 s here (feasibility.md section 5).
+  whose Panda update takes 12.8 s here (the official code as shipped, measured on this machine).
 Times are per update over whole odd/even cycles (actor, target and MVD steps run every 2nd
 update), after one warm-up cycle; all cases live at once and run interleaved, one cycle each
 per round, and each reports its best round (the machine is shared) and its median. FLOPs of an
@@ -21,8 +21,8 @@ update are counted with torch's FlopCounterMode (convs and matmuls, forward and 
 the unfused path, the same math) and set against a measured conv peak.
 
 Workers run in fresh interpreters: one with MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=1e11 (what
-the launcher sets: large activations are otherwise mmapped and page-faulted on every op,
-feasibility.md section 5) for all cases, one with glibc's defaults for the headline pair.
+the launcher sets: large activations are otherwise mmapped and page-faulted on every op) for
+all cases, one with glibc's defaults for the headline pair.
 Results: benchmarks/results/learner.json; a Markdown table on stdout.
 """
 
@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results" / "learner.json"
 TUNED = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": "100000000000"}
 OFFICIAL_PANDA_S = 12.8
-"""The official code's Panda MVD update on this CPU, glibc defaults (feasibility.md section 5)."""
+"""The official code's Panda MVD update on this CPU, as shipped, glibc defaults (measured)."""
 OFFICIAL_PANDA_TUNED_S = 7.8
 SECTION = "## Learner update (mvd/agents)"
 
@@ -99,7 +99,7 @@ def _setup(case: Case) -> tuple[Any, Any, Any]:
 
 
 def naive_update(agent: Any, batch: Any) -> None:
-    """One update as the official code structures it (reference-code.md 4.4 and 2.2-2.4).
+    """One update as the official code structures it (as the official repository's agent does).
 
     Same networks, losses and schedule as `Agent.update`, but each loss encodes the batch again
     through the encoders it needs, draws its own camera pair per forward call, and is backed and
@@ -450,7 +450,7 @@ def _markdown(results: dict[str, Any]) -> str:
     if ref:
         t, d = ref["s_per_update"], None if ref_dflt is None else ref_dflt["s_per_update"]
         ref_line = (
-            "Against the official code's Panda MVD update on this CPU (feasibility.md section 5: "
+            "Against the official code's Panda MVD update on this CPU (measured as shipped: "
             f"{OFFICIAL_PANDA_S} s with glibc defaults, {OFFICIAL_PANDA_TUNED_S} s tuned), the "
             "fused update of the closest config (reference MVD, bf16, 2 threads) takes "
             f"{t:.2f} s tuned ({OFFICIAL_PANDA_TUNED_S / t:.1f}x less than {OFFICIAL_PANDA_TUNED_S}"

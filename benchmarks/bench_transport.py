@@ -48,7 +48,7 @@ from protocol import (  # noqa: E402
 SECTION = "## Transport (protocol/)"
 CAMS = ("first_person", "third_person_front", "third_person_side")
 T, SIDE, POOL = 10, 84, 20
-FEASIBILITY_STEP_MS = 11.2  # low-poly Panda, 3 cameras (feasibility.md: 89 steps/s)
+FEASIBILITY_STEP_MS = 11.2  # low-poly Panda, 3 cameras, idle machine (measured: 89 steps/s)
 TUNED = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": "100000000000"}
 RUN = "bench"
 console = Console()
@@ -260,7 +260,7 @@ def main() -> None:
             source = "real Panda Reach renders (mvd.envs.make('panda-reach'), random actions)"
             step_note = (
                 f"{step_ms:.1f} ms per env step with 3-camera rendering (median, measured here; "
-                f"feasibility.md: {FEASIBILITY_STEP_MS} ms on an idle machine)"
+                f"{FEASIBILITY_STEP_MS} ms measured on an idle machine)"
             )
         except Exception as e:  # the env is optional for this benchmark
             console.print(
@@ -269,7 +269,7 @@ def main() -> None:
             frames, step_ms = synthetic_frames(n_steps), FEASIBILITY_STEP_MS
             source = "SYNTHETIC frames (flat background + a few shapes; panda-reach not importable)"
             step_note = (
-                f"{step_ms} ms per 3-camera env step from feasibility.md (env not available)"
+                f"{step_ms} ms per 3-camera env step, measured on an idle machine (no env here)"
             )
         pool_path = str(tmp / "frames.npz")
         np.savez(pool_path, **frames)
@@ -354,7 +354,7 @@ def main() -> None:
     lines += [
         "",
         f"Reading: the wire is not the bottleneck. Two low-poly Panda actors make ~177 env "
-        f"steps/s in all on this machine (feasibility.md); one sender/receiver pair moves "
+        f"steps/s in all on this machine (measured); one sender/receiver pair moves "
         f"{min(r['steps_per_s'] for r in thr):,.0f}-{best['steps_per_s']:,.0f} steps/s, and an "
         f"actor pays at most {worst_actor:.0f} µs per step "
         f"({worst_actor / (step_ms * 1e3) * 100:.1f} % of an env step) to encode and put. "

@@ -1,4 +1,4 @@
-"""A learning study (DESIGN.md section 8): a TOML file in `studies/` and the pure decisions of
+"""A learning study: a TOML file in `studies/` and the pure decisions of
 its schedule.
 
 A study names a task preset, methods, seeds, an env-step budget and an evaluation schedule;

@@ -8,7 +8,7 @@ Output of each run goes to ``<runs-dir>/logs/<run_id>.log``.
 Resumable: a run is skipped when it is finished, i.e. its ``DONE`` marker (written here after
 the run exits 0) records at least the requested total_steps, or its progress.csv's last row has
 env_steps >= total_steps. An unfinished run is started again with the same run id: ``up``
-resumes it from its checkpoint (DESIGN.md section 6); ``serial`` cannot resume, so its partial
+resumes it from its checkpoint; ``serial`` cannot resume, so its partial
 folder is first moved to ``<runs-dir>/partial/`` (`set_aside_partial`) and the run starts over.
 
 Methods (`METHODS`, plus ``single:<camera>`` and ``single:each`` = one single-camera run per

@@ -1,6 +1,6 @@
 """The learner as a pure state machine: ingest chunks, update at the configured ratio, report.
 
-No network here (STYLE.md item 3): `learner.worker` owns the transport and calls these methods.
+No network here: `learner.worker` owns the transport and calls these methods.
 A test or the serial mode steps it directly.
 
     learner = Learner(cfg, spec)

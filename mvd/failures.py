@@ -2,7 +2,7 @@
 
 The evaluator plays an episode to its end while cameras stop (and maybe resume) delivering
 frames; at every decision step the policy acts on the cameras still delivering
-(`Policy.act(obs, cameras=available)`: z from that subset, DESIGN.md section 3). Everything
+(`Policy.act(obs, cameras=available)`: z from that subset). Everything
 here is pure: parse a schedule, compute an episode's per-step availability, filter observations.
 
     schedule = parse_schedule("first_person@25-40,third_person_side@10")

@@ -16,7 +16,7 @@ sampling of z, VIB's bottleneck) lives in `mvd.agents.representation`.
   LayerNorm, tanh and everything downstream are computed in fp32 (`Encoder.forward`).
 """
 
-# Shape-suffixed names (STYLE.md 15: z_shared_BND) and torch's `F`:
+# Shape-suffixed names (z_shared_BND: batch B, cameras N, features D) and torch's `F`:
 # ruff: noqa: N812, N815
 
 from __future__ import annotations

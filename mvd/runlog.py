@@ -1,4 +1,4 @@
-"""The run folder (DESIGN.md section 6) and its machine-readable logs.
+"""The run folder and its machine-readable logs.
 
     runs/<run_id>/
       config.json      the resolved RunConfig (+ project version)

@@ -1,4 +1,4 @@
-"""Import directions (DESIGN.md section 1), checked on the source: mvd imports neither protocol
+"""Import directions, checked on the source: mvd imports neither protocol
 nor zenoh; protocol imports no torch (and no mvd); actors and learner import neither each other
 (what every process shares lives in mvd/ and protocol/); nothing imports deploy."""
 

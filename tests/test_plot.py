@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cluster_helpers import cli_here
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
@@ -299,9 +300,9 @@ def test_cli_plot_writes_the_figure(runs: dict[str, list[Path]], tmp_path: Path)
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "fig.png").stat().st_size > 1000
     assert "panda-reach" in out.stdout and "wrote" in out.stdout
-    bad = cli("plot", str(root), "--metric", "reward")
+    bad = cli_here("plot", str(root), "--metric", "reward")  # refusals: in this process
     assert bad.returncode == 2 and "--metric" in bad.stderr and "success" in bad.stderr
     none = cli("plot", str(root), "--by-failure", "--out", str(tmp_path / "f.png"))
     assert none.returncode == 1 and "fail_schedule" in none.stderr
-    missing = cli("plot", str(tmp_path / "nope"))
+    missing = cli_here("plot", str(tmp_path / "nope"))
     assert missing.returncode == 2 and "RUN_DIRS" in missing.stderr

@@ -19,9 +19,9 @@ from protocol.session import open_transport
 @pytest.mark.timeout(300)
 def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    proc = subprocess.Popen(
+    proc = subprocess.Popen(  # access control: the default
         [str(EXE), "up", "--run", "acl", "--runs-dir", str(runs), "--preset", "smoke",
-         "--actors", "1", "--steps", "600", "--log-every", "2"],  # access control: the default
+         "--actors", "1", "--steps", "600", "--evaluators", "all", "--log-every", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:

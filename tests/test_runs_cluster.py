@@ -69,8 +69,9 @@ def no_nan_columns(path: Path) -> list[str]:
 @pytest.mark.timeout(420)
 def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    a = up(runs, "a", "--preset", "smoke", "--steps", "900")
-    b = up(runs, "b", "--preset", "smoke", "--steps", "300", *QUICK)  # a stays live at full pace
+    # a: full pace, live while others join it; its evaluators are the joined ones. b: QUICK
+    a = up(runs, "a", "--preset", "smoke", "--steps", "900", "--evaluators", "none")
+    b = up(runs, "b", "--preset", "smoke", "--steps", "300", "--evaluators", "all", *QUICK)
     try:
         wait_for(lambda: len(rows(runs / "a" / "progress.csv")) >= 2, 150, "run a's progress")
         eps = {n: json.loads((runs / n / "endpoints.json").read_text())["connect"] for n in "ab"}

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from cluster_helpers import cli_here
 from protocol_helpers import endpoint, free_port
 
 from deploy import runs as r
@@ -137,6 +138,5 @@ def test_a_router_bridges_a_loopback_run_to_other_hosts(
         router.send_signal(signal.SIGINT)
         out, _ = router.communicate(timeout=30)
     assert router.returncode == 0, out
-    missing = subprocess.run([str(EXE), "router", "--run", "nope", "--runs-dir", str(tmp_path)],
-                             capture_output=True, text=True, timeout=60)  # fmt: skip
+    missing = cli_here("router", "--run", "nope", "--runs-dir", str(tmp_path))
     assert missing.returncode == 2 and "nope/endpoints.json is missing" in missing.stderr

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from cluster_helpers import EXE
+from cluster_helpers import EXE, cli_here
 from rich.console import Console
 
 from deploy.study import (
@@ -53,7 +53,7 @@ seeds = [0]
 methods = ["mvd", "vib"]
 actors = 1
 learner_threads = 1
-nice = 5
+nice = 1  # niced, barely: beside the other test worker a nice-5 run got a third of a core
 [held]
 vib = "waits for a test"
 [eval]
@@ -110,7 +110,7 @@ def test_the_panda_study_has_the_issue_settings() -> None:
         ("actors = 1", "actors = 1\nbogus = 1", "unknown key 'bogus'; allowed: name, title"),
         ('"mvd", "vib"', '"mvd", "dreamer"', "methods='dreamer' is invalid: allowed names from"),
         ('vib = "waits', 'sac = "x"\nvib = "waits', "held.sac='x' is invalid: allowed a reason"),
-        ("nice = 5", "parallel = 0", "parallel=0 is invalid: allowed an integer >= 1"),
+        ("nice = 1", "parallel = 0", "parallel=0 is invalid: allowed an integer >= 1"),
         ("every = 200", "every = -5", "eval.every=-5 is invalid: allowed an integer >= 1"),
         ("[slice]", '[config.agent]\nbatch_size = "big"\n[slice]',
          "config of run smoke-mvd-s0: agent.batch_size='big' is invalid: allowed an integer"),
@@ -134,26 +134,21 @@ def test_bad_study_files_name_the_key_and_what_is_allowed(
 def test_cli_bad_study_file_is_one_line_exit_2(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(SMOKE_STUDY.format(steps=400).replace('"mvd", "vib"', '"mvd", "nope"'))
-    out = subprocess.run([str(EXE), "study", "run", str(path), "--for", "10s"],
-                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    out = cli_here("study", "run", str(path), "--for", "10s")
     assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
     assert "methods='nope' is invalid: allowed names from" in out.stderr
 
 
 def test_study_commands_have_help_and_dry_run_needs_no_duration() -> None:
-    out = subprocess.run([str(EXE), "study", "--help"], capture_output=True, text=True, timeout=60)
+    out = cli_here("study", "--help")
     assert out.returncode == 0 and "run" in out.stdout and "report" in out.stdout
-    dry = subprocess.run(
-        [str(EXE), "study", "run", str(PANDA), "--dry-run", "--state-dir", "/nonexistent/state"],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+    dry = cli_here("study", "run", str(PANDA), "--dry-run", "--state-dir", "/nonexistent/state")
     assert dry.returncode == 0, dry.stderr
     assert f"{P}-vib-s0 -> 30,000 steps: ready" in dry.stdout
     assert (
         f"next: mvd-cluster up --preset {P} --run {P}-mvd-s0 --seed 0 --steps 30000" in dry.stdout
     )
-    no_for = subprocess.run([str(EXE), "study", "run", str(PANDA)], capture_output=True,
-                            text=True, timeout=60)  # fmt: skip
+    no_for = cli_here("study", "run", str(PANDA))
     assert no_for.returncode == 2 and "--for is missing" in no_for.stderr
 
 
@@ -270,11 +265,8 @@ def test_a_code_change_refuses_the_slice_and_restart_starts_the_run_over(tmp_pat
     study = _smoke_study(tmp_path)
     state_dir = tmp_path / "state"
     rid = _fake_started_run(state_dir, study, version="old000000000")
-    out = subprocess.run(
-        [str(EXE), "study", "run", str(study.path), "--for", "30s", "--state-dir", str(state_dir),
-         "--results-dir", str(tmp_path / "results")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+    out = cli_here("study", "run", str(study.path), "--for", "30s", "--state-dir", str(state_dir),
+                   "--results-dir", str(tmp_path / "results"))  # fmt: skip
     assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stdout + out.stderr
     assert f"refusing to resume {rid} (trained under old000000000)" in out.stderr
     assert "--restart" in out.stderr and not (state_dir / "logs").exists()  # nothing started
@@ -360,12 +352,9 @@ def test_the_slice_decides_the_extension_from_the_runs_evaluations(
         for step, value in ((400, 0.9), (600, success)):  # the last evaluation counts
             log.append({"env_step": step, "camera_set": cams, "success_rate": value})
     state.save(state_dir)
-    # 10 s < min_run_s + stop_margin_s: the slice decides but starts nothing
-    out = subprocess.run(
-        [str(EXE), "study", "run", str(path), "--for", "10s", "--state-dir", str(state_dir),
-         "--results-dir", str(tmp_path / "results")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+    # 10 s < min_run_s + stop_margin_s: the slice decides but starts nothing (in this process)
+    out = cli_here("study", "run", str(path), "--for", "10s", "--state-dir", str(state_dir),
+                   "--results-dir", str(tmp_path / "results"))  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
     verdict = "extend to 900 steps" if extend else "no extension"
     assert f"smoke-mvd-s0 {mvd:.2f}, smoke-single-cam_a-s0 {cam_a:.2f}: {verdict}" in out.stdout

@@ -34,7 +34,7 @@ Mixed precision: a bf16 autocast covers the conv encoders and the decoder; the M
 values in bf16 would be quantised to ~0.25 at |Q| ~ 50) and all losses are fp32.
 """
 
-# Shape-suffixed field names (STYLE.md 15: z_shared_BND):
+# Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):
 # ruff: noqa: N815
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from tensors with the pure functions of `mvd.losses`.
 - `none` (`randomised`, `single`): no auxiliary loss.
 """
 
-# Shape-suffixed field names (STYLE.md 15: z_shared_BND):
+# Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):
 # ruff: noqa: N815
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ With one camera available the pick is that camera for both (z = (s_c, p_c)); wit
 indices are drawn from the subset only.
 """
 
-# Shape-suffixed field names (STYLE.md 15: z_shared_BND):
+# Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):
 # ruff: noqa: N815
 
 from __future__ import annotations

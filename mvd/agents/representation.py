@@ -25,7 +25,7 @@ Shared-weight encoders run on (B*N, C, H, W): every camera of a batch in one con
 per-camera encoders run one call each).
 """
 
-# Shape-suffixed field names (STYLE.md 15: z_shared_BND):
+# Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):
 # ruff: noqa: N815
 
 from __future__ import annotations
