@@ -3,7 +3,8 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# glibc maps and unmaps every >32 MB activation on each op without these (feasibility.md §5).
+# glibc maps and unmaps every >32 MB activation on each op without these (the official code's
+# Panda update, measured here: 12.8 s without, 7.8 s with them; BENCHMARKS.md, learner section).
 export MALLOC_MMAP_MAX_ := 0
 export MALLOC_TRIM_THRESHOLD_ := 100000000000
 
