@@ -135,7 +135,7 @@ def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
 @pytest.mark.timeout(200)
 def test_ctrl_c_stops_every_process_and_leaves_a_checkpoint(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    up, _ = start_up(runs, "sigint", "--actors", "2", "--steps", "100000")
+    up, _ = start_up(runs, "sigint", "--actors", "2", "--steps", "100000", "--evaluators", "all")
     run = runs / "sigint"
     marker = f"--config {run}/config.json"
     try:

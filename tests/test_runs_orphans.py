@@ -54,7 +54,7 @@ def test_killing_up_with_sigkill_stops_its_children(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     up = subprocess.Popen(
         [str(EXE), "up", "--run", "orphan", "--runs-dir", str(runs), "--preset", "smoke",
-         "--actors", "1", "--steps", "100000", "--no-live"],
+         "--actors", "1", "--steps", "100000", "--evaluators", "all", "--no-live"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     config = str(runs / "orphan" / "config.json")
@@ -62,7 +62,7 @@ def test_killing_up_with_sigkill_stops_its_children(tmp_path: Path) -> None:
         wait_for(lambda: len(rows(runs / "orphan" / "progress.csv")) >= 1, 120, "progress")
         # the supervisor starts the actor and evaluators once it sees the learner's token,
         # which may be after the learner's first progress row
-        wait_for(lambda: len(pids(config)) >= 3, 60, "the learner, actor and evaluator(s)")
+        wait_for(lambda: len(pids(config)) >= 3, 60, "the learner, actor and evaluator")
         up.kill()
         up.wait(timeout=10)
         wait_for(lambda: not pids(config), 60, "every child of the killed supervisor to exit")

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cluster_helpers import cli_here
 
 from deploy.sweep import DONE, METHODS, command, finished, plan, set_aside_partial
 from mvd.config import ConfigError
@@ -88,14 +89,13 @@ def test_unfinished_serial_runs_are_set_aside(tmp_path: Path) -> None:
     assert (aside / "progress.csv").exists() and not run.exists()
 
 
-def sweep(root: Path) -> subprocess.CompletedProcess[str]:
-    args = ["--serial", "--tasks", "smoke", "--methods", "mvd,single:cam_a", "--seeds", "1"]
-    return subprocess.run(
-        [str(EXE), "sweep", *args, "--steps", "150", *TINY, "--runs-dir", str(root)],
-        capture_output=True,
-        text=True,
-        timeout=150,
-    )
+def sweep(root: Path, *, here: bool = False) -> subprocess.CompletedProcess[str]:
+    """The smoke sweep; `here`: in this process (only when it starts no run)."""
+    args = ["--serial", "--tasks", "smoke", "--methods", "mvd,single:cam_a", "--seeds", "1",
+            "--steps", "150", *TINY, "--runs-dir", str(root)]  # fmt: skip
+    if here:
+        return cli_here("sweep", *args)
+    return subprocess.run([str(EXE), "sweep", *args], capture_output=True, text=True, timeout=150)
 
 
 def test_a_smoke_sweep_runs_then_skips_finished_runs(tmp_path: Path) -> None:
@@ -112,7 +112,7 @@ def test_a_smoke_sweep_runs_then_skips_finished_runs(tmp_path: Path) -> None:
     assert config["agent"]["method"] == "single" and config["env"]["cameras"] == ["cam_a"]
     assert config["learner"]["init_steps"] == 50 and config["total_steps"] == 150
 
-    second = sweep(tmp_path)
+    second = sweep(tmp_path, here=True)  # every run finished: nothing starts
     assert second.returncode == 0, second.stdout + second.stderr
     for i in ids:
         assert f"skip {i}: finished" in second.stdout
@@ -127,10 +127,5 @@ def test_a_smoke_sweep_runs_then_skips_finished_runs(tmp_path: Path) -> None:
 
 
 def test_cli_bad_method_exits_2() -> None:
-    out = subprocess.run(
-        [str(EXE), "sweep", "--methods", "mvd,bogus", "--tasks", "smoke"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    out = cli_here("sweep", "--methods", "mvd,bogus", "--tasks", "smoke")
     assert out.returncode == 2 and "--methods='bogus'" in out.stderr and "single:" in out.stderr
