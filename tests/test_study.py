@@ -104,6 +104,24 @@ def test_the_panda_study_has_the_issue_settings() -> None:
     assert (study.parallel, study.learner_threads) == (2, 1)
 
 
+def test_the_gpu_study_is_drq_mvd_against_each_camera_on_cuda() -> None:
+    study = load_study(REPO / "studies" / "metaworld-soccer-gpu.toml")
+    cfgs = [run_config(study, e, runs_dir="x") for e in entries(study)]
+    assert [c.run_id for c in cfgs] == [
+        "metaworld-soccer-mvd-s0",
+        "metaworld-soccer-single-first_person-s0",
+        "metaworld-soccer-single-third_person-s0",
+    ]
+    for c in cfgs:
+        assert (c.agent.base, c.agent.device, c.env.frame_stack, c.env.render) == (
+            "drq", "cuda", 3, "paper"
+        )  # fmt: skip
+        assert (c.agent.batch_size, c.learner.updates_per_step, c.learner.init_steps) == (
+            128, 1.0, 1000
+        )  # fmt: skip
+    assert cfgs[0].agent.method == "mvd" and study.parallel == 3 and study.actors == 3
+
+
 @pytest.mark.parametrize(
     ("old", "new", "message"),
     [
