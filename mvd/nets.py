@@ -145,6 +145,23 @@ def conv_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: Tensor, *, scale: float =
     return out
 
 
+def conv_input(pixels: Tensor, *, channels_last: bool) -> Tensor:
+    """Images (..., C, H, W) as the convs take them: in the autocast dtype (bf16: 0..255 are
+    exact in it; the 1/255 lives in the first conv's weight) or fp32, and with every image's
+    channels innermost in memory if `channels_last` (for 4-D batches: torch.channels_last).
+
+    A no-op for a tensor already so (`Encoder.conv_features` calls it on its input): the agent
+    converts each batch of an update once, and every encoder that reads it takes it as it is.
+    """
+    dev = pixels.device.type
+    dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else torch.float32
+    if channels_last:  # the layout first, on the 1-byte pixels; the cast keeps the strides
+        pixels = pixels.movedim(-3, -1).contiguous().movedim(-1, -3)
+    else:
+        pixels = pixels.contiguous()
+    return pixels.to(dtype)
+
+
 class Encoder(nn.Module):
     """uint8 (B, C, H, W) in [0, 255] (or float on that scale) -> features (B, D) in (-1, 1).
 
@@ -192,13 +209,7 @@ class Encoder(nn.Module):
         assert obs_BCHW.dim() == 4 and tuple(obs_BCHW.shape[1:]) == self.image_shape, (
             f"Encoder expects (B, {self.image_shape}), got {tuple(obs_BCHW.shape)}"
         )
-        # One pass over the batch: straight to the dtype and layout the convs run in (bf16
-        # under autocast: 0..255 are exact in it; the 1/255 lives in the first conv's weight).
-        dev = obs_BCHW.device.type
-        dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else torch.float32
-        fmt = torch.channels_last if self.channels_last else torch.contiguous_format
-        # Layout first, on the 1-byte pixels (a no-op for a channels_last batch), then the cast.
-        return self._trunk(obs_BCHW.contiguous(memory_format=fmt).to(dtype))
+        return self._trunk(conv_input(obs_BCHW, channels_last=self.channels_last))
 
     def project(self, h_BFHW: Tensor) -> Tensor:
         """This encoder's head on a conv map from `conv_features`."""

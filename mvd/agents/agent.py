@@ -61,7 +61,7 @@ from mvd.agents.state import TrainingState
 from mvd.agents.stats import LossTerms, UpdateStats
 from mvd.config import AgentConfig, ConfigError
 from mvd.losses import ReconLoss, actor_loss, alpha_loss, critic_loss, critic_target
-from mvd.nets import Critic, Encoder, init_weights
+from mvd.nets import Critic, Encoder, conv_input, init_weights
 from mvd.types import Batch, ObsSpec
 
 _NAN = float("nan")
@@ -499,6 +499,14 @@ class Agent:
         K = self.base.next_views
         need_next_p = do_aux and aux.needs_next_private and rep.has_private
         with self._autocast():
+            # The pixels in the convs' dtype and layout once, for every encoder below (each
+            # would otherwise convert the same batch again: ~1 % of a Panda MVD update).
+            cl = self.cfg.channels_last
+            unaugmented = obs_BN is obs_V
+            obs_V = conv_input(obs_V, channels_last=cl)
+            next_V = conv_input(next_V, channels_last=cl)
+            if unaugmented:
+                obs_BN = obs_V
             # With gradient: o_t for critic, aux and decoder. VIB samples its bottleneck in every
             # pass here (`noise`), as Hsu et al.'s update; the other methods draw nothing.
             obs = rep.encode(st.encoders, obs_V, noise=gen)
