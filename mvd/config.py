@@ -19,7 +19,7 @@ import json
 import re
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_type_hints
 
@@ -767,7 +767,6 @@ __all__ = [
     "load_config_file",
     "min_decisions_per_episode",
     "preset",
-    "replace",
     "save_config",
     "train_cameras",
 ]

@@ -5,6 +5,7 @@ CLI refuses cameras the run does not have."""
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,7 @@ from actors.evaluator import Evaluator, camera_subset
 from deploy.supervisor import Supervisor
 from learner.core import Learner
 from mvd.agents import Policy
-from mvd.config import camera_set_name, eval_camera_sets, preset, replace
+from mvd.config import camera_set_name, eval_camera_sets, preset
 from mvd.envs.specs import PANDA_CAMERAS
 from mvd.types import ObsSpec
 

@@ -119,7 +119,9 @@ def evaluate(
 
 def _camera_sets(values: list[str] | None, cfg: RunConfig) -> list[tuple[str, ...]]:
     """--cameras of offline evaluation: camera subsets or 'all' / 'each' / 'subsets'."""
-    from mvd.config import eval_camera_sets, replace
+    from dataclasses import replace
+
+    from mvd.config import eval_camera_sets
 
     if not values:
         return eval_camera_sets(cfg) or [train_cameras(cfg)]
