@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import json
 import statistics
 import sys
 import time
@@ -33,7 +32,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.common import machine, write_section  # noqa: E402
+from benchmarks.common import machine, measured_or_saved, publish  # noqa: E402
 
 RESULTS_DIR = ROOT / "benchmarks" / "results"
 SECTION = "## torch.compile on the conv trunk (benchmarks/bench_compile.py, issue 19)"
@@ -167,17 +166,12 @@ def main() -> None:
     ap.add_argument("--write-md", action="store_true")
     ap.add_argument("--render", action="store_true", help="only render the saved JSON")
     args = ap.parse_args()
-    path = RESULTS_DIR / f"compile_{args.threads}t.json"
-    if args.render:
-        r = json.loads(path.read_text())
-    else:
-        r = run(args.threads, args.rounds, args.steps)
-        RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(r, indent=2) + "\n")
-    md = markdown(r)
-    print(md)
-    if args.write_md:
-        write_section(ROOT / "BENCHMARKS.md", SECTION, md)
+    r = measured_or_saved(
+        RESULTS_DIR / f"compile_{args.threads}t.json",
+        args.render,
+        lambda: run(args.threads, args.rounds, args.steps),
+    )
+    publish(markdown(r), SECTION, args.write_md, ROOT)
 
 
 if __name__ == "__main__":

@@ -3,10 +3,13 @@ of BENCHMARKS.md (other sections are left as they are)."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import socket
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 def cpu_model() -> str:
@@ -48,3 +51,20 @@ def write_section(path: Path, section: str, text: str) -> None:
         )
         new = new.rstrip("\n") + "\n"
     path.write_text(new)
+
+
+def measured_or_saved(path: Path, render: bool, measure: Callable[[], dict[str, Any]]) -> Any:
+    """The results at `path` (JSON) if `render`, else `measure()`'s, saved there first."""
+    if render:
+        return json.loads(path.read_text())
+    r = measure()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(r, indent=2) + "\n")
+    return r
+
+
+def publish(markdown: str, section: str, write_md: bool, root: Path) -> None:
+    """Print a benchmark's Markdown; with `write_md` also into BENCHMARKS.md's `section`."""
+    print(markdown)
+    if write_md:
+        write_section(root / "BENCHMARKS.md", section, markdown)

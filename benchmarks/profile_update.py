@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import functools
-import json
 import os
 import sys
 import time
@@ -32,7 +31,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.common import machine, write_section  # noqa: E402
+from benchmarks.common import machine, measured_or_saved, publish  # noqa: E402
 
 RESULTS_DIR = ROOT / "benchmarks" / "results"
 SECTION = "## Where the update's time goes (benchmarks/profile_update.py, issue 19)"
@@ -207,27 +206,23 @@ def main() -> None:
     ap.add_argument("--write-md", action="store_true")
     ap.add_argument("--render", action="store_true", help="only render the saved JSON")
     args = ap.parse_args()
-    results = RESULTS_DIR / f"profile_update_{args.threads}t.json"
-    if args.render:
-        r = json.loads(results.read_text())
-    else:
+
+    def measure() -> dict[str, Any]:
         import torch
 
         torch.set_num_threads(args.threads)
-        r = profile(args.threads, args.cycles)
-        r |= {
+        return profile(args.threads, args.cycles) | {
             "command": "benchmarks/profile_update.py " + " ".join(sys.argv[1:]),
             "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
             "machine": machine(),
             "torch": torch.__version__,
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
         }
-        results.parent.mkdir(parents=True, exist_ok=True)
-        results.write_text(json.dumps(r, indent=2) + "\n")
-    md = _markdown(r)
-    print(md)
-    if args.write_md:
-        write_section(ROOT / "BENCHMARKS.md", SECTION, md)
+
+    r = measured_or_saved(
+        RESULTS_DIR / f"profile_update_{args.threads}t.json", args.render, measure
+    )
+    publish(_markdown(r), SECTION, args.write_md, ROOT)
 
 
 if __name__ == "__main__":
