@@ -30,7 +30,10 @@ def test_a_sigkilled_actor_is_restarted_a_sigkilled_learner_resumes_and_the_run_
     tmp_path: Path,
 ) -> None:
     runs = tmp_path / "runs"
-    up, _ = start_up(runs, "kill", "--actors", "2", "--steps", "1500", "--evaluators", "none",
+    # A budget far past the two kills (they come within ~200 updates, ~800 env steps at QUICK's
+    # pace): the learner must still be running when it is killed, on an idle machine too.
+    steps = 3000
+    up, _ = start_up(runs, "kill", "--actors", "2", "--steps", str(steps), "--evaluators", "none",
                      *FAST_CKPT)  # fmt: skip
     run = runs / "kill"
     actor0 = f"roles actor --config {run}/config.json --index 0"
@@ -49,7 +52,9 @@ def test_a_sigkilled_actor_is_restarted_a_sigkilled_learner_resumes_and_the_run_
         # the learner killed: a new one resumes from the newest checkpoint
         wait_for(lambda: len(list_checkpoints(run / "checkpoints")) >= 1 and updates(run) > 50,
                  120, "a checkpoint")  # fmt: skip
-        (victim,) = pids(learner)
+        alive = pids(learner)
+        assert len(alive) == 1, f"learner processes {alive}: finished before the kill?"
+        (victim,) = alive
         subprocess.run(["kill", "-KILL", str(victim)], check=True)
         ckpt_path, ckpt = load_latest(run / "checkpoints")  # type: ignore[misc]
         wait_for(lambda: [p for p in pids(learner) if p != victim], 20, "a new learner")
@@ -67,8 +72,8 @@ def test_a_sigkilled_actor_is_restarted_a_sigkilled_learner_resumes_and_the_run_
     # counters and optimiser state carried on: the agent's own step count and Adam's step
     # count equal the learner's total updates (they would restart from 0 otherwise)
     c = final["counters"]
-    assert c["updates"] > resumed and c["env_steps"] >= 1500
-    assert int(rows(run / "progress.csv")[-1]["env_steps"]) >= 1500
+    assert c["updates"] > resumed and c["env_steps"] >= steps
+    assert int(rows(run / "progress.csv")[-1]["env_steps"]) >= steps
     assert c["policy_version"] >= int(ckpt["counters"]["policy_version"])
     assert int(final["agent"]["step"]) == c["updates"]
     critic_opt = final["agent"]["optimizers"]["critic"]["state"]
