@@ -18,7 +18,7 @@ def leftover_processes(marker: str) -> list[int]:
     return pids(marker)
 
 
-STEPS = 1000
+STEPS = 1500  # outlasts the standalone evaluator that joins it
 
 
 @pytest.mark.timeout(400)

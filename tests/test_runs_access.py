@@ -19,9 +19,9 @@ from protocol.session import open_transport
 @pytest.mark.timeout(300)
 def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    proc = subprocess.Popen(  # access control: the default
+    proc = subprocess.Popen(  # access control: the default; a budget that outlasts the joins
         [str(EXE), "up", "--run", "acl", "--runs-dir", str(runs), "--preset", "smoke",
-         "--actors", "1", "--steps", "600", "--evaluators", "all", "--log-every", "2"],
+         "--actors", "1", "--steps", "1000", "--evaluators", "all", "--log-every", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
@@ -46,4 +46,4 @@ def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Pat
             proc.wait(timeout=10)
     assert proc.returncode == 0, out
     assert rows(folder / "eval.csv"), "no evaluation reached the run"  # evaluators admitted
-    assert int(rows(folder / "progress.csv")[-1]["env_steps"]) >= 600
+    assert int(rows(folder / "progress.csv")[-1]["env_steps"]) >= 1000

@@ -69,8 +69,9 @@ def no_nan_columns(path: Path) -> list[str]:
 @pytest.mark.timeout(420)
 def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    # a: full pace, live while others join it; its evaluators are the joined ones. b: QUICK
-    a = up(runs, "a", "--preset", "smoke", "--steps", "900", "--evaluators", "none")
+    # a: full pace and a budget that outlasts three joins (no evaluators of its own: the
+    # joined ones are its evaluations). b: QUICK
+    a = up(runs, "a", "--preset", "smoke", "--steps", "1500", "--evaluators", "none")
     b = up(runs, "b", "--preset", "smoke", "--steps", "300", "--evaluators", "all", *QUICK)
     try:
         wait_for(lambda: len(rows(runs / "a" / "progress.csv")) >= 2, 150, "run a's progress")
