@@ -5,6 +5,7 @@ join; `--set network.access_control=false` opts out."""
 from __future__ import annotations
 
 import json
+import signal
 import stat
 import subprocess
 from pathlib import Path
@@ -19,9 +20,9 @@ from protocol.session import open_transport
 @pytest.mark.timeout(300)
 def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    proc = subprocess.Popen(  # access control: the default; a budget that outlasts the joins
+    proc = subprocess.Popen(  # access control: the default; trains until Ctrl-C below
         [str(EXE), "up", "--run", "acl", "--runs-dir", str(runs), "--preset", "smoke",
-         "--actors", "1", "--steps", "1000", "--evaluators", "all", "--log-every", "2"],
+         "--actors", "1", "--steps", "100000", "--evaluators", "all", "--log-every", "2"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
@@ -39,11 +40,15 @@ def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Pat
         )  # fmt: skip
         assert status.returncode == 0, status.stdout + status.stderr
         assert "learner" in status.stdout
-        out, _ = proc.communicate(timeout=240)
+        # the evaluator (a child with the run's credentials) was admitted: its results arrive
+        wait_for(lambda: rows(folder / "eval.csv"), 120, "an evaluation")
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
-    assert proc.returncode == 0, out
-    assert rows(folder / "eval.csv"), "no evaluation reached the run"  # evaluators admitted
-    assert int(rows(folder / "progress.csv")[-1]["env_steps"]) >= 1000
+    assert proc.returncode == 130, out  # stopped by Ctrl-C before its budget, cleanly
+    assert "exited with status" not in out  # no child refused or crashed on the way
+    last = rows(folder / "progress.csv")[-1]
+    assert int(last["updates"]) > 0 and int(last["acting_policy_version"]) > 1  # trained
