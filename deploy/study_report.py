@@ -1,13 +1,14 @@
 """`mvd-cluster study report`: write `results/<name>/` from a study's state.
 
     results/<name>/
-      runs/<run_id>/{config.json, eval.csv, progress.csv}   copied from the run folders
-                    (progress.csv thinned to at most MAX_PROGRESS_ROWS rows, the last kept)
+      runs/<run_id>/{config.json, eval.csv, episodes.csv, progress.csv}   copied from the run
+                    folders (progress.csv thinned to at most MAX_PROGRESS_ROWS rows, the last kept)
       success.png   the paper's layout (mvd.analysis.plot): success vs env steps, panels
                     all cameras | each single camera, mean ± std over the seeds done so far
       README.md     the table (success per camera set per method at the last step all of the
-                    method's runs reached), the runs (steps, wall time, commits, code versions),
-                    held methods, the extension decision, events (restarts, a lost state)
+                    method's runs reached), the training episodes (return and success of the
+                    first and the latest TRAINING_WINDOW), the runs (steps, wall time, commits,
+                    code versions), held methods, the extension decision, events
       study.json    a copy of the state (a new machine continues from it: deploy/study_state.py)
 
 Runs whose folder is not in the state (finished on a machine whose state is gone) keep what
@@ -33,10 +34,12 @@ from deploy.study_state import (
 )
 from mvd.analysis.plot import FigureData, collect, draw, pretty_camera_set, save_figure
 from mvd.config import PRESETS
-from mvd.runlog import write_json
+from mvd.runlog import EPISODE_COLUMNS, CsvLog, write_json
 
 MAX_PROGRESS_ROWS = 2000
 FIGURE = "success.png"
+TRAINING_WINDOW = 20
+"""Training episodes averaged at each end of a run's episodes.csv in the README."""
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,42 @@ class TableRow:
     """The last evaluation bin every seed of the method reached in every column (None: none)."""
     values: Mapping[str, tuple[float, float]]
     """column -> (mean, std over seeds) at `step`."""
+
+
+@dataclass(frozen=True)
+class TrainingWindow:
+    """`episodes` consecutive training episodes of one run: their env-step range (as the
+    learner ingested them), mean return and final-step success rate."""
+
+    episodes: int
+    first_step: int
+    last_step: int
+    mean_return: float
+    success_rate: float
+
+
+def training_windows(
+    episodes_csv: Path, window: int = TRAINING_WINDOW
+) -> tuple[TrainingWindow, TrainingWindow] | None:
+    """(the first `window` training episodes, the latest `window`) of a run's episodes.csv
+    (the actors' own episodes, exploration noise on); None without a readable episode."""
+    if not episodes_csv.is_file():
+        return None
+    rows = []
+    for r in CsvLog(episodes_csv, EPISODE_COLUMNS).read():
+        try:
+            rows.append((int(float(r["env_steps"])), float(r["return"]), float(r["success"])))
+        except (KeyError, ValueError):  # a half-written or foreign row: skipped
+            continue
+    if not rows:
+        return None
+
+    def of(part: list[tuple[int, float, float]]) -> TrainingWindow:
+        n = len(part)
+        return TrainingWindow(n, part[0][0], part[-1][0], sum(r[1] for r in part) / n,
+                              sum(r[2] for r in part) / n)  # fmt: skip
+
+    return of(rows[:window]), of(rows[-window:])
 
 
 @dataclass(frozen=True)
@@ -108,7 +147,7 @@ def _copy_runs(study: Study, state: StudyState | None, state_dir: Path, out: Pat
             continue
         dest = out / "runs" / rid
         dest.mkdir(parents=True, exist_ok=True)
-        for name in ("config.json", "eval.csv"):
+        for name in ("config.json", "eval.csv", "episodes.csv"):
             if (src / name).is_file():
                 (dest / name).write_bytes((src / name).read_bytes())
         if (src / "progress.csv").is_file() and thin_csv(
@@ -141,7 +180,8 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
         figure = save_figure(draw(data, title=title), results_dir / FIGURE)[0]
     rows = success_table(data, task)
     write_json(results_dir / STATE_FILE, state.to_dict())
-    text = readme(study, state, rows, data, figure=figure, source=source, thinned=thinned)
+    text = readme(study, state, rows, data, figure=figure, source=source, thinned=thinned,
+                  results_dir=results_dir)  # fmt: skip
     (results_dir / "README.md").write_text(text)
     return Report(results_dir, figure, rows, source)
 
@@ -208,6 +248,35 @@ def _runs_markdown(study: Study, state: StudyState) -> list[str]:
     return out
 
 
+def _training_markdown(study: Study, results_dir: Path) -> list[str]:
+    found = {
+        rid: windows
+        for rid in study.run_ids()
+        if (windows := training_windows(results_dir / "runs" / rid / "episodes.csv")) is not None
+    }
+    if not found:
+        return []
+    out = [
+        "## Training episodes",
+        "",
+        f"The actors' own episodes (stochastic actions, as trained on): the first "
+        f"{TRAINING_WINDOW} in episodes.csv and the latest {TRAINING_WINDOW}, with the env steps "
+        "they span, their mean return and final-step success rate: a run's returns can rise "
+        "long before its deterministic evaluation succeeds at the final step.",
+        "",
+        "| run | first episodes: env steps | return | success | latest: env steps | return "
+        "| success |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for rid, (first, last) in found.items():
+        cells = [rid]
+        for part in (first, last):
+            cells += [f"{part.first_step:,}-{part.last_step:,} ({part.episodes})",
+                      f"{part.mean_return:.2f}", f"{part.success_rate:.2f}"]  # fmt: skip
+        out.append("| " + " | ".join(cells) + " |")
+    return [*out, ""]
+
+
 def readme(
     study: Study,
     state: StudyState,
@@ -217,6 +286,7 @@ def readme(
     figure: Path | None,
     source: str,
     thinned: Sequence[str] = (),
+    results_dir: Path | None = None,
 ) -> str:
     task = PRESETS[study.preset]["env"]["task"]
     columns = data.columns(task) if data.curves else []
@@ -253,6 +323,8 @@ def readme(
         ]
     else:
         lines += ["No evaluations yet.", ""]
+    if results_dir is not None:
+        lines += _training_markdown(study, results_dir)
     wall = sum(seconds_between(s["start"], s["end"]) for s in state.slices if s.get("end"))
     lines += [f"## Runs ({len(state.slices)} slice(s), {_duration(wall)} in all)", ""]
     lines += [*_runs_markdown(study, state), ""]
@@ -286,4 +358,13 @@ def readme(
     return "\n".join(lines)
 
 
-__all__ = ["FIGURE", "Report", "TableRow", "success_table", "thin_csv", "write_report"]
+__all__ = [
+    "FIGURE",
+    "Report",
+    "TableRow",
+    "TrainingWindow",
+    "success_table",
+    "thin_csv",
+    "training_windows",
+    "write_report",
+]

@@ -35,12 +35,12 @@ from deploy.study import (
     run_config,
     target_steps,
 )
-from deploy.study_report import success_table, thin_csv, write_report
+from deploy.study_report import success_table, thin_csv, training_windows, write_report
 from deploy.study_run import SliceRunner, StudyBusyError, run_processes, state_lock
 from deploy.study_state import RunRecord, StudyState, load_state, new_state, read_steps
 from mvd.analysis.plot import collect
 from mvd.config import ConfigError, save_config
-from mvd.runlog import EVAL_COLUMNS, CsvLog
+from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog
 
 REPO = Path(__file__).resolve().parents[1]
 PANDA = REPO / "studies" / "panda-reach-cpu.toml"
@@ -466,10 +466,29 @@ def _fake_run(study: Study, state_dir: Path, seed: int, last: int) -> str:
     return e.run_id
 
 
+def test_training_windows_average_the_first_and_latest_episodes(tmp_path: Path) -> None:
+    path = tmp_path / "episodes.csv"
+    log = CsvLog(path, EPISODE_COLUMNS)
+    for k in range(30):  # returns -30, -29, ..., -1; the last 5 successful
+        log.append({"env_steps": 1000 + 50 * k, "actor": "actor0", "episode_id": k,
+                    "steps": 50, "return": k - 30.0, "success": int(k >= 25)})  # fmt: skip
+    with path.open("a") as f:
+        f.write("1,oops,actor0\n")  # a foreign row: skipped, not a crash
+    first, last = training_windows(path, window=10)  # type: ignore[misc]
+    assert (first.episodes, first.first_step, first.last_step) == (10, 1000, 1450)
+    assert first.mean_return == pytest.approx(-25.5) and first.success_rate == 0.0  # -30..-21
+    assert (last.episodes, last.first_step, last.last_step) == (10, 2000, 2450)
+    assert last.mean_return == pytest.approx(-5.5) and last.success_rate == 0.5  # -10..-1
+    assert training_windows(tmp_path / "none.csv") is None
+
+
 def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> None:
     study = dataclasses.replace(_smoke_study(tmp_path), seeds=(0, 1))
     state_dir, results = tmp_path / "state", tmp_path / "results"
     r0, r1 = _fake_run(study, state_dir, 0, 600), _fake_run(study, state_dir, 1, 400)
+    log = CsvLog(state_dir / "runs" / r0 / "episodes.csv", EPISODE_COLUMNS)
+    for k in range(3):
+        log.append({"env_steps": 100 * (k + 1), "return": -float(k), "success": k % 2})
     state = new_state(study, None)
     state.runs[r0].slices = [{"start": "2026-01-01T00:00:00+00:00", "commit": "abc1234567890",
                               "dirty": True, "code_version": "v1",
@@ -485,6 +504,10 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert "| mvd | 0, 1 | 400 | 0.45 ± 0.05 | 0.45 ± 0.05 | 0.45 ± 0.05 |" in text
     assert "abc1234567 (dirty)" in text and "v1" in text and "10 min" in text
     assert "held: waits for a test" in text
+    # 3 episodes: both windows are all of them (returns 0, -1, -2; successes 0, 1, 0)
+    assert f"| {r0} | 100-300 (3) | -1.00 | 0.33 | 100-300 (3) | -1.00 | 0.33 |" in text
+    assert f"| {r1} |" not in text.split("## Training episodes")[1].split("## ")[0]
+    assert (results / "runs" / r0 / "episodes.csv").is_file()
     for rid in (r0, r1):
         copied = (results / "runs" / rid / "progress.csv").read_text().splitlines()
         assert len(copied) <= 2001 and copied[-1] == "2999,2999"
