@@ -5,6 +5,8 @@
                     folders (progress.csv thinned to at most MAX_PROGRESS_ROWS rows, the last kept)
       success.png   the paper's layout (mvd.analysis.plot): success vs env steps, panels
                     all cameras | each single camera, mean ± std over the seeds done so far
+      return.png    the same for the evaluations' mean return, and a last panel with the
+                    training episodes' returns (episodes.csv, binned to the evaluation interval)
       README.md     the table (success per camera set per method at the last step all of the
                     method's runs reached), the training episodes (return and success of the
                     first and the latest TRAINING_WINDOW), the runs (steps, wall time, commits,
@@ -32,12 +34,23 @@ from deploy.study_state import (
     sync_runs,
     update_statuses,
 )
-from mvd.analysis.plot import FigureData, collect, draw, pretty_camera_set, save_figure
+from mvd.analysis.plot import (
+    FigureData,
+    aggregate,
+    collect,
+    draw,
+    load_run,
+    pretty_camera_set,
+    save_figure,
+)
 from mvd.config import PRESETS
 from mvd.runlog import EPISODE_COLUMNS, CsvLog, write_json
 
 MAX_PROGRESS_ROWS = 2000
 FIGURE = "success.png"
+RETURN_FIGURE = "return.png"
+TRAINING_COLUMN = "training episodes"
+"""The return figure's panel of the actors' own episodes (not an evaluation camera set)."""
 TRAINING_WINDOW = 20
 """Training episodes averaged at each end of a run's episodes.csv in the README."""
 
@@ -62,6 +75,30 @@ class TrainingWindow:
     last_step: int
     mean_return: float
     success_rate: float
+
+
+def return_data(run_dirs: Sequence[Path]) -> FigureData:
+    """The return figure's curves: the evaluations' mean return per camera set (as the success
+    figure's), and per method a `TRAINING_COLUMN` curve of the training episodes' returns,
+    binned to the run's evaluation interval, mean ± std over seeds."""
+    data = collect(run_dirs, metric="return")
+    points: dict[tuple[str, str, str], dict[int, list[tuple[int, float]]]] = {}
+    widths: dict[tuple[str, str, str], int] = {}
+    for d in run_dirs:
+        run = load_run(d)
+        episodes = []
+        for r in CsvLog(d / "episodes.csv", EPISODE_COLUMNS).read():
+            try:
+                episodes.append((int(float(r["env_steps"])), float(r["return"])))
+            except (KeyError, ValueError):
+                continue
+        if episodes:
+            key = (run.task, TRAINING_COLUMN, run.label)
+            points.setdefault(key, {})[run.cfg.seed] = episodes
+            widths[key] = max(widths.get(key, 1), run.cfg.evaluator.eval_every)
+    curves = dict(data.curves)
+    curves |= {k: aggregate(v, widths[k]) for k, v in points.items()}
+    return FigureData("return", curves, notes=data.notes)
 
 
 def training_windows(
@@ -178,6 +215,10 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
     if data.curves:
         title = (study.title or study.name) + ": success vs env steps (mean ± std over seeds)"
         figure = save_figure(draw(data, title=title), results_dir / FIGURE)[0]
+    returns = return_data([d for d in dirs if (d / "config.json").is_file()])
+    if returns.curves:
+        title = (study.title or study.name) + ": mean return vs env steps (mean ± std over seeds)"
+        save_figure(draw(returns, title=title), results_dir / RETURN_FIGURE)
     rows = success_table(data, task)
     write_json(results_dir / STATE_FILE, state.to_dict())
     text = readme(study, state, rows, data, figure=figure, source=source, thinned=thinned,
@@ -311,6 +352,9 @@ def readme(
     ]
     if figure is not None:
         lines += [f"![success rate vs env steps]({figure.name})", ""]
+    if results_dir is not None and (results_dir / RETURN_FIGURE).is_file():
+        lines += [f"![mean return vs env steps, evaluations and training episodes]"
+                  f"({RETURN_FIGURE})", ""]  # fmt: skip
     lines += ["## Success rate", ""]
     if rows:
         lines += [
@@ -360,9 +404,12 @@ def readme(
 
 __all__ = [
     "FIGURE",
+    "RETURN_FIGURE",
+    "TRAINING_COLUMN",
     "Report",
     "TableRow",
     "TrainingWindow",
+    "return_data",
     "success_table",
     "thin_csv",
     "training_windows",

@@ -35,7 +35,15 @@ from deploy.study import (
     run_config,
     target_steps,
 )
-from deploy.study_report import success_table, thin_csv, training_windows, write_report
+from deploy.study_report import (
+    RETURN_FIGURE,
+    TRAINING_COLUMN,
+    return_data,
+    success_table,
+    thin_csv,
+    training_windows,
+    write_report,
+)
 from deploy.study_run import SliceRunner, StudyBusyError, run_processes, state_lock
 from deploy.study_state import RunRecord, StudyState, load_state, new_state, read_steps
 from mvd.analysis.plot import collect
@@ -508,6 +516,13 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert f"| {r0} | 100-300 (3) | -1.00 | 0.33 | 100-300 (3) | -1.00 | 0.33 |" in text
     assert f"| {r1} |" not in text.split("## Training episodes")[1].split("## ")[0]
     assert (results / "runs" / r0 / "episodes.csv").is_file()
+    # the return figure: evaluations per camera set, and the training episodes binned to the
+    # evaluation interval (200): episode returns 0 at step 100 | -1, -2 at 200, 300
+    assert (results / RETURN_FIGURE).stat().st_size > 10_000 and RETURN_FIGURE in text
+    curves = return_data([results / "runs" / r0, results / "runs" / r1]).curves
+    training = curves[("smoke", TRAINING_COLUMN, "mvd")]
+    assert training.steps.tolist() == [0, 200] and training.mean.tolist() == [0.0, -1.5]
+    assert training.seeds == (0,) and ("smoke", "all", "mvd") in curves
     for rid in (r0, r1):
         copied = (results / "runs" / rid / "progress.csv").read_text().splitlines()
         assert len(copied) <= 2001 and copied[-1] == "2999,2999"
