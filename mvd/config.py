@@ -551,6 +551,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             "num_conv_layers": 2,
             "precision": "float32",
             "threads": 1,  # tiny tensors: one thread beats two
+            # 16-px maps: the plain NCHW convs beat the channels_last oneDNN kernels (11.3 vs
+            # 13.6 ms per update, measured), as in the fp32 golden configs
+            "channels_last": False,
         },
         "learner": {
             "init_steps": 100,

@@ -41,9 +41,10 @@ CAMS = ("cam_a", "cam_b")
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A finished serial smoke run (400 env steps, evaluations at 0, 200, 400)."""
+    """A finished serial smoke run (400 env steps, evaluations at 0, 200, 400), its learner on
+    channels_last kernels (the bf16 presets' layout; exported policies act in NCHW)."""
     runs = tmp_path_factory.mktemp("runs")
-    cfg = preset("smoke", run_id=RUN, runs_dir=str(runs))
+    cfg = preset("smoke", run_id=RUN, runs_dir=str(runs), agent={"channels_last": True})
     run_serial(cfg, show_progress=False)
     return runs / RUN
 

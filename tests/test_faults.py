@@ -114,26 +114,32 @@ def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     # access control off: the garbage must reach the processes (with it on, Zenoh refuses the
     # rogue session before anything is decoded; tests/test_runs_access.py)
-    # full pace (not QUICK): the run outlasts the rogue's 10,000 messages
-    up, endpoint = start_up(runs, "rogue", "--actors", "2", "--steps", "800", "--evaluators",
-                            "all", "--set", "network.access_control=false",
-                            quick=False)  # fmt: skip
+    # A budget no test reaches: the run trains through the garbage and on, then Ctrl-C.
+    up, endpoint = start_up(runs, "rogue", "--actors", "2", "--steps", "100000", "--evaluators",
+                            "all", "--set", "network.access_control=false")  # fmt: skip
     run = runs / "rogue"
+
+    def dropped() -> int:
+        r = rows(run / "progress.csv")
+        return int(r[-1]["dropped"]) if r else 0
+
     try:
         wait_for(lambda: updates(run) > 10, 120, "training to start")
         p = mp.get_context("spawn").Process(target=_rogue, args=(endpoint, "rogue", 10_000))
         p.start()
         p.join(120)
         assert p.exitcode == 0
-        out = finish(up, 240)
+        after = updates(run)
+        wait_for(lambda: dropped() >= 1000, 60, "the learner to count the garbage")
+        wait_for(lambda: updates(run) > after + 50, 60, "training to go on after the garbage")
+        wait_for(lambda: rows(run / "eval.csv"), 60, "an evaluation")
+        up.send_signal(signal.SIGINT)
+        out = finish(up, 60)
     finally:
         if up.poll() is None:
             up.kill()
-    assert up.returncode == 0, out  # no process crashed for good
-    assert "exited with status" not in out
-    last = rows(run / "progress.csv")[-1]
-    assert int(last["env_steps"]) >= 800
-    assert int(last["dropped"]) >= 1000  # the learner counted what reached it
+    assert up.returncode == 130, out  # stopped by the Ctrl-C, not by the garbage
+    assert "exited with status" not in out  # no process crashed on the way
     assert {r["camera_set"] for r in rows(run / "eval.csv")} == {"all"}
 
 
