@@ -563,7 +563,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             "log_every": 10,
             "checkpoint_every_s": 30.0,
         },
-        "evaluator": {"eval_every": 200, "eval_episodes": 2},
+        # No videos: encoding them was ~15 % of a smoke evaluator's CPU (tests that film
+        # set evaluator.video_every)
+        "evaluator": {"eval_every": 200, "eval_episodes": 2, "video_every": 0},
         "total_steps": 400,
     },
 }

@@ -29,7 +29,7 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     common = ["--preset", "smoke", "--run", "e2e", "--runs-dir", str(runs)]
     up = subprocess.Popen(
         [str(EXE), "up", "--actors", "2", "--steps", str(STEPS), "--listen", endpoint, "--no-live",
-         *common],
+         "--set", "evaluator.video_every=4", *common],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
@@ -65,6 +65,11 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     assert {r["camera_set"] for r in evals} == {"all", "cam_a", "cam_b"}
     assert max(int(r["env_step"]) for r in evals) >= STEPS
     assert (run / "config.json").exists() and list((run / "checkpoints").glob("*.pt"))
+    # every 4th evaluation and the final one filmed, by each evaluator process
+    for ev_name in ("eval-all", "eval-cam_a", "eval-cam_b"):
+        filmed = sorted(int(p.stem.rsplit("-step", 1)[1])
+                        for p in (run / "videos").glob(f"{ev_name}-step*.mp4"))  # fmt: skip
+        assert filmed and filmed[0] == 0 and filmed[-1] >= STEPS, (ev_name, filmed)
     assert not leftover_processes(str(run / "config.json"))
 
 
