@@ -77,6 +77,18 @@ class TrainingWindow:
     success_rate: float
 
 
+def training_episodes(episodes_csv: Path) -> list[tuple[int, float, float]]:
+    """(env steps, return, final-step success) of each training episode in a run's
+    episodes.csv, in file order; a half-written or foreign row is skipped."""
+    out = []
+    for r in CsvLog(episodes_csv, EPISODE_COLUMNS).read():
+        try:
+            out.append((int(float(r["env_steps"])), float(r["return"]), float(r["success"])))
+        except (KeyError, TypeError, ValueError):
+            continue
+    return out
+
+
 def return_data(run_dirs: Sequence[Path]) -> FigureData:
     """The return figure's curves: the evaluations' mean return per camera set (as the success
     figure's), and per method a `TRAINING_COLUMN` curve of the training episodes' returns,
@@ -86,12 +98,7 @@ def return_data(run_dirs: Sequence[Path]) -> FigureData:
     widths: dict[tuple[str, str, str], int] = {}
     for d in run_dirs:
         run = load_run(d)
-        episodes = []
-        for r in CsvLog(d / "episodes.csv", EPISODE_COLUMNS).read():
-            try:
-                episodes.append((int(float(r["env_steps"])), float(r["return"])))
-            except (KeyError, ValueError):
-                continue
+        episodes = [(step, ret) for step, ret, _ in training_episodes(d / "episodes.csv")]
         if episodes:
             key = (run.task, TRAINING_COLUMN, run.label)
             points.setdefault(key, {})[run.cfg.seed] = episodes
@@ -106,14 +113,7 @@ def training_windows(
 ) -> tuple[TrainingWindow, TrainingWindow] | None:
     """(the first `window` training episodes, the latest `window`) of a run's episodes.csv
     (the actors' own episodes, exploration noise on); None without a readable episode."""
-    if not episodes_csv.is_file():
-        return None
-    rows = []
-    for r in CsvLog(episodes_csv, EPISODE_COLUMNS).read():
-        try:
-            rows.append((int(float(r["env_steps"])), float(r["return"]), float(r["success"])))
-        except (KeyError, ValueError):  # a half-written or foreign row: skipped
-            continue
+    rows = training_episodes(episodes_csv)
     if not rows:
         return None
 
@@ -412,6 +412,7 @@ __all__ = [
     "return_data",
     "success_table",
     "thin_csv",
+    "training_episodes",
     "training_windows",
     "write_report",
 ]
