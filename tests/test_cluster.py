@@ -65,11 +65,14 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     assert {r["camera_set"] for r in evals} == {"all", "cam_a", "cam_b"}
     assert max(int(r["env_step"]) for r in evals) >= STEPS
     assert (run / "config.json").exists() and list((run / "checkpoints").glob("*.pt"))
-    # every 4th evaluation and the final one filmed, by each evaluator process
+    # each evaluator process films its 1st, 5th, 9th... evaluation and the final one (its first
+    # is at step 0 only if it started before the learner's first update: not on a busy machine)
     for ev_name in ("eval-all", "eval-cam_a", "eval-cam_b"):
         filmed = sorted(int(p.stem.rsplit("-step", 1)[1])
                         for p in (run / "videos").glob(f"{ev_name}-step*.mp4"))  # fmt: skip
-        assert filmed and filmed[0] == 0 and filmed[-1] >= STEPS, (ev_name, filmed)
+        steps = [int(r["env_step"]) for r in evals if r["evaluator"].split("@")[0] == ev_name]
+        due = [s for i, s in enumerate(steps) if i % 4 == 0 or s >= STEPS]
+        assert len(steps) >= 5 and filmed == due and filmed[-1] >= STEPS, (ev_name, steps, filmed)
     assert not leftover_processes(str(run / "config.json"))
 
 

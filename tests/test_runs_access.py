@@ -17,6 +17,13 @@ from mvd.config import NetworkConfig
 from protocol.session import open_transport
 
 
+def acting_version(folder: Path) -> int:
+    """The newest policy version the actors acted with, in progress.csv (0 before a row)."""
+    table = rows(folder / "progress.csv")
+    value = table[-1].get("acting_policy_version") if table else None
+    return int(value) if value and value.isdigit() else 0
+
+
 @pytest.mark.timeout(300)
 def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
@@ -42,6 +49,9 @@ def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Pat
         assert "learner" in status.stdout
         # the evaluator (a child with the run's credentials) was admitted: its results arrive
         wait_for(lambda: rows(folder / "eval.csv"), 120, "an evaluation")
+        # and trained: the actor acts with weights the learner sent (the first evaluation can
+        # come before that on a loaded machine)
+        wait_for(lambda: acting_version(folder) > 1, 120, "the actor to act with new weights")
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     finally:
