@@ -20,7 +20,12 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from mvd.config import RunConfig, load_config_file
-from mvd.process import EXIT_NO_READABLE_CHECKPOINT, setup_logging, stop_on_signals
+from mvd.process import (
+    EXIT_NO_READABLE_CHECKPOINT,
+    EXIT_STOPPED,
+    setup_logging,
+    stop_on_signals,
+)
 
 if TYPE_CHECKING:
     from protocol.keys import Role
@@ -43,13 +48,19 @@ def run_role(
     """Set up logging as `log_name`, stop on signals, open `role`'s session of the run's
     network (`protocol.session.open_transport`), run `body`, close the session.
     `on_open_error`: what a command does when the session cannot open (it raises; default:
-    the error propagates)."""
-    from protocol.session import open_transport
+    the error propagates). A stop signal while a client waits for the learner exits with
+    `EXIT_STOPPED`."""
+    from protocol.session import SessionStoppedError, open_transport
 
     setup_logging(log_name)
     stop = stop_on_signals()
     try:
-        transport = open_transport(cfg.network, role, access=access, process_id=process_id)
+        transport = open_transport(
+            cfg.network, role, access=access, process_id=process_id, stop=stop
+        )
+    except SessionStoppedError as e:  # a signal while it waited for the learner: nothing to close
+        logging.getLogger("mvd").info("%s", e)
+        raise SystemExit(EXIT_STOPPED) from None
     except RuntimeError as e:
         if on_open_error is None:
             raise

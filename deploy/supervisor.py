@@ -244,7 +244,11 @@ class Supervisor:
         code = 1
         started = False
         try:
-            self.learner.start()
+            # Every child at once: actors and evaluators import torch and build their envs
+            # while the learner starts, then wait for its router (open_transport retries; a
+            # stop while they wait ends them at once).
+            for c in self.children:
+                c.start()
             try:
                 transport = open_transport(
                     self.cfg.network,
@@ -369,8 +373,6 @@ class Supervisor:
             if time.monotonic() - t0 > LEARNER_START_TIMEOUT_S or self.stopping.is_set():
                 return 1
             time.sleep(0.05)
-        for c in (*self.actors, *self.evaluators):
-            c.start()
         learner_done_at: float | None = None
         view = (
             Live(self.table(), console=self.console, refresh_per_second=2, transient=True)

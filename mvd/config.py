@@ -16,6 +16,7 @@ import ast
 import dataclasses
 import itertools
 import json
+import os
 import re
 import tomllib
 from collections.abc import Mapping
@@ -658,7 +659,15 @@ def apply_overrides(cfg: RunConfig, overrides: Mapping[str, Any]) -> RunConfig:
 
 
 def save_config(cfg: RunConfig, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
+    """Write `cfg` as JSON, atomically (a temporary file renamed over `path`): the run's
+    processes read config.json while a (re)starting learner writes it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def field_doc(cls: type, name: str) -> str:

@@ -19,6 +19,10 @@ EXIT_NO_READABLE_CHECKPOINT = 3
 """The learner's exit status when its run has checkpoints but none reads (not restarted:
 `up --fresh` starts the run over)."""
 
+EXIT_STOPPED = 130
+"""A role stopped by SIGINT/SIGTERM before its session opened (still waiting for the learner),
+as a shell reports Ctrl-C."""
+
 PARENT_ENV = "MVD_PARENT_PID"
 """Set by the supervisor: its pid, which its children die with (`die_with_parent`)."""
 _PR_SET_PDEATHSIG = 1

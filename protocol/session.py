@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 from typing import Protocol, cast
 
@@ -24,8 +25,16 @@ ACCESS_ENV = "MVD_ACCESS_DIR"
 `open_transport` when no `access=` is given: how a supervisor switches its children on."""
 
 
+RETRY_S = 0.5
+"""How often a client that waits for its router tries again."""
+
+
 class SessionConfigError(ValueError):
     """Network settings that cannot work (the message names the field)."""
+
+
+class SessionStoppedError(RuntimeError):
+    """The role was stopped (its `stop` event set) while it waited for its router."""
 
 
 class NetworkSettings(Protocol):
@@ -50,6 +59,7 @@ def open_transport(
     wait_s: float = 120.0,
     access: str | os.PathLike[str] | None = None,
     process_id: str | None = None,
+    stop: threading.Event | None = None,
 ) -> ZenohTransport:
     """A Zenoh session for `role`. The learner listens on `net.listen` in `net.learner_mode`
     (a router by default: Zenoh peers do not forward for each other without scouting, so on
@@ -64,7 +74,11 @@ def open_transport(
     `protocol.access.write_credentials`; default: the `MVD_ACCESS_DIR` environment variable,
     unset = no access control, as before) the session authenticates as `role` (actors as
     `process_id`, e.g. "actor0"), and the learner's router session requires every other
-    session to authenticate and applies the per-role rules generated from `keys.wiring()`."""
+    session to authenticate and applies the per-role rules generated from `keys.wiring()`.
+
+    `stop` (a role's signal event): set while a client waits for its router, the wait ends
+    with `SessionStoppedError` (Ctrl-C on an actor started before its learner, or `up` stopping
+    children that are still connecting)."""
     if net.config_file and not os.path.isfile(net.config_file):
         raise SessionConfigError(
             f"network.config_file={net.config_file!r} is invalid: no such file (a relative "
@@ -107,7 +121,12 @@ def open_transport(
                 )
                 waiting = True
             logging.getLogger("mvd").debug("waiting for the learner/router: %s", e)
-            time.sleep(0.5)
+            if stop is None:
+                time.sleep(RETRY_S)
+            elif stop.wait(RETRY_S):
+                raise SessionStoppedError(
+                    f"stopped while waiting for the learner/router at {list(connect)}"
+                ) from None
 
 
 def access_overrides(

@@ -16,18 +16,19 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
-from cluster_helpers import EXE, cli_here, free_port, rows, wait_for
+from cluster_helpers import EXE, QUICK, cli_here, free_port, rows, wait_for
 
 from deploy.router import DEFAULT_LISTEN, router_settings
 from mvd.config import NetworkConfig
 from protocol import keys
-from protocol.session import SessionConfigError, open_transport
+from protocol.session import SessionConfigError, SessionStoppedError, open_transport
 from protocol.transport import Subscription
 from protocol.zenoh_transport import ZenohSettings, ZenohTransport, zenoh_config
 
@@ -129,9 +130,10 @@ def rogue_peer(endpoint: str, config: Path | None) -> zenoh.Session:
     return zenoh.open(c)
 
 
-def drain(sub: Subscription, wait_s: float) -> list[bytes]:
+def drain(sub: Subscription, wait_s: float, until: int | None = None) -> list[bytes]:
+    """What arrives in `wait_s` (or until `until` payloads have)."""
     deadline, got = time.monotonic() + wait_s, []
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and (until is None or len(got) < until):
         s = sub.get(timeout=0.05)
         if s is not None:
             got.append(s.payload)
@@ -163,8 +165,8 @@ def assert_guarded(endpoint: str, good: Path, bad: list[tuple[str, Path | None]]
                 rogue.close()
         actor_side.publish(TRANSITIONS, b"chunk")
         actor_side.publish(WEIGHTS, b"weights")
-        assert drain(transitions, 2.0) == [b"chunk"]
-        assert drain(weights, 1.0) == [b"weights"]
+        assert drain(transitions, 2.0, until=1) == [b"chunk"]  # no rogue payload came first
+        assert drain(weights, 1.0, until=1) == [b"weights"]
 
 
 # -- the configs ------------------------------------------------------------------------------
@@ -233,6 +235,26 @@ def test_a_learner_behind_a_router_does_not_listen(tmp_path: Path, procs: Procs)
     net = NetworkConfig(config_file=str(cfg), listen=("tcp/127.0.0.1:1",))
     with open_transport(net, "actor", wait_s=5) as t:  # the file's endpoint, not listen's
         assert len(list(t.session.info.transports())) == 1
+
+
+@pytest.mark.timeout(60)
+def test_a_client_waiting_for_its_router_stops_when_told(tmp_path: Path, procs: Procs) -> None:
+    """A client that waits for a learner not yet up ends its wait on its stop event (what
+    `up` relies on: it starts every child at once and may stop them while they wait), and a
+    role command stopped with Ctrl-C while it waits exits 130 at once, not after the wait."""
+    nobody = (f"tcp/127.0.0.1:{free_port()}",)
+    stop = threading.Event()
+    threading.Timer(0.5, stop.set).start()
+    t0 = time.monotonic()
+    with pytest.raises(SessionStoppedError, match="stopped while waiting"):
+        open_transport(NetworkConfig(connect=nobody), "actor", wait_s=60, stop=stop)
+    assert time.monotonic() - t0 < 5
+    argv = [str(EXE), "actor", *SMOKE, "--runs-dir", str(tmp_path / "runs"), "--connect", nobody[0]]
+    actor = procs.start("actor", argv)
+    wait_for(lambda: "waiting up to" in procs.output(actor), 30, "the actor to wait")
+    actor.send_signal(signal.SIGINT)
+    assert actor.wait(5) == 130, procs.output(actor)
+    assert "Traceback" not in procs.output(actor)
 
 
 # -- the router command -----------------------------------------------------------------------
@@ -475,7 +497,7 @@ def test_two_hosts_learner_as_tls_and_password_router(
     creds = make_certs(tmp_path / "deploy" / "zenoh" / "certs", A_IP)
     runs = tmp_path / "runs"
     common = (*SMOKE, "--runs-dir", str(runs))
-    learner = procs.start("learner", [*hosts.on(hosts.a), str(EXE), "learner", *common,
+    learner = procs.start("learner", [*hosts.on(hosts.a), str(EXE), "learner", *common, *QUICK,
                                       "--listen", f"tls/{A_IP}:7447", "--set",
                                       f"network.config_file={ZDIR / 'router-tls-auth.json5'}"],
                           cwd=tmp_path)  # fmt: skip
