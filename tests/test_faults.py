@@ -110,7 +110,9 @@ def _rogue(endpoint: str, run: str, n: int) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
+def test_garbage_on_the_wire_is_counted_and_dropped_and_ctrl_c_stops_every_process(
+    tmp_path: Path,
+) -> None:
     runs = tmp_path / "runs"
     # access control off: the garbage must reach the processes (with it on, Zenoh refuses the
     # rogue session before anything is decoded; tests/test_runs_access.py)
@@ -118,6 +120,7 @@ def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
     up, endpoint = start_up(runs, "rogue", "--actors", "2", "--steps", "100000", "--evaluators",
                             "all", "--set", "network.access_control=false")  # fmt: skip
     run = runs / "rogue"
+    marker = f"--config {run}/config.json"
 
     def dropped() -> int:
         r = rows(run / "progress.csv")
@@ -133,7 +136,12 @@ def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
         wait_for(lambda: dropped() >= 1000, 60, "the learner to count the garbage")
         wait_for(lambda: updates(run) > after + 50, 60, "training to go on after the garbage")
         wait_for(lambda: rows(run / "eval.csv"), 60, "an evaluation")
+        # Ctrl-C: every child (learner, two actors, the evaluator) gone within 15 s
+        assert len(pids(marker)) >= 4
         up.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        wait_for(lambda: not pids(marker), 15, "every child to exit")
+        assert time.monotonic() - t0 < 15
         out = finish(up, 60)
     finally:
         if up.poll() is None:
@@ -141,26 +149,7 @@ def test_garbage_on_the_wire_is_counted_and_dropped(tmp_path: Path) -> None:
     assert up.returncode == 130, out  # stopped by the Ctrl-C, not by the garbage
     assert "exited with status" not in out  # no process crashed on the way
     assert {r["camera_set"] for r in rows(run / "eval.csv")} == {"all"}
-
-
-@pytest.mark.timeout(200)
-def test_ctrl_c_stops_every_process_and_leaves_a_checkpoint(tmp_path: Path) -> None:
-    runs = tmp_path / "runs"
-    up, _ = start_up(runs, "sigint", "--actors", "2", "--steps", "100000", "--evaluators", "all")
-    run = runs / "sigint"
-    marker = f"--config {run}/config.json"
-    try:
-        wait_for(lambda: updates(run) > 5, 120, "training to start")
-        assert len(pids(marker)) >= 4
-        up.send_signal(signal.SIGINT)
-        t0 = time.monotonic()
-        wait_for(lambda: not pids(marker), 15, "every child to exit")
-        assert time.monotonic() - t0 < 15
-        up.wait(15)
-    finally:
-        if up.poll() is None:
-            up.kill()
-    assert list_checkpoints(run / "checkpoints")
+    assert list_checkpoints(run / "checkpoints")  # the learner's last, written on the way out
 
 
 def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_one(tmp_path: Path) -> None:

@@ -69,9 +69,9 @@ def no_nan_columns(path: Path) -> list[str]:
 @pytest.mark.timeout(420)
 def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    # a: full pace and a budget that outlasts three joins (no evaluators of its own: the
-    # joined ones are its evaluations). b: QUICK
-    a = up(runs, "a", "--preset", "smoke", "--steps", "1500", "--evaluators", "none")
+    # a: a budget no join reaches (no evaluators of its own: the joined ones are its
+    # evaluations), stopped with Ctrl-C after the three joins. b: QUICK, to its budget
+    a = up(runs, "a", "--preset", "smoke", "--steps", "100000", "--evaluators", "none", *QUICK)
     b = up(runs, "b", "--preset", "smoke", "--steps", "300", "--evaluators", "all", *QUICK)
     try:
         wait_for(lambda: len(rows(runs / "a" / "progress.csv")) >= 2, 150, "run a's progress")
@@ -100,11 +100,13 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
         assert ev.returncode == 0 and "cam_a: env step" in ev.stdout, ev.stdout + ev.stderr
         assert "warning" not in ev.stderr, ev.stderr  # same install: same code version
         out_b = output(b, 240)
-        out_a = output(a, 240)
+        a.send_signal(signal.SIGINT)
+        out_a = output(a, 60)
     finally:
         stop(a)
         stop(b)
-    assert a.returncode == 0, out_a
+    assert a.returncode == 130, out_a  # stopped by the Ctrl-C, cleanly
+    assert "exited with status" not in out_a
     assert b.returncode == 0, out_b
     assert "run b: env steps" in out_b  # progress lines with no terminal
     assert f"run folder: {runs / 'b'}" in out_b and "all: best success" in out_b
