@@ -18,7 +18,7 @@ def leftover_processes(marker: str) -> list[int]:
     return pids(marker)
 
 
-STEPS = 1500  # outlasts the standalone evaluator that joins it
+STEPS = 1000  # outlasts the joining evaluator; 6 evaluations: the 1st, 5th and last filmed
 
 
 @pytest.mark.timeout(400)

@@ -201,11 +201,11 @@ def stop_process(proc: subprocess.Popen[str], timeout: float) -> str:
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("join", ["folder", "another_host"])
-def test_serve_follows_a_live_smoke_cluster(tmp_path: Path, join: str) -> None:
-    """`join`: by the run folder here, or as from another host (`--connect` to the learner and
-    no run folder: the config comes from the learner's queryable)."""
-    learner_ep, serve_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+def test_serve_follows_a_live_smoke_cluster(tmp_path: Path) -> None:
+    """Two servers follow one run: one joined by the run folder here, one as from another host
+    (`--connect` to the learner and no run folder: the config comes from the learner's
+    queryable). Each answers with the run's newest weights while it trains."""
+    learner_ep = f"tcp/127.0.0.1:{free_port()}"
     popen: dict[str, Any] = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                  start_new_session=True)  # fmt: skip
     up = subprocess.Popen(
@@ -213,46 +213,67 @@ def test_serve_follows_a_live_smoke_cluster(tmp_path: Path, join: str) -> None:
          "--steps", "3000", "--run", RUN, "--runs-dir", str(tmp_path), "--listen", learner_ep,
          "--no-live"], **popen,
     )  # fmt: skip
-    server = None
-    versions: list[int] = []
+    joins = ("folder", "another_host")
+    servers: dict[str, subprocess.Popen[str]] = {}
+    versions: dict[str, list[int]] = {j: [] for j in joins}
+    outs: dict[str, str] = {}
     try:
         deadline = time.monotonic() + 120
         access = tmp_path / RUN / "access"  # the run's credentials (access control: the default)
         while not (access / "access.json").is_file():
             assert up.poll() is None and time.monotonic() < deadline, "up wrote no credentials"
             time.sleep(0.2)
-        here = ["--runs-dir", str(tmp_path)]
-        far = ["--runs-dir", str(tmp_path / "elsewhere"), "--connect", learner_ep]
-        where, creds = (here, {}) if join == "folder" else (far, {"MVD_ACCESS_DIR": str(access)})
-        server = subprocess.Popen(
-            [str(EXE), "serve", "--follow", RUN, *where, "--listen", serve_ep], **popen,
-            env={**os.environ, "MVD_LOG_LEVEL": "INFO", **creds},
-        )  # fmt: skip
-        settings = ZenohSettings(mode="client", connect=(serve_ep,), close_timeout_s=5.0)
-        client = None
-        while client is None:  # the server's session opens after its imports
-            assert server.poll() is None and time.monotonic() < deadline, "serve never listened"
-            try:
-                client = PolicyClient(settings, RUN)
-            except RuntimeError:
-                time.sleep(0.5)
-        with client:
-            assert client.wait_for_server(60.0)
+        where = {
+            "folder": (["--runs-dir", str(tmp_path)], {}),
+            "another_host": (["--runs-dir", str(tmp_path / "elsewhere"), "--connect", learner_ep],
+                             {"MVD_ACCESS_DIR": str(access)}),
+        }  # fmt: skip
+        serve_eps = {j: f"tcp/127.0.0.1:{free_port()}" for j in joins}
+        for j in joins:
+            args, creds = where[j]
+            servers[j] = subprocess.Popen(
+                [str(EXE), "serve", "--follow", RUN, *args, "--listen", serve_eps[j]], **popen,
+                env={**os.environ, "MVD_LOG_LEVEL": "INFO", **creds},
+            )  # fmt: skip
+        clients: dict[str, PolicyClient] = {}
+        for j in joins:
+            settings = ZenohSettings(mode="client", connect=(serve_eps[j],), close_timeout_s=5.0)
+            while j not in clients:  # the server's session opens after its imports
+                assert servers[j].poll() is None and time.monotonic() < deadline, (
+                    f"serve ({j}) never listened"
+                )
+                try:
+                    clients[j] = PolicyClient(settings, RUN)
+                except RuntimeError:
+                    time.sleep(0.5)
+        try:
+            for c in clients.values():
+                assert c.wait_for_server(60.0)
             f = frame(4)
             deadline = time.monotonic() + 150
-            # replies' versions while the run trains: increasing, three distinct ones at least
-            while len(set(versions)) < 4 and time.monotonic() < deadline and up.poll() is None:
-                r = client.act(f, timeout=10.0)
-                assert r.cameras_used == ONE and r.action.shape == (2,)
-                versions.append(r.policy_version)
+            # replies' versions while the run trains: increasing, four distinct ones at least
+            while (
+                any(len(set(v)) < 4 for v in versions.values())
+                and time.monotonic() < deadline
+                and up.poll() is None
+            ):
+                for j, c in clients.items():
+                    r = c.act(f, timeout=10.0)
+                    assert r.cameras_used == ONE and r.action.shape == (2,)
+                    versions[j].append(r.policy_version)
                 time.sleep(0.2)
+        finally:
+            for c in clients.values():
+                c.close()
     finally:
-        serve_out = stop_process(server, 30) if server is not None else ""
+        outs = {j: stop_process(s, 30) for j, s in servers.items()}
         up_out = stop_process(up, 240)
-    assert len(set(versions)) >= 4, (versions, serve_out, up_out[-3000:])
-    assert versions == sorted(versions) and versions[-1] > 1, versions
-    assert server is not None and server.returncode == 0, serve_out
-    assert f"following {RUN}:" in serve_out and " 0 dropped" in serve_out, serve_out
+    for j in joins:
+        v, out = versions[j], outs[j]
+        assert len(set(v)) >= 4, (j, v, out, up_out[-3000:])
+        assert v == sorted(v) and v[-1] > 1, (j, v)
+        assert servers[j].returncode == 0, out
+        assert f"following {RUN}:" in out and " 0 dropped" in out, (j, out)
 
 
 def test_serve_follow_rejects_bad_arguments_in_one_line(tmp_path: Path) -> None:

@@ -268,9 +268,16 @@ def test_resume_is_refused_across_a_code_version_change_unless_restarted() -> No
     assert act(started=False, current="b") == "start"
 
 
-def _smoke_study(tmp_path: Path, steps: int = 600) -> Study:
+def _smoke_study(tmp_path: Path, steps: int = 600, *, quick: bool = False) -> Study:
+    """`quick`: for a study that runs processes, not one that learns: a quarter update per env
+    step (as `cluster_helpers.QUICK`), an evaluation every 500 steps."""
+    text = SMOKE_STUDY.format(steps=steps)
+    if quick:
+        assert "every = 200" in text
+        text = text.replace("every = 200", "every = 500")
+        text += "[config.learner]\nupdates_per_step = 0.25\n"
     path = tmp_path / "smoke-study.toml"
-    path.write_text(SMOKE_STUDY.format(steps=steps))
+    path.write_text(text)
     return load_study(path)
 
 
@@ -564,22 +571,23 @@ def _slice(
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
-SMOKE_STEPS = 1200
+SMOKE_STEPS = 3000
 
 
 @pytest.mark.timeout(300)
 def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path) -> None:
-    # A budget the first 20 s slice cannot reach, so that the second one resumes a learner.
+    # A budget the first 15 s slice cannot reach (it trains ~5 s of it: ~1,500 env steps at
+    # QUICK's pace on an idle machine), so that the second one resumes a learner.
     n = SMOKE_STEPS
-    study = _smoke_study(tmp_path, steps=n)
+    study = _smoke_study(tmp_path, steps=n, quick=True)
     rid = study.run_ids()[0]
     run = tmp_path / "state" / "runs" / rid
     try:
         t0 = time.monotonic()
-        first = _slice(study, tmp_path, "20s", timeout=90)
+        first = _slice(study, tmp_path, "15s", timeout=90)
         took = time.monotonic() - t0
         assert first.returncode == 0, first.stdout + first.stderr
-        assert took < 20 + 20, f"the slice overran: {took:.0f} s"
+        assert took < 15 + 20, f"the slice overran: {took:.0f} s"
         assert (
             f"start {rid} at 0 -> {n:,}" in first.stdout
             and "slice ended (deadline)" in first.stdout
