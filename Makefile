@@ -7,6 +7,10 @@ STAMP := $(VENV)/.installed
 # Panda update, measured here: 12.8 s without, 7.8 s with them; BENCHMARKS.md, learner section).
 export MALLOC_MMAP_MAX_ := 0
 export MALLOC_TRIM_THRESHOLD_ := 100000000000
+# Python's bytecode cache on, whatever the shell says: with PYTHONDONTWRITEBYTECODE set (as in
+# some containers) every process a test starts compiles this project's modules again (the
+# roles' imports: 2.26 -> 2.16 s of CPU, median of 8 runs here; ~150 processes per `make test`).
+unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: demo test test-slow install check-render lint
 
