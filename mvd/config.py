@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import itertools
 import json
 import os
@@ -672,24 +673,31 @@ def save_config(cfg: RunConfig, path: str | Path) -> None:
 
 def field_doc(cls: type, name: str) -> str:
     """The docstring written under a dataclass field (used for --help)."""
-    return _field_docs(cls).get(name, "")
+    return _field_docs(cls.__module__).get(cls.__qualname__, {}).get(name, "")
 
 
-def _field_docs(cls: type) -> dict[str, str]:
+@functools.cache
+def _field_docs(module: str) -> dict[str, dict[str, str]]:
+    """{class name: {field: docstring}} of a module's top-level classes, from one parse of its
+    source (every CLI process builds its options' help from these)."""
     import inspect
+    import sys
 
-    tree = ast.parse(inspect.getsource(cls))
-    body = tree.body[0].body  # type: ignore[attr-defined]
-    docs: dict[str, str] = {}
-    for prev, node in itertools.pairwise(body):
-        if (
-            isinstance(prev, ast.AnnAssign)
-            and isinstance(prev.target, ast.Name)
-            and isinstance(node, ast.Expr)
-            and isinstance(node.value, ast.Constant)
-            and isinstance(node.value.value, str)
-        ):
-            docs[prev.target.id] = " ".join(node.value.value.split())
+    tree = ast.parse(inspect.getsource(sys.modules[module]))
+    docs: dict[str, dict[str, str]] = {}
+    for cls in tree.body:
+        if not isinstance(cls, ast.ClassDef):
+            continue
+        fields = docs[cls.name] = {}
+        for prev, node in itertools.pairwise(cls.body):
+            if (
+                isinstance(prev, ast.AnnAssign)
+                and isinstance(prev.target, ast.Name)
+                and isinstance(node, ast.Expr)
+                and isinstance(node.value, ast.Constant)
+                and isinstance(node.value.value, str)
+            ):
+                fields[prev.target.id] = " ".join(node.value.value.split())
     return docs
 
 
