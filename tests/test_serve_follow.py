@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -273,7 +274,12 @@ def test_serve_follows_a_live_smoke_cluster(tmp_path: Path) -> None:
         assert len(set(v)) >= 4, (j, v, out, up_out[-3000:])
         assert v == sorted(v) and v[-1] > 1, (j, v)
         assert servers[j].returncode == 0, out
-        assert f"following {RUN}:" in out and " 0 dropped" in out, (j, out)
+        # nothing dropped but superseded sets: a follower that lags behind on a loaded machine
+        # loses the oldest of its queued broadcasts ("overflow"), never a bad or foreign one
+        found = re.search(rf"following {RUN}: \d+ weight sets loaded, (\d+) dropped", out)
+        assert found, (j, out)
+        reasons = set(re.findall(r"dropped \d+ message\(s\) \((\w+);", out))
+        assert int(found.group(1)) == 0 or reasons == {"overflow"}, (j, reasons, out)
 
 
 def test_serve_follow_rejects_bad_arguments_in_one_line(tmp_path: Path) -> None:
