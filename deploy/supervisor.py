@@ -36,7 +36,7 @@ from protocol import keys
 from protocol.codec import Limits
 from protocol.messages import EvalResult, Heartbeat, Progress
 from protocol.receive import ReceiveCounters, receive
-from protocol.session import ACCESS_ENV, open_transport
+from protocol.session import ACCESS_ENV, SessionStoppedError, open_transport
 from protocol.transport import Transport
 from protocol.trust import learner_message_ok
 
@@ -255,7 +255,10 @@ class Supervisor:
                     "supervisor",
                     wait_s=LEARNER_START_TIMEOUT_S,
                     access=self.access,
+                    stop=self.stopping,
                 )
+            except SessionStoppedError:  # Ctrl-C while the learner was starting
+                return 130
             except RuntimeError as e:  # the learner never listened (a busy port, a crash)
                 why = _last_error(self.learner.log_path)
                 eps = ", ".join(self.cfg.network.connect or self.cfg.network.listen)

@@ -17,7 +17,6 @@ import dataclasses
 import functools
 import itertools
 import json
-import os
 import re
 import tomllib
 from collections.abc import Mapping
@@ -660,15 +659,11 @@ def apply_overrides(cfg: RunConfig, overrides: Mapping[str, Any]) -> RunConfig:
 
 
 def save_config(cfg: RunConfig, path: str | Path) -> None:
-    """Write `cfg` as JSON, atomically (a temporary file renamed over `path`): the run's
-    processes read config.json while a (re)starting learner writes it."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """Write `cfg` as JSON, atomically (`mvd.runlog.write_json`): the run's processes read
+    config.json while a (re)starting learner writes it."""
+    from mvd.runlog import write_json
+
+    write_json(path, cfg.to_dict())
 
 
 def field_doc(cls: type, name: str) -> str:
