@@ -23,9 +23,11 @@ actors run about 4x faster and a test's step budget passes in a quarter of the t
 
 def cli_here(*args: str) -> subprocess.CompletedProcess[str]:
     """`mvd-cluster ARGS` in this process: the app the console script runs, with its exit status,
-    stdout and stderr, as a subprocess would give them but without one (no interpreter start).
-    Only for commands that stop before they start anything (help, usage errors, refusals): a
-    command that runs would run in the test process."""
+    stdout and stderr, as a subprocess would give them but without one (no interpreter and torch
+    start: ~2 s of CPU each). For commands that stop before they start anything (help, usage
+    errors, refusals) and for the offline ones that start no process, open no session and set
+    no thread count (export, video, saliency, plot, evaluate --checkpoint). The console script
+    itself runs in the tests that start clusters."""
     from deploy.cli import app
 
     out, err = io.StringIO(), io.StringIO()

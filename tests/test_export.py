@@ -4,8 +4,6 @@ offline evaluation, on one tiny serial smoke run."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +32,6 @@ from mvd.runlog import EVAL_COLUMNS, CsvLog
 from protocol import ActReply, ActRequest, decode, encode
 from protocol.messages import EvalResult
 
-EXE = Path(sys.executable).with_name("mvd-cluster")
 RUN = "exp"
 CAMS = ("cam_a", "cam_b")
 
@@ -47,10 +44,6 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = preset("smoke", run_id=RUN, runs_dir=str(runs), agent={"channels_last": True})
     run_serial(cfg, show_progress=False)
     return runs / RUN
-
-
-def cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout)
 
 
 def observations(cfg: RunConfig, n: int) -> list[dict[str, np.ndarray]]:
@@ -67,7 +60,7 @@ def observations(cfg: RunConfig, n: int) -> list[dict[str, np.ndarray]]:
 
 def test_export_writes_safetensors_config_and_a_model_card(run: Path, tmp_path: Path) -> None:
     out = tmp_path / "policy"
-    r = cli("export", str(run), "--out", str(out))
+    r = cli_here("export", str(run), "--out", str(out))
     assert r.returncode == 0, r.stderr
     files = sorted(p.name for p in out.iterdir())
     assert files == ["README.md", "config.json", "policy.safetensors"]
@@ -259,7 +252,7 @@ def test_offline_evaluation_reproduces_the_live_evaluators_numbers(run: Path) ->
 
 def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_path: Path) -> None:
     csv = tmp_path / "offline.csv"
-    r = cli(
+    r = cli_here(
         "evaluate", "--checkpoint", str(run), "--last", "--episodes", "2", "--seed", "5",
         "--cameras", "all", "--cameras", "cam_b", "--fail", "cam_a@4", "--csv", str(csv),
     )  # fmt: skip

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +27,6 @@ from mvd.analysis.plot import (
 from mvd.config import preset, save_config, train_cameras
 from mvd.runlog import EVAL_COLUMNS, CsvLog
 
-EXE = Path(sys.executable).with_name("mvd-cluster")
 EVERY = 5000
 PANDA = ("first_person", "third_person_front", "third_person_side")
 
@@ -285,24 +282,20 @@ def test_each_warning_is_said_once(tmp_path: Path) -> None:
     notes = collect([tmp_path]).notes
     empty = [n for n in notes if "no evaluations yet" in n]
     assert len(empty) == 1 and "empty-a" in empty[0] and "empty-b" in empty[0], notes
-    out = cli("plot", str(tmp_path), "--by-failure", "--out", str(tmp_path / "f.png"))
+    out = cli_here("plot", str(tmp_path), "--by-failure", "--out", str(tmp_path / "f.png"))
     assert out.returncode == 0, out.stderr
     assert out.stderr.count("is random") == 1, out.stderr
 
 
-def cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=60)
-
-
 def test_cli_plot_writes_the_figure(runs: dict[str, list[Path]], tmp_path: Path) -> None:
     root = runs["mvd"][0].parent
-    out = cli("plot", str(root), "--out", str(tmp_path / "fig.png"))
+    out = cli_here("plot", str(root), "--out", str(tmp_path / "fig.png"))
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "fig.png").stat().st_size > 1000
     assert "panda-reach" in out.stdout and "wrote" in out.stdout
-    bad = cli_here("plot", str(root), "--metric", "reward")  # refusals: in this process
+    bad = cli_here("plot", str(root), "--metric", "reward")
     assert bad.returncode == 2 and "--metric" in bad.stderr and "success" in bad.stderr
-    none = cli("plot", str(root), "--by-failure", "--out", str(tmp_path / "f.png"))
+    none = cli_here("plot", str(root), "--by-failure", "--out", str(tmp_path / "f.png"))
     assert none.returncode == 1 and "fail_schedule" in none.stderr
     missing = cli_here("plot", str(tmp_path / "nope"))
     assert missing.returncode == 2 and "RUN_DIRS" in missing.stderr

@@ -7,7 +7,11 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from cluster_helpers import EXE, QUICK
+from cluster_helpers import EXE
+
+from mvd.checkpoint import checkpoint_path
+from mvd.config import preset, save_config
+from mvd.runlog import run_dir
 
 
 def up(runs: Path, *extra: str) -> subprocess.CompletedProcess[str]:
@@ -21,12 +25,21 @@ def up(runs: Path, *extra: str) -> subprocess.CompletedProcess[str]:
 @pytest.mark.timeout(420)
 def test_unreadable_checkpoints_refuse_a_restart_until_fresh(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
-    first = up(runs, "--preset", "smoke", "--steps", "300", "--evaluators", "none", *QUICK)
-    assert first.returncode == 0, first.stdout + first.stderr
-    ckpts = sorted((runs / "f" / "checkpoints").glob("*.pt"))
-    assert ckpts
-    for p in ckpts:
-        p.write_bytes(b"not a checkpoint")
+    # the folder a smoke run of 300 steps leaves (at QUICK's pace, no evaluators), its
+    # checkpoints written over
+    cfg = preset(
+        "smoke",
+        run_id="f",
+        runs_dir=str(runs),
+        total_steps=300,
+        learner={"updates_per_step": 0.25},
+        evaluator={"camera_sets": ("none",)},
+    )
+    save_config(cfg, run_dir(runs, "f") / "config.json")
+    for updates in (100, 200):
+        path = checkpoint_path(run_dir(runs, "f") / "checkpoints", updates)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"not a checkpoint")
     refused = up(runs, "--steps", "600")
     out = refused.stdout + refused.stderr
     assert refused.returncode == 2, out

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +22,6 @@ from mvd.checkpoint import list_checkpoints, load_checkpoint
 from mvd.config import RunConfig, preset
 from mvd.types import ObsSpec
 
-EXE = Path(sys.executable).with_name("mvd-cluster")
 FAST = {"ig_steps": 6, "nt_samples": 5}
 
 
@@ -91,12 +88,7 @@ def test_cli_saliency(trained: tuple[RunConfig, Path], tmp_path: Path) -> None:
     _, ckpt = trained
     out = tmp_path / "s.png"
     args = ["--out", str(out), "--ig-steps", "4", "--mode", "direct"]
-    done = subprocess.run(
-        [str(EXE), "saliency", str(ckpt.parent.parent), *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    done = cli_here("saliency", str(ckpt.parent.parent), *args)
     assert done.returncode == 0, done.stderr
     assert out.stat().st_size > 1000 and "cam_a: shared max" in done.stdout
     bad = cli_here("saliency", str(ckpt), "--mode", "lime")

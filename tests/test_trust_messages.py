@@ -78,9 +78,11 @@ def test_a_fake_done_does_not_stop_an_actor(tmp_path: Path) -> None:
         ]
         for fake in fakes:
             attacker.publish(keys.progress_key(cfg.run_id), encode(fake))
-        time.sleep(1.0)
+        deadline = time.monotonic() + 60
+        while len(chunks) < 2 and time.monotonic() < deadline and t.is_alive():
+            time.sleep(0.05)  # two chunks: it polled its progress after all three arrived
+        assert len(chunks) >= 2  # it stepped on the real progress
         assert t.is_alive()  # a trusted `done` would have ended run_actor
-        assert len(chunks) > 0  # it stepped on the real progress
     finally:
         stop.set()
         t.join(30)

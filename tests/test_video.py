@@ -4,8 +4,6 @@
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +18,6 @@ from mvd.checkpoint import save_checkpoint
 from mvd.config import RunConfig, decisions_per_episode, preset
 from mvd.envs import obs_spec_of
 
-EXE = Path(sys.executable).with_name("mvd-cluster")
 RUN = "vid"
 
 
@@ -115,11 +112,8 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_mvd_cluster_video_renders_one_episode(exported: Path, tmp_path: Path) -> None:
     out = tmp_path / "x.mp4"
-    r = subprocess.run(
-        [str(EXE), "video", str(exported), "--cameras", "cam_b,cam_a", "--fail", "cam_b@3-10",
-         "--seed", "4", "--out", str(out)],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    r = cli_here("video", str(exported), "--cameras", "cam_b,cam_a", "--fail", "cam_b@3-10",
+                 "--seed", "4", "--out", str(out))  # fmt: skip
     assert r.returncode == 0, r.stderr
     frames, (w, h), _ = read_video(out)
     assert len(frames) == 21 and f"{len(frames)} frames {w}x{h}" in r.stdout

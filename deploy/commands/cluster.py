@@ -224,8 +224,6 @@ def serial(
         eval_episodes=eval_episodes,
         runs_dir=runs_dir,
     )
-    from deploy.serial import run_serial
-
     folder = r.folder_of(cfg.runs_dir, cfg.run_id)
     try:
         r.check_not_live(folder, run)
@@ -237,6 +235,8 @@ def serial(
                     "folder is moved aside)"
                 )
             err.print(f"--new: moved the old run {run} to {r.replace_aside(folder)}")
+        from deploy.serial import run_serial  # torch: after the refusals (a 2 s import)
+
         with r.hold(folder, run):
             run_serial(cfg)
     except r.RunBusyError as e:
