@@ -18,7 +18,7 @@ def leftover_processes(marker: str) -> list[int]:
     return pids(marker)
 
 
-STEPS = 1000  # outlasts the joining evaluator; 6 evaluations: the 1st, 5th and last filmed
+STEPS = 1000  # outlasts the joining evaluator; up to 6 evaluations, every other one filmed
 
 
 @pytest.mark.timeout(400)
@@ -29,7 +29,7 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     common = ["--preset", "smoke", "--run", "e2e", "--runs-dir", str(runs)]
     up = subprocess.Popen(
         [str(EXE), "up", "--actors", "2", "--steps", str(STEPS), "--listen", endpoint, "--no-live",
-         "--set", "evaluator.video_every=4", *common],
+         "--set", "evaluator.video_every=2", *common],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
@@ -65,14 +65,15 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     assert {r["camera_set"] for r in evals} == {"all", "cam_a", "cam_b"}
     assert max(int(r["env_step"]) for r in evals) >= STEPS
     assert (run / "config.json").exists() and list((run / "checkpoints").glob("*.pt"))
-    # each evaluator process films its 1st, 5th, 9th... evaluation and the final one (its first
-    # is at step 0 only if it started before the learner's first update: not on a busy machine)
+    # each evaluator process films its 1st, 3rd, 5th... evaluation and the final one (its first
+    # is at step 0 only if it started before the learner's first update: not on a busy machine;
+    # a busy evaluator skips the steps it could not evaluate in time, so at least 4 of 6)
     for ev_name in ("eval-all", "eval-cam_a", "eval-cam_b"):
         filmed = sorted(int(p.stem.rsplit("-step", 1)[1])
                         for p in (run / "videos").glob(f"{ev_name}-step*.mp4"))  # fmt: skip
         steps = [int(r["env_step"]) for r in evals if r["evaluator"].split("@")[0] == ev_name]
-        due = [s for i, s in enumerate(steps) if i % 4 == 0 or s >= STEPS]
-        assert len(steps) >= 5 and filmed == due and filmed[-1] >= STEPS, (ev_name, steps, filmed)
+        due = [s for i, s in enumerate(steps) if i % 2 == 0 or s >= STEPS]
+        assert len(steps) >= 4 and filmed == due and filmed[-1] >= STEPS, (ev_name, steps, filmed)
     assert not leftover_processes(str(run / "config.json"))
 
 

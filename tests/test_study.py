@@ -620,11 +620,15 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         ]
         assert steps == sorted(steps) and steps[-1] == SMOKE_STEPS  # resumed, not started over
 
-        report = subprocess.run(
-            [str(EXE), "study", "report", str(study.path), "--state-dir", str(tmp_path / "state"),
-             "--results-dir", str(tmp_path / "results")],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
+        report = cli_here(
+            "study",
+            "report",
+            str(study.path),
+            "--state-dir",
+            str(tmp_path / "state"),
+            "--results-dir",
+            str(tmp_path / "results"),
+        )
         assert report.returncode == 0, report.stdout + report.stderr
         results = tmp_path / "results"
         assert (results / "success.png").stat().st_size > 10_000
