@@ -16,7 +16,8 @@ import pytest
 from numpy.typing import NDArray
 
 import mvd.envs as envs
-from mvd.envs import MultiViewEnv, make, obs_spec
+from mvd.config import PRESETS, apply_overrides, preset
+from mvd.envs import MultiViewEnv, make, make_from_config, obs_spec, obs_spec_of
 from mvd.envs.specs import TASKS, task_spec
 
 PANDA = ("panda-reach", "panda-cube-grasp", "panda-cube-grasp-shaped")
@@ -53,7 +54,11 @@ def assert_same(a: list, b: list) -> None:
 @pytest.mark.parametrize("task", list(TASKS))
 def test_every_task_builds_resets_and_steps(task: str) -> None:
     spec = task_spec(task)
-    env = make(task, seed=1)
+    # a paper task as its preset configures it, in the fast render (the smoke preset's 16 px
+    # frames: tests/test_policy_server.py)
+    paper = task in PRESETS and task != "smoke"
+    cfg = apply_overrides(preset(task), {"env.render": "fast"}).env if paper else None
+    env = make_from_config(cfg, seed=1, task_seed=0) if cfg else make(task, seed=1)
     try:
         assert env.cameras == spec.cameras
         assert env.action_space.shape == (spec.action_dim,)
@@ -80,6 +85,8 @@ def test_every_task_builds_resets_and_steps(task: str) -> None:
         assert s.cameras == spec.cameras and s.action_dim == spec.action_dim
         assert s.image_shape == (3 * fs, 84, 84)
         assert s.proprio_dim == (spec.proprio_dim if env.use_proprio else 0)
+        if cfg is not None:  # the learner and the policy server size their nets from the config
+            assert obs_spec_of(cfg) == s
     finally:
         env.close()
 

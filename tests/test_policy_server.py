@@ -27,7 +27,7 @@ from actors.policy_server import (
 )
 from mvd.agents import make_agent
 from mvd.checkpoint import CheckpointError, save_checkpoint
-from mvd.config import PRESETS, RunConfig, apply_overrides, preset
+from mvd.config import RunConfig, preset
 from mvd.envs import make_from_config, obs_spec, obs_spec_of
 from protocol import ActReply, ActRequest, InProcessTransport, ZenohSettings, decode, encode, keys
 from protocol.policy_client import PolicyClient, PolicyReplyError, PolicyTimeoutError
@@ -93,10 +93,8 @@ def raw_request(frames_map: dict[str, Any], **fields: Any) -> bytes:
 
 def test_spec_from_the_config_matches_the_env(tmp_path: Path) -> None:
     """The learner and the policy server size their networks from the config alone: for the
-    smoke variants and every paper preset (small frames: the spec does not depend on them)."""
+    smoke variants (every paper preset: tests/test_envs.py, which builds their envs anyway)."""
     cfgs = [smoke_cfg(tmp_path), smoke_cfg(tmp_path, env={"proprio": True, "frame_stack": 2})]
-    cfgs += [apply_overrides(preset(name), {"env.image_size": 16, "env.render": "fast"})
-             for name in PRESETS if name != "smoke"]  # fmt: skip
     for cfg in cfgs:
         env = make_from_config(cfg.env, seed=0, task_seed=cfg.seed)
         assert obs_spec_of(cfg.env) == obs_spec(env), cfg.env.task
