@@ -152,16 +152,19 @@ def assert_guarded(endpoint: str, good: Path, bad: list[tuple[str, Path | None]]
         weights = learner_side.subscribe(keys.weights_key(RUN))
         transitions = learner_side.subscribe(keys.transitions_all_key(RUN))
         assert actor_side.wait_for_subscribers(TRANSITIONS, 10)
-        for name, cfg in bad:
-            with pytest.raises(RuntimeError, match="Unable to connect"):
-                client(endpoint, cfg)
-            rogue = rogue_peer(endpoint, cfg)
-            try:
+        rogues = []
+        try:
+            for name, cfg in bad:
+                with pytest.raises(RuntimeError, match="Unable to connect"):
+                    client(endpoint, cfg)
+                rogues.append(rogue := rogue_peer(endpoint, cfg))
                 assert list(rogue.info.transports()) == [], name  # no link to anyone
                 rogue.put(WEIGHTS, b"rogue weights " + name.encode())
                 rogue.put(TRANSITIONS, b"rogue chunk " + name.encode())
-                assert drain(weights, 0.5) == [] and drain(transitions, 0.5) == [], name
-            finally:
+            # none of them delivered (one wait for all: each would come before "chunk" below)
+            assert drain(weights, 0.5) == [] and drain(transitions, 0.5) == []
+        finally:
+            for rogue in rogues:
                 rogue.close()
         actor_side.publish(TRANSITIONS, b"chunk")
         actor_side.publish(WEIGHTS, b"weights")
