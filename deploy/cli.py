@@ -17,6 +17,7 @@ from deploy import options as o
 from deploy.commands import cluster, evaluate, policies, tools
 from deploy.commands.common import err, usage_errors
 from mvd.config import PRESETS, preset, train_cameras
+from mvd.process import exit_without_final_gc
 
 
 class _OneLineErrors(typer.Typer):
@@ -126,5 +127,11 @@ def _short_helps(*apps: typer.Typer) -> None:
 _short_helps(app, envs_app, study_app)
 
 
-if __name__ == "__main__":  # pragma: no cover
+def main() -> None:
+    """The `mvd-cluster` script."""
+    exit_without_final_gc()
     app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

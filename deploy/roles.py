@@ -23,6 +23,7 @@ from mvd.config import RunConfig, load_config_file
 from mvd.process import (
     EXIT_NO_READABLE_CHECKPOINT,
     EXIT_STOPPED,
+    exit_without_final_gc,
     setup_logging,
     stop_on_signals,
 )
@@ -131,4 +132,5 @@ def _learner(cfg: RunConfig, args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
+    exit_without_final_gc()
     raise SystemExit(main())

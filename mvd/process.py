@@ -8,6 +8,8 @@ event is set. The role's Zenoh session is `protocol.session.open_transport`.
 
 from __future__ import annotations
 
+import atexit
+import gc
 import logging
 import os
 import signal
@@ -26,6 +28,17 @@ as a shell reports Ctrl-C."""
 PARENT_ENV = "MVD_PARENT_PID"
 """Set by the supervisor: its pid, which its children die with (`die_with_parent`)."""
 _PR_SET_PDEATHSIG = 1
+
+
+def exit_without_final_gc() -> None:
+    """Skip the garbage collections of Python's shutdown when this process exits: with torch
+    loaded (and torch._dynamo, which torch's optimisers import) they scan every object still
+    alive, ~0.5-1 s of CPU for each process that exits (measured: `python -c "import torch,
+    torch._dynamo"` 3.0 -> 2.3 s of CPU). `gc.freeze()` as the last exit handler hides those
+    objects from the collector; the rest of the shutdown is unchanged (exit handlers, thread
+    joins, flushed streams; objects are still freed as their references go). Called once by
+    each entry point: `python -m deploy.roles` and the `mvd-cluster` script."""
+    atexit.register(gc.freeze)  # handlers run last-registered first: this one runs last
 
 
 def die_with_parent() -> None:
