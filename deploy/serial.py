@@ -33,7 +33,7 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
     torch_threads(cfg.agent.threads)
     bus = InProcessBus()
     learner = LearnerLoop(cfg, InProcessTransport(bus), resume=False, progress_every_s=0.0,
-                          idle_s=0.0, updates_per_tick=None, done_grace_s=0.0)  # fmt: skip
+                          idle_s=0.0, updates_per_tick=None, done_wait_s=0.0)  # fmt: skip
     actors: list[ActorLoop] = []
     evaluators: list[EvaluatorLoop] = []
     results: list[EvalResult] = []

@@ -8,8 +8,10 @@ heartbeats), the run folder (progress.csv, TensorBoard, checkpoints) and the loo
 
 one `LearnerLoop.tick()` per iteration (serial mode drives the same ticks, deploy/serial.py).
 
-It stops when the budget is spent (after announcing `done` for a grace period, so that actors
-and evaluators see it) or when `stop` is set (SIGINT/SIGTERM), writing a final checkpoint.
+It stops when the budget is spent, announcing `done` until every actor and evaluator of the run
+has gone (their liveliness tokens: the evaluators' final evaluations are in, for TensorBoard
+and the supervisor, which hear them through this process's router), or when `stop` is set
+(SIGINT/SIGTERM), writing a final checkpoint.
 """
 
 from __future__ import annotations
@@ -48,7 +50,13 @@ log = logging.getLogger("mvd.learner")
 PROGRESS_EVERY_S = 0.5
 ROW_EVERY_S = 2.5
 """progress.csv gets a row this often, and with every update's logged stats."""
-DONE_GRACE_S = 2.0
+DONE_WAIT_S = 300.0
+"""The longest the learner stays up after its budget for the actors and evaluators to go (an
+evaluator's final evaluation; the supervisor gives them as long: FINAL_EVAL_TIMEOUT_S)."""
+DONE_LINGER_S = 0.5
+"""After the last of them has gone (or at once, when none is there): what they sent last is
+still read (an evaluator's final result goes out before its token, on another priority)."""
+WAITED_FOR = ("actor", "evaluator")
 FINAL_CHECKPOINT_RETRY_S = 60.0
 RATE_WINDOW_S = 30.0
 RECENT_EPISODES = 10
@@ -149,8 +157,10 @@ class LearnerLoop:
     (progress after every tick, so that actors see the learner's step at once, and no sleep
     while waiting for data), which makes a serial run deterministic for a seed.
     `updates_per_tick`: the process does one update per tick, then reads the wire again;
-    serial mode (None) every update the rate limiter allows. `done_grace_s`: ticks go on this
-    long after the budget is spent, announcing `done`, before `finished`."""
+    serial mode (None) every update the rate limiter allows. `done_wait_s`: after the budget
+    is spent, ticks go on, announcing `done`, until no actor or evaluator is left (then
+    `DONE_LINGER_S` more) or this long, before `finished` (serial mode: 0, its roles are in
+    its own loop)."""
 
     def __init__(
         self,
@@ -162,11 +172,11 @@ class LearnerLoop:
         progress_every_s: float = PROGRESS_EVERY_S,
         idle_s: float = 0.005,
         updates_per_tick: int | None = 1,
-        done_grace_s: float = DONE_GRACE_S,
+        done_wait_s: float = DONE_WAIT_S,
     ) -> None:
         self.cfg, self.transport = cfg, transport
         self.progress_every_s, self.idle_s = progress_every_s, idle_s
-        self.updates_per_tick, self.done_grace_s = updates_per_tick, done_grace_s
+        self.updates_per_tick, self.done_wait_s = updates_per_tick, done_wait_s
         self.path = path = run_dir(cfg.runs_dir, cfg.run_id)
         self.lock = try_lock(path / LEARNER_LOCK)  # says "live" to status/evaluate (deploy/runs.py)
         if self.lock is None:
@@ -209,13 +219,30 @@ class LearnerLoop:
         self.last_progress = self.last_row = 0.0
         self.last_ckpt = time.monotonic()
         self.done_since: float | None = None
+        self.waited_for: set[str] = set()
+        """The alive key of every actor and evaluator of the run (their liveliness tokens)."""
+        self.alone_since: float | None = None
+        transport.watch_liveliness(keys.alive_all_key(run), self._on_alive)
 
     @property
     def finished(self) -> bool:
-        """The budget is spent and `done` was announced for `done_grace_s`."""
-        return self.done_since is not None and (
-            time.monotonic() - self.done_since >= self.done_grace_s
-        )
+        """The budget is spent, `done` announced, and no actor or evaluator is left (for
+        `DONE_LINGER_S`), or `done_wait_s` has passed."""
+        if self.done_since is None:
+            return False
+        now = time.monotonic()
+        if now - self.done_since >= self.done_wait_s:
+            return True
+        return self.alone_since is not None and now - self.alone_since >= DONE_LINGER_S
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        """Liveliness callback (a transport thread): track the actors and evaluators."""
+        try:
+            _, role, _ = keys.parse_alive_key(key)
+        except ValueError:
+            return
+        if role in WAITED_FOR:
+            (self.waited_for.add if alive else self.waited_for.discard)(key)
 
     def tick(self) -> bool:
         """One iteration: ingest what arrived, update (or wait for data), broadcast, progress,
@@ -251,13 +278,15 @@ class LearnerLoop:
                         {"updates": learner.counters.updates,
                          "env_steps": learner.counters.env_steps,
                          **self._write_errors()})  # fmt: skip
-        if now - self.last_ckpt >= self.cfg.learner.checkpoint_every_s:
+        if not learner.done and now - self.last_ckpt >= self.cfg.learner.checkpoint_every_s:
             self._checkpoint()
             self.last_ckpt = now
         if learner.done and self.done_since is None:
             self._publish_weights()
             self.done_since = now
             log.info("budget reached: %d env steps", learner.counters.env_steps)
+        if learner.done:  # `finished` once every actor and evaluator has gone
+            self.alone_since = None if self.waited_for else (self.alone_since or now)
         return updated
 
     def close(self, stop: threading.Event | None = None) -> None:

@@ -180,8 +180,10 @@ def wiring(run: str) -> tuple[Wire, ...]:
         # Every process says what it is doing; only the latest matters.
         Wire(hb_key, heartbeat_all_key(run), "put", "Heartbeat", every, watchers, "drop"),
         # Liveliness: the token vanishes within ms of a crash (lease for a frozen process).
-        # Actors watch the learner's: they hold their chunks while it is gone.
-        Wire(live_key, alive_all_key(run), "liveliness", "", every, (*watchers, "actor"), "-"),
+        # Actors watch the learner's: they hold their chunks while it is gone. The learner
+        # watches the actors' and evaluators': past its budget it stays up until they have gone.
+        Wire(live_key, alive_all_key(run), "liveliness", "", every,
+             (*watchers, "actor", "learner"), "-"),
         # A policy server answers single observations with actions (for rollouts elsewhere).
         Wire(policy_act_key(run), policy_act_key(run), "queryable", "ActRequest/ActReply",
              ("policy_server",), ("client",), "block"),

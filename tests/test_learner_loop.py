@@ -11,10 +11,17 @@ from types import SimpleNamespace
 import pytest
 
 from learner import worker
-from learner.worker import PROGRESS_EVERY_S, ROW_EVERY_S, LearnerLoop
+from learner.worker import (
+    DONE_LINGER_S,
+    DONE_WAIT_S,
+    PROGRESS_EVERY_S,
+    ROW_EVERY_S,
+    LearnerLoop,
+)
 from mvd.config import preset
-from protocol import keys
-from protocol.transport import InProcessTransport
+from protocol import decode, keys
+from protocol.messages import Progress
+from protocol.transport import InProcessBus, InProcessTransport
 
 
 class Clock:
@@ -86,3 +93,54 @@ def test_a_learner_that_cannot_start_releases_the_run_lock(tmp_path: Path) -> No
     lock = try_lock(tmp_path / "r" / LEARNER_LOCK)
     assert lock is not None, failed.traceback[-1]
     lock.close()
+
+
+def test_past_its_budget_the_learner_stays_up_until_its_actors_and_evaluators_have_gone(
+    tmp_path: Path, clock: Clock
+) -> None:
+    """`done` goes out until the last actor and evaluator has gone (an evaluator's final
+    evaluation reaches TensorBoard and the supervisor through the learner's router), then
+    DONE_LINGER_S more; other roles are not waited for, and the wait is bounded."""
+    cfg = preset("smoke", runs_dir=str(tmp_path), run_id="r")
+    bus = InProcessBus()
+    others = InProcessTransport(bus)
+    actor = others.declare_token(keys.alive_key("r", "actor", "actor0"))
+    evaluator = others.declare_token(keys.alive_key("r", "evaluator", "eval-all"))
+    others.declare_token(keys.alive_key("r", "policy_server", "server"))  # stays: not waited for
+    progress = others.subscribe(keys.progress_key("r"), maxsize=1000)
+    loop = LearnerLoop(cfg, InProcessTransport(bus), resume=False)
+    try:
+        loop.learner.counters.env_steps = cfg.total_steps  # the budget spent, no update owed
+        loop.tick()
+        assert loop.learner.done and not loop.finished
+        clock.now += 60  # long past the old fixed 2 s grace
+        loop.tick()
+        assert not loop.finished
+        actor.close()  # the actor saw `done` and left
+        loop.tick()
+        assert not loop.finished  # the evaluator makes its final evaluation
+        evaluator.close()
+        loop.tick()
+        assert not loop.finished  # what it sent last may still be on its way
+        clock.now += DONE_LINGER_S
+        loop.tick()
+        assert loop.finished
+    finally:
+        loop.close()
+    sent = [decode(s.payload) for s in progress.drain()]
+    assert sent and all(isinstance(p, Progress) and p.done for p in sent[1:])
+
+    stuck = preset("smoke", runs_dir=str(tmp_path), run_id="s")
+    hung = others.declare_token(keys.alive_key("s", "evaluator", "eval-all"))  # never goes
+    loop = LearnerLoop(stuck, InProcessTransport(bus), resume=False)
+    try:
+        loop.learner.counters.env_steps = stuck.total_steps
+        loop.tick()
+        clock.now += DONE_WAIT_S - 1
+        loop.tick()
+        assert not loop.finished
+        clock.now += 1
+        assert loop.finished  # the wait is bounded
+    finally:
+        loop.close()
+        hung.close()
