@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Iterator
 
 import pytest
@@ -28,6 +29,12 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         module = item.module.__name__ if item.module is not None else item.nodeid
         item.add_marker(pytest.mark.xdist_group(GROUP_OF.get(module, module)))
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """The test processes (the xdist workers, with torch loaded) exit without the shutdown's
+    garbage collections, as the system's own processes do (`mvd.process.exit_without_final_gc`)."""
+    gc.freeze()
 
 
 @pytest.fixture(scope="session", autouse=True)
