@@ -249,17 +249,18 @@ class Supervisor:
             # stop while they wait ends them at once).
             for c in self.children:
                 c.start()
+            gone = self._stopping_or_learner_gone()
             try:
                 transport = open_transport(
                     self.cfg.network,
                     "supervisor",
                     wait_s=LEARNER_START_TIMEOUT_S,
                     access=self.access,
-                    stop=self.stopping,
+                    stop=gone,
                 )
-            except SessionStoppedError:  # Ctrl-C while the learner was starting
-                return 130
-            except RuntimeError as e:  # the learner never listened (a busy port, a crash)
+            except SessionStoppedError:  # Ctrl-C, or the learner died before its router was up
+                return 130 if self.stopping.is_set() else self._learner_exited_at_start()
+            except RuntimeError as e:  # the learner is alive but its router never answered
                 why = _last_error(self.learner.log_path)
                 eps = ", ".join(self.cfg.network.connect or self.cfg.network.listen)
                 self.console.print(
@@ -268,6 +269,8 @@ class Supervisor:
                     style="red", markup=False, highlight=False, soft_wrap=True,
                 )  # fmt: skip
                 return 1
+            finally:
+                gone.set()
             self._watch(transport)
             started = True
             code = self._loop(live and self.console.is_terminal, log_every_s)
@@ -342,6 +345,31 @@ class Supervisor:
             )  # fmt: skip
             self._write_errors[hb.process_id] = (errors, time.monotonic())
 
+    def _stopping_or_learner_gone(self) -> threading.Event:
+        """An event set on Ctrl-C or once the learner process has exited (a busy port, a bad
+        config: its router will never come), polled by a thread until then or until set."""
+        event = threading.Event()
+
+        def watch() -> None:
+            while not event.is_set() and not self.stopping.wait(0.1) and self.learner.alive:
+                pass
+            event.set()
+
+        threading.Thread(target=watch, name="learner-start", daemon=True).start()
+        return event
+
+    def _learner_exited_at_start(self) -> int:
+        """The learner is gone before the run started: one line with its reason; 2 if it
+        refused to start the run over (`_no_readable_checkpoint`), else 1."""
+        if self._no_readable_checkpoint():
+            return 2
+        why = _last_error(self.learner.log_path)
+        self.console.print(
+            f"learner exited at start{f' ({why})' if why else ''}; see {self.learner.log_path}",
+            style="red", markup=False, highlight=False, soft_wrap=True,
+        )  # fmt: skip
+        return 1
+
     def _no_readable_checkpoint(self) -> bool:
         """The learner refused to start the run over (its checkpoints exist, none reads): one
         line that says how to go on; True if so."""
@@ -361,18 +389,7 @@ class Supervisor:
         while "learner" not in self.state.alive:
             self._drain()
             if not self.learner.alive:
-                if self._no_readable_checkpoint():
-                    return 2
-                why = _last_error(self.learner.log_path)
-                self.console.print(
-                    f"learner exited at start{f' ({why})' if why else ''}; see "
-                    f"{self.learner.log_path}",
-                    style="red",
-                    markup=False,
-                    highlight=False,
-                    soft_wrap=True,
-                )
-                return 1
+                return self._learner_exited_at_start()
             if time.monotonic() - t0 > LEARNER_START_TIMEOUT_S or self.stopping.is_set():
                 return 1
             time.sleep(0.05)

@@ -1,9 +1,14 @@
-"""A run whose checkpoints are all unreadable is not silently started over (issue 17): `up`
-stops with one line that names `--fresh`; `up --fresh` starts it over, the bad files kept."""
+"""A learner that cannot start: a run whose checkpoints are all unreadable is not silently
+started over (issue 17): `up` stops with one line that names `--fresh`; `up --fresh` starts it
+over, the bad files kept. A learner that cannot listen ends `up` at once."""
 
 from __future__ import annotations
 
+import contextlib
+import socket
 import subprocess
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -49,3 +54,34 @@ def test_unreadable_checkpoints_refuse_a_restart_until_fresh(tmp_path: Path) -> 
     assert fresh.returncode == 0, fresh.stdout + fresh.stderr
     assert list((runs / "f" / "checkpoints").glob("*.corrupt"))
     assert list((runs / "f" / "checkpoints").glob("*.pt"))  # the new run's
+
+
+@pytest.mark.timeout(120)
+def test_a_learner_that_cannot_listen_ends_up_at_once(tmp_path: Path) -> None:
+    """The learner dies before its router is up (its port taken by something that is not
+    Zenoh): `up` says why as soon as it has gone, not after LEARNER_START_TIMEOUT_S (120 s)
+    of waiting for a router that cannot come."""
+    stop = threading.Event()
+    with socket.socket() as squatter:
+        squatter.bind(("127.0.0.1", 0))
+        squatter.listen()
+        squatter.settimeout(0.2)
+
+        def refuse() -> None:  # accepts and hangs up: a Zenoh client's attempt fails at once
+            while not stop.is_set():
+                with contextlib.suppress(OSError):
+                    squatter.accept()[0].close()
+
+        threading.Thread(target=refuse, daemon=True).start()
+        port = squatter.getsockname()[1]
+        t0 = time.monotonic()
+        try:
+            out = up(tmp_path / "runs", "--preset", "smoke", "--evaluators", "none",
+                     "--listen", f"tcp/127.0.0.1:{port}")  # fmt: skip
+        finally:
+            stop.set()
+    took = time.monotonic() - t0
+    text = out.stdout + out.stderr
+    assert out.returncode == 1, text
+    assert "learner exited at start" in text and "Address already in use" in text, text
+    assert took < 60, f"{took:.0f} s"
