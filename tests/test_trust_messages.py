@@ -70,19 +70,26 @@ def test_a_fake_done_does_not_stop_an_actor(tmp_path: Path) -> None:
     t = threading.Thread(target=lambda: out.append(run_actor(cfg, 0, transport, stop)))
     t.start()
     try:
-        real = progress(cfg)
-        attacker.publish(keys.progress_key(cfg.run_id), encode(real))
+        learner = Learner(cfg, Actor(cfg, 0).spec)
+        real = dataclasses.replace(learner.progress_message({}), allowed_env_steps=10**6)
+        weights = encode(learner.weights_message())  # past init_steps it would wait for them
+        deadline = time.monotonic() + 60
+        while not len(chunks) and time.monotonic() < deadline:  # as a learner does, until the
+            attacker.publish(keys.progress_key(cfg.run_id), encode(real))  # actor listens
+            attacker.publish(keys.weights_key(cfg.run_id), weights)
+            time.sleep(0.1)
+        assert len(chunks) > 0  # it steps on the real progress
         fakes = [
             dataclasses.replace(real, done=True, seq=99),
             dataclasses.replace(real, sender="evil", done=True, env_steps=500),
         ]
         for fake in fakes:
             attacker.publish(keys.progress_key(cfg.run_id), encode(fake))
-        deadline = time.monotonic() + 60
-        while len(chunks) < 2 and time.monotonic() < deadline and t.is_alive():
-            time.sleep(0.05)  # two chunks: it polled its progress after all three arrived
-        assert len(chunks) >= 2  # it stepped on the real progress
+        seen = len(chunks)
+        while len(chunks) < seen + 2 and time.monotonic() < deadline and t.is_alive():
+            time.sleep(0.05)  # two more chunks: it read its progress after the fakes came
         assert t.is_alive()  # a trusted `done` would have ended run_actor
+        assert len(chunks) >= seen + 2
     finally:
         stop.set()
         t.join(30)
