@@ -278,7 +278,7 @@ class LearnerLoop:
                         {"updates": learner.counters.updates,
                          "env_steps": learner.counters.env_steps,
                          **self._write_errors()})  # fmt: skip
-        if not learner.done and now - self.last_ckpt >= self.cfg.learner.checkpoint_every_s:
+        if now - self.last_ckpt >= self.cfg.learner.checkpoint_every_s:
             self._checkpoint()
             self.last_ckpt = now
         if learner.done and self.done_since is None:
