@@ -44,6 +44,8 @@ STOP_TIMEOUT_S = 10.0
 LEARNER_STOP_TIMEOUT_S = 180.0
 """The learner's final checkpoint carries the replay (tens of seconds for a large one)."""
 FINAL_EVAL_TIMEOUT_S = 300.0
+"""How long the evaluators may go on once the learner has finished (it waits for them itself
+first: learner.worker.DONE_WAIT_S)."""
 LEARNER_START_TIMEOUT_S = 120.0
 MAX_BACKOFF_S = 30.0
 STALE_AFTER_S = 15.0

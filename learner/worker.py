@@ -50,9 +50,10 @@ log = logging.getLogger("mvd.learner")
 PROGRESS_EVERY_S = 0.5
 ROW_EVERY_S = 2.5
 """progress.csv gets a row this often, and with every update's logged stats."""
-DONE_WAIT_S = 300.0
-"""The longest the learner stays up after its budget for the actors and evaluators to go (an
-evaluator's final evaluation; the supervisor gives them as long: FINAL_EVAL_TIMEOUT_S)."""
+DONE_WAIT_S = 900.0
+"""The longest the learner stays up after its budget for the actors and evaluators to go: an
+evaluator's final evaluation (Panda MVD evaluations took 150-600 s in the CPU study, beside
+other work); the supervisor gives them FINAL_EVAL_TIMEOUT_S more once the learner is gone."""
 DONE_LINGER_S = 0.5
 """After the last of them has gone (or at once, when none is there): what they sent last is
 still read (an evaluator's final result goes out before its token, on another priority)."""
