@@ -500,7 +500,10 @@ def test_two_hosts_learner_as_tls_and_password_router(
     creds = make_certs(tmp_path / "deploy" / "zenoh" / "certs", A_IP)
     runs = tmp_path / "runs"
     common = (*SMOKE, "--runs-dir", str(runs))
+    # QUICK's pace, a budget that outlasts the evaluate below (it joins after the first
+    # progress row; the learner ends as soon as no actor or evaluator is left)
     learner = procs.start("learner", [*hosts.on(hosts.a), str(EXE), "learner", *common, *QUICK,
+                                      "--set", "total_steps=1500",
                                       "--listen", f"tls/{A_IP}:7447", "--set",
                                       f"network.config_file={ZDIR / 'router-tls-auth.json5'}"],
                           cwd=tmp_path)  # fmt: skip
