@@ -7,10 +7,13 @@
                     all cameras | each single camera, mean ± std over the seeds done so far
       return.png    the same for the evaluations' mean return, and a last panel with the
                     training episodes' returns (episodes.csv, binned to the evaluation interval)
+      learning.png  the learner's own numbers per run (mvd.analysis.learning): critic loss, Q,
+                    α, entropy, reconstruction, MVD's InfoNCE terms against env steps
       README.md     the table (success per camera set per method at the last step all of the
                     method's runs reached), the training episodes (return and success of the
                     first and the latest TRAINING_WINDOW), the runs (steps, wall time, commits,
-                    code versions), held methods, the extension decision, events
+                    code versions), the learner's numbers (first and latest bin), held methods,
+                    the extension decision, events
       study.json    a copy of the state (a new machine continues from it: deploy/study_state.py)
 
 Runs whose folder is not in the state (finished on a machine whose state is gone) keep what
@@ -34,6 +37,14 @@ from deploy.study_state import (
     sync_runs,
     update_statuses,
 )
+from mvd.analysis.learning import (
+    QUANTITIES,
+    Series,
+    draw_learning,
+    first_and_latest,
+    learning_series,
+)
+from mvd.analysis.learning import save as save_learning
 from mvd.analysis.plot import (
     FigureData,
     aggregate,
@@ -44,11 +55,15 @@ from mvd.analysis.plot import (
     save_figure,
 )
 from mvd.config import PRESETS
+from mvd.envs.specs import task_spec
 from mvd.runlog import EPISODE_COLUMNS, CsvLog, write_json
 
 MAX_PROGRESS_ROWS = 2000
 FIGURE = "success.png"
 RETURN_FIGURE = "return.png"
+LEARNING_FIGURE = "learning.png"
+LEARNING_BINS_PER_EVAL = 5
+"""learning.png averages progress.csv rows over bins of eval_every / this many env steps."""
 TRAINING_COLUMN = "training episodes"
 """The return figure's panel of the actors' own episodes (not an evaluation camera set)."""
 TRAINING_WINDOW = 20
@@ -106,6 +121,17 @@ def return_data(run_dirs: Sequence[Path]) -> FigureData:
     curves = dict(data.curves)
     curves |= {k: aggregate(v, widths[k]) for k, v in points.items()}
     return FigureData("return", curves, notes=data.notes)
+
+
+def learning_data(run_dirs: Sequence[Path]) -> dict[str, dict[str, Series]]:
+    """run id (folder name) -> its binned learner numbers (bins of a fifth of the run's
+    evaluation interval); runs without a logged update are left out."""
+    out = {}
+    for d in run_dirs:
+        width = max(1, load_run(d).cfg.evaluator.eval_every // LEARNING_BINS_PER_EVAL)
+        if series := learning_series(d / "progress.csv", width):
+            out[d.name] = series
+    return out
 
 
 def training_windows(
@@ -219,10 +245,17 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
     if returns.curves:
         title = (study.title or study.name) + ": mean return vs env steps (mean ± std over seeds)"
         save_figure(draw(returns, title=title), results_dir / RETURN_FIGURE)
+    learning = learning_data([d for d in dirs if (d / "config.json").is_file()])
+    if learning:
+        title = (study.title or study.name) + ": the learner's numbers vs env steps"
+        target = -float(task_spec(task).action_dim)
+        save_learning(draw_learning(learning, title=title,
+                                    target_entropy=dict.fromkeys(learning, target)),
+                      results_dir / LEARNING_FIGURE)  # fmt: skip
     rows = success_table(data, task)
     write_json(results_dir / STATE_FILE, state.to_dict())
     text = readme(study, state, rows, data, figure=figure, source=source, thinned=thinned,
-                  results_dir=results_dir)  # fmt: skip
+                  results_dir=results_dir, learning=learning)  # fmt: skip
     (results_dir / "README.md").write_text(text)
     return Report(results_dir, figure, rows, source)
 
@@ -318,6 +351,37 @@ def _training_markdown(study: Study, results_dir: Path) -> list[str]:
     return [*out, ""]
 
 
+def _learning_markdown(learning: Mapping[str, Mapping[str, Series]], task: str) -> list[str]:
+    if not learning:
+        return []
+    shown = [q for q in QUANTITIES if any(q in s for s in learning.values())]
+    out = [
+        "## The learner's numbers",
+        "",
+        f"![the learner's numbers vs env steps]({LEARNING_FIGURE})",
+        "",
+        "From each run's progress.csv (one update's values every `learner.log_every` updates), "
+        "averaged over bins of a fifth of the evaluation interval: the first bin with an update "
+        f"-> the latest bin. The entropy's target is {-task_spec(task).action_dim} (-|A|, "
+        "dashed in the figure); an InfoNCE term at chance is log(candidates).",
+        "",
+        "| run | env steps | " + " | ".join(QUANTITIES[q] for q in shown) + " |",
+        "|---|---|" + "---|" * len(shown),
+    ]
+    for rid, series in learning.items():
+        ends = first_and_latest(series)
+        any_q = next(iter(series.values()))
+        cells = [rid, f"{int(any_q.steps[0]):,} -> {int(any_q.steps[-1]):,}"]
+        cells += [f"{_num(ends[q][0])} -> {_num(ends[q][1])}" if q in ends else "-"
+                  for q in shown]  # fmt: skip
+        out.append("| " + " | ".join(cells) + " |")
+    return [*out, ""]
+
+
+def _num(v: float) -> str:
+    return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
+
+
 def readme(
     study: Study,
     state: StudyState,
@@ -328,6 +392,7 @@ def readme(
     source: str,
     thinned: Sequence[str] = (),
     results_dir: Path | None = None,
+    learning: Mapping[str, Mapping[str, Series]] | None = None,
 ) -> str:
     task = PRESETS[study.preset]["env"]["task"]
     columns = data.columns(task) if data.curves else []
@@ -369,6 +434,7 @@ def readme(
         lines += ["No evaluations yet.", ""]
     if results_dir is not None:
         lines += _training_markdown(study, results_dir)
+    lines += _learning_markdown(learning or {}, task)
     wall = sum(seconds_between(s["start"], s["end"]) for s in state.slices if s.get("end"))
     lines += [f"## Runs ({len(state.slices)} slice(s), {_duration(wall)} in all)", ""]
     lines += [*_runs_markdown(study, state), ""]
@@ -404,11 +470,13 @@ def readme(
 
 __all__ = [
     "FIGURE",
+    "LEARNING_FIGURE",
     "RETURN_FIGURE",
     "TRAINING_COLUMN",
     "Report",
     "TableRow",
     "TrainingWindow",
+    "learning_data",
     "return_data",
     "success_table",
     "thin_csv",

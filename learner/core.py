@@ -343,6 +343,7 @@ class Learner:
             "mvd_shared": s.get("mvd_shared", float("nan")),
             "mvd_private": s.get("mvd_private", float("nan")),
             "recon_loss": s.get("recon_loss", float("nan")),
+            "vib_kl": s.get("vib_kl", float("nan")),
             "policy_lag_updates_avg": float(np.mean(self.lags_updates or [0])),
             "policy_lag_updates_max": max(self.lags_updates, default=0),
         }

@@ -69,6 +69,7 @@ PROGRESS_COLUMNS = (
     "episode_success",  # final-step success rate of the same episodes
     "replay_unlinked",  # transitions the replay dropped (an episode's chunks out of order)
     "actor_restarts",  # actor sequences that began again (a restarted actor)
+    "vib_kl",  # VIB's KL term (NaN for other representations)
 )
 
 EPISODE_COLUMNS = (

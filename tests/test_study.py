@@ -36,8 +36,10 @@ from deploy.study import (
     target_steps,
 )
 from deploy.study_report import (
+    LEARNING_FIGURE,
     RETURN_FIGURE,
     TRAINING_COLUMN,
+    learning_data,
     return_data,
     success_table,
     thin_csv,
@@ -475,8 +477,10 @@ def _fake_run(study: Study, state_dir: Path, seed: int, last: int) -> str:
         for cams in ("all", "cam_a", "cam_b"):
             log.append({"env_step": step, "camera_set": cams, "episodes": 2,
                         "success_rate": step / 1000 + seed / 10, "mean_return": 0.0})  # fmt: skip
-    (folder / "progress.csv").write_text(
-        "time,env_steps\n" + "".join(f"{k},{k}\n" for k in range(3000)), encoding="utf-8"
+    (folder / "progress.csv").write_text(  # critic loss 1 / updates from the first update on
+        "time,env_steps,updates,critic_loss\n"
+        + "".join(f"{k},{k},{max(0, k - 100)},{1 / max(1, k - 100)}\n" for k in range(3000)),
+        encoding="utf-8",
     )
     return e.run_id
 
@@ -532,8 +536,16 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert training.seeds == (0,) and ("smoke", "all", "mvd") in curves
     for rid in (r0, r1):
         copied = (results / "runs" / rid / "progress.csv").read_text().splitlines()
-        assert len(copied) <= 2001 and copied[-1] == "2999,2999"
+        assert len(copied) <= 2001 and copied[-1].startswith("2999,2999,2899,")
         assert (results / "runs" / rid / "eval.csv").is_file()
+    # the learner's numbers: bins of eval_every / 5 = 40 env steps, from the first update
+    learning = learning_data([results / "runs" / r0])[r0]["critic_loss"]
+    assert learning.steps[0] == 80 and learning.steps[-1] == 2960
+    assert (results / LEARNING_FIGURE).stat().st_size > 10_000 and LEARNING_FIGURE in text
+    (row_text,) = [ln for ln in text.splitlines() if ln.startswith(f"| {r0} | 80 -> 2,960 |")]
+    assert (
+        "critic loss" in text.split("## The learner's numbers")[1] and " -> 3.47e-04 |" in row_text
+    )
     assert load_state(results) is not None  # the copy a new machine continues from
     assert success_table(collect([results / "runs" / r0]), "smoke")[0].step == 600
     shutil.rmtree(state_dir / "runs" / r1)  # seed 1 started over (--restart): its curves go

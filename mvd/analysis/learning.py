@@ -1,0 +1,172 @@
+"""What the learner itself says about learning: its losses and SAC's own numbers against env
+steps, from a run's progress.csv.
+
+A success curve that has not left zero does not say why. These do: a bounded critic loss, Q
+values that follow the returns, α falling toward its target entropy, the reconstruction error
+and MVD's InfoNCE terms falling (an InfoNCE term starts near log(number of candidates): chance).
+
+progress.csv logs one update's numbers every `learner.log_every` updates, so single rows are
+noisy: `learning_series` puts each row in the bin ``floor(env_steps / bin_width) * bin_width``
+and averages the bin (rows with a missing or non-finite value are left out of that column;
+rows before the first update carry none). `draw_learning` turns the series of several runs into
+one figure, a panel per quantity that any run logged, a line per run.
+
+Pure: files in, arrays out (tests check the numbers behind the lines); no pyplot state.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.ticker import FuncFormatter
+from numpy.typing import NDArray
+
+from mvd.runlog import PROGRESS_COLUMNS, CsvLog
+
+QUANTITIES: dict[str, str] = {
+    "critic_loss": "critic loss (TD, both Qs)",
+    "q": "Q1 on the batch (mean)",
+    "actor_loss": "actor loss",
+    "alpha": "α (temperature)",
+    "entropy": "policy entropy (−log π)",
+    "recon_loss": "reconstruction MSE",
+    "mvd_shared": "MVD shared InfoNCE",
+    "mvd_private": "MVD private InfoNCE",
+    "vib_kl": "VIB KL",
+}
+"""progress.csv column -> panel title, in panel order."""
+LOG_SCALE = frozenset({"critic_loss", "alpha", "recon_loss"})
+"""Quantities that move by orders of magnitude: drawn on a log axis when all values are > 0."""
+
+
+@dataclass(frozen=True)
+class Series:
+    """One quantity of one run, binned by env steps."""
+
+    steps: NDArray[np.int64]
+    """Bin starts (env steps), ascending."""
+    mean: NDArray[np.float64]
+    rows: NDArray[np.int64]
+    """progress.csv rows averaged in each bin."""
+
+
+def _float(row: Mapping[str, str], column: str) -> float | None:
+    try:
+        v = float(row[column])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def learning_series(progress_csv: Path, bin_width: int) -> dict[str, Series]:
+    """column -> binned `Series` for each of `QUANTITIES` that the file has a finite value of;
+    {} for a missing file. A half-written or foreign row is skipped."""
+    if bin_width < 1:
+        raise ValueError(f"bin_width {bin_width}: must be >= 1 env step")
+    if not progress_csv.is_file():
+        return {}
+    sums: dict[str, dict[int, list[float]]] = {q: {} for q in QUANTITIES}
+    for row in CsvLog(progress_csv, PROGRESS_COLUMNS).read():
+        step, updates = _float(row, "env_steps"), _float(row, "updates")
+        if step is None or not updates:
+            continue
+        b = int(step) // bin_width * bin_width
+        for q, bins in sums.items():
+            if (v := _float(row, q)) is not None:
+                bins.setdefault(b, []).append(v)
+    out = {}
+    for q, bins in sums.items():
+        if bins:
+            keys = sorted(bins)
+            out[q] = Series(
+                np.array(keys, dtype=np.int64),
+                np.array([sum(bins[k]) / len(bins[k]) for k in keys], dtype=np.float64),
+                np.array([len(bins[k]) for k in keys], dtype=np.int64),
+            )
+    return out
+
+
+def first_and_latest(series: Mapping[str, Series]) -> dict[str, tuple[float, float]]:
+    """column -> (the first bin's mean, the latest bin's mean)."""
+    return {q: (float(s.mean[0]), float(s.mean[-1])) for q, s in series.items()}
+
+
+def _steps_formatter(x: float, _pos: int) -> str:
+    return f"{x / 1e3:g}k" if abs(x) >= 1e3 else f"{x:g}"
+
+
+def draw_learning(
+    runs: Mapping[str, Mapping[str, Series]],
+    *,
+    title: str | None = None,
+    target_entropy: Mapping[str, float] | None = None,
+) -> Figure:
+    """One panel per quantity that any of `runs` (label -> its series) has, a line per run
+    (``ax.lines``: the runs' lines in `runs` order, then the dashed target-entropy lines that
+    `target_entropy` (label -> -|A|) gives for the entropy panel)."""
+    shown = [q for q in QUANTITIES if any(q in s for s in runs.values())]
+    if not shown:
+        raise ValueError("nothing to draw: no logged losses in the given runs")
+    ncols = min(4, len(shown))
+    nrows = math.ceil(len(shown) / ncols)
+    width, height = 3.2 * ncols + 0.4, 2.5 * nrows + 1.0
+    fig = Figure(figsize=(width, height), dpi=120)
+    FigureCanvasAgg(fig)
+    gs = fig.add_gridspec(nrows, ncols, left=0.5 / width, right=1 - 0.15 / width,
+                          bottom=0.9 / height, top=1 - 0.55 / height, wspace=0.3,
+                          hspace=0.55)  # fmt: skip
+    colours = {label: f"C{i % 10}" for i, label in enumerate(runs)}
+    handles: dict[str, Line2D] = {}
+    for i, q in enumerate(shown):
+        ax = fig.add_subplot(gs[i // ncols, i % ncols])
+        positive = True
+        for label, series in runs.items():
+            if q not in series:
+                continue
+            s = series[q]
+            (line,) = ax.plot(s.steps, s.mean, color=colours[label], lw=1.3, label=label)
+            handles.setdefault(label, line)
+            positive = positive and bool((s.mean > 0).all())
+        if q == "entropy" and target_entropy:
+            for label, t in target_entropy.items():
+                if label in runs and q in runs[label]:
+                    ax.axhline(t, color=colours[label], ls="--", lw=0.9)
+        if q in LOG_SCALE and positive:
+            ax.set_yscale("log")
+        ax.set_title(QUANTITIES[q], fontsize=9)
+        ax.xaxis.set_major_formatter(FuncFormatter(_steps_formatter))
+        ax.tick_params(which="both", labelsize=7)
+        ax.grid(alpha=0.3, lw=0.5)
+        if i // ncols == nrows - 1 or i + ncols >= len(shown):
+            ax.set_xlabel("environment steps", fontsize=8)
+    fig.legend(list(handles.values()), list(handles.keys()), loc="lower center",
+               ncol=min(3, len(handles)), frameon=False, fontsize=8)  # fmt: skip
+    fig.suptitle(title or "Learner diagnostics vs env steps", fontsize=11)
+    return fig
+
+
+def save(fig: Figure, out: Path) -> Path:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        fig.savefig(out, dpi=130)
+    return out
+
+
+__all__ = [
+    "LOG_SCALE",
+    "QUANTITIES",
+    "Series",
+    "draw_learning",
+    "first_and_latest",
+    "learning_series",
+    "save",
+]
