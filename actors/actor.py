@@ -27,7 +27,7 @@ import torch
 from mvd.agents import Policy
 from mvd.config import RunConfig
 from mvd.envs import make_from_config, obs_spec
-from protocol.messages import Progress, TransitionChunk, Weights
+from protocol.messages import Progress, TransitionChunk, Weights, split_position
 from protocol.receive import ReceiveCounters
 
 
@@ -67,9 +67,6 @@ class Actor:
         """Weights dropped by `on_weights` ("bad_tensors")."""
         # A restarted actor (incarnation k > 0) must neither replay its predecessor's episodes
         # nor reuse its episode ids: both derive from (seed, incarnation).
-        self.incarnation = incarnation
-        self.rng = np.random.default_rng((self.seed, incarnation))
-        self.env.action_space.seed(int(self.rng.integers(2**31 - 1)))
         self.progress: Progress | None = None
         self.steps_since_progress = 0
         self.env_steps = 0
@@ -79,7 +76,7 @@ class Actor:
         self.env_failures = 0
         """Consecutive env steps that failed or hung (see actors.worker)."""
         self._episode_return = 0.0
-        self._start_episode()
+        self._become(incarnation)
 
     # -- inputs ------------------------------------------------------------------------------
     def on_weights(self, w: Weights) -> None:
@@ -92,6 +89,20 @@ class Actor:
     def on_progress(self, p: Progress) -> None:
         self.progress = p  # in order from the learner; a restarted one may report fewer steps
         self.steps_since_progress = 0
+        known = p.received.get(self.name)
+        if self.env_steps == 0 and known is not None:
+            # Before our first step: the learner has chunks of an actor of our name (one
+            # started by hand again, not by the supervisor, which counts restarts): continue
+            # after its incarnation, else our chunks would read as its duplicates.
+            before, _ = split_position(known)
+            if before >= self.incarnation:
+                self._become(before + 1)
+
+    def _become(self, incarnation: int) -> None:
+        self.incarnation = incarnation
+        self.rng = np.random.default_rng((self.seed, incarnation))
+        self.env.action_space.seed(int(self.rng.integers(2**31 - 1)))
+        self._start_episode()
 
     # -- decisions ---------------------------------------------------------------------------
     def run_env_steps(self) -> int:
@@ -193,6 +204,7 @@ class Actor:
             truncated=np.asarray(self._truncated, dtype=bool),
             success=np.asarray(self._success, dtype=bool),
             proprio=np.stack(self._proprio) if self._proprio else None,
+            incarnation=self.incarnation,
         )
 
     def restart_env(self) -> None:

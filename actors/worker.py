@@ -15,6 +15,7 @@ import signal
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Any
 
 from actors.actor import Actor
@@ -33,8 +34,13 @@ from protocol.trust import LEARNER_SENDER, learner_message_ok
 log = logging.getLogger("mvd.actors")
 MAX_ENV_FAILURES = 3
 """Consecutive failed steps after which an actor gives up and exits (to be restarted)."""
-MAX_HELD_CHUNKS = 1000
-"""Chunks an actor keeps while the learner is gone (it stops stepping, so few are needed)."""
+MAX_OUTBOX_CHUNKS = 1000
+"""Chunks an actor keeps until the learner's checkpoint holds them (`Outbox`): 300 s between
+checkpoints (the default) at 30 env steps/s per actor in 10-step chunks is 900."""
+MAX_OUTBOX_BYTES = 512 * 2**20
+RESYNC_WAIT_S = 60.0
+"""How long an actor whose learner is back waits for its progress (what it has) before it
+sends only what it holds unsent."""
 
 
 class _Inbox:
@@ -114,39 +120,90 @@ class LearnerWatch:
         self.handle.close()
 
 
-class HeldChunks:
-    """Encoded chunks not sent while the learner is gone: kept in order (at most `limit`, the
-    oldest dropped beyond and counted in `dropped`) and sent when a learner is back."""
+@dataclass
+class _Entry:
+    position: int
+    payload: bytes
+    sent: bool
 
-    def __init__(self, limit: int = MAX_HELD_CHUNKS) -> None:
-        self.queue: deque[bytes] = deque()
-        self.limit = limit
+
+class Outbox:
+    """An actor's encoded chunks, in order, from when they are stepped until the learner's
+    checkpoint holds them (`Progress.checkpointed`): those not sent yet (the learner was gone)
+    and those sent but not yet in a checkpoint, which a restarted learner lacks (it resumes
+    from its checkpoint) and which `resend` publishes again.
+
+    At most `limit` chunks and `max_bytes`: beyond, the oldest sent one is forgotten (counted
+    in `unconfirmed_dropped`: lost only if the learner then dies before its next checkpoint),
+    else the oldest unsent one (`dropped`: lost)."""
+
+    def __init__(self, limit: int = MAX_OUTBOX_CHUNKS, max_bytes: int = MAX_OUTBOX_BYTES) -> None:
+        self.entries: deque[_Entry] = deque()
+        self.limit, self.max_bytes = limit, max_bytes
+        self.nbytes = 0
         self.held = 0
-        """Chunks held in all."""
-        self.sent = 0
+        """Chunks held unsent in all (the learner was gone)."""
+        self.sent_held = 0
+        self.resent = 0
         self.dropped = 0
+        self.unconfirmed_dropped = 0
 
-    def hold(self, payload: bytes) -> None:
-        if len(self.queue) >= self.limit:
-            self.queue.popleft()
-            self.dropped += 1
-        self.queue.append(payload)
-        self.held += 1
+    def add(self, position: int, payload: bytes, *, sent: bool) -> None:
+        while self.entries and (
+            len(self.entries) >= self.limit or self.nbytes + len(payload) > self.max_bytes
+        ):
+            sent_before = next((e for e in self.entries if e.sent), None)
+            gone = sent_before or self.entries[0]
+            self.entries.remove(gone)
+            self.nbytes -= len(gone.payload)
+            if gone.sent:
+                self.unconfirmed_dropped += 1
+            else:
+                self.dropped += 1
+        self.entries.append(_Entry(position, payload, sent))
+        self.nbytes += len(payload)
+        self.held += not sent
 
-    def send(self, transport: Transport, key: str) -> int:
-        """Publish every held chunk (oldest first) once the learner subscribes; the number sent."""
-        if not self.queue or not transport.wait_for_subscribers(key, 5.0):
+    def confirm(self, checkpointed: int) -> None:
+        """Forget the sent chunks at or before `checkpointed` (a stream position)."""
+        while self.entries and self.entries[0].sent and self.entries[0].position <= checkpointed:
+            self.nbytes -= len(self.entries.popleft().payload)
+
+    def unsent(self) -> int:
+        return sum(not e.sent for e in self.entries)
+
+    def send_unsent(self, transport: Transport, key: str) -> int:
+        """Publish the chunks not sent yet (oldest first) once the learner subscribes."""
+        todo = [e for e in self.entries if not e.sent]
+        if not todo or not transport.wait_for_subscribers(key, 5.0):
             return 0
-        n = 0
-        while self.queue:
-            transport.publish(key, self.queue.popleft())
-            n += 1
-        self.sent += n
-        return n
+        for e in todo:
+            transport.publish(key, e.payload)
+            e.sent = True
+        self.sent_held += len(todo)
+        return len(todo)
+
+    def resend(self, transport: Transport, key: str, after: int) -> int | None:
+        """Publish every chunk past stream position `after` (what the learner has), oldest
+        first, sent before or not: a learner back from a restart resumed from its checkpoint.
+        The number published; None while nobody subscribes (try again)."""
+        todo = [e for e in self.entries if e.position > after]
+        if not todo:
+            return 0
+        if not transport.wait_for_subscribers(key, 5.0):
+            return None
+        for e in todo:
+            transport.publish(key, e.payload)
+            self.resent += e.sent
+            self.sent_held += not e.sent
+            e.sent = True
+        return len(todo)
 
     def counters(self) -> dict[str, int]:
-        return {"chunks_held": self.held, "chunks_held_sent": self.sent,
-                "chunks_held_dropped": self.dropped}  # fmt: skip
+        return {"chunks_held": self.held, "chunks_held_sent": self.sent_held,
+                "chunks_held_dropped": self.dropped, "chunks_resent": self.resent,
+                "chunks_unconfirmed": len(self.entries),
+                "chunks_unconfirmed_dropped": self.unconfirmed_dropped}  # fmt: skip
 
 
 class StepTimeoutError(Exception):
@@ -223,31 +280,38 @@ class ActorLoop:
         self.beats = Heartbeats(transport, cfg.run_id, "actor", actor.name)
         self.key = keys.transitions_key(cfg.run_id, actor.name)
         self.watch = LearnerWatch(transport, cfg.run_id)
-        self.held = HeldChunks()
+        self.outbox = Outbox()
+        self._losses_handled = 0
+        """`watch.losses` up to which the learner's return has been handled (`_resync`)."""
+        self._back: tuple[float, Progress | None] | None = None
+        """(when, the progress then) since the learner is back and not yet resynced."""
         w = self.inbox.fetch_latest_weights(timeout=10.0)
         if w is not None:
             actor.on_weights(w)
 
     def tick(self) -> bool:
         """One iteration; False once the learner has said `done` (the actor's work is over)."""
-        actor, inbox, beats, held = self.actor, self.inbox, self.beats, self.held
+        actor, inbox, beats, out = self.actor, self.inbox, self.beats, self.outbox
         inbox.poll(actor)
         p = actor.progress
         if p is not None and p.done:
             return False
+        if p is not None and (confirmed := p.checkpointed.get(actor.name)) is not None:
+            out.confirm(confirmed)
         if self.watch.gone():  # no step while nobody ingests it: it would be lost
-            beats.beat("learner_unreachable", {"env_steps": actor.env_steps,
-                                               **held.counters(), **inbox.drops()})  # fmt: skip
-            inbox.poll(actor, wait_s=self.wait_s)
+            self._wait("learner_unreachable")
             return True
-        if held.queue:
-            n = held.send(self.transport, self.key)
-            if n:
+        if self.watch.losses > self._losses_handled and not self._resync(p):
+            self._wait("resending")
+            return True
+        if out.unsent():
+            if n := out.send_unsent(self.transport, self.key):
                 log.info("%s: learner back: sent %d held chunk(s)", actor.name, n)
+            if out.unsent():  # nobody subscribes yet: a new chunk must not overtake them
+                self._wait("learner_unreachable")
+                return True
         if p is None or actor.paused() or actor.waiting_for_weights():
-            beats.beat("paused" if p else "waiting",
-                       {"env_steps": actor.env_steps, **inbox.drops()})  # fmt: skip
-            inbox.poll(actor, wait_s=self.wait_s)
+            self._wait("paused" if p else "waiting")
             return True
         chunk = _step_bounded(actor, self.cfg.actor.step_timeout_s)
         if chunk is not None:
@@ -255,22 +319,52 @@ class ActorLoop:
             # the learner went while this chunk was stepped, or its subscription is gone
             # already (it closes before the token's loss reaches us): keep it
             watch = self.watch
-            if watch.gone() or (
+            away = watch.gone() or (
                 watch.seen and not self.transport.wait_for_subscribers(self.key, 0)
-            ):
-                held.hold(payload)
+            )
+            if away:
                 log.warning("%s: learner unreachable: holding chunks", actor.name)
             else:
                 self.transport.publish(self.key, payload)
+            out.add(chunk.position, payload, sent=not away)
         beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes,
-                               **held.counters(), **inbox.drops()})  # fmt: skip
+                               **out.counters(), **inbox.drops()})  # fmt: skip
+        return True
+
+    def _wait(self, status: str) -> None:
+        self.beats.beat(status, {"env_steps": self.actor.env_steps, **self.outbox.counters(),
+                                 **self.inbox.drops()})  # fmt: skip
+        self.inbox.poll(self.actor, wait_s=self.wait_s)
+
+    def _resync(self, p: Progress | None) -> bool:
+        """The learner is back after its token was gone: a restarted one resumed from its
+        checkpoint, a frozen or cut-off one kept what it had. Once a progress message arrives
+        from it (`received`: what it has of ours), resend everything after that; True when
+        done (also after `RESYNC_WAIT_S` without progress: then only the unsent chunks go)."""
+        now = time.monotonic()
+        if self._back is None:
+            self._back = (now, p)
+        since, stale = self._back
+        if p is not None and p is not stale:
+            after = p.received.get(self.actor.name, -1)
+            n = self.outbox.resend(self.transport, self.key, after)
+            if n is None:
+                return False  # nobody subscribes yet
+            if n:
+                log.info("%s: learner back: sent %d chunk(s) it lacked", self.actor.name, n)
+        elif now - since < RESYNC_WAIT_S:
+            return False
+        else:
+            log.warning("%s: learner back but silent for %.0f s: sending only the chunks "
+                        "held", self.actor.name, now - since)  # fmt: skip
+        self._losses_handled, self._back = self.watch.losses, None
         return True
 
     def close(self) -> None:
         actor = self.actor
         try:  # the final counts (the fault suite compares produced with ingested steps)
             self.beats.beat("stopped", {"env_steps": actor.env_steps, "episodes": actor.episodes,
-                                        **self.held.counters(), **self.inbox.drops()},
+                                        **self.outbox.counters(), **self.inbox.drops()},
                             force=True)  # fmt: skip
         except Exception:
             log.warning("%s: final heartbeat not sent", actor.name, exc_info=True)

@@ -59,6 +59,7 @@ class Case:
     """> 0: the run folder lives on a tmpfs of this size (the disk-full case; needs root)."""
     steps: int | None = None
     """The budget when the case needs a longer run than --steps (None: --steps)."""
+    checkpoint_every_s: float = 2.0
 
 
 @dataclass
@@ -77,7 +78,9 @@ class Result:
 class Cluster:
     """One `mvd-cluster up` of the smoke preset and a client session watching it."""
 
-    def __init__(self, runs: Path, run: str, steps: int, access: bool) -> None:
+    def __init__(
+        self, runs: Path, run: str, steps: int, access: bool, checkpoint_every_s: float = 2.0
+    ) -> None:
         self.runs, self.run = runs, run
         self.folder = runs / run
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -87,7 +90,7 @@ class Cluster:
         self.proc = subprocess.Popen(
             [str(EXE), "up", "--preset", "smoke", "--run", run, "--runs-dir", str(runs),
              "--listen", self.endpoint, "--no-live", "--actors", "2", "--evaluators", "none",
-             "--steps", str(steps), "--set", "learner.checkpoint_every_s=2",
+             "--steps", str(steps), "--set", f"learner.checkpoint_every_s={checkpoint_every_s}",
              "--set", f"network.access_control={str(access).lower()}"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
@@ -95,6 +98,7 @@ class Cluster:
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()
         self.steps: dict[int, int] = {}  # actor pid -> its last reported env steps
+        self.resent: dict[int, int] = {}  # actor pid -> chunks it resent to a learner back
         self.progress: Progress | None = None
         self.watcher: ZenohTransport | None = None
         self._stop = threading.Event()
@@ -133,6 +137,7 @@ class Cluster:
                 m = decode(s.payload)
                 if isinstance(m, Heartbeat) and m.role == "actor":
                     self.steps[m.pid] = max(self.steps.get(m.pid, 0), m.counters["env_steps"])
+                    self.resent[m.pid] = m.counters.get("chunks_resent", 0)
             for s in prog.drain():
                 m = decode(s.payload)
                 if isinstance(m, Progress):
@@ -204,6 +209,17 @@ def sigkill_actor(c: Cluster) -> float | None:
 
 def sigkill_learner(c: Cluster) -> float | None:
     return _kill(c, "learner", signal.SIGKILL)
+
+
+def sigkill_learner_late(c: Cluster) -> float | None:
+    """The learner killed 8 s after its first checkpoint (checkpoints every 30 s): 8 s of
+    chunks that only the actors still hold."""
+    if not c.wait(lambda: any(c.folder.glob("checkpoints/*.pt")) and c.pids("learner"), 120):
+        return None
+    time.sleep(8.0)
+    (pid,) = c.pids("learner")[:1]
+    os.kill(pid, signal.SIGKILL)
+    return time.monotonic()
 
 
 def sigstop_learner(c: Cluster) -> float | None:
@@ -306,6 +322,8 @@ CASES = [
     Case("none", "no fault (baseline)"),
     Case("actor-sigkill", "SIGKILL actor0 mid-run", sigkill_actor),
     Case("learner-sigkill", "SIGKILL the learner after a checkpoint", sigkill_learner),
+    Case("learner-sigkill-late", "SIGKILL the learner 8 s after a checkpoint (every 30 s), "
+         "3,000 steps", sigkill_learner_late, steps=3000, checkpoint_every_s=30.0),
     Case("learner-sigstop", "SIGSTOP the learner 12 s, then SIGCONT", sigstop_learner),
     Case("fake-done", "a client puts done=True progress (access control off)",
          fake_done_and_weights, access=False),
@@ -324,7 +342,7 @@ def run_case(case: Case, steps: int, runs: Path) -> Result:
         runs.mkdir()
         subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={case.disk_mb}m", "tmpfs",
                         str(runs)], check=True, timeout=30)  # fmt: skip
-    c = Cluster(runs, case.name, case.steps or steps, case.access)
+    c = Cluster(runs, case.name, case.steps or steps, case.access, case.checkpoint_every_s)
     try:
         t_fault = case.inject(c) if case.inject else None
         if case.inject and t_fault is None:
@@ -347,6 +365,8 @@ def run_case(case: Case, steps: int, runs: Path) -> Result:
     out = "".join(c.output)
     res.restarts = len(re.findall(r"restarting \S+ \(restart", out))
     res.produced = sum(c.steps.values())
+    if resent := sum(c.resent.values()):
+        res.notes.append(f"actors resent {resent} chunk(s)")
     p = c.progress
     if p is not None:
         res.ingested = p.env_steps
@@ -381,10 +401,13 @@ def table(results: list[Result]) -> list[str]:
 
 READING = (
     "Reading it: lost includes the actors' partial chunks when the budget ends (never sent, up "
-    "to a chunk per actor: the baseline's). A SIGKILLed learner loses what it ingested after "
-    "its last checkpoint, counted as seq gaps on resume (0-2 chunks, by where the kill falls); "
-    "a frozen learner (SIGSTOP past Zenoh's 10 s lease) loses nothing more: the actors watch "
-    "its liveliness token, stop stepping and hold their chunks. Fake `done` progress, from a "
+    "to a chunk per actor: the baseline's). A SIGKILLed learner loses nothing: the actors "
+    "keep every chunk until the learner's progress says a checkpoint holds it, and resend "
+    "what the resumed learner lacks (its progress says what it has); the notes count the "
+    "chunks resent, and seq gaps stay 0 (before this, the chunks ingested after the last "
+    "checkpoint were lost: seq gaps). A frozen learner (SIGSTOP past Zenoh's 10 s lease) loses "
+    "nothing either: the actors watch its liveliness token, stop stepping, hold their chunks, "
+    "and resend the ones in flight when it went. Fake `done` progress, from a "
     "client with access control off or with an actor's credentials, does not stop the run "
     "(protocol/trust.py; with access control on, the router refuses it first); an "
     "unauthenticated client cannot join (access control is `up`'s default). On a full disk the "

@@ -37,17 +37,17 @@ from mvd.checkpoint import (
 from mvd.config import RunConfig, min_decisions_per_episode
 from mvd.replay import ReplayBuffer
 from mvd.types import ObsSpec
-from protocol.messages import Progress, TransitionChunk, Weights
+from protocol.messages import Progress, TransitionChunk, Weights, split_position
 from protocol.receive import ReceiveCounters
 from protocol.trust import LEARNER_SENDER
 
 LEARNER_ID = LEARNER_SENDER
 log = logging.getLogger("mvd.learner")
 MAX_SEQ_JUMP = 10**6
-NOT_MESSAGES = frozenset(["seq_gaps", "replay_unlinked", "actor_restarts",
-                          "checkpoint_write_errors"])  # fmt: skip
-"""Progress `drops` entries that count something else than dropped messages."""
 """A sequence number further than this past the sender's last one is dropped (`ingest`)."""
+NOT_MESSAGES = frozenset(["seq_gaps", "replay_unlinked", "actor_restarts",
+                          "checkpoint_write_errors", "duplicate_chunks"])  # fmt: skip
+"""Progress `drops` entries that count something else than dropped messages."""
 
 
 @dataclass
@@ -63,6 +63,9 @@ class Counters:
     """Transitions the replay could not link to an episode (after a gap)."""
     sender_restarts: int = 0
     """Times an actor's sequence numbers began again (the actor process restarted)."""
+    duplicate_chunks: int = 0
+    """Chunks already ingested, or from an actor's earlier incarnation: an actor resends what
+    came after a learner's checkpoint when it is back, and this learner may have had some."""
 
 
 @dataclass
@@ -104,6 +107,9 @@ class Learner:
         self.refused = ReceiveCounters()
         """Chunks dropped by `ingest`, by reason (not checkpointed)."""
         self.last_seq: dict[str, int] = {}
+        """Actor -> `stream_position` (incarnation << 32 | seq) of its newest ingested chunk."""
+        self.checkpointed: dict[str, int] = {}
+        """`last_seq` as the newest checkpoint written (or resumed from) holds it."""
         self.lags: deque[int] = deque(maxlen=1000)
         self.lags_updates: deque[int] = deque(maxlen=1000)
         """Updates from the broadcast of a chunk's acting weights to the chunk's ingest."""
@@ -133,6 +139,10 @@ class Learner:
         - "implausible_seq": the sequence number jumped more than `MAX_SEQ_JUMP` past the
           sender's last one (no actor sends 10**6 chunks while the learner misses them all);
           the sender's last sequence number stays, so its next real chunk continues normally.
+        A chunk at or before the sender's last `stream_position` (resent by an actor that
+        could not know this learner had it, or from an earlier incarnation of the actor) is
+        counted in `counters.duplicate_chunks` and dropped; one from a later incarnation
+        begins the actor's stream again (`sender_restarts`; its open episode is forgotten).
         - "bad_chunk_cameras" / "bad_chunk_frames" / "bad_chunk_actions" / "bad_chunk_proprio":
           the camera set, frame shape/dtype, action size or proprio does not match the run's
           spec; "bad_chunk": anything else the replay refuses (it checks before changing
@@ -140,16 +150,25 @@ class Learner:
         Returns whether the chunk went into the replay.
         """
         prev = self.last_seq.get(chunk.sender)
-        if prev is not None and chunk.seq > prev + MAX_SEQ_JUMP:
-            self.refused.drop("implausible_seq", f"{chunk.sender}: seq {chunk.seq} after {prev}")
-            return False
-        if prev is not None and chunk.seq <= prev:
-            # the actor restarted (its sequence begins again): its open episode is lost
-            self.counters.sender_restarts += 1
-            self.replay.forget_stream(chunk.sender)
-        elif prev is not None and chunk.seq > prev + 1:
-            self.counters.seq_gaps += chunk.seq - prev - 1
-        self.last_seq[chunk.sender] = chunk.seq
+        if prev is not None:
+            prev_inc, prev_seq = split_position(prev)
+            if chunk.position <= prev:
+                # resent while this learner had it (the actor cannot know what was in
+                # flight), or from an incarnation before the one this learner hears from now
+                self.counters.duplicate_chunks += 1
+                return False
+            if chunk.incarnation == prev_inc:
+                if chunk.seq > prev_seq + MAX_SEQ_JUMP:
+                    why = f"{chunk.sender}: seq {chunk.seq} after {prev_seq}"
+                    self.refused.drop("implausible_seq", why)
+                    return False
+                self.counters.seq_gaps += chunk.seq - prev_seq - 1
+            else:
+                # the actor restarted (its sequence begins again at 1): its open episode is lost
+                self.counters.sender_restarts += 1
+                self.replay.forget_stream(chunk.sender)
+                self.counters.seq_gaps += min(chunk.seq - 1, MAX_SEQ_JUMP)
+        self.last_seq[chunk.sender] = chunk.position
         before = self.replay.dropped
         try:
             self.replay.add_chunk(
@@ -309,9 +328,12 @@ class Learner:
                 "seq_gaps": c.seq_gaps,
                 "replay_unlinked": c.replay_dropped,
                 "actor_restarts": c.sender_restarts,
+                "duplicate_chunks": c.duplicate_chunks,
                 **self._write_errors(),
             },
             done=self.done if done is None else done,
+            received=dict(self.last_seq),
+            checkpointed=dict(self.checkpointed),
         )
 
     def progress_row(self, p: Progress) -> dict[str, float | int]:
@@ -362,10 +384,12 @@ class Learner:
                 "seq_gaps": c.seq_gaps,
                 "replay_dropped": c.replay_dropped,
                 "sender_restarts": c.sender_restarts,
+                "duplicate_chunks": c.duplicate_chunks,
             },
             "limiter": self.limiter.state_dict(),
             "sample_rng": self.sample_rng.bit_generator.state,
-            # per-actor sequence numbers: chunks lost while the learner is down count as gaps
+            # per-actor stream positions (incarnation << 32 | seq; older checkpoints hold the
+            # seq alone, the same for a first incarnation): the actors resend what came after
             "last_seq": dict(self.last_seq),
             "acting_version": self.acting_version,
             "lags": list(self.lags),
@@ -380,6 +404,7 @@ class Learner:
         self.sample_rng.bit_generator.state = state["sample_rng"]
         # older checkpoints lack these
         self.last_seq = {str(k): int(v) for k, v in state.get("last_seq", {}).items()}
+        self.checkpointed = dict(self.last_seq)
         self.acting_version = int(state.get("acting_version", 0))
         self.lags = deque((int(v) for v in state.get("lags", [])), maxlen=self.lags.maxlen)
 
@@ -395,10 +420,12 @@ class Learner:
         state = {**self.state_dict(), "config": self.cfg.to_dict()}
         replay = self.replay.state_dict(copy=False) if self.cfg.learner.save_replay else None
         try:
-            return save_checkpoint(
+            path = save_checkpoint(
                 folder, self.counters.updates, state, self.cfg.learner.keep_checkpoints,
                 replay=replay, log=report, verified=self._verified, **kw,
             )  # fmt: skip
+            self.checkpointed = dict(state["last_seq"])
+            return path
         except CheckpointWriteError as e:
             self.checkpoint_write_errors += 1
             self.last_checkpoint_error = str(e)

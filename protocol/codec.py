@@ -97,7 +97,7 @@ _SCHEMAS: Final[dict[type[Any], tuple[int, dict[str, str]]]] = {
     TransitionChunk: (1, {
         "policy_version": "int", "episode_id": "int", "first_step": "int", "frames": "frames",
         "actions": "array", "rewards": "array", "terminated": "array", "truncated": "array",
-        "success": "array", "proprio": "opt_array",
+        "success": "array", "proprio": "opt_array", "incarnation": "int",
     }),
     Weights: (2, {"policy_version": "int", "tensors": "tensors", "checksum": "str"}),
     Progress: (3, {
@@ -106,7 +106,7 @@ _SCHEMAS: Final[dict[type[Any], tuple[int, dict[str, str]]]] = {
         "policy_lag_avg": "float", "policy_lag_max": "int", "ingest_steps_per_s": "float",
         "updates_per_s": "float", "learner_waiting": "bool", "learner_wait_s": "float",
         "actors_should_pause": "bool", "allowed_env_steps": "int", "init_steps_done": "bool",
-        "drops": "int_map", "done": "bool",
+        "drops": "int_map", "done": "bool", "received": "int_map", "checkpointed": "int_map",
     }),
     EvalResult: (4, {
         "policy_version": "int", "env_step": "int", "camera_set": "str", "cameras": "cameras",

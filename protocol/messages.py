@@ -26,7 +26,12 @@ import numpy as np
 
 from protocol.keys import check_name, check_role
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
+"""2: chunks carry the actor's `incarnation`, progress the learner's `received` and
+`checkpointed` stream positions (an actor resends what a restarted learner lacks)."""
+MAX_SEQ: Final = 2**32 - 1
+"""A chunk's `seq` fits in 32 bits: `stream_position` packs (incarnation, seq) into one int."""
+MAX_INCARNATION: Final = 2**31 - 1
 FRAME_CHANNELS: Final = 3
 """Transition frames are single RGB frames (stacks are rebuilt by the replay buffer)."""
 MAX_TEXT_LEN: Final = 4096
@@ -171,6 +176,13 @@ class TransitionChunk(_Header):
     """bool (T,): info["is_success"] after each step."""
     proprio: np.ndarray | None = None
     """float32 (K, P) or None."""
+    incarnation: int = 0
+    """The actor process's restarts so far: its `seq` begins again at 1 with each."""
+
+    @property
+    def position(self) -> int:
+        """`stream_position(incarnation, seq)`."""
+        return stream_position(self.incarnation, self.seq)
 
     @property
     def steps(self) -> int:
@@ -182,8 +194,11 @@ class TransitionChunk(_Header):
 
     def __post_init__(self) -> None:
         self._check_header()
-        for name in ("policy_version", "episode_id", "first_step"):
+        for name in ("policy_version", "episode_id", "first_step", "incarnation"):
             _int(self, name)
+        if self.seq > MAX_SEQ or self.incarnation > MAX_INCARNATION:
+            raise ValueError(f"seq {self.seq} or incarnation {self.incarnation} out of range "
+                             f"(seq <= {MAX_SEQ}, incarnation <= {MAX_INCARNATION})")  # fmt: skip
         a = _array("actions", self.actions, "float32", 2)
         T = a.shape[0]
         if T < 1 or a.shape[1] < 1:
@@ -214,6 +229,18 @@ class TransitionChunk(_Header):
             p = _array("proprio", self.proprio, "float32", 2, (K,))
             if p.shape[1] < 1:
                 raise ValueError(f"proprio has shape {p.shape}; P must be >= 1 (or None)")
+
+
+def stream_position(incarnation: int, seq: int) -> int:
+    """Where a chunk stands in its actor's stream, across restarts of the actor process:
+    ``incarnation << 32 | seq``, ordered as (incarnation, seq); equal to `seq` for an actor's
+    first incarnation. `Progress.received` and `Progress.checkpointed` hold such positions."""
+    return (incarnation << 32) | seq
+
+
+def split_position(position: int) -> tuple[int, int]:
+    """(incarnation, seq) of a `stream_position`."""
+    return position >> 32, position & MAX_SEQ
 
 
 class ChecksumError(ValueError):
@@ -303,6 +330,12 @@ class Progress(_Header):
     """Reason -> count of transitions dropped by the learner."""
     done: bool = False
     """The run reached its budget: everyone stops."""
+    received: dict[str, int] = field(default_factory=dict)
+    """Actor -> `stream_position` of the newest chunk this learner ingested from it."""
+    checkpointed: dict[str, int] = field(default_factory=dict)
+    """Actor -> `stream_position` of its newest chunk in this learner's newest checkpoint
+    (written, or resumed from): the actor may forget its chunks up to there; a learner that
+    restarts resumes from there, and the actor resends what came after."""
 
     def __post_init__(self) -> None:
         self._check_header()
@@ -314,7 +347,8 @@ class Progress(_Header):
             _float(self, name, lo=0.0)
         for name in ("learner_waiting", "actors_should_pause", "init_steps_done", "done"):
             _bool(self, name)
-        _str_int_map(self, "drops")
+        for name in ("drops", "received", "checkpointed"):
+            _str_int_map(self, name)
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

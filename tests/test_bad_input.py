@@ -110,7 +110,7 @@ def test_an_implausible_sequence_jump_is_dropped_not_counted_as_gaps(tmp_path) -
     c1, c2, c3 = chunks(actor, 3)
     learner.ingest(c1)
     size = len(learner.replay)
-    assert not learner.ingest(dataclasses.replace(c2, seq=2**62))
+    assert not learner.ingest(dataclasses.replace(c2, seq=c1.seq + MAX_SEQ_JUMP + 1))
     assert len(learner.replay) == size
     drops = learner.progress_message({}).drops
     assert drops["implausible_seq"] == 1 and drops["seq_gaps"] == 0
@@ -119,7 +119,7 @@ def test_an_implausible_sequence_jump_is_dropped_not_counted_as_gaps(tmp_path) -
     assert learner.ingest(dataclasses.replace(c3, seq=c1.seq + MAX_SEQ_JUMP))
     assert learner.counters.seq_gaps == MAX_SEQ_JUMP - 1
     # progress.csv counts each in its own unit: messages, missing chunks, restarts
-    learner.ingest(dataclasses.replace(c1, seq=0))  # the actor's sequence begins again
+    learner.ingest(dataclasses.replace(c1, incarnation=1))  # a restarted actor: from 1 again
     row = learner.progress_row(learner.progress_message({"malformed": 3}))
     assert row["dropped"] == 1 + 3  # the implausible chunk and three undecodable messages
     assert (row["seq_gaps"], row["actor_restarts"]) == (MAX_SEQ_JUMP - 1, 1)

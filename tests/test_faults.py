@@ -73,6 +73,9 @@ def test_a_sigkilled_actor_is_restarted_a_sigkilled_learner_resumes_and_the_run_
     # count equal the learner's total updates (they would restart from 0 otherwise)
     c = final["counters"]
     assert c["updates"] > resumed and c["env_steps"] >= steps
+    # nothing the killed learner had ingested since its checkpoint is missing: the actors
+    # resent it to the new one (their chunks are kept until a checkpoint holds them)
+    assert c["seq_gaps"] == 0, c
     assert int(rows(run / "progress.csv")[-1]["env_steps"]) >= steps
     assert c["policy_version"] >= int(ckpt["counters"]["policy_version"])
     assert int(final["agent"]["step"]) == c["updates"]

@@ -67,3 +67,25 @@ def test_figure_has_a_panel_per_logged_quantity_and_a_line_per_run(tmp_path: Pat
     assert [ln.get_label() for ln in mvd.lines] == ["mvd"]
     with pytest.raises(ValueError, match="nothing to draw"):
         draw_learning({"x": {}})
+
+
+def test_a_vib_learner_logs_its_kl_term_and_an_mvd_one_its_infonce_terms(tmp_path: Path) -> None:
+    from actors.actor import Actor
+    from learner.core import Learner
+    from mvd.config import preset
+
+    for method, logged, absent in (
+        ("vib", "vib_kl", "mvd_shared"),
+        ("mvd", "mvd_shared", "vib_kl"),
+    ):
+        cfg = preset("smoke", runs_dir=str(tmp_path), agent={"method": method},
+                     learner={"init_steps": 0, "log_every": 1})  # fmt: skip
+        actor = Actor(cfg, 0)
+        learner = Learner(cfg, actor.spec)
+        while learner.maybe_update() is None:
+            if (c := actor.step()) is not None:
+                learner.ingest(c)
+        row = learner.progress_row(learner.progress_message({}))
+        assert np.isfinite(row[logged]) and row[logged] >= 0, (method, row)
+        assert np.isnan(row[absent]), (method, row)
+        actor.close()

@@ -30,6 +30,7 @@ from mvd.checkpoint import CheckpointError, save_checkpoint
 from mvd.config import RunConfig, preset
 from mvd.envs import make_from_config, obs_spec, obs_spec_of
 from protocol import ActReply, ActRequest, InProcessTransport, ZenohSettings, decode, encode, keys
+from protocol.messages import SCHEMA_VERSION
 from protocol.policy_client import PolicyClient, PolicyReplyError, PolicyTimeoutError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -83,7 +84,7 @@ def reply_of(payload: bytes) -> ActReply:
 
 def raw_request(frames_map: dict[str, Any], **fields: Any) -> bytes:
     """An ActRequest payload built by hand (what a buggy or hostile client could send)."""
-    body = {"schema_version": 1, "run_id": RUN, "sender": "robot", "seq": 0,
+    body = {"schema_version": SCHEMA_VERSION, "run_id": RUN, "sender": "robot", "seq": 0,
             "frames": frames_map, "proprio": None, "deterministic": True, **fields}  # fmt: skip
     return b"MVD\x06" + msgpack.packb(body, use_bin_type=True)
 

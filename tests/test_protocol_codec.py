@@ -26,6 +26,7 @@ from protocol import (
     message_type,
 )
 from protocol.codec import _FIELDS, MAGIC
+from protocol.messages import SCHEMA_VERSION
 
 pytestmark = pytest.mark.timeout(60)
 RUN = "test-run"
@@ -166,7 +167,8 @@ def test_header_and_envelope_errors() -> None:
     assert reason("not bytes") == "malformed"  # type: ignore[arg-type]
     assert reason(MAGIC + b"\x01" + msgpack.packb([1, 2])) == "malformed"
     obj = body(good)
-    assert reason(repack(good, {**obj, "schema_version": 2})) == "old_schema"
+    for other in (SCHEMA_VERSION - 1, SCHEMA_VERSION + 1):  # an older or a newer build's
+        assert reason(repack(good, {**obj, "schema_version": other})) == "old_schema"
     assert reason(repack(good, {**obj, "extra": 1})) == "malformed"
     del obj["rewards"]
     with pytest.raises(DecodeError, match=r"missing \['rewards'\]"):

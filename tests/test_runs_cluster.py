@@ -112,7 +112,8 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
     assert f"run folder: {runs / 'b'}" in out_b and "all: best success" in out_b
     assert f"train on: mvd-cluster up --run b --runs-dir {runs} --steps 600" in out_b
     for n in "ab":
-        assert no_nan_columns(runs / n / "progress.csv") == []
+        # every column holds numbers but the one of another method (a VIB run's KL term)
+        assert no_nan_columns(runs / n / "progress.csv") == ["vib_kl"]
         assert {r["actor"] for r in rows(runs / n / "episodes.csv")} == {"actor0"}
     assert not pids(str(runs / "a" / "config.json")) and not pids(str(runs / "b" / "config.json"))
 

@@ -304,7 +304,8 @@ def test_a_serial_run_has_no_nan_columns_and_its_name_is_not_reused(tmp_path: Pa
         except ValueError:
             return False
 
-    assert [k for k in PROGRESS_COLUMNS if not any(number(row[k]) for row in table)] == []
+    # every column holds numbers but the one of another method (a VIB run's KL term)
+    assert [k for k in PROGRESS_COLUMNS if not any(number(row[k]) for row in table)] == ["vib_kl"]
     assert CsvLog(tmp_path / "s1" / "episodes.csv", ()).read()
     n = len(table)
     line = one_line_exit_2(cli_here("serial", "--run", "s1", "--runs-dir", str(tmp_path)))

@@ -1,7 +1,9 @@
 """No env step lost across a learner restart (issue 17): an actor notices the learner's
-liveliness token go, stops stepping, holds what it has not sent and sends it to the next
-learner. Real Zenoh on 127.0.0.1: the test plays the learner (a router session with the
-learner's token, a chunk subscription and progress), closes it and opens another on the port."""
+liveliness token go, stops stepping, holds what it has not sent, and sends the next learner
+every chunk after the newest it reports having (`Progress.received`), those lost in flight
+included. Real Zenoh on 127.0.0.1: the test plays the learner (a router session with the
+learner's token, a chunk subscription and progress), closes it and opens another on the port.
+The resume from a checkpoint (what `received` then says): tests/test_resend.py."""
 
 from __future__ import annotations
 
@@ -76,7 +78,8 @@ def test_an_actor_holds_its_chunks_while_the_learner_is_gone(tmp_path: Path) -> 
         first.close()  # the learner goes (its token with it)
         time.sleep(2.0)
         got_first = first.seqs()
-        second = FakeLearner(cfg, p)
+        # the next learner has what the first ingested (a frozen or cut-off learner back)
+        second = FakeLearner(cfg, dataclasses.replace(p, received={"actor0": got_first[-1]}))
         assert wait_until(lambda: len(second.chunks) >= 5, 30)
         stop.set()
         t.join(30)
@@ -90,12 +93,8 @@ def test_an_actor_holds_its_chunks_while_the_learner_is_gone(tmp_path: Path) -> 
         client.close()
     assert not t.is_alive()
     actor = out[0]
-    seqs = got_first + got_second
-    # in order, none twice; the actor did not step while no learner was there (2 s: some 100
-    # chunks of the smoke task), so only the chunks in flight when the learner closed are
-    # missing (what the sockets held dies with it, counted as a gap by the next learner: one,
-    # two on a loaded machine)
-    assert seqs == sorted(set(seqs)) and seqs[-1] == actor.seq
-    missing = set(range(seqs[0], seqs[-1] + 1)) - set(seqs)
-    assert len(missing) <= 2, sorted(missing)
-    assert got_second[0] <= got_first[-1] + 3
+    # in order, none twice, none missing: the chunks that died in the first learner's sockets
+    # were resent to the second, which reported having everything before them; the actor did
+    # not step while no learner was there (2 s: some 100 chunks of the smoke task)
+    assert got_first == list(range(1, len(got_first) + 1))
+    assert got_second == list(range(got_first[-1] + 1, actor.seq + 1))
