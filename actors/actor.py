@@ -99,9 +99,14 @@ class Actor:
                 self._become(before + 1)
 
     def _become(self, incarnation: int) -> None:
+        """Take `incarnation`: its own episode seeds (goals), random actions and exploration
+        noise, so that no incarnation replays another's episodes (a resumed run's actors start
+        at incarnation 0 in each `up` and take the one after the learner's: `on_progress`)."""
         self.incarnation = incarnation
         self.rng = np.random.default_rng((self.seed, incarnation))
         self.env.action_space.seed(int(self.rng.integers(2**31 - 1)))
+        if incarnation:
+            self.policy.generator.manual_seed(int(self.rng.integers(2**62)))
         self._start_episode()
 
     # -- decisions ---------------------------------------------------------------------------

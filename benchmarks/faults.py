@@ -99,6 +99,7 @@ class Cluster:
         self.reader.start()
         self.steps: dict[int, int] = {}  # actor pid -> its last reported env steps
         self.resent: dict[int, int] = {}  # actor pid -> chunks it resent to a learner back
+        self.beats: dict[int, int] = {}  # actor pid -> heartbeats seen
         self.progress: Progress | None = None
         self.watcher: ZenohTransport | None = None
         self._stop = threading.Event()
@@ -132,11 +133,12 @@ class Cluster:
             return
         hb = self.watcher.subscribe(keys.heartbeat_all_key(self.run), maxsize=10_000)
         prog = self.watcher.subscribe(keys.progress_key(self.run), maxsize=100)
-        while not self._stop.wait(0.1):
+        while not self._stop.wait(0.01):
             for s in hb.drain():
                 m = decode(s.payload)
                 if isinstance(m, Heartbeat) and m.role == "actor":
                     self.steps[m.pid] = max(self.steps.get(m.pid, 0), m.counters["env_steps"])
+                    self.beats[m.pid] = self.beats.get(m.pid, 0) + 1
                     self.resent[m.pid] = m.counters.get("chunks_resent", 0)
             for s in prog.drain():
                 m = decode(s.payload)
@@ -199,6 +201,12 @@ def _kill(c: Cluster, what: str, sig: int) -> float | None:
     if what == "learner" and not c.wait(lambda: any(c.folder.glob("checkpoints/*.pt")), 60):
         return None
     (pid,) = c.pids(what)[:1]
+    if what == "actor0":
+        # right after one of its heartbeats (one a second): the steps it took since, which no
+        # heartbeat reports (the produced column), are a few, not up to a second's
+        seen, deadline = c.beats.get(pid, 0), time.monotonic() + 5
+        while c.beats.get(pid, 0) == seen and time.monotonic() < deadline:
+            time.sleep(0.002)
     os.kill(pid, sig)
     return time.monotonic()
 
@@ -212,13 +220,15 @@ def sigkill_learner(c: Cluster) -> float | None:
 
 
 def sigkill_learner_late(c: Cluster) -> float | None:
-    """The learner killed 8 s after its first checkpoint (checkpoints every 30 s): 8 s of
+    """The learner killed 5 s after its first checkpoint (checkpoints every 10 s): 5 s of
     chunks that only the actors still hold."""
     if not c.wait(lambda: any(c.folder.glob("checkpoints/*.pt")) and c.pids("learner"), 120):
         return None
-    time.sleep(8.0)
-    (pid,) = c.pids("learner")[:1]
-    os.kill(pid, signal.SIGKILL)
+    time.sleep(5.0)
+    alive = c.pids("learner")
+    if not alive:  # the run ended first
+        return None
+    os.kill(alive[0], signal.SIGKILL)
     return time.monotonic()
 
 
@@ -322,8 +332,8 @@ CASES = [
     Case("none", "no fault (baseline)"),
     Case("actor-sigkill", "SIGKILL actor0 mid-run", sigkill_actor),
     Case("learner-sigkill", "SIGKILL the learner after a checkpoint", sigkill_learner),
-    Case("learner-sigkill-late", "SIGKILL the learner 8 s after a checkpoint (every 30 s), "
-         "3,000 steps", sigkill_learner_late, steps=3000, checkpoint_every_s=30.0),
+    Case("learner-sigkill-late", "SIGKILL the learner 5 s after a checkpoint (every 10 s), "
+         "4,000 steps", sigkill_learner_late, steps=4000, checkpoint_every_s=10.0),
     Case("learner-sigstop", "SIGSTOP the learner 12 s, then SIGCONT", sigstop_learner),
     Case("fake-done", "a client puts done=True progress (access control off)",
          fake_done_and_weights, access=False),
@@ -401,13 +411,17 @@ def table(results: list[Result]) -> list[str]:
 
 READING = (
     "Reading it: lost includes the actors' partial chunks when the budget ends (never sent, up "
-    "to a chunk per actor: the baseline's). A SIGKILLed learner loses nothing: the actors "
-    "keep every chunk until the learner's progress says a checkpoint holds it, and resend "
-    "what the resumed learner lacks (its progress says what it has); the notes count the "
-    "chunks resent, and seq gaps stay 0 (before this, the chunks ingested after the last "
-    "checkpoint were lost: seq gaps). A frozen learner (SIGSTOP past Zenoh's 10 s lease) loses "
-    "nothing either: the actors watch its liveliness token, stop stepping, hold their chunks, "
-    "and resend the ones in flight when it went. Fake `done` progress, from a "
+    "to a chunk per actor: the baseline's); a SIGKILLed actor is killed right after one of "
+    "its heartbeats, so the steps of its unfinished chunk (lost with it) are not in produced "
+    "either. A SIGKILLed learner loses nothing: the actors keep every chunk until the "
+    "learner's progress says a checkpoint holds it, and resend what the resumed learner lacks "
+    "(its progress says what it has); the notes count the chunks resent, and seq gaps stay 0. "
+    "Before the resend (commit 96f17dc, the same 'SIGKILL 5 s after a checkpoint' case, run in "
+    "the same session, 2026-12-17): 4,454 produced, 4,000 ingested, 454 lost, 44 seq gaps (the "
+    "chunks ingested after the last checkpoint). A frozen learner (SIGSTOP past Zenoh's 10 s "
+    "lease) loses nothing either: the actors watch its liveliness token, stop stepping, hold "
+    "their chunks, and resend any that were in flight when it went. Fake `done` progress, "
+    "from a "
     "client with access control off or with an actor's credentials, does not stop the run "
     "(protocol/trust.py; with access control on, the router refuses it first); an "
     "unauthenticated client cannot join (access control is `up`'s default). On a full disk the "

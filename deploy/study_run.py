@@ -154,6 +154,7 @@ class SliceRunner:
         results_dir: Path,
         for_s: float,
         restart: Sequence[str] = (),
+        why: str = "",
         console: Console | None = None,
         code_version: Callable[[], str] | None = None,
         python: str = sys.executable,
@@ -164,6 +165,8 @@ class SliceRunner:
         self.results_dir = results_dir
         self.for_s = for_s
         self.restart = list(dict.fromkeys(restart))
+        self.why = why
+        """Why the --restart runs start over (recorded with the restart; the report shows it)."""
         self.console = console or Console(highlight=False, soft_wrap=True)
         if code_version is None:
             from mvd.golden import code_version as code_version_of_golden
@@ -194,7 +197,9 @@ class SliceRunner:
             state = new_state(self.study, load_state(self.results_dir))
         sync_runs(state, self.study)
         for rid in self.restart:
-            self._restart(state, state.runs[rid], "--restart")
+            self._restart(
+                state, state.runs[rid], f"--restart: {self.why}" if self.why else "--restart"
+            )
         sync_runs(state, self.study)
         for rid, rec in state.runs.items():
             folder = self.runs_dir / rid
@@ -514,6 +519,7 @@ def run_study_slice(
     results_dir: Path,
     for_s: float,
     restart: Sequence[str] = (),
+    why: str = "",
     console: Console | None = None,
 ) -> int:
     runner = SliceRunner(
@@ -522,6 +528,7 @@ def run_study_slice(
         results_dir=results_dir,
         for_s=for_s,
         restart=restart,
+        why=why,
         console=console,
     )
     return runner.run()

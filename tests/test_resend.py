@@ -10,7 +10,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from actors.actor import Actor
 from actors.worker import ActorLoop, Outbox
@@ -70,16 +72,24 @@ def test_the_learner_drops_duplicates_and_earlier_incarnations_and_counts_restar
 
 
 def test_an_actor_started_again_by_hand_continues_after_its_namesake(tmp_path: Path) -> None:
-    """A second `mvd-cluster actor --index 0` (incarnation 0 again) takes the incarnation after
-    the one the learner has, before its first step: its chunks are not read as duplicates."""
+    """A second `mvd-cluster actor --index 0` (incarnation 0 again, as every actor of a resumed
+    `up`) takes the incarnation after the one the learner has, before its first step: its
+    chunks are not read as duplicates, and its episodes are new ones."""
     cfg = smoke(tmp_path)
     first = Actor(cfg, 0)
+    first_frames = {c: f.copy() for c, f in first.obs.items() if c in first.cameras}
     learner = Learner(cfg, first.spec)
     for c in chunks(first, 3):
         learner.ingest(c)
     second = Actor(cfg, 0)
+    assert all(np.array_equal(second.obs[c], f) for c, f in first_frames.items())  # the same
     second.on_progress(learner.progress_message({}))
     assert second.incarnation == 1
+    # ...but not once it is the next incarnation: its episodes (goals) are its own, not a
+    # replay of the first one's (a resumed run's actors replayed the same goals every `up`)
+    assert not all(np.array_equal(second.obs[c], f) for c, f in first_frames.items())
+    g1, g2 = first.policy.generator.get_state(), second.policy.generator.get_state()
+    assert not torch.equal(g1, g2)  # nor its exploration noise
     (c,) = chunks(second, 1)
     assert (c.incarnation, c.seq) == (1, 1) and learner.ingest(c)
     assert learner.counters.sender_restarts == 1

@@ -178,6 +178,8 @@ def test_study_commands_have_help_and_dry_run_needs_no_duration() -> None:
     )
     no_for = cli_here("study", "run", str(PANDA))
     assert no_for.returncode == 2 and "--for is missing" in no_for.stderr
+    why = cli_here("study", "run", str(PANDA), "--for", "1m", "--why", "a reason")
+    assert why.returncode == 2 and "--why is given without --restart" in why.stderr
 
 
 def test_durations() -> None:
@@ -306,13 +308,14 @@ def test_a_code_change_refuses_the_slice_and_restart_starts_the_run_over(tmp_pat
     assert f"refusing to resume {rid} (trained under old000000000)" in out.stderr
     assert "--restart" in out.stderr and not (state_dir / "logs").exists()  # nothing started
 
-    def runner(restart: tuple[str, ...] = ()) -> SliceRunner:
+    def runner(restart: tuple[str, ...] = (), why: str = "") -> SliceRunner:
         return SliceRunner(
             study,
             state_dir=state_dir,
             results_dir=tmp_path / "results",
             for_s=30,
             restart=restart,
+            why=why,
             code_version=lambda: "new000000000",
         )
 
@@ -320,9 +323,10 @@ def test_a_code_change_refuses_the_slice_and_restart_starts_the_run_over(tmp_pat
         runner().prepare()
     with pytest.raises(ConfigError, match="--restart='nope' is invalid: allowed one of"):
         runner(restart=("nope",)).prepare()
-    state = runner(restart=(rid,)).prepare()
+    state = runner(restart=(rid,), why="the update changed").prepare()
     rec = state.runs[rid]
     assert (rec.steps, rec.code_version, rec.slices) == (0, None, [])
+    assert rec.restarts[0]["why"] == "--restart: the update changed"
     assert rec.restarts[0]["steps"] == 120 and rec.restarts[0]["code_version"] == "old000000000"
     assert not (state_dir / "runs" / rid).exists()
     assert (Path(rec.restarts[0]["moved_to"]) / "checkpoints" / "learner-0000000010.pt").exists()

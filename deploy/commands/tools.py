@@ -189,6 +189,13 @@ def study_run(
             show_default=False,
         ),
     ] = None,
+    why: Annotated[
+        str,
+        typer.Option(
+            help="With --restart: why the runs start over (kept in the study's state; the "
+            "report's runs table and events show it).",
+        ),
+    ] = "",
     dry_run: Annotated[
         bool, typer.Option("--dry-run", help="Print the schedule and the next command.")
     ] = False,
@@ -205,9 +212,16 @@ def study_run(
     if for_ is None:
         raise ConfigError("--for is missing: allowed a duration like 150m, 2h, 1h30m, 20s")
     for_s = parse_duration(for_)
+    if why and not restart:
+        raise ConfigError("--why is given without --restart: it says why runs start over")
     try:
         code = run_study_slice(
-            study, state_dir=state, results_dir=results, for_s=for_s, restart=restart or []
+            study,
+            state_dir=state,
+            results_dir=results,
+            for_s=for_s,
+            restart=restart or [],
+            why=why,
         )
     except RuntimeError as e:  # another slice holds the state; golden.json unreadable
         err.print(f"error: {e}", markup=False)
