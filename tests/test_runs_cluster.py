@@ -138,6 +138,10 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
     assert min(steps) >= 300 and max(steps) >= 500
     updates_after = [int(r["updates"]) for r in progress[len(first_progress) :]]
     assert min(updates_after) >= int(first_progress[-1]["updates"])
+    # the resumed run's actor0 (incarnation 0 in its `up`) took the next incarnation: its
+    # episodes are new ones, not a replay of the first `up`'s (episode id = incarnation << 32 | k)
+    incarnations = [int(r["episode_id"]) >> 32 for r in rows(runs / "b" / "episodes.csv")]
+    assert set(incarnations) == {0, 1} and incarnations == sorted(incarnations), incarnations
     assert not pids(str(runs / "b" / "config.json"))
 
     # --new: the old folder aside, the same experiment (its saved config) from step 0
