@@ -1,9 +1,15 @@
 """The evaluator: owns one camera set and tests the newest policy on it while training runs.
 
 Every `eval_every` env steps of learner progress (and once more when the run is done) it plays
-`eval_episodes` deterministic episodes on fresh seeds, with z built only from its cameras
+`eval_episodes` deterministic episodes, with z built only from its cameras
 (one camera -> (s_c, p_c); a subset -> i, j drawn from the subset, the paper's act-time rule), and
 reports return, final-step success (the paper's metric) and any-step success.
+
+Episode seeds (the goals): those of the evaluation's slot on the schedule,
+`eval_seed(cfg, env_step)` = run seed + EVAL_SEED_OFFSET + 1000 * (env_step // eval_every), so
+every camera set's evaluator, every method with the same run seed, and a run resumed in a new
+process (its evaluations restart from 0) test the same goals at the same point: the curves
+compare paired episodes. Evaluations further along meet new goals.
 
 With a fail schedule (`evaluator.fail_schedule`, grammar in `mvd.failures`) cameras stop
 and resume delivering frames *during* each episode: at every decision the policy acts on the
@@ -52,6 +58,13 @@ from protocol.messages import EvalResult, Progress, Weights
 from protocol.receive import ReceiveCounters
 
 EVAL_SEED_OFFSET = 10**6
+
+
+def eval_seed(cfg: RunConfig, env_step: int) -> int:
+    """The first episode seed of an evaluation at `env_step` (module doc: paired goals)."""
+    return cfg.seed + EVAL_SEED_OFFSET + 1000 * (env_step // cfg.evaluator.eval_every)
+
+
 log = logging.getLogger("mvd.evaluator")
 _T = TypeVar("_T")
 
@@ -162,7 +175,7 @@ class Evaluator:
         env_step = progress.env_steps
         n = episodes or self.cfg.evaluator.eval_episodes
         t0 = time.monotonic()
-        base_seed = self.cfg.seed + EVAL_SEED_OFFSET + 1000 * self.evaluations
+        base_seed = eval_seed(self.cfg, env_step)
         k = self.cfg.evaluator.video_every
         # the final evaluation: done, or due at the budget before `done` was announced
         final = progress.done or env_step >= self.cfg.total_steps

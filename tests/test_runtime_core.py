@@ -87,6 +87,43 @@ def test_evaluator_uses_only_its_cameras_and_reports_success(tmp_path) -> None:
     ev.close()
 
 
+class _PlayedError(Exception):
+    def __init__(self, base_seed: int) -> None:
+        self.base_seed = base_seed
+
+
+def test_evaluations_at_one_schedule_slot_play_the_same_goals(tmp_path) -> None:
+    """Paired evaluations: every camera set's evaluator, and a new evaluator process (a resumed
+    run, its evaluation count back at 0), play the same episode seeds at the same slot of the
+    schedule (eval_every 200: steps 0-199 one slot); the next slot new ones."""
+    import dataclasses
+
+    cfg = smoke(runs_dir=str(tmp_path))
+    assert cfg.evaluator.eval_every == 200
+    learner = Learner(cfg, Actor(cfg, 0).spec)
+
+    def played(ev: Evaluator, step: int) -> int:
+        ev.on_progress(dataclasses.replace(learner.progress_message({}), env_steps=step))
+        with pytest.raises(_PlayedError) as got:
+            ev.evaluate(episodes=2)
+        return got.value.base_seed
+
+    runs = {}
+    for name, cams in (("a", ("cam_a",)), ("b", ("cam_b",)), ("a again", ("cam_a",))):
+        ev = Evaluator(cfg, cams)
+
+        def fake_play(n: int, base_seed: int, **_: object) -> None:
+            raise _PlayedError(base_seed)
+
+        ev.play = fake_play  # type: ignore[assignment]
+        ev.on_weights(learner.weights_message())
+        runs[name] = [played(ev, step) for step in (0, 130, 200, 450)]
+        ev.close()
+    assert runs["a"] == runs["b"] == runs["a again"]
+    s0, s130, s200, s450 = runs["a"]
+    assert s0 == s130 and len({s0, s200, s450}) == 3
+
+
 def test_a_learner_resumed_without_its_replay_lets_actors_refill_it(tmp_path) -> None:
     """Counters restored, replay empty: the rate limiter alone would pause the actors (the
     learner is behind) while the learner cannot update (no batch): a deadlock."""
