@@ -29,6 +29,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter
 from numpy.typing import NDArray
 
+from mvd.analysis.plot import finite_value, steps_formatter
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog
 
 QUANTITIES: dict[str, str] = {
@@ -58,14 +59,6 @@ class Series:
     """progress.csv rows averaged in each bin."""
 
 
-def _float(row: Mapping[str, str], column: str) -> float | None:
-    try:
-        v = float(row[column])
-    except (KeyError, TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
 def learning_series(progress_csv: Path, bin_width: int) -> dict[str, Series]:
     """column -> binned `Series` for each of `QUANTITIES` that the file has a finite value of;
     {} for a missing file. A half-written or foreign row is skipped."""
@@ -75,12 +68,12 @@ def learning_series(progress_csv: Path, bin_width: int) -> dict[str, Series]:
         return {}
     sums: dict[str, dict[int, list[float]]] = {q: {} for q in QUANTITIES}
     for row in CsvLog(progress_csv, PROGRESS_COLUMNS).read():
-        step, updates = _float(row, "env_steps"), _float(row, "updates")
+        step, updates = finite_value(row, "env_steps"), finite_value(row, "updates")
         if step is None or not updates:
             continue
         b = int(step) // bin_width * bin_width
         for q, bins in sums.items():
-            if (v := _float(row, q)) is not None:
+            if (v := finite_value(row, q)) is not None:
                 bins.setdefault(b, []).append(v)
     out = {}
     for q, bins in sums.items():
@@ -97,10 +90,6 @@ def learning_series(progress_csv: Path, bin_width: int) -> dict[str, Series]:
 def first_and_latest(series: Mapping[str, Series]) -> dict[str, tuple[float, float]]:
     """column -> (the first bin's mean, the latest bin's mean)."""
     return {q: (float(s.mean[0]), float(s.mean[-1])) for q, s in series.items()}
-
-
-def _steps_formatter(x: float, _pos: int) -> str:
-    return f"{x / 1e3:g}k" if abs(x) >= 1e3 else f"{x:g}"
 
 
 def draw_learning(
@@ -142,7 +131,7 @@ def draw_learning(
         if q in LOG_SCALE and positive:
             ax.set_yscale("log")
         ax.set_title(QUANTITIES[q], fontsize=9)
-        ax.xaxis.set_major_formatter(FuncFormatter(_steps_formatter))
+        ax.xaxis.set_major_formatter(FuncFormatter(steps_formatter))
         ax.tick_params(which="both", labelsize=7)
         ax.grid(alpha=0.3, lw=0.5)
         if i // ncols == nrows - 1 or i + ncols >= len(shown):

@@ -204,7 +204,8 @@ def _rows(run: RunInfo) -> list[dict[str, str]]:
     return CsvLog(run.path / "eval.csv", EVAL_COLUMNS).read()
 
 
-def _value(row: Mapping[str, str], column: str) -> float | None:
+def finite_value(row: Mapping[str, str], column: str) -> float | None:
+    """A CSV cell as a finite float; None if missing, not a number, NaN or infinite."""
     try:
         v = float(row[column])
     except (KeyError, TypeError, ValueError):
@@ -306,8 +307,8 @@ def collect(run_dirs: Iterable[str | Path], metric: Metric = "success") -> Figur
             notes.add("no evaluations yet (eval.csv empty or missing)", run.path)
         cams = train_cameras(run.cfg)
         for row in rows:
-            value = _value(row, column)
-            step = _value(row, "env_step")
+            value = finite_value(row, column)
+            step = finite_value(row, "env_step")
             if row.get("fail_schedule") or value is None or step is None:
                 continue
             key = (run.task, column_name(row["camera_set"], cams, run.task), run.label)
@@ -359,8 +360,8 @@ def collect_failures(run_dirs: Iterable[str | Path], metric: Metric = "success")
     for run in _load_all(run_dirs, notes):
         cams = train_cameras(run.cfg)
         for row in _rows(run):
-            value = _value(row, column)
-            step = _value(row, "env_step")
+            value = finite_value(row, column)
+            step = finite_value(row, "env_step")
             if not row.get("fail_schedule") or value is None or step is None:
                 continue
             try:
@@ -416,7 +417,8 @@ def pretty_camera_set(column: str) -> str:
     return text.replace("+", " + ")
 
 
-def _steps_formatter(x: float, _pos: int) -> str:
+def steps_formatter(x: float, _pos: int) -> str:
+    """Axis ticks of env steps: 2.5k, 1M."""
     if abs(x) >= 1e6:
         return f"{x / 1e6:g}M"
     if abs(x) >= 1e3:
@@ -498,7 +500,7 @@ def draw(data: FigureData, *, title: str | None = None) -> Figure:
                 ax.tick_params(labelleft=False)
             if data.metric == "success":
                 ax.set_ylim(-0.05, 1.05)
-            ax.xaxis.set_major_formatter(FuncFormatter(_steps_formatter))
+            ax.xaxis.set_major_formatter(FuncFormatter(steps_formatter))
             ax.tick_params(labelsize=8)
             ax.grid(alpha=0.3, lw=0.5)
             if r == len(tasks) - 1 or k >= len(columns[tasks[r + 1]]):  # nothing below
@@ -569,10 +571,12 @@ __all__ = [
     "column_name",
     "draw",
     "find_runs",
+    "finite_value",
     "load_run",
     "method_label",
     "parse_fail_schedule",
     "plot_runs",
     "pretty_camera_set",
     "save_figure",
+    "steps_formatter",
 ]
