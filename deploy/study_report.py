@@ -104,6 +104,21 @@ def training_episodes(episodes_csv: Path) -> list[tuple[int, float, float]]:
     return out
 
 
+def repeated_episodes(episodes_csv: Path) -> tuple[int, int]:
+    """(training episodes, those whose (actor, episode id) came before: an actor that replays
+    its episodes). Every episode of a run is new since actors of a resumed run take the next
+    incarnation; the study's first attempt repeated most of them (results/*-first-attempt)."""
+    seen: set[tuple[str, str]] = set()
+    n = again = 0
+    for r in CsvLog(episodes_csv, EPISODE_COLUMNS).read():
+        n += 1
+        key = (r.get("actor") or "", r.get("episode_id") or "")
+        if key[1]:
+            again += key in seen
+            seen.add(key)
+    return n, again
+
+
 def return_data(run_dirs: Sequence[Path]) -> FigureData:
     """The return figure's curves: the evaluations' mean return per camera set (as the success
     figure's), and per method a `TRAINING_COLUMN` curve of the training episodes' returns,
@@ -336,17 +351,21 @@ def _training_markdown(study: Study, results_dir: Path) -> list[str]:
         f"The actors' own episodes (stochastic actions, as trained on): the first "
         f"{TRAINING_WINDOW} in episodes.csv and the latest {TRAINING_WINDOW}, with the env steps "
         "they span, their mean return and final-step success rate: a run's returns can rise "
-        "long before its deterministic evaluation succeeds at the final step.",
+        "long before its deterministic evaluation succeeds at the final step. Repeated: "
+        "episodes whose (actor, episode id) came before (an actor replaying its goals; 0 "
+        "expected).",
         "",
         "| run | first episodes: env steps | return | success | latest: env steps | return "
-        "| success |",
-        "|---|---|---|---|---|---|---|",
+        "| success | episodes (repeated) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for rid, (first, last) in found.items():
         cells = [rid]
         for part in (first, last):
             cells += [f"{part.first_step:,}-{part.last_step:,} ({part.episodes})",
                       f"{part.mean_return:.2f}", f"{part.success_rate:.2f}"]  # fmt: skip
+        n, again = repeated_episodes(results_dir / "runs" / rid / "episodes.csv")
+        cells.append(f"{n:,} ({again:,})")
         out.append("| " + " | ".join(cells) + " |")
     return [*out, ""]
 
@@ -477,6 +496,7 @@ __all__ = [
     "TableRow",
     "TrainingWindow",
     "learning_data",
+    "repeated_episodes",
     "return_data",
     "success_table",
     "thin_csv",

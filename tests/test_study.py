@@ -40,6 +40,7 @@ from deploy.study_report import (
     RETURN_FIGURE,
     TRAINING_COLUMN,
     learning_data,
+    repeated_episodes,
     return_data,
     success_table,
     thin_csv,
@@ -503,6 +504,15 @@ def test_training_windows_average_the_first_and_latest_episodes(tmp_path: Path) 
     assert (last.episodes, last.first_step, last.last_step) == (10, 2000, 2450)
     assert last.mean_return == pytest.approx(-5.5) and last.success_rate == 0.5  # -10..-1
     assert training_windows(tmp_path / "none.csv") is None
+    assert repeated_episodes(path) == (31, 0)  # the foreign row counts, without an id
+
+
+def test_repeated_episodes_are_counted_per_actor(tmp_path: Path) -> None:
+    path = tmp_path / "episodes.csv"
+    log = CsvLog(path, EPISODE_COLUMNS)
+    for actor, ep in [("actor0", 0), ("actor0", 1), ("actor1", 0), ("actor0", 0), ("actor0", 1)]:
+        log.append({"env_steps": 50, "actor": actor, "episode_id": ep, "return": -1.0})
+    assert repeated_episodes(path) == (5, 2)  # actor0's 0 and 1 again; actor1's 0 is its own
 
 
 def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> None:
@@ -528,7 +538,7 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert "abc1234567 (dirty)" in text and "v1" in text and "10 min" in text
     assert "held: waits for a test" in text
     # 3 episodes: both windows are all of them (returns 0, -1, -2; successes 0, 1, 0)
-    assert f"| {r0} | 100-300 (3) | -1.00 | 0.33 | 100-300 (3) | -1.00 | 0.33 |" in text
+    assert f"| {r0} | 100-300 (3) | -1.00 | 0.33 | 100-300 (3) | -1.00 | 0.33 | 3 (0) |" in text
     assert f"| {r1} |" not in text.split("## Training episodes")[1].split("## ")[0]
     assert (results / "runs" / r0 / "episodes.csv").is_file()
     # the return figure: evaluations per camera set, and the training episodes binned to the
