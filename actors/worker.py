@@ -174,20 +174,17 @@ class Outbox:
 
     def send_unsent(self, transport: Transport, key: str) -> int:
         """Publish the chunks not sent yet (oldest first) once the learner subscribes."""
-        todo = [e for e in self.entries if not e.sent]
-        if not todo or not transport.wait_for_subscribers(key, 5.0):
-            return 0
-        for e in todo:
-            transport.publish(key, e.payload)
-            e.sent = True
-        self.sent_held += len(todo)
-        return len(todo)
+        return self._publish(transport, key, [e for e in self.entries if not e.sent]) or 0
 
     def resend(self, transport: Transport, key: str, after: int) -> int | None:
         """Publish every chunk past stream position `after` (what the learner has), oldest
         first, sent before or not: a learner back from a restart resumed from its checkpoint.
         The number published; None while nobody subscribes (try again)."""
-        todo = [e for e in self.entries if e.position > after]
+        return self._publish(transport, key, [e for e in self.entries if e.position > after])
+
+    def _publish(self, transport: Transport, key: str, todo: list[_Entry]) -> int | None:
+        """Publish `todo` in order and mark them sent; None (nothing sent) while nobody
+        subscribes."""
         if not todo:
             return 0
         if not transport.wait_for_subscribers(key, 5.0):

@@ -195,12 +195,18 @@ class Cluster:
 # -- the faults ----------------------------------------------------------------------------------
 
 
-def _kill(c: Cluster, what: str, sig: int) -> float | None:
+def _kill(c: Cluster, what: str, sig: int, after_s: float = 0.0) -> float | None:
+    """Signal `what` once the run updates (the learner: once it has a checkpoint, then
+    `after_s` later); None if it is gone first."""
     if not c.wait(lambda: c.updates() > 30 and c.pids(what), 120):
         return None
     if what == "learner" and not c.wait(lambda: any(c.folder.glob("checkpoints/*.pt")), 60):
         return None
-    (pid,) = c.pids(what)[:1]
+    time.sleep(after_s)
+    alive = c.pids(what)
+    if not alive:  # the run ended first
+        return None
+    pid = alive[0]
     if what == "actor0":
         # right after one of its heartbeats (one a second): the steps it took since, which no
         # heartbeat reports (the produced column), are a few, not up to a second's
@@ -222,14 +228,7 @@ def sigkill_learner(c: Cluster) -> float | None:
 def sigkill_learner_late(c: Cluster) -> float | None:
     """The learner killed 5 s after its first checkpoint (checkpoints every 10 s): 5 s of
     chunks that only the actors still hold."""
-    if not c.wait(lambda: any(c.folder.glob("checkpoints/*.pt")) and c.pids("learner"), 120):
-        return None
-    time.sleep(5.0)
-    alive = c.pids("learner")
-    if not alive:  # the run ended first
-        return None
-    os.kill(alive[0], signal.SIGKILL)
-    return time.monotonic()
+    return _kill(c, "learner", signal.SIGKILL, after_s=5.0)
 
 
 def sigstop_learner(c: Cluster) -> float | None:
