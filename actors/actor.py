@@ -65,8 +65,6 @@ class Actor:
         """0 until the first weights arrive (the learner's first broadcast is version 1)."""
         self.refused = ReceiveCounters()
         """Weights dropped by `on_weights` ("bad_tensors")."""
-        # A restarted actor (incarnation k > 0) must neither replay its predecessor's episodes
-        # nor reuse its episode ids: both derive from (seed, incarnation).
         self.progress: Progress | None = None
         self.steps_since_progress = 0
         self.env_steps = 0
@@ -76,6 +74,8 @@ class Actor:
         self.env_failures = 0
         """Consecutive env steps that failed or hung (see actors.worker)."""
         self._episode_return = 0.0
+        # A restarted actor (incarnation k > 0) must neither replay its predecessor's episodes
+        # nor reuse its episode ids: both derive from (seed, incarnation).
         self._become(incarnation)
 
     # -- inputs ------------------------------------------------------------------------------
@@ -105,7 +105,7 @@ class Actor:
         self.incarnation = incarnation
         self.rng = np.random.default_rng((self.seed, incarnation))
         self.env.action_space.seed(int(self.rng.integers(2**31 - 1)))
-        if incarnation:
+        if incarnation:  # incarnation 0 keeps the policy's own seeding (and its draws)
             self.policy.generator.manual_seed(int(self.rng.integers(2**62)))
         self._start_episode()
 

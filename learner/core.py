@@ -139,14 +139,14 @@ class Learner:
         - "implausible_seq": the sequence number jumped more than `MAX_SEQ_JUMP` past the
           sender's last one (no actor sends 10**6 chunks while the learner misses them all);
           the sender's last sequence number stays, so its next real chunk continues normally.
-        A chunk at or before the sender's last `stream_position` (resent by an actor that
-        could not know this learner had it, or from an earlier incarnation of the actor) is
-        counted in `counters.duplicate_chunks` and dropped; one from a later incarnation
-        begins the actor's stream again (`sender_restarts`; its open episode is forgotten).
         - "bad_chunk_cameras" / "bad_chunk_frames" / "bad_chunk_actions" / "bad_chunk_proprio":
           the camera set, frame shape/dtype, action size or proprio does not match the run's
           spec; "bad_chunk": anything else the replay refuses (it checks before changing
           anything). Such a chunk still counts as received for the sequence numbers (no gap).
+        A chunk at or before the sender's last `stream_position` (resent by an actor that
+        could not know this learner had it, or from an earlier incarnation of the actor) is
+        counted in `counters.duplicate_chunks` and dropped; one from a later incarnation
+        begins the actor's stream again (`sender_restarts`; its open episode is forgotten).
         Returns whether the chunk went into the replay.
         """
         prev = self.last_seq.get(chunk.sender)
