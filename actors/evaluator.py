@@ -8,7 +8,7 @@ reports return, final-step success (the paper's metric) and any-step success.
 Episode seeds (the goals): those of the evaluation's slot on the schedule,
 `eval_seed(cfg, env_step)` = run seed + EVAL_SEED_OFFSET + 1000 * (env_step // eval_every), so
 every camera set's evaluator, every method with the same run seed, and a run resumed in a new
-process (its evaluations restart from 0) test the same goals at the same point: the curves
+process test the same goals at the same point: the curves
 compare paired episodes. Evaluations further along meet new goals.
 
 With a fail schedule (`evaluator.fail_schedule`, grammar in `mvd.failures`) cameras stop
@@ -29,6 +29,11 @@ logged once per kind and the evaluation goes on.
     ev.on_weights(w); ev.on_progress(p)
     if ev.due(): result = ev.evaluate(); publish(result); eval_csv.append(eval_row(result))
 
+A run resumed in new processes goes on with its schedule: an evaluator given its run's eval.csv
+rows (`past`; `EvaluatorLoop` passes them) counts its own earlier evaluations as done, so the
+resume step is no evaluation of its own (it would cost every camera set's episodes at each
+resume, off the schedule's grid) unless the slot it falls in has none on record.
+
 `play` is the episode loop itself; offline evaluation (actors/offline.py) calls it on a
 policy loaded from a checkpoint or an exported folder, with no learner and no network.
 """
@@ -39,7 +44,7 @@ import functools
 import logging
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -102,9 +107,12 @@ class Evaluator:
         name: str | None = None,
         fail_schedule: str | None = None,
         artefacts: bool = True,
+        past: Iterable[Mapping[str, str]] = (),
     ) -> None:
         """`fail_schedule` None: the config's `evaluator.fail_schedule`. `artefacts`: write
-        videos and the best policy into the run folder (see the module docstring)."""
+        videos and the best policy into the run folder (see the module docstring). `past`: the
+        run's eval.csv rows; this evaluator's own (its name, camera set and fail schedule) are
+        the evaluations done before a resume (`on_progress`)."""
         self.cfg = cfg
         all_cams = train_cameras(cfg)
         camera_subset(cameras, all_cams)  # validated; kept in the given order (process names)
@@ -140,6 +148,8 @@ class Evaluator:
         self.last_eval_step: int | None = None
         """Env step of the newest evaluation (None before the first)."""
         self.evaluations = 0
+        self.past_steps = self._own_steps(past)
+        """Env steps of this evaluator's evaluations before this process (from `past`)."""
         self.seq = 0
         self.artefacts = artefacts
         self.run_folder = Path(cfg.runs_dir) / cfg.run_id
@@ -154,7 +164,32 @@ class Evaluator:
             self.policy_version = w.policy_version
 
     def on_progress(self, p: Progress) -> None:
+        if self.progress is None and p.env_steps > 0:
+            # A resumed run: its evaluations up to here are on record. (At step 0 the run is
+            # new, or started over in its folder: the old rows are another run's.)
+            done = [s for s in self.past_steps if s <= p.env_steps]
+            if done:
+                self.evaluations = len(done)
+                self.last_eval_step = done[-1]
+                self.next_eval_step = self._next_slot(done[-1])
         self.progress = p
+
+    def _own_steps(self, rows: Iterable[Mapping[str, str]]) -> list[int]:
+        """The env steps of the rows this evaluator wrote (`eval_row`'s "evaluator" column is
+        "<name>@<pid>"); a row that does not read (another build's columns) is not its own."""
+        me = (self.name, self.camera_set, self.fail_schedule)
+        steps = []
+        for r in rows:
+            sender = (r.get("evaluator") or "").rpartition("@")[0]
+            if (sender, r.get("camera_set"), r.get("fail_schedule") or "") == me:
+                step = r.get("env_step") or ""
+                if step.isdigit():
+                    steps.append(int(step))
+        return sorted(steps)
+
+    def _next_slot(self, env_step: int) -> int:
+        every = self.cfg.evaluator.eval_every
+        return (env_step // every + 1) * every
 
     def due(self) -> bool:
         """An evaluation is due: progress crossed the next multiple of eval_every, or the run is
@@ -183,8 +218,7 @@ class Evaluator:
         played = self.play(n, base_seed, on_step=on_step, record=record, env_step=env_step)
         result = self.result(played, env_step, time.monotonic() - t0)  # wall_s: episodes only
         self.evaluations += 1
-        every = self.cfg.evaluator.eval_every
-        self.next_eval_step = (env_step // every + 1) * every
+        self.next_eval_step = self._next_slot(env_step)
         self.last_eval_step = env_step
         if played.video is not None:
             path = self.run_folder / "videos" / f"{self.name}-step{env_step:09d}.mp4"

@@ -10,6 +10,7 @@ holds a liveliness token and heartbeats once a second.
 
 from __future__ import annotations
 
+import csv
 import logging
 import signal
 import threading
@@ -414,14 +415,23 @@ class EvaluatorLoop:
     ) -> None:
         self.cfg, self.transport = cfg, transport
         self.follow, self.write_csv, self.wait_s = follow, write_csv, wait_s
-        self.ev = ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule, name=name)
+        self.eval_log = CsvLog(run_dir(cfg.runs_dir, cfg.run_id) / "eval.csv", EVAL_COLUMNS)
+        # A following evaluator that writes the run's eval.csv goes on with its schedule there.
+        past = self._past_rows() if follow and write_csv else []
+        self.ev = ev = Evaluator(cfg, cameras, fail_schedule=fail_schedule, name=name, past=past)
         self.inbox = _Inbox(cfg, transport)
         self.beats = Heartbeats(transport, cfg.run_id, "evaluator", ev.name)
-        self.eval_log = CsvLog(run_dir(cfg.runs_dir, cfg.run_id) / "eval.csv", EVAL_COLUMNS)
         self.results: list[Any] = []
         w = self.inbox.fetch_latest_weights(timeout=10.0)
         if w is not None:
             ev.on_weights(w)
+
+    def _past_rows(self) -> list[dict[str, str]]:
+        try:
+            return self.eval_log.read()
+        except (OSError, csv.Error, UnicodeDecodeError) as e:  # the schedule starts afresh
+            log.warning("%s unreadable (%s): evaluating as a new run", self.eval_log.path, e)
+            return []
 
     def tick(self) -> bool:
         """One iteration; False when its work is over (the final evaluation is done, or the one

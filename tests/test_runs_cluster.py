@@ -134,6 +134,10 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
     progress, evals = rows(runs / "b" / "progress.csv"), rows(runs / "b" / "eval.csv")
     assert progress[: len(first_progress)] == first_progress
     assert evals[: len(first_eval)] == first_eval and len(evals) > len(first_eval)
+    # the resumed evaluators go on with the schedule (every 200): the first run's final
+    # evaluation at 300 holds the slot 200-399, so the resume step is not evaluated again
+    assert max(int(r["env_step"]) for r in first_eval) == 300, first_eval
+    assert min(int(r["env_step"]) for r in evals[len(first_eval) :]) >= 400, evals
     steps = [int(r["env_steps"]) for r in progress[len(first_progress) :]]
     assert min(steps) >= 300 and max(steps) >= 500
     updates_after = [int(r["updates"]) for r in progress[len(first_progress) :]]

@@ -124,6 +124,84 @@ def test_evaluations_at_one_schedule_slot_play_the_same_goals(tmp_path) -> None:
     assert s0 == s130 and len({s0, s200, s450}) == 3
 
 
+def test_a_resumed_evaluator_goes_on_with_the_schedule_of_its_eval_csv(tmp_path) -> None:
+    """A new evaluator process of a resumed run does not evaluate the resume step when its slot
+    is on record in eval.csv (eval_every 200): only its own rows count (name, camera set, fail
+    schedule), only those up to the learner's step (a resume from an older checkpoint), and
+    none when the run is back at step 0 (started over in its folder)."""
+    import dataclasses
+
+    from actors.evaluator import eval_row
+    from mvd.runlog import EVAL_COLUMNS, CsvLog
+
+    cfg = smoke(runs_dir=str(tmp_path))
+    learner = Learner(cfg, Actor(cfg, 0).spec)
+
+    def at(step: int):
+        return dataclasses.replace(learner.progress_message({}), env_steps=step)
+
+    log = CsvLog(tmp_path / "eval.csv", EVAL_COLUMNS)
+    first = Evaluator(cfg, ("cam_a",))
+    first.on_weights(learner.weights_message())
+    for step in (0, 200):  # the first process: two evaluations on the schedule
+        first.on_progress(at(step))
+        log.append(eval_row(first.evaluate(episodes=1)))
+    first.close()
+    other = dataclasses.replace(first.result(_one_episode(), 400, 0.0), sender="eval-cam_a-x")
+    log.append(eval_row(other))  # another evaluator's row at 400: not this one's
+    log.append({"env_step": "?", "camera_set": "cam_a", "evaluator": "eval-cam_a@1"})
+    rows = log.read()
+
+    def resumed(step: int, **kw: object) -> Evaluator:
+        ev = Evaluator(cfg, ("cam_a",), past=rows, **kw)  # type: ignore[arg-type]
+        ev.on_weights(learner.weights_message())
+        ev.on_progress(at(step))
+        return ev
+
+    def due_at(ev: Evaluator, *steps: int) -> list[bool]:
+        out = []
+        for step in steps:
+            ev.on_progress(at(step))
+            out.append(ev.due())
+        ev.close()
+        return out
+
+    # slot 200 evaluated before the resume; slot 400 (another evaluator's row) is not
+    assert due_at(resumed(250), 250, 399, 400) == [False, False, True]
+    ev = resumed(450)
+    assert ev.evaluations == 2 and due_at(ev, 450) == [True]  # slot 400: at the resume step
+    # resumed from an older checkpoint (150): the row at 200 is of steps trained again
+    assert due_at(resumed(150), 150, 199, 200) == [False, False, True]
+    assert due_at(resumed(0), 0) == [True]  # started over: the old rows are another run's
+    assert due_at(resumed(250, fail_schedule="cam_a@2"), 250) == [True]  # another schedule
+    fresh = Evaluator(cfg, ("cam_a",))  # no past (a joined evaluator): due at once
+    fresh.on_weights(learner.weights_message())
+    assert due_at(fresh, 250) == [True]
+
+
+def test_an_unreadable_eval_csv_leaves_the_evaluator_running_on_a_new_schedule(tmp_path) -> None:
+    from actors.worker import EvaluatorLoop
+    from protocol import InProcessTransport, keys
+
+    cfg = smoke(runs_dir=str(tmp_path), run_id="r")
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "eval.csv").write_bytes(b"time,env_step\n\xff\xfe,\x00\n")
+    learner = Learner(cfg, Actor(cfg, 0).spec)
+    hub = InProcessTransport()
+    weights = encode(learner.weights_message())
+    hub.serve_latest(keys.latest_weights_key(cfg.run_id), lambda: weights)
+    loop = EvaluatorLoop(cfg, ("cam_a",), InProcessTransport(hub.bus))
+    assert loop.ev.past_steps == [] and loop.ev.policy_version == 1
+    loop.close()
+    hub.close()
+
+
+def _one_episode():
+    from actors.evaluator import Episodes
+
+    return Episodes(returns=[-1.0], final_success=[False], any_success=[False], video=None)
+
+
 def test_a_learner_resumed_without_its_replay_lets_actors_refill_it(tmp_path) -> None:
     """Counters restored, replay empty: the rate limiter alone would pause the actors (the
     learner is behind) while the learner cannot update (no batch): a deadlock."""
