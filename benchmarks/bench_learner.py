@@ -29,6 +29,7 @@ Results: benchmarks/results/learner.json; a Markdown table on stdout.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as dt
 import json
 import os
@@ -323,8 +324,20 @@ def worker(cases: list[Case], rounds: int, peak_s: float, flops: bool) -> None:
 # -- orchestrator ---------------------------------------------------------------------------------
 
 
-def plan(quick: bool) -> tuple[list[Case], list[Case]]:
-    """(cases under the tuned malloc, cases under glibc defaults)."""
+def plan(quick: bool, bf16: bool = True) -> tuple[list[Case], list[Case]]:
+    """(cases under the tuned malloc, cases under glibc defaults); without `bf16` (a CPU whose
+    oneDNN has no bf16 convolution: `mvd.nets._CPU_BF16`) its cases run in fp32 instead."""
+    tuned, defaults = _plan(quick)
+    if bf16:
+        return tuned, defaults
+
+    def fp32(cases: list[Case]) -> list[Case]:
+        return list(dict.fromkeys(dataclasses.replace(c, precision="float32") for c in cases))
+
+    return fp32(tuned), fp32(defaults)
+
+
+def _plan(quick: bool) -> tuple[list[Case], list[Case]]:
     if quick:
         tuned = [
             Case("panda", "fused", "bfloat16", 2),
@@ -527,7 +540,9 @@ def main() -> None:
 
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    tuned, defaults = plan(args.quick)
+    from mvd.nets import _CPU_BF16
+
+    tuned, defaults = plan(args.quick, bf16=_CPU_BF16)
     results: dict[str, Any] = {"tuned": [], "defaults": [], "peaks": []}
     if args.defaults_only:
         results = json.loads(RESULTS.read_text())

@@ -311,7 +311,7 @@ def table_markdown(rows: Sequence[TableRow], columns: Sequence[str]) -> list[str
 
 def _runs_markdown(study: Study, state: StudyState) -> list[str]:
     head = ["run", "status", "env steps (target)", "wall time", "slices", "commits",
-            "code version", "notes"]  # fmt: skip
+            "code version", "precision", "notes"]  # fmt: skip
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for rid in study.run_ids():
         rec = state.runs[rid]
@@ -320,6 +320,8 @@ def _runs_markdown(study: Study, state: StudyState) -> list[str]:
             c = str(s.get("commit", "unknown"))[:10]
             commits[c] = commits.get(c, False) or bool(s.get("dirty"))
         versions = sorted({str(s.get("code_version")) for s in rec.slices})
+        # slices before the precision was recorded ran bf16 (the default then, on an AMX CPU)
+        precisions = list(dict.fromkeys(str(s.get("precision", "bfloat16")) for s in rec.slices))
         notes = []
         if rec.method in study.held:
             notes.append(f"held: {study.held[rec.method]}")
@@ -331,7 +333,7 @@ def _runs_markdown(study: Study, state: StudyState) -> list[str]:
             rid, rec.status, f"{rec.steps:,} ({rec.target:,})", _duration(rec.wall_s),
             str(len(rec.slices)),
             ", ".join(f"{c}{' (dirty)' if d else ''}" for c, d in commits.items()) or "-",
-            ", ".join(versions) or "-", "; ".join(notes),
+            ", ".join(versions) or "-", ", ".join(precisions) or "-", "; ".join(notes),
         ]  # fmt: skip
         out.append("| " + " | ".join(cells) + " |")
     return out

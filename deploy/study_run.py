@@ -79,6 +79,31 @@ class StudyBusyError(RuntimeError):
     """Another `study run` holds the state directory."""
 
 
+def cpu_model() -> str:
+    """The CPU's model name (a slice's speed and, with `compute_precision`, its numerics depend
+    on it: bf16 where the CPU computes it, fp32 elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def compute_precision(study: Study, e: Entry, runs_dir: Path) -> str:
+    """The dtype the run's learner computes in on this machine (`agent.precision` resolved)."""
+    from mvd.nets import resolve_precision
+
+    agent = run_config(study, e, runs_dir=runs_dir).agent
+    try:
+        return resolve_precision(agent.precision, agent.device)
+    except ConfigError as err:  # the learner will refuse it with the same message
+        return f"invalid: {err}"
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -252,7 +277,7 @@ class SliceRunner:
             self.slice: dict[str, Any] = {
                 "start": now_iso(), "for_s": self.for_s, "commit": self.commit,
                 "dirty": self.dirty, "code_version": self.version, "runs": [],
-                "host": socket.gethostname(),
+                "host": socket.gethostname(), "cpu": cpu_model(),
             }  # fmt: skip
             self.state.slices.append(self.slice)
             self._save()
@@ -336,7 +361,8 @@ class SliceRunner:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         record = {"start": now_iso(), "commit": self.commit, "dirty": self.dirty,
                   "code_version": self.version, "target": e.steps, "steps_from": rec.steps,
-                  "listen": listen, "action": act, "log": str(log_path)}  # fmt: skip
+                  "listen": listen, "action": act, "log": str(log_path),
+                  "precision": compute_precision(self.study, e, self.runs_dir)}  # fmt: skip
         rec.slices.append(record)
         self.slice["runs"].append(e.run_id)
         with log_path.open("ab") as log:

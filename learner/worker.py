@@ -185,6 +185,8 @@ class LearnerLoop:
         try:
             save_config(cfg, path / "config.json")
             self.learner = learner = Learner(cfg, obs_spec_of(cfg.env))  # no simulator needed
+            log.info("precision %s (agent.precision=%s on %s)", learner.agent.precision,
+                     cfg.agent.precision, cfg.agent.device)  # fmt: skip
             if resume:
                 t0 = time.monotonic()
                 ckpt = learner.resume(path / "checkpoints", log=log.warning, fresh=fresh)

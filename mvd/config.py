@@ -34,7 +34,7 @@ Similarity = Literal["cosine", "bilinear", "bilinear_normalised"]
 ActorHead = Literal["auto", "own", "shared"]
 Render = Literal["fast", "paper"]
 Device = Literal["cpu", "cuda"]
-Precision = Literal["float32", "bfloat16"]
+Precision = Literal["auto", "float32", "bfloat16"]
 Codec = Literal["zstd", "lz4", "none"]
 Mode = Literal["peer", "client", "router"]
 
@@ -205,9 +205,10 @@ class AgentConfig:
     """VIB: weight β of the KL term (Hsu et al.'s `vib_kl_weight`, 1 in their config)."""
     device: Device = "cpu"
     """Torch device of the learner: 'cpu' or 'cuda'."""
-    precision: Precision = "bfloat16"
-    """Autocast dtype of the conv/linear passes: 'float32' or 'bfloat16' (bfloat16 is fast only
-    where the CPU has AMX or the GPU bf16 units)."""
+    precision: Precision = "auto"
+    """Autocast dtype of the conv/linear passes: 'float32', 'bfloat16', or 'auto': bfloat16 where
+    the learner's hardware computes it fast (a CPU with AMX or AVX512-BF16, a GPU with bf16),
+    else float32 (`mvd.nets.resolve_precision`; the learner logs what it took)."""
     channels_last: bool = True
     """Keep images and convs in channels_last memory format."""
     threads: int = 0

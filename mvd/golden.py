@@ -108,9 +108,27 @@ def _run(cfg: Any, spec: Any) -> dict[str, Any]:
     return {"sha256": digest.hexdigest(), "stats": stats, "delta_norm": delta_norm}
 
 
-def compute() -> dict[str, dict[str, Any]]:
-    """Fingerprints and exact digests of every golden configuration (a few seconds)."""
-    return {name: _run(cfg, spec) for name, (cfg, spec) in _configs().items()}
+def computable() -> list[str]:
+    """The golden configurations this machine can compute: the bf16 ones need a CPU whose oneDNN
+    has bf16 convolutions (`mvd.nets.resolve_precision`; an AVX2-only CPU has none)."""
+    from mvd.config import ConfigError
+    from mvd.nets import resolve_precision
+
+    names = []
+    for name, (cfg, _) in _configs().items():
+        try:
+            resolve_precision(cfg.precision, cfg.device)
+        except ConfigError:
+            continue
+        names.append(name)
+    return names
+
+
+def compute(names: list[str] | None = None) -> dict[str, dict[str, Any]]:
+    """Fingerprints and exact digests of the golden configurations `names` (default: all; a few
+    seconds)."""
+    configs = _configs()
+    return {name: _run(*configs[name]) for name in (list(configs) if names is None else names)}
 
 
 def stored() -> dict[str, dict[str, Any]]:
@@ -173,13 +191,22 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--write", action="store_true", help="store the computed values")
     args = ap.parse_args()
-    got = compute()
+    names, missing = computable(), sorted(set(_configs()) - set(computable()))
+    if args.write and missing:
+        raise SystemExit(
+            f"cannot write {GOLDEN_PATH.name} here: {missing} need bf16 convolutions this CPU "
+            "lacks; write it on a machine that computes every configuration"
+        )
+    got = compute(names)
     if args.write:
         write(got)
         print(f"wrote {GOLDEN_PATH} (code version {code_version()})")
         return
-    problems = compare(got, stored())
+    want = stored()
+    problems = compare(got, {k: want[k] for k in got})
     print("\n".join(problems) or f"golden values match (code version {code_version()})")
+    if missing:
+        print(f"not computed on this CPU (no bf16 convolutions): {', '.join(missing)}")
 
 
 if __name__ == "__main__":

@@ -66,6 +66,51 @@ def _onednn_fusion_available() -> bool:
 _ONEDNN_FUSION = _onednn_fusion_available()
 
 
+def _cpu_bf16() -> tuple[bool, bool]:
+    """(oneDNN computes bf16 convs on this CPU, it has bf16 units too: AMX or AVX512-BF16)."""
+    try:
+        computes = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        computes = False
+    try:
+        units = bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    except (AttributeError, RuntimeError):
+        units = False
+    return computes, computes and units
+
+
+_CPU_BF16, _CPU_BF16_FAST = _cpu_bf16()
+"""Without oneDNN's bf16 (it needs AVX-512 BW/VL/DQ or AVX-NE-CONVERT) a bf16 conv takes aten's
+reference path: 13x an fp32 conv on an AVX2-only EPYC (measured, 384 x 3 x 84 x 84, 3x3 stride 2);
+with it but no bf16 units oneDNN emulates bf16 and fp32 is the faster choice."""
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> Literal["float32", "bfloat16"]:
+    """The compute dtype of `agent.precision` on `device`: 'auto' is bfloat16 where the hardware
+    computes it fast (a CUDA GPU with bf16, a CPU with AMX or AVX512-BF16 under oneDNN), else
+    float32. An explicit 'bfloat16' the device cannot compute is a ConfigError (the fused conv
+    kernels would fail on the first update; aten's fallback is an order of magnitude slower)."""
+    from mvd.config import ConfigError
+
+    if precision == "float32":
+        return "float32"
+    if torch.device(device).type == "cuda":
+        has = fast = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        what = "this GPU has no bfloat16"
+    else:
+        has, fast = _CPU_BF16, _CPU_BF16_FAST
+        what = (f"this CPU ({torch.backends.cpu.get_cpu_capability()}) has no oneDNN bfloat16 "
+                "convolution (it needs AVX-512 BW/VL/DQ or AVX-NE-CONVERT)")  # fmt: skip
+    if precision == "auto":
+        return "bfloat16" if fast else "float32"
+    if not has:
+        raise ConfigError(
+            f"agent.precision='bfloat16' is invalid here: {what}; allowed: 'float32' or 'auto' "
+            "(bfloat16 where the hardware has it)"
+        )
+    return "bfloat16"
+
+
 class _ConvReLU(torch.autograd.Function):
     """relu(conv2d(x, w, b, stride)) (unpadded) as ONE oneDNN kernel (a conv with a ReLU post-op).
 
@@ -121,7 +166,7 @@ def conv_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: Tensor, *, scale: float =
     fusable = (
         _ONEDNN_FUSION
         and x.device.type == "cpu"
-        and x.dtype in (torch.float32, torch.bfloat16)
+        and (x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and _CPU_BF16))
         and x.dim() == 4
         and x.is_contiguous(memory_format=torch.channels_last)
         and conv.bias is not None

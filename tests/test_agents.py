@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from agent_helpers import CAMS3, TINY, B, make_batch
+from agent_helpers import CAMS3, TINY, B, make_batch, needs_bf16
 from torch import nn
 
 from mvd.agents import Agent, Policy, UpdateStats, make_agent
@@ -229,6 +229,7 @@ def test_drq_encodes_views_once_and_the_actor_sees_raw_obs() -> None:
     assert len(actor_inputs) == 1 and torch.equal(actor_inputs[0], raw)
 
 
+@needs_bf16
 def test_bf16_update_close_to_fp32() -> None:
     spec = spec_for()
     batch = make_batch(spec)
@@ -417,11 +418,12 @@ def test_same_seed_same_parameters_whatever_the_global_rng(base: str) -> None:
     ],
 )
 def test_state_dict_resume_is_exact(base: str, mvd: MVDConfig, fast: bool) -> None:
-    """fast: the production path (bf16 autocast, channels_last, fused conv+ReLU kernels)."""
+    """fast: the production path (precision 'auto': bf16 autocast where the CPU computes it,
+    channels_last, fused conv+ReLU kernels)."""
     spec = spec_for(proprio=2 if base == "drq" else 0)
     cfg = tiny(base=base, mvd=mvd)
     if fast:
-        cfg = replace(cfg, precision="bfloat16", channels_last=True)
+        cfg = replace(cfg, precision="auto", channels_last=True)
     a = make_agent(cfg, spec, seed=0)
     for i in range(3):
         a.update(make_batch(spec, seed=i))

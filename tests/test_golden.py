@@ -11,6 +11,8 @@ A learning study records `mvd.golden.code_version()` and refuses to resume acros
 
 from __future__ import annotations
 
+import pytest
+
 from mvd import golden
 
 HOW_TO_UPDATE = (
@@ -22,9 +24,12 @@ HOW_TO_UPDATE = (
 )
 
 
-def test_update_matches_the_stored_golden_values() -> None:
-    got = golden.compute()
-    problems = golden.compare(got, golden.stored())
+@pytest.mark.parametrize("name", sorted(golden._configs()))
+def test_update_matches_the_stored_golden_values(name: str) -> None:
+    if name not in golden.computable():
+        pytest.skip(f"{name}: this CPU has no oneDNN bf16 convolution (AVX2 only)")
+    got = golden.compute([name])
+    problems = golden.compare(got, {name: golden.stored()[name]})
     assert not problems, HOW_TO_UPDATE + "\n".join(problems)
 
 

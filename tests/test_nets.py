@@ -7,14 +7,15 @@ from dataclasses import replace
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812
-from agent_helpers import CAMS3, TINY, make_batch
+from agent_helpers import CAMS3, TINY, make_batch, needs_bf16
 from torch import nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
+from mvd import nets
 from mvd.agents import Agent, make_agent
 from mvd.agents.aux import AuxInputs, MVDAux
 from mvd.agents.representation import Features
-from mvd.config import MVDConfig, Variant
+from mvd.config import ConfigError, MVDConfig, Variant
 from mvd.losses import mvd_loss_paper
 from mvd.nets import (
     Actor,
@@ -24,6 +25,7 @@ from mvd.nets import (
     Encoder,
     conv_relu,
     init_weights,
+    resolve_precision,
     squash_log_std,
     tanh_gaussian,
 )
@@ -92,7 +94,7 @@ def test_channels_last_and_bf16_agree_with_fp32() -> None:
 
 
 @pytest.mark.parametrize("transposed", [False, True])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("dtype", [torch.float32, pytest.param(torch.bfloat16, marks=needs_bf16)])
 def test_fused_conv_relu_matches_the_unfused_pair(transposed: bool, dtype: torch.dtype) -> None:
     torch.manual_seed(0)
     conv = (nn.ConvTranspose2d if transposed else nn.Conv2d)(4, 6, 3, stride=1 if transposed else 2)
@@ -118,6 +120,33 @@ def test_fused_conv_relu_matches_the_unfused_pair(transposed: bool, dtype: torch
     assert fused[0].is_contiguous(memory_format=torch.channels_last)
     for a, b in zip(fused, plain, strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(("bf16", "fast"), [(False, False), (True, False), (True, True)])
+def test_precision_resolves_to_what_the_hardware_computes(
+    monkeypatch: pytest.MonkeyPatch, bf16: bool, fast: bool
+) -> None:
+    """'auto' takes bf16 only where it is fast; an explicit 'bfloat16' the CPU cannot compute
+    is a ConfigError naming the field and the allowed values (not a crash at the first update)."""
+    monkeypatch.setattr(nets, "_CPU_BF16", bf16)
+    monkeypatch.setattr(nets, "_CPU_BF16_FAST", fast)
+    assert resolve_precision("float32", "cpu") == "float32"
+    assert resolve_precision("auto", "cpu") == ("bfloat16" if fast else "float32")
+    if bf16:
+        assert resolve_precision("bfloat16", "cpu") == "bfloat16"
+    else:
+        with pytest.raises(
+            ConfigError, match=r"agent\.precision='bfloat16'.*allowed: 'float32' or 'auto'"
+        ):
+            resolve_precision("bfloat16", "cpu")
+        with pytest.raises(ConfigError, match=r"agent\.precision"):
+            make_agent(
+                replace(TINY, precision="bfloat16"),
+                ObsSpec(CAMS3, (3, 16, 16), 2),
+                seed=0,
+            )
+    agent = make_agent(replace(TINY, precision="auto"), ObsSpec(CAMS3, (3, 16, 16), 2), seed=0)
+    assert agent.precision == ("bfloat16" if fast else "float32")
 
 
 def test_decoder_channels_last_bf16_agrees_with_fp32() -> None:

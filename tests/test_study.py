@@ -641,6 +641,9 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
             assert len(s["commit"]) == 40 and isinstance(s["dirty"], bool)
             assert len(s["code_version"]) == 12
         assert len(state["slices"]) == 2 and all("end" in s for s in state["slices"])
+        # what the learner computed in on this machine (agent.precision 'auto' resolved), and where
+        assert {s["precision"] for s in rec["slices"]} <= {"float32", "bfloat16"}
+        assert all(s["cpu"] for s in state["slices"])
         steps = [
             int(float(r["env_steps"])) for r in CsvLog(run / "progress.csv", ["env_steps"]).read()
         ]

@@ -30,8 +30,9 @@ One update, in paper order (DrQ-v2's `update` shape). Equation numbers are the p
      online critic Q (usual SAC practice, and the official code) where the paper writes Q̄;
   7. every `target_update_every`: Polyak of the target critic (τ_Q) and encoders (τ_enc).
 
-Mixed precision: a bf16 autocast covers the conv encoders and the decoder; the MLP heads (Q
-values in bf16 would be quantised to ~0.25 at |Q| ~ 50) and all losses are fp32.
+Mixed precision (where `agent.precision` resolves to bfloat16: `mvd.nets.resolve_precision`):
+a bf16 autocast covers the conv encoders and the decoder; the MLP heads (Q values in bf16 would
+be quantised to ~0.25 at |Q| ~ 50) and all losses are fp32.
 """
 
 # Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):
@@ -61,7 +62,7 @@ from mvd.agents.state import TrainingState
 from mvd.agents.stats import LossTerms, UpdateStats
 from mvd.config import AgentConfig, ConfigError
 from mvd.losses import ReconLoss, actor_loss, alpha_loss, critic_loss, critic_target
-from mvd.nets import Critic, Encoder, conv_input, init_weights
+from mvd.nets import Critic, Encoder, conv_input, init_weights, resolve_precision
 from mvd.types import Batch, ObsSpec
 
 _NAN = float("nan")
@@ -150,6 +151,8 @@ class Agent:
         self.cfg = cfg
         self.spec = spec
         self.device = torch.device(cfg.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
+        """The autocast dtype (`agent.precision`, 'auto' resolved for this device)."""
         self.rep: Representation = make_representation(cfg, spec)
         self.base: BaseAlgorithm = make_base(cfg)
         self.aux: Auxiliary = make_auxiliary(cfg)
@@ -362,7 +365,7 @@ class Agent:
 
     # -- the update's parts ----------------------------------------------------------------------
     def _autocast(self) -> AbstractContextManager[object]:
-        if self.cfg.precision == "bfloat16":
+        if self.precision == "bfloat16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return nullcontext()
 
