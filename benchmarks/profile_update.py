@@ -1,4 +1,4 @@
-"""Where the learner update's time goes (issue 19): a torch.profiler breakdown of the fused bf16
+"""Where the learner update's time goes (issue 19): a torch.profiler breakdown of the fused
 Panda update (SAC-AE + decoder + MVD, 3 cameras, 84x84, batch 128: the study's first run's
 agent, built from studies/panda-reach-cpu.toml as its learner builds it).
 
@@ -154,6 +154,7 @@ def profile(threads: int, cycles: int) -> dict[str, Any]:
     return {
         "threads": threads,
         "cycles": cycles,
+        "precision": agent.precision,
         "s_per_update_profiled": wall,
         "s_per_update_unprofiled": bare,
         "update_marked_s": total,
@@ -171,7 +172,8 @@ def _markdown(r: dict[str, Any]) -> str:
         "",
         f"Command: `{r['command']}`. Machine: {r['machine']}. Date: {r['date']}. torch "
         f"{r['torch']}, {r['threads']} threads, malloc tuned. Panda SAC-AE + decoder + MVD "
-        "(paper variant), 3 cameras 84x84, batch 128, bf16 autocast; means over "
+        f"(paper variant), 3 cameras 84x84, batch 128, {r.get('precision', 'bfloat16')} "
+        "(agent.precision resolved); means over "
         f"{r['cycles']} odd/even cycles. An update takes {r['s_per_update_unprofiled']:.3f} s "
         f"unprofiled, {r['s_per_update_profiled']:.3f} s under the profiler.",
         "",
