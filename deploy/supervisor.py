@@ -4,7 +4,8 @@ Children are separate interpreters (`python -m deploy.roles learner|actor|evalua
 spawned, never forked from a process holding a Zenoh session), each with its log in
 `runs/<run>/logs/`. The learner starts first; the others once its liveliness token is up. A
 crashed actor or evaluator is restarted with exponential backoff (1 s doubling to 30 s), a
-crashed learner too (it resumes from its last checkpoint). The run ends when the learner exits
+crashed learner too (it resumes from its last checkpoint), unless it is in a crash loop (5
+crashes in a row within 5 min of its start: `CRASH_LOOP_CRASHES`). The run ends when the learner exits
 after spending the step budget; the evaluators get a bounded time for their final round. Ctrl-C
 stops everything within a bounded time (SIGTERM, then SIGKILL after `STOP_TIMEOUT_S`), the
 learner writing a final checkpoint.
@@ -48,6 +49,13 @@ FINAL_EVAL_TIMEOUT_S = 300.0
 first: learner.worker.DONE_WAIT_S)."""
 LEARNER_START_TIMEOUT_S = 120.0
 MAX_BACKOFF_S = 30.0
+CRASH_LOOP_CRASHES = 5
+CRASH_LOOP_UPTIME_S = 300.0
+"""A child that crashed CRASH_LOOP_CRASHES times in a row, each within CRASH_LOOP_UPTIME_S of
+its start, fails the same way every time (a config its hardware cannot run, a broken install):
+it is not restarted again. Without the learner, or without any actor, the run stops (status
+1); without an evaluator it goes on. A restart after a transient fault (a kill, an OOM) lives
+longer than that, and its count starts again."""
 STALE_AFTER_S = 15.0
 RATE_WINDOW_S = 30.0
 
@@ -91,6 +99,11 @@ class Child:
     finished: bool = False
     """Exited with status 0 on its own (its work is done): not restarted."""
     exit_codes: list[int] = field(default_factory=list)
+    started_at: float = 0.0
+    quick_crashes: int = 0
+    """Crashes in a row, each within CRASH_LOOP_UPTIME_S of the start (a crash loop: 5)."""
+    given_up: bool = False
+    """In a crash loop: not restarted again."""
     stale: bool = False
     """Alive but no heartbeat for STALE_AFTER_S."""
 
@@ -110,6 +123,7 @@ class Child:
         )
         nice_session(self.popen.pid)
         log.close()
+        self.started_at = time.monotonic()
         self.restart_at = None
 
     @property
@@ -185,6 +199,8 @@ class Supervisor:
         self.console = console
         self.state = LiveState()
         self.stopping = threading.Event()
+        self.failure: str | None = None
+        """Why the run stopped on its own before its budget (a crash loop), or None."""
         self.refused = ReceiveCounters()
         """Progress messages dropped by the trust check (not from the learner, a fake done)."""
         self._restarted_at: float | None = None
@@ -422,6 +438,8 @@ class Supervisor:
                     next_line += log_every_s
                 time.sleep(0.2)
             self._drain()
+        if self.failure is not None:
+            return 1
         return 0 if self.learner.finished else 130
 
     def _tend(self) -> None:
@@ -462,7 +480,7 @@ class Supervisor:
             )
             self._restarted_at = None
         for c in self.children:
-            if c.popen is None or c.alive or c.finished:
+            if c.popen is None or c.alive or c.finished or c.given_up:
                 continue
             code = c.popen.returncode
             if c.restart_at is None:
@@ -473,6 +491,12 @@ class Supervisor:
                 if c is self.learner and self._no_readable_checkpoint():
                     c.finished = True
                     self.stopping.set()
+                    continue
+                c.quick_crashes = (
+                    c.quick_crashes + 1 if now - c.started_at < CRASH_LOOP_UPTIME_S else 0
+                )
+                if c.quick_crashes >= CRASH_LOOP_CRASHES:
+                    self._give_up(c, code)
                     continue
                 c.restart_at = now + c.backoff_s
                 self.console.log(
@@ -485,6 +509,23 @@ class Supervisor:
                 c.start()
                 if c is self.learner:
                     self._restarted_at = now
+
+    def _give_up(self, c: Child, code: int) -> None:
+        """`c` is in a crash loop: say so with its log's error, and stop the run if it cannot
+        go on without it (the learner, or the last actor)."""
+        c.given_up = True
+        why = _last_error(c.log_path)
+        fatal = c is self.learner or (c.role == "actor" and all(a.given_up for a in self.actors))
+        self.console.print(
+            f"error: {c.name} crashed {c.quick_crashes} times in a row, each within "
+            f"{CRASH_LOOP_UPTIME_S:.0f} s of its start (exit status {code}): not restarted "
+            f"again{f'; its log says: {why}' if why else ''}; see {c.log_path}"
+            + ("; the run stops" if fatal else "; the run goes on without it"),
+            style="red", markup=False, highlight=False, soft_wrap=True,
+        )  # fmt: skip
+        if fatal:
+            self.failure = f"{c.name} in a crash loop"
+            self.stopping.set()
 
     def stop(self) -> None:
         """SIGTERM every child, SIGKILL what is left after STOP_TIMEOUT_S (the learner, which

@@ -13,7 +13,13 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from deploy.supervisor import STALE_AFTER_S, Supervisor
+from deploy.supervisor import (
+    CRASH_LOOP_CRASHES,
+    CRASH_LOOP_UPTIME_S,
+    STALE_AFTER_S,
+    Child,
+    Supervisor,
+)
 from mvd.config import preset
 from protocol.messages import Heartbeat, Progress
 
@@ -124,3 +130,61 @@ def test_a_process_that_cannot_write_its_files_is_said(sup: tuple[Supervisor, Pa
     assert "learner cannot write its files (csv_write_errors 2; disk full?)" in text
     s.record(replace(hb, counters={"csv_write_errors": 3}))  # again within 30 s: not repeated
     assert said(screen, s.console).count("cannot write its files") == 1
+
+
+def _crash_until_given_up(s: Supervisor, child: Child, limit: int = 4 * CRASH_LOOP_CRASHES) -> int:
+    """Tend `child` (argv: a command that fails at once) until the supervisor gives up on it;
+    the number of times it was started."""
+    child.backoff_s = 0.0  # (the backoff is not this test's)
+    starts = 0
+    while not child.given_up and starts < limit:
+        child.start()
+        starts += 1
+        assert child.popen is not None
+        child.popen.wait(timeout=10)
+        s._tend()  # notes the crash, schedules the restart
+        s._tend()  # ... and starts it (backoff 0), unless it gave up
+        if child.alive:
+            child.popen.wait(timeout=10)
+    return starts
+
+
+CRASH = ["sh", "-c", "echo 'RuntimeError: mkldnn_convolution: bf16 path needs avx512bw'; exit 1"]
+
+
+def test_a_learner_in_a_crash_loop_stops_the_run_with_its_error(
+    sup: tuple[Supervisor, Path],
+) -> None:
+    s, screen = sup
+    learner = s.learner
+    assert learner.popen is not None
+    learner.popen.kill()
+    learner.popen.wait(timeout=10)
+    learner.argv = CRASH
+    starts = _crash_until_given_up(s, learner)
+    text = said(screen, s.console)
+    assert learner.given_up and s.stopping.is_set() and s.failure == "learner in a crash loop"
+    assert learner.quick_crashes == CRASH_LOOP_CRASHES and starts >= CRASH_LOOP_CRASHES
+    assert f"learner crashed {CRASH_LOOP_CRASHES} times in a row" in text, text
+    assert "its log says: RuntimeError: mkldnn_convolution" in text and "the run stops" in text
+    s._tend()
+    assert not learner.alive  # never started again
+
+
+def test_a_crash_after_a_long_life_is_no_loop_and_an_evaluator_loop_leaves_the_run(
+    sup: tuple[Supervisor, Path],
+) -> None:
+    s, screen = sup
+    actor, evaluator = s.actors[0], s.evaluators[0]
+    for c in (actor, evaluator):
+        assert c.popen is not None
+        c.popen.kill()
+        c.popen.wait(timeout=10)
+        c.argv = CRASH
+    actor.quick_crashes = CRASH_LOOP_CRASHES - 1
+    actor.started_at = time.monotonic() - CRASH_LOOP_UPTIME_S - 1  # it ran for > 5 min
+    s._tend()
+    assert actor.quick_crashes == 0 and not actor.given_up  # a transient fault: restarted
+    _crash_until_given_up(s, evaluator)
+    assert evaluator.given_up and not s.stopping.is_set() and s.failure is None
+    assert "the run goes on without it" in said(screen, s.console)
