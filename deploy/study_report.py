@@ -30,6 +30,7 @@ from pathlib import Path
 from deploy.study import Study
 from deploy.study_state import (
     STATE_FILE,
+    RunRecord,
     StudyState,
     load_state,
     now_iso,
@@ -309,9 +310,27 @@ def table_markdown(rows: Sequence[TableRow], columns: Sequence[str]) -> list[str
     return out
 
 
+def _pace(rec: RunRecord) -> str:
+    """Env steps per hour of the run's latest slice that advanced it, and the hours its target
+    is away at that pace (the CPU under a slice sets it: BENCHMARKS.md, study pace)."""
+    if rec.finished_at >= rec.target > 0:
+        return "-"
+    for s in reversed(rec.slices):
+        gained = int(s.get("steps_to", 0)) - int(s.get("steps_from", 0))
+        if "end" in s and gained > 0:
+            per_h = gained / max(seconds_between(s["start"], s["end"]), 1.0) * 3600
+            left = max(rec.target - rec.steps, 0) / per_h
+            return (
+                f"{per_h:,.0f} steps/h, ~{left:,.0f} h to go"
+                if left >= 1
+                else f"{per_h:,.0f} steps/h"
+            )
+    return "-"
+
+
 def _runs_markdown(study: Study, state: StudyState) -> list[str]:
     head = ["run", "status", "env steps (target)", "wall time", "slices", "commits",
-            "code version", "precision", "notes"]  # fmt: skip
+            "code version", "precision", "pace (latest slice)", "notes"]  # fmt: skip
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for rid in study.run_ids():
         rec = state.runs[rid]
@@ -333,7 +352,8 @@ def _runs_markdown(study: Study, state: StudyState) -> list[str]:
             rid, rec.status, f"{rec.steps:,} ({rec.target:,})", _duration(rec.wall_s),
             str(len(rec.slices)),
             ", ".join(f"{c}{' (dirty)' if d else ''}" for c, d in commits.items()) or "-",
-            ", ".join(versions) or "-", ", ".join(precisions) or "-", "; ".join(notes),
+            ", ".join(versions) or "-", ", ".join(precisions) or "-", _pace(rec),
+            "; ".join(notes),
         ]  # fmt: skip
         out.append("| " + " | ".join(cells) + " |")
     return out

@@ -524,7 +524,8 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
         log.append({"env_steps": 100 * (k + 1), "return": -float(k), "success": k % 2})
     state = new_state(study, None)
     state.runs[r0].slices = [{"start": "2026-01-01T00:00:00+00:00", "commit": "abc1234567890",
-                              "dirty": True, "code_version": "v1",
+                              "dirty": True, "code_version": "v1", "steps_from": 0,
+                              "steps_to": 600, "precision": "float32",
                               "end": "2026-01-01T00:10:00+00:00"}]  # fmt: skip
     state.save(state_dir)
     report = write_report(study, state_dir=state_dir, results_dir=results)
@@ -536,6 +537,8 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     text = (results / "README.md").read_text()
     assert "| mvd | 0, 1 | 400 | 0.45 ± 0.05 | 0.45 ± 0.05 | 0.45 ± 0.05 |" in text
     assert "abc1234567 (dirty)" in text and "v1" in text and "10 min" in text
+    (runs_row,) = [ln for ln in text.split("## Runs")[1].splitlines() if ln.startswith(f"| {r0} |")]
+    assert "| float32 |" in runs_row and "3,600 steps/h" in runs_row  # 600 steps in 10 min
     assert "held: waits for a test" in text
     # 3 episodes: both windows are all of them (returns 0, -1, -2; successes 0, 1, 0)
     assert f"| {r0} | 100-300 (3) | -1.00 | 0.33 | 100-300 (3) | -1.00 | 0.33 | 3 (0) |" in text
