@@ -184,6 +184,15 @@ def markdown(r: dict[str, Any]) -> str:
         m, s = pair["mvd"]["s_per_update"], pair["single"]["s_per_update"]
         lines.append(f"| {p} | {m:.2f} | {s:.2f} | {m * RUN_STEPS / 3600:.0f} | "
                      f"{s * RUN_STEPS / 3600:.0f} |")  # fmt: skip
+    for p, pair in r["side_by_side"].items():
+        key = ("mvd", p, 2, "channels_last")
+        alone = [x["s_per_update"] for x in r["alone"]
+                 if (x["method"], x["precision"], x["threads"], x["layout"]) == key]  # fmt: skip
+        if alone:
+            side, both = pair["mvd"]["s_per_update"], alone[0]
+            lines += ["", f"Reading ({p}): side by side an MVD update costs one core {side:.2f} s, "
+                      f"alone on both cores two cores {both:.2f} s: two runs side by side do "
+                      f"{2 * both / side:.2f}x the work of one run on two threads."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -310,27 +310,39 @@ def table_markdown(rows: Sequence[TableRow], columns: Sequence[str]) -> list[str
     return out
 
 
-def _pace(rec: RunRecord) -> str:
-    """Env steps per hour of the run's latest slice that advanced it, and the hours its target
-    is away at that pace (the CPU under a slice sets it: BENCHMARKS.md, study pace)."""
-    if rec.finished_at >= rec.target > 0:
+PACE_WINDOW_S = 3600.0
+"""The pace of a run is measured over the latest hour of its progress.csv in which it trained."""
+
+
+def _pace(rec: RunRecord, progress: Path | None) -> str:
+    """Env steps per hour over the run's latest hour of training (progress.csv rows with updates,
+    within one slice: no gap over half an hour), and the hours its target is away at that pace
+    (the CPU under a slice sets it: BENCHMARKS.md, study pace)."""
+    if rec.finished_at >= rec.target > 0 or progress is None or not progress.is_file():
         return "-"
-    for s in reversed(rec.slices):
-        gained = int(s.get("steps_to", 0)) - int(s.get("steps_from", 0))
-        if "end" in s and gained > 0:
-            per_h = gained / max(seconds_between(s["start"], s["end"]), 1.0) * 3600
-            left = max(rec.target - rec.steps, 0) / per_h
-            return (
-                f"{per_h:,.0f} steps/h, ~{left:,.0f} h to go"
-                if left >= 1
-                else f"{per_h:,.0f} steps/h"
-            )
-    return "-"
+    try:
+        rows = [(float(r["time"]), float(r["env_steps"]))
+                for r in CsvLog(progress, ["time", "env_steps", "updates"]).read()
+                if float(r.get("updates") or 0) > 0]  # fmt: skip
+    except (OSError, ValueError, KeyError):
+        return "-"
+    if len(rows) < 2:
+        return "-"
+    t1, s1 = rows[-1]
+    i = len(rows) - 1
+    while i > 0 and rows[i][0] - rows[i - 1][0] < 1800 and t1 - rows[i - 1][0] <= PACE_WINDOW_S:
+        i -= 1
+    t0, s0 = rows[i]
+    if t1 - t0 < 300 or s1 <= s0:
+        return "-"
+    per_h = (s1 - s0) / (t1 - t0) * 3600
+    left = max(rec.target - rec.steps, 0) / per_h
+    return f"{per_h:,.0f} steps/h, ~{left:,.0f} h to go" if left >= 1 else f"{per_h:,.0f} steps/h"
 
 
-def _runs_markdown(study: Study, state: StudyState) -> list[str]:
+def _runs_markdown(study: Study, state: StudyState, results_dir: Path | None) -> list[str]:
     head = ["run", "status", "env steps (target)", "wall time", "slices", "commits",
-            "code version", "precision", "pace (latest slice)", "notes"]  # fmt: skip
+            "code version", "precision", "pace (latest hour)", "notes"]  # fmt: skip
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for rid in study.run_ids():
         rec = state.runs[rid]
@@ -348,11 +360,12 @@ def _runs_markdown(study: Study, state: StudyState) -> list[str]:
                   "over from zero" for x in rec.lost]  # fmt: skip
         notes += [f"restarted at {x['steps']:,} steps ({x['why']}, {x['time'][:10]})"
                   for x in rec.restarts]  # fmt: skip
+        pace = _pace(rec, results_dir and results_dir / "runs" / rid / "progress.csv")
         cells = [
             rid, rec.status, f"{rec.steps:,} ({rec.target:,})", _duration(rec.wall_s),
             str(len(rec.slices)),
             ", ".join(f"{c}{' (dirty)' if d else ''}" for c, d in commits.items()) or "-",
-            ", ".join(versions) or "-", ", ".join(precisions) or "-", _pace(rec),
+            ", ".join(versions) or "-", ", ".join(precisions) or "-", pace,
             "; ".join(notes),
         ]  # fmt: skip
         out.append("| " + " | ".join(cells) + " |")
@@ -478,7 +491,7 @@ def readme(
     lines += _learning_markdown(learning or {}, task)
     wall = sum(seconds_between(s["start"], s["end"]) for s in state.slices if s.get("end"))
     lines += [f"## Runs ({len(state.slices)} slice(s), {_duration(wall)} in all)", ""]
-    lines += [*_runs_markdown(study, state), ""]
+    lines += [*_runs_markdown(study, state, results_dir), ""]
     if thinned:
         lines += [f"progress.csv thinned to at most {MAX_PROGRESS_ROWS} rows: "
                   f"{', '.join(thinned)}.", ""]  # fmt: skip

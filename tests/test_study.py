@@ -39,6 +39,7 @@ from deploy.study_report import (
     LEARNING_FIGURE,
     RETURN_FIGURE,
     TRAINING_COLUMN,
+    _pace,
     learning_data,
     repeated_episodes,
     return_data,
@@ -538,7 +539,7 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert "| mvd | 0, 1 | 400 | 0.45 ± 0.05 | 0.45 ± 0.05 | 0.45 ± 0.05 |" in text
     assert "abc1234567 (dirty)" in text and "v1" in text and "10 min" in text
     (runs_row,) = [ln for ln in text.split("## Runs")[1].splitlines() if ln.startswith(f"| {r0} |")]
-    assert "| float32 |" in runs_row and "3,600 steps/h" in runs_row  # 600 steps in 10 min
+    assert "| float32 |" in runs_row and "3,600 steps/h" in runs_row  # progress: 1 step/s
     assert "held: waits for a test" in text
     # 3 episodes: both windows are all of them (returns 0, -1, -2; successes 0, 1, 0)
     assert f"| {r0} | 100-300 (3) | -1.00 | 0.33 | 100-300 (3) | -1.00 | 0.33 | 3 (0) |" in text
@@ -572,6 +573,27 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     again = write_report(study, state_dir=state_dir, results_dir=results)
     assert "no state directory" in again.source and again.rows == third.rows
     assert "abc1234567 (dirty)" in (results / "README.md").read_text()
+
+
+def test_the_pace_is_the_latest_hour_of_training(tmp_path: Path) -> None:
+    """Not the random initial steps (fast: no updates), not across the gap between slices."""
+    rec = RunRecord("r", "mvd", 0, steps=2_000, target=30_000)
+    path = tmp_path / "progress.csv"
+    rows = [(t, t * 10, 0) for t in range(100)]  # 1,000 random steps at 10 steps/s
+    # slice 1 trains at 1 step/s; slice 2 (after a 2-day gap) at one step per 4 s for 2 hours
+    rows += [(100 + k, 1_000 + k, k + 1) for k in range(600)]
+    rows += [(200_000 + 4 * k, 1_600 + k, 601 + k) for k in range(1_800)]
+    path.write_text("time,env_steps,updates\n" + "".join(f"{t},{s},{u}\n" for t, s, u in rows))
+    rec.steps = 1_600 + 1_799
+    assert _pace(rec, path) == f"900 steps/h, ~{(30_000 - rec.steps) / 900:,.0f} h to go"
+    path.write_text(
+        "time,env_steps,updates\n" + "".join(f"{t},{s},{u}\n" for t, s, u in rows[:700])
+    )
+    rec.steps = 1_599  # one slice, its last 600 s of training: 1 step/s
+    assert _pace(rec, path).startswith("3,600 steps/h, ~8 h to go")
+    assert _pace(rec, tmp_path / "missing.csv") == "-"
+    rec.finished_at = rec.target
+    assert _pace(rec, path) == "-"
 
 
 def test_thin_csv_keeps_short_files_whole(tmp_path: Path) -> None:
