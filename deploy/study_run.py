@@ -56,6 +56,7 @@ from deploy.study import (
 from deploy.study_state import (
     RunRecord,
     StudyState,
+    cpu_model,
     git_info,
     has_checkpoint,
     load_state,
@@ -77,20 +78,6 @@ SAVE_EVERY_S = 10.0
 
 class StudyBusyError(RuntimeError):
     """Another `study run` holds the state directory."""
-
-
-def cpu_model() -> str:
-    """The CPU's model name (a slice's speed and, with `compute_precision`, its numerics depend
-    on it: bf16 where the CPU computes it, fp32 elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
 
 
 def compute_precision(study: Study, e: Entry, runs_dir: Path) -> str:

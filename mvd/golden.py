@@ -191,7 +191,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--write", action="store_true", help="store the computed values")
     args = ap.parse_args()
-    names, missing = computable(), sorted(set(_configs()) - set(computable()))
+    names = computable()
+    missing = sorted(set(_configs()) - set(names))
     if args.write and missing:
         raise SystemExit(
             f"cannot write {GOLDEN_PATH.name} here: {missing} need bf16 convolutions this CPU "
