@@ -57,6 +57,9 @@ it is not restarted again. Without the learner, or without any actor, the run st
 1); without an evaluator it goes on. A restart after a transient fault (a kill, an OOM) lives
 longer than that, and its count starts again."""
 STALE_AFTER_S = 15.0
+BUSY_NOTE_S = 60
+"""A process whose loop has not come round for this long (its heartbeat's `loop_s`) is said
+to be busy, once per spell."""
 RATE_WINDOW_S = 30.0
 
 CHILD_ENV = {
@@ -208,6 +211,8 @@ class Supervisor:
         self._progress_at = 0.0
         self._write_errors: dict[str, tuple[dict[str, int], float]] = {}
         """process id -> (its write-error counters when last said, when)."""
+        self._busy: set[str] = set()
+        """Processes said to be busy (`_note_busy`) and not yet back in their loop."""
         py = sys.executable
         cfg_arg = ["--config", str(self.config_path)]
         logs = self.path / "logs"
@@ -347,6 +352,21 @@ class Supervisor:
             elif isinstance(msg, Heartbeat):
                 self.state.heartbeats[msg.process_id] = time.monotonic()
                 self._note_write_errors(msg)
+                self._note_busy(msg)
+
+    def _note_busy(self, hb: Heartbeat) -> None:
+        """Say once per spell when a process heartbeats from its thread (`loop_s`: the learner)
+        but its loop has not come round for BUSY_NOTE_S: alive and busy (a long update, a
+        checkpoint), not unreachable; a hang shows here too, as a spell that never ends."""
+        loop_s = hb.counters.get("loop_s", 0)
+        if loop_s < BUSY_NOTE_S:
+            self._busy.discard(hb.process_id)
+        elif hb.process_id not in self._busy:
+            self._busy.add(hb.process_id)
+            self.console.log(
+                f"{hb.process_id} busy: one iteration of its loop has run {loop_s} s (a long "
+                "update or checkpoint); it is alive and heartbeating"
+            )
 
     def _note_write_errors(self, hb: Heartbeat) -> None:
         """Say on the console when a process cannot write its files (disk full: its own log may

@@ -211,7 +211,9 @@ class LearnerLoop:
         self.eval_counters = ReceiveCounters()
         self.chunks_sub = transport.subscribe(keys.transitions_all_key(run), maxsize=4096)
         self.eval_sub = transport.subscribe(keys.eval_all_key(run), maxsize=256)
-        self.beats = Heartbeats(transport, run, "learner", LEARNER_ID)  # the liveliness token
+        # The liveliness token, and heartbeats from a thread: an update on a slow CPU outlasts
+        # the supervisor's silence limit (STALE_AFTER_S).
+        self.beats = Heartbeats(transport, run, "learner", LEARNER_ID, background=True)
         self.latest = encode(learner.weights_message())
         transport.serve_latest(keys.latest_weights_key(run), lambda: self.latest)
         # Joining commands on hosts without the run folder take the config from here.

@@ -20,7 +20,7 @@ from learner.worker import (
 )
 from mvd.config import preset
 from protocol import decode, keys
-from protocol.messages import Progress
+from protocol.messages import Heartbeat, Progress
 from protocol.transport import InProcessBus, InProcessTransport
 
 
@@ -144,3 +144,33 @@ def test_past_its_budget_the_learner_stays_up_until_its_actors_and_evaluators_ha
     finally:
         loop.close()
         hung.close()
+
+
+@pytest.mark.timeout(90)
+def test_heartbeats_keep_their_period_through_a_30_s_update(tmp_path: Path) -> None:
+    """An update that takes 30 s (an MVD update on one slow core takes 10): the learner's
+    heartbeats come from their own thread, one a second all through it, with `loop_s` counting
+    how long the loop has been away; the supervisor's silence limit (15 s) is never reached."""
+    cfg = preset("smoke", runs_dir=str(tmp_path), run_id="r")
+    transport = InProcessTransport()
+    sub = transport.subscribe(keys.heartbeat_key("r", "learner", "learner"), maxsize=1000)
+    loop = LearnerLoop(cfg, transport, resume=False)
+    calls = []
+
+    def slow_update() -> None:  # a fake for the update: this test is about the heartbeat
+        calls.append(1)
+        if len(calls) == 1:
+            time.sleep(30.0)
+
+    loop.learner.maybe_update = slow_update  # type: ignore[method-assign]
+    try:
+        loop.tick()  # the loop's first beat comes after this tick's 30 s update
+        got = [decode(s.payload) for s in sub.drain()]
+    finally:
+        loop.close()
+    beats = [m for m in got if isinstance(m, Heartbeat)]
+    assert len(beats) >= 28, [(b.seq, b.counters) for b in beats]
+    assert [b.seq for b in beats] == list(range(1, len(beats) + 1))
+    loop_s = [b.counters["loop_s"] for b in beats]
+    assert loop_s == sorted(loop_s) and loop_s[-1] >= 28, loop_s
+    assert {b.status for b in beats} == {"starting"}  # what the loop had said: nothing yet

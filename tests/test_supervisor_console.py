@@ -14,6 +14,7 @@ import pytest
 from rich.console import Console
 
 from deploy.supervisor import (
+    BUSY_NOTE_S,
     CRASH_LOOP_CRASHES,
     CRASH_LOOP_UPTIME_S,
     STALE_AFTER_S,
@@ -188,3 +189,21 @@ def test_a_crash_after_a_long_life_is_no_loop_and_an_evaluator_loop_leaves_the_r
     _crash_until_given_up(s, evaluator)
     assert evaluator.given_up and not s.stopping.is_set() and s.failure is None
     assert "the run goes on without it" in said(screen, s.console)
+
+
+def test_a_learner_busy_in_a_long_update_is_said_busy_not_unreachable(
+    sup: tuple[Supervisor, Path],
+) -> None:
+    """The learner's heartbeats come from a thread (protocol.heartbeat) with `loop_s`, the
+    seconds its loop has been in one iteration: a long update is one "busy" line per spell."""
+    s, screen = sup
+    hb = beat("learner")
+    for loop_s in (0, BUSY_NOTE_S - 1, BUSY_NOTE_S, BUSY_NOTE_S + 30):
+        s.record(replace(hb, counters={"loop_s": loop_s}))
+        s._tend()
+    text = said(screen, s.console)
+    assert text.count(f"learner busy: one iteration of its loop has run {BUSY_NOTE_S} s") == 1
+    assert "unreachable" not in text
+    s.record(replace(hb, counters={"loop_s": 0}))  # the update ended; the next long one: again
+    s.record(replace(hb, counters={"loop_s": BUSY_NOTE_S + 5}))
+    assert said(screen, s.console).count("learner busy") == 2
