@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,7 +36,7 @@ from mvd.checkpoint import (
 )
 from mvd.config import RunConfig, min_decisions_per_episode
 from mvd.replay import ReplayBuffer
-from mvd.types import ObsSpec
+from mvd.types import Batch, ObsSpec
 from protocol.messages import Progress, TransitionChunk, Weights, split_position
 from protocol.receive import ReceiveCounters
 from protocol.trust import LEARNER_SENDER
@@ -89,11 +89,23 @@ class Learner:
         self.cfg = cfg
         self.spec = spec
         self.agent = make_agent(cfg.agent, spec, seed=cfg.seed)
+        prefetch = cfg.learner.prefetch
+        self.prefetch = prefetch == "on" or (
+            prefetch == "auto" and self.agent.device.type == "cuda"
+        )
+        """Draw the next batch right after launching an update (`maybe_update`)."""
+        self._prefetched: tuple[Mapping[str, Any], Batch] | None = None
+        """(the sample generator's state before the draw, the drawn batch) when prefetching."""
+        self._copy_stream = (
+            torch.cuda.Stream(self.agent.device)
+            if self.prefetch and self.agent.device.type == "cuda"
+            else None
+        )
         self.replay = ReplayBuffer(
             spec,
             cfg.learner.replay_capacity,
             seed=cfg.seed,
-            device=cfg.agent.device,
+            device="cpu" if self.prefetch else cfg.agent.device,  # prefetch: Batch.to moves it
             min_episode_len=min_decisions_per_episode(cfg),
             max_streams=max(16, 2 * cfg.actor.num_actors),
         )
@@ -229,9 +241,12 @@ class Learner:
         every `log_every` updates only: converting them syncs the device)."""
         if not self.may_update():
             return None
-        batch = self.replay.sample(self.cfg.agent.batch_size, self.sample_rng)
-        stats = self.agent.update(batch)
+        batch = self._take_batch()
+        stats = self.agent.update(batch)  # on a GPU: queued, the device works on while ...
         self.counters.updates += 1
+        if self.prefetch:  # ... the next batch is drawn and copied
+            state = self.sample_rng.bit_generator.state
+            self._prefetched = (state, self._draw())
         previous, self._previous_stats = self._previous_stats, stats
         if self.counters.updates % self.cfg.learner.log_every == 0:
             # The actor and α step every other update: the logged row takes their values from
@@ -243,6 +258,36 @@ class Learner:
             self.last_stats = floats
             return self.last_stats
         return {}
+
+    @property
+    def batch_waiting(self) -> bool:
+        """A prefetched batch waits for the next update."""
+        return self._prefetched is not None
+
+    def _draw(self) -> Batch:
+        """A batch from the replay with the learner's generator; when prefetching, moved to the
+        device on the copy stream (pinned memory, non_blocking)."""
+        batch = self.replay.sample(self.cfg.agent.batch_size, self.sample_rng)
+        if not self.prefetch:
+            return batch  # the replay put it on agent.device already
+        if self._copy_stream is None:
+            return batch.to(self.agent.device)
+        with torch.cuda.stream(self._copy_stream):
+            return batch.to(self.agent.device, non_blocking=True)
+
+    def _take_batch(self) -> Batch:
+        """The prefetched batch (its copy ordered before this update's kernels), else a new one.
+        A prefetched batch was drawn one update early, from the replay as it was then."""
+        if self._prefetched is None:
+            batch = self._draw()
+        else:
+            batch, self._prefetched = self._prefetched[1], None
+        if self._copy_stream is not None:
+            current = torch.cuda.current_stream(self.agent.device)
+            current.wait_stream(self._copy_stream)
+            for t in batch.tensors():  # the caching allocator: in use on this stream too
+                t.record_stream(current)
+        return batch
 
     def allowed_env_steps(self) -> int:
         """Where actors must pause: the rate limiter's bound, except while the replay holds too
@@ -387,7 +432,11 @@ class Learner:
                 "duplicate_chunks": c.duplicate_chunks,
             },
             "limiter": self.limiter.state_dict(),
-            "sample_rng": self.sample_rng.bit_generator.state,
+            # With a batch prefetched, the generator as it was before that draw: a resume draws
+            # the same batch again (the checkpoint does not carry the batch itself).
+            "sample_rng": self.sample_rng.bit_generator.state
+            if self._prefetched is None
+            else self._prefetched[0],
             # per-actor stream positions (incarnation << 32 | seq; older checkpoints hold the
             # seq alone, the same for a first incarnation): the actors resend what came after
             "last_seq": dict(self.last_seq),
@@ -402,6 +451,7 @@ class Learner:
             setattr(self.counters, k, int(v))
         self.limiter.load_state_dict(state["limiter"])
         self.sample_rng.bit_generator.state = state["sample_rng"]
+        self._prefetched = None  # drawn from the replay before this state
         # older checkpoints lack these
         self.last_seq = {str(k): int(v) for k, v in state.get("last_seq", {}).items()}
         self.checkpointed = dict(self.last_seq)

@@ -297,6 +297,10 @@ class LearnerConfig:
     same run; False: a resumed learner starts with an empty replay."""
     log_every: int = 50
     """Updates between progress rows and TensorBoard scalars."""
+    prefetch: Literal["auto", "on", "off"] = "auto"
+    """Sample the next batch and start its copy to the device right after an update is launched,
+    while the device computes it (`learner.core.Learner.maybe_update`): 'auto' = on for
+    agent.device='cuda' (pinned memory, a copy stream), off on the CPU (nothing to overlap)."""
 
     def __post_init__(self) -> None:
         for name in ("init_steps", "replay_capacity", "max_ahead", "weights_every"):
@@ -315,6 +319,8 @@ class LearnerConfig:
             _fail("learner.keep_checkpoints", self.keep_checkpoints, "an integer >= 1")
         if not isinstance(self.log_every, int) or self.log_every < 1:
             _fail("learner.log_every", self.log_every, "an integer >= 1")
+        if self.prefetch not in ("auto", "on", "off"):
+            _fail("learner.prefetch", self.prefetch, "'auto', 'on' or 'off'")
 
 
 @dataclass(frozen=True)

@@ -48,6 +48,33 @@ class Batch:
     def size(self) -> int:
         return int(self.action.shape[0])
 
+    def to(self, device: torch.device | str, *, non_blocking: bool = False) -> Batch:
+        """The batch on `device`. `non_blocking` to a CUDA device: each tensor is first copied
+        into pinned (page-locked) memory, so that its host-to-device copy runs asynchronously
+        (on the caller's current stream: the learner's prefetch stream)."""
+        pin = non_blocking and torch.device(device).type == "cuda"
+
+        def move(t: torch.Tensor) -> torch.Tensor:
+            return (t.pin_memory() if pin else t).to(device, non_blocking=non_blocking)
+
+        def maybe(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else move(t)
+
+        return Batch(
+            obs={c: move(t) for c, t in self.obs.items()},
+            next_obs={c: move(t) for c, t in self.next_obs.items()},
+            action=move(self.action),
+            reward=move(self.reward),
+            not_done=move(self.not_done),
+            proprio=maybe(self.proprio),
+            next_proprio=maybe(self.next_proprio),
+        )
+
+    def tensors(self) -> list[torch.Tensor]:
+        """Every tensor of the batch (to mark them used by a CUDA stream)."""
+        ts = [*self.obs.values(), *self.next_obs.values(), self.action, self.reward, self.not_done]
+        return ts + [t for t in (self.proprio, self.next_proprio) if t is not None]
+
 
 def random_batch(spec: ObsSpec, size: int, seed: int, *, reward_shift: float = 0.0) -> Batch:
     """A batch of `size` random transitions of `spec` from a seeded generator (tests, benchmarks
