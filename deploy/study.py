@@ -35,6 +35,8 @@ TOML schema (unknown keys and bad values are refused with the key and what is al
                  [config.env] image_size = 84, render = "paper"
     [held]       method = "why it waits"   (skipped for now)
     [extend]     methods = [...], seed = 0, below = 0.5, steps = 60_000, measure = "last"|"best"
+    [requires]   max_run_hours = 24 (runs only where the slowest run's updates project under
+                 this many hours: deploy/study_pace.py; `study run A B` takes the first that fits)
     [slice]      stop_margin_s = 120 (SIGINT this long before the deadline), min_run_s = 600
                  (no run is started with less time left), progress_every_s = 60
 """
@@ -59,11 +61,12 @@ Action = Literal["start", "resume", "restart", "refuse"]
 
 _TOP_KEYS = (
     "name", "title", "note", "preset", "steps", "seeds", "methods", "actors", "parallel",
-    "learner_threads", "nice", "eval", "config", "held", "extend", "slice",
+    "learner_threads", "nice", "eval", "config", "held", "extend", "slice", "requires",
 )  # fmt: skip
 _EVAL_KEYS = ("every", "episodes", "camera_sets")
 _EXTEND_KEYS = ("methods", "seed", "below", "steps", "measure")
 _SLICE_KEYS = ("stop_margin_s", "min_run_s", "progress_every_s")
+_REQUIRES_KEYS = ("max_run_hours",)
 
 
 @dataclass(frozen=True)
@@ -110,6 +113,9 @@ class Study:
     camera_sets: tuple[str, ...] | None = None
     config: Mapping[str, Any] = field(default_factory=dict)
     slice: SliceSettings = field(default_factory=SliceSettings)
+    max_run_hours: float | None = None
+    """Run only on a machine where one run of the slowest method projects under this many
+    hours of updates (`[requires]`, deploy/study_pace.py); None: anywhere."""
 
     def run_id(self, method: str, seed: int) -> str:
         return sweep_run_id(self.preset, method, seed)
@@ -227,6 +233,8 @@ def load_study(path: str | Path) -> Study:
         held[m] = why.strip()
     sl = c.table("slice", data.get("slice", {}))
     c.keys(sl, _SLICE_KEYS, "slice.")
+    req = c.table("requires", data.get("requires", {}))
+    c.keys(req, _REQUIRES_KEYS, "requires.")
     study = Study(
         name=name,
         path=path,
@@ -253,6 +261,9 @@ def load_study(path: str | Path) -> Study:
             min_run_s=c.num("slice.min_run_s", sl.get("min_run_s", 600.0), 0.0),
             progress_every_s=c.num("slice.progress_every_s", sl.get("progress_every_s", 60.0), 1),
         ),
+        max_run_hours=None
+        if "max_run_hours" not in req
+        else c.num("requires.max_run_hours", req["max_run_hours"], 0.01),
     )
     if study.nice > 19:
         raise c.fail("nice", study.nice, "an integer in [0, 19]")

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from deploy.study import Study
+from deploy.study_claims import FAILS, SUCCEEDS, check_claims, claims_markdown
 from deploy.study_state import (
     STATE_FILE,
     RunRecord,
@@ -467,6 +468,17 @@ def readme(
         f"{study.learner_threads} learner thread(s).",
         "",
         f"Written by `mvd-cluster study report` on {now_iso()} from {source}.",
+        "",
+    ]
+    claims = check_claims(rows, task, study.steps)
+    lines += [
+        "## The paper's claims",
+        "",
+        f"Each claim on the final-step success of the deterministic evaluations at the last step "
+        f"all of the method's runs reached: 'succeeds' is a mean >= {SUCCEEDS}, 'fails' <= "
+        f"{FAILS}; a verdict once the runs reached {study.steps:,} env steps, 'not yet' before.",
+        "",
+        *claims_markdown(claims, {r.label: r.seeds for r in rows}),
         "",
     ]
     if figure is not None:

@@ -537,6 +537,12 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert report.figure is not None and report.figure.stat().st_size > 10_000
     text = (results / "README.md").read_text()
     assert "| mvd | 0, 1 | 400 | 0.45 ± 0.05 | 0.45 ± 0.05 | 0.45 ± 0.05 |" in text
+    claims = text.split("## The paper's claims")[1].split("## ")[0]
+    assert (
+        "| MVD succeeds on all cameras and on each single camera | mvd | 0, 1 | 400 | "
+        "all cameras 0.45 ± 0.05; cam_a 0.45 ± 0.05; cam_b 0.45 ± 0.05 | not yet |"
+    ) in claims
+    assert "| vib | - | - | - | not in this study |" in claims
     assert "abc1234567 (dirty)" in text and "v1" in text and "10 min" in text
     (runs_row,) = [ln for ln in text.split("## Runs")[1].splitlines() if ln.startswith(f"| {r0} |")]
     assert "| float32 |" in runs_row and "3,600 steps/h" in runs_row  # progress: 1 step/s

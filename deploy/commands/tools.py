@@ -168,8 +168,40 @@ def _study_dirs(study_file: Path, state_dir: Path | None, results_dir: Path | No
     )
 
 
+StudiesArg = Annotated[
+    list[Path],
+    typer.Argument(
+        help="Study files (studies/*.toml), in order of preference: the first whose [requires] "
+        "this machine meets is advanced, the others are said and passed over.",
+        show_default=False,
+    ),
+]
+
+
+def _pick_study(study_files: list[Path], state_dir: Path | None, results_dir: Path | None) -> Any:
+    """The first study (with its dirs) that fits this machine (deploy/study_pace.py), each
+    passed-over one said on stderr; ConfigError when none does."""
+    from deploy.study_pace import fits_here
+    from mvd.golden import code_version
+
+    said = []
+    for f in study_files:
+        picked = _study_dirs(f, state_dir, results_dir)
+        ok, line = fits_here(picked[0], picked[1].expanduser(), code_version())
+        if ok:
+            if picked[0].max_run_hours is not None:
+                print(line + ": it runs")
+            return picked
+        err.print(line + ": passed over here", markup=False, soft_wrap=True)
+        said.append(picked[0].name)
+    raise ConfigError(
+        f"STUDY={', '.join(said)} is invalid here: no study given fits this machine's pace "
+        "(allowed: a study whose [requires] max_run_hours this CPU meets; add a smaller one)"
+    )
+
+
 def study_run(
-    study_file: StudyArg,
+    study_files: StudiesArg,
     for_: Annotated[
         str | None,
         typer.Option(
@@ -201,12 +233,16 @@ def study_run(
     ] = False,
 ) -> None:
     """Advance a study: start or resume its runs in order (niced `mvd-cluster up`
-    subprocesses) until the time is up; the next call goes on where this one stopped."""
+    subprocesses) until the time is up; the next call goes on where this one stopped. With
+    several study files, the first that fits this machine's measured pace ([requires])."""
     from deploy.study import parse_duration
     from deploy.study_run import dry_run_lines, run_study_slice
 
-    study, state, results = _study_dirs(study_file, state_dir, results_dir)
+    if len(study_files) > 1 and (restart or state_dir or results_dir):
+        raise ConfigError("--restart, --state-dir and --results-dir are invalid with several "
+                          "study files: allowed with one")  # fmt: skip
     if dry_run:
+        study, state, results = _study_dirs(study_files[0], state_dir, results_dir)
         print("\n".join(dry_run_lines(study, state_dir=state, results_dir=results)))
         return
     if for_ is None:
@@ -215,6 +251,7 @@ def study_run(
     if why and not restart:
         raise ConfigError("--why is given without --restart: it says why runs start over")
     try:
+        study, state, results = _pick_study(study_files, state_dir, results_dir)
         code = run_study_slice(
             study,
             state_dir=state,
@@ -223,7 +260,8 @@ def study_run(
             restart=restart or [],
             why=why,
         )
-    except RuntimeError as e:  # another slice holds the state; golden.json unreadable
+    except RuntimeError as e:  # another slice holds the state; golden.json unreadable; the
+        # pace probe failed
         err.print(f"error: {e}", markup=False)
         raise typer.Exit(1) from None
     raise typer.Exit(code)

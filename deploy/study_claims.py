@@ -1,0 +1,120 @@
+"""The paper's claims, one by one, against a study's success table (issue 30).
+
+MVD's paper (Dunion & Albrecht 2024, Figure 3 and section 5) says, for each task:
+1. a single-camera agent on the first-person camera learns the task;
+2. a single-camera agent on a third-person camera does not learn it (Panda: either one);
+3. VIB (Hsu et al. 2022) succeeds on all cameras together but fails on each single camera;
+4. MVD succeeds on all cameras and on each single camera (zero-shot: trained on all of them).
+
+Each claim is checked on the measured final-step success (mean ± std over seeds) at the last
+evaluation step that every run of its method reached (`study_report.success_table`):
+"succeeds" is a mean of at least SUCCEEDS, "fails" at most FAILS (in between neither holds).
+The verdict is "holds" or "does not hold" once the method's runs have all reached the study's
+step target, and "not yet" before (with the values so far); "not in this study" when the study
+has no run of the method.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+from mvd.analysis.plot import pretty_camera_set
+from mvd.envs.specs import task_spec
+
+if TYPE_CHECKING:  # study_report builds the rows and imports this module
+    from deploy.study_report import TableRow
+
+SUCCEEDS = 0.8
+"""A mean success at least this high is "succeeds" (the demo policy's bar too)."""
+FAILS = 0.2
+"""A mean success at most this high is "fails" ("unable to learn at all", the paper's words)."""
+FIRST_PERSON = "first_person"
+
+Verdict = Literal["holds", "does not hold", "not yet", "not in this study"]
+Want = Literal["succeeds", "fails"]
+
+
+@dataclass(frozen=True)
+class Claim:
+    text: str
+    """The claim as the paper makes it."""
+    method: str
+    """The table row (method label) it is about."""
+    checks: tuple[tuple[str, Want], ...]
+    """(camera set column, what the claim wants there)."""
+    verdict: Verdict
+    measured: str
+    """The measured success per column, 'first-person 0.85 ± 0.05', or why there is none."""
+    step: int | None
+
+
+def _meets(mean: float, want: Want) -> bool:
+    return mean >= SUCCEEDS if want == "succeeds" else mean <= FAILS
+
+
+def paper_claims(task: str) -> list[tuple[str, str, tuple[tuple[str, Want], ...]]]:
+    """(text, method label, checks) of each claim for `task`'s cameras."""
+    cams = task_spec(task).cameras
+    # The camera claims are about a first-person and third-person cameras (a task without a
+    # first-person camera, the smoke task, has only the method claims).
+    third = [c for c in cams if c != FIRST_PERSON] if FIRST_PERSON in cams else []
+    out: list[tuple[str, str, tuple[tuple[str, Want], ...]]] = []
+    if FIRST_PERSON in cams:
+        out.append(("Single camera: first-person learns", f"single:{FIRST_PERSON}",
+                    ((FIRST_PERSON, "succeeds"),)))  # fmt: skip
+    for c in third:
+        out.append((f"Single camera: {pretty_camera_set(c)} does not learn", f"single:{c}",
+                    ((c, "fails"),)))  # fmt: skip
+    out.append(("VIB succeeds on all cameras and fails on each single camera", "vib",
+                (("all", "succeeds"), *((c, "fails") for c in cams))))  # fmt: skip
+    out.append(("MVD succeeds on all cameras and on each single camera", "mvd",
+                (("all", "succeeds"), *((c, "succeeds") for c in cams))))  # fmt: skip
+    return out
+
+
+def check_claims(rows: Sequence[TableRow], task: str, target_steps: int) -> list[Claim]:
+    """Each claim of `paper_claims(task)` against the success table `rows`; a method's runs
+    count as finished when their common last evaluation step is at least `target_steps`."""
+    by_label = {r.label: r for r in rows}
+    out = []
+    for text, method, checks in paper_claims(task):
+        row = by_label.get(method)
+        if row is None:
+            out.append(Claim(text, method, checks, "not in this study", "-", None))
+            continue
+        missing = [c for c, _ in checks if c not in row.values]
+        if row.step is None or missing:
+            what = "no evaluation yet" if row.step is None else (
+                "not evaluated on " + ", ".join(pretty_camera_set(c) for c in missing))  # fmt: skip
+            out.append(Claim(text, method, checks, "not yet", what, row.step))
+            continue
+        measured = "; ".join(
+            f"{pretty_camera_set(c)} {row.values[c][0]:.2f} ± {row.values[c][1]:.2f}"
+            for c, _ in checks
+        )
+        if row.step < target_steps:
+            verdict: Verdict = "not yet"
+        elif all(_meets(row.values[c][0], want) for c, want in checks):
+            verdict = "holds"
+        else:
+            verdict = "does not hold"
+        out.append(Claim(text, method, checks, verdict, measured, row.step))
+    return out
+
+
+def claims_markdown(claims: Sequence[Claim], seeds: Mapping[str, tuple[int, ...]]) -> list[str]:
+    """The claims table: claim, method, seeds, env steps, measured success, verdict."""
+    out = [
+        "| claim | method | seeds | env steps | success (mean ± std over seeds) | verdict |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in claims:
+        s = ", ".join(map(str, seeds.get(c.method, ()))) or "-"
+        step = "-" if c.step is None else f"{c.step:,}"
+        out.append(f"| {c.text} | {c.method} | {s} | {step} | {c.measured} | {c.verdict} |")
+    return out
+
+
+__all__ = ["FAILS", "SUCCEEDS", "Claim", "check_claims", "claims_markdown", "paper_claims"]

@@ -1,0 +1,136 @@
+"""Does a study fit this machine? Its `[requires] max_run_hours` against a measured pace.
+
+A study that names `max_run_hours` (the 84 px Panda study: 24 h, an AMX machine's pace) runs only
+where its slowest run's updates project under that many hours: `study run A B --for 2h` takes
+the first study that fits and says why it passed over the others (issue 30).
+
+The pace is measured, not guessed: a subprocess (the learner's environment: tuned malloc,
+passive OpenMP, `learner_threads` threads) builds the study's slowest run's agent (MVD where the
+study has it: three encoders and the decoder), runs WARMUP updates on a random batch of the run's
+shape and times TIMED more. The projection counts updates only (`steps x updates_per_step x
+s/update`): rendering and evaluation come on top, so it is a lower bound. The result is kept in
+the study's state directory (`pace.json`) for the CPU model, code version and config it was
+measured for, so later slices on the same machine do not pay for it again (about 30 s for the
+84 px MVD update on one AVX2 core).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from deploy.study import Study, entries, run_config
+from deploy.study_state import cpu_model
+from mvd.config import RunConfig, save_config
+
+PACE_FILE = "pace.json"
+WARMUP = 1
+TIMED = 2
+_TUNED = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": "100000000000",
+          "OMP_WAIT_POLICY": "PASSIVE"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Pace:
+    method: str
+    s_per_update: float
+    run_hours: float
+    """Update hours of one run of `method` at the study's step budget."""
+    cpu: str
+    cached: bool = False
+
+
+def slowest_method(study: Study) -> str:
+    """The run the projection is for: MVD (three encoders and a decoder) where the study has it,
+    else VIB, else its first method."""
+    for m in ("mvd", "vib"):
+        if m in study.methods:
+            return m
+    return study.methods[0]
+
+
+def _key(cfg: RunConfig, version: str) -> dict[str, object]:
+    agent = cfg.agent
+    return {"cpu": cpu_model(), "code_version": version, "image_size": cfg.env.image_size,
+            "method": agent.method, "base": agent.base, "batch_size": agent.batch_size,
+            "cameras": list(cfg.env.cameras), "threads": agent.threads,
+            "precision": agent.precision}  # fmt: skip
+
+
+def measure(cfg: RunConfig, work_dir: Path) -> float:
+    """Seconds per update of `cfg`'s agent in a fresh interpreter with the learner's env."""
+    work_dir.mkdir(parents=True, exist_ok=True)
+    path = work_dir / "pace-config.json"
+    save_config(cfg, path)
+    env = {**os.environ, **_TUNED, "OMP_NUM_THREADS": str(max(cfg.agent.threads, 1))}
+    code = f"from deploy.study_pace import _probe; _probe({str(path)!r})"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=1800, check=False)  # fmt: skip
+    if out.returncode != 0:
+        raise RuntimeError(f"the pace probe failed: {out.stderr.strip().splitlines()[-1:]}")
+    return float(json.loads(out.stdout.strip().splitlines()[-1])["s_per_update"])
+
+
+def _probe(config_path: str) -> None:
+    """The subprocess: WARMUP then TIMED updates of the config's agent; prints JSON."""
+    import torch
+
+    from mvd.agents import make_agent
+    from mvd.config import RunConfig
+    from mvd.envs import obs_spec_of
+    from mvd.types import random_batch
+
+    cfg = RunConfig.from_dict(json.loads(Path(config_path).read_text()))
+    if cfg.agent.threads:
+        torch.set_num_threads(cfg.agent.threads)
+    spec = obs_spec_of(cfg.env)
+    agent = make_agent(cfg.agent, spec, seed=0)
+    batch = random_batch(spec, cfg.agent.batch_size, 0, reward_shift=-1.0)
+    for _ in range(WARMUP):
+        agent.update(batch)
+    t0 = time.perf_counter()
+    for _ in range(TIMED):
+        agent.update(batch)
+    print(json.dumps({"s_per_update": (time.perf_counter() - t0) / TIMED}), flush=True)
+
+
+def study_pace(study: Study, state_dir: Path, version: str) -> Pace:
+    """The measured (or this machine's cached) pace of the study's slowest run."""
+    method = slowest_method(study)
+    entry = next(e for e in entries(study) if e.method == method and not e.extension)
+    cfg = run_config(study, entry, runs_dir=state_dir / "runs")
+    key = _key(cfg, version)
+    cache = state_dir / PACE_FILE
+    cached = None
+    if cache.is_file():
+        try:
+            data = json.loads(cache.read_text())
+            cached = float(data["s_per_update"]) if data.get("key") == key else None
+        except (ValueError, KeyError, TypeError):
+            cached = None
+    s = cached if cached is not None else measure(cfg, state_dir)
+    if cached is None:
+        state_dir.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps({"key": key, "s_per_update": s}, indent=1) + "\n")
+    hours = study.steps * cfg.learner.updates_per_step * s / 3600.0
+    return Pace(method, s, hours, str(key["cpu"]), cached=cached is not None)
+
+
+def fits_here(study: Study, state_dir: Path, version: str) -> tuple[bool, str]:
+    """(the study may run on this machine, the line that says why)."""
+    if study.max_run_hours is None:
+        return True, f"study {study.name}: no pace requirement"
+    p = study_pace(study, state_dir, version)
+    how = "cached" if p.cached else "measured"
+    line = (f"study {study.name}: a {p.method} run's updates project {p.run_hours:,.1f} h on this "
+            f"CPU ({p.cpu}: {p.s_per_update:.2f} s per update, {how}; limit "
+            f"{study.max_run_hours:g} h, [requires] max_run_hours)")  # fmt: skip
+    return p.run_hours <= study.max_run_hours, line
+
+
+__all__ = ["PACE_FILE", "Pace", "fits_here", "measure", "slowest_method", "study_pace"]
