@@ -173,7 +173,17 @@ def conv_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: Tensor, *, scale: float =
         and conv.padding == (0, 0)
         and conv.dilation == (1, 1)
         and conv.groups == 1
-        and (not transposed or (conv.stride == (1, 1) and conv.output_padding == (0, 0)))
+        # fp32 stride-1 deconvs: oneDNN's own transposed conv is 10-25 % faster than the padded
+        # conv at the small study's 32 px and as fast at 84 px (BENCHMARKS.md, fp32 paths per
+        # layer); the padded-conv trick is for bf16 weight gradients
+        and (
+            not transposed
+            or (
+                conv.stride == (1, 1)
+                and conv.output_padding == (0, 0)
+                and x.dtype == torch.bfloat16
+            )
+        )
     )
     weight = conv.weight if scale == 1.0 else conv.weight * scale
     if not fusable:
