@@ -1,6 +1,6 @@
 """What a learning study's update costs on this machine, and so how far a study slice gets.
 
-    .venv/bin/python benchmarks/bench_study_pace.py [--write-md]
+    .venv/bin/python benchmarks/bench_study_pace.py [--write-md] [--size 32] [--steps 30000]
     .venv/bin/python benchmarks/bench_study_pace.py --render --write-md   # from the saved JSON
 
 The study (`studies/panda-reach-cpu.toml`) trains at batch 128 and update-to-data 1, so its
@@ -12,8 +12,10 @@ the paper's networks: SAC-AE + decoder + MVD on 3 cameras, and single-camera SAC
 precision this CPU computes, on 1 and 2 torch threads; then the study's own arrangement (an MVD
 and a single-camera learner side by side, one thread each: `parallel = 2`), both timed over the
 same window after both warmed up. From that it projects the update hours of one 30,000-step run
-(rendering and evaluation come on top). Results: benchmarks/results/study_pace.json; Markdown
-on stdout (`--write-md`: BENCHMARKS.md's section).
+(rendering and evaluation come on top). `--size N` times the same networks on N-px frames (the
+small study's; VIB is timed there too), with its own JSON and section. Results:
+benchmarks/results/study_pace.json (study_pace_<N>px.json); Markdown on stdout (`--write-md`:
+BENCHMARKS.md's section).
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ RUN_STEPS = 30_000
 # -- worker: one learner's updates in this interpreter -----------------------------------------
 
 
-def _agent(method: str, precision: str, threads: int, layout: str) -> tuple[Any, Any]:
+def _agent(method: str, precision: str, threads: int, layout: str, size: int) -> tuple[Any, Any]:
     from dataclasses import replace
 
     import torch
@@ -57,16 +59,22 @@ def _agent(method: str, precision: str, threads: int, layout: str) -> tuple[Any,
     cfg = replace(preset("panda-reach").agent, batch_size=128, threads=threads)
     cfg = replace(cfg, precision=precision, method=method,  # type: ignore[arg-type]
                   channels_last=layout == "channels_last")  # fmt: skip
-    spec = ObsSpec(CAMERAS if method == "mvd" else CAMERAS[:1], (3, 84, 84), 3)
+    spec = ObsSpec(CAMERAS if method != "single" else CAMERAS[:1], (3, size, size), 3)
     return make_agent(cfg, spec, seed=0), random_batch(spec, 128, 0, reward_shift=-1.0)
 
 
 def worker(
-    method: str, precision: str, threads: int, layout: str, updates: int, window_s: float
+    method: str,
+    precision: str,
+    threads: int,
+    layout: str,
+    updates: int,
+    window_s: float,
+    size: int = 84,
 ) -> None:
     """Two warm-up updates, then `updates` timed ones; with `window_s` > 0, print 'ready', wait
     for a line on stdin and time whole update pairs (the odd/even cycle) for that long."""
-    agent, batch = _agent(method, precision, threads, layout)
+    agent, batch = _agent(method, precision, threads, layout, size)
     for _ in range(2):
         agent.update(batch)
     if window_s > 0:
@@ -91,10 +99,11 @@ def _spawn(
     updates: int,
     window_s: float,
     layout: str = "channels_last",
+    size: int = 84,
 ) -> Any:
     env = {k: v for k, v in os.environ.items() if k not in TUNED} | TUNED
     cmd = [sys.executable, __file__, "--worker", method, precision, str(threads), layout,
-           str(updates), str(window_s)]  # fmt: skip
+           str(updates), str(window_s), str(size)]  # fmt: skip
     return subprocess.Popen(cmd, env=env, cwd=ROOT, stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True)  # fmt: skip
 
@@ -106,7 +115,9 @@ def _last(p: Any) -> dict[str, Any]:
     return dict(json.loads(out.strip().splitlines()[-1]))
 
 
-def measure(updates: int, window_s: float) -> dict[str, Any]:
+def measure(
+    updates: int, window_s: float, size: int = 84, steps: int = RUN_STEPS
+) -> dict[str, Any]:
     from rich.progress import Progress
 
     from mvd import nets
@@ -115,18 +126,20 @@ def measure(updates: int, window_s: float) -> dict[str, Any]:
     alone = [(m, p, t, "channels_last") for p in precisions for m in ("mvd", "single")
              for t in (2, 1)]  # fmt: skip
     alone.append(("mvd", "float32", 2, "nchw"))  # the layout question, in fp32
+    if size != 84:
+        alone.append(("vib", precisions[-1], 1, "channels_last"))
     rows: list[dict[str, Any]] = []
     pairs: dict[str, dict[str, Any]] = {}
     with Progress() as progress:
         task = progress.add_task("updates", total=len(alone) + len(precisions))
         for m, p, t, lay in alone:
             progress.update(task, description=f"{m} {p} {t} thread(s) {lay}")
-            r = _last(_spawn(m, p, t, updates, 0.0, lay))
+            r = _last(_spawn(m, p, t, updates, 0.0, lay, size))
             rows.append({"method": m, "precision": p, "threads": t, "layout": lay, **r})
             progress.advance(task)
         for p in precisions:  # the study's arrangement: side by side, one thread each
             progress.update(task, description=f"mvd + single side by side, {p}")
-            procs = {m: _spawn(m, p, 1, updates, window_s) for m in ("mvd", "single")}
+            procs = {m: _spawn(m, p, 1, updates, window_s, size=size) for m in ("mvd", "single")}
             for proc in procs.values():  # both warmed up before either is timed
                 assert proc.stdout is not None
                 json.loads(proc.stdout.readline())
@@ -146,34 +159,45 @@ def measure(updates: int, window_s: float) -> dict[str, Any]:
         "bf16_convolutions": nets._CPU_BF16,
         "bf16_units": nets._CPU_BF16_FAST,
         "auto_precision": resolve_precision("auto", "cpu"),
+        "size": size,
+        "run_steps": steps,
         "alone": rows,
         "side_by_side": pairs,
     }
 
 
+def section(size: int) -> str:
+    return (
+        SECTION if size == 84 else SECTION.replace("## Study pace", f"## Study pace at {size} px")
+    )
+
+
 def markdown(r: dict[str, Any]) -> str:
+    size, run_steps = r.get("size", 84), r.get("run_steps", RUN_STEPS)
     lines = [
-        SECTION,
+        section(size),
         "",
         f"`{r['command']}` ({r['date']}; {r['machine']}). CPU: {r['cpu']}; oneDNN bf16 "
         f"convolutions: {'yes' if r['bf16_convolutions'] else 'no'}, bf16 units (AMX or "
         f"AVX512-BF16): {'yes' if r['bf16_units'] else 'no'}; `agent.precision='auto'` takes "
         f"**{r['auto_precision']}** here.",
         "",
-        "Seconds per Panda Reach update at batch 128 (the study's), mean over whole odd/even "
-        "cycles after two warm-up updates, each case alone in a fresh interpreter:",
+        f"Seconds per Panda Reach update ({size} px frames) at batch 128 (the study's), mean "
+        "over whole odd/even cycles after two warm-up updates, each case alone in a fresh "
+        "interpreter:",
         "",
         "| update | precision | threads | layout | s / update |",
         "|---|---|---|---|---|",
     ]
-    label = {"mvd": "SAC-AE + decoder + MVD, 3 cameras", "single": "single camera SAC-AE"}
+    label = {"mvd": "SAC-AE + decoder + MVD, 3 cameras", "single": "single camera SAC-AE",
+             "vib": "VIB (SAC-AE + decoder), 3 cameras"}  # fmt: skip
     for x in r["alone"]:
         lines.append(f"| {label[x['method']]} | {x['precision']} | {x['threads']} | "
                      f"{x['layout']} | {x['s_per_update']:.2f} |")  # fmt: skip
     lines += [
         "",
         f"The study's arrangement (an MVD and a single-camera learner side by side, one thread "
-        f"each, timed over the same window) and what it makes of one {RUN_STEPS:,}-step run "
+        f"each, timed over the same window) and what it makes of one {run_steps:,}-step run "
         "(update time only: the paper-look rendering and the evaluations come on top):",
         "",
         "| precision | MVD s / update | single s / update | MVD run: update hours | single run: "
@@ -182,8 +206,8 @@ def markdown(r: dict[str, Any]) -> str:
     ]
     for p, pair in r["side_by_side"].items():
         m, s = pair["mvd"]["s_per_update"], pair["single"]["s_per_update"]
-        lines.append(f"| {p} | {m:.2f} | {s:.2f} | {m * RUN_STEPS / 3600:.0f} | "
-                     f"{s * RUN_STEPS / 3600:.0f} |")  # fmt: skip
+        lines.append(f"| {p} | {m:.2f} | {s:.2f} | {m * run_steps / 3600:.1f} | "
+                     f"{s * run_steps / 3600:.1f} |")  # fmt: skip
     for p, pair in r["side_by_side"].items():
         key = ("mvd", p, 2, "channels_last")
         alone = [x["s_per_update"] for x in r["alone"]
@@ -202,14 +226,19 @@ def main() -> None:
     ap.add_argument("--window", type=float, default=60.0, help="side-by-side window, seconds")
     ap.add_argument("--write-md", action="store_true")
     ap.add_argument("--render", action="store_true", help="only render the saved JSON")
-    ap.add_argument("--worker", nargs=6, help=argparse.SUPPRESS)
+    ap.add_argument("--size", type=int, default=84, help="frame size (px) of the study")
+    ap.add_argument("--steps", type=int, default=RUN_STEPS, help="env steps of one run")
+    ap.add_argument("--worker", nargs=7, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        m, p, t, lay, n, w = args.worker
-        worker(m, p, int(t), lay, int(n), float(w))
+        m, p, t, lay, n, w, size = args.worker
+        worker(m, p, int(t), lay, int(n), float(w), int(size))
         return
-    r = measured_or_saved(RESULTS, args.render, lambda: measure(args.updates, args.window))
-    publish(markdown(r), SECTION, args.write_md, ROOT)
+    results = RESULTS if args.size == 84 else RESULTS.with_name(f"study_pace_{args.size}px.json")
+    r = measured_or_saved(
+        results, args.render, lambda: measure(args.updates, args.window, args.size, args.steps)
+    )
+    publish(markdown(r), section(args.size), args.write_md, ROOT)
 
 
 if __name__ == "__main__":

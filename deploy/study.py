@@ -8,7 +8,8 @@ file and of what is known about each run (`RunView`), so the schedule is tested 
 processes:
 
 - `entries`: the runs in order: for each seed, the methods in file order; the runs that the
-  extension rule may lengthen come again (with the longer budget) after their seed's block.
+  extension rule may lengthen come again (with the longer budget) right after the last of them
+  in their seed's block (so they go on before any other run starts).
 - `plan` / `next_runs`: which entries are done, held, waiting or ready; the next ones to start.
   A held method (`[held]`, with its reason) is skipped and the next run goes on. Nothing after
   the extension block starts before the extension is decided and, if it is on, run.
@@ -385,13 +386,14 @@ def entries(study: Study) -> list[Entry]:
     out: list[Entry] = []
     ext = study.extend
     for seed in study.seeds:
-        out += [Entry(study.run_id(m, seed), m, seed, study.steps) for m in study.methods]
+        block = [Entry(study.run_id(m, seed), m, seed, study.steps) for m in study.methods]
         if ext is not None and ext.seed == seed:
-            out += [
-                Entry(study.run_id(m, seed), m, seed, ext.steps, extension=True)
-                for m in study.methods
-                if m in ext.methods
-            ]
+            # right after the last of its inputs: nothing else starts before it is decided
+            last = max(i for i, e in enumerate(block) if e.method in ext.methods)
+            longer = [Entry(e.run_id, e.method, seed, ext.steps, extension=True)
+                      for e in block if e.method in ext.methods]  # fmt: skip
+            block = block[: last + 1] + longer + block[last + 1 :]
+        out += block
     return out
 
 

@@ -174,7 +174,8 @@ def test_study_commands_have_help_and_dry_run_needs_no_duration() -> None:
     assert out.returncode == 0 and "run" in out.stdout and "report" in out.stdout
     dry = cli_here("study", "run", str(PANDA), "--dry-run", "--state-dir", "/nonexistent/state")
     assert dry.returncode == 0, dry.stderr
-    assert f"{P}-vib-s0 -> 30,000 steps: ready" in dry.stdout
+    # vib s0 comes after the extension of mvd and first_person seed 0 (undecided yet)
+    assert f"{P}-vib-s0 -> 30,000 steps: waiting" in dry.stdout
     assert (
         f"next: mvd-cluster up --preset {P} --run {P}-mvd-s0 --seed 0 --steps 30000" in dry.stdout
     )
@@ -207,8 +208,10 @@ def test_runs_go_seed_by_seed_in_file_order_and_held_methods_are_skipped(tmp_pat
     ]
     order: list[str] = []
     views: dict[str, RunView] = {}
-    for _ in range(4):  # seed 0, one at a time: vib is held, the next run goes on
-        (e,) = next_runs(study, views, None, (), 1)
+    for k in range(4):  # seed 0, one at a time: vib is held, the next run goes on
+        if k == 2:  # the extension's inputs (mvd, first_person) are done: not extended
+            assert next_runs(study, views, None, (), 1) == []  # nothing before the decision
+        (e,) = next_runs(study, views, None if k < 2 else False, (), 1)
         order.append(e.run_id)
         views[e.run_id] = RunView(e.steps, e.steps)
     assert order == [r for r in study.run_ids()[:5] if "vib" not in r]
