@@ -74,15 +74,21 @@ def paper_claims(task: str) -> list[tuple[str, str, tuple[tuple[str, Want], ...]
     return out
 
 
-def check_claims(rows: Sequence[TableRow], task: str, target_steps: int) -> list[Claim]:
+def check_claims(
+    rows: Sequence[TableRow], task: str, target_steps: int, methods: Sequence[str] = ()
+) -> list[Claim]:
     """Each claim of `paper_claims(task)` against the success table `rows`; a method's runs
-    count as finished when their common last evaluation step is at least `target_steps`."""
+    count as finished when their common last evaluation step is at least `target_steps`.
+    `methods`: the study's (a method in it with no row yet is "not yet", not "not in")."""
     by_label = {r.label: r for r in rows}
     out = []
     for text, method, checks in paper_claims(task):
         row = by_label.get(method)
         if row is None:
-            out.append(Claim(text, method, checks, "not in this study", "-", None))
+            if method in methods:
+                out.append(Claim(text, method, checks, "not yet", "no run yet", None))
+            else:
+                out.append(Claim(text, method, checks, "not in this study", "-", None))
             continue
         missing = [c for c, _ in checks if c not in row.values]
         if row.step is None or missing:

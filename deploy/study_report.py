@@ -14,6 +14,7 @@
                     first and the latest TRAINING_WINDOW), the runs (steps, wall time, commits,
                     code versions), the learner's numbers (first and latest bin), held methods,
                     the extension decision, events
+      HISTORY.md    (by hand, optional) what happened to the study: its README's History
       study.json    a copy of the state (a new machine continues from it: deploy/study_state.py)
 
 Runs whose folder is not in the state (finished on a machine whose state is gone) keep what
@@ -64,6 +65,9 @@ MAX_PROGRESS_ROWS = 2000
 FIGURE = "success.png"
 RETURN_FIGURE = "return.png"
 LEARNING_FIGURE = "learning.png"
+HISTORY = "HISTORY.md"
+"""A study's history written by hand (restarts, machine changes), kept in results/<name>/ and
+copied into its README by every report."""
 LEARNING_BINS_PER_EVAL = 5
 """learning.png averages progress.csv rows over bins of eval_every / this many env steps."""
 TRAINING_COLUMN = "training episodes"
@@ -470,7 +474,7 @@ def readme(
         f"Written by `mvd-cluster study report` on {now_iso()} from {source}.",
         "",
     ]
-    claims = check_claims(rows, task, study.steps)
+    claims = check_claims(rows, task, study.steps, study.methods)
     lines += [
         "## The paper's claims",
         "",
@@ -527,6 +531,9 @@ def readme(
                 f"{d['below']}): {shown}: {verdict}."
             )
         lines.append("")
+    history = results_dir / HISTORY if results_dir is not None else None
+    if history is not None and history.is_file():  # written by hand: restarts, machines
+        lines += ["## History", "", history.read_text().strip(), ""]
     if state.events:
         lines += ["## Events", ""]
         lines += [f"- {e['time']}: {e['what']}" for e in state.events]

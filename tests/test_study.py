@@ -545,7 +545,7 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
         "| MVD succeeds on all cameras and on each single camera | mvd | 0, 1 | 400 | "
         "all cameras 0.45 ± 0.05; cam_a 0.45 ± 0.05; cam_b 0.45 ± 0.05 | not yet |"
     ) in claims
-    assert "| vib | - | - | - | not in this study |" in claims
+    assert "| vib | - | - | no run yet | not yet |" in claims  # held: in the study, no run
     assert "abc1234567 (dirty)" in text and "v1" in text and "10 min" in text
     (runs_row,) = [ln for ln in text.split("## Runs")[1].splitlines() if ln.startswith(f"| {r0} |")]
     assert "| float32 |" in runs_row and "3,600 steps/h" in runs_row  # progress: 1 step/s

@@ -25,6 +25,8 @@ def test_each_claim_gets_its_verdict_from_the_measured_success() -> None:
     assert claims["single:third_person_side"].verdict == "not yet"
     assert claims["single:third_person_side"].measured == "third-person (side) 0.00 ± 0.10"
     assert claims["vib"].verdict == "not in this study"
+    claims = {c.method: c for c in check_claims(rows, "panda-reach", 30_000, ("vib",))}
+    assert (claims["vib"].verdict, claims["vib"].measured) == ("not yet", "no run yet")
     mvd = claims["mvd"]
     assert mvd.verdict == "holds" and mvd.step == 30_000
     assert mvd.measured.startswith("all cameras 0.95 ± 0.10; first-person 0.85 ± 0.10")
