@@ -81,16 +81,22 @@ def config(
     preset_name: o.PresetOpt = "panda-reach",
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
-    out: Annotated[Path | None, typer.Option(help="Write the resolved config here.")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            help="Write the resolved config here, in the format of its suffix (.toml, .yaml, "
+            ".json): `--config` reads it back unchanged."
+        ),
+    ] = None,
 ) -> None:
     """Print (or save) the resolved config of a preset with overrides, as JSON."""
     import json
 
-    from mvd.config import save_config
+    from mvd.config import write_config_file
 
     cfg = o.build_config(preset_name, config_file, sets)
     if out:
-        save_config(cfg, out)
+        write_config_file(cfg, out)
     print(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
 
 

@@ -673,6 +673,28 @@ def save_config(cfg: RunConfig, path: str | Path) -> None:
     write_json(path, cfg.to_dict())
 
 
+def write_config_file(cfg: RunConfig, path: str | Path) -> None:
+    """Write `cfg` in the format its suffix names (.toml, .yaml/.yml, .json), as
+    `load_config_file` reads it back: `--config` on the file gives the same config."""
+    p = Path(path)
+    data = cfg.to_dict()
+    if p.suffix == ".toml":
+        import tomli_w
+
+        text = tomli_w.dumps(data)
+    elif p.suffix in (".yaml", ".yml"):
+        import yaml
+
+        text = yaml.safe_dump(data, sort_keys=False)
+    elif p.suffix == ".json":
+        text = json.dumps(data, indent=2) + "\n"
+    else:
+        raise ConfigError(
+            f"--out={str(p)!r} is invalid: allowed suffixes .toml, .yaml, .yml, .json"
+        )
+    p.write_text(text)
+
+
 def field_doc(cls: type, name: str) -> str:
     """The docstring written under a dataclass field (used for --help)."""
     return _field_docs(cls.__module__).get(cls.__qualname__, {}).get(name, "")

@@ -4,7 +4,9 @@ printed and the exit status are the same; a subprocess per help page only costs 
 
 from __future__ import annotations
 
+import json
 import subprocess
+from pathlib import Path
 
 import pytest
 from cluster_helpers import EXE, cli_here
@@ -75,3 +77,21 @@ def test_help_texts_name_defaults_and_the_right_files() -> None:
     assert "--runs-dir" in cli_here("status", "--help").stdout
     serve = cli_here("serve", "--help").stdout
     assert "same frames give the same action" in " ".join(serve.split())
+
+
+@pytest.mark.parametrize("suffix", [".toml", ".yaml", ".json"])
+def test_config_out_writes_its_suffix_and_config_reads_it_back(tmp_path: Path, suffix: str) -> None:
+    """`config --out X` writes X's format (it wrote JSON into any name: a .toml then failed
+    to load) and `--config X` gives the same config back."""
+    out = tmp_path / f"c{suffix}"
+    sets = ("--set", "agent.lr=0.002", "--set", "agent.method=single", "--set", "env.cameras=cam_b")
+    first = cli_here("config", "--preset", "smoke", *sets, "--out", str(out))
+    assert first.returncode == 0, first.stderr
+    if suffix == ".toml":
+        assert 'task = "smoke"' in out.read_text()
+    again = cli_here("config", "--preset", "smoke", "--config", str(out))
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout) == json.loads(first.stdout)
+    assert json.loads(again.stdout)["agent"]["lr"] == 0.002
+    bad = cli_here("config", "--out", str(tmp_path / "c.txt"))
+    assert bad.returncode == 2 and "allowed suffixes .toml, .yaml, .yml, .json" in bad.stderr
