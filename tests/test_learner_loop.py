@@ -169,8 +169,10 @@ def test_heartbeats_keep_their_period_through_a_30_s_update(tmp_path: Path) -> N
     finally:
         loop.close()
     beats = [m for m in got if isinstance(m, Heartbeat)]
-    assert len(beats) >= 28, [(b.seq, b.counters) for b in beats]
     assert [b.seq for b in beats] == list(range(1, len(beats) + 1))
-    loop_s = [b.counters["loop_s"] for b in beats]
+    # the ones before the tick's own report (which may go out between the tick and the drain)
+    during = [b for b in beats if b.status == "starting"]
+    assert len(during) >= 28, [(b.seq, b.status, b.counters) for b in beats]
+    loop_s = [b.counters["loop_s"] for b in during]
     assert loop_s == sorted(loop_s) and loop_s[-1] >= 28, loop_s
-    assert {b.status for b in beats} == {"starting"}  # what the loop had said: nothing yet
+    assert {b.status for b in beats[len(during) :]} <= {"running"}
