@@ -30,7 +30,14 @@ check-render: $(STAMP)
 	@MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -c "import mujoco; c = mujoco.GLContext(16, 16); c.make_current(); c.free()" 2>/dev/null \
 	  || { echo "headless rendering failed: install Mesa EGL with 'apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri' (or set MUJOCO_GL=osmesa after 'apt-get install -y libosmesa6')"; exit 1; }
 
+# Part 1 learns (the smoke task: the claim in miniature, as tests/test_learning.py); part 2 shows
+# the system on Panda Reach, which takes hours to learn here (README, Results).
 demo: install
+	@echo "== demo 1/2 (about 2 min on 2 CPU cores): MVD learns the smoke task from two 16-px cameras,"
+	@echo "   then is evaluated on both cameras and on each camera alone (success >= 0.8 on each expected)"
+	$(BIN)/mvd-cluster up --actors 2 --preset smoke-learn --evaluators all,each
+	@echo "== demo 2/2 (about 8 min): the same system on Panda Reach (3 cameras, 84 px): a short run at"
+	@echo "   a tenth of an update per env step that shows the roles and the live table, not learning"
 	$(BIN)/mvd-cluster up --actors 2 --preset panda-reach --steps 1500 --init-steps 1000 --utd 0.1 --eval-every 500 --eval-episodes 3 --set agent.batch_size=32
 
 lint: $(STAMP)

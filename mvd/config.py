@@ -523,6 +523,45 @@ _METAWORLD: dict[str, Any] = {
     "total_steps": 2_000_000,
 }
 
+
+def merge_dicts(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = merge_dicts(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+_SMOKE: dict[str, Any] = {
+    "env": {"task": "smoke", "image_size": 16},
+    "agent": {
+        "batch_size": 16,
+        "hidden_dim": 32,
+        "feature_dim": 8,
+        "num_filters": 8,
+        "num_conv_layers": 2,
+        "precision": "float32",
+        "threads": 1,  # tiny tensors: one thread beats two
+        # 16-px maps: the plain NCHW convs beat the channels_last oneDNN kernels (11.3 vs
+        # 13.6 ms per update, measured), as in the fp32 golden configs
+        "channels_last": False,
+    },
+    "learner": {
+        "init_steps": 100,
+        "replay_capacity": 5_000,
+        "weights_every": 10,
+        "max_ahead": 50,
+        "log_every": 10,
+        "checkpoint_every_s": 30.0,
+    },
+    # No videos: encoding them was ~15 % of a smoke evaluator's CPU (tests that film
+    # set evaluator.video_every)
+    "evaluator": {"eval_every": 200, "eval_episodes": 2, "video_every": 0},
+    "total_steps": 400,
+}
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Panda: SAC with a decoder, 3 cameras, no frame stack, no proprio, 250k steps, eval every 5k.
     # Presets that reproduce the paper render its look (`render="paper"`); "fast" is for
@@ -549,33 +588,25 @@ PRESETS: dict[str, dict[str, Any]] = {
         "env": {**_METAWORLD["env"], "task": "metaworld-peg-insert"},
     },
     # Tiny everything, for tests and CI: 16-px images, small nets, short budget.
-    "smoke": {
-        "env": {"task": "smoke", "image_size": 16},
-        "agent": {
-            "batch_size": 16,
-            "hidden_dim": 32,
-            "feature_dim": 8,
-            "num_filters": 8,
-            "num_conv_layers": 2,
-            "precision": "float32",
-            "threads": 1,  # tiny tensors: one thread beats two
-            # 16-px maps: the plain NCHW convs beat the channels_last oneDNN kernels (11.3 vs
-            # 13.6 ms per update, measured), as in the fp32 golden configs
-            "channels_last": False,
+    "smoke": _SMOKE,
+    # The smoke task at a size that learns it within minutes on 2 CPU cores: the suite's
+    # learning test (tests/test_learning.py) and the first part of `make demo`. Batch 64, MLPs
+    # of 64, features 16, 16 filters, γ 0.9 (20-step episodes). Measured: MVD on both cameras
+    # 1.00 / 0.95 success on cam_a / cam_b alone at 2,500 env steps, single cam_a 1.00.
+    "smoke-learn": merge_dicts(
+        _SMOKE,
+        {
+            "agent": {
+                "batch_size": 64,
+                "hidden_dim": 64,
+                "feature_dim": 16,
+                "num_filters": 16,
+                "discount": 0.9,
+            },
+            "evaluator": {"eval_every": 2500, "eval_episodes": 20},
+            "total_steps": 2500,
         },
-        "learner": {
-            "init_steps": 100,
-            "replay_capacity": 5_000,
-            "weights_every": 10,
-            "max_ahead": 50,
-            "log_every": 10,
-            "checkpoint_every_s": 30.0,
-        },
-        # No videos: encoding them was ~15 % of a smoke evaluator's CPU (tests that film
-        # set evaluator.video_every)
-        "evaluator": {"eval_every": 200, "eval_episodes": 2, "video_every": 0},
-        "total_steps": 400,
-    },
+    ),
 }
 
 
@@ -726,16 +757,6 @@ def _field_docs(module: str) -> dict[str, dict[str, str]]:
 
 
 T = TypeVar("T")
-
-
-def merge_dicts(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = merge_dicts(out[k], v)
-        else:
-            out[k] = v
-    return out
 
 
 def _build(cls: type[T], data: Mapping[str, Any], prefix: str) -> T:

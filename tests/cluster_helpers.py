@@ -71,13 +71,13 @@ def wait_for(cond: Callable[[], object], timeout: float, what: str, poll: float 
 
 
 def start_up(
-    runs: Path, run: str, *extra: str, quick: bool = True
+    runs: Path, run: str, *extra: str, quick: bool = True, preset: str = "smoke"
 ) -> tuple[subprocess.Popen[str], str]:
-    """`mvd-cluster up` on the smoke preset (`QUICK` unless not `quick`) on a free port:
-    (process, endpoint)."""
+    """`mvd-cluster up` on the smoke preset (or `preset`; `QUICK` unless not `quick`) on a free
+    port: (process, endpoint)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
-        [str(EXE), "up", "--preset", "smoke", "--run", run, "--runs-dir", str(runs),
+        [str(EXE), "up", "--preset", preset, "--run", run, "--runs-dir", str(runs),
          "--listen", endpoint, "--no-live", *(QUICK if quick else ()), *extra],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip

@@ -3,9 +3,10 @@ task (actors, learner and evaluators as processes over Zenoh; no proprio: the ag
 goal's positions come from the pixels alone) learns, and MVD trained on both cameras succeeds
 on each camera alone, zero-shot, as a policy trained on one camera does on that camera.
 
-Both runs train side by side, from the same seed, with networks a little larger than the smoke
-preset's (LEARN below: measured to learn the task within the budget); the final evaluation of
-each camera set (the evaluators always evaluate the final step) has EPISODES episodes.
+Both runs train side by side, from the same seed, on the `smoke-learn` preset (the smoke task
+with networks a little larger than the smoke preset's, measured to learn it within the budget:
+mvd/config.py); the final evaluation of each camera set (the evaluators always evaluate the
+final step) has EPISODES episodes.
 Guards every later change to the update, the replay, the wire and the roles: a change that
 breaks learning fails here, where the other cluster tests only see processes.
 """
@@ -21,13 +22,6 @@ from cluster_helpers import finish, rows, start_up
 STEPS = 2500
 EPISODES = 20
 SUCCESS = 0.8
-LEARN = (
-    "--set", "agent.batch_size=64", "--set", "agent.hidden_dim=64",
-    "--set", "agent.feature_dim=16", "--set", "agent.num_filters=16",
-    "--set", "agent.discount=0.9",
-)  # fmt: skip
-"""Over the smoke preset: batch 64, MLPs of 64, features 16, 16 filters, γ 0.9 (20-step
-episodes). Measured (serial, seed 0, 10 episodes): success 0.8-1.0 from 2,000 steps."""
 
 pytestmark = [pytest.mark.timeout(600)]
 
@@ -42,12 +36,12 @@ def final_success(run: Path) -> dict[str, float]:
 
 def test_mvd_on_both_cameras_succeeds_on_each_camera_alone(tmp_path: Path) -> None:
     common = ("--steps", str(STEPS), "--actors", "2", "--eval-every", str(STEPS),
-              "--eval-episodes", str(EPISODES), *LEARN)  # fmt: skip
+              "--eval-episodes", str(EPISODES))  # fmt: skip
     runs: dict[str, tuple[subprocess.Popen[str], str]] = {
         "mvd": start_up(tmp_path, "mvd", *common, "--method", "mvd", "--evaluators", "each",
-                        quick=False),
+                        quick=False, preset="smoke-learn"),
         "single": start_up(tmp_path, "single", *common, "--method", "single", "--cameras",
-                           "cam_a", "--evaluators", "cam_a", quick=False),
+                           "cam_a", "--evaluators", "cam_a", quick=False, preset="smoke-learn"),
     }  # fmt: skip
     outs = {name: finish(proc, timeout=540) for name, (proc, _) in runs.items()}
     for name, (proc, _) in runs.items():
