@@ -45,7 +45,34 @@ app = _OneLineErrors(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command too
 )
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            print(f"mvd-cluster {version('mvd-cluster')}")
+        except PackageNotFoundError:  # run from a source tree that is not installed
+            print("mvd-cluster (not installed)")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _main(
+    show_version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            callback=_version,
+            is_eager=True,
+            help="Print the installed version and exit.",
+        ),
+    ] = False,
+) -> None:
+    """Distributed multi-view disentanglement (MVD) RL over Eclipse Zenoh."""
 
 
 envs_app = typer.Typer(help="Look at the multi-camera simulators.", no_args_is_help=True)

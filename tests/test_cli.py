@@ -95,3 +95,12 @@ def test_config_out_writes_its_suffix_and_config_reads_it_back(tmp_path: Path, s
     assert json.loads(again.stdout)["agent"]["lr"] == 0.002
     bad = cli_here("config", "--out", str(tmp_path / "c.txt"))
     assert bad.returncode == 2 and "allowed suffixes .toml, .yaml, .yml, .json" in bad.stderr
+
+
+def test_dash_h_and_version() -> None:
+    """`-h` is `--help` on the app and on every command; `--version` prints the version."""
+    for args in (("-h",), ("up", "-h"), ("study", "run", "-h")):
+        out = cli_here(*args)
+        assert out.returncode == 0 and "Usage: mvd-cluster" in out.stdout, (args, out.stderr)
+    v = cli_here("--version")
+    assert v.returncode == 0 and v.stdout.startswith("mvd-cluster "), v.stdout
