@@ -18,6 +18,7 @@ chose its actions (the oldest one, if weights changed mid-chunk).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 from typing import Any
 
@@ -27,7 +28,7 @@ import torch
 from mvd.agents import Policy
 from mvd.config import RunConfig
 from mvd.envs import make_from_config, obs_spec
-from protocol.messages import Progress, TransitionChunk, Weights, split_position
+from protocol.messages import Progress, TransitionChunk, Weights, split_position, stream_position
 from protocol.receive import ReceiveCounters
 
 
@@ -67,6 +68,10 @@ class Actor:
         """Weights dropped by `on_weights` ("bad_tensors")."""
         self.progress: Progress | None = None
         self.steps_since_progress = 0
+        """Our env steps the newest progress does not count: the unsent chunk's and the sent
+        chunks the learner had not ingested yet (`_unacked`)."""
+        self._unacked: collections.deque[tuple[int, int]] = collections.deque(maxlen=100_000)
+        """(stream position, steps) of each chunk sent and not yet in the learner's progress."""
         self.env_steps = 0
         self.episodes = 0
         self.seq = 0
@@ -88,8 +93,13 @@ class Actor:
 
     def on_progress(self, p: Progress) -> None:
         self.progress = p  # in order from the learner; a restarted one may report fewer steps
-        self.steps_since_progress = 0
         known = p.received.get(self.name)
+        # p.env_steps counts what the learner ingested: our chunks after `known` (in flight, or
+        # in the outbox) and the unsent one are not in it yet (forgetting them let a run
+        # overshoot its budget by a chunk or more whenever progress lagged)
+        while self._unacked and known is not None and self._unacked[0][0] <= known:
+            self._unacked.popleft()
+        self.steps_since_progress = sum(n for _, n in self._unacked) + len(self._actions)
         if self.env_steps == 0 and known is not None:
             # Before our first step: the learner has chunks of an actor of our name (one
             # started by hand again, not by the supervisor, which counts restarts): continue
@@ -195,6 +205,7 @@ class Actor:
 
     def _chunk(self) -> TransitionChunk:
         self.seq += 1
+        self._unacked.append((stream_position(self.incarnation, self.seq), len(self._actions)))
         return TransitionChunk(
             run_id=self.cfg.run_id,
             sender=self.name,

@@ -244,3 +244,34 @@ def test_every_logged_row_has_the_actor_step_values(tmp_path) -> None:
     for row in rows:
         for col in ("actor_loss", "entropy", "alpha", "critic_loss", "recon_loss"):
             assert np.isfinite(row[col]), (col, row)
+
+
+def test_an_actor_counts_its_steps_the_progress_has_not_seen(tmp_path) -> None:
+    """A progress that left the learner before our last chunk arrived does not count that chunk
+    (nor the chunk being filled): the actor adds them to the run's steps, so that one actor
+    stops at the budget exactly (it used to forget them and overshoot by a chunk)."""
+    cfg = smoke(runs_dir=str(tmp_path), total_steps=40, learner={"init_steps": 10})
+    actor = Actor(cfg, 0)
+    learner = Learner(cfg, actor.spec)
+    chunks = []
+    while len(chunks) < 2:
+        c = actor.step()
+        if c is not None:
+            chunks.append(c)
+    for _ in range(3):  # three steps into the third chunk
+        assert actor.step() is None
+    learner.ingest(chunks[0])
+    stale = learner.progress_message({})  # the learner has chunk 1 only
+    actor.on_progress(stale)
+    assert stale.env_steps == chunks[0].steps
+    assert actor.run_env_steps() == chunks[0].steps + chunks[1].steps + 3 == actor.env_steps
+    learner.ingest(chunks[1])
+    actor.on_progress(learner.progress_message({}))
+    assert actor.run_env_steps() == actor.env_steps  # the unsent 3 steps, once
+    while not actor.paused():
+        c = actor.step()
+        if c is not None:
+            learner.ingest(c)
+            actor.on_progress(learner.progress_message({}))
+    assert actor.env_steps == 40  # not one chunk more
+    actor.close()
