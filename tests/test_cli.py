@@ -104,3 +104,9 @@ def test_dash_h_and_version() -> None:
         assert out.returncode == 0 and "Usage: mvd-cluster" in out.stdout, (args, out.stderr)
     v = cli_here("--version")
     assert v.returncode == 0 and v.stdout.startswith("mvd-cluster "), v.stdout
+
+
+def test_evaluate_with_nothing_to_evaluate_names_both_ways() -> None:
+    out = cli_here("evaluate")
+    assert out.returncode == 2, out.stderr
+    assert "--run RUN" in out.stderr and "--checkpoint PATH" in out.stderr, out.stderr

@@ -85,6 +85,11 @@ def evaluate(
         _evaluate_offline(checkpoint, cameras, episodes or eval_episodes, seed, fail, csv, last,
                           follow=follow)  # fmt: skip
         return
+    if run is None and connect is None:
+        raise ConfigError(
+            "nothing to evaluate: pass --run RUN (join a running run; --connect ENDPOINT on "
+            "another host) or --checkpoint PATH (a run folder, checkpoint or exported policy)"
+        )
     if cameras is not None and len(cameras) > 1:
         raise ConfigError(
             f"--cameras={cameras!r} is invalid: allowed one camera subset when joining a live "
