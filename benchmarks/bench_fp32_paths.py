@@ -208,14 +208,27 @@ def time_interleaved(variants: dict[str, Step], rounds: int, reps: int) -> dict[
 def update_flops(threads: int) -> dict[str, float]:
     """GFLOP of one Panda MVD update (mean of an odd/even cycle): ours (`Agent.update`, every
     camera encoded once) and the official code's structure (`bench_learner.naive_update`), fp32,
-    counted by torch's FlopCounterMode (convs and matmuls, forward and backward)."""
-    from benchmarks.bench_learner import Case, _setup, count_flops
+    counted by torch's FlopCounterMode (convs and matmuls, forward and backward; the fused
+    conv+ReLU has no formula, so the same math is counted unfused), in all and by op."""
+    from torch.utils.flop_counter import FlopCounterMode
 
-    out = {}
+    import mvd.nets
+    from benchmarks.bench_learner import Case, _setup
+
+    out: dict[str, float] = {}
     for mode in ("fused", "naive"):
         agent, batch, update = _setup(Case("panda", mode, "float32", threads))
         update(agent, batch)  # warm-up
-        out[mode] = count_flops(update, agent, batch) / 1e9
+        fused, mvd.nets._ONEDNN_FUSION = mvd.nets._ONEDNN_FUSION, False
+        try:
+            with FlopCounterMode(display=False) as counter:
+                update(agent, batch)
+                update(agent, batch)
+        finally:
+            mvd.nets._ONEDNN_FUSION = fused
+        out[mode] = counter.get_total_flops() / 2e9
+        for op, n in counter.get_flop_counts()["Global"].items():
+            out[f"{mode} {str(op).removeprefix('aten.')}"] = n / 2e9
     return out
 
 
@@ -296,8 +309,9 @@ def main() -> None:
         + ".",
         *(
             [
-                "One Panda MVD update (84 px, batch 128, FlopCounterMode): ours "
-                f"{flops['fused']} GFLOP, the official code's structure {flops['naive']} GFLOP."
+                "One Panda MVD update (84 px, batch 128, FlopCounterMode), GFLOP: "
+                + ", ".join(f"{k} {v}" for k, v in flops.items())
+                + " (fused = ours, naive = the official code's structure)."
             ]
             if flops
             else []
