@@ -34,7 +34,7 @@ check-render: $(STAMP)
 # the system on Panda Reach, which takes hours to learn here (README, Results).
 demo: install
 	@echo "== demo 1/2 (about 2 min on 2 CPU cores): MVD learns the smoke task from two 16-px cameras,"
-	@echo "   then is evaluated on both cameras and on each camera alone (success >= 0.8 on each expected)"
+	@echo "   evaluated every 500 steps on both cameras and on each alone (0.6-1.0 success on each by the end)"
 	$(BIN)/mvd-cluster up --actors 2 --preset smoke-learn --evaluators all,each
 	@echo "== demo 2/2 (about 8 min): the same system on Panda Reach (3 cameras, 84 px): a short run at"
 	@echo "   a tenth of an update per env step that shows the roles and the live table, not learning"

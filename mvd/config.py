@@ -591,8 +591,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": _SMOKE,
     # The smoke task at a size that learns it within minutes on 2 CPU cores: the suite's
     # learning test (tests/test_learning.py) and the first part of `make demo`. Batch 64, MLPs
-    # of 64, features 16, 16 filters, γ 0.9 (20-step episodes). Measured: MVD on both cameras
-    # 1.00 / 0.95 success on cam_a / cam_b alone at 2,500 env steps, single cam_a 1.00.
+    # of 64, features 16, 16 filters, γ 0.9 (20-step episodes). Measured at 2,000-3,000 env
+    # steps: MVD on both cameras 0.65-1.00 success on each camera alone, single cam_a 1.00.
     "smoke-learn": merge_dicts(
         _SMOKE,
         {
@@ -603,8 +603,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "num_filters": 16,
                 "discount": 0.9,
             },
-            "evaluator": {"eval_every": 2500, "eval_episodes": 20},
-            "total_steps": 2500,
+            "evaluator": {"eval_every": 500, "eval_episodes": 20},
+            "total_steps": 3000,
         },
     ),
 }
