@@ -210,25 +210,15 @@ def update_flops(threads: int) -> dict[str, float]:
     camera encoded once) and the official code's structure (`bench_learner.naive_update`), fp32,
     counted by torch's FlopCounterMode (convs and matmuls, forward and backward; the fused
     conv+ReLU has no formula, so the same math is counted unfused), in all and by op."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    import mvd.nets
-    from benchmarks.bench_learner import Case, _setup
+    from benchmarks.bench_learner import Case, _setup, flops_by_op
 
     out: dict[str, float] = {}
     for mode in ("fused", "naive"):
         agent, batch, update = _setup(Case("panda", mode, "float32", threads))
         update(agent, batch)  # warm-up
-        fused, mvd.nets._ONEDNN_FUSION = mvd.nets._ONEDNN_FUSION, False
-        try:
-            with FlopCounterMode(display=False) as counter:
-                update(agent, batch)
-                update(agent, batch)
-        finally:
-            mvd.nets._ONEDNN_FUSION = fused
-        out[mode] = counter.get_total_flops() / 2e9
-        for op, n in counter.get_flop_counts()["Global"].items():
-            out[f"{mode} {str(op).removeprefix('aten.')}"] = n / 2e9
+        ops = flops_by_op(update, agent, batch)
+        out[mode] = sum(ops.values()) / 1e9
+        out |= {f"{mode} {op}": n / 1e9 for op, n in ops.items()}
     return out
 
 

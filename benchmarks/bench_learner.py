@@ -235,8 +235,9 @@ def conv_peak(precision: str, threads: int, seconds: float) -> dict[str, float]:
     return out
 
 
-def count_flops(update: Any, agent: Any, batch: Any) -> float:
-    """FLOPs of one update (mean over one odd/even cycle)."""
+def flops_by_op(update: Any, agent: Any, batch: Any) -> dict[str, float]:
+    """FLOPs of one update by aten op ('convolution', 'convolution_backward', 'mm', ...), mean
+    over one odd/even cycle."""
     from torch.utils.flop_counter import FlopCounterMode
 
     import mvd.nets
@@ -250,7 +251,15 @@ def count_flops(update: Any, agent: Any, batch: Any) -> float:
             update(agent, batch)
     finally:
         mvd.nets._ONEDNN_FUSION = fused
-    return counter.get_total_flops() / 2
+    return {
+        str(op).removeprefix("aten."): n / 2
+        for op, n in counter.get_flop_counts()["Global"].items()
+    }
+
+
+def count_flops(update: Any, agent: Any, batch: Any) -> float:
+    """FLOPs of one update (mean over one odd/even cycle)."""
+    return sum(flops_by_op(update, agent, batch).values())
 
 
 def run_group(cases: list[Case], rounds: int, flops: bool, emit: Any) -> None:

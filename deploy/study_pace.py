@@ -26,13 +26,12 @@ from pathlib import Path
 
 from deploy.study import Study, entries, run_config
 from deploy.study_state import cpu_model
+from deploy.supervisor import CHILD_ENV
 from mvd.config import RunConfig, save_config
 
 PACE_FILE = "pace.json"
 WARMUP = 1
 TIMED = 2
-_TUNED = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": "100000000000",
-          "OMP_WAIT_POLICY": "PASSIVE"}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -67,7 +66,8 @@ def measure(cfg: RunConfig, work_dir: Path) -> float:
     work_dir.mkdir(parents=True, exist_ok=True)
     path = work_dir / "pace-config.json"
     save_config(cfg, path)
-    env = {**os.environ, **_TUNED, "OMP_NUM_THREADS": str(max(cfg.agent.threads, 1))}
+    # the environment `up` gives its learner (tuned malloc, passive OpenMP, its thread count)
+    env = {**os.environ, **CHILD_ENV, "OMP_NUM_THREADS": str(max(cfg.agent.threads, 1))}
     code = f"from deploy.study_pace import _probe; _probe({str(path)!r})"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=1800, check=False)  # fmt: skip

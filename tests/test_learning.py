@@ -5,8 +5,8 @@ on each camera alone, zero-shot, as a policy trained on one camera does on that 
 
 Both runs train side by side, from the same seed, on the `smoke-learn` preset (the smoke task
 with networks a little larger than the smoke preset's, measured to learn it within the budget:
-mvd/config.py), evaluated every EVERY env steps with EPISODES episodes per camera set (the
-same goals for every set at a step). "Reaches" is read as the paper's curves are: at some
+mvd/config.py), evaluated as the preset says (every 500 env steps, 20 episodes per camera
+set, the same goals for every set at a step). "Reaches" is read as the paper's curves are: at some
 evaluation from FROM on, every camera set of the run at once (the learning is not monotonic
 from one evaluation to the next: final evaluations of 0.75 to 1.00 were seen at 2,500 steps).
 Guards every later change to the update, the replay, the wire and the roles: a change that
@@ -21,10 +21,11 @@ from pathlib import Path
 import pytest
 from cluster_helpers import finish, rows, start_up
 
-STEPS = 3000
-EVERY = 500
+from mvd.config import preset
+
+LEARN = preset("smoke-learn")
+STEPS = LEARN.total_steps
 FROM = 1500
-EPISODES = 20
 SUCCESS = 0.8
 """The single-camera run's bar (measured: 1.00 from 1,500 steps in every run)."""
 MVD_SUCCESS = 0.6
@@ -52,8 +53,7 @@ def best(evals: dict[int, dict[str, float]], sets: set[str]) -> float:
 
 
 def test_mvd_on_both_cameras_succeeds_on_each_camera_alone(tmp_path: Path) -> None:
-    common = ("--steps", str(STEPS), "--actors", "2", "--eval-every", str(EVERY),
-              "--eval-episodes", str(EPISODES))  # fmt: skip
+    common = ("--actors", "2")  # the budget and the evaluations: the preset's
     runs: dict[str, tuple[subprocess.Popen[str], str]] = {
         "mvd": start_up(tmp_path, "mvd", *common, "--method", "mvd", "--evaluators", "each",
                         quick=False, preset="smoke-learn"),

@@ -11,6 +11,7 @@ import torch
 from actors.actor import Actor
 from learner.core import Learner
 from mvd.config import RunConfig, preset
+from mvd.envs import obs_spec_of
 from protocol.messages import TransitionChunk
 
 
@@ -30,7 +31,7 @@ def chunks(cfg: RunConfig, n: int = 12) -> list[TransitionChunk]:
 
 
 def learner_with(cfg: RunConfig, data: list[TransitionChunk]) -> Learner:
-    learner = Learner(cfg, Actor(cfg, 0).spec)
+    learner = Learner(cfg, obs_spec_of(cfg.env))
     for c in data:
         assert learner.ingest(c)
     return learner
@@ -47,8 +48,9 @@ def updates(learner: Learner, n: int) -> None:
 
 
 def test_auto_prefetches_only_on_a_gpu(tmp_path: Path) -> None:
-    assert not Learner(config(tmp_path, "auto"), Actor(config(tmp_path, "auto"), 0).spec).prefetch
-    assert Learner(config(tmp_path, "on"), Actor(config(tmp_path, "on"), 0).spec).prefetch
+    for prefetch, on in (("auto", False), ("on", True)):
+        cfg = config(tmp_path, prefetch)
+        assert Learner(cfg, obs_spec_of(cfg.env)).prefetch is on
 
 
 def test_prefetched_batches_are_the_batches_drawn_without_prefetch(tmp_path: Path) -> None:
