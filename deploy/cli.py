@@ -129,7 +129,7 @@ def config(
 
 # The commands, in the order of `mvd-cluster --help`.
 for _fn in (
-    cluster.up, cluster.learner, cluster.actor, evaluate.evaluate, policies.serve,
+    cluster.up, cluster.prepare, cluster.learner, cluster.actor, evaluate.evaluate, policies.serve,
     policies.export, policies.video, cluster.serial, cluster.status, cluster.router, tools.plot,
     policies.saliency, tools.sweep,
 ):  # fmt: skip

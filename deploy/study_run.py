@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -562,6 +563,44 @@ def dry_run_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[s
     return lines
 
 
+def slurm_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[str]:
+    """An sbatch line of deploy/slurm/mvd-cluster.sbatch for each run of the schedule not yet
+    finished, in order, its run folder in the study's (so that `study report` and the next
+    `study run` see it). An extension is decided only once its inputs are finished: run
+    `study run --slurm` again then."""
+    from deploy.runs import folder_of
+
+    state = load_state(state_dir) or new_state(study, load_state(results_dir))
+    sync_runs(state, study)
+    runs = state_dir / "runs"
+    lines = [f"# study {study.name}: one job per run (submit from the repository root)"]
+    for e, status in plan(study, state.views(), state.extend):
+        if status in ("done", "held", "skipped"):
+            continue
+        if status == "waiting":
+            lines.append(f"# {e.run_id} -> {e.steps:,} steps: waiting on the runs before it "
+                         "(`study run --slurm` again once they are done)")  # fmt: skip
+            continue
+        args = up_args(study, e, runs_dir=runs, listen="-")
+        keep: list[str] = []
+        i = 0
+        while i < len(args):  # the script names the run, its folder and the endpoints itself
+            if args[i] in ("--run", "--runs-dir", "--listen", "--actors"):
+                i += 2
+                continue
+            if args[i] != "--no-live":
+                keep.append(args[i])
+            i += 1
+        actors = study.actors if study.actors is not None else 2
+        resume = " (resumes)" if (folder_of(runs, e.run_id) / "config.json").is_file() else ""
+        lines.append(f"# {e.run_id} -> {e.steps:,} steps{resume}")
+        lines.append(
+            f"MVD_RUN={e.run_id} MVD_RUNS_DIR={runs} MVD_ACTORS={actors} sbatch "
+            f"--job-name={e.run_id} deploy/slurm/mvd-cluster.sbatch {shlex.join(keep)}"
+        )
+    return lines
+
+
 __all__ = [
     "SliceRunner",
     "StudyBusyError",
@@ -569,5 +608,6 @@ __all__ = [
     "free_port",
     "run_processes",
     "run_study_slice",
+    "slurm_lines",
     "state_lock",
 ]

@@ -125,6 +125,84 @@ def up(
     raise typer.Exit(code)
 
 
+def prepare(
+    run: Annotated[
+        str | None,
+        typer.Option(help="Name of the run (a folder under --runs-dir).", show_default=False),
+    ] = None,
+    actors: o.ActorsOpt = None,
+    evaluators: o.EvaluatorsOpt = None,
+    preset_name: Annotated[
+        str | None,
+        typer.Option(
+            "--preset",
+            help="Task preset of a new run (default panda-reach). A run that exists keeps its "
+            "saved config: a --preset that contradicts it is refused.",
+        ),
+    ] = None,
+    steps: o.StepsOpt = None,
+    seed: o.SeedOpt = None,
+    method: o.MethodOpt = None,
+    base: o.BaseOpt = None,
+    cameras: o.CamerasOpt = None,
+    device: o.DeviceOpt = None,
+    precision: o.PrecisionOpt = None,
+    init_steps: o.InitStepsOpt = None,
+    utd: o.UtdOpt = None,
+    eval_every: o.EvalEveryOpt = None,
+    eval_episodes: o.EvalEpisodesOpt = None,
+    runs_dir: o.RunsDirOpt = None,
+    config_file: o.ConfigOpt = None,
+    sets: o.SetOpt = None,
+    show: Annotated[
+        str,
+        typer.Option(
+            "--print",
+            help="What to print on stdout: 'commands' (each role's command line) or "
+            "'camera-sets' (the evaluators' camera sets, one a line: 'all' or cameras joined "
+            "by ','; what the Slurm script reads).",
+        ),
+    ] = "commands",
+) -> None:
+    """Write a run folder for roles that an engine starts (Slurm, Kubernetes, Compose: deploy/):
+    config.json and the credentials of the learner, --actors actors and the evaluators. Starts
+    nothing. A run that exists keeps its saved config and resumes from its checkpoint (its
+    options are checked against it, as `up` does); a finished run without a larger --steps is
+    refused. Prints the role commands."""
+    from deploy import runs as r
+    from mvd.config import save_config
+
+    if run is None:
+        raise ConfigError("--run is missing: allowed a run name (a folder under --runs-dir)")
+    if show not in ("commands", "camera-sets"):
+        raise ConfigError(f"--print={show!r} is invalid: allowed commands, camera-sets")
+    named = dict(
+        actors=actors, evaluators=evaluators, steps=steps, run=run, seed=seed, method=method,
+        base=base, cameras=cameras, device=device, precision=precision, init_steps=init_steps,
+        utd=utd, eval_every=eval_every, eval_episodes=eval_episodes, runs_dir=runs_dir,
+    )  # fmt: skip
+    folder = r.folder_of(runs_dir or "runs", run)
+    r.check_not_live(folder, run)
+    cfg = r.up_config(folder, preset_name, config_file, sets, named, say=say)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, folder / "config.json")
+    access = r.write_access(folder, cfg) if cfg.network.access_control else None
+    from deploy.recipes import role_lines
+    from mvd.config import camera_set_name, eval_camera_sets, train_cameras
+
+    say(f"run {run}: {folder / 'config.json'} ({cfg.total_steps:,} env steps, "
+        f"{cfg.actor.num_actors} actors)")  # fmt: skip
+    if access is not None:
+        say(f"credentials: {access} (every role gets MVD_ACCESS_DIR={access})")
+    if show == "camera-sets":
+        for cs in eval_camera_sets(cfg):
+            name = camera_set_name(cs, train_cameras(cfg))
+            print(name if name == "all" else ",".join(cs), flush=True)
+        return
+    for line in role_lines(cfg, folder):
+        print(line, flush=True)
+
+
 def learner(
     preset_name: o.PresetOpt = "panda-reach",
     run: o.RunOpt = None,
@@ -156,7 +234,15 @@ def learner(
 
 
 def actor(
-    index: Annotated[int, typer.Option(help="Actor index (seeds the env: seed + 1000*(k+1)).")] = 0,
+    index: Annotated[
+        str,
+        typer.Option(
+            help="Actor index, unique in the run: it names the actor, seeds its env (seed + "
+            "1000*(k+1)) and picks its credentials. 'auto': the engine's copy number "
+            "(MVD_ACTOR_INDEX, SLURM_PROCID, a StatefulSet pod's NAME-K, a Compose "
+            "PROJECT-actor-K; deploy/placement.py).",
+        ),
+    ] = "0",
     preset_name: o.PresetOpt = "panda-reach",
     run: o.RunOpt = None,
     connect: o.ConnectOpt = None,
@@ -166,12 +252,18 @@ def actor(
     sets: o.SetOpt = None,
 ) -> None:
     """Run one actor role alone (multi-host use)."""
+    from deploy.placement import actor_index
+
+    try:
+        k = actor_index(index)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     cfg = resolve(
         preset_name, config_file, sets, run=run, connect=connect, mode=mode, runs_dir=runs_dir
     )
     from actors.worker import run_actor
 
-    run_role_command(cfg, "actor", f"actor{index}", lambda t, stop: run_actor(cfg, index, t, stop))
+    run_role_command(cfg, "actor", f"actor{k}", lambda t, stop: run_actor(cfg, k, t, stop))
 
 
 def serial(

@@ -142,8 +142,10 @@ def run_role_command(cfg: RunConfig, role: Role, log_name: str, body: Any) -> An
     """A role command (`learner`, `actor`, `evaluate` joining a run): `deploy.roles.run_role`,
     as the processes `up` spawns, with a session that cannot open as one line and exit 1."""
     from deploy.roles import run_role
+    from protocol.access import PER_PROCESS_ROLES
 
-    return run_role(cfg, role, log_name, body, access=_joining_access(cfg, role),
+    pid = log_name if role in PER_PROCESS_ROLES else None  # an actor authenticates as itself
+    return run_role(cfg, role, log_name, body, access=_joining_access(cfg, role), process_id=pid,
                     on_open_error=lambda e: _cannot_open(cfg, role, e))  # fmt: skip
 
 

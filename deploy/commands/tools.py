@@ -231,6 +231,14 @@ def study_run(
     dry_run: Annotated[
         bool, typer.Option("--dry-run", help="Print the schedule and the next command.")
     ] = False,
+    slurm: Annotated[
+        bool,
+        typer.Option(
+            "--slurm",
+            help="Run nothing: print an sbatch line of deploy/slurm/mvd-cluster.sbatch per run "
+            "not yet finished (deploy/README.md, Slurm).",
+        ),
+    ] = False,
 ) -> None:
     """Advance a study: start or resume its runs in order (niced `mvd-cluster up`
     subprocesses) until the time is up; the next call goes on where this one stopped. With
@@ -241,9 +249,14 @@ def study_run(
     if len(study_files) > 1 and (restart or state_dir or results_dir):
         raise ConfigError("--restart, --state-dir and --results-dir are invalid with several "
                           "study files: allowed with one")  # fmt: skip
-    if dry_run:
+    if dry_run or slurm:
+        from deploy.study_run import slurm_lines
+
         study, state, results = _study_dirs(study_files[0], state_dir, results_dir)
-        print("\n".join(dry_run_lines(study, state_dir=state, results_dir=results)))
+        lines = (slurm_lines if slurm else dry_run_lines)(
+            study, state_dir=state, results_dir=results
+        )
+        print("\n".join(lines))
         return
     if for_ is None:
         raise ConfigError("--for is missing: allowed a duration like 150m, 2h, 1h30m, 20s")
