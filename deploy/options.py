@@ -29,6 +29,7 @@ from mvd.config import (
     merge_dicts,
     train_cameras,
 )
+from mvd.suggest import did_you_mean
 
 _SECTIONS: dict[str, type] = {
     "": RunConfig,
@@ -49,19 +50,14 @@ def doc(dotted: str) -> str:
 
 
 # option name (the python parameter) -> dotted config field
-OPTION_FIELDS = {
+OPTION_FIELDS = {  # every key is an option of some command (tests/test_cli.py checks it)
     "run": "run_id",
     "seed": "seed",
     "steps": "total_steps",
     "runs_dir": "runs_dir",
-    "task": "env.task",
     "cameras": "env.cameras",
-    "image_size": "env.image_size",
-    "render": "env.render",
     "method": "agent.method",
     "base": "agent.base",
-    "variant": "agent.mvd.variant",
-    "batch_size": "agent.batch_size",
     "device": "agent.device",
     "precision": "agent.precision",
     "actors": "actor.num_actors",
@@ -74,7 +70,6 @@ OPTION_FIELDS = {
     "mode": "network.mode",
     "listen": "network.listen",
     "connect": "network.connect",
-    "codec": "network.codec",
 }
 
 PresetOpt = Annotated[
@@ -137,14 +132,9 @@ RunOpt = _opt("run", str)
 SeedOpt = _opt("seed", int)
 StepsOpt = _opt("steps", int)
 RunsDirOpt = _opt("runs_dir", str)
-TaskOpt = _opt("task", str)
 CamerasOpt = _opt("cameras", str)
-ImageSizeOpt = _opt("image_size", int)
-RenderOpt = _opt("render", str)
 MethodOpt = _opt("method", str)
 BaseOpt = _opt("base", str)
-VariantOpt = _opt("variant", str)
-BatchSizeOpt = _opt("batch_size", int)
 DeviceOpt = _opt("device", str)
 PrecisionOpt = _opt("precision", str)
 ActorsOpt = _opt("actors", int)
@@ -157,7 +147,6 @@ FailOpt = _opt("fail", str)
 ModeOpt = _opt("mode", str)
 ListenOpt = _opt("listen", str)
 ConnectOpt = _opt("connect", str)
-CodecOpt = _opt("codec", str)
 
 
 def build_config(
@@ -171,7 +160,8 @@ def build_config(
     """Preset (or `saved`, a saved run's config), then the config file, then --set
     overrides, then named options (None = unset)."""
     if saved is None and preset not in PRESETS:
-        raise ConfigError(f"--preset={preset!r} is invalid: allowed one of {', '.join(PRESETS)}")
+        raise ConfigError(f"--preset={preset!r} is invalid{did_you_mean([preset], PRESETS)}: "
+                          f"allowed one of {', '.join(PRESETS)}")  # fmt: skip
     data: dict[str, Any] = saved if saved is not None else PRESETS[preset]
     if config_file is not None:
         if not config_file.exists():
@@ -210,6 +200,23 @@ def check_up(cfg: RunConfig) -> None:
         )
     check_fail_schedule(cfg)
     check_fail_leaves_camera(cfg.evaluator.fail_schedule, *eval_camera_sets(cfg))
+
+
+def check_device(cfg: RunConfig) -> None:
+    """A learner on this machine needs the device it names: `agent.device=cuda` where torch has
+    no CUDA (the CPU build, no GPU) is a ConfigError now, not a learner crash later. Only the
+    commands that run the learner here check (`prepare` may write a GPU run on a CPU host)."""
+    device = cfg.agent.device
+    if not device.startswith("cuda"):
+        return
+    import torch  # only for a CUDA config: the CLI starts without torch
+
+    if not torch.cuda.is_available():
+        why = "this torch is a CPU build" if torch.version.cuda is None else "no GPU is visible"
+        raise ConfigError(
+            f"--device (agent.device)={device!r} is invalid here: {why}; allowed cpu (or run "
+            "the learner on a machine with CUDA: deploy/README.md)"
+        )
 
 
 def check_fail_schedule(cfg: RunConfig) -> None:

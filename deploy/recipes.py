@@ -269,7 +269,7 @@ def compose(sets: Iterable[str] = DEFAULT_SETS) -> str:
     return _yaml_doc(
         [
             "A run on one host: the learner (the run's router), N actors, an evaluator per",
-            "camera set; the run folder is ../runs/$MVD_RUN (deploy/README.md, Compose).",
+            "camera set; the run folder is ../runs/$MVD_RUN (deploy/containers.md).",
             "  MVD_RUN=demo docker compose -f deploy/compose.yaml run --rm prepare --preset smoke",
             "  MVD_RUN=demo docker compose -f deploy/compose.yaml up --scale actor=4",
             "Actors read only the run's config and credentials (no run folder): they can run",
@@ -508,7 +508,7 @@ def k8s(sets: Iterable[str] = DEFAULT_SETS) -> dict[str, str]:
             }
         )
     how = [
-        "From a prepared run folder (deploy/README.md, Kubernetes):",
+        "From a prepared run folder (deploy/k8s/README.md):",
         "  mvd-cluster prepare --run demo --actors 2 --preset panda-reach",
         "  kubectl create secret generic mvd-access --from-file=runs/demo/access/",
         "  kubectl create configmap mvd-config --from-file=runs/demo/config.json"
@@ -547,9 +547,16 @@ def k8s(sets: Iterable[str] = DEFAULT_SETS) -> dict[str, str]:
 # -- writing and checking -----------------------------------------------------------------------
 
 
+class _PlainDumper(yaml.SafeDumper):
+    """YAML without anchors and aliases (&id001, *id001): each service spelt out in full."""
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
+
+
 def _yaml_doc(comment: list[str], docs: Sequence[Mapping[str, Any]]) -> str:
     head = "".join(f"# {line}\n" for line in [HEADER, *comment])
-    body = "---\n".join(yaml.safe_dump(d, sort_keys=False, width=100) for d in docs)
+    body = "---\n".join(yaml.dump(d, Dumper=_PlainDumper, sort_keys=False, width=100) for d in docs)
     return head + body
 
 

@@ -329,6 +329,16 @@ def up_config(
     return cfg
 
 
+def progress_steps(folder: Path) -> int:
+    """The env steps of the run's last progress row (0: none): where a resume goes on from,
+    near enough for an estimate (the checkpoint may be a little behind)."""
+    try:
+        rows = CsvLog(folder / "progress.csv", PROGRESS_COLUMNS).read()
+        return int(float(rows[-1]["env_steps"])) if rows else 0
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
 def finished_message(run: str, point: ResumePoint, total_steps: int) -> str:
     return (
         f"run {run} is finished: {point.env_steps:,} env steps of a budget of {total_steps:,}; "

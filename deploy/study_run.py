@@ -40,6 +40,7 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from deploy.cost import NO_ESTIMATE_ENV
 from deploy.study import (
     Entry,
     Study,
@@ -269,6 +270,7 @@ class SliceRunner:
             }  # fmt: skip
             self.state.slices.append(self.slice)
             self._save()
+            self.console.print(self._cost_line())
             handlers = {
                 s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)
             }
@@ -285,6 +287,21 @@ class SliceRunner:
             self._save()
             self.console.print(f"study {self.study.name}: slice ended ({why}); {self._summary()}")
             return 1 if self.failed else 0
+
+    def _cost_line(self) -> str:
+        """What is left of the study: its runs' env steps and updates, and the updates' time at
+        this machine's measured pace (deploy/cost.py: one probe per update shape, cached)."""
+        from deploy.cost import total_line
+
+        todo = []
+        for e, status in plan(self.study, self.state.views(), self.state.extend):
+            if status in ("done", "held", "skipped") or (e.extension and not self.state.extend):
+                continue
+            cfg = run_config(self.study, e, runs_dir=self.runs_dir)
+            todo.append(
+                (cfg, self.state.runs[e.run_id].steps if e.run_id in self.state.runs else 0)
+            )
+        return total_line(f"study {self.study.name}", todo, say=self.console.print)
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self.stopping = True
@@ -368,8 +385,13 @@ class SliceRunner:
         self._save()
 
     def _popen(self, cmd: list[str], log: IO[bytes]) -> subprocess.Popen[bytes]:
-        env = {**os.environ, "MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": "100000000000",
-               "PYTHONUNBUFFERED": "1"}  # fmt: skip
+        env = {
+            **os.environ,
+            "MALLOC_MMAP_MAX_": "0",
+            "MALLOC_TRIM_THRESHOLD_": "100000000000",
+            "PYTHONUNBUFFERED": "1",
+            NO_ESTIMATE_ENV: "1",
+        }  # fmt: skip (the study said it)
         return subprocess.Popen(
             cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
             start_new_session=True,  # Ctrl-C at the terminal reaches the study, which decides

@@ -25,6 +25,7 @@ status: done, skipped, failed, interrupted; exit code, wall time, command and lo
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -39,9 +40,11 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from deploy import options as o
+from deploy.cost import NO_ESTIMATE_ENV
 from mvd.config import PRESETS, ConfigError, RunConfig
 from mvd.envs.specs import task_spec
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
+from mvd.suggest import did_you_mean
 
 METHODS: dict[str, dict[str, str]] = {
     "mvd": {"agent.method": "mvd"},
@@ -142,7 +145,8 @@ def plan(
     """The runs of the grid, each with its resolved config; ConfigError names the bad option."""
     for t in tasks:
         if t not in PRESETS:
-            raise ConfigError(f"--tasks={t!r} is invalid: allowed one of {', '.join(PRESETS)}")
+            raise ConfigError(f"--tasks={t!r} is invalid{did_you_mean([t], PRESETS)}: allowed "
+                              f"one of {', '.join(PRESETS)}")  # fmt: skip
     if not isinstance(seeds, int) or seeds < 1:
         raise ConfigError(f"--seeds={seeds!r} is invalid: allowed an integer >= 1")
     runs: list[SweepRun] = []
@@ -284,6 +288,12 @@ def run_sweep(
         else:
             pending.append((run, rec))
     save()
+    if pending:
+        from deploy.cost import total_line
+        from deploy.runs import progress_steps
+
+        todo = [(run.cfg, progress_steps(run.path)) for run, _ in pending]
+        console.print(total_line("sweep", todo, say=console.print))
     active: list[_Active] = []
     bar = Progress(
         TextColumn("[bold]sweep[/]"),
@@ -346,7 +356,9 @@ def _launch(
     rec.status, rec.command, rec.log = "running", cmd, str(log)
     console.print(f"start {run.run_id}: mvd-cluster {' '.join(cmd[3:])}")
     with log.open("ab") as f:
-        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        env = {**os.environ, NO_ESTIMATE_ENV: "1"}  # the sweep said the cost of all its runs
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env=env)  # fmt: skip
     return _Active(run, rec, proc, time.monotonic(), slot)
 
 

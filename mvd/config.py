@@ -26,6 +26,7 @@ from typing import Any, Literal, TypeVar, get_args, get_type_hints
 
 from mvd.envs.specs import TASKS, check_cameras, task_spec
 from mvd.failures import check_schedule_cameras, parse_schedule
+from mvd.suggest import did_you_mean
 
 Base = Literal["sac_ae", "drq"]
 Method = Literal["mvd", "mvd_shared_only", "randomised", "single", "vib"]
@@ -613,7 +614,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 def preset(name: str, **overrides: Any) -> RunConfig:
     """The config of a preset, with nested dict overrides applied (e.g. env={"image_size": 32})."""
     if name not in PRESETS:
-        raise ConfigError(f"preset={name!r} is invalid: allowed one of {', '.join(PRESETS)}")
+        raise ConfigError(f"preset={name!r} is invalid{did_you_mean([name], PRESETS)}: allowed "
+                          f"one of {', '.join(PRESETS)}")  # fmt: skip
     return RunConfig.from_dict(merge_dicts(PRESETS[name], overrides))
 
 
@@ -690,10 +692,23 @@ def apply_overrides(cfg: RunConfig, overrides: Mapping[str, Any]) -> RunConfig:
                 raise ConfigError(f"{key}: unknown config section {part!r}")
             node = node[part]
         if parts[-1] not in node or isinstance(node[parts[-1]], dict):
-            known = ", ".join(k for k, v in node.items() if not isinstance(v, dict))
-            raise ConfigError(f"{key}: unknown config field; known fields here: {known}")
+            known = [k for k, v in node.items() if not isinstance(v, dict)]
+            elsewhere = [p for p in _dotted(data) if p.rsplit(".", 1)[-1] == parts[-1]]
+            here = [".".join([*parts[:-1], k]) for k in known]
+            hint = (f" (did you mean {' or '.join(map(repr, elsewhere))}?)" if elsewhere
+                    else did_you_mean([key], here))  # fmt: skip
+            raise ConfigError(f"{key}: unknown config field{hint}; known fields here: "
+                              f"{', '.join(known)}")  # fmt: skip
         node[parts[-1]] = value
     return RunConfig.from_dict(data)
+
+
+def _dotted(data: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Every field's dotted name in a config dict (sections recursed)."""
+    out: list[str] = []
+    for k, v in data.items():
+        out += _dotted(v, f"{prefix}{k}.") if isinstance(v, Mapping) else [prefix + k]
+    return out
 
 
 def save_config(cfg: RunConfig, path: str | Path) -> None:
@@ -767,8 +782,8 @@ def _build(cls: type[T], data: Mapping[str, Any], prefix: str) -> T:
     unknown = set(data) - names
     if unknown:
         raise ConfigError(
-            f"unknown config field(s) {', '.join(prefix + u for u in sorted(unknown))}; "
-            f"known: {', '.join(sorted(names))}"
+            f"unknown config field(s) {', '.join(prefix + u for u in sorted(unknown))}"
+            f"{did_you_mean(sorted(unknown), names)}; known: {', '.join(sorted(names))}"
         )
     kwargs: dict[str, Any] = {}
     for name, value in data.items():

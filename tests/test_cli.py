@@ -13,7 +13,7 @@ from cluster_helpers import EXE, cli_here
 
 SUBCOMMANDS = [
     "up", "learner", "actor", "evaluate", "serve", "serial", "status", "router", "plot",
-    "saliency", "sweep", "presets", "envs", "config", "study", "export", "video",
+    "saliency", "sweep", "presets", "envs", "config", "study", "export", "video", "prepare",
 ]  # fmt: skip
 
 
@@ -110,3 +110,67 @@ def test_evaluate_with_nothing_to_evaluate_names_both_ways() -> None:
     out = cli_here("evaluate")
     assert out.returncode == 2, out.stderr
     assert "--run RUN" in out.stderr and "--checkpoint PATH" in out.stderr, out.stderr
+
+
+def every_option() -> set[str]:
+    """Every --option of every command and subcommand of the CLI."""
+    import typer.main
+    from typer._click import Context
+
+    from deploy.cli import app
+
+    found: set[str] = set()
+    stack = [typer.main.get_command(app)]
+    while stack:
+        cmd = stack.pop()
+        for p in cmd.params:
+            found.update(o for o in p.opts if o.startswith("--"))
+        if hasattr(cmd, "list_commands"):
+            ctx = Context(cmd)
+            stack += [cmd.get_command(ctx, n) for n in cmd.list_commands(ctx)]  # type: ignore[attr-defined]
+    return found
+
+
+def test_every_option_an_error_names_exists() -> None:
+    """A config error names the option of its field (`options.explain`): each one must be an
+    option a command has, not a flag nobody can type."""
+    from deploy.options import OPTION_FIELDS
+
+    named = {"--" + k.replace("_", "-") for k in OPTION_FIELDS}
+    assert named - every_option() == set()
+
+
+@pytest.mark.parametrize(
+    ("args", "hint"),
+    [
+        (["config", "--preset", "smoek"], "(did you mean 'smoke'?)"),
+        (["config", "--set", "agent.batchsize=3"], "(did you mean 'agent.batch_size'?)"),
+        (["config", "--set", "agent.image_size=32"], "(did you mean 'env.image_size'?)"),
+        (["config", "--set", "env.task=panda-rech"], "panda-reach"),
+        (["sweep", "--tasks", "panda-rech", "--dry-run"], "(did you mean 'panda-reach'?)"),
+    ],
+)
+def test_a_mistyped_name_gets_the_closest_one(args: list[str], hint: str) -> None:
+    r = cli_here(*args)
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and hint in r.stderr, r.stderr
+
+
+def test_a_mistyped_camera_gets_the_closest_one() -> None:
+    from mvd.config import ConfigError, preset
+
+    with pytest.raises(ConfigError, match=r"first_persn .*\(did you mean 'first_person'\?\)"):
+        preset("panda-reach", env={"cameras": ["first_persn"]})
+
+
+def test_cuda_is_refused_at_once_where_torch_has_none() -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    for cmd in (["up", "--preset", "smoke", "--steps", "10"], ["serial", "--steps", "10", "--set"],
+                ["learner", "--preset", "smoke"]):  # fmt: skip
+        device = ["agent.device=cuda"] if cmd[-1] == "--set" else ["--device", "cuda"]
+        r = cli_here(*cmd, *device, "--runs-dir", "/nonexistent/runs")
+        assert r.returncode == 2, (cmd, r.stderr)
+        assert "(agent.device)='cuda' is invalid here" in r.stderr, r.stderr
+        assert "allowed cpu" in r.stderr

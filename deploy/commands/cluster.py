@@ -115,6 +115,10 @@ def up(
                       markup=False)  # fmt: skip
         else:
             cfg = r.up_config(folder, preset_name, config_file, sets, named, say=say)
+        o.check_device(cfg)
+        from deploy.cost import estimate
+
+        say(estimate(cfg, r.progress_steps(folder), say=say).line(f"run {run}"))
         from deploy.supervisor import Supervisor
 
         with r.hold(folder, run):
@@ -228,6 +232,7 @@ def learner(
         device=device,
         runs_dir=runs_dir,
     )
+    o.check_device(cfg)
     from learner.worker import run_learner
 
     run_role_command(cfg, "learner", "learner", lambda t, stop: run_learner(cfg, t, stop))
@@ -327,6 +332,7 @@ def serial(
                     "folder is moved aside)"
                 )
             err.print(f"--new: moved the old run {run} to {r.replace_aside(folder)}")
+        o.check_device(cfg)
         from deploy.serial import run_serial  # torch: after the refusals (a 2 s import)
 
         with r.hold(folder, run):

@@ -10,6 +10,7 @@ import typer
 from deploy import options as o
 from deploy.commands.common import err
 from mvd.config import PRESETS, ConfigError
+from mvd.suggest import did_you_mean
 
 
 def plot(
@@ -92,7 +93,8 @@ def sweep(
     task_list = [t.strip() for t in tasks.split(",") if t.strip()]
     method_list = [m.strip() for m in methods.split(",") if m.strip()]
     if not task_list:
-        raise ConfigError(f"--tasks={tasks!r} is invalid: allowed one of {', '.join(PRESETS)}")
+        raise ConfigError(f"--tasks={tasks!r} is invalid{did_you_mean([tasks], PRESETS)}: "
+                          f"allowed one of {', '.join(PRESETS)}")  # fmt: skip
     if not method_list:
         raise ConfigError(f"--methods={methods!r} is invalid: allowed a comma-separated list")
     runs = plan(task_list, method_list, seeds, steps=steps, sets=sets or [], runs_dir=runs_dir)

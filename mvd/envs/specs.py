@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mvd.suggest import did_you_mean
+
 PANDA_CAMERAS = ("first_person", "third_person_front", "third_person_side")
 METAWORLD_CAMERAS = ("first_person", "third_person")
 
@@ -100,7 +102,9 @@ def task_spec(name: str) -> TaskSpec:
     try:
         return TASKS[name]
     except KeyError:
-        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+        raise ValueError(
+            f"unknown task {name!r}{did_you_mean([name], TASKS)}; known tasks: {', '.join(TASKS)}"
+        ) from None
 
 
 def check_cameras(task: str, cameras: tuple[str, ...]) -> tuple[str, ...]:
@@ -109,8 +113,8 @@ def check_cameras(task: str, cameras: tuple[str, ...]) -> tuple[str, ...]:
     unknown = [c for c in cameras if c not in known]
     if unknown:
         raise ValueError(
-            f"unknown camera(s) {', '.join(unknown)} for task {task!r}; "
-            f"known cameras: {', '.join(known)}"
+            f"unknown camera(s) {', '.join(unknown)} for task {task!r}"
+            f"{did_you_mean(unknown, known)}; known cameras: {', '.join(known)}"
         )
     if len(set(cameras)) != len(cameras):
         raise ValueError(f"cameras {cameras} name a camera twice")
