@@ -108,6 +108,20 @@ def config(
     preset_name: o.PresetOpt = "panda-reach",
     config_file: o.ConfigOpt = None,
     sets: o.SetOpt = None,
+    steps: o.StepsOpt = None,
+    seed: o.SeedOpt = None,
+    method: o.MethodOpt = None,
+    base: o.BaseOpt = None,
+    cameras: o.CamerasOpt = None,
+    device: o.DeviceOpt = None,
+    precision: o.PrecisionOpt = None,
+    actors: o.ActorsOpt = None,
+    init_steps: o.InitStepsOpt = None,
+    utd: o.UtdOpt = None,
+    evaluators: o.EvaluatorsOpt = None,
+    eval_every: o.EvalEveryOpt = None,
+    eval_episodes: o.EvalEpisodesOpt = None,
+    fail: o.FailOpt = None,
     out: Annotated[
         Path | None,
         typer.Option(
@@ -115,13 +129,29 @@ def config(
             ".json): `--config` reads it back unchanged."
         ),
     ] = None,
+    list_fields: Annotated[
+        bool,
+        typer.Option(
+            "--fields",
+            help="List every config field (type, default, docstring) as markdown: docs/config.md.",
+        ),
+    ] = False,
 ) -> None:
-    """Print (or save) the resolved config of a preset with overrides, as JSON."""
+    """Print (or save) the resolved config: the preset < --config file < each --set < the
+    named options (--steps, --cameras, ...), as `up` builds it. --fields lists the fields."""
     import json
 
-    from mvd.config import write_config_file
+    from mvd.config import fields_markdown, write_config_file
 
-    cfg = o.build_config(preset_name, config_file, sets)
+    if list_fields:
+        print(fields_markdown(), end="")
+        return
+    named = dict(
+        steps=steps, seed=seed, method=method, base=base, cameras=cameras, device=device,
+        precision=precision, actors=actors, init_steps=init_steps, utd=utd,
+        evaluators=evaluators, eval_every=eval_every, eval_episodes=eval_episodes, fail=fail,
+    )  # fmt: skip
+    cfg = o.build_config(preset_name, config_file, sets, **named)
     if out:
         write_config_file(cfg, out)
     print(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))

@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 from cluster_helpers import EXE, cli_here
 
+ROOT = Path(__file__).resolve().parents[1]
+
 SUBCOMMANDS = [
     "up", "learner", "actor", "evaluate", "serve", "serial", "status", "router", "plot",
     "saliency", "sweep", "presets", "envs", "config", "study", "export", "video", "prepare",
@@ -174,3 +176,32 @@ def test_cuda_is_refused_at_once_where_torch_has_none() -> None:
         assert r.returncode == 2, (cmd, r.stderr)
         assert "(agent.device)='cuda' is invalid here" in r.stderr, r.stderr
         assert "allowed cpu" in r.stderr
+
+
+def test_docs_config_md_is_what_config_fields_prints() -> None:
+    r = cli_here("config", "--fields")
+    assert r.returncode == 0
+    assert (ROOT / "docs" / "config.md").read_text() == r.stdout, (
+        "run `mvd-cluster config --fields > docs/config.md`"
+    )
+    from mvd.config import config_fields
+
+    names = [f.name for f in config_fields()]
+    assert len(names) == len(set(names)) > 60
+    for name in ("agent.mvd.variant", "env.image_size", "learner.updates_per_step"):
+        assert f"| `{name}` |" in r.stdout
+
+
+def test_config_builds_as_up_does_each_layer_over_the_one_before(tmp_path: Path) -> None:
+    """preset < --config file < --set < named options, the order --help and docs/config.md state."""
+    file = tmp_path / "c.toml"
+    file.write_text("total_steps = 111\n[agent]\nbatch_size = 48\n[env]\nimage_size = 24\n")
+    r = cli_here("config", "--preset", "smoke", "--config", str(file),
+                 "--set", "total_steps=222", "--set", "agent.batch_size=40",
+                 "--steps", "333", "--method", "single", "--cameras", "cam_a")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    cfg = json.loads(r.stdout)
+    assert cfg["total_steps"] == 333  # the option over --set over the file
+    assert cfg["agent"]["batch_size"] == 40  # --set over the file
+    assert cfg["env"]["image_size"] == 24  # the file over the preset
+    assert (cfg["agent"]["method"], cfg["env"]["cameras"]) == ("single", ["cam_a"])
