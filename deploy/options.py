@@ -6,6 +6,7 @@ text is that field's docstring, and its value is validated by the config's `__po
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -176,8 +177,20 @@ def build_config(
         overrides[key.strip()] = value.strip()
     for name, value in named.items():
         if value is not None:
+            if name == "cameras" and isinstance(value, str):
+                value = "+".join(one_camera_set(value))
             overrides[OPTION_FIELDS[name]] = value
     return apply_overrides(cfg, overrides) if overrides else cfg
+
+
+def one_camera_set(text: str, option: str = "--cameras") -> tuple[str, ...]:
+    """The cameras of a one-set option: a+b; the older a,b is read as a+b with a note on stderr
+    (mvd.config.CAMERA_SETS)."""
+    if "," in text and "+" not in text:
+        new = "+".join(c.strip() for c in text.split(",") if c.strip())
+        print(f"note: {option} {text}: a camera set is written {new} (',' separates sets); "
+              f"read as {new}", file=sys.stderr, flush=True)  # fmt: skip
+    return tuple(c.strip() for c in text.replace(",", "+").split("+") if c.strip())
 
 
 def name_options(message: str) -> str:

@@ -142,7 +142,7 @@ def role_lines(cfg: object, folder: Path, learner_host: str = "LEARNER_HOST") ->
         line = shlex.join(actor(Slots(**{**s.__dict__, "index": str(k)})))
         lines.append(f"actor {k}:  {access}mvd-cluster {line}")
     for cs in sets:
-        line = shlex.join(evaluator(s, camera_args(",".join(cs.split("+")))))
+        line = shlex.join(evaluator(s, camera_args(cs)))
         lines.append(f"evaluator {cs}:  {access}mvd-cluster {line}")
     return lines
 

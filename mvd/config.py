@@ -41,6 +41,14 @@ Codec = Literal["zstd", "lz4", "none"]
 Mode = Literal["peer", "client", "router"]
 
 
+CAMERA_SETS = """\
+A camera set is cameras joined by '+' (first_person+third_person_side); a list of camera sets
+separates them by ',' (all,each,first_person+third_person_side). Everywhere: flags, --set, TOML
+(a TOML list may hold sets: ["all", "first_person+third_person_side"]). An option that takes one
+set (--cameras) also reads the older a,b for a+b, and says so."""
+"""The camera-set grammar (issue 32), one for every flag and file."""
+
+
 class ConfigError(ValueError):
     """A config value is invalid. The message names the field, the value and what is allowed."""
 
@@ -73,7 +81,9 @@ class EnvConfig:
     earlier variant), metaworld-soccer, metaworld-basketball, metaworld-pick-place,
     metaworld-peg-insert, smoke."""
     cameras: tuple[str, ...] = ()
-    """Cameras the run trains on, comma separated; empty = every camera of the task."""
+    """Cameras the run trains on: one camera set, cameras joined by '+' (first_person+
+    third_person_side; ',' between them is the older spelling, still read); empty = every
+    camera of the task."""
     image_size: int = 84
     """Square image side in pixels, rendered straight at this size."""
     frame_stack: int = 1
@@ -88,6 +98,9 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         _choice("env.task", self.task, tuple(TASKS))
+        if any("+" in c for c in self.cameras):  # one camera set: a+b (CAMERA_SETS)
+            split = tuple(p.strip() for c in self.cameras for p in c.split("+") if p.strip())
+            object.__setattr__(self, "cameras", split)
         try:
             check_cameras(self.task, self.cameras)
         except ValueError as e:
@@ -328,8 +341,9 @@ class LearnerConfig:
 @dataclass(frozen=True)
 class EvaluatorConfig:
     camera_sets: tuple[str, ...] = ("all", "each")
-    """Camera sets to evaluate: 'all', 'each' (every single camera), 'subsets' (every non-empty
-    subset), 'none', or camera names joined by '+' (e.g. first_person+third_person_side)."""
+    """Camera sets to evaluate, separated by ',': 'all', 'each' (every single camera), 'subsets'
+    (every non-empty subset), 'none', or a set of cameras joined by '+' (all,first_person+
+    third_person_side: two sets; first_person,third_person_side: two single cameras)."""
     eval_every: int = 5000
     """Env steps of learner progress between evaluations (Panda 5k, MetaWorld 20k)."""
     eval_episodes: int = 20

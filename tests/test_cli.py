@@ -205,3 +205,24 @@ def test_config_builds_as_up_does_each_layer_over_the_one_before(tmp_path: Path)
     assert cfg["agent"]["batch_size"] == 40  # --set over the file
     assert cfg["env"]["image_size"] == 24  # the file over the preset
     assert (cfg["agent"]["method"], cfg["env"]["cameras"]) == ("single", ["cam_a"])
+
+
+def test_one_camera_set_grammar_a_plus_b_everywhere(tmp_path: Path) -> None:
+    """A set is a+b, sets are separated by ',' (mvd.config.CAMERA_SETS); a one-set option reads
+    the older a,b and says what it read."""
+    for args in (["--cameras", "first_person+third_person_side"],
+                 ["--set", "env.cameras=first_person+third_person_side"]):  # fmt: skip
+        r = cli_here("config", *args)
+        assert r.returncode == 0 and "note:" not in r.stderr, r.stderr
+        assert json.loads(r.stdout)["env"]["cameras"] == ["first_person", "third_person_side"]
+    old = cli_here("config", "--cameras", "first_person,third_person_side")
+    assert json.loads(old.stdout)["env"]["cameras"] == ["first_person", "third_person_side"]
+    assert "a camera set is written first_person+third_person_side" in old.stderr
+    toml = tmp_path / "c.toml"
+    toml.write_text('[evaluator]\ncamera_sets = ["all", "first_person+third_person_side"]\n')
+    r = cli_here("config", "--config", str(toml))
+    assert json.loads(r.stdout)["evaluator"]["camera_sets"] == [
+        "all", "first_person+third_person_side",
+    ]  # fmt: skip
+    bad = cli_here("config", "--cameras", "first_person+thrid_person_side")
+    assert bad.returncode == 2 and "did you mean 'third_person_side'" in bad.stderr

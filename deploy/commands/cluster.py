@@ -164,7 +164,7 @@ def prepare(
             "--print",
             help="What to print on stdout: 'commands' (each role's command line) or "
             "'camera-sets' (the evaluators' camera sets, one a line: 'all' or cameras joined "
-            "by ','; what the Slurm script reads).",
+            "by '+'; what the Slurm script reads).",
         ),
     ] = "commands",
 ) -> None:
@@ -200,8 +200,7 @@ def prepare(
         say(f"credentials: {access} (every role gets MVD_ACCESS_DIR={access})")
     if show == "camera-sets":
         for cs in eval_camera_sets(cfg):
-            name = camera_set_name(cs, train_cameras(cfg))
-            print(name if name == "all" else ",".join(cs), flush=True)
+            print(camera_set_name(cs, train_cameras(cfg)), flush=True)
         return
     for line in role_lines(cfg, folder):
         print(line, flush=True)

@@ -14,6 +14,7 @@ from rich.console import Console
 
 from deploy import options as o
 from mvd.config import ConfigError, RunConfig, train_cameras
+from mvd.suggest import did_you_mean
 
 if TYPE_CHECKING:
     from protocol.keys import Role
@@ -109,12 +110,13 @@ def check_cameras(cameras: str | None, cfg: RunConfig) -> tuple[str, ...]:
     known = train_cameras(cfg)
     if cameras is None:
         return known
+    names = o.one_camera_set(cameras)
     try:
-        return camera_subset(tuple(c.strip() for c in cameras.split(",") if c.strip()), known)
+        return camera_subset(names, known)
     except ValueError:
         raise ConfigError(
-            f"--cameras={cameras!r} is invalid: allowed a comma-separated subset of "
-            + ",".join(known)
+            f"--cameras={cameras!r} is invalid{did_you_mean(names, known)}: allowed one camera "
+            f"set, cameras of {'+'.join(known)} joined by '+'"
         ) from None
 
 
