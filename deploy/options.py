@@ -186,11 +186,12 @@ def build_config(
 def one_camera_set(text: str, option: str = "--cameras") -> tuple[str, ...]:
     """The cameras of a one-set option: a+b; the older a,b is read as a+b with a note on stderr
     (mvd.config.CAMERA_SETS)."""
-    if "," in text and "+" not in text:
-        new = "+".join(c.strip() for c in text.split(",") if c.strip())
+    names = tuple(c.strip() for c in text.replace(",", "+").split("+") if c.strip())
+    if "," in text and "+" not in text and len(names) > 1:
+        new = "+".join(names)
         print(f"note: {option} {text}: a camera set is written {new} (',' separates sets); "
               f"read as {new}", file=sys.stderr, flush=True)  # fmt: skip
-    return tuple(c.strip() for c in text.replace(",", "+").split("+") if c.strip())
+    return names
 
 
 def name_options(message: str) -> str:
