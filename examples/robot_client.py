@@ -2,7 +2,7 @@
 
     mvd-cluster serve runs/reach1 --listen tcp/0.0.0.0:7448          # on the policy machine
     python examples/robot_client.py --connect tcp/POLICY_HOST:7448 --run reach1 \\
-        --cameras first_person,third_person_side --size 84
+        --cameras first_person+third_person_side --size 84
 
 Each step it sends the frames of the cameras that delivered one (any subset of the training
 cameras: a camera that stopped working is simply left out) and prints the action. It needs
@@ -45,14 +45,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--connect", default="tcp/127.0.0.1:7448", help="the policy server endpoint")
     ap.add_argument("--run", required=True, help="run id the server serves (its --run)")
-    ap.add_argument("--cameras", required=True, help="cameras this robot has, comma separated")
+    ap.add_argument("--cameras", required=True, help="cameras this robot has: a camera set, a+b")
     ap.add_argument("--size", type=int, default=84, help="image side in pixels")
     ap.add_argument("--stack", type=int, default=1, help="frames stacked per camera")
     ap.add_argument("--proprio-dim", type=int, default=0, help="proprio size (0: none)")
     ap.add_argument("--steps", type=int, default=10, help="requests to send")
     ap.add_argument("--mode", default="client", choices=("client", "peer"), help="zenoh mode")
     args = ap.parse_args()
-    cameras = [c for c in args.cameras.split(",") if c]
+    cameras = [c for c in args.cameras.replace(",", "+").split("+") if c]  # a+b (or a,b)
     settings = ZenohSettings(mode=args.mode, connect=(args.connect,))
     try:
         client = PolicyClient(settings, args.run)

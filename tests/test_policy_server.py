@@ -326,3 +326,17 @@ def test_serve_rejects_bad_arguments_in_one_line(tmp_path: Path) -> None:
         out = cli_here("serve", *args)
         lines = out.stderr.strip().splitlines()
         assert out.returncode == 2 and len(lines) == 1 and what in lines[0], out.stderr
+
+
+def test_serve_refuses_an_open_address_without_insecure() -> None:
+    """The policy server has no access control: every interface only when asked."""
+    from deploy.commands.policies import loopback_only
+
+    assert loopback_only("tcp/127.0.0.1:7448") and loopback_only("tcp/[::1]:7448")
+    assert loopback_only("tcp/localhost:7448") and loopback_only("tcp/127.0.0.2:7448")
+    assert not loopback_only("tcp/0.0.0.0:7448") and not loopback_only("tcp/10.0.0.1:7448")
+    assert not loopback_only("tcp/robot-host:7448")
+    out = cli_here("serve", "runs/none", "--listen", "tcp/0.0.0.0:7448")
+    assert out.returncode == 2 and "without --insecure" in out.stderr, out.stderr
+    out = cli_here("serve", "runs/none", "--listen", "tcp/0.0.0.0:7448", "--insecure")
+    assert out.returncode == 2 and "no such file or folder" in out.stderr  # past that check

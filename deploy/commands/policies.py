@@ -64,6 +64,15 @@ def serve(
     ] = None,
     runs_dir: o.RunsDirOpt = None,
     threads: Annotated[int, typer.Option(help="torch threads for acting.")] = 1,
+    last: LastOpt = False,
+    insecure: Annotated[
+        bool,
+        typer.Option(
+            "--insecure",
+            help="Allow a --listen address other than loopback: the policy server has no "
+            "access control, so anyone who reaches the port can ask it for actions.",
+        ),
+    ] = False,
 ) -> None:
     """Serve a trained policy: robots send the frames of the cameras they have (any subset)
     and get the deterministic action back (queryable mvd/RUN/policy/act). With --follow, the
@@ -79,6 +88,13 @@ def serve(
         raise ConfigError(f"--mode={mode!r} is invalid: allowed one of 'router', 'peer'")
     if threads < 1:
         raise ConfigError(f"--threads={threads!r} is invalid: allowed an integer >= 1")
+    if not insecure and not loopback_only(listen):
+        raise ConfigError(
+            f"--listen={listen!r} is invalid without --insecure: the policy server has no "
+            "access control, so an address other than loopback (127.0.0.1, ::1, localhost) "
+            "opens it to every host that reaches the port; allowed a loopback endpoint, or add "
+            "--insecure on a network you trust"
+        )
     if checkpoint is None and follow is None:
         raise ConfigError(
             "CHECKPOINT is missing: allowed a checkpoint, run folder or exported folder, "
@@ -103,7 +119,9 @@ def serve(
     )
     from mvd.process import setup_logging, stop_on_signals, torch_threads
 
-    loaded = None if checkpoint is None else load_source(checkpoint, "CHECKPOINT", best=False)
+    # the same rule as export, video and evaluate --checkpoint: a run folder means its best
+    # policy, --last its newest checkpoint
+    loaded = None if checkpoint is None else load_source(checkpoint, "CHECKPOINT", best=not last)
     follow_cfg = None
     if follow is not None:
         from mvd.config import load_config_file
@@ -157,7 +175,7 @@ def serve(
     if follow_cfg is not None:  # a client of the run, as an actor (waits for its router)
         run_transport = open_role_transport(follow_cfg, "policy_server")
         follower = WeightsFollower(server, run_transport, follow_cfg)
-    source = f"run {follow_cfg.run_id} (live)" if follow_cfg else str(loaded.path)
+    source = f"run {follow_cfg.run_id} (live)" if follow_cfg else describe(loaded)
     err.print(
         f"serving {source} (run {server.run_id}, policy v{server.version}, cameras "
         f"{','.join(loaded.policy.spec.cameras)}, frames uint8 {loaded.policy.spec.image_shape}) "
@@ -178,6 +196,20 @@ def serve(
     finally:
         if run_transport is not None:
             run_transport.close()
+
+
+def loopback_only(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (tcp/HOST:PORT, ...) listens on loopback only."""
+    import ipaddress
+
+    address = endpoint.split("/", 1)[-1].split("#", 1)[0]
+    host = address.rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve to any interface
+        return False
 
 
 def export(
