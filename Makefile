@@ -20,7 +20,7 @@ $(BIN)/python:
 # torch first and pinned to the local CPU build: any other spec pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,analysis]'
+	$(BIN)/pip install -q -e '.[dev,analysis,tracking]'
 	touch $(STAMP)
 
 install: $(STAMP) check-render

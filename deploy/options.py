@@ -20,6 +20,7 @@ from mvd.config import (
     EnvConfig,
     EvaluatorConfig,
     LearnerConfig,
+    LoggingConfig,
     MVDConfig,
     NetworkConfig,
     RunConfig,
@@ -41,6 +42,7 @@ _SECTIONS: dict[str, type] = {
     "learner": LearnerConfig,
     "evaluator": EvaluatorConfig,
     "network": NetworkConfig,
+    "logging": LoggingConfig,
 }
 
 

@@ -23,6 +23,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
@@ -35,6 +36,7 @@ from mvd.runlog import (
     PROGRESS_COLUMNS,
     CsvLog,
     Scalars,
+    WandbScalars,
     run_dir,
     try_lock,
 )
@@ -150,6 +152,20 @@ def run_learner(
     return loop.learner
 
 
+def wandb_mirror(cfg: RunConfig, path: Path) -> WandbScalars | None:
+    """The W&B logger of `logging.wandb` (None when off, or when it cannot start: said once)."""
+    if not cfg.logging.wandb:
+        return None
+    try:
+        return WandbScalars(cfg.run_id, path, project=cfg.logging.wandb_project,
+                            mode=cfg.logging.wandb_mode, config=cfg.to_dict())  # fmt: skip
+    except ImportError:
+        log.warning("logging.wandb is on but wandb is not installed: pip install '.[tracking]'")
+    except Exception as e:  # no login, no network in online mode: train without it
+        log.warning("Weights & Biases did not start (%s): TensorBoard only", e)
+    return None
+
+
 class LearnerLoop:
     """The learner's loop body over a transport (module doc): `tick()` is one iteration; the
     process (`run_learner`) and serial mode (`deploy.serial`) drive the same ticks.
@@ -204,7 +220,7 @@ class LearnerLoop:
         self.episode_log = CsvLog(path / "episodes.csv", EPISODE_COLUMNS)
         self.episodes = TrainingEpisodes()
         self.rate = WindowRate()
-        self.scalars = Scalars(path / "tb")
+        self.scalars = Scalars(path / "tb", mirror=wandb_mirror(cfg, path))
         self.run = run = cfg.run_id
         self.limits = Limits(cameras=frozenset(train_cameras(cfg)))
         self.counters = ReceiveCounters()

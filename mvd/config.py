@@ -407,6 +407,26 @@ class NetworkConfig:
                 _fail("network.listen/connect", ep, "Zenoh endpoints like tcp/127.0.0.1:7447")
 
 
+WandbMode = Literal["online", "offline", "disabled"]
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    wandb: bool = False
+    """Also log every TensorBoard scalar to Weights & Biases, same names, against env steps
+    (the learner's run; needs `pip install '.[tracking]'`). TensorBoard always logs."""
+    wandb_project: str = "mvd-cluster"
+    """The W&B project; the W&B run is named and identified by run_id (a resume continues it)."""
+    wandb_mode: WandbMode = "online"
+    """'online', 'offline' (logs under <run>/wandb/, `wandb sync` uploads them later; no
+    network) or 'disabled'. The WANDB_MODE environment variable wins over it."""
+
+    def __post_init__(self) -> None:
+        _choice("logging.wandb_mode", self.wandb_mode, get_args(WandbMode))
+        if not self.wandb_project or "/" in self.wandb_project:
+            _fail("logging.wandb_project", self.wandb_project, "a non-empty name without '/'")
+
+
 @dataclass(frozen=True)
 class RunConfig:
     run_id: str = "run"
@@ -429,6 +449,8 @@ class RunConfig:
     """Evaluators."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """Zenoh network."""
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    """Experiment tracking beside the run folder's CSVs and TensorBoard."""
 
     def __post_init__(self) -> None:
         bad = set("*$/#?") | {" "}
@@ -923,6 +945,7 @@ __all__ = [
     "EnvConfig",
     "EvaluatorConfig",
     "LearnerConfig",
+    "LoggingConfig",
     "MVDConfig",
     "NetworkConfig",
     "RunConfig",

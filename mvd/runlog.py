@@ -253,12 +253,16 @@ class Scalars:
     the next `add` opens a new event file (TensorBoard reads every file of the folder); the
     scalars of the failed writes are in progress.csv, which holds its rows until it can."""
 
-    def __init__(self, logdir: str | Path) -> None:
+    def __init__(self, logdir: str | Path, mirror: Any = None) -> None:
         self.logdir = str(logdir)
         self._writer: Any = None
         self.write_errors = 0
+        self.mirror = mirror
+        """Another logger given every scalar (`WandbScalars`), or None."""
 
     def add(self, values: Mapping[str, float], step: int, prefix: str = "") -> None:
+        if self.mirror is not None:
+            self.mirror.add(values, step, prefix)
         try:
             if self._writer is None:
                 from torch.utils.tensorboard import SummaryWriter
@@ -282,9 +286,47 @@ class Scalars:
                 writer.close()
 
     def close(self) -> None:
+        if self.mirror is not None:
+            self.mirror.close()
         if self._writer is not None:
             try:
                 self._writer.flush()
             except OSError as e:
                 self._failed(e)
             self._drop_writer()
+
+
+class WandbScalars:
+    """The TensorBoard scalars, the same names, in a Weights & Biases run (`logging.wandb`).
+
+    Every value is logged against the custom x-axis `env_step` (`define_metric`), not wandb's
+    own step: evaluations arrive after the progress rows of later steps, and wandb drops a row
+    whose own step goes back. The W&B run's id is the run id with `resume="allow"`, so a
+    resumed run continues its W&B run. An error of wandb (no network, no login) is logged once
+    and turns the mirror off: training never stops for it."""
+
+    def __init__(self, run_id: str, folder: str | Path, *, project: str, mode: str,
+                 config: Mapping[str, Any]) -> None:  # fmt: skip
+        import wandb  # the `tracking` extra
+
+        self._wandb = wandb
+        self.run: Any = wandb.init(
+            project=project, name=run_id, id=run_id, resume="allow", dir=str(folder),
+            config=dict(config), mode=os.environ.get("WANDB_MODE") or mode,  # type: ignore[arg-type]
+        )  # fmt: skip
+        self.run.define_metric("env_step")
+        self.run.define_metric("*", step_metric="env_step")
+        self.failed = False
+
+    def add(self, values: Mapping[str, float], step: int, prefix: str = "") -> None:
+        if self.failed:
+            return
+        try:
+            self.run.log({"env_step": step, **{prefix + k: float(v) for k, v in values.items()}})
+        except Exception as e:  # wandb's own errors are many kinds: none may stop training
+            self.failed = True
+            log.warning("Weights & Biases logging stopped: %s", e)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.run.finish()

@@ -38,7 +38,7 @@ def evaluate(
     cameras: Annotated[
         list[str] | None,
         typer.Option(
-            help="Camera subset to evaluate, comma separated (default all). With --checkpoint: "
+            help="Camera set to evaluate, cameras joined by + (default all). With --checkpoint: "
             "repeatable, and 'all', 'each', 'subsets' too (default the run's "
             "evaluator.camera_sets).",
             show_default=False,

@@ -250,7 +250,8 @@ def video(
     cameras: Annotated[
         str | None,
         typer.Option(
-            help="Cameras the policy acts on, comma separated (default all).", show_default=False
+            help="Cameras the policy acts on: a camera set, a+b (default all).",
+            show_default=False,
         ),
     ] = None,
     fail: Annotated[
