@@ -39,11 +39,26 @@ class _OneLineErrors(typer.Typer):
         sys.exit(rv if isinstance(rv, int) else 0)
 
 
+def _flags_without_a_metavar() -> None:
+    """typer prints `<bool>` after every flag in --help (`--no-live <bool>`), as if it took a
+    value: a flag shows no type."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+
+    def display_type_rich(self: TyperOption, ctx: Any) -> str | None:
+        return None if self.is_flag else shown(self, ctx)
+
+    TyperOption.display_type_rich = display_type_rich  # type: ignore[method-assign]
+
+
+_flags_without_a_metavar()
+
 app = _OneLineErrors(
     name="mvd-cluster",
     help="Distributed multi-view disentanglement (MVD) RL over Eclipse Zenoh.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion, --show-completion (bash, zsh, fish)
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},  # -h on every command too
 )

@@ -86,7 +86,11 @@ ConfigOpt = Annotated[
 ]
 SetOpt = Annotated[
     list[str] | None,
-    typer.Option("--set", help="Override any config field: --set agent.mvd.variant=reference."),
+    typer.Option(
+        "--set",
+        help="Override any config field (every one: docs/config.md): --set "
+        "agent.mvd.variant=reference. Layers: preset < --config < --set < the named options.",
+    ),
 ]
 
 
@@ -94,7 +98,7 @@ SetOpt = Annotated[
 # docstrings live in mvd/config.py: the fix belongs there too, see issue 16's report).
 _HELP_FIXES = {
     "the run folder is <runs-dir>/<run>/": "the run folder is <runs-dir>/<run>/ (--runs-dir, "
-    f"default {Path('runs').absolute()})",
+    "default ./runs)",
 }
 _DEFAULT_NOTES = {
     "run": "<preset>-<date>-<time>",
@@ -106,17 +110,23 @@ _DEFAULT_NOTES = {
 
 
 def default_note(name: str) -> str:
-    """'(default: ...)' of an option whose None means 'the preset's value' (shown for the
-    panda-reach preset), or the note of `_DEFAULT_NOTES`."""
+    """'(default: ...)' of an option whose None means 'the preset's value', shown for the
+    default presets of `up` (panda-reach) and `serial` (smoke), or the note of `_DEFAULT_NOTES`."""
     if name in _DEFAULT_NOTES:
         return f" (default: {_DEFAULT_NOTES[name]})"
-    value: Any = RunConfig.from_dict(PRESETS["panda-reach"]).to_dict()
-    for part in OPTION_FIELDS[name].split("."):
-        value = value[part]
-    if isinstance(value, list | tuple):
-        value = ",".join(map(str, value)) or "all"
-    shown = f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else value
-    return f" (default: the preset's; panda-reach: {shown if shown != '' else chr(39) * 2})"
+
+    def shown(preset_name: str) -> str:
+        value: Any = RunConfig.from_dict(PRESETS[preset_name]).to_dict()
+        for part in OPTION_FIELDS[name].split("."):
+            value = value[part]
+        if isinstance(value, list | tuple):
+            value = "+".join(map(str, value)) or "all"
+        text = f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else value
+        return str(text) if text != "" else "''"
+
+    big, small = shown("panda-reach"), shown("smoke")
+    values = big if big == small else f"panda-reach {big}, smoke {small}"
+    return f" (default: the preset's: {values})"
 
 
 def help_of(name: str) -> str:
@@ -132,6 +142,14 @@ def _opt(name: str, tp: Any) -> Any:
 
 
 RunOpt = _opt("run", str)
+JoinRunOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--run",
+        help=doc("run_id").replace("Run name:", "The run to join, by name:", 1),
+        show_default=False,
+    ),
+]
 SeedOpt = _opt("seed", int)
 StepsOpt = _opt("steps", int)
 RunsDirOpt = _opt("runs_dir", str)

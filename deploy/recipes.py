@@ -304,12 +304,13 @@ def sbatch() -> str:
 #
 #   sbatch deploy/slurm/mvd-cluster.sbatch --preset smoke --steps 2000      # args: `prepare`'s
 #   sbatch --array=0-4 deploy/slurm/mvd-cluster.sbatch --preset panda-reach  # a run per seed
-#   sbatch --nodes=3 --gres=gpu:1 deploy/slurm/mvd-cluster.sbatch --device cuda
+#   MVD_LEARNER_GRES=gpu:1 sbatch -N 3 --gres=gpu:1 deploy/slurm/mvd-cluster.sbatch --device cuda
 #
 # Environment (sbatch passes yours on): MVD_RUN (default: job name + seed), MVD_RUNS_DIR
 # (default runs/ in the job's working directory), MVD_ACTORS (2), MVD_PORT (a port from the job id),
 # MVD_LISTEN / MVD_CONNECT (default tcp/0.0.0.0:PORT / tcp/FIRST_NODE:PORT), MVD_CLUSTER (the
-# command, default mvd-cluster). Seeds: --seed from the array task id.
+# command, default mvd-cluster), MVD_LEARNER_GRES (the learner step's --gres, e.g. gpu:1 with
+# sbatch --gres=gpu:1 and --device cuda). Seeds: --seed from the array task id.
 #SBATCH --job-name=mvd-cluster
 #SBATCH --nodes=1
 #SBATCH --output=%x-%j.out
@@ -332,6 +333,8 @@ else
   OTHERS=(--nodes=1)
 fi
 STEP=(srun --overlap --overcommit --kill-on-bad-exit=0)   # steps share the job's CPUs
+LEARNER_STEP=(--nodes=1 --ntasks=1 --relative=0)
+if [ -n "${{MVD_LEARNER_GRES:-}}" ]; then LEARNER_STEP+=(--gres="$MVD_LEARNER_GRES"); fi
 
 # The run folder: config.json and credentials (a run that exists keeps its config, resumes).
 SEED_ARGS=()
@@ -340,7 +343,7 @@ SETS=$({line(prepare(s, '"$ACTORS"'))} "${{SEED_ARGS[@]}}" "$@" --print camera-s
 export MVD_ACCESS_DIR=$RUNS/$RUN/access
 echo "run $RUN: learner on $FIRST at $CONNECT, $ACTORS actors, evaluators:" $SETS
 
-"${{STEP[@]}}" --nodes=1 --ntasks=1 --relative=0 {line(learner(s))} &
+"${{STEP[@]}}" "${{LEARNER_STEP[@]}}" {line(learner(s))} &
 LEARNER=$!
 "${{STEP[@]}}" "${{OTHERS[@]}}" --ntasks="$ACTORS" {line(actor(s))} &
 OTHER_PIDS=($!)

@@ -81,9 +81,9 @@ class EnvConfig:
     earlier variant), metaworld-soccer, metaworld-basketball, metaworld-pick-place,
     metaworld-peg-insert, smoke."""
     cameras: tuple[str, ...] = ()
-    """Cameras the run trains on: one camera set, cameras joined by '+' (first_person+
-    third_person_side; ',' between them is the older spelling, still read); empty = every
-    camera of the task."""
+    """Cameras the run trains on: one camera set, cameras joined by '+'
+    (first_person+third_person_side; ',' between them is the older spelling, still read);
+    empty = every camera of the task."""
     image_size: int = 84
     """Square image side in pixels, rendered straight at this size."""
     frame_stack: int = 1
@@ -342,8 +342,9 @@ class LearnerConfig:
 class EvaluatorConfig:
     camera_sets: tuple[str, ...] = ("all", "each")
     """Camera sets to evaluate, separated by ',': 'all', 'each' (every single camera), 'subsets'
-    (every non-empty subset), 'none', or a set of cameras joined by '+' (all,first_person+
-    third_person_side: two sets; first_person,third_person_side: two single cameras)."""
+    (every non-empty subset), 'none', or a set of cameras joined by '+'
+    (all,first_person+third_person_side: two sets; first_person,third_person_side: two single
+    cameras)."""
     eval_every: int = 5000
     """Env steps of learner progress between evaluations (Panda 5k, MetaWorld 20k)."""
     eval_episodes: int = 20

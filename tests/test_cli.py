@@ -5,6 +5,7 @@ printed and the exit status are the same; a subprocess per help page only costs 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -35,6 +36,7 @@ def test_every_subcommand_has_help(cmd: str) -> None:
     out = cli_here(cmd, "--help")
     assert out.returncode == 0, out.stderr
     assert "Usage" in out.stdout
+    assert "<bool>" not in out.stdout  # a flag takes no value, and its help shows none
 
 
 def test_help_text_comes_from_the_config_docstrings() -> None:
@@ -226,3 +228,20 @@ def test_one_camera_set_grammar_a_plus_b_everywhere(tmp_path: Path) -> None:
     ]  # fmt: skip
     bad = cli_here("config", "--cameras", "first_person+thrid_person_side")
     assert bad.returncode == 2 and "did you mean 'third_person_side'" in bad.stderr
+
+
+def test_shell_completion_is_there() -> None:
+    out = run("--show-completion", "bash")
+    assert out.returncode == 0 and "_mvd_cluster_completion" in out.stdout, out.stderr
+    r = subprocess.run(
+        [str(EXE)], env={**os.environ, "_MVD_CLUSTER_COMPLETE": "complete_bash",
+                         "COMP_WORDS": "mvd-cluster pre", "COMP_CWORD": "1"},
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert {"prepare", "presets"} <= set(r.stdout.split()), r.stdout
+
+
+def test_status_help_says_the_run_is_joined_and_no_absolute_path() -> None:
+    out = cli_here("status", "--help").stdout
+    assert "The run to join" in out and "<preset>-<date>-<time>" not in out
+    assert str(Path.cwd()) not in cli_here("up", "--help").stdout

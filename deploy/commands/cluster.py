@@ -342,7 +342,7 @@ def serial(
 
 
 def status(
-    run: o.RunOpt = None,
+    run: o.JoinRunOpt = None,
     connect: o.ConnectOpt = None,
     preset_name: JoinPresetOpt = None,
     wait: Annotated[float, typer.Option(help="Seconds to wait for the learner's progress.")] = 5.0,

@@ -45,7 +45,7 @@ def evaluate(
         ),
     ] = None,
     preset_name: JoinPresetOpt = None,
-    run: o.RunOpt = None,
+    run: o.JoinRunOpt = None,
     connect: o.ConnectOpt = None,
     follow: Annotated[bool, typer.Option(help="Keep evaluating as the run goes on.")] = False,
     eval_episodes: o.EvalEpisodesOpt = None,

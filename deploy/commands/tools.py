@@ -47,7 +47,7 @@ def plot(
     try:
         data, paths = plot_runs(run_dirs, out, metric=metric, by_failure=by_failure)  # type: ignore[arg-type]
     except ValueError as e:
-        err.print(f"mvd-cluster plot: {e}", markup=False)
+        err.print(f"error: mvd-cluster plot: {e}", markup=False)
         raise typer.Exit(1) from None
     for note in data.notes:
         err.print(f"warning: {note}", markup=False)
