@@ -74,7 +74,8 @@ def test_help_texts_name_defaults_and_the_right_files() -> None:
     real runs folder, status has --runs-dir, no 'AMX on this CPU'."""
     up = cli_here("up", "--help").stdout
     flat = " ".join(up.replace("│", " ").split())
-    assert "(default: the preset's; panda-reach: 2)" in flat  # --actors
+    assert "(default: the preset's: 2)" in flat  # --actors (panda-reach's and smoke's)
+    assert "(default: the preset's: panda-reach 250,000, smoke 400)" in flat  # --steps
     assert "mvd/failures.py" in flat and "actors/failures.py" not in flat
     assert "AMX on this CPU" not in flat
     assert "<runs-dir>/<run>/" in flat and "runs/<run_id>/" not in flat
