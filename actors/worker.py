@@ -173,6 +173,14 @@ class Outbox:
     def unsent(self) -> int:
         return sum(not e.sent for e in self.entries)
 
+    def room(self, chunk_bytes: int = 2**20) -> int:
+        """How many more chunks fit before `add` would forget an unsent one (a chunk counted
+        as `chunk_bytes` at most): an actor cut off from its learner steps only while there is
+        room, so that partition drops nothing."""
+        unsent = self.unsent()
+        unsent_bytes = sum(len(e.payload) for e in self.entries if not e.sent)
+        return max(0, min(self.limit - unsent, (self.max_bytes - unsent_bytes) // chunk_bytes))
+
     def send_unsent(self, transport: Transport, key: str) -> int:
         """Publish the chunks not sent yet (oldest first) once the learner subscribes."""
         return self._publish(transport, key, [e for e in self.entries if not e.sent]) or 0
@@ -259,8 +267,9 @@ def run_actor(
 
 class ActorLoop:
     """An actor's loop body over a transport: `tick()` polls weights and progress, then steps
-    one chunk unless paused (the rate limiter), waiting for weights or the learner is gone
-    (chunks stepped meanwhile are held and sent when it is back). `wait_s`: how long a tick
+    one chunk unless paused (the rate limiter) or waiting for weights; while the learner is
+    unreachable it steps on within those bounds and the outbox's room, holding the chunks,
+    which go to the learner in order when it is back (`_partitioned`). `wait_s`: how long a tick
     that cannot step waits for messages (serial mode: 0, deterministic)."""
 
     def __init__(
@@ -283,6 +292,8 @@ class ActorLoop:
         """`watch.losses` up to which the learner's return has been handled (`_resync`)."""
         self._back: tuple[float, Progress | None] | None = None
         """(when, the progress then) since the learner is back and not yet resynced."""
+        self._partition_since: float | None = None
+        """When the learner became unreachable (None: it is reachable)."""
         w = self.inbox.fetch_latest_weights(timeout=10.0)
         if w is not None:
             actor.on_weights(w)
@@ -296,9 +307,13 @@ class ActorLoop:
             return False
         if p is not None and (confirmed := p.checkpointed.get(actor.name)) is not None:
             out.confirm(confirmed)
-        if self.watch.gone():  # no step while nobody ingests it: it would be lost
-            self._wait("learner_unreachable")
-            return True
+        if self.watch.gone():
+            return self._partitioned(p)
+        if self._partition_since is not None:
+            spell = time.monotonic() - self._partition_since
+            log.info("%s: back after %.0f s partitioned: %d chunk(s) held for the learner",
+                     actor.name, spell, out.unsent())  # fmt: skip
+            self._partition_since = None
         if self.watch.losses > self._losses_handled and not self._resync(p):
             self._wait("resending")
             return True
@@ -327,6 +342,27 @@ class ActorLoop:
             out.add(chunk.position, payload, sent=not away)
         beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes,
                                **out.counters(), **inbox.drops()})  # fmt: skip
+        return True
+
+    def _partitioned(self, p: Progress | None) -> bool:
+        """The learner is unreachable (crashed, stopped, or a partition between the hosts):
+        step on into the outbox, unsent, within the run's bounds (the rate limiter's max_ahead
+        past the last progress, the outbox's room: `Outbox.room`), so that nothing stepped is
+        ever dropped; the chunks go to the learner, in order, when it is back."""
+        actor, out = self.actor, self.outbox
+        if self._partition_since is None:
+            self._partition_since = time.monotonic()
+            log.warning("%s: partitioned: the learner is unreachable; stepping on within "
+                        "max_ahead=%d env steps, its chunks held (room for %d)", actor.name,
+                        self.cfg.learner.max_ahead, out.room())  # fmt: skip
+        if p is None or actor.paused() or actor.waiting_for_weights() or out.room() < 1:
+            self._wait("learner_unreachable")
+            return True
+        chunk = _step_bounded(actor, self.cfg.actor.step_timeout_s)
+        if chunk is not None:
+            out.add(chunk.position, encode(chunk, codec=self.cfg.network.codec), sent=False)
+        self.beats.beat("partitioned", {"env_steps": actor.env_steps, "episodes": actor.episodes,
+                                        **out.counters(), **self.inbox.drops()})  # fmt: skip
         return True
 
     def _wait(self, status: str) -> None:

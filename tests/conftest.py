@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import gc
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import torch
+from netns_helpers import Hosts, Procs, make_hosts
 
 CLUSTER_GROUPS = {
     "clusters-a": ("test_cluster", "test_multihost", "test_niceness", "test_runs_cluster",
-                   "test_runs_fresh"),
+                   "test_runs_fresh", "test_partition"),
     "clusters-b": ("test_faults", "test_runs_access", "test_runs_join_remote",
                    "test_runs_orphans", "test_serve_follow", "test_study", "test_sweep"),
 }  # fmt: skip
@@ -47,3 +49,19 @@ def one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    """Processes a test starts, stopped (SIGTERM, then SIGKILL) at its end."""
+    ps = Procs(tmp_path)
+    try:
+        yield ps
+    finally:
+        ps.stop_all()
+
+
+@pytest.fixture
+def hosts() -> Iterator[Hosts]:
+    """Two hosts in network namespaces (netns_helpers.Hosts); skips without root or ip."""
+    yield from make_hosts()
