@@ -1,8 +1,8 @@
 """Faults between hosts (issue 35): the link between two hosts (network namespaces, a veth
-pair) goes down for 30 s (and, marked slow, 3 min) in the middle of a run. The learner is on host A, an actor and an
-evaluator on host B. The actor steps on within its bounds while cut off and says so; when the
-link is back every chunk it produced reaches the learner (no sequence gap, nothing dropped),
-the evaluator goes on and the run finishes."""
+pair) goes down for 30 s (and, marked slow, 3 min) in the middle of a run. The learner is on
+host A, an actor and an evaluator on host B. The actor steps on within its bounds while cut off
+and says so; when the link is back every chunk it produced reaches the learner (no sequence
+gap, nothing dropped), the evaluator goes on and the run finishes."""
 
 from __future__ import annotations
 
