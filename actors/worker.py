@@ -35,13 +35,6 @@ from protocol.trust import LEARNER_SENDER, learner_message_ok
 log = logging.getLogger("mvd.actors")
 MAX_ENV_FAILURES = 3
 """Consecutive failed steps after which an actor gives up and exits (to be restarted)."""
-MAX_OUTBOX_CHUNKS = 1000
-"""Chunks an actor keeps until the learner's checkpoint holds them (`Outbox`): 300 s between
-checkpoints (the default) at 30 env steps/s per actor in 10-step chunks is 900."""
-MAX_OUTBOX_BYTES = 512 * 2**20
-RESYNC_WAIT_S = 60.0
-"""How long an actor whose learner is back waits for its progress (what it has) before it
-sends only what it holds unsent."""
 
 
 class _Inbox:
@@ -138,7 +131,7 @@ class Outbox:
     in `unconfirmed_dropped`: lost only if the learner then dies before its next checkpoint),
     else the oldest unsent one (`dropped`: lost)."""
 
-    def __init__(self, limit: int = MAX_OUTBOX_CHUNKS, max_bytes: int = MAX_OUTBOX_BYTES) -> None:
+    def __init__(self, limit: int = 1000, max_bytes: int = 512 * 2**20) -> None:
         self.entries: deque[_Entry] = deque()
         self.limit, self.max_bytes = limit, max_bytes
         self.nbytes = 0
@@ -287,7 +280,7 @@ class ActorLoop:
         self.beats = Heartbeats(transport, cfg.run_id, "actor", actor.name)
         self.key = keys.transitions_key(cfg.run_id, actor.name)
         self.watch = LearnerWatch(transport, cfg.run_id)
-        self.outbox = Outbox()
+        self.outbox = Outbox(cfg.actor.outbox_chunks, cfg.actor.outbox_mib * 2**20)
         self._losses_handled = 0
         """`watch.losses` up to which the learner's return has been handled (`_resync`)."""
         self._back: tuple[float, Progress | None] | None = None
@@ -374,7 +367,8 @@ class ActorLoop:
         """The learner is back after its token was gone: a restarted one resumed from its
         checkpoint, a frozen or cut-off one kept what it had. Once a progress message arrives
         from it (`received`: what it has of ours), resend everything after that; True when
-        done (also after `RESYNC_WAIT_S` without progress: then only the unsent chunks go)."""
+        done (also after `actor.resync_wait_s` without progress: then only the unsent chunks
+        go)."""
         now = time.monotonic()
         if self._back is None:
             self._back = (now, p)
@@ -386,7 +380,7 @@ class ActorLoop:
                 return False  # nobody subscribes yet
             if n:
                 log.info("%s: learner back: sent %d chunk(s) it lacked", self.actor.name, n)
-        elif now - since < RESYNC_WAIT_S:
+        elif now - since < self.cfg.actor.resync_wait_s:
             return False
         else:
             log.warning("%s: learner back but silent for %.0f s: sending only the chunks "

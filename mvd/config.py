@@ -280,8 +280,24 @@ class ActorConfig:
     """An env step slower than this is a hung simulator: the actor restarts its env."""
     threads: int = 1
     """torch threads of each actor's local policy."""
+    outbox_chunks: int = 1000
+    """Chunks an actor keeps until the learner's checkpoint holds them (sent, to resend to a
+    restarted learner; unsent, while the learner is unreachable). 300 s between checkpoints at
+    30 env steps/s in 10-step chunks is 900. Cut off from the learner, an actor steps only while
+    its unsent chunks fit: nothing stepped is dropped; past the bound a sent, unconfirmed chunk
+    is forgotten first (counted: chunks_unconfirmed_dropped)."""
+    outbox_mib: int = 512
+    """The same bound in MiB of encoded chunks."""
+    resync_wait_s: float = 60.0
+    """How long an actor whose learner is back waits for its progress (what it has) before it
+    sends only the chunks it holds unsent."""
 
     def __post_init__(self) -> None:
+        for name in ("outbox_chunks", "outbox_mib"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                _fail(f"actor.{name}", v, "an integer >= 1")
+        _positive("actor.resync_wait_s", self.resync_wait_s)
         if not isinstance(self.num_actors, int) or not 0 <= self.num_actors <= 256:
             _fail("actor.num_actors", self.num_actors, "an integer in [0, 256]")
         if not isinstance(self.chunk_steps, int) or not 1 <= self.chunk_steps <= 1000:
