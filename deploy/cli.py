@@ -161,12 +161,7 @@ def config(
     if list_fields:
         print(fields_markdown(), end="")
         return
-    named = dict(
-        steps=steps, seed=seed, method=method, base=base, cameras=cameras, device=device,
-        precision=precision, actors=actors, init_steps=init_steps, utd=utd,
-        evaluators=evaluators, eval_every=eval_every, eval_episodes=eval_episodes, fail=fail,
-    )  # fmt: skip
-    cfg = o.build_config(preset_name, config_file, sets, **named)
+    cfg = o.build_config(preset_name, config_file, sets, **o.named_options(locals()))
     if out:
         write_config_file(cfg, out)
     print(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))

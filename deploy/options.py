@@ -203,6 +203,11 @@ def build_config(
     return apply_overrides(cfg, overrides) if overrides else cfg
 
 
+def named_options(values: dict[str, Any]) -> dict[str, Any]:
+    """The config options among a command's parameters (`locals()`), for `build_config`."""
+    return {k: v for k, v in values.items() if k in OPTION_FIELDS}
+
+
 def one_camera_set(text: str, option: str = "--cameras") -> tuple[str, ...]:
     """The cameras of a one-set option: a+b; the older a,b is read as a+b with a note on stderr
     (mvd.config.CAMERA_SETS)."""

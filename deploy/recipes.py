@@ -56,38 +56,22 @@ class Slots:
     index: str = "auto"
 
 
+def _options(**values: str) -> list[str]:
+    """--name value words, in the order given (run_dir -> --run-dir)."""
+    return [w for k, v in values.items() for w in (f"--{k.replace('_', '-')}", v)]
+
+
 def prepare(s: Slots, actors: str) -> list[str]:
-    return ["prepare", "--run", s.run, "--runs-dir", s.runs, "--actors", actors]
+    return ["prepare", *_options(run=s.run, runs_dir=s.runs, actors=actors)]
 
 
 def learner(s: Slots) -> list[str]:
-    return [
-        "learner",
-        "--run",
-        s.run,
-        "--runs-dir",
-        s.runs,
-        "--config",
-        s.config,
-        "--listen",
-        s.listen,
-    ]
+    return ["learner", *_options(run=s.run, runs_dir=s.runs, config=s.config, listen=s.listen)]
 
 
 def actor(s: Slots) -> list[str]:
-    return [
-        "actor",
-        "--index",
-        s.index,
-        "--run",
-        s.run,
-        "--runs-dir",
-        s.runs,
-        "--config",
-        s.config,
-        "--connect",
-        s.connect,
-    ]
+    where = _options(run=s.run, runs_dir=s.runs, config=s.config, connect=s.connect)
+    return ["actor", "--index", s.index, *where]
 
 
 def evaluator(s: Slots, cameras: list[str]) -> list[str]:
@@ -96,12 +80,7 @@ def evaluator(s: Slots, cameras: list[str]) -> list[str]:
         "evaluate",
         "--follow",
         *cameras,
-        "--run",
-        s.run,
-        "--runs-dir",
-        s.runs,
-        "--connect",
-        s.connect,
+        *_options(run=s.run, runs_dir=s.runs, connect=s.connect),
     ]
 
 

@@ -180,11 +180,7 @@ def prepare(
         raise ConfigError("--run is missing: allowed a run name (a folder under --runs-dir)")
     if show not in ("commands", "camera-sets"):
         raise ConfigError(f"--print={show!r} is invalid: allowed commands, camera-sets")
-    named = dict(
-        actors=actors, evaluators=evaluators, steps=steps, run=run, seed=seed, method=method,
-        base=base, cameras=cameras, device=device, precision=precision, init_steps=init_steps,
-        utd=utd, eval_every=eval_every, eval_episodes=eval_episodes, runs_dir=runs_dir,
-    )  # fmt: skip
+    named = o.named_options(locals())
     folder = r.folder_of(runs_dir or "runs", run)
     r.check_not_live(folder, run)
     cfg = r.up_config(folder, preset_name, config_file, sets, named, say=say)
