@@ -232,8 +232,9 @@ def test_one_camera_set_grammar_a_plus_b_everywhere(tmp_path: Path) -> None:
 
 
 def test_shell_completion_is_there() -> None:
-    out = run("--show-completion", "bash")
-    assert out.returncode == 0 and "_mvd_cluster_completion" in out.stdout, out.stderr
+    """`--install-completion` / `--show-completion` (they detect the shell from the process
+    tree, so under make's sh they say 'not supported'); the completion itself: bash's."""
+    assert "--install-completion" in run("--help").stdout
     r = subprocess.run(
         [str(EXE)], env={**os.environ, "_MVD_CLUSTER_COMPLETE": "complete_bash",
                          "COMP_WORDS": "mvd-cluster pre", "COMP_CWORD": "1"},
