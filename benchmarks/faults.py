@@ -79,7 +79,13 @@ class Cluster:
     """One `mvd-cluster up` of the smoke preset and a client session watching it."""
 
     def __init__(
-        self, runs: Path, run: str, steps: int, access: bool, checkpoint_every_s: float = 2.0
+        self,
+        runs: Path,
+        run: str,
+        steps: int,
+        access: bool,
+        checkpoint_every_s: float = 2.0,
+        evaluators: str = "none",
     ) -> None:
         self.runs, self.run = runs, run
         self.folder = runs / run
@@ -89,7 +95,7 @@ class Cluster:
         self.access = self.folder / "access" if access else None
         self.proc = subprocess.Popen(
             [str(EXE), "up", "--preset", "smoke", "--run", run, "--runs-dir", str(runs),
-             "--listen", self.endpoint, "--no-live", "--actors", "2", "--evaluators", "none",
+             "--listen", self.endpoint, "--no-live", "--actors", "2", "--evaluators", evaluators,
              "--steps", str(steps), "--set", f"learner.checkpoint_every_s={checkpoint_every_s}",
              "--set", f"network.access_control={str(access).lower()}"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -154,9 +160,12 @@ class Cluster:
         return int(rows[-1]["updates"]) if rows else 0
 
     def pids(self, what: str) -> list[int]:
+        config = f"{self.folder}/config.json"
         pattern = {
-            "learner": f"roles learner --config {self.folder}/config.json",
-            "actor0": f"roles actor --config {self.folder}/config.json --index 0",
+            "learner": f"roles learner --config {config}",
+            "actor0": f"roles actor --config {config} --index 0",
+            "actor1": f"roles actor --config {config} --index 1",
+            "evaluator": f"roles evaluator --config {config}",
         }[what]
         out = subprocess.run(["pgrep", "-f", "--", pattern], capture_output=True, text=True)
         return [int(p) for p in out.stdout.split()]

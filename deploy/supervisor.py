@@ -505,9 +505,12 @@ class Supervisor:
             code = c.popen.returncode
             if c.restart_at is None:
                 c.exit_codes.append(code)
-                if code == 0:
+                run_over = (progress is not None and progress.done) or self.stopping.is_set()
+                if code == 0 and run_over:
                     c.finished = True
                     continue
+                if code == 0:  # stopped from outside (a SIGTERM not ours) before the run's end
+                    self.console.log(f"{c.name} stopped before the run's end (exit 0)")
                 if c is self.learner and self._no_readable_checkpoint():
                     c.finished = True
                     self.stopping.set()

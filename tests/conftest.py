@@ -15,7 +15,8 @@ CLUSTER_GROUPS = {
     "clusters-a": ("test_cluster", "test_multihost", "test_niceness", "test_runs_cluster",
                    "test_runs_fresh", "test_partition"),
     "clusters-b": ("test_faults", "test_runs_access", "test_runs_join_remote",
-                   "test_runs_orphans", "test_serve_follow", "test_study", "test_sweep"),
+                   "test_runs_orphans", "test_serve_follow", "test_study", "test_sweep",
+                   "test_chaos"),
 }  # fmt: skip
 """Modules whose tests run whole clusters of processes (`up`, routers, studies), in two groups
 of about equal time (measured with --durations)."""
