@@ -33,6 +33,12 @@ check-render: $(STAMP)
 # Part 1 learns (the smoke task: the claim in miniature, as tests/test_learning.py); part 2 shows
 # the system on Panda Reach, which takes hours to learn here (README, Results).
 demo: install
+	@echo "== demo 0/2 (about 15 s): a shipped policy (demo/smoke-mvd: MVD trained on both cameras of the smoke"
+	@echo "   task, 6,000 env steps) on both cameras and on each alone, zero-shot (1.00 on each when exported),"
+	@echo "   then one episode as a video (runs/demo-episode.mp4) in which cam_b fails at step 5: cam_a alone from then on"
+	@mkdir -p runs
+	$(BIN)/mvd-cluster evaluate --checkpoint demo/smoke-mvd --cameras all --cameras each --episodes 20 --csv runs/demo-eval.csv
+	$(BIN)/mvd-cluster video demo/smoke-mvd --fail cam_b@5 --out runs/demo-episode.mp4
 	@echo "== demo 1/2 (about 2 min on 2 CPU cores): MVD learns the smoke task from two 16-px cameras,"
 	@echo "   evaluated every 500 steps on both cameras and on each alone (0.6-1.0 success on each by the end)"
 	$(BIN)/mvd-cluster up --actors 2 --preset smoke-learn --evaluators all,each
