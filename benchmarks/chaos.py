@@ -175,6 +175,7 @@ def main() -> None:
     result = asdict(o)
     if args.write:
         text = (
+            f"{SECTION}\n\n"
             f"`.venv/bin/python benchmarks/chaos.py --minutes {args.minutes:g} --seed "
             f"{args.seed} --write` on {time.strftime('%Y-%m-%d')}, {machine()}.\n\n"
             f"| faults injected | restarts | produced | ingested | lost | seq gaps | "

@@ -49,6 +49,10 @@ FINAL_EVAL_TIMEOUT_S = 300.0
 first: learner.worker.DONE_WAIT_S)."""
 LEARNER_START_TIMEOUT_S = 120.0
 MAX_BACKOFF_S = 30.0
+BACKOFF_RESET_UPTIME_S = 60.0
+"""A child that ran this long before it died restarts after 1 s again (the backoff is for crash
+loops: without the reset, a role killed now and then waited 30 s from its fifth restart on, and
+an evaluator missed four evaluations each time: benchmarks/chaos.py)."""
 CRASH_LOOP_CRASHES = 5
 CRASH_LOOP_UPTIME_S = 300.0
 """A child that crashed CRASH_LOOP_CRASHES times in a row, each within CRASH_LOOP_UPTIME_S of
@@ -521,6 +525,8 @@ class Supervisor:
                 if c.quick_crashes >= CRASH_LOOP_CRASHES:
                     self._give_up(c, code)
                     continue
+                if now - c.started_at >= BACKOFF_RESET_UPTIME_S:
+                    c.backoff_s = 1.0
                 c.restart_at = now + c.backoff_s
                 self.console.log(
                     f"{c.name} exited with status {code}; restart in {c.backoff_s:.0f} s"
