@@ -21,7 +21,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from mvd.config import RunConfig
+from mvd.config import RunConfig, train_cameras
 
 PACE_CACHE = "pace.json"
 PROBE_MIN_UPDATES = 20_000
@@ -49,7 +49,7 @@ def _key(cfg: RunConfig) -> str:
     a = cfg.agent
     return json.dumps(
         {"cpu": cpu_model(), "code_version": code_version(), "task": cfg.env.task,
-         "image_size": cfg.env.image_size, "cameras": list(cfg.env.cameras),
+         "image_size": cfg.env.image_size, "cameras": len(train_cameras(cfg)),  # not names
          "frame_stack": cfg.env.frame_stack, "method": a.method, "base": a.base,
          "batch_size": a.batch_size, "hidden_dim": a.hidden_dim, "feature_dim": a.feature_dim,
          "num_filters": a.num_filters, "threads": a.threads, "precision": a.precision,
