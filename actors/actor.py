@@ -108,6 +108,11 @@ class Actor:
             if before >= self.incarnation:
                 self._become(before + 1)
 
+    def continue_after(self, incarnation: int) -> None:
+        """Take an incarnation after `incarnation` (a predecessor's, whose chunks go first)."""
+        if self.incarnation <= incarnation:
+            self._become(incarnation + 1)
+
     def _become(self, incarnation: int) -> None:
         """Take `incarnation`: its own episode seeds (goals), random actions and exploration
         noise, so that no incarnation replays another's episodes (a resumed run's actors start

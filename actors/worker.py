@@ -21,13 +21,14 @@ from typing import Any
 
 from actors.actor import Actor
 from actors.evaluator import Evaluator, eval_row
+from actors.spool import Spool
 from mvd.config import RunConfig, train_cameras
 from mvd.process import torch_threads
 from mvd.runlog import EVAL_COLUMNS, CsvLog, run_dir
 from protocol import decode, encode, keys
 from protocol.codec import DecodeError, Limits
 from protocol.heartbeat import Heartbeats
-from protocol.messages import Progress, TransitionChunk, Weights
+from protocol.messages import Progress, TransitionChunk, Weights, split_position
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Subscription, Transport
 from protocol.trust import LEARNER_SENDER, learner_message_ok
@@ -129,11 +130,15 @@ class Outbox:
 
     At most `limit` chunks and `max_bytes`: beyond, the oldest sent one is forgotten (counted
     in `unconfirmed_dropped`: lost only if the learner then dies before its next checkpoint),
-    else the oldest unsent one (`dropped`: lost)."""
+    else the oldest unsent one (`dropped`: lost). With a `spool` every chunk is on disk too
+    until it is forgotten: `restore` takes a predecessor's, unsent."""
 
-    def __init__(self, limit: int = 1000, max_bytes: int = 512 * 2**20) -> None:
+    def __init__(self, limit: int, max_bytes: int, spool: Spool | None = None) -> None:
         self.entries: deque[_Entry] = deque()
         self.limit, self.max_bytes = limit, max_bytes
+        self.spool = spool
+        self.restored = 0
+        """Chunks taken from a predecessor's spool."""
         self.nbytes = 0
         self.held = 0
         """Chunks held unsent in all (the learner was gone)."""
@@ -148,8 +153,7 @@ class Outbox:
         ):
             sent_before = next((e for e in self.entries if e.sent), None)
             gone = sent_before or self.entries[0]
-            self.entries.remove(gone)
-            self.nbytes -= len(gone.payload)
+            self._forget(gone)
             if gone.sent:
                 self.unconfirmed_dropped += 1
             else:
@@ -157,11 +161,37 @@ class Outbox:
         self.entries.append(_Entry(position, payload, sent))
         self.nbytes += len(payload)
         self.held += not sent
+        if self.spool is not None:
+            self.spool.write(position, payload)
+
+    def restore(self) -> int:
+        """Take the chunks a predecessor left in the spool, as unsent (the learner drops those
+        it has as duplicates); the newest incarnation among them, or -1."""
+        if self.spool is None:
+            return -1
+        newest = -1
+        for position, payload in self.spool.load():
+            self.entries.append(_Entry(position, payload, sent=False))
+            self.nbytes += len(payload)
+            self.restored += 1
+            newest = max(newest, split_position(position)[0])
+        return newest
+
+    def _forget(self, e: _Entry) -> None:
+        self.entries.remove(e)
+        self.nbytes -= len(e.payload)
+        if self.spool is not None:
+            self.spool.remove(e.position)
+
+    def clear(self) -> None:
+        """Forget every chunk (the run is over)."""
+        while self.entries:
+            self._forget(self.entries[0])
 
     def confirm(self, checkpointed: int) -> None:
         """Forget the sent chunks at or before `checkpointed` (a stream position)."""
         while self.entries and self.entries[0].sent and self.entries[0].position <= checkpointed:
-            self.nbytes -= len(self.entries.popleft().payload)
+            self._forget(self.entries[0])
 
     def unsent(self) -> int:
         return sum(not e.sent for e in self.entries)
@@ -202,7 +232,9 @@ class Outbox:
         return {"chunks_held": self.held, "chunks_held_sent": self.sent_held,
                 "chunks_held_dropped": self.dropped, "chunks_resent": self.resent,
                 "chunks_unconfirmed": len(self.entries),
-                "chunks_unconfirmed_dropped": self.unconfirmed_dropped}  # fmt: skip
+                "chunks_unconfirmed_dropped": self.unconfirmed_dropped,
+                "chunks_restored": self.restored,
+                "spool_errors": self.spool.errors if self.spool is not None else 0}  # fmt: skip
 
 
 class StepTimeoutError(Exception):
@@ -280,7 +312,15 @@ class ActorLoop:
         self.beats = Heartbeats(transport, cfg.run_id, "actor", actor.name)
         self.key = keys.transitions_key(cfg.run_id, actor.name)
         self.watch = LearnerWatch(transport, cfg.run_id)
-        self.outbox = Outbox(cfg.actor.outbox_chunks, cfg.actor.outbox_mib * 2**20)
+        spool = None
+        if cfg.actor.spool:
+            spool = Spool(run_dir(cfg.runs_dir, cfg.run_id) / "spool" / actor.name)
+        self.outbox = Outbox(cfg.actor.outbox_chunks, cfg.actor.outbox_mib * 2**20, spool)
+        if (newest := self.outbox.restore()) >= 0:
+            # a predecessor's chunks go first; ours must follow theirs in the stream
+            actor.continue_after(newest)
+            log.info("%s: %d chunk(s) of its predecessor from %s, sent first (incarnation %d)",
+                     actor.name, self.outbox.restored, spool.folder, actor.incarnation)  # type: ignore[union-attr]  # fmt: skip
         self._losses_handled = 0
         """`watch.losses` up to which the learner's return has been handled (`_resync`)."""
         self._back: tuple[float, Progress | None] | None = None
@@ -296,7 +336,8 @@ class ActorLoop:
         actor, inbox, beats, out = self.actor, self.inbox, self.beats, self.outbox
         inbox.poll(actor)
         p = actor.progress
-        if p is not None and p.done:
+        if p is not None and p.done:  # its final checkpoint holds what the run needs
+            out.clear()
             return False
         if p is not None and (confirmed := p.checkpointed.get(actor.name)) is not None:
             out.confirm(confirmed)

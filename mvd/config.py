@@ -291,6 +291,11 @@ class ActorConfig:
     resync_wait_s: float = 60.0
     """How long an actor whose learner is back waits for its progress (what it has) before it
     sends only the chunks it holds unsent."""
+    spool: bool = True
+    """Keep the outbox on disk too (<run>/spool/<actor>/, a file per chunk until the learner's
+    checkpoint holds it): an actor started again after a crash or its host's restart sends its
+    predecessor's chunks first, so a chunk the learner lacks does not die with the process that
+    stepped it (actors/spool.py). A full disk keeps chunks in memory only (spool_errors)."""
 
     def __post_init__(self) -> None:
         for name in ("outbox_chunks", "outbox_mib"):
@@ -414,9 +419,24 @@ class NetworkConfig:
     config_file: str = ""
     """A Zenoh json5 config file (TLS, auth: deploy/zenoh/); listen/connect above, when set,
     replace its endpoints (deploy/README.md). A relative path is from the working directory."""
+    router_wait_s: float = 120.0
+    """Seconds a role other than the learner waits for the learner's router when it starts
+    (asking every half second) before it exits with an error: its supervisor (`up`) or engine
+    starts it again. Once connected, a lost link is Zenoh's to restore (below)."""
+    lease_ms: int = 10_000
+    """Zenoh's lease (`transport/link/tx/lease`): a link silent this long is closed, so a
+    partition or a frozen peer is noticed within it (the actor says "partitioned")."""
+    reconnect_max_ms: int = 4_000
+    """Zenoh's reconnect backoff (`connect/retry`): a client whose link closed tries again after
+    1 s, doubling up to this; after a partition it is back within this of the link's return."""
 
     def __post_init__(self) -> None:
         _choice("network.mode", self.mode, get_args(Mode))
+        _positive("network.router_wait_s", self.router_wait_s, zero_ok=True)
+        if self.lease_ms < 100:
+            _fail("network.lease_ms", self.lease_ms, "an int >= 100 (milliseconds)")
+        if self.reconnect_max_ms < 1000:
+            _fail("network.reconnect_max_ms", self.reconnect_max_ms, "an int >= 1000 (ms)")
         _choice("network.learner_mode", self.learner_mode, get_args(Mode))
         _choice("network.codec", self.codec, get_args(Codec))
         for ep in (*self.listen, *self.connect):

@@ -27,6 +27,8 @@ import io
 import json
 import logging
 import os
+import threading
+import time
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -249,14 +251,17 @@ def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
 class Scalars:
     """TensorBoard scalars, opened lazily (tensorboard's import costs ~1 s).
 
-    A write error (disk full) never raises: the writer is dropped, `write_errors` counted, and
-    the next `add` opens a new event file (TensorBoard reads every file of the folder); the
-    scalars of the failed writes are in progress.csv, which holds its rows until it can."""
+    A write error (disk full) never raises: the writer is dropped, `write_errors` counted, one
+    warning logged, and the first `add` after `retry_s` opens a new event file (TensorBoard
+    reads every file of the folder); the scalars meanwhile are in progress.csv, which holds its
+    rows until it can."""
 
-    def __init__(self, logdir: str | Path, mirror: Any = None) -> None:
+    def __init__(self, logdir: str | Path, mirror: Any = None, *, retry_s: float = 10.0) -> None:
         self.logdir = str(logdir)
         self._writer: Any = None
         self.write_errors = 0
+        self.retry_s = retry_s
+        self._retry_at = 0.0
         self.mirror = mirror
         """Another logger given every scalar (`WandbScalars`), or None."""
 
@@ -265,18 +270,30 @@ class Scalars:
             self.mirror.add(values, step, prefix)
         try:
             if self._writer is None:
+                if time.monotonic() < self._retry_at:
+                    return
                 from torch.utils.tensorboard import SummaryWriter
 
+                _quiet_writer_threads()
                 self._writer = SummaryWriter(self.logdir)
             for k, v in values.items():
                 self._writer.add_scalar(prefix + k, v, step)
         except OSError as e:
             self._failed(e)
 
+    def flush(self) -> None:
+        if self._writer is not None:
+            try:
+                self._writer.flush()
+            except OSError as e:
+                self._failed(e)
+
     def _failed(self, e: OSError) -> None:
-        """A write error: counted, said, and the writer dropped (the next `add` reopens)."""
+        """A write error: counted, said, and the writer dropped (reopened after `retry_s`)."""
         self.write_errors += 1
-        log.warning("cannot write TensorBoard scalars to %s: %s", self.logdir, e)
+        self._retry_at = time.monotonic() + self.retry_s
+        log.warning("cannot write TensorBoard scalars to %s: %s (trying again in %.0f s)",
+                    self.logdir, e, self.retry_s)  # fmt: skip
         self._drop_writer()
 
     def _drop_writer(self) -> None:
@@ -288,12 +305,26 @@ class Scalars:
     def close(self) -> None:
         if self.mirror is not None:
             self.mirror.close()
-        if self._writer is not None:
-            try:
-                self._writer.flush()
-            except OSError as e:
-                self._failed(e)
-            self._drop_writer()
+        self.flush()
+        self._drop_writer()
+
+
+def _quiet_writer_threads() -> None:
+    """TensorBoard writes from a thread of its own, which dies on a write error printing a
+    traceback; the writer raises the same error at its next call, where `Scalars` counts it.
+    Silence the thread's report (only OSError, only tensorboard's threads)."""
+    previous = threading.excepthook
+    if getattr(previous, "mvd_quiet", False):
+        return
+
+    def hook(args: Any) -> None:
+        thread_module = type(args.thread).__module__ if args.thread is not None else ""
+        if isinstance(args.exc_value, OSError) and thread_module.startswith("tensorboard."):
+            return
+        previous(args)
+
+    hook.mvd_quiet = True  # type: ignore[attr-defined]
+    threading.excepthook = hook
 
 
 class WandbScalars:

@@ -50,13 +50,19 @@ class NetworkSettings(Protocol):
     def connect(self) -> tuple[str, ...]: ...
     @property
     def config_file(self) -> str: ...
+    @property
+    def router_wait_s(self) -> float: ...
+    @property
+    def lease_ms(self) -> int: ...
+    @property
+    def reconnect_max_ms(self) -> int: ...
 
 
 def open_transport(
     net: NetworkSettings,
     role: Role,
     *,
-    wait_s: float = 120.0,
+    wait_s: float | None = None,
     access: str | os.PathLike[str] | None = None,
     process_id: str | None = None,
     stop: threading.Event | None = None,
@@ -103,10 +109,14 @@ def open_transport(
             connect=connect,
             config_file=net.config_file or None,
             overrides=access_overrides(role, mode, access, process_id),
+            lease_ms=net.lease_ms,
+            reconnect_max_ms=net.reconnect_max_ms,
         )
     except ValueError as e:
         raise SessionConfigError(f"network: {e}") from None
     # A client cannot open before its router (the learner) is up: retry for `wait_s`.
+    if wait_s is None:
+        wait_s = net.router_wait_s
     deadline = time.monotonic() + (0.0 if role == "learner" else wait_s)
     waiting = False
     while True:

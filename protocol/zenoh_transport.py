@@ -58,6 +58,8 @@ class ZenohSettings:
     """A Zenoh json5 config (TLS, auth, ...) to start from; its scouting is forced off."""
     lease_ms: int | None = None
     """`transport/link/tx/lease`: how soon a frozen peer is declared dead (Zenoh: 10 s)."""
+    reconnect_max_ms: int | None = None
+    """`connect/retry`: a lost link is retried after 1 s, doubling up to this (Zenoh: 4 s)."""
     close_timeout_s: float = 5.0
     """`close()` gives up waiting for Zenoh after this long."""
     overrides: tuple[tuple[str, str], ...] = field(default=(), repr=False)
@@ -84,6 +86,12 @@ class ZenohSettings:
             raise ValueError(f"config_file {self.config_file!r} does not exist")
         if self.lease_ms is not None and (isinstance(self.lease_ms, bool) or self.lease_ms < 100):
             raise ValueError(f"lease_ms must be an int >= 100, got {self.lease_ms!r}")
+        if self.reconnect_max_ms is not None and (
+            isinstance(self.reconnect_max_ms, bool) or self.reconnect_max_ms < 1000
+        ):
+            raise ValueError(
+                f"reconnect_max_ms must be an int >= 1000, got {self.reconnect_max_ms!r}"
+            )
         if self.close_timeout_s <= 0:
             raise ValueError(f"close_timeout_s must be > 0, got {self.close_timeout_s}")
 
@@ -106,6 +114,10 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     if settings.lease_ms is not None:
         config.insert_json5("transport/link/tx/lease", json.dumps(int(settings.lease_ms)))
+    if settings.reconnect_max_ms is not None:
+        retry = {"period_init_ms": 1000, "period_max_ms": int(settings.reconnect_max_ms),
+                 "period_increase_factor": 2}  # fmt: skip
+        config.insert_json5("connect/retry", json.dumps(retry))
     for path, value in settings.overrides:
         config.insert_json5(path, value)
     config.insert_json5("scouting/multicast/enabled", "false")

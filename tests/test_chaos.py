@@ -1,11 +1,15 @@
 """A chaos schedule in miniature (issue 35; benchmarks/chaos.py, whose 2-hour run is in
-BENCHMARKS.md): 3 minutes of a smoke run with seed 5's faults, which hit every role with each
-of SIGKILL, SIGTERM and SIGSTOP (the learner three times). Nothing is lost, every checkpoint
-reads, no process grows, the evaluations keep their schedule."""
+BENCHMARKS.md): 4 minutes of a smoke run deployed over two hosts (network namespaces) with
+seed 373's faults: every role signalled (SIGKILL, SIGTERM, SIGSTOP; the learner killed twice),
+a 50 s partition, a full disk for 31 s and a restart of the actors' host. Nothing is lost but
+the unfinished chunks of the actor processes that ended, every checkpoint reads, no process
+grows, the evaluations keep their schedule, and the processes said what happened."""
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,23 +17,30 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+KINDS = {"SIGKILL", "SIGTERM", "SIGSTOP", "partition", "disk-full", "host-restart"}
 
 
-@pytest.mark.timeout(400)
-def test_three_minutes_of_faults_on_every_role_lose_nothing() -> None:
+@pytest.mark.timeout(480)
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
+                    reason="two hosts need network namespaces (root, iproute2)")  # fmt: skip
+def test_four_minutes_of_every_fault_over_two_hosts_lose_nothing() -> None:
     r = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "chaos.py"), "--minutes", "3", "--seed", "5",
+        [sys.executable, str(ROOT / "benchmarks" / "chaos.py"), "--minutes", "4", "--seed", "373",
          "--mean-gap-s", "20"],
-        capture_output=True, text=True, timeout=360,
+        capture_output=True, text=True, timeout=450,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     o = json.loads(r.stdout.strip().splitlines()[-1])
-    roles = {f["role"] for f in o["faults"]}
-    assert roles == {"learner", "actor0", "actor1", "evaluator"}
-    assert o["injected"] >= 5 and o["restarts"] >= 3, o
-    assert o["exit"] == 130  # ended by our Ctrl-C, not by a crash loop
-    assert o["seq_gaps"] == 0 and o["lost"] <= 20, o  # at most a partial chunk per actor
-    assert o["ingested"] > 2000
-    assert o["checkpoints"] >= 1 and o["unreadable"] == 0
+    assert set(o["kinds"]) == KINDS, o["kinds"]
+    signalled = {f["target"] for f in o["faults"] if f["fault"].startswith("SIG")}
+    assert signalled == {"learner", "actor0", "actor1", "evaluator"}
+    assert o["exit"] == 0, o  # the learner stopped cleanly at the end, not by a crash loop
+    assert o["restarts"] >= 6, o
+    assert o["seq_gaps"] == 0 and not o["drops"], o
+    assert o["lost"] <= o["lost_bound"], o  # the actors' unfinished chunks at most
+    assert o["ingested"] > 1500, o
+    assert o["checkpoints"] >= 1 and o["unreadable"] == 0, o
     assert o["rss_ratio"] and max(o["rss_ratio"].values()) < 1.5, o["rss_ratio"]
     assert 0 < o["max_eval_gap"] <= 2 * 200, o  # a killed evaluator misses one at most
+    said = o["said"]
+    assert said["partitioned"] >= 2 and said["back"] >= 2 and said["disk full"] >= 1, said

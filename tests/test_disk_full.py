@@ -8,6 +8,7 @@ import errno
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -124,3 +125,43 @@ def test_a_role_whose_log_is_on_a_full_device_goes_on() -> None:
         done = subprocess.run([sys.executable, "-c", code], stdout=full, stderr=full,
                               env={**os.environ, "PYTHONUNBUFFERED": "1"}, timeout=60)  # fmt: skip
     assert done.returncode == 7  # reached its end (an assertion error would be 1)
+
+
+def test_tensorboard_on_a_full_disk_says_it_once_and_resumes(
+    tiny_disk: Path, capfd: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture
+) -> None:
+    """TensorBoard's writer thread dies on ENOSPC: no traceback for it (the learner's log had
+    4,900 lines of them in a 24 s full-disk fault of the chaos schedule), one warning per retry
+    interval, and scalars again in a new event file once there is room."""
+    scalars = runlog.Scalars(tiny_disk / "tb", retry_s=2.0)
+    scalars.add({"x": 1.0}, 0)
+    scalars.flush()
+    ballast = tiny_disk / "ballast"
+    fd = os.open(ballast, os.O_WRONLY | os.O_CREAT)
+    try:
+        with pytest.raises(OSError):
+            while True:
+                os.write(fd, b"\0" * 512)
+    finally:
+        os.close(fd)
+    for step in range(1, 200):
+        scalars.add({"x": float(step), "y": 2.0 * step}, step)
+        scalars.flush()
+    assert scalars.write_errors >= 1
+    warnings = [r for r in caplog.records if "cannot write TensorBoard" in r.getMessage()]
+    assert 1 <= len(warnings) <= 2, len(warnings)
+    assert "Traceback" not in capfd.readouterr().err
+    ballast.unlink()
+    scalars.add({"x": 400.0}, 400)  # within retry_s of the last failure: not tried
+    time.sleep(2.1)
+    scalars.add({"x": 500.0}, 500)
+    scalars.close()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    steps = set()
+    for f in (tiny_disk / "tb").glob("events.*"):
+        acc = EventAccumulator(str(f))
+        acc.Reload()
+        if "x" in acc.Tags()["scalars"]:
+            steps |= {e.step for e in acc.Scalars("x")}
+    assert {0, 500} <= steps and 400 not in steps, steps

@@ -422,3 +422,21 @@ def test_two_hosts_learner_as_tls_and_password_router(
     assert evaluate.returncode == 0 and "all: env step" in evaluate.stdout, evaluate.stderr[-2000:]
     assert refused.returncode == 1 and "Unable to connect" in refused.stderr, refused.stderr
     assert len(refused.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.timeout(60)
+def test_a_client_gives_up_on_its_router_after_network_router_wait_s(
+    tmp_path: Path, procs: Procs
+) -> None:
+    """`network.router_wait_s` bounds a role's wait for the learner at start: it exits with an
+    error that names the endpoints (its supervisor or engine starts it again), not after 120 s."""
+    nobody = f"tcp/127.0.0.1:{free_port()}"
+    argv = [str(EXE), "actor", *SMOKE, "--runs-dir", str(tmp_path / "runs"), "--connect", nobody,
+            "--set", "network.router_wait_s=2"]  # fmt: skip
+    t0 = time.monotonic()
+    actor = procs.start("actor", argv)
+    code = actor.wait(30)
+    said = procs.output(actor)
+    assert code not in (0, 130) and time.monotonic() - t0 < 25, (code, said)
+    assert "waiting up to 2 s" in said and nobody in said, said
+    assert "Traceback" not in said, said

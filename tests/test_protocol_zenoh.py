@@ -91,7 +91,8 @@ def test_every_config_has_scouting_off(tmp_path: Path) -> None:
     cases = [
         ZenohSettings(),
         ZenohSettings(mode="peer", listen=("tcp/127.0.0.1:7447",)),
-        ZenohSettings(mode="client", connect=("tcp/127.0.0.1:7447",), lease_ms=2000),
+        ZenohSettings(mode="client", connect=("tcp/127.0.0.1:7447",), lease_ms=2000,
+                      reconnect_max_ms=8000),  # fmt: skip
         ZenohSettings(mode="router", listen=("tcp/127.0.0.1:7448",)),
         ZenohSettings(config_file=str(loud)),
         ZenohSettings(config_file=str(loud), mode="peer", connect=("tcp/127.0.0.1:1",)),
@@ -100,6 +101,7 @@ def test_every_config_has_scouting_off(tmp_path: Path) -> None:
         assert scouting_is_off(zenoh_config(s)), s
     c = zenoh_config(cases[2])
     assert setting(c, "mode") == "client" and setting(c, "transport/link/tx/lease") == 2000
+    assert setting(c, "connect/retry")["period_max_ms"] == 8000
     assert setting(zenoh_config(cases[4]), "mode") == "router"  # the file's own mode is kept
     # the project's shipped configs must say it themselves, not rely on zenoh_config
     shipped = sorted((REPO / "deploy" / "zenoh").glob("*.json5"))
@@ -117,6 +119,7 @@ def test_every_config_has_scouting_off(tmp_path: Path) -> None:
         ({"mode": "client"}, "connect endpoints"),
         ({"config_file": "/nonexistent.json5"}, "does not exist"),
         ({"lease_ms": 5}, "lease_ms"),
+        ({"reconnect_max_ms": 10}, "reconnect_max_ms"),
     ],
 )
 def test_settings_validation(kw: dict[str, object], match: str) -> None:

@@ -15,10 +15,12 @@ import pytest
 import torch
 
 from actors.actor import Actor
+from actors.spool import Spool
 from actors.worker import ActorLoop, Outbox
 from learner.core import Learner
 from learner.worker import LearnerLoop
 from mvd.config import RunConfig, preset
+from protocol import encode
 from protocol.messages import TransitionChunk, split_position, stream_position
 from protocol.transport import InProcessBus, InProcessTransport
 
@@ -169,3 +171,79 @@ def test_a_learner_killed_after_a_checkpoint_resumes_with_every_chunk(tmp_path: 
         again.close()
     finally:
         actor.close()
+
+
+def test_the_spool_keeps_chunks_on_disk_and_sets_aside_what_does_not_read(tmp_path: Path) -> None:
+    cfg = smoke(tmp_path)
+    actor = Actor(cfg, 0)
+    c1, c2, c3 = chunks(actor, 3)
+    spool = Spool(tmp_path / "spool" / "actor0")
+    box = Outbox(limit=100, max_bytes=10**6, spool=spool)
+    for c, sent in ((c1, True), (c2, True), (c3, False)):
+        box.add(c.position, encode(c), sent=sent)
+    box.confirm(c1.position)  # in a checkpoint: its file goes too
+    (spool.folder / f"{stream_position(0, 99):020d}.chunk").write_bytes(b"not a chunk")
+    (spool.folder / "00000000000000000100.tmp").write_bytes(b"half")  # an unfinished write
+    again = Outbox(limit=100, max_bytes=10**6, spool=Spool(spool.folder))
+    assert again.restore() == 0  # the newest incarnation among them
+    assert [e.position for e in again.entries] == [c2.position, c3.position]
+    assert again.unsent() == 2 and again.restored == 2  # sent again: the learner drops dups
+    assert again.spool is not None and again.spool.unreadable == 1
+    assert sorted(p.suffix for p in spool.folder.iterdir()) == [".chunk", ".chunk", ".corrupt"]
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    broken = Outbox(limit=10, max_bytes=10**6, spool=Spool(blocked / "spool"))
+    broken.add(c1.position, encode(c1), sent=True)  # cannot be written: kept in memory
+    assert broken.spool is not None and broken.spool.errors >= 1 and len(broken.entries) == 1
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("spool", [True, False], ids=["spool", "no-spool"])
+def test_an_actor_killed_with_a_learner_that_lost_its_chunks_loses_none_with_its_spool(
+    tmp_path: Path, spool: bool
+) -> None:
+    """The double fault of the chaos schedule: the learner dies after its checkpoint, and the
+    actor holding what that checkpoint lacks dies too (SIGKILL: nothing of it runs again).
+    With the spool its successor sends those chunks first; without, they are gone."""
+    cfg = dataclasses.replace(smoke(tmp_path), actor=dataclasses.replace(
+        smoke(tmp_path).actor, spool=spool))  # fmt: skip
+    bus = InProcessBus()
+    learner_t = InProcessTransport(bus)
+    loop = LearnerLoop(cfg, learner_t, progress_every_s=0.0, idle_s=0.0, done_wait_s=0.0)
+    actor = ActorLoop(cfg, 0, InProcessTransport(bus), wait_s=0.0)
+
+    def ingested(lp: LearnerLoop) -> int:
+        return split_position(lp.learner.last_seq.get("actor0", 0))[1]
+
+    for _ in range(10_000):
+        if ingested(loop) >= 9:
+            break
+        actor.tick()
+        loop.tick()
+        if ingested(loop) == 4 and not any(loop.path.glob("checkpoints/*.pt")):
+            assert loop._checkpoint()  # holds chunks 1-4
+    stepped = actor.actor.env_steps - len(actor.actor._actions)  # in chunks, not the open one
+    learner_t.close()
+    loop.scalars.close()
+    if loop.lock is not None:
+        loop.lock.close()
+    actor.transport.close()  # the actor dies: its outbox with it
+    again = LearnerLoop(cfg, InProcessTransport(bus), progress_every_s=0.0, idle_s=0.0,
+                        done_wait_s=0.0)  # fmt: skip
+    successor = ActorLoop(cfg, 0, InProcessTransport(bus), wait_s=0.0)
+    try:
+        for _ in range(2_000):
+            successor.tick()
+            again.tick()
+            if again.learner.counters.sender_restarts:
+                break
+        c = again.learner.counters
+        assert c.sender_restarts == 1  # the successor's own chunks began
+        if spool:
+            assert successor.outbox.restored >= 5
+            assert c.seq_gaps == 0 and c.env_steps >= stepped, (c, stepped)
+        else:
+            assert successor.outbox.restored == 0 and c.env_steps < stepped
+        again.close()
+    finally:
+        successor.close()
