@@ -368,7 +368,8 @@ class LearnerLoop:
     def _checkpoint(self) -> bool:
         t0 = time.monotonic()
         saved = self.learner.save_checkpoint(self.path / "checkpoints")
-        log.info("checkpoint %s (%.1f s)", saved, time.monotonic() - t0)
+        if saved is not None:  # a failure was said by save_checkpoint
+            log.info("checkpoint %s (%.1f s)", saved, time.monotonic() - t0)
         return saved is not None
 
     def _final_checkpoint(self, stop: threading.Event) -> None:
