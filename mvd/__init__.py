@@ -1,7 +1,7 @@
 """mvd: the library (no networking).
 
-`from mvd import Policy` gives `mvd.agents.Policy` (`Policy.load(folder)` reads an exported
-policy); it is imported on first use, so that `import mvd.config` does not load torch.
+`from mvd import Policy` gives `mvd.agents.Policy`, imported on first use, so that
+`import mvd.config` does not load torch; `mvd.export.load(folder)` reads an exported policy.
 """
 
 from __future__ import annotations

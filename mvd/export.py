@@ -1,7 +1,7 @@
 """A trained policy in a standard format: safetensors weights, a JSON config, a model card.
 
-An exported policy is a folder that loads anywhere with `Policy.load(folder)`, no Zenoh, no
-learner code, no pickle:
+An exported policy is a folder that loads anywhere with `mvd.export.load(folder)`, no Zenoh,
+no learner code, no pickle:
 
     policy.safetensors   encoders.* + actor.* (`Agent.policy_tensors()`), float32 or bfloat16;
                          header metadata {"format": "mvd-policy", "format_version": "1", ...}
@@ -18,7 +18,8 @@ The best policy of a run (`BEST_POLICY_FILE`, beside the checkpoints) is one saf
 whose metadata carries the run config and its provenance (`write_best_policy`): the
 all-camera evaluator writes it when an evaluation beats the best so far (actors/best_policy.py).
 
-    policy = Policy.load("exported/reach1")
+    from mvd import export
+    policy = export.load("exported/reach1")
     action = policy.act({"first_person": frame}, deterministic=True)  # uint8 (3*stack, H, W)
 """
 
@@ -317,13 +318,25 @@ def policy_from(
     return policy
 
 
-def load_policy_dir(
+def load(
     path: Path | str, *, seed: int | None = None, device: str | torch.device = "cpu"
 ) -> Policy:
-    """`Policy.load`: the policy of an exported folder, acting generator seeded with the run
-    seed (or `seed`), float32."""
+    """The policy of an exported folder (`mvd-cluster export`, or `save`), float32, its acting
+    generator seeded with the run seed (or `seed`); no Zenoh, no learner. PolicyFileError says
+    what is wrong with a folder that is not one."""
     d = read_policy_dir(Path(path))
     return policy_from(d.cfg, d.spec, d.tensors, where=d.path, seed=seed, device=device)
+
+
+def save(
+    policy: Policy, folder: Path | str, run_config: RunConfig, *, dtype: Dtype = "float32"
+) -> Path:
+    """Write `policy` as an exported folder (`load` reads it back); `run_config` is its run's
+    config (the task, for offline evaluation). `mvd-cluster export` also puts the run's
+    evaluations and provenance into the model card."""
+    prov = Provenance(source="policy", run_id=run_config.run_id, policy_version=0, env_steps=0)
+    return write_policy_dir(Path(folder), policy.tensors(), run_config, policy.spec, prov,
+                            dtype=dtype)  # fmt: skip
 
 
 # -- the model card -------------------------------------------------------------------------------
@@ -392,7 +405,7 @@ def model_card(
         "best": "the best all-camera evaluation of the run so far (final-step success, then "
         "return)",
         "checkpoint": "a learner checkpoint's policy",
-        "policy": "a policy written with `Policy.save`",
+        "policy": "a policy written with `mvd.export.save`",
     }.get(prov.source, prov.source)
     steps = f"{prov.env_steps:,} env steps" + (
         f", {prov.updates:,} updates" if prov.updates is not None else ""
@@ -420,9 +433,9 @@ def model_card(
         "## Use",
         "",
         "```python",
-        "from mvd import Policy",
+        "from mvd import export",
         "",
-        'policy = Policy.load("this/folder")',
+        'policy = export.load("this/folder")',
         "action = policy.act(frames, deterministic=True)"
         f"  # float32 ({spec.action_dim},) in [-1, 1]",
         "```",
@@ -470,11 +483,12 @@ __all__ = [
     "best_score",
     "code_commit",
     "is_policy_dir",
-    "load_policy_dir",
+    "load",
     "model_card",
     "policy_from",
     "read_best_policy",
     "read_policy_dir",
+    "save",
     "write_best_policy",
     "write_policy_dir",
 ]

@@ -16,7 +16,7 @@ from actors.best_policy import offer_best
 from actors.offline import OFFLINE_COLUMNS, evaluate_offline, export_policy
 from actors.policy_server import PolicyServer, load_policy
 from deploy.serial import run_serial
-from mvd import Policy
+from mvd import Policy, export
 from mvd.agents import make_agent
 from mvd.checkpoint import load_latest
 from mvd.config import RunConfig, preset
@@ -81,7 +81,7 @@ def test_export_writes_safetensors_config_and_a_model_card(run: Path, tmp_path: 
 
 
 def test_policy_load_acts_bitwise_as_the_learners_policy(run: Path, tmp_path: Path) -> None:
-    """--last: the newest checkpoint's encoders + actor. Policy.load acts bitwise as the policy
+    """--last: the newest checkpoint's encoders + actor. export.load acts bitwise as the policy
     the learner's broadcast of those weights gives actors and evaluators, for every camera
     subset, deterministic and sampled (the act generators are seeded alike); and as the
     learner's agent itself up to float rounding (its encoders run channels_last kernels)."""
@@ -97,7 +97,7 @@ def test_policy_load_acts_bitwise_as_the_learners_policy(run: Path, tmp_path: Pa
         agent.load_state_dict(state["agent"])
         broadcast = Policy(cfg.agent, loaded.policy.spec, seed=cfg.seed)
         broadcast.load_tensors(agent.policy_tensors())  # what Actor/Evaluator.on_weights do
-        policy = Policy.load(tmp_path / "last")
+        policy = export.load(tmp_path / "last")
         for obs in observations(cfg, 6):
             for cams in (CAMS, ("cam_a",), ("cam_b",)):
                 seen = {c: obs[c] for c in cams}
@@ -114,7 +114,7 @@ def test_bfloat16_export_halves_the_file_and_acts_close(run: Path, tmp_path: Pat
     f32, bf16 = (tmp_path / d / "policy.safetensors" for d in ("f32", "bf16"))
     assert bf16.stat().st_size < 0.6 * f32.stat().st_size
     assert read_policy_dir(tmp_path / "bf16").dtype == "bfloat16"
-    a, b = Policy.load(tmp_path / "f32"), Policy.load(tmp_path / "bf16")
+    a, b = export.load(tmp_path / "f32"), export.load(tmp_path / "bf16")
     assert all(v.dtype == torch.float32 for v in b.tensors().values())
     obs = observations(preset("smoke"), 1)[0]
     np.testing.assert_allclose(
@@ -128,7 +128,7 @@ def test_any_subset_of_the_training_cameras_acts_and_others_are_refused(
     run: Path, tmp_path: Path
 ) -> None:
     export_policy(run, tmp_path / "p")
-    policy = Policy.load(tmp_path / "p")
+    policy = export.load(tmp_path / "p")
     obs = observations(preset("smoke"), 1)[0]
     for cams in (("cam_a",), ("cam_b",), CAMS):
         action = policy.act({c: obs[c] for c in cams}, deterministic=True)
@@ -141,8 +141,8 @@ def test_any_subset_of_the_training_cameras_acts_and_others_are_refused(
 
 def test_policy_save_writes_a_folder_that_loads_back(run: Path, tmp_path: Path) -> None:
     loaded = load_policy(run)
-    loaded.policy.save(tmp_path / "saved", loaded.cfg, dtype="float32")
-    again = Policy.load(tmp_path / "saved")
+    export.save(loaded.policy, tmp_path / "saved", loaded.cfg, dtype="float32")
+    again = export.load(tmp_path / "saved")
     for k, v in loaded.policy.tensors().items():
         assert torch.equal(v, again.tensors()[k]), k
     assert (tmp_path / "saved" / "README.md").is_file()
@@ -195,7 +195,7 @@ def load_policy_spec(cfg: RunConfig) -> Any:
 def test_serve_accepts_an_exported_folder(run: Path, tmp_path: Path) -> None:
     export_policy(run, tmp_path / "p")
     loaded = load_policy(tmp_path / "p")
-    local = Policy.load(tmp_path / "p")
+    local = export.load(tmp_path / "p")
     server = PolicyServer(loaded.policy, run_id=loaded.cfg.run_id, version=loaded.version)
     obs = observations(preset("smoke"), 1)[0]
     req = ActRequest(run_id=RUN, sender="robot", seq=0, frames={"cam_b": obs["cam_b"]})
@@ -209,19 +209,19 @@ def test_bad_folders_give_a_clear_error(run: Path, tmp_path: Path) -> None:
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(PolicyFileError, match=r"config\.json is missing"):
-        Policy.load(empty)
+        export.load(empty)
     with pytest.raises(PolicyFileError, match="not a folder"):
-        Policy.load(tmp_path / "nothing")
+        export.load(tmp_path / "nothing")
     half = tmp_path / "half"
     export_policy(run, half)
     (half / "policy.safetensors").unlink()
     with pytest.raises(PolicyFileError, match=r"policy\.safetensors is missing"):
-        Policy.load(half)
+        export.load(half)
     broken = tmp_path / "broken"
     export_policy(run, broken)
     (broken / "policy.safetensors").write_bytes(b"\x08" + b"\x00" * 7 + b"{nope")
     with pytest.raises(PolicyFileError, match="not a readable safetensors"):
-        Policy.load(broken)
+        export.load(broken)
     with pytest.raises(PolicyFileError, match=r"policy\.safetensors is missing"):
         load_policy(half)  # serve, evaluate --checkpoint, video: the same message
     for args in (

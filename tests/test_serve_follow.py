@@ -23,6 +23,7 @@ import pytest
 from cluster_helpers import cli_here
 
 from actors.policy_server import PolicyServer, WeightsFollower, fresh_policy
+from mvd import export
 from mvd.agents import Policy
 from mvd.config import RunConfig, preset
 from protocol import ActReply, ActRequest, InProcessTransport, ZenohSettings, decode, encode, keys
@@ -288,7 +289,7 @@ def test_serve_follow_rejects_bad_arguments_in_one_line(tmp_path: Path) -> None:
     (tmp_path / "wide" / "config.json").write_text(json.dumps(other.to_dict()))
     exported = tmp_path / "exported"
     cfg = cfg_of(tmp_path)
-    fresh_policy(cfg).policy.save(exported, cfg)  # 16x16 networks: not the 32x32 run's
+    export.save(fresh_policy(cfg).policy, exported, cfg)  # 16x16 networks: not the 32x32 run's
     for args, what in [
         ([], "CHECKPOINT is missing"),
         (["--follow", "nope", "--runs-dir", str(tmp_path)], "--follow"),

@@ -226,7 +226,7 @@ def export(
     dtype: Annotated[str, typer.Option(help="Weights dtype: float32 or bfloat16.")] = "float32",
 ) -> None:
     """Export a trained policy (encoders + actor) as safetensors + config.json + a model card,
-    loadable anywhere with `from mvd import Policy; Policy.load(OUT)` (no Zenoh)."""
+    loadable anywhere with `from mvd import export; export.load(OUT)` (no Zenoh)."""
     from mvd.export import DTYPES, is_policy_dir
 
     if dtype not in DTYPES:

@@ -2,7 +2,7 @@
 
 `Policy` is what an actor or evaluator process holds: encoders + actor only (never the critic),
 filled from the learner's broadcast with `load_tensors`, or read from an exported folder with
-`Policy.load(folder)` (safetensors + config.json, `mvd.export`). `Agent.act` runs the same code
+`mvd.export.load(folder)` (safetensors + config.json). `Agent.act` runs the same code
 on the learner's own modules. Acting is fp32, one observation at a time.
 
 Cameras at act time (the paper's section 4.3; the official code's acting does the same): one
@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping, Sequence
-from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -24,7 +22,7 @@ from torch import Tensor, nn
 
 from mvd.agents.representation import Representation, make_representation
 from mvd.agents.seeding import derive_seeds
-from mvd.config import AgentConfig, RunConfig
+from mvd.config import AgentConfig
 from mvd.nets import Actor, init_weights
 from mvd.types import ObsSpec
 
@@ -206,39 +204,6 @@ class Policy:
             deterministic=deterministic,
             generator=self.generator,
             device=self.device,
-        )
-
-    @classmethod
-    def load(
-        cls,
-        folder: str | Path,
-        *,
-        seed: int | None = None,
-        device: str | torch.device = "cpu",
-    ) -> Policy:
-        """The policy of a folder written by `mvd-cluster export` (or `save`): safetensors
-        weights + config.json (format in `mvd.export`); no Zenoh, no learner. The acting
-        generator is seeded with the run seed (or `seed`); bfloat16 weights act in float32.
-        `mvd.export.PolicyFileError` says what is wrong with a folder that is not one."""
-        from mvd.export import load_policy_dir  # mvd.export builds Policy objects
-
-        return load_policy_dir(Path(folder), seed=seed, device=device)
-
-    def save(
-        self,
-        folder: str | Path,
-        run_config: RunConfig,
-        *,
-        dtype: Literal["float32", "bfloat16"] = "float32",
-    ) -> Path:
-        """Write this policy as an exported folder (`Policy.load` reads it back); `run_config`
-        is the run's config (the task, for offline evaluation). `mvd-cluster export` also puts
-        the run's evaluations and provenance into the model card."""
-        from mvd.export import Provenance, write_policy_dir
-
-        prov = Provenance(source="policy", run_id=run_config.run_id, policy_version=0, env_steps=0)
-        return write_policy_dir(
-            Path(folder), self.tensors(), run_config, self.spec, prov, dtype=dtype
         )
 
     def representation(
