@@ -7,7 +7,7 @@ For every layer of the panda-reach preset's encoder and decoder (32 filters, 4 l
 frames) at each image size, forward + backward (input and weight gradients, as the update takes
 them) of one batch of `--images` images (384 = batch 128 x 3 cameras: one encoder pass of an MVD
 update), timed for each way of computing the same numbers:
-- encoder convs: the fused oneDNN conv+ReLU in channels_last (`mvd.nets.conv_relu`'s path),
+- encoder convs: the fused oneDNN conv+ReLU in channels_last (`mvd.kernels.conv_relu`'s path),
   plain `conv2d` + ReLU in NCHW, and in channels_last;
 - decoder stride-1 deconvs: the fused path (the equivalent conv on the input padded by k - 1),
   `conv_transpose2d` + ReLU in NCHW and in channels_last, and pad + conv2d in NCHW;
@@ -38,7 +38,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.common import machine, write_section  # noqa: E402
-from mvd.nets import Encoder, _ConvReLU  # noqa: E402
+from mvd.kernels import _ConvReLU  # noqa: E402
+from mvd.nets import Encoder  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "fp32_paths.json"
 SECTION = "## fp32 paths per layer (benchmarks/bench_fp32_paths.py, issue 31)"

@@ -240,17 +240,17 @@ def flops_by_op(update: Any, agent: Any, batch: Any) -> dict[str, float]:
     over one odd/even cycle."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    import mvd.nets
+    import mvd.kernels
 
     # FlopCounterMode has no formula for oneDNN's fused conv+ReLU op: count the same math on
     # the unfused path.
-    fused, mvd.nets._ONEDNN_FUSION = mvd.nets._ONEDNN_FUSION, False
+    fused, mvd.kernels._ONEDNN_FUSION = mvd.kernels._ONEDNN_FUSION, False
     try:
         with FlopCounterMode(display=False) as counter:
             update(agent, batch)
             update(agent, batch)
     finally:
-        mvd.nets._ONEDNN_FUSION = fused
+        mvd.kernels._ONEDNN_FUSION = fused
     return {
         str(op).removeprefix("aten."): n / 2
         for op, n in counter.get_flop_counts()["Global"].items()
@@ -335,7 +335,7 @@ def worker(cases: list[Case], rounds: int, peak_s: float, flops: bool) -> None:
 
 def plan(quick: bool, bf16: bool = True) -> tuple[list[Case], list[Case]]:
     """(cases under the tuned malloc, cases under glibc defaults); without `bf16` (a CPU whose
-    oneDNN has no bf16 convolution: `mvd.nets._CPU_BF16`) its cases run in fp32 instead."""
+    oneDNN has no bf16 convolution: `mvd.kernels._CPU_BF16`) its cases run in fp32 instead."""
     tuned, defaults = _plan(quick)
     if bf16:
         return tuned, defaults
@@ -549,7 +549,7 @@ def main() -> None:
 
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from mvd.nets import _CPU_BF16
+    from mvd.kernels import _CPU_BF16
 
     tuned, defaults = plan(args.quick, bf16=_CPU_BF16)
     results: dict[str, Any] = {"tuned": [], "defaults": [], "peaks": []}

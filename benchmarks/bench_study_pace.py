@@ -6,7 +6,7 @@
 The study (`studies/panda-reach-cpu.toml`) trains at batch 128 and update-to-data 1, so its
 pace is the learner update's. The update's speed depends on the CPU far more than on anything
 else here: a CPU with AMX or AVX512-BF16 computes the convs in bf16 (`agent.precision='auto'`
-takes it), an AVX2-only one in fp32 only (`mvd.nets.resolve_precision`). This times, in fresh
+takes it), an AVX2-only one in fp32 only (`mvd.kernels.resolve_precision`). This times, in fresh
 interpreters with the launcher's malloc settings, the study's two kinds of update (Panda Reach,
 the paper's networks: SAC-AE + decoder + MVD on 3 cameras, and single-camera SAC-AE) in every
 precision this CPU computes, on 1 and 2 torch threads; then the study's own arrangement (an MVD
@@ -120,9 +120,9 @@ def measure(
 ) -> dict[str, Any]:
     from rich.progress import Progress
 
-    from mvd import nets
+    from mvd import kernels
 
-    precisions = ["float32", *(["bfloat16"] if nets._CPU_BF16 else [])]
+    precisions = ["float32", *(["bfloat16"] if kernels._CPU_BF16 else [])]
     alone = [(m, p, t, "channels_last") for p in precisions for m in ("mvd", "single")
              for t in (2, 1)]  # fmt: skip
     alone.append(("mvd", "float32", 2, "nchw"))  # the layout question, in fp32
@@ -149,15 +149,15 @@ def measure(
                 proc.stdin.flush()
             pairs[p] = {m: _last(proc) for m, proc in procs.items()}
             progress.advance(task)
-    from mvd.nets import resolve_precision
+    from mvd.kernels import resolve_precision
 
     return {
         "command": " ".join(["benchmarks/bench_study_pace.py", *sys.argv[1:]]),
         "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "machine": machine(),
         "cpu": cpu_model(),
-        "bf16_convolutions": nets._CPU_BF16,
-        "bf16_units": nets._CPU_BF16_FAST,
+        "bf16_convolutions": kernels._CPU_BF16,
+        "bf16_units": kernels._CPU_BF16_FAST,
         "auto_precision": resolve_precision("auto", "cpu"),
         "size": size,
         "run_steps": steps,

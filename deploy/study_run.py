@@ -84,7 +84,7 @@ class StudyBusyError(RuntimeError):
 
 def compute_precision(study: Study, e: Entry, runs_dir: Path) -> str:
     """The dtype the run's learner computes in on this machine (`agent.precision` resolved)."""
-    from mvd.nets import resolve_precision
+    from mvd.kernels import resolve_precision
 
     agent = run_config(study, e, runs_dir=runs_dir).agent
     try:

@@ -223,7 +223,7 @@ class AgentConfig:
     precision: Precision = "auto"
     """Autocast dtype of the conv/linear passes: 'float32', 'bfloat16', or 'auto': bfloat16 where
     the learner's hardware computes it fast (a CPU with AMX or AVX512-BF16, a GPU with bf16),
-    else float32 (`mvd.nets.resolve_precision`; the learner logs what it took)."""
+    else float32 (`mvd.kernels.resolve_precision`; the learner logs what it took)."""
     channels_last: bool = True
     """Keep images and convs in channels_last memory format."""
     threads: int = 0

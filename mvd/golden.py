@@ -110,9 +110,9 @@ def _run(cfg: Any, spec: Any) -> dict[str, Any]:
 
 def computable() -> list[str]:
     """The golden configurations this machine can compute: the bf16 ones need a CPU whose oneDNN
-    has bf16 convolutions (`mvd.nets.resolve_precision`; an AVX2-only CPU has none)."""
+    has bf16 convolutions (`mvd.kernels.resolve_precision`; an AVX2-only CPU has none)."""
     from mvd.config import ConfigError
-    from mvd.nets import resolve_precision
+    from mvd.kernels import resolve_precision
 
     names = []
     for name, (cfg, _) in _configs().items():

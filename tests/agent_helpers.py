@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from mvd import nets
+from mvd import kernels
 from mvd.config import AgentConfig
 from mvd.types import Batch, ObsSpec, random_batch
 
 needs_bf16 = pytest.mark.skipif(
-    not nets._CPU_BF16, reason="this CPU has no oneDNN bf16 convolution (AVX2 only)"
+    not kernels._CPU_BF16, reason="this CPU has no oneDNN bf16 convolution (AVX2 only)"
 )
 """For tests of the bf16 compute path itself: an explicit agent.precision='bfloat16' is a
 ConfigError on such a CPU (see test_precision_resolves_to_what_the_hardware_computes)."""

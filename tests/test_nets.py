@@ -1,4 +1,4 @@
-"""Shapes, initialisation and distributions of mvd.nets."""
+"""Shapes, initialisation and distributions of mvd.nets (and its kernels, mvd.kernels)."""
 
 from __future__ import annotations
 
@@ -11,11 +11,12 @@ from agent_helpers import CAMS3, TINY, make_batch, needs_bf16
 from torch import nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
-from mvd import nets
+from mvd import kernels
 from mvd.agents import Agent, make_agent
 from mvd.agents.aux import AuxInputs, MVDAux
 from mvd.agents.representation import Features
 from mvd.config import ConfigError, MVDConfig, Variant
+from mvd.kernels import conv_relu, resolve_precision
 from mvd.losses import mvd_loss_paper
 from mvd.nets import (
     Actor,
@@ -23,9 +24,7 @@ from mvd.nets import (
     Critic,
     Decoder,
     Encoder,
-    conv_relu,
     init_weights,
-    resolve_precision,
     squash_log_std,
     tanh_gaussian,
 )
@@ -128,8 +127,8 @@ def test_precision_resolves_to_what_the_hardware_computes(
 ) -> None:
     """'auto' takes bf16 only where it is fast; an explicit 'bfloat16' the CPU cannot compute
     is a ConfigError naming the field and the allowed values (not a crash at the first update)."""
-    monkeypatch.setattr(nets, "_CPU_BF16", bf16)
-    monkeypatch.setattr(nets, "_CPU_BF16_FAST", fast)
+    monkeypatch.setattr(kernels, "_CPU_BF16", bf16)
+    monkeypatch.setattr(kernels, "_CPU_BF16_FAST", fast)
     assert resolve_precision("float32", "cpu") == "float32"
     assert resolve_precision("auto", "cpu") == ("bfloat16" if fast else "float32")
     if bf16:

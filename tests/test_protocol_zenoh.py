@@ -91,8 +91,9 @@ def test_every_config_has_scouting_off(tmp_path: Path) -> None:
     cases = [
         ZenohSettings(),
         ZenohSettings(mode="peer", listen=("tcp/127.0.0.1:7447",)),
-        ZenohSettings(mode="client", connect=("tcp/127.0.0.1:7447",), lease_ms=2000,
-                      reconnect_max_ms=8000),  # fmt: skip
+        ZenohSettings(
+            mode="client", connect=("tcp/127.0.0.1:7447",), lease_ms=2000, reconnect_max_ms=8000
+        ),
         ZenohSettings(mode="router", listen=("tcp/127.0.0.1:7448",)),
         ZenohSettings(config_file=str(loud)),
         ZenohSettings(config_file=str(loud), mode="peer", connect=("tcp/127.0.0.1:1",)),

@@ -30,7 +30,7 @@ One update, in paper order (DrQ-v2's `update` shape). Equation numbers are the p
      online critic Q (usual SAC practice, and the official code) where the paper writes Q̄;
   7. every `target_update_every`: Polyak of the target critic (τ_Q) and encoders (τ_enc).
 
-Mixed precision (where `agent.precision` resolves to bfloat16: `mvd.nets.resolve_precision`):
+Mixed precision (where `agent.precision` resolves to bfloat16: `mvd.kernels.resolve_precision`):
 a bf16 autocast covers the conv encoders and the decoder; the MLP heads (Q values in bf16 would
 be quantised to ~0.25 at |Q| ~ 50) and all losses are fp32.
 """
@@ -61,8 +61,9 @@ from mvd.agents.seeding import derive_seeds
 from mvd.agents.state import TrainingState
 from mvd.agents.stats import LossTerms, UpdateStats
 from mvd.config import AgentConfig, ConfigError
+from mvd.kernels import conv_input, resolve_precision
 from mvd.losses import ReconLoss, actor_loss, alpha_loss, critic_loss, critic_target
-from mvd.nets import Critic, Encoder, conv_input, init_weights, resolve_precision
+from mvd.nets import Critic, Encoder, init_weights
 from mvd.types import Batch, ObsSpec
 
 _NAN = float("nan")
