@@ -3,7 +3,8 @@ BENCHMARKS.md): 4 minutes of a smoke run deployed over two hosts (network namesp
 seed 373's faults: every role signalled (SIGKILL, SIGTERM, SIGSTOP; the learner killed twice),
 a 50 s partition, a full disk for 31 s and a restart of the actors' host. Nothing is lost but
 the unfinished chunks of the actor processes that ended, every checkpoint reads, no process
-grows, the evaluations keep their schedule, and the processes said what happened."""
+grows, the evaluations keep their schedule (but for those due while the evaluator's host was
+down), and the processes said what happened."""
 
 from __future__ import annotations
 
@@ -41,6 +42,8 @@ def test_four_minutes_of_every_fault_over_two_hosts_lose_nothing() -> None:
     assert o["ingested"] > 1500, o
     assert o["checkpoints"] >= 1 and o["unreadable"] == 0, o
     assert o["rss_ratio"] and max(o["rss_ratio"].values()) < 1.5, o["rss_ratio"]
-    assert 0 < o["max_eval_gap"] <= 2 * 200, o  # a killed evaluator misses one at most
+    # a restarted evaluator evaluates the newest weights: what fell due while it was away (a
+    # host restart: 30 s and its start) is skipped, not queued
+    assert 0 < o["max_eval_gap"] <= 3 * 200, o
     said = o["said"]
     assert said["partitioned"] >= 2 and said["back"] >= 2 and said["disk full"] >= 1, said
