@@ -299,9 +299,6 @@ class TwoHosts:
     def output(self) -> str:
         return "".join(f.read_text(errors="replace") for f in sorted(self.logs.glob("*.out")))
 
-    def unmount(self) -> None:
-        subprocess.run(["umount", "-l", str(self.runs)], check=False, timeout=30)
-
 
 def watch(endpoint: str, access: str) -> None:
     """`--watch`: print every heartbeat of the run as a JSON line (the harness reads them)."""
@@ -437,8 +434,6 @@ def run(minutes: float, seed: int, mean_gap_s: float, work: Path, hosts: Hosts |
         rows = [r for r in csv.DictReader(fh) if r["camera_set"] == "all"]
     evals = sorted({int(r["env_step"]) for r in rows})
     out.max_eval_gap = max((b - a for a, b in itertools.pairwise(evals)), default=0)
-    if hosts is not None:
-        two.unmount()
     return out
 
 
@@ -450,6 +445,12 @@ def inject_one(pids: Callable[[str], list[int]], f: Fault) -> None:
         time.sleep(f.dur_s)
         for p in pids(f.target):
             os.kill(p, signal.SIGCONT)
+
+
+def _interrupt(_signum: int, _frame: object) -> None:
+    """SIGTERM (a timeout, kill) stops the harness as Ctrl-C does: the run is stopped, the
+    namespaces deleted and the tmpfs unmounted."""
+    raise KeyboardInterrupt
 
 
 def main() -> None:
@@ -465,6 +466,7 @@ def main() -> None:
     if args.watch:
         watch(*args.watch)
         return
+    signal.signal(signal.SIGTERM, _interrupt)
     with tempfile.TemporaryDirectory() as tmp:
         if args.hosts == 1:
             o = run(args.minutes, args.seed, args.mean_gap_s, Path(tmp), None)
@@ -475,6 +477,8 @@ def main() -> None:
                 o = run(args.minutes, args.seed, args.mean_gap_s, Path(tmp), hosts)
             finally:
                 hosts.destroy()
+                if (Path(tmp) / "runs").is_mount():
+                    subprocess.run(["umount", "-l", str(Path(tmp) / "runs")], check=False)
                 if args.logs is not None:
                     shutil.copytree(Path(tmp) / "logs", args.logs, dirs_exist_ok=True)
     result = asdict(o)
