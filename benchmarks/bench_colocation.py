@@ -155,7 +155,7 @@ def _flatten(prefix: str, value: Any) -> list[str]:
 
 
 def study_command(runs_dir: Path, run_id: str, threads: int, seed: int) -> list[str]:
-    """The study's first run (MVD) as `up` runs it for the study (deploy/study.py's `up_args`,
+    """The study's first run (MVD) as `up` runs it for the study (experiments/study.py's `up_args`,
     read from the TOML here: benchmarks import nothing from deploy), with this benchmark's
     changes (module doc)."""
     study = tomllib.loads(STUDY.read_text())

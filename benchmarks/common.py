@@ -5,21 +5,12 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import socket
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-
-def cpu_model() -> str:
-    model = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            model = next(ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return model
+from mvd.hardware import cpu_model
 
 
 def machine(extra: str = "") -> str:

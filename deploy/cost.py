@@ -1,7 +1,7 @@
 """What a run will cost, said before it starts (issue 32): `up`, `sweep` and `study run` print
 the env steps and the time the learner's updates take on this machine.
 
-The time is measured, not guessed: `deploy.study_pace.measure` times the run's own update
+The time is measured, not guessed: `measure_update` times the run's own update
 (its networks, batch, cameras, image size and thread count, on a random batch, in a fresh
 interpreter with the learner's environment). The result is cached per CPU model, code version
 and update shape in `~/.cache/mvd-cluster/pace.json`, so each shape is measured once per
@@ -17,17 +17,24 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from mvd.config import RunConfig, train_cameras
+from deploy.supervisor import CHILD_ENV
+from mvd.config import RunConfig, save_config, train_cameras
+from mvd.hardware import cpu_model
 
 PACE_CACHE = "pace.json"
 PROBE_MIN_UPDATES = 20_000
 """Below this many updates a run is cheap whatever the machine: no probe (a probe costs seconds
 to a minute, the run may cost less)."""
 NO_ESTIMATE_ENV = "MVD_NO_ESTIMATE"
+WARMUP, TIMED = 1, 2
+"""Updates of a probe: one to warm up (allocations, oneDNN primitives), then two timed."""
 
 
 def cache_path() -> Path:
@@ -43,7 +50,6 @@ def updates_of(cfg: RunConfig, from_steps: int = 0) -> int:
 
 
 def _key(cfg: RunConfig) -> str:
-    from deploy.study_state import cpu_model
     from mvd.golden import code_version
 
     a = cfg.agent
@@ -66,6 +72,44 @@ def _read_cache() -> dict[str, float]:
         return {}
 
 
+def measure_update(cfg: RunConfig, work_dir: Path) -> float:
+    """Seconds per update of `cfg`'s agent in a fresh interpreter with the learner's env."""
+    work_dir.mkdir(parents=True, exist_ok=True)
+    path = work_dir / "pace-config.json"
+    save_config(cfg, path)
+    # the environment `up` gives its learner (tuned malloc, passive OpenMP, its thread count)
+    env = {**os.environ, **CHILD_ENV, "OMP_NUM_THREADS": str(max(cfg.agent.threads, 1))}
+    code = f"from deploy.cost import _probe; _probe({str(path)!r})"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=1800, check=False)  # fmt: skip
+    if out.returncode != 0:
+        raise RuntimeError(f"the pace probe failed: {out.stderr.strip().splitlines()[-1:]}")
+    return float(json.loads(out.stdout.strip().splitlines()[-1])["s_per_update"])
+
+
+def _probe(config_path: str) -> None:
+    """The subprocess: WARMUP then TIMED updates of the config's agent; prints JSON."""
+    import torch
+
+    from mvd.agents import make_agent
+    from mvd.config import RunConfig
+    from mvd.envs import obs_spec_of
+    from mvd.types import random_batch
+
+    cfg = RunConfig.from_dict(json.loads(Path(config_path).read_text()))
+    if cfg.agent.threads:
+        torch.set_num_threads(cfg.agent.threads)
+    spec = obs_spec_of(cfg.env)
+    agent = make_agent(cfg.agent, spec, seed=0)
+    batch = random_batch(spec, cfg.agent.batch_size, 0, reward_shift=-1.0)
+    for _ in range(WARMUP):
+        agent.update(batch)
+    t0 = time.perf_counter()
+    for _ in range(TIMED):
+        agent.update(batch)
+    print(json.dumps({"s_per_update": (time.perf_counter() - t0) / TIMED}), flush=True)
+
+
 def seconds_per_update(cfg: RunConfig, *, measure: bool = True) -> tuple[float | None, bool]:
     """(this machine's seconds per update of `cfg`, whether it came from the cache); None when
     not cached and `measure` is off."""
@@ -75,10 +119,8 @@ def seconds_per_update(cfg: RunConfig, *, measure: bool = True) -> tuple[float |
         return cache[key], True
     if not measure:
         return None, False
-    from deploy.study_pace import measure as probe
-
     with tempfile.TemporaryDirectory(prefix="mvd-pace-") as tmp:
-        s = probe(cfg, Path(tmp))
+        s = measure_update(cfg, Path(tmp))
     cache[key] = s
     path = cache_path()
     path.parent.mkdir(parents=True, exist_ok=True)

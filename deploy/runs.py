@@ -6,7 +6,7 @@
                          command that joins a run by name connects there
       supervisor.lock    flock(2)-held by the live `up`/`serial` of the run (pid inside)
 
-- `up` with no `--listen` takes a free port (`free_port`, the study's helper), so any number of
+- `up` with no `--listen` takes a free port (`free_port`), so any number of
   runs share one machine; `endpoints.json` says which.
 - A live run (its lock held) cannot be started twice (`RunBusyError`, one line).
 - `up` on an existing run resumes it: `resume_config` checks that the options do not contradict
@@ -25,6 +25,7 @@ import contextlib
 import json
 import os
 import re
+import socket
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -76,10 +77,15 @@ def exists(folder: Path) -> bool:
 # -- free ports and endpoints ------------------------------------------------------------------
 
 
-def free_listen() -> str:
-    """A learner endpoint on a free loopback port (the study's `free_port`)."""
-    from deploy.study_run import free_port  # imported late: study_run imports the supervisor
+def free_port() -> int:
+    """A TCP port free on the loopback interface now (the OS's choice)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
+
+def free_listen() -> str:
+    """A learner endpoint on a free loopback port."""
     return f"tcp/127.0.0.1:{free_port()}"
 
 

@@ -1,30 +1,19 @@
 """The CPU kernels under the networks and what the hardware computes: the fused oneDNN
 conv+ReLU (`conv_relu`, bitwise the unfused pair), the input layout and dtype of the convs
 (`conv_input`), whether this CPU or GPU computes bfloat16 fast (`resolve_precision`, which
-`agent.precision="auto"` follows) and the CPU's model name (`cpu_model`). Measurements of these
-paths: BENCHMARKS.md ("fp32 paths per layer")."""
+`agent.precision="auto"` follows). The CPU's model name is `mvd.hardware` (no torch).
+Measurements of these paths: BENCHMARKS.md ("fp32 paths per layer")."""
 
 # torch's `F`:
 # ruff: noqa: N812
 
 from __future__ import annotations
 
-import platform
 from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-
-
-def cpu_model() -> str:
-    """The CPU's model name (speed and, through `agent.precision='auto'`, numerics depend on
-    it): recorded with every study slice, the pace cache and the benchmarks' machine line."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return next(ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown CPU"
 
 
 def _onednn_fusion_available() -> bool:
@@ -191,4 +180,4 @@ def conv_input(pixels: Tensor, *, channels_last: bool) -> Tensor:
     return pixels.to(dtype)
 
 
-__all__ = ["conv_input", "conv_relu", "cpu_model", "resolve_precision"]
+__all__ = ["conv_input", "conv_relu", "resolve_precision"]

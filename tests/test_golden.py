@@ -19,7 +19,7 @@ HOW_TO_UPDATE = (
     "The learner update no longer gives the stored golden values (mvd/golden.json).\n"
     "If you changed the math on purpose, run `python -m mvd.golden --write`, commit "
     "mvd/golden.json and say so in the commit message (a running learning study will refuse "
-    "to resume across the change: see deploy/study.py). If not, your change altered the "
+    "to resume across the change: see experiments/study.py). If not, your change altered the "
     "update by accident. Mismatches:\n"
 )
 

@@ -1,6 +1,8 @@
 """Import directions, checked on the source: mvd imports neither protocol
 nor zenoh; protocol imports no torch (and no mvd); actors and learner import neither each other
-(what every process shares lives in mvd/ and protocol/); nothing imports deploy."""
+(what every process shares lives in mvd/ and protocol/); nothing imports deploy; experiments/
+is imported only by the command line; and no module imports itself through others (no import
+circle, lazy imports inside functions counted)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("mvd", "protocol", "actors", "learner", "deploy")
+PACKAGES = ("mvd", "protocol", "actors", "learner", "deploy", "experiments")
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -29,10 +31,10 @@ def sources(package: str) -> list[Path]:
 
 
 FORBIDDEN = {
-    "mvd": {"protocol", "zenoh", "deploy", "actors", "learner"},
-    "protocol": {"torch", "mvd", "deploy", "actors", "learner"},
-    "actors": {"deploy", "learner"},
-    "learner": {"deploy", "actors"},
+    "mvd": {"protocol", "zenoh", "deploy", "actors", "learner", "experiments"},
+    "protocol": {"torch", "mvd", "deploy", "actors", "learner", "experiments"},
+    "actors": {"deploy", "learner", "experiments"},
+    "learner": {"deploy", "actors", "experiments"},
 }
 
 
@@ -57,3 +59,95 @@ def test_checker_sees_real_imports(tmp_path: Path) -> None:
     f = tmp_path / "x.py"
     f.write_text("import torch.nn as nn\nfrom zenoh import open\n")
     assert {"torch", "zenoh"} <= imported_modules(f)
+
+
+def test_only_the_command_line_imports_experiments() -> None:
+    """deploy/ runs clusters; experiments/ drives it. The CLI (deploy/commands, deploy/cli.py)
+    is the one place that knows both."""
+    bad = [
+        str(p.relative_to(ROOT))
+        for p in sources("deploy")
+        if "experiments" in imported_modules(p)
+        and p.parent.name != "commands"
+        and p.name != "cli.py"
+    ]
+    assert not bad, f"only the command line may import experiments: {bad}"
+
+
+def module_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports (relative and lazy imports too; `from a import
+    b` counts a.b when that is a module, else a)."""
+    paths = {}
+    for package in PACKAGES:
+        for p in sources(package):
+            parts = list(p.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            paths[".".join(parts)] = p
+
+    def known(name: str) -> str | None:
+        while name and name not in paths:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for mod, p in paths.items():
+        here = mod.split(".") if p.name == "__init__.py" else mod.split(".")[:-1]
+        edges: set[str | None] = set()
+        for node in ast.walk(ast.parse(p.read_text(), filename=str(p))):
+            if isinstance(node, ast.Import):
+                edges.update(known(a.name) for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = here[: len(here) - node.level + 1]
+                    base = ".".join([*up, *([node.module] if node.module else [])])
+                for a in node.names:
+                    full = f"{base}.{a.name}"
+                    edges.add(full if full in paths else known(base))
+        graph[mod] = {e for e in edges if e is not None and e != mod}
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_circles() -> None:
+    graph = module_graph()
+    assert len(graph) > 80 and graph["deploy.cost"] >= {"deploy.supervisor", "mvd.config"}
+    assert not circles(graph), circles(graph)
+
+
+def test_the_circle_finder_finds_a_circle_through_a_lazy_import() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert circles(graph) == [["a", "b", "c"]]
+    assert circles({"a": {"b"}, "b": set()}) == []

@@ -19,7 +19,7 @@ import pytest
 from cluster_helpers import EXE, cli_here
 from rich.console import Console
 
-from deploy.study import (
+from experiments.study import (
     Entry,
     RunView,
     Study,
@@ -35,7 +35,7 @@ from deploy.study import (
     run_config,
     target_steps,
 )
-from deploy.study_report import (
+from experiments.study_report import (
     LEARNING_FIGURE,
     RETURN_FIGURE,
     TRAINING_COLUMN,
@@ -48,8 +48,8 @@ from deploy.study_report import (
     training_windows,
     write_report,
 )
-from deploy.study_run import SliceRunner, StudyBusyError, run_processes, state_lock
-from deploy.study_state import RunRecord, StudyState, load_state, new_state, read_steps
+from experiments.study_run import SliceRunner, StudyBusyError, run_processes, state_lock
+from experiments.study_state import RunRecord, StudyState, load_state, new_state, read_steps
 from mvd.analysis.plot import collect
 from mvd.config import ConfigError, save_config
 from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog

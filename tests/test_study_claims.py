@@ -1,9 +1,9 @@
-"""The paper's claims checked against a study's success table (deploy/study_claims.py)."""
+"""The paper's claims checked against a study's success table (experiments/study_claims.py)."""
 
 from __future__ import annotations
 
-from deploy.study_claims import FAILS, SUCCEEDS, check_claims, claims_markdown
-from deploy.study_report import TableRow
+from experiments.study_claims import FAILS, SUCCEEDS, check_claims, claims_markdown
+from experiments.study_report import TableRow
 
 CAMS = ("first_person", "third_person_front", "third_person_side")
 

@@ -1,5 +1,5 @@
 """A study's `[requires] max_run_hours` against this machine's measured pace
-(deploy/study_pace.py) and `study run A B` taking the first study that fits."""
+(experiments/study_pace.py) and `study run A B` taking the first study that fits."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 from cluster_helpers import cli_here
 
-from deploy import study_pace as study_pace_module
-from deploy.study import load_study
-from deploy.study_pace import PACE_FILE, fits_here, slowest_method, study_pace
+from experiments import study_pace as study_pace_module
+from experiments.study import load_study
+from experiments.study_pace import PACE_FILE, fits_here, slowest_method, study_pace
 
 STUDY = """
 name = "{name}"
@@ -61,7 +61,7 @@ def test_study_run_passes_over_a_study_too_slow_here_and_runs_the_next(
         probes.append(work_dir.name)
         return 0.01
 
-    monkeypatch.setattr(study_pace_module, "measure", measure)
+    monkeypatch.setattr(study_pace_module, "measure_update", measure)
     big = study_file(tmp_path, "big", 10**9)  # 10^9 smoke updates: years
     small = study_file(tmp_path, "small", 600)
     r = cli_here("study", "run", str(big), str(small), "--for", "2s")

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from cluster_helpers import cli_here
 
-from deploy.sweep import DONE, METHODS, command, finished, plan, set_aside_partial
+from experiments.sweep import DONE, METHODS, command, finished, plan, set_aside_partial
 from mvd.config import ConfigError
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
 

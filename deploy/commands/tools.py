@@ -86,7 +86,7 @@ def sweep(
     """Run the paper's grid (tasks x methods x seeds), skipping finished runs, then draw
     <runs-dir>/figures/sweep.png and write <runs-dir>/sweeps/sweep-<time>.json (every
     invocation its own; <runs-dir>/sweep.json is the latest)."""
-    from deploy.sweep import command, plan, run_sweep, skipped_combinations
+    from experiments.sweep import command, plan, run_sweep, skipped_combinations
 
     if parallel < 1:
         raise ConfigError(f"--parallel={parallel} is invalid: allowed an integer >= 1")
@@ -159,8 +159,8 @@ ResultsDirOpt = Annotated[
 
 
 def _study_dirs(study_file: Path, state_dir: Path | None, results_dir: Path | None) -> Any:
-    from deploy.study import load_study
-    from deploy.study_state import default_results_dir, default_state_dir
+    from experiments.study import load_study
+    from experiments.study_state import default_results_dir, default_state_dir
 
     study = load_study(study_file)
     return (
@@ -181,9 +181,9 @@ StudiesArg = Annotated[
 
 
 def _pick_study(study_files: list[Path], state_dir: Path | None, results_dir: Path | None) -> Any:
-    """The first study (with its dirs) that fits this machine (deploy/study_pace.py), each
+    """The first study (with its dirs) that fits this machine (experiments/study_pace.py), each
     passed-over one said on stderr; ConfigError when none does."""
-    from deploy.study_pace import fits_here
+    from experiments.study_pace import fits_here
     from mvd.golden import code_version
 
     said = []
@@ -245,14 +245,14 @@ def study_run(
     """Advance a study: start or resume its runs in order (niced `mvd-cluster up`
     subprocesses) until the time is up; the next call goes on where this one stopped. With
     several study files, the first that fits this machine's measured pace ([requires])."""
-    from deploy.study import parse_duration
-    from deploy.study_run import dry_run_lines, run_study_slice
+    from experiments.study import parse_duration
+    from experiments.study_run import dry_run_lines, run_study_slice
 
     if len(study_files) > 1 and (restart or state_dir or results_dir):
         raise ConfigError("--restart, --state-dir and --results-dir are invalid with several "
                           "study files: allowed with one")  # fmt: skip
     if dry_run or slurm:
-        from deploy.study_run import slurm_lines
+        from experiments.study_run import slurm_lines
 
         study, state, results = _study_dirs(study_files[0], state_dir, results_dir)
         lines = (slurm_lines if slurm else dry_run_lines)(
@@ -287,7 +287,7 @@ def study_report(
 ) -> None:
     """Write results/<name>/: each run's eval.csv and progress.csv, the figure in the paper's
     layout and a README.md with the success table, the runs, commits and code versions."""
-    from deploy.study_report import write_report
+    from experiments.study_report import write_report
 
     study, state, results = _study_dirs(study_file, state_dir, results_dir)
     report = write_report(study, state_dir=state, results_dir=results)

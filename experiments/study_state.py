@@ -21,13 +21,12 @@ import dataclasses
 import datetime as dt
 import json
 import os
-import platform
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from deploy.study import RunView, Study, entries, plan, target_steps
+from experiments.study import RunView, Study, entries, plan, target_steps
 from mvd.runlog import write_json
 
 STATE_FILE = "study.json"
@@ -227,16 +226,6 @@ def has_checkpoint(folder: Path) -> bool:
     return any((folder / "checkpoints").glob("learner-*.pt"))
 
 
-def cpu_model() -> str:
-    """The CPU's model name, recorded with every slice (its speed and, through
-    `agent.precision='auto'`, its numerics depend on it). The benchmarks' machine line too."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return next(ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown CPU"
-
-
 def git_info(root: Path = ROOT) -> tuple[str, bool]:
     """(HEAD commit, dirty: tracked files differ from it) of the code's checkout."""
     try:
@@ -257,7 +246,6 @@ __all__ = [
     "STATE_FILE",
     "RunRecord",
     "StudyState",
-    "cpu_model",
     "default_results_dir",
     "default_state_dir",
     "git_info",

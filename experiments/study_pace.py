@@ -6,8 +6,8 @@ the first study that fits and says why it passed over the others (issue 30).
 
 The pace is measured, not guessed: a subprocess (the learner's environment: tuned malloc,
 passive OpenMP, `learner_threads` threads) builds the study's slowest run's agent (MVD where the
-study has it: three encoders and the decoder), runs WARMUP updates on a random batch of the run's
-shape and times TIMED more. The projection counts updates only (`steps x updates_per_step x
+study has it: three encoders and the decoder), times `deploy.cost.measure_update` on a random
+batch of the run's shape. The projection counts updates only (`steps x updates_per_step x
 s/update`): rendering and evaluation come on top, so it is a lower bound. The result is kept in
 the study's state directory (`pace.json`) for the CPU model, code version and config it was
 measured for, so later slices on the same machine do not pay for it again (about 30 s for the
@@ -17,21 +17,15 @@ measured for, so later slices on the same machine do not pay for it again (about
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from deploy.study import Study, entries, run_config
-from deploy.study_state import cpu_model
-from deploy.supervisor import CHILD_ENV
-from mvd.config import RunConfig, save_config
+from deploy.cost import measure_update
+from experiments.study import Study, entries, run_config
+from mvd.config import RunConfig
+from mvd.hardware import cpu_model
 
 PACE_FILE = "pace.json"
-WARMUP = 1
-TIMED = 2
 
 
 @dataclass(frozen=True)
@@ -61,44 +55,6 @@ def _key(cfg: RunConfig, version: str) -> dict[str, object]:
             "precision": agent.precision}  # fmt: skip
 
 
-def measure(cfg: RunConfig, work_dir: Path) -> float:
-    """Seconds per update of `cfg`'s agent in a fresh interpreter with the learner's env."""
-    work_dir.mkdir(parents=True, exist_ok=True)
-    path = work_dir / "pace-config.json"
-    save_config(cfg, path)
-    # the environment `up` gives its learner (tuned malloc, passive OpenMP, its thread count)
-    env = {**os.environ, **CHILD_ENV, "OMP_NUM_THREADS": str(max(cfg.agent.threads, 1))}
-    code = f"from deploy.study_pace import _probe; _probe({str(path)!r})"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         timeout=1800, check=False)  # fmt: skip
-    if out.returncode != 0:
-        raise RuntimeError(f"the pace probe failed: {out.stderr.strip().splitlines()[-1:]}")
-    return float(json.loads(out.stdout.strip().splitlines()[-1])["s_per_update"])
-
-
-def _probe(config_path: str) -> None:
-    """The subprocess: WARMUP then TIMED updates of the config's agent; prints JSON."""
-    import torch
-
-    from mvd.agents import make_agent
-    from mvd.config import RunConfig
-    from mvd.envs import obs_spec_of
-    from mvd.types import random_batch
-
-    cfg = RunConfig.from_dict(json.loads(Path(config_path).read_text()))
-    if cfg.agent.threads:
-        torch.set_num_threads(cfg.agent.threads)
-    spec = obs_spec_of(cfg.env)
-    agent = make_agent(cfg.agent, spec, seed=0)
-    batch = random_batch(spec, cfg.agent.batch_size, 0, reward_shift=-1.0)
-    for _ in range(WARMUP):
-        agent.update(batch)
-    t0 = time.perf_counter()
-    for _ in range(TIMED):
-        agent.update(batch)
-    print(json.dumps({"s_per_update": (time.perf_counter() - t0) / TIMED}), flush=True)
-
-
 def study_pace(study: Study, state_dir: Path, version: str) -> Pace:
     """The measured (or this machine's cached) pace of the study's slowest run."""
     method = slowest_method(study)
@@ -113,7 +69,7 @@ def study_pace(study: Study, state_dir: Path, version: str) -> Pace:
             cached = float(data["s_per_update"]) if data.get("key") == key else None
         except (ValueError, KeyError, TypeError):
             cached = None
-    s = cached if cached is not None else measure(cfg, state_dir)
+    s = cached if cached is not None else measure_update(cfg, state_dir)
     if cached is None:
         state_dir.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps({"key": key, "s_per_update": s}, indent=1) + "\n")
@@ -133,4 +89,4 @@ def fits_here(study: Study, state_dir: Path, version: str) -> tuple[bool, str]:
     return p.run_hours <= study.max_run_hours, line
 
 
-__all__ = ["PACE_FILE", "Pace", "fits_here", "measure", "slowest_method", "study_pace"]
+__all__ = ["PACE_FILE", "Pace", "fits_here", "slowest_method", "study_pace"]

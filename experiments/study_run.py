@@ -1,4 +1,4 @@
-"""`mvd-cluster study run`: advance a study (deploy/study.py) for at most `--for`, then stop.
+"""`mvd-cluster study run`: advance a study (experiments/study.py) for at most `--for`, then stop.
 
 A slice starts the schedule's next runs (`study.parallel` at a time), each as a subprocess
 
@@ -17,7 +17,7 @@ previous checkpoint is then the one that resumes.
 Before anything starts: `--restart RUN` moves RUN's folder to `<state>/discarded/` and starts it
 over; a run with checkpoints trained under another `mvd.golden.code_version()` is refused (the
 whole slice, exit 2) unless restarted. Every run slice and the study slice record the commit
-(dirty flag) and code_version in study.json (deploy/study_state.py).
+(dirty flag) and code_version in study.json (experiments/study_state.py).
 """
 
 from __future__ import annotations
@@ -41,7 +41,9 @@ from rich.live import Live
 from rich.table import Table
 
 from deploy.cost import NO_ESTIMATE_ENV
-from deploy.study import (
+from deploy.runs import free_port
+from deploy.supervisor import nice_session
+from experiments.study import (
     Entry,
     Study,
     decide_extension,
@@ -55,10 +57,9 @@ from deploy.study import (
     run_config,
     up_args,
 )
-from deploy.study_state import (
+from experiments.study_state import (
     RunRecord,
     StudyState,
-    cpu_model,
     git_info,
     has_checkpoint,
     load_state,
@@ -68,8 +69,8 @@ from deploy.study_state import (
     sync_runs,
     update_statuses,
 )
-from deploy.supervisor import nice_session
 from mvd.config import ConfigError
+from mvd.hardware import cpu_model
 from mvd.runlog import EVAL_COLUMNS, CsvLog
 
 POLL_S = 1.0
@@ -91,12 +92,6 @@ def compute_precision(study: Study, e: Entry, runs_dir: Path) -> str:
         return resolve_precision(agent.precision, agent.device)
     except ConfigError as err:  # the learner will refuse it with the same message
         return f"invalid: {err}"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextlib.contextmanager
@@ -627,7 +622,6 @@ __all__ = [
     "SliceRunner",
     "StudyBusyError",
     "dry_run_lines",
-    "free_port",
     "run_processes",
     "run_study_slice",
     "slurm_lines",

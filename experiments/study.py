@@ -2,10 +2,10 @@
 its schedule.
 
 A study names a task preset, methods, seeds, an env-step budget and an evaluation schedule;
-`mvd-cluster study run` (deploy/study_run.py) advances it in time-boxed slices and `study report`
-(deploy/study_report.py) writes `results/<name>/`. Everything here is a function of the study
-file and of what is known about each run (`RunView`), so the schedule is tested without
-processes:
+`mvd-cluster study run` (experiments/study_run.py) advances it in time-boxed slices and
+`study report` (experiments/study_report.py) writes `results/<name>/`. Everything here is a
+function of the study file and of what is known about each run (`RunView`), so the schedule is
+tested without processes:
 
 - `entries`: the runs in order: for each seed, the methods in file order; the runs that the
   extension rule may lengthen come again (with the longer budget) right after the last of them
@@ -26,7 +26,7 @@ TOML schema (unknown keys and bad values are refused with the key and what is al
     preset = "panda-reach"        # the task preset (mvd-cluster presets)
     steps = 30_000                # env-step budget per run
     seeds = [0, 1, 2]
-    methods = ["mvd", "single:first_person", ...]   # deploy/sweep.py names; single:each
+    methods = ["mvd", "single:first_person", ...]   # experiments/sweep.py names; single:each
     actors = 1                    # actors per run (default: the preset's)
     parallel = 1                  # runs at a time
     learner_threads = 2           # torch threads of each run's learner (agent.threads)
@@ -37,7 +37,8 @@ TOML schema (unknown keys and bad values are refused with the key and what is al
     [held]       method = "why it waits"   (skipped for now)
     [extend]     methods = [...], seed = 0, below = 0.5, steps = 60_000, measure = "last"|"best"
     [requires]   max_run_hours = 24 (runs only where the slowest run's updates project under
-                 this many hours: deploy/study_pace.py; `study run A B` takes the first that fits)
+                 this many hours: experiments/study_pace.py; `study run A B` takes the first
+                 that fits)
     [slice]      stop_margin_s = 120 (SIGINT this long before the deadline), min_run_s = 600
                  (no run is started with less time left), progress_every_s = 60
 """
@@ -52,8 +53,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from deploy import options as o
-from deploy.sweep import METHODS, cameras_of
-from deploy.sweep import run_id as sweep_run_id
+from experiments.sweep import METHODS, cameras_of
+from experiments.sweep import run_id as sweep_run_id
 from mvd.config import PRESETS, ConfigError, RunConfig
 
 Measure = Literal["last", "best"]
@@ -116,7 +117,7 @@ class Study:
     slice: SliceSettings = field(default_factory=SliceSettings)
     max_run_hours: float | None = None
     """Run only on a machine where one run of the slowest method projects under this many
-    hours of updates (`[requires]`, deploy/study_pace.py); None: anywhere."""
+    hours of updates (`[requires]`, experiments/study_pace.py); None: anywhere."""
 
     def run_id(self, method: str, seed: int) -> str:
         return sweep_run_id(self.preset, method, seed)

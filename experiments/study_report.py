@@ -15,7 +15,8 @@
                     code versions), the learner's numbers (first and latest bin), held methods,
                     the extension decision, events
       HISTORY.md    (by hand, optional) what happened to the study: its README's History
-      study.json    a copy of the state (a new machine continues from it: deploy/study_state.py)
+      study.json    a copy of the state (a new machine continues from it:
+                    experiments/study_state.py)
 
 Runs whose folder is not in the state (finished on a machine whose state is gone) keep what
 results/ already holds. The figure and table are computed from results/ itself.
@@ -28,9 +29,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from deploy.study import Study
-from deploy.study_claims import FAILS, SUCCEEDS, check_claims, claims_markdown
-from deploy.study_state import (
+from experiments.study import Study
+from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, claims_markdown
+from experiments.study_state import (
     STATE_FILE,
     RunRecord,
     StudyState,
@@ -74,16 +75,6 @@ TRAINING_COLUMN = "training episodes"
 """The return figure's panel of the actors' own episodes (not an evaluation camera set)."""
 TRAINING_WINDOW = 20
 """Training episodes averaged at each end of a run's episodes.csv in the README."""
-
-
-@dataclass(frozen=True)
-class TableRow:
-    label: str
-    seeds: tuple[int, ...]
-    step: int | None
-    """The last evaluation bin every seed of the method reached in every column (None: none)."""
-    values: Mapping[str, tuple[float, float]]
-    """column -> (mean, std over seeds) at `step`."""
 
 
 @dataclass(frozen=True)

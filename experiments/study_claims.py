@@ -18,13 +18,23 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 from mvd.analysis.plot import pretty_camera_set
 from mvd.envs.specs import task_spec
 
-if TYPE_CHECKING:  # study_report builds the rows and imports this module
-    from deploy.study_report import TableRow
+
+@dataclass(frozen=True)
+class TableRow:
+    """One method's row of the success table (`study_report.success_table` builds them)."""
+
+    label: str
+    seeds: tuple[int, ...]
+    step: int | None
+    """The last evaluation bin every seed of the method reached in every column (None: none)."""
+    values: Mapping[str, tuple[float, float]]
+    """column -> (mean, std over seeds) at `step`."""
+
 
 SUCCEEDS = 0.8
 """A mean success at least this high is "succeeds" (the demo policy's bar too)."""

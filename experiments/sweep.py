@@ -220,7 +220,10 @@ def set_aside_partial(path: Path, runs_dir: Path) -> Path | None:
 
 
 @dataclass
-class RunRecord:
+class SweepRecord:
+    """What one sweep invocation did with one run (its `sweeps/` record; a study keeps a
+    longer-lived `study_state.RunRecord` per trajectory)."""
+
     run_id: str
     task: str
     method: str
@@ -237,7 +240,7 @@ class RunRecord:
 @dataclass
 class _Active:
     run: SweepRun
-    record: RunRecord
+    record: SweepRecord
     proc: subprocess.Popen[bytes]
     t0: float
     slot: int
@@ -251,12 +254,12 @@ def run_sweep(
     parallel: int = 1,
     console: Console | None = None,
     meta: dict[str, Any] | None = None,
-) -> list[RunRecord]:
+) -> list[SweepRecord]:
     """Run (or skip) every run, N at a time; write sweep.json as it goes; draw the figure."""
     console = console or Console(highlight=False, soft_wrap=True)
     root = Path(runs_dir)
     (root / "logs").mkdir(parents=True, exist_ok=True)
-    records = [RunRecord(r.run_id, r.task, r.method, r.seed) for r in runs]
+    records = [SweepRecord(r.run_id, r.task, r.method, r.seed) for r in runs]
     started = time.time()
     summary = root / "sweep.json"
     stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(started))
@@ -279,7 +282,7 @@ def run_sweep(
         write_json(record, data)
         write_json(summary, data)
 
-    pending: deque[tuple[SweepRun, RunRecord]] = deque()
+    pending: deque[tuple[SweepRun, SweepRecord]] = deque()
     for run, rec in zip(runs, records, strict=True):
         why = finished(run.path, run.cfg.total_steps)
         if why:
@@ -340,7 +343,7 @@ def run_sweep(
 
 def _launch(
     run: SweepRun,
-    rec: RunRecord,
+    rec: SweepRecord,
     root: Path,
     serial: bool,
     slot: int,
@@ -394,7 +397,7 @@ def _figure(runs: Sequence[SweepRun], out: Path, console: Console) -> str:
 __all__ = [
     "DONE",
     "METHODS",
-    "RunRecord",
+    "SweepRecord",
     "SweepRun",
     "allowed_methods",
     "command",
