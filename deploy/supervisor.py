@@ -20,7 +20,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,7 +31,7 @@ from deploy.runs import one_line, write_access, write_endpoints
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
 from mvd.failures import parse_schedule
 from mvd.process import EXIT_NO_READABLE_CHECKPOINT, PARENT_ENV
-from mvd.runlog import run_dir
+from mvd.runlog import WindowRate, run_dir
 from protocol import keys
 from protocol.codec import Limits
 from protocol.messages import EvalResult, Heartbeat, Progress
@@ -64,7 +63,6 @@ STALE_AFTER_S = 15.0
 BUSY_NOTE_S = 60
 """A process whose loop has not come round for this long (its heartbeat's `loop_s`) is said
 to be busy, once per spell."""
-RATE_WINDOW_S = 30.0
 
 CHILD_ENV = {
     # glibc maps/unmaps each >32 MB activation on every op without these (replay sampling is
@@ -155,34 +153,11 @@ class LiveState:
     """The latest result per camera set and failure schedule."""
     best: dict[EvalKey, EvalResult] = field(default_factory=dict)
     """The best final-step success per camera set and failure schedule (the earliest on ties)."""
-    rate: StepRate = field(default_factory=lambda: StepRate())
+    rate: WindowRate = field(default_factory=WindowRate)
     alive: set[str] = field(default_factory=set)
     heartbeats: dict[str, float] = field(default_factory=dict)
     """process id -> monotonic time of its last heartbeat."""
     lock: threading.Lock = field(default_factory=threading.Lock)
-
-
-class StepRate:
-    """Env steps per second over the last `window_s` seconds of progress (never a spurious 0
-    between two progress messages that carried no new chunk)."""
-
-    def __init__(self, window_s: float = RATE_WINDOW_S) -> None:
-        self.window_s = window_s
-        self.points: deque[tuple[float, int]] = deque()
-
-    def add(self, t: float, env_steps: int) -> None:
-        if self.points and env_steps < self.points[-1][1]:
-            self.points.clear()  # a learner that resumed from an older checkpoint
-        self.points.append((t, env_steps))
-        while len(self.points) > 2 and t - self.points[1][0] >= self.window_s:
-            self.points.popleft()
-
-    def per_s(self) -> float | None:
-        """None until two points span at least a second."""
-        if len(self.points) < 2:
-            return None
-        (t0, s0), (t1, s1) = self.points[0], self.points[-1]
-        return (s1 - s0) / (t1 - t0) if t1 - t0 >= 1.0 else None
 
 
 def eval_key(r: EvalResult) -> EvalKey:

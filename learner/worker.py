@@ -37,6 +37,7 @@ from mvd.runlog import (
     CsvLog,
     Scalars,
     WandbScalars,
+    WindowRate,
     run_dir,
     try_lock,
 )
@@ -61,7 +62,6 @@ DONE_LINGER_S = 0.5
 still read (an evaluator's final result goes out before its token, on another priority)."""
 WAITED_FOR = ("actor", "evaluator")
 FINAL_CHECKPOINT_RETRY_S = 60.0
-RATE_WINDOW_S = 30.0
 RECENT_EPISODES = 10
 
 
@@ -115,21 +115,6 @@ class TrainingEpisodes:
             "episode_return": sum(r for r, _ in self.recent) / n if n else math.nan,
             "episode_success": sum(s for _, s in self.recent) / n if n else math.nan,
         }
-
-
-class WindowRate:
-    """Env steps per second over the last `window_s` seconds (monotonic clock)."""
-
-    def __init__(self, window_s: float = RATE_WINDOW_S) -> None:
-        self.window_s = window_s
-        self.points: deque[tuple[float, int]] = deque()
-
-    def add(self, t: float, steps: int) -> float:
-        self.points.append((t, steps))
-        while len(self.points) > 2 and t - self.points[1][0] >= self.window_s:
-            self.points.popleft()
-        (t0, s0), (t1, s1) = self.points[0], self.points[-1]
-        return (s1 - s0) / (t1 - t0) if t1 - t0 > 0 else math.nan
 
 
 def run_learner(
@@ -352,9 +337,10 @@ class LearnerLoop:
         self.transport.publish(keys.weights_key(self.run), self.latest)
 
     def _row(self, p: Progress) -> dict[str, float | int]:
+        rate = self.rate.add(time.monotonic(), p.env_steps)
         return {
             **self.learner.progress_row(p),
-            "ingest_steps_per_s_window": self.rate.add(time.monotonic(), p.env_steps),
+            "ingest_steps_per_s_window": math.nan if rate is None else rate,
             **self.episodes.columns(),
         }
 

@@ -231,6 +231,35 @@ def _fmt(v: Any) -> Any:
     return v
 
 
+RATE_WINDOW_S = 30.0
+
+
+class WindowRate:
+    """Steps per second over the last `window_s` seconds of (time, count) points: chunks come in
+    bursts, so never a spurious 0 between two; a count that goes back (a learner resumed from an
+    older checkpoint) starts the window again. None until two points span `min_span_s`. The
+    learner's `ingest_steps_per_s_window` column and the supervisor's steps/s."""
+
+    def __init__(self, window_s: float = RATE_WINDOW_S, min_span_s: float = 1.0) -> None:
+        self.window_s, self.min_span_s = window_s, min_span_s
+        self.points: deque[tuple[float, int]] = deque()
+
+    def add(self, t: float, count: int) -> float | None:
+        """Add a point (monotonic seconds, a count that only grows); the rate now."""
+        if self.points and count < self.points[-1][1]:
+            self.points.clear()
+        self.points.append((t, count))
+        while len(self.points) > 2 and t - self.points[1][0] >= self.window_s:
+            self.points.popleft()
+        return self.per_s()
+
+    def per_s(self) -> float | None:
+        if len(self.points) < 2:
+            return None
+        (t0, s0), (t1, s1) = self.points[0], self.points[-1]
+        return (s1 - s0) / (t1 - t0) if t1 - t0 >= self.min_span_s else None
+
+
 def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
     """Write JSON atomically (temporary file, fsync, rename): a reader sees the old file or the
     new one, never half of one. The temporary file is this process's own (two processes may

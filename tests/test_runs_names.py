@@ -16,11 +16,11 @@ from cluster_helpers import cli_here
 from rich.console import Console
 
 from deploy import runs as r
-from deploy.supervisor import StepRate, Supervisor
-from learner.worker import TrainingEpisodes, WindowRate
+from deploy.supervisor import Supervisor
+from learner.worker import TrainingEpisodes
 from mvd.checkpoint import save_checkpoint
 from mvd.config import ConfigError, RunConfig, preset, save_config
-from mvd.runlog import PROGRESS_COLUMNS, CsvLog
+from mvd.runlog import PROGRESS_COLUMNS, CsvLog, WindowRate
 from protocol.messages import EvalResult, Progress, TransitionChunk
 
 EXE = Path(sys.executable).with_name("mvd-cluster")
@@ -239,7 +239,7 @@ def test_evaluator_rows_are_keyed_by_camera_set_and_failures(tmp_path: Path) -> 
 
 
 def test_env_steps_per_s_is_a_windowed_average_never_a_spurious_zero() -> None:
-    rate = StepRate(window_s=30)
+    rate = WindowRate(window_s=30)
     assert rate.per_s() is None
     for t, steps in [(0, 0), (1, 100), (2, 100), (3, 100), (4, 400)]:  # chunks arrive in bursts
         rate.add(float(t), steps)
@@ -249,6 +249,8 @@ def test_env_steps_per_s_is_a_windowed_average_never_a_spurious_zero() -> None:
     for t, steps in [(0, 0), (1, 10), (2, 10), (3, 40), (4, 40)]:
         got = w.add(float(t), steps)
     assert got == pytest.approx((40 - 10) / (4 - 2))
+    w.add(5.0, 5)  # the count went back: a learner resumed from an older checkpoint
+    assert w.per_s() is None and w.add(6.0, 25) == pytest.approx(20.0)
 
 
 # -- training episodes, per actor --------------------------------------------------------------
