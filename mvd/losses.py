@@ -13,13 +13,13 @@ Shapes: B batch, N cameras, D feature size, M negatives, A action size.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-Similarity = Literal["cosine", "bilinear", "bilinear_normalised"]
+from mvd.config import Similarity
 
 
 def _check(t: Tensor, dims: int, name: str, shape: str) -> None:
