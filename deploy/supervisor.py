@@ -142,16 +142,16 @@ class Child:
                 os.killpg(self.popen.pid, sig)
 
 
-EvalKey = tuple[str, str]
+EvalSeries = tuple[str, str]
 """(camera set, failure schedule): a joined `evaluate --fail` has a row of its own."""
 
 
 @dataclass
 class LiveState:
     progress: Progress | None = None
-    evals: dict[EvalKey, EvalResult] = field(default_factory=dict)
+    evals: dict[EvalSeries, EvalResult] = field(default_factory=dict)
     """The latest result per camera set and failure schedule."""
-    best: dict[EvalKey, EvalResult] = field(default_factory=dict)
+    best: dict[EvalSeries, EvalResult] = field(default_factory=dict)
     """The best final-step success per camera set and failure schedule (the earliest on ties)."""
     rate: WindowRate = field(default_factory=WindowRate)
     alive: set[str] = field(default_factory=set)
@@ -160,7 +160,8 @@ class LiveState:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
-def eval_key(r: EvalResult) -> EvalKey:
+def eval_series(r: EvalResult) -> EvalSeries:
+    """Which evaluation series a result belongs to: (camera set, failure schedule)."""
     return (r.camera_set, r.fail_schedule or "")
 
 
@@ -323,7 +324,7 @@ class Supervisor:
                 self._progress_at = time.monotonic()
                 self.state.rate.add(time.monotonic(), msg.env_steps)
             elif isinstance(msg, EvalResult):
-                key = eval_key(msg)
+                key = eval_series(msg)
                 self.state.evals[key] = msg
                 best = self.state.best.get(key)
                 if best is None or msg.success_rate > best.success_rate:
@@ -667,7 +668,7 @@ class Supervisor:
         return Group(top, ev, procs)
 
 
-def _label(key: EvalKey) -> str:
+def _label(key: EvalSeries) -> str:
     return key[0] + (f" (failing {key[1]})" if key[1] else "")
 
 
