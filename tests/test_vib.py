@@ -95,7 +95,8 @@ def test_update_samples_in_every_pass_targets_included() -> None:
     batch = make_batch(SPEC)
     obs_V = torch.stack([batch.obs[c] for c in CAMS3], dim=1)
     next_V = torch.stack([batch.next_obs[c] for c in CAMS3], dim=1)
-    enc = agent._encode(obs_V, obs_V, next_V, 8, do_aux=True, do_actor_obs=True)
+    x = agent._inputs(batch)  # SAC-AE: the views are o_t and o_{t+1} themselves
+    enc = agent._encode(x, with_aux=True, with_actor_obs=True)
     mean_next = agent.rep.encode(agent.state.target_encoders, next_V)
     assert enc.next_target.shared_BND is not None and mean_next.shared_BND is not None
     assert torch.equal(enc.next_target.shared_BND[:, 0], mean_next.shared_BND[:, 0])

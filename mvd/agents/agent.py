@@ -1,38 +1,9 @@
 """The learner's algorithm object: `update(batch) -> UpdateStats`, `act`, state, broadcast weights.
 
-One update, in paper order (DrQ-v2's `update` shape). Equation numbers are the paper's
-(sim 1, InfoNCE 2, L^S 3, L^P 4, L^MVD 5, L = L^RL + L^MVD 6, L_Q 7, L_π 8):
-  1. augment (DrQ: random shifts; SAC-AE: none) and draw the per-sample cameras (i, j);
-  2. encode each camera ONCE: online encoders on o_t (with gradient), online and target
-     encoders on o_{t+1} (no gradient), plus what the auxiliary loss needs (online p_{t+1} with
-     gradient for the paper's L^P, EMA keys for the reference variant); every loss below reuses
-     these features (the official code re-encodes the batch in each loss: ~3x the conv work);
-  3. L_Q (eq. 7), the target from the target critic on the target encoders' features;
-  4. the auxiliary loss (L^MVD, eqs. 3-5; VIB's KL) and 5. the reconstruction L_rec (SAC-AE) on
-     the same features.
-  Which optimiser steps which loss (SAC-AE's and the official code's structure; each Adam
-  normalises its own loss's gradient, so no loss vanishes inside another's step):
-     - "critic" Adam (critic + encoders) steps L_Q, plus L^MVD in the paper variant (eq. 6
-       sums them) and VIB's β·KL;
-     - "encoder" Adam (encoders, lr `lr`) and "decoder" Adam (decoder, weight decay
-       `decoder_weight_decay`) step L_rec, every `decoder_update_every` updates;
-     - "aux" Adam (encoders + the bilinear W; reference variant only) steps L^MVD every
-       `mvd.update_every` updates, after the targets, as the official code;
-     every gradient is taken at the same parameters θ_t, from the one encoding, before any
-     step (the official code re-encodes the batch after the critic step for the decoder and
-     the MVD loss: its gradients are taken one Adam step later; Adam steps are additive, so
-     the order of the steps themselves does not matter);
-  6. every `actor_update_every`: the "actor" Adam steps L_π (eq. 8) on detached features
-     against the just-updated critic, then the "alpha" Adam steps α's loss. With an own actor
-     head (`agent.actor_head`, single camera: SAC-AE's and the official baseline's actor) the
-     actor reads that head on the detached convs and the actor Adam steps the head too; Q in
-     L_π reads the critic's z. L_π uses the
-     online critic Q (usual SAC practice, and the official code) where the paper writes Q̄;
-  7. every `target_update_every`: Polyak of the target critic (τ_Q) and encoders (τ_enc).
-
-Mixed precision (where `agent.precision` resolves to bfloat16: `mvd.kernels.resolve_precision`):
-a bf16 autocast covers the conv encoders and the decoder; the MLP heads (Q values in bf16 would
-be quantised to ~0.25 at |Q| ~ 50) and all losses are fp32.
+`Agent.update` reads in the paper's order (DrQ-v2's shape): 1. `_inputs` (augment, cameras),
+2. `_encode` (each camera once), 3. `_critic_loss`, 4. `_aux_loss`, 5. `_recon_loss`, the
+optimisers of 3-5 in `_encoder_steps`, 6. `_actor_and_alpha_step`, 7. `_update_targets`.
+Which Adam steps which loss, and where this departs from the official code: docs/update.md.
 """
 
 # Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):
@@ -42,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
@@ -70,18 +41,42 @@ _NAN = float("nan")
 
 
 @dataclass(frozen=True)
-class _Forward:
-    critic_loss: Tensor
+class _Inputs:
+    """Step 1's batch on the device: the cameras stacked, the augmented views, the cameras
+    (i, j) drawn per sample."""
+
+    obs_BN: Tensor
+    obs_V: Tensor
+    """M augmented views of o_t, stacked on the batch axis (SAC-AE: o_t itself)."""
+    next_V: Tensor
+    """K augmented views of o_{t+1}."""
+    pick: Any
+    """The per-sample cameras (`Representation.draw`), shared by every view and loss."""
+    action: Tensor
+    reward_B1: Tensor
+    not_done_B1: Tensor
+    proprio: Tensor | None
+    next_proprio: Tensor | None
+    B: int
+    M: int
+    K: int
+
+
+@dataclass(frozen=True)
+class _Critic:
+    loss: Tensor
     q1: Tensor
     q2: Tensor
     target_q: Tensor
-    aux: AuxOutput | None
-    recon: ReconLoss | None
-    z_actor_BZ: Tensor
-    """The actor's input (z ++ proprio) of the unaugmented / first view of o_t: the critic's z
-    detached, or the actor's own head (gradient into that head only)."""
-    z_critic_BZ: Tensor
-    """The critic's input for the same samples, detached (L_π's Q(z, a))."""
+    z_VB: Tensor
+    """The critic's input (z ++ proprio) of every view of o_t, with gradient."""
+
+
+@dataclass(frozen=True)
+class _ActorStep:
+    actor_loss: Tensor
+    alpha_loss: Tensor
+    entropy: Tensor
 
 
 def make_base(cfg: AgentConfig) -> BaseAlgorithm:
@@ -232,85 +227,46 @@ class Agent:
         return self.state.step
 
     def update(self, batch: Batch) -> UpdateStats:
-        """One gradient update on `batch` (see the module docstring for the order)."""
+        """One gradient update on `batch`, in the paper's order (the module docstring)."""
         st, cfg = self.state, self.cfg
-        step, opt = st.step, st.optimizers
+        step = st.step
         do_actor = step % cfg.actor_update_every == 0
-        fwd = self._forward(batch, step=step)
-
-        # Every gradient at θ_t, from the one encoding, before any optimiser steps.
-        enc_params = _without(_params(st.encoders), *self.rep.actor_modules(st.encoders))
-        rec_grads: list[Tensor | None] | None = None
-        if fwd.recon is not None:  # L_rec -> encoder and decoder Adams
-            rec_params = enc_params + _params(st.decoder)
-            rec_grads = list(
-                torch.autograd.grad(
-                    fwd.recon.total, rec_params, retain_graph=True, allow_unused=True
-                )
-            )
-        aux_grads: list[Tensor | None] | None = None
-        aux_params = enc_params + _params(st.aux)
-        loss = fwd.critic_loss  # L_Q (eq. 7) ...
-        if fwd.aux is not None:
-            if self.aux.separate_optimizer:  # reference: its own Adam, stepped after the targets
-                aux_grads = list(
-                    torch.autograd.grad(
-                        fwd.aux.loss, aux_params, retain_graph=True, allow_unused=True
-                    )
-                )
-            else:  # ... + L^MVD (eq. 6) or VIB's β·KL: one Adam over critic + encoders
-                loss = loss + fwd.aux.loss
-        opt["critic"].zero_grad(set_to_none=True)
-        loss.backward()
-        opt["critic"].step()
-        if rec_grads is not None:
-            _step_with(opt["encoder"], rec_params, rec_grads, "encoder")
-            _step_with(opt["decoder"], rec_params, rec_grads, "decoder")
-
-        nan = torch.full((), _NAN, device=self.device)
-        a_loss, al_loss, entropy = nan, nan, nan
-        if do_actor:
-            a_loss, al_loss, entropy = self._actor_and_alpha_step(fwd.z_actor_BZ, fwd.z_critic_BZ)
+        x = self._inputs(batch)  # 1.
+        enc = self._encode(x, with_aux=self._aux_due(step), with_actor_obs=do_actor)  # 2.
+        critic = self._critic_loss(x, enc)  # 3.
+        aux = self._aux_loss(x, enc) if self._aux_due(step) else None  # 4.
+        recon = self._recon_loss(x, enc) if self._recon_due(step) else None  # 5.
+        z_actor, z_critic = self._actor_inputs(x, enc, critic)  # at θ_t, as every loss above
+        aux_step = self._encoder_steps(critic.loss, aux, recon)
+        actor = self._actor_and_alpha_step(z_actor, z_critic) if do_actor else None  # 6.
         if step % cfg.target_update_every == 0:
-            self._update_targets()
-        if aux_grads is not None:
-            _step_with(opt["aux"], aux_params, aux_grads, "aux")
+            self._update_targets()  # 7.
+        if aux_step is not None:
+            aux_step()
         st.step += 1
-
-        aux = fwd.aux
-        return UpdateStats(
-            critic_loss=fwd.critic_loss.detach(),
-            actor_loss=a_loss,
-            alpha_loss=al_loss,
-            alpha=st.log_alpha.detach().exp(),
-            entropy=entropy,
-            q1=fwd.q1,
-            q2=fwd.q2,
-            target_q=fwd.target_q,
-            aux_loss=nan if aux is None else aux.loss.detach(),
-            mvd_shared=_or_nan(None if aux is None else aux.mvd_shared, nan),
-            mvd_private=_or_nan(None if aux is None else aux.mvd_private, nan),
-            recon_loss=nan if fwd.recon is None else fwd.recon.mse.detach(),
-            vib_kl=_or_nan(None if aux is None else aux.vib_kl, nan),
-        )
+        return self._stats(critic, aux, recon, actor)
 
     def loss_terms(self, batch: Batch) -> LossTerms:
         """All losses of an update on `batch` with their graphs, nothing stepped (for tests).
 
         Consumes the update generator like an update does.
         """
-        fwd = self._forward(batch, step=self.state.step, force_all=True)
-        out = self.state.actor.sample(fwd.z_actor_BZ, self.state.update_generator)
-        q1, q2 = self.state.critic(fwd.z_critic_BZ, out.action_BA)
-        alpha = self.state.log_alpha.exp()
+        st = self.state
+        x = self._inputs(batch)
+        enc = self._encode(x, with_aux=self.aux.enabled, with_actor_obs=True)
+        critic = self._critic_loss(x, enc)
+        aux = self._aux_loss(x, enc) if self.aux.enabled else None
+        recon = self._recon_loss(x, enc) if st.decoder is not None else None
+        z_actor, z_critic = self._actor_inputs(x, enc, critic)
+        out = st.actor.sample(z_actor, st.update_generator)
+        q1, q2 = st.critic(z_critic, out.action_BA)
+        alpha = st.log_alpha.exp()
         return LossTerms(
-            critic=fwd.critic_loss,
+            critic=critic.loss,
             actor=actor_loss(out.log_pi_B1, q1, q2, alpha=alpha),
-            alpha=alpha_loss(
-                self.state.log_alpha, out.log_pi_B1, target_entropy=self.target_entropy
-            ),
-            aux=fwd.aux,
-            recon=fwd.recon,
+            alpha=alpha_loss(st.log_alpha, out.log_pi_B1, target_entropy=self.target_entropy),
+            aux=aux,
+            recon=recon,
         )
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -390,118 +346,171 @@ class Agent:
             raise ValueError(f"batch needs proprio ({self.spec.proprio_dim},) for this spec")
         return torch.cat([z_VBZ, proprio_BP.to(self.device).float().repeat(views, 1)], dim=-1)
 
-    def _forward(self, batch: Batch, *, step: int, force_all: bool = False) -> _Forward:
-        st, cfg, rep, base, aux = self.state, self.cfg, self.rep, self.base, self.aux
-        gen, dev = st.update_generator, self.device
+    def _aux_due(self, step: int) -> bool:
+        return self.aux.enabled and self.aux.active(step)
+
+    def _recon_due(self, step: int) -> bool:
+        return self.state.decoder is not None and step % self.cfg.decoder_update_every == 0
+
+    def _inputs(self, batch: Batch) -> _Inputs:
+        """1. The batch on the device, augmented (DrQ: random shifts; SAC-AE: none), and the
+        cameras (i, j) per sample."""
+        dev, gen = self.device, self.state.update_generator
         obs_BN = self._stack(batch.obs, "obs")
         next_BN = self._stack(batch.next_obs, "next_obs")
-        B, M, K = obs_BN.shape[0], base.obs_views, base.next_views
-        action = batch.action.to(dev).float()
-        reward = batch.reward.to(dev).float().view(B, 1)
-        not_done = batch.not_done.to(dev).float().view(B, 1)
-        do_aux = aux.enabled and (force_all or aux.active(step))
-        do_actor_obs = force_all or step % cfg.actor_update_every == 0
-        do_recon = st.decoder is not None and (force_all or step % cfg.decoder_update_every == 0)
-        alpha = st.log_alpha.detach().exp()
+        B = obs_BN.shape[0]
+        obs_V, next_V = self.base.augment(obs_BN, next_BN, gen)
+        return _Inputs(
+            obs_BN=obs_BN,
+            obs_V=obs_V,
+            next_V=next_V,
+            pick=self.rep.draw(B, gen, dev),
+            action=batch.action.to(dev).float(),
+            reward_B1=batch.reward.to(dev).float().view(B, 1),
+            not_done_B1=batch.not_done.to(dev).float().view(B, 1),
+            proprio=batch.proprio,
+            next_proprio=batch.next_proprio,
+            B=B,
+            M=self.base.obs_views,
+            K=self.base.next_views,
+        )
 
-        # 1. Augment; cameras per sample, shared by every view and loss of this update.
-        obs_V, next_V = base.augment(obs_BN, next_BN, gen)
-        pick = rep.draw(B, gen, dev)
-
-        # 2. Encode each camera once.
-        enc = self._encode(obs_BN, obs_V, next_V, B, do_aux=do_aux, do_actor_obs=do_actor_obs)
-
-        # 3. Critic: y = r + γ (min Q̄(z̄', a') - α log π(a'|z')), a' ~ π(z'), mean over K views.
+    def _critic_loss(self, x: _Inputs, enc: _Encoded) -> _Critic:
+        """3. L_Q (eq. 7): y = r + γ (min Q̄(z̄', a') - α log π(a'|z')), a' ~ π(z'), averaged
+        over the K views of o_{t+1}; the loss summed over the M views of o_t."""
+        st, rep, B, M, K = self.state, self.rep, x.B, x.M, x.K
         with torch.no_grad():
             z_next = self._with_proprio(  # the actor's z' (a' ~ π(z'))
-                rep.compose_actor(st.encoders, enc.next_online, pick.repeat(K)),
-                batch.next_proprio,
+                rep.compose_actor(st.encoders, enc.next_online, x.pick.repeat(K)),
+                x.next_proprio,
                 K,
             )
             z_next_target = self._with_proprio(
-                rep.compose(st.target_encoders, enc.next_target, pick.repeat(K)),
-                batch.next_proprio,
+                rep.compose(st.target_encoders, enc.next_target, x.pick.repeat(K)),
+                x.next_proprio,
                 K,
             )
-            nxt = st.actor.sample(z_next, gen)
+            nxt = st.actor.sample(z_next, st.update_generator)
             tq1, tq2 = st.critic_target(z_next_target, nxt.action_BA)
             y_KB1 = critic_target(
-                reward.repeat(K, 1),
-                not_done.repeat(K, 1),
+                x.reward_B1.repeat(K, 1),
+                x.not_done_B1.repeat(K, 1),
                 tq1,
                 tq2,
                 nxt.log_pi_B1,
-                alpha=alpha,
-                discount=cfg.discount,
+                alpha=st.log_alpha.detach().exp(),
+                discount=self.cfg.discount,
             )
             y_B1 = y_KB1.view(K, B, 1).mean(0)
-        z_VB = self._with_proprio(
-            rep.compose(st.encoders, enc.obs, pick.repeat(M)), batch.proprio, M
-        )
-        q1, q2 = st.critic(z_VB, action.repeat(M, 1))
-        loss_critic = sum(
+        z_VB = self._with_proprio(rep.compose(st.encoders, enc.obs, x.pick.repeat(M)), x.proprio, M)
+        q1, q2 = st.critic(z_VB, x.action.repeat(M, 1))
+        loss = sum(
             (critic_loss(q1[v * B : (v + 1) * B], q2[v * B : (v + 1) * B], y_B1) for v in range(M)),
-            torch.zeros((), device=dev),
+            torch.zeros((), device=self.device),
+        )
+        return _Critic(loss, q1.detach().mean(), q2.detach().mean(), y_B1.mean(), z_VB)
+
+    def _aux_loss(self, x: _Inputs, enc: _Encoded) -> AuxOutput:
+        """4. The auxiliary loss (L^MVD, eqs. 3-5; VIB's β·KL) on view 0's features."""
+        inputs = AuxInputs(
+            feats=enc.obs.view(slice(0, x.B)),
+            next_private_BND=enc.next_private_grad,
+            keys=enc.keys,
+            next_private_keys_BND=enc.next_private_keys,
+        )
+        return self.aux.loss(inputs, self.state.aux, self.state.update_generator)
+
+    def _recon_loss(self, x: _Inputs, enc: _Encoded) -> ReconLoss:
+        """5. L_rec (SAC-AE): a camera's image from the representation's decoder input."""
+        st = self.state
+        assert st.decoder is not None
+        dec_in = self.rep.decoder_inputs(enc.obs.view(slice(0, x.B)), x.pick)
+        return self.base.reconstruction(
+            st.decoder, dec_in, x.obs_BN, st.update_generator, self._autocast
         )
 
-        # 4. Auxiliary loss on the same features (view 0).
-        aux_out = None
-        if do_aux:
-            aux_out = aux.loss(
-                AuxInputs(
-                    feats=enc.obs.view(slice(0, B)),
-                    next_private_BND=enc.next_private_grad,
-                    keys=enc.keys,
-                    next_private_keys_BND=enc.next_private_keys,
-                ),
-                st.aux,
-                gen,
+    def _encoder_steps(
+        self, critic: Tensor, aux: AuxOutput | None, recon: ReconLoss | None
+    ) -> Callable[[], None] | None:
+        """The Adams of steps 3-5, every gradient taken at θ_t from the one encoding before any
+        step: "critic" steps L_Q (+ L^MVD or β·KL, eq. 6); "encoder" and "decoder" step L_rec.
+        The reference variant's "aux" Adam steps L^MVD after the targets (the official code's
+        order): returned, to be called then."""
+        st, opt = self.state, self.state.optimizers
+        enc_params = _without(_params(st.encoders), *self.rep.actor_modules(st.encoders))
+        rec_params = enc_params + _params(st.decoder)
+        aux_params = enc_params + _params(st.aux)
+        rec_grads = None
+        if recon is not None:
+            rec_grads = torch.autograd.grad(
+                recon.total, rec_params, retain_graph=True, allow_unused=True
             )
+        aux_grads = None
+        loss = critic
+        if aux is not None and self.aux.separate_optimizer:
+            aux_grads = torch.autograd.grad(
+                aux.loss, aux_params, retain_graph=True, allow_unused=True
+            )
+        elif aux is not None:
+            loss = loss + aux.loss
+        opt["critic"].zero_grad(set_to_none=True)
+        loss.backward()
+        opt["critic"].step()
+        if rec_grads is not None:
+            _step_with(opt["encoder"], rec_params, rec_grads, "encoder")
+            _step_with(opt["decoder"], rec_params, rec_grads, "decoder")
+        if aux_grads is None:
+            return None
+        grads = aux_grads
+        return lambda: _step_with(opt["aux"], aux_params, grads, "aux")
 
-        # 5. Reconstruction (SAC-AE): camera n from the representation's decoder input.
-        recon = None
-        if do_recon:
-            assert st.decoder is not None
-            dec_in = rep.decoder_inputs(enc.obs.view(slice(0, B)), pick)
-            recon = base.reconstruction(st.decoder, dec_in, obs_BN, gen, self._autocast)
-
-        # The actor's input: the critic's z detached (the actor loss never reaches the
-        # encoders), or the actor's own head on detached convs.
+    def _actor_inputs(self, x: _Inputs, enc: _Encoded, critic: _Critic) -> tuple[Tensor, Tensor]:
+        """(the actor's z, the critic's z) of view 0, both without gradient into the critic's
+        encoders: the critic's z detached, or the actor's own head on detached convs."""
+        st, rep, B = self.state, self.rep, x.B
         if enc.actor_obs is not None:
-            z_critic = rep.compose(st.encoders, enc.actor_obs, pick).detach()
-            z_critic = self._with_proprio(z_critic, batch.proprio, 1)
+            z_critic = rep.compose(st.encoders, enc.actor_obs, x.pick).detach()
+            z_critic = self._with_proprio(z_critic, x.proprio, 1)
         else:
-            z_critic = z_VB[:B].detach()
+            z_critic = critic.z_VB[:B].detach()
         z_actor = z_critic
         if rep.own_actor_head:
             seen = enc.actor_obs if enc.actor_obs is not None else enc.obs.view(slice(0, B))
-            z_actor = self._with_proprio(
-                rep.compose_actor(st.encoders, seen, pick), batch.proprio, 1
-            )
-        return _Forward(
-            critic_loss=loss_critic,
-            q1=q1.detach().mean(),
-            q2=q2.detach().mean(),
-            target_q=y_B1.mean(),
-            aux=aux_out,
-            recon=recon,
-            z_actor_BZ=z_actor,
-            z_critic_BZ=z_critic,
+            z_actor = self._with_proprio(rep.compose_actor(st.encoders, seen, x.pick), x.proprio, 1)
+        return z_actor, z_critic
+
+    def _stats(
+        self,
+        critic: _Critic,
+        aux: AuxOutput | None,
+        recon: ReconLoss | None,
+        actor: _ActorStep | None,
+    ) -> UpdateStats:
+        nan = torch.full((), _NAN, device=self.device)
+        return UpdateStats(
+            critic_loss=critic.loss.detach(),
+            actor_loss=nan if actor is None else actor.actor_loss,
+            alpha_loss=nan if actor is None else actor.alpha_loss,
+            alpha=self.state.log_alpha.detach().exp(),
+            entropy=nan if actor is None else actor.entropy,
+            q1=critic.q1,
+            q2=critic.q2,
+            target_q=critic.target_q,
+            aux_loss=nan if aux is None else aux.loss.detach(),
+            mvd_shared=_or_nan(None if aux is None else aux.mvd_shared, nan),
+            mvd_private=_or_nan(None if aux is None else aux.mvd_private, nan),
+            recon_loss=nan if recon is None else recon.mse.detach(),
+            vib_kl=_or_nan(None if aux is None else aux.vib_kl, nan),
         )
 
-    def _encode(
-        self,
-        obs_BN: Tensor,
-        obs_V: Tensor,
-        next_V: Tensor,
-        B: int,
-        *,
-        do_aux: bool,
-        do_actor_obs: bool,
-    ) -> _Encoded:
-        st, rep, aux, gen = self.state, self.rep, self.aux, self.state.update_generator
-        K = self.base.next_views
-        need_next_p = do_aux and aux.needs_next_private and rep.has_private
+    def _encode(self, x: _Inputs, *, with_aux: bool, with_actor_obs: bool) -> _Encoded:
+        """2. Each camera encoded once: online encoders on o_t (with gradient), online and
+        target encoders on o_{t+1} (no gradient), and what the auxiliary loss needs (the online
+        p_{t+1} with gradient for L^P, EMA keys for the reference variant)."""
+        st, rep, gen = self.state, self.rep, self.state.update_generator
+        obs_BN, obs_V, next_V, B, K = x.obs_BN, x.obs_V, x.next_V, x.B, x.K
+        do_aux, do_actor_obs = with_aux, with_actor_obs
+        need_next_p = do_aux and self.aux.needs_next_private and rep.has_private
         with self._autocast():
             # The pixels in the convs' dtype and layout once, for every encoder below (each
             # would otherwise convert the same batch again: ~1 % of a Panda MVD update).
@@ -533,7 +542,7 @@ class Agent:
                 if do_actor_obs and self.base.actor_on_unaugmented:
                     actor_obs = rep.encode(st.encoders, obs_BN, noise=gen)
                 keys, next_private_keys = None, None
-                if do_aux and aux.needs_keys:
+                if do_aux and self.aux.needs_keys:
                     key_nets = (
                         st.key_encoders if st.key_encoders is not None else st.target_encoders
                     )
@@ -548,9 +557,9 @@ class Agent:
             obs, next_online, next_target, next_private_grad, actor_obs, keys, next_private_keys
         )
 
-    def _actor_and_alpha_step(
-        self, z_actor_BZ: Tensor, z_critic_BZ: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
+    def _actor_and_alpha_step(self, z_actor_BZ: Tensor, z_critic_BZ: Tensor) -> _ActorStep:
+        """6. The "actor" Adam steps L_π (eq. 8) against the just-stepped critic (the online
+        Q, as the official code, where the paper writes Q̄), then the "alpha" Adam α's loss."""
         st = self.state
         opt = st.optimizers
         out = st.actor.sample(z_actor_BZ, st.update_generator)
@@ -564,9 +573,10 @@ class Agent:
         opt["alpha"].zero_grad(set_to_none=True)
         al_loss.backward()
         opt["alpha"].step()
-        return a_loss.detach(), al_loss.detach(), -out.log_pi_B1.detach().mean()
+        return _ActorStep(a_loss.detach(), al_loss.detach(), -out.log_pi_B1.detach().mean())
 
     def _update_targets(self) -> None:
+        """7. Polyak of the target critic (τ_Q), the target encoders (τ_enc), the EMA keys."""
         st, cfg = self.state, self.cfg
         _polyak(st.critic_target, st.critic, cfg.critic_tau)
         _polyak(st.target_encoders, st.encoders, cfg.encoder_tau)
