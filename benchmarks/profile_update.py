@@ -89,7 +89,8 @@ def instrument(agent: Any) -> None:
     _mark(agent, "_encode", PHASES[0])
     _mark(agent, "_actor_and_alpha_step", PHASES[6])
     _mark(agent, "_update_targets", PHASES[7])
-    _mark(agent, "_forward", PHASES[1])
+    for part in ("_inputs", "_critic_loss", "_aux_loss", "_recon_loss", "_actor_inputs"):
+        _mark(agent, part, PHASES[2])  # the forward (PHASES[1]) is these and the encoding
     for opt in agent.state.optimizers.values():
         _mark(opt, "step", PHASES[5])
     grad = torch.autograd.grad
@@ -147,7 +148,7 @@ def profile(threads: int, cycles: int) -> dict[str, Any]:
             ops[k].append((e.self_cpu_time_total / 1e6 / n, e.key))
     # The actor's backward runs inside the actor phase: not counted twice.
     phases.pop("actor backward", None)
-    phases[PHASES[2]] = phases.get(PHASES[1], 0.0) - phases.get(PHASES[0], 0.0)
+    phases[PHASES[1]] = phases.get(PHASES[0], 0.0) + phases.get(PHASES[2], 0.0)
     total = phases.pop("update")
     inside = sum(v for k, v in phases.items() if k not in (PHASES[0], PHASES[2]))
     # Nested marks (an optimiser step inside actor + alpha) are counted in both: say so.
