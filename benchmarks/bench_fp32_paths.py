@@ -208,7 +208,7 @@ def time_interleaved(variants: dict[str, Step], rounds: int, reps: int) -> dict[
 
 def update_flops(threads: int) -> dict[str, float]:
     """GFLOP of one Panda MVD update (mean of an odd/even cycle): ours (`Agent.update`, every
-    camera encoded once) and the official code's structure (`bench_learner.naive_update`), fp32,
+    camera encoded once) and the official code's structure (`mvd.agents.reference_update`), fp32,
     counted by torch's FlopCounterMode (convs and matmuls, forward and backward; the fused
     conv+ReLU has no formula, so the same math is counted unfused), in all and by op."""
     from benchmarks.bench_learner import Case, _setup, flops_by_op

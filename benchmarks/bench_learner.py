@@ -9,9 +9,9 @@ Cases (batch 128, random uint8 pixels, 84x84):
 - Panda: SAC-AE + decoder + MVD, 3 cameras, frame stack 1;
 - MetaWorld: DrQ (K = M = 2) + MVD, 2 cameras, frame stack 3, proprio 4;
 - each fused (`Agent.update`: every camera encoded once per update) in fp32 and bf16, 1 and 2
-  threads; and `naive_update` (fp32, NCHW): the same losses written as the official code runs
-  them, every loss re-encoding the batch (18 encoder passes per even Panda step with the
-  reference MVD) with its own backward and optimiser step;
+  threads; and naive (fp32, NCHW): `mvd.agents.reference_update`, the same update written as
+  the official code runs it, every loss re-encoding the batch, one plain Adam per loss (tested
+  equal to `Agent.update`: tests/test_update_fidelity.py);
 - the reference-variant config (MVD every 2 updates, EMA keys), the closest to the official code
   whose Panda update takes 12.8 s here (the official code as shipped, measured on this machine).
 Times are per update over whole odd/even cycles (actor, target and MVD steps run every 2nd
@@ -96,113 +96,12 @@ def _setup(case: Case) -> tuple[Any, Any, Any]:
     torch.set_num_threads(case.threads or os.cpu_count() or 1)  # as the learner process does
     agent = make_agent(cfg, spec, seed=0)
     batch = random_batch(spec, 128, 0)
-    return agent, batch, naive_update if case.mode == "naive" else type(agent).update
+    if case.mode == "naive":
+        from mvd.agents.reference_update import reference_optimizers, reference_update
 
-
-def naive_update(agent: Any, batch: Any) -> None:
-    """One update as the official code structures it (as the official repository's agent does).
-
-    Same networks, losses and schedule as `Agent.update`, but each loss encodes the batch again
-    through the encoders it needs, draws its own camera pair per forward call, and is backed and
-    stepped on its own: critic (actor on o', target on o', critic on o), actor (actor and critic
-    on o, detached), MVD (online o, plus EMA keys of o and o' or the online p_{t+1}), decoder
-    (online o). Only for timing: not used in training.
-    """
-    import torch
-
-    from mvd.agents.aux import AuxInputs
-    from mvd.losses import actor_loss, alpha_loss, critic_loss, critic_target
-
-    st, cfg, rep, base, aux = agent.state, agent.cfg, agent.rep, agent.base, agent.aux
-    gen, dev, spec = st.update_generator, agent.device, agent.spec
-    step, opt = st.step, st.optimizers
-    obs = torch.stack([batch.obs[c] for c in spec.cameras], 1)
-    nxt = torch.stack([batch.next_obs[c] for c in spec.cameras], 1)
-    B = obs.shape[0]
-    M, K = base.obs_views, base.next_views
-    obs_V, next_V = base.augment(obs, nxt, gen)
-    alpha = st.log_alpha.detach().exp()
-
-    def z_of(nets: Any, x: Any, proprio: Any) -> Any:
-        feats = rep.encode(nets, x, noise=gen)
-        z = rep.compose(nets, feats, rep.draw(x.shape[0], gen, dev))
-        return z if proprio is None else torch.cat([z, proprio], -1)
-
-    with torch.no_grad():
-        ys = []
-        for k in range(K):
-            xk = next_V[k * B : (k + 1) * B]
-            a = st.actor.sample(z_of(st.encoders, xk, batch.next_proprio), gen)
-            tq1, tq2 = st.critic_target(z_of(st.target_encoders, xk, batch.next_proprio), a[0])
-            ys.append(
-                critic_target(
-                    batch.reward,
-                    batch.not_done,
-                    tq1,
-                    tq2,
-                    a[1],
-                    alpha=alpha,
-                    discount=cfg.discount,
-                )
-            )
-        y = torch.stack(ys).mean(0)
-    loss = torch.zeros(())
-    for v in range(M):
-        q1, q2 = st.critic(
-            z_of(st.encoders, obs_V[v * B : (v + 1) * B], batch.proprio), batch.action
-        )
-        loss = loss + critic_loss(q1, q2, y)
-    opt["critic"].zero_grad(set_to_none=True)
-    loss.backward()
-    opt["critic"].step()
-
-    if step % cfg.actor_update_every == 0:
-        x = obs if base.actor_on_unaugmented else obs_V[:B]
-        with torch.no_grad():
-            z_a = z_of(st.encoders, x, batch.proprio)
-            z_c = z_of(st.encoders, x, batch.proprio)
-        out = st.actor.sample(z_a, gen)
-        q1, q2 = st.critic(z_c, out[0])
-        a_loss = actor_loss(out[1], q1, q2, alpha=alpha)
-        opt["actor"].zero_grad(set_to_none=True)
-        a_loss.backward(inputs=list(st.actor.parameters()))
-        opt["actor"].step()
-        al = alpha_loss(st.log_alpha, out[1], target_entropy=agent.target_entropy)
-        opt["alpha"].zero_grad(set_to_none=True)
-        al.backward()
-        opt["alpha"].step()
-    if step % cfg.target_update_every == 0:
-        with torch.no_grad():
-            for tgt, src, tau in (
-                (st.critic_target, st.critic, cfg.critic_tau),
-                (st.target_encoders, st.encoders, cfg.encoder_tau),
-            ):
-                torch._foreach_lerp_(list(tgt.parameters()), list(src.parameters()), tau)
-
-    if aux.enabled and aux.active(step):
-        feats = rep.encode(st.encoders, obs_V[:B])
-        keys = next_keys = next_p = None
-        if aux.needs_keys:
-            with torch.no_grad():
-                keys = rep.encode(st.target_encoders, obs_V[:B])
-                next_keys = rep.encode(st.target_encoders, next_V[:B]).private_BND
-        else:
-            next_p = rep.encode(st.encoders, next_V[:B], shared=False).private_BND
-        out_aux = aux.loss(AuxInputs(feats, next_p, keys, next_keys), st.aux, gen)
-        o = opt.get("aux", opt["critic"])
-        o.zero_grad(set_to_none=True)
-        out_aux.loss.backward()
-        o.step()
-    if st.decoder is not None and step % cfg.decoder_update_every == 0:
-        feats = rep.encode(st.encoders, obs)
-        dec_in = rep.decoder_inputs(feats, rep.draw(B, gen, dev))
-        rec = base.reconstruction(st.decoder, dec_in, obs, gen, nullcontext)
-        opt["critic"].zero_grad(set_to_none=True)
-        opt["decoder"].zero_grad(set_to_none=True)
-        rec.total.backward()
-        opt["critic"].step()
-        opt["decoder"].step()
-    st.step += 1
+        opts = reference_optimizers(agent)
+        return agent, batch, lambda a, b: reference_update(a, b, opts)
+    return agent, batch, type(agent).update
 
 
 def conv_peak(precision: str, threads: int, seconds: float) -> dict[str, float]:
@@ -494,7 +393,7 @@ def _markdown(results: dict[str, Any]) -> str:
         "Batch 128, 84x84, MVD paper variant unless marked; Panda = SAC-AE + decoder, 3 cameras; "
         "MetaWorld = DrQ (K = M = 2), 2 cameras, frame stack 3, proprio 4. Fused = `Agent.update` "
         "(each camera encoded once per update, bf16 autocast on convs, channels_last); naive = "
-        "`naive_update` in the benchmark (each loss re-encodes, fp32, NCHW, as the official code). "
+        "`mvd.agents.reference_update` (each loss re-encodes, fp32, NCHW, as the official code). "
         "Best (and median) of the rounds; each round times one odd/even cycle of every case in "
         "turn (all cases interleaved), after a warm-up cycle; MALLOC_MMAP_MAX_=0 "
         "MALLOC_TRIM_THRESHOLD_=1e11 (the launcher's setting).\n\n"

@@ -1,14 +1,7 @@
-"""The optimiser structure of SAC-AE and the official MVD code, checked against a hand-written
-update (issue 13): which optimiser steps which loss, and that no loss vanishes in another's step.
-
-The reference update below takes the losses of one update at θ_t (`Agent.loss_terms`, the same
-forward pass), and steps them with plain (non-fused) Adams built here, one per loss, as SAC-AE
-(Yarats et al.) and the official MVD code do:
-  critic Adam  (critic + encoders)  <- L_Q (+ L^MVD in the paper variant, eq. 6)
-  encoder Adam (encoders)           <- L_rec          decoder Adam (decoder, wd) <- L_rec
-  MVD Adam     (encoders [+ W])     <- L^MVD (reference variant)
-The agent's single update must give the same encoder, decoder and critic parameters.
-"""
+"""`Agent.update` against the readable reference (`mvd.agents.reference_update`: every loss
+encodes the batch again, one plain Adam per loss of SAC-AE's and the official code's structure):
+every parameter moves the same, several updates on; and which optimiser steps which loss, so
+that no loss vanishes in another's step (issue 13)."""
 
 from __future__ import annotations
 
@@ -20,8 +13,9 @@ from agent_helpers import CAMS3, TINY, make_batch
 from torch import Tensor, nn
 
 from mvd.agents import Agent, make_agent
+from mvd.agents.reference_update import reference_optimizers, reference_update
 from mvd.config import MVDConfig
-from mvd.types import Batch, ObsSpec
+from mvd.types import ObsSpec
 
 
 def _spec(method: str) -> ObsSpec:
@@ -41,50 +35,30 @@ def _adam_step(params: list[nn.Parameter], grads: tuple[Tensor | None, ...], **k
         p.grad = None
 
 
-def reference_update(agent: Agent, batch: Batch) -> None:
-    """One update's encoder, decoder and critic steps with one plain Adam per loss."""
-    st, cfg = agent.state, agent.cfg
-    terms = agent.loss_terms(batch)
-    assert terms.recon is not None
-    enc, crit, dec, aux = _params(st.encoders), _params(st.critic), _params(st.decoder), []
-    reference_mvd = terms.aux is not None and cfg.mvd.variant == "reference"
-    l_q = terms.critic
-    if terms.aux is not None and not reference_mvd:
-        l_q = l_q + terms.aux.loss  # eq. 6: L = L^RL + L^MVD, one Adam
-    grad = torch.autograd.grad
-    g_q = grad(l_q, crit + enc, retain_graph=True, allow_unused=True)
-    g_rec = grad(terms.recon.total, enc + dec, retain_graph=True, allow_unused=True)
-    g_mvd = None
-    if reference_mvd:
-        assert terms.aux is not None
-        aux = _params(st.aux)
-        g_mvd = grad(terms.aux.loss, enc + aux, allow_unused=True)
-    _adam_step(crit + enc, g_q, lr=cfg.lr)
-    _adam_step(enc, g_rec[: len(enc)], lr=cfg.lr)
-    _adam_step(dec, g_rec[len(enc) :], lr=cfg.lr, weight_decay=cfg.decoder_weight_decay)
-    if g_mvd is not None:
-        _adam_step(enc + aux, g_mvd, lr=cfg.lr, betas=(0.9, 0.999))
-
-
 CASES = {
     "sac_ae+mvd paper": replace(TINY, method="mvd"),
     "sac_ae+mvd reference": replace(TINY, method="mvd", mvd=MVDConfig(variant="reference")),
     "sac_ae single": replace(TINY, method="single"),
+    "drq+mvd paper": replace(TINY, method="mvd", base="drq"),
 }
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_update_equals_the_separate_optimiser_reference(name: str) -> None:
+def test_update_equals_the_readable_reference(name: str) -> None:
+    """Three updates (the actor, decoder and target schedules of TINY come round): the same
+    parameters everywhere, targets and α included."""
     cfg = CASES[name]
     spec = _spec(cfg.method)
-    batch = make_batch(spec)
     agent, ref = make_agent(cfg, spec, seed=3), make_agent(cfg, spec, seed=3)
-    agent.update(batch)
-    reference_update(ref, batch)
-    for group in ("encoders", "decoder", "critic"):
-        got, want = agent.parameter_groups()[group], ref.parameter_groups()[group]
-        for k, (p, q) in enumerate(zip(got, want, strict=True)):
-            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=f"{name} {group}[{k}]")
+    opts = reference_optimizers(ref)
+    for k in range(3):
+        batch = make_batch(spec, seed=k)
+        agent.update(batch)
+        reference_update(ref, batch, opts)
+    for group, got in agent.parameter_groups().items():
+        want = ref.parameter_groups()[group]
+        for i, (p, q) in enumerate(zip(got, want, strict=True)):
+            torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5, msg=f"{name} {group}[{i}]")
 
 
 def test_the_reference_would_catch_one_summed_adam() -> None:
@@ -100,7 +74,7 @@ def test_the_reference_would_catch_one_summed_adam() -> None:
     enc, crit = summed.parameter_groups()["encoders"], _params(st.critic)
     g = torch.autograd.grad(terms.critic + terms.recon.total, crit + enc)
     _adam_step(crit + enc, g, lr=cfg.lr)
-    reference_update(ref, batch)
+    reference_update(ref, batch, reference_optimizers(ref))
     diff = max(
         float((p - q).detach().abs().max())
         for p, q in zip(
@@ -154,7 +128,7 @@ def _reached(agent: Agent, loss: Tensor) -> set[str]:
     return out
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", [k for k, c in CASES.items() if c.base == "sac_ae"])
 def test_each_loss_reaches_only_what_its_optimiser_steps(name: str) -> None:
     """Per-loss gradient isolation (TorchRL style) and the optimisers' parameter sets."""
     cfg = CASES[name]
