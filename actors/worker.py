@@ -23,7 +23,6 @@ from actors.actor import Actor
 from actors.evaluator import Evaluator, eval_row
 from actors.spool import Spool
 from mvd.config import RunConfig, train_cameras
-from mvd.process import torch_threads
 from mvd.runlog import EVAL_COLUMNS, CsvLog, run_dir
 from protocol import decode, encode, keys
 from protocol.codec import DecodeError, Limits
@@ -32,6 +31,7 @@ from protocol.messages import Progress, TransitionChunk, Weights, split_position
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Subscription, Transport
 from protocol.trust import LEARNER_SENDER, learner_message_ok
+from runtime.process import torch_threads
 
 log = logging.getLogger("mvd.actors")
 MAX_ENV_FAILURES = 3

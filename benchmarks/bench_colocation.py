@@ -117,7 +117,7 @@ def study_agent(threads: int) -> tuple[Any, Any]:
     study = tomllib.loads(STUDY.read_text())
     over = merge_dicts(study["config"], {"agent": {"threads": threads, "method": "mvd"}})
     cfg = preset(study["preset"], **over)
-    torch.set_num_threads(threads)  # as the learner process does (mvd.process.torch_threads)
+    torch.set_num_threads(threads)  # as the learner process does (runtime.process.torch_threads)
     spec = obs_spec_of(cfg.env)
     return make_agent(cfg.agent, spec, seed=0), random_batch(spec, cfg.agent.batch_size, 0)
 

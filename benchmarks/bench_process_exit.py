@@ -1,5 +1,5 @@
 """What a process's exit costs (issue 15): the garbage collections of Python's shutdown over a
-process with torch loaded, with and without `mvd.process.exit_without_final_gc` (what
+process with torch loaded, with and without `runtime.process.exit_without_final_gc` (what
 `python -m deploy.roles` and the `mvd-cluster` script call first).
 
     .venv/bin/python benchmarks/bench_process_exit.py --repeats 5 --write-md
@@ -42,7 +42,7 @@ BODY = (
 )
 VARIANTS = {
     "Python's shutdown": "",
-    "exit_without_final_gc": "from mvd.process import exit_without_final_gc\n"
+    "exit_without_final_gc": "from runtime.process import exit_without_final_gc\n"
     "exit_without_final_gc()\n",
 }
 

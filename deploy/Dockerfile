@@ -21,6 +21,8 @@ COPY protocol/ protocol/
 COPY actors/ actors/
 COPY learner/ learner/
 COPY deploy/ deploy/
+COPY experiments/ experiments/
+COPY runtime/ runtime/
 RUN pip install ".[analysis,tracking]"
 # Not root: uid 1000 owns the run folder it writes (a bind mount or a volume).
 RUN useradd --create-home --uid 1000 mvd && mkdir -p /runs && chown mvd /runs

@@ -17,7 +17,7 @@ from deploy import options as o
 from deploy.commands import cluster, evaluate, policies, tools
 from deploy.commands.common import err, usage_errors
 from mvd.config import PRESETS, preset, train_cameras
-from mvd.process import exit_without_final_gc
+from runtime.process import exit_without_final_gc
 
 
 class _OneLineErrors(typer.Typer):

@@ -8,7 +8,7 @@ loop, the session's close.
 is what `up`'s supervisor spawns (one interpreter per role, `deploy/supervisor.py`); the
 `mvd-cluster learner | actor | evaluate` commands run their role through the same `run_role`.
 The loops themselves are the roles' (`learner.worker.run_learner`, `actors.worker.run_actor`,
-`actors.worker.run_evaluator`); exit statuses are `mvd.process.EXIT_*`.
+`actors.worker.run_evaluator`); exit statuses are `runtime.process.EXIT_*`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from mvd.config import RunConfig, load_config_file
-from mvd.process import (
+from runtime.process import (
     EXIT_NO_READABLE_CHECKPOINT,
     EXIT_STOPPED,
     exit_without_final_gc,

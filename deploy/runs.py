@@ -39,10 +39,9 @@ from mvd.runlog import (
     LEARNER_LOCK,
     PROGRESS_COLUMNS,
     CsvLog,
-    lock_holder,
-    try_lock,
     write_json,
 )
+from runtime.locks import lock_holder, try_lock
 
 if TYPE_CHECKING:
     from protocol.messages import RunInfo

@@ -21,9 +21,9 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from actors.worker import ActorLoop, EvaluatorLoop
 from learner.worker import LearnerLoop
 from mvd.config import RunConfig, eval_camera_sets, train_cameras
-from mvd.process import torch_threads
 from protocol.messages import EvalResult
 from protocol.transport import InProcessBus, InProcessTransport
+from runtime.process import torch_threads
 
 
 def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult]:

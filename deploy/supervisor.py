@@ -30,7 +30,6 @@ from rich.table import Table
 from deploy.runs import one_line, write_access, write_endpoints
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
 from mvd.failures import parse_schedule
-from mvd.process import EXIT_NO_READABLE_CHECKPOINT, PARENT_ENV
 from mvd.runlog import WindowRate, run_dir
 from protocol import keys
 from protocol.codec import Limits
@@ -39,6 +38,7 @@ from protocol.receive import ReceiveCounters, receive
 from protocol.session import ACCESS_ENV, SessionStoppedError, open_transport
 from protocol.transport import Transport
 from protocol.trust import learner_message_ok
+from runtime.process import EXIT_NO_READABLE_CHECKPOINT, PARENT_ENV
 
 STOP_TIMEOUT_S = 10.0
 LEARNER_STOP_TIMEOUT_S = 180.0

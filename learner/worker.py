@@ -29,7 +29,6 @@ from learner.core import LEARNER_ID, Learner
 from mvd.config import RunConfig, save_config, train_cameras
 from mvd.envs import obs_spec_of
 from mvd.golden import code_version
-from mvd.process import torch_threads
 from mvd.runlog import (
     EPISODE_COLUMNS,
     LEARNER_LOCK,
@@ -39,7 +38,6 @@ from mvd.runlog import (
     WandbScalars,
     WindowRate,
     run_dir,
-    try_lock,
 )
 from protocol import encode, keys
 from protocol.codec import Limits
@@ -47,6 +45,8 @@ from protocol.heartbeat import Heartbeats
 from protocol.messages import EvalResult, Progress, RunInfo, TransitionChunk
 from protocol.receive import ReceiveCounters, receive
 from protocol.transport import Transport
+from runtime.locks import try_lock
+from runtime.process import torch_threads
 
 log = logging.getLogger("mvd.learner")
 

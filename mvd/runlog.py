@@ -32,7 +32,7 @@ import time
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 log = logging.getLogger("mvd.runlog")
 
@@ -102,39 +102,6 @@ EVAL_COLUMNS = (
 
 
 LEARNER_LOCK = "learner.lock"
-
-
-def try_lock(path: str | Path) -> IO[str] | None:
-    """Take the flock(2) of `path` (created) and write this pid into it; the open file holds the
-    lock until it is closed or the process ends (so a killed holder leaves no stale lock).
-    None when another process holds it."""
-    f = Path(path).open("a+")  # noqa: SIM115 (kept open: it holds the lock)
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.close()
-        return None
-    f.seek(0)
-    f.truncate()
-    f.write(f"{os.getpid()}\n")
-    f.flush()
-    return f
-
-
-def lock_holder(path: str | Path) -> int | None:
-    """The pid holding the flock of `path` (0 if unreadable), or None when nobody holds it."""
-    p = Path(path)
-    if not p.is_file():
-        return None
-    with p.open("a+") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.seek(0)
-            text = f.read().strip()
-            return int(text) if text.isdigit() else 0
-        fcntl.flock(f, fcntl.LOCK_UN)
-    return None
 
 
 def run_dir(runs_dir: str | Path, run_id: str) -> Path:

@@ -36,7 +36,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     """The test processes (the xdist workers, with torch loaded) exit without the shutdown's
-    garbage collections, as the system's own processes do (`mvd.process.exit_without_final_gc`)."""
+    garbage collections, as the system's own processes do
+    (`runtime.process.exit_without_final_gc`)."""
     gc.freeze()
 
 
@@ -45,7 +46,7 @@ def one_torch_thread() -> Iterator[None]:
     """Torch on one thread in the test process (the processes a test starts set their own):
     the tests' tiny networks gain nothing from 2 threads, and on a shared 2-core machine
     OpenMP's spin-waiting makes them up to 10x slower under load. A role sets its threads
-    itself (`mvd.process.torch_threads`), never a library object, so nothing else does."""
+    itself (`runtime.process.torch_threads`), never a library object, so nothing else does."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

@@ -113,7 +113,7 @@ def test_a_role_whose_log_is_on_a_full_device_goes_on() -> None:
     supervisor starts its children: print and logging after setup_logging do not kill it."""
     code = (
         "import logging, sys\n"
-        "from mvd.process import setup_logging\n"
+        "from runtime.process import setup_logging\n"
         "setup_logging('learner')\n"
         "print('resuming run x from checkpoint 3')\n"
         "logging.getLogger('mvd').warning('a warning')\n"

@@ -1,6 +1,7 @@
 """Import directions, checked on the source: mvd imports neither protocol
 nor zenoh; protocol imports no torch (and no mvd); actors and learner import neither each other
-(what every process shares lives in mvd/ and protocol/); nothing imports deploy; experiments/
+(what every process shares lives in mvd/, protocol/ and runtime/, which imports none of the
+project); nothing imports deploy; experiments/
 is imported only by the command line; and no module imports itself through others (no import
 circle, lazy imports inside functions counted)."""
 
@@ -12,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("mvd", "protocol", "actors", "learner", "deploy", "experiments")
+PACKAGES = ("mvd", "protocol", "actors", "learner", "deploy", "experiments", "runtime")
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -35,6 +36,7 @@ FORBIDDEN = {
     "protocol": {"torch", "mvd", "deploy", "actors", "learner", "experiments"},
     "actors": {"deploy", "learner", "experiments"},
     "learner": {"deploy", "actors", "experiments"},
+    "runtime": {"mvd", "protocol", "actors", "learner", "deploy", "experiments", "zenoh"},
 }
 
 

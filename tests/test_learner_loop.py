@@ -82,7 +82,8 @@ def test_a_learner_that_cannot_start_releases_the_run_lock(tmp_path: Path) -> No
     learner.lock is free again for status, evaluate and the next start), at once, not when
     the half-built loop is collected (the traceback kept here still refers to it)."""
     from mvd.checkpoint import NoReadableCheckpointError
-    from mvd.runlog import LEARNER_LOCK, try_lock
+    from mvd.runlog import LEARNER_LOCK
+    from runtime.locks import try_lock
 
     cfg = preset("smoke", runs_dir=str(tmp_path), run_id="r")
     ckpts = tmp_path / "r" / "checkpoints"

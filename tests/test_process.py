@@ -1,4 +1,4 @@
-"""How every process of the system ends (mvd.process): without the shutdown's garbage
+"""How every process of the system ends (runtime.process): without the shutdown's garbage
 collections, its other exit handlers still run."""
 
 from __future__ import annotations

@@ -316,7 +316,8 @@ def test_a_serial_run_has_no_nan_columns_and_its_name_is_not_reused(tmp_path: Pa
 
 
 def test_a_learner_started_alone_makes_its_run_live(tmp_path: Path) -> None:
-    from mvd.runlog import LEARNER_LOCK, try_lock
+    from mvd.runlog import LEARNER_LOCK
+    from runtime.locks import try_lock
 
     folder = smoke_run(tmp_path)
     lock = try_lock(folder / LEARNER_LOCK)  # as learner/worker.py holds it

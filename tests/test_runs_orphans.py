@@ -19,7 +19,7 @@ def test_a_child_dies_with_the_parent_named_in_its_environment(tmp_path: Path) -
 import os, subprocess, sys, time
 child = subprocess.Popen(
     [sys.executable, "-c",
-     "import os, time; from mvd.process import die_with_parent; die_with_parent(); "
+     "import os, time; from runtime.process import die_with_parent; die_with_parent(); "
      "open({str(marker)!r}, 'w').write(str(os.getpid())); time.sleep(60)"],
     env={{**os.environ, "MVD_PARENT_PID": str(os.getpid())}},
 )

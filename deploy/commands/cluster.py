@@ -411,7 +411,7 @@ def router(
     The learner (--mode client), actors, evaluators and status connect to it; with --run it
     bridges to a running run's learner instead. Ctrl-C stops."""
     from deploy.router import router_settings, run_router, split_endpoints
-    from mvd.process import setup_logging, stop_on_signals
+    from runtime.process import setup_logging, stop_on_signals
 
     if not interval > 0:
         raise ConfigError(f"--interval={interval!r} is invalid: allowed a number > 0")

@@ -117,7 +117,7 @@ def serve(
         run_policy_server,
         tensor_mismatch,
     )
-    from mvd.process import setup_logging, stop_on_signals, torch_threads
+    from runtime.process import setup_logging, stop_on_signals, torch_threads
 
     # the same rule as export, video and evaluate --checkpoint: a run folder means its best
     # policy, --last its newest checkpoint
