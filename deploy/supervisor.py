@@ -25,12 +25,12 @@ from pathlib import Path
 
 from rich.console import Console, Group
 from rich.live import Live
-from rich.table import Table
 
+from deploy import console as console_view
+from deploy.console import LiveState, eval_series
 from deploy.runs import one_line, write_access, write_endpoints
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, save_config, train_cameras
-from mvd.failures import parse_schedule
-from mvd.runlog import WindowRate, run_dir
+from mvd.runlog import run_dir
 from protocol import keys
 from protocol.codec import Limits
 from protocol.messages import EvalResult, Heartbeat, Progress
@@ -140,29 +140,6 @@ class Child:
             assert self.popen is not None
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.popen.pid, sig)
-
-
-EvalSeries = tuple[str, str]
-"""(camera set, failure schedule): a joined `evaluate --fail` has a row of its own."""
-
-
-@dataclass
-class LiveState:
-    progress: Progress | None = None
-    evals: dict[EvalSeries, EvalResult] = field(default_factory=dict)
-    """The latest result per camera set and failure schedule."""
-    best: dict[EvalSeries, EvalResult] = field(default_factory=dict)
-    """The best final-step success per camera set and failure schedule (the earliest on ties)."""
-    rate: WindowRate = field(default_factory=WindowRate)
-    alive: set[str] = field(default_factory=set)
-    heartbeats: dict[str, float] = field(default_factory=dict)
-    """process id -> monotonic time of its last heartbeat."""
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-
-def eval_series(r: EvalResult) -> EvalSeries:
-    """Which evaluation series a result belongs to: (camera set, failure schedule)."""
-    return (r.camera_set, r.fail_schedule or "")
 
 
 class Supervisor:
@@ -443,17 +420,21 @@ class Supervisor:
         return 0 if self.learner.finished else 130
 
     def _tend(self) -> None:
-        """Restart crashed children with backoff; note the ones that finished; report the
-        ones alive but silent (no heartbeat for STALE_AFTER_S: hung, or frozen by SIGSTOP).
-
-        The learner's session is the run's router: while it is silent nothing reaches the
-        supervisor from anyone, so that is one line, "learner unreachable", not one per child;
-        "learner reachable again" and, after a learner restart, "learner resumed at env step S"
-        say when the run goes on."""
+        """One round of looking after the children: who went silent, whether the learner is
+        back, and restarts of those that exited."""
         now = time.monotonic()
         with self.state.lock:
             beats = dict(self.state.heartbeats)
             progress = self.state.progress
+        self._note_silent(beats, progress, now)
+        self._note_learner_resumed(beats, progress)
+        self._restart_exited(progress, now)
+
+    def _note_silent(self, beats: dict[str, float], progress: Progress | None, now: float) -> None:
+        """Report the children alive but silent (no heartbeat for STALE_AFTER_S: hung, or
+        frozen by SIGSTOP). The learner's session is the run's router: while it is silent
+        nothing reaches the supervisor from anyone, so that is one line, "learner
+        unreachable", not one per child; "learner reachable again" says when it is back."""
         for c in sorted(self.children, key=lambda c: c is not self.learner):  # learner first
             last = beats.get(c.name)
             if c.alive and last is not None and now - last > STALE_AFTER_S:
@@ -472,6 +453,9 @@ class Supervisor:
                     steps = f" at env step {progress.env_steps}" if progress else ""
                     self.console.log(f"learner reachable again{steps}: the run goes on")
                 c.stale = False
+
+    def _note_learner_resumed(self, beats: dict[str, float], progress: Progress | None) -> None:
+        """After a learner restart: "learner resumed at env step S" once its progress comes."""
         back = self._restarted_at is not None and beats.get("learner", 0.0) > self._restarted_at
         if back and progress is not None and self._progress_at > (self._restarted_at or 0.0):
             self.console.log(
@@ -479,6 +463,11 @@ class Supervisor:
                 f"{progress.env_steps}, update {progress.updates}"
             )
             self._restarted_at = None
+
+    def _restart_exited(self, progress: Progress | None, now: float) -> None:
+        """A child that exited before the run's end starts again after its backoff (1 s
+        doubling to MAX_BACKOFF_S, back to 1 s after BACKOFF_RESET_UPTIME_S of uptime), unless
+        it is in a crash loop (`_give_up`); one that exited 0 at the end is finished."""
         for c in self.children:
             if c.popen is None or c.alive or c.finished or c.given_up:
                 continue
@@ -559,117 +548,18 @@ class Supervisor:
             return f"stopped ({code})"  # after Ctrl-C / the end: never "yes"
         return "no"
 
-    # -- what people and logs see ------------------------------------------------------------
-    def _eta(self, p: Progress) -> tuple[float | None, str]:
-        """(env steps per second over the window, the time left to the budget as text)."""
-        with self.state.lock:
-            rate = self.state.rate.per_s()
-        left = self.cfg.total_steps - p.env_steps
-        if p.done or left <= 0:
-            return rate, "done"
-        if not rate:
-            return rate, "-"
-        s = left / rate
-        return (
-            rate,
-            f"{s / 3600:.1f} h" if s >= 3600 else f"{s / 60:.0f} min" if s >= 60 else f"{s:.0f} s",
-        )
-
+    # -- what people and logs see (deploy/console.py) ---------------------------------------
     def progress_line(self) -> str:
-        """One line for logs (no terminal): steps, rate, ETA, updates, latest success per set."""
-        with self.state.lock:
-            p = self.state.progress
-            evals = dict(self.state.evals)
-        if p is None:
-            return f"run {self.cfg.run_id}: waiting for the learner's first progress"
-        rate, eta = self._eta(p)
-        pct = 100.0 * min(p.env_steps, self.cfg.total_steps) / self.cfg.total_steps
-        ev = ", ".join(f"{_label(k)} {r.success_rate:.2f}" for k, r in sorted(evals.items()))
-        return (
-            f"run {self.cfg.run_id}: env steps {p.env_steps:,}/{self.cfg.total_steps:,} "
-            f"({pct:.0f} %), {'-' if rate is None else f'{rate:.1f}'} steps/s, ETA {eta}, "
-            f"updates {p.updates:,}, policy v{p.policy_version}" + (f"; success {ev}" if ev else "")
-        )
+        return console_view.progress_line(self.cfg, self.state)
 
     def summary(self) -> str:
-        """The end-of-run (or Ctrl-C) summary: where the results are, what they say, how to go
-        on."""
-        with self.state.lock:
-            p = self.state.progress
-            evals = dict(self.state.evals)
-            best = dict(self.state.best)
-        steps = 0 if p is None else p.env_steps
-        done = self.learner.finished
-        how = "finished" if done else "stopped (resume it with the command below)"
-        lines = [
-            f"run {self.cfg.run_id} {how}: {steps:,}/{self.cfg.total_steps:,} env steps, "
-            f"{0 if p is None else p.updates:,} updates",
-            f"run folder: {self.path} (progress.csv, eval.csv, checkpoints/, logs/, tb/)",
-        ]
-        for k in sorted(evals):
-            last, top = evals[k], best[k]
-            lines.append(
-                f"  {_label(k)}: best success {top.success_rate:.2f} at {top.env_step:,} steps, "
-                f"last {last.success_rate:.2f} at {last.env_step:,}"
-            )
-        if not evals:
-            lines.append("  no evaluation received")
-        resume = f"mvd-cluster up --run {self.cfg.run_id} --runs-dir {self.cfg.runs_dir}"
-        if done:
-            lines.append(f"train on: {resume} --steps {2 * self.cfg.total_steps}")
-        else:
-            lines.append(f"resume: {resume}")
-        return "\n".join(lines)
+        return console_view.summary(self.cfg, self.state, self.path, finished=self.learner.finished)
 
-    # -- the live table ----------------------------------------------------------------------
     def table(self) -> Group:
-        """The live table: progress with bar and ETA, evaluations, processes."""
         with self.state.lock:
-            p = self.state.progress
-            evals = dict(self.state.evals)
             alive = set(self.state.alive)
-        top = Table(title=f"mvd-cluster run {self.cfg.run_id} ({self.cfg.env.task})", expand=False)
-        for col in ("env steps", "progress", "ETA", "env steps/s", "updates", "updates/s", "UTD",
-                    "policy lag", "replay", "dropped"):  # fmt: skip
-            top.add_column(col, justify="right")
-        if p is not None:
-            rate, eta = self._eta(p)
-            frac = min(1.0, p.env_steps / self.cfg.total_steps)
-            bar = "#" * round(20 * frac) + "." * (20 - round(20 * frac))
-            top.add_row(
-                f"{p.env_steps:,}/{self.cfg.total_steps:,}",
-                f"{bar} {100 * frac:.0f} %",
-                eta,
-                "-" if rate is None else f"{rate:.1f}",
-                f"{p.updates:,}",
-                f"{p.updates_per_s:.2f}",
-                f"{p.utd:.2f}",
-                f"{p.policy_lag_min}/{p.policy_lag_avg:.1f}/{p.policy_lag_max}",
-                f"{p.replay_size:,} ({p.replay_bytes / 2**20:.0f} MiB)",
-                str(sum(p.drops.values())),
-            )
-        ev = Table(title="evaluation (final-step success)")
-        for col in ("camera set", "cameras failing", "env step", "policy", "success", "return"):
-            ev.add_column(col)
-        all_cams = train_cameras(self.cfg)
-        own = parse_schedule(self.cfg.evaluator.fail_schedule).text or ""
-        keys_ = [(camera_set_name(cams, all_cams), own) for cams in eval_camera_sets(self.cfg)]
-        keys_ += sorted(k for k in evals if k not in keys_)  # joined evaluators
-        for key in keys_:
-            r = evals.get(key)
-            ev.add_row(key[0], key[1] or "-", *(("-",) * 4 if r is None else (
-                f"{r.env_step:,}", str(r.policy_version), f"{r.success_rate:.2f}",
-                f"{r.mean_return:.1f}")))  # fmt: skip
-        procs = Table(title="processes")
-        for col in ("process", "alive", "restarts"):
-            procs.add_column(col)
-        for c in self.children:
-            procs.add_row(c.name, self._process_state(c, alive), str(c.restarts))
-        return Group(top, ev, procs)
-
-
-def _label(key: EvalSeries) -> str:
-    return key[0] + (f" (failing {key[1]})" if key[1] else "")
+        rows = [(c.name, self._process_state(c, alive), c.restarts) for c in self.children]
+        return console_view.table(self.cfg, self.state, rows)
 
 
 def _last_error(log: Path) -> str:
