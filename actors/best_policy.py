@@ -88,6 +88,10 @@ def offer_best(
         return False
     log.info(
         "best policy so far: version %d at %d env steps (success %.2f, return %.2f) -> %s",
-        result.policy_version, result.env_step, result.success_rate, result.mean_return, path,
-    )  # fmt: skip
+        result.policy_version,
+        result.env_step,
+        result.success_rate,
+        result.mean_return,
+        path,
+    )
     return True

@@ -290,9 +290,13 @@ class Evaluator:
                 done = terminated or truncated
                 if rec is not None:
                     rec.add(
-                        shown, feed.cameras(t), step=t, steps=steps, reward=float(reward),
+                        shown,
+                        feed.cameras(t),
+                        step=t,
+                        steps=steps,
+                        reward=float(reward),
                         success=success,
-                    )  # fmt: skip
+                    )
                 t += 1
             if rec is not None:
                 rec.finish(obs, feed.cameras(t), success=success)
@@ -317,8 +321,13 @@ class Evaluator:
         except Exception as e:  # ffmpeg missing, disk full, ...: the evaluation matters more
             if what not in self._warned:
                 self._warned.add(what)
-                log.error("%s: %s not written (%s: %s); evaluations go on", self.name, what,
-                          type(e).__name__, e)  # fmt: skip
+                log.error(
+                    "%s: %s not written (%s: %s); evaluations go on",
+                    self.name,
+                    what,
+                    type(e).__name__,
+                    e,
+                )
             return None
 
     def close(self) -> None:

@@ -67,9 +67,14 @@ def export_policy(
     d["commit"] = code_commit() or prov.commit
     prov = Provenance.from_dict(d)
     write_policy_dir(
-        out, loaded.policy.tensors(), loaded.cfg, loaded.policy.spec, prov, dtype=dtype,
+        out,
+        loaded.policy.tensors(),
+        loaded.cfg,
+        loaded.policy.spec,
+        prov,
+        dtype=dtype,
         eval_rows=rows,
-    )  # fmt: skip
+    )
     return loaded, notes
 
 

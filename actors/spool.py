@@ -52,8 +52,12 @@ class Spool:
     def _failed(self, e: OSError) -> None:
         self.errors += 1
         if self.errors == 1 or self.errors % 1000 == 0:
-            log.warning("cannot write the outbox's spool in %s: %s (%d chunk(s) in memory only)",
-                        self.folder, e, self.errors)  # fmt: skip
+            log.warning(
+                "cannot write the outbox's spool in %s: %s (%d chunk(s) in memory only)",
+                self.folder,
+                e,
+                self.errors,
+            )
 
     def remove(self, position: int) -> None:
         with contextlib.suppress(OSError):

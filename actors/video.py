@@ -220,9 +220,13 @@ def gif_bytes(video: EpisodeVideo, *, scale: float = TB_SCALE) -> bytes:
     images = [Image.fromarray(f).resize(size, Image.Resampling.BILINEAR) for f in picked]
     buf = io.BytesIO()
     images[0].save(
-        buf, format="GIF", save_all=True, append_images=images[1:],
-        duration=int(1000 * step / video.fps()), loop=0,
-    )  # fmt: skip
+        buf,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        duration=int(1000 * step / video.fps()),
+        loop=0,
+    )
     return buf.getvalue()
 
 

@@ -229,12 +229,16 @@ class Outbox:
         return len(todo)
 
     def counters(self) -> dict[str, int]:
-        return {"chunks_held": self.held, "chunks_held_sent": self.sent_held,
-                "chunks_held_dropped": self.dropped, "chunks_resent": self.resent,
-                "chunks_unconfirmed": len(self.entries),
-                "chunks_unconfirmed_dropped": self.unconfirmed_dropped,
-                "chunks_restored": self.restored,
-                "spool_errors": self.spool.errors if self.spool is not None else 0}  # fmt: skip
+        return {
+            "chunks_held": self.held,
+            "chunks_held_sent": self.sent_held,
+            "chunks_held_dropped": self.dropped,
+            "chunks_resent": self.resent,
+            "chunks_unconfirmed": len(self.entries),
+            "chunks_unconfirmed_dropped": self.unconfirmed_dropped,
+            "chunks_restored": self.restored,
+            "spool_errors": self.spool.errors if self.spool is not None else 0,
+        }
 
 
 class StepTimeoutError(Exception):
@@ -316,11 +320,16 @@ class ActorLoop:
         if cfg.actor.spool:
             spool = Spool(run_dir(cfg.runs_dir, cfg.run_id) / "spool" / actor.name)
         self.outbox = Outbox(cfg.actor.outbox_chunks, cfg.actor.outbox_mib * 2**20, spool)
-        if (newest := self.outbox.restore()) >= 0:
+        if spool is not None and (newest := self.outbox.restore()) >= 0:
             # a predecessor's chunks go first; ours must follow theirs in the stream
             actor.continue_after(newest)
-            log.info("%s: %d chunk(s) of its predecessor from %s, sent first (incarnation %d)",
-                     actor.name, self.outbox.restored, spool.folder, actor.incarnation)  # type: ignore[union-attr]  # fmt: skip
+            log.info(
+                "%s: %d chunk(s) of its predecessor from %s, sent first (incarnation %d)",
+                actor.name,
+                self.outbox.restored,
+                spool.folder,
+                actor.incarnation,
+            )
         self._losses_handled = 0
         """`watch.losses` up to which the learner's return has been handled (`_resync`)."""
         self._back: tuple[float, Progress | None] | None = None
@@ -345,8 +354,12 @@ class ActorLoop:
             return self._partitioned(p)
         if self._partition_since is not None:
             spell = time.monotonic() - self._partition_since
-            log.info("%s: back after %.0f s partitioned: %d chunk(s) held for the learner",
-                     actor.name, spell, out.unsent())  # fmt: skip
+            log.info(
+                "%s: back after %.0f s partitioned: %d chunk(s) held for the learner",
+                actor.name,
+                spell,
+                out.unsent(),
+            )
             self._partition_since = None
         if self.watch.losses > self._losses_handled and not self._resync(p):
             self._wait("resending")
@@ -374,8 +387,15 @@ class ActorLoop:
             else:
                 self.transport.publish(self.key, payload)
             out.add(chunk.position, payload, sent=not away)
-        beats.beat("running", {"env_steps": actor.env_steps, "episodes": actor.episodes,
-                               **out.counters(), **inbox.drops()})  # fmt: skip
+        beats.beat(
+            "running",
+            {
+                "env_steps": actor.env_steps,
+                "episodes": actor.episodes,
+                **out.counters(),
+                **inbox.drops(),
+            },
+        )
         return True
 
     def _partitioned(self, p: Progress | None) -> bool:
@@ -386,22 +406,35 @@ class ActorLoop:
         actor, out = self.actor, self.outbox
         if self._partition_since is None:
             self._partition_since = time.monotonic()
-            log.warning("%s: partitioned: the learner is unreachable; stepping on within "
-                        "max_ahead=%d env steps, its chunks held (room for %d)", actor.name,
-                        self.cfg.learner.max_ahead, out.room())  # fmt: skip
+            log.warning(
+                "%s: partitioned: the learner is unreachable; stepping on within "
+                "max_ahead=%d env steps, its chunks held (room for %d)",
+                actor.name,
+                self.cfg.learner.max_ahead,
+                out.room(),
+            )
         if p is None or actor.paused() or actor.waiting_for_weights() or out.room() < 1:
             self._wait("learner_unreachable")
             return True
         chunk = _step_bounded(actor, self.cfg.actor.step_timeout_s)
         if chunk is not None:
             out.add(chunk.position, encode(chunk, codec=self.cfg.network.codec), sent=False)
-        self.beats.beat("partitioned", {"env_steps": actor.env_steps, "episodes": actor.episodes,
-                                        **out.counters(), **self.inbox.drops()})  # fmt: skip
+        self.beats.beat(
+            "partitioned",
+            {
+                "env_steps": actor.env_steps,
+                "episodes": actor.episodes,
+                **out.counters(),
+                **self.inbox.drops(),
+            },
+        )
         return True
 
     def _wait(self, status: str) -> None:
-        self.beats.beat(status, {"env_steps": self.actor.env_steps, **self.outbox.counters(),
-                                 **self.inbox.drops()})  # fmt: skip
+        self.beats.beat(
+            status,
+            {"env_steps": self.actor.env_steps, **self.outbox.counters(), **self.inbox.drops()},
+        )
         self.inbox.poll(self.actor, wait_s=self.wait_s)
 
     def _resync(self, p: Progress | None) -> bool:
@@ -424,17 +457,27 @@ class ActorLoop:
         elif now - since < self.cfg.actor.resync_wait_s:
             return False
         else:
-            log.warning("%s: learner back but silent for %.0f s: sending only the chunks "
-                        "held", self.actor.name, now - since)  # fmt: skip
+            log.warning(
+                "%s: learner back but silent for %.0f s: sending only the chunks held",
+                self.actor.name,
+                now - since,
+            )
         self._losses_handled, self._back = self.watch.losses, None
         return True
 
     def close(self) -> None:
         actor = self.actor
         try:  # the final counts (the fault suite compares produced with ingested steps)
-            self.beats.beat("stopped", {"env_steps": actor.env_steps, "episodes": actor.episodes,
-                                        **self.outbox.counters(), **self.inbox.drops()},
-                            force=True)  # fmt: skip
+            self.beats.beat(
+                "stopped",
+                {
+                    "env_steps": actor.env_steps,
+                    "episodes": actor.episodes,
+                    **self.outbox.counters(),
+                    **self.inbox.drops(),
+                },
+                force=True,
+            )
         except Exception:
             log.warning("%s: final heartbeat not sent", actor.name, exc_info=True)
         self.watch.close()
@@ -458,8 +501,15 @@ def run_evaluator(
     `name` (None: `eval-<camera set>`, what `up`'s supervisor expects of its own evaluators):
     the sender id in heartbeats, liveliness and eval.csv."""
     torch_threads(cfg.actor.threads)
-    loop = EvaluatorLoop(cfg, cameras, transport, follow=follow, write_csv=write_csv,
-                         fail_schedule=fail_schedule, name=name)  # fmt: skip
+    loop = EvaluatorLoop(
+        cfg,
+        cameras,
+        transport,
+        follow=follow,
+        write_csv=write_csv,
+        fail_schedule=fail_schedule,
+        name=name,
+    )
     try:
         while not stop.is_set() and loop.tick():
             pass
@@ -520,8 +570,11 @@ class EvaluatorLoop:
                 self.eval_log.append(eval_row(r))
             log.info(
                 "%s at %d env steps: success %.2f, return %.2f",
-                ev.camera_set, r.env_step, r.success_rate, r.mean_return,
-            )  # fmt: skip
+                ev.camera_set,
+                r.env_step,
+                r.success_rate,
+                r.mean_return,
+            )
             if not self.follow:
                 return False
         if ev.progress is not None and ev.progress.done and not ev.due():

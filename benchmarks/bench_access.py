@@ -135,8 +135,10 @@ def main() -> None:
     for label, f in (("off (today's default)", None), ("on (usrpwd + ACL)", folder)):
         router_ms, client_ms = open_times(f, args.opens)
         runs = [rate(f, args.small, args.big) for _ in range(args.repeats)]
-        r = {k: (statistics.median(x[k][0] for x in runs), statistics.median(x[k][1] for x in runs))
-             for k in runs[0]}  # fmt: skip
+        r = {
+            k: (statistics.median(x[k][0] for x in runs), statistics.median(x[k][1] for x in runs))
+            for k in runs[0]
+        }
         rows.append((label, router_ms, client_ms, r))
         rates = ", ".join(f"{k} {m:,.0f} msg/s {mb:.0f} MB/s" for k, (m, mb) in r.items())
         print(f"{label}: open router {router_ms:.1f} ms, client {client_ms:.1f} ms, {rates}")

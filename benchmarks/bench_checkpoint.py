@@ -205,8 +205,10 @@ def main() -> None:
     learner = Learner(cfg, spec)
     t0 = time.perf_counter()
     ingested = fill(learner.replay, episodes, args.steps)
-    print(f"filled {len(learner.replay)} transitions from {ingested} episodes in "
-          f"{time.perf_counter() - t0:.1f} s")  # fmt: skip
+    print(
+        f"filled {len(learner.replay)} transitions from {ingested} episodes in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
     arrays = learner.replay.state_dict(copy=False)
     raw = sum(a.nbytes for a in arrays.values())
     frames_raw = sum(a.nbytes for k, a in arrays.items() if k.startswith("frames_"))

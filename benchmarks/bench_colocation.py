@@ -89,17 +89,25 @@ SETTINGS = [
     Setting("up2-1t-active", "up", 2, 1, "ACTIVE", "two runs, 1 thread each, spinning"),
     Setting("up2-2t", "up", 2, 2, "PASSIVE", "two runs side by side, 2 threads each"),
     # libgomp's spin count between the two policies: a thread spins this long, then sleeps.
-    Setting("bare-2t-spin300k", "bare", 1, 2, "PASSIVE", "the update alone, 2 threads, "
-            "spin 300k (OpenMP's default)", 300_000),
-    Setting("bare-2t-spin30k", "bare", 1, 2, "PASSIVE", "the update alone, 2 threads, spin 30k",
-            30_000),
+    Setting(
+        "bare-2t-spin300k",
+        "bare",
+        1,
+        2,
+        "PASSIVE",
+        "the update alone, 2 threads, spin 300k (OpenMP's default)",
+        300_000,
+    ),
+    Setting(
+        "bare-2t-spin30k", "bare", 1, 2, "PASSIVE", "the update alone, 2 threads, spin 30k", 30_000
+    ),
     Setting("up1-2t-spin300k", "up", 1, 2, "PASSIVE", "one run, 2 threads, spin 300k", 300_000),
-    Setting("up2-2t-spin300k", "up", 2, 2, "PASSIVE", "two runs, 2 threads each, spin 300k",
-            300_000),
+    Setting(
+        "up2-2t-spin300k", "up", 2, 2, "PASSIVE", "two runs, 2 threads each, spin 300k", 300_000
+    ),
     Setting("up1-2t-spin30k", "up", 1, 2, "PASSIVE", "one run, 2 threads, spin 30k", 30_000),
-    Setting("up2-2t-spin30k", "up", 2, 2, "PASSIVE", "two runs, 2 threads each, spin 30k",
-            30_000),
-]  # fmt: skip
+    Setting("up2-2t-spin30k", "up", 2, 2, "PASSIVE", "two runs, 2 threads each, spin 30k", 30_000),
+]
 
 
 # -- bare: the update alone ----------------------------------------------------------------------
@@ -162,11 +170,31 @@ def study_command(runs_dir: Path, run_id: str, threads: int, seed: int) -> list[
     if study["methods"][0] != "mvd":
         raise SystemExit(f"{STUDY}: expected mvd as the first method, got {study['methods'][0]}")
     ev = study["eval"]
-    args = ["--preset", study["preset"], "--run", run_id, "--seed", str(seed),
-            "--steps", "1000000", "--runs-dir", str(runs_dir), "--method", "mvd",
-            "--actors", str(study["actors"]), "--eval-every", str(ev["every"]),
-            "--eval-episodes", "1", "--evaluators", ",".join(ev["camera_sets"]),
-            "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-live"]  # fmt: skip
+    args = [
+        "--preset",
+        study["preset"],
+        "--run",
+        run_id,
+        "--seed",
+        str(seed),
+        "--steps",
+        "1000000",
+        "--runs-dir",
+        str(runs_dir),
+        "--method",
+        "mvd",
+        "--actors",
+        str(study["actors"]),
+        "--eval-every",
+        str(ev["every"]),
+        "--eval-episodes",
+        "1",
+        "--evaluators",
+        ",".join(ev["camera_sets"]),
+        "--listen",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--no-live",
+    ]
     sets = [*_flatten("", study["config"]), *BENCH_SETS, f"agent.threads={threads}"]
     extra = [x for item in sets for x in ("--set", item)]
     return [sys.executable, "-m", "deploy.cli", "up", *args, *extra]
@@ -227,9 +255,17 @@ def run_up(s: Setting, seconds: float, log_dir: Path) -> dict[str, Any]:
                 run_id = f"{s.name}-{i}"
                 cmd = study_command(runs_dir, run_id, s.threads, seed=i)
                 log = (log_dir / f"{run_id}.log").open("wb")
-                procs.append(subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=log,
-                                              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                              start_new_session=True))  # fmt: skip
+                procs.append(
+                    subprocess.Popen(
+                        cmd,
+                        env=env,
+                        cwd=ROOT,
+                        stdout=log,
+                        stderr=subprocess.STDOUT,
+                        stdin=subprocess.DEVNULL,
+                        start_new_session=True,
+                    )
+                )
                 log.close()
                 paths.append(runs_dir / run_id / "progress.csv")
             deadline = time.monotonic() + START_TIMEOUT_S
@@ -249,8 +285,12 @@ def run_up(s: Setting, seconds: float, log_dir: Path) -> dict[str, Any]:
         finally:
             _stop(procs)
     ups = [r[0] for r in rates]
-    return {"updates_per_s": ups, "total_updates_per_s": sum(ups),
-            "env_steps_per_s": [r[1] for r in rates], "load_1min": load}  # fmt: skip
+    return {
+        "updates_per_s": ups,
+        "total_updates_per_s": sum(ups),
+        "env_steps_per_s": [r[1] for r in rates],
+        "load_1min": load,
+    }
 
 
 # -- report --------------------------------------------------------------------------------------
@@ -259,8 +299,14 @@ def run_up(s: Setting, seconds: float, log_dir: Path) -> dict[str, Any]:
 def _markdown(results: dict[str, Any]) -> str:
     by = {r["name"]: r for r in results["settings"]}
     # The bare idle speed: the fastest bare 2-thread setting measured (whatever its OpenMP).
-    bare = max((r["total_updates_per_s"] for r in results["settings"]
-                if r["kind"] == "bare" and r["threads"] == 2), default=None)  # fmt: skip
+    bare = max(
+        (
+            r["total_updates_per_s"]
+            for r in results["settings"]
+            if r["kind"] == "bare" and r["threads"] == 2
+        ),
+        default=None,
+    )
     one = by.get("up1-2t", {}).get("total_updates_per_s")
     lines = [
         SECTION,
@@ -332,8 +378,11 @@ def measure(chosen: list[Setting], args: argparse.Namespace) -> dict[str, Any]:
         kept[:] = [x for x in kept if x["name"] != r["name"]] + [r]
         kept.sort(key=lambda x: order.index(x["name"]) if x["name"] in order else len(order))
         now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
-        results.update(command="benchmarks/bench_colocation.py " + " ".join(sys.argv[1:]),
-                       date=now, machine=machine())  # fmt: skip
+        results.update(
+            command="benchmarks/bench_colocation.py " + " ".join(sys.argv[1:]),
+            date=now,
+            machine=machine(),
+        )
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         RESULTS.write_text(json.dumps(results, indent=2) + "\n")  # partial results survive
 

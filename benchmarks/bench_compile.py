@@ -153,8 +153,11 @@ def markdown(r: dict[str, Any]) -> str:
             if compiled[best] >= 0.97
             else f"{best} is {1 / compiled[best]:.2f}x faster: worth wiring into the update"
         )
-        lines += ["", f"Reading: the best compiled variant ({best}) takes {compiled[best]:.2f}x "
-                      f"production's time; {verdict}."]  # fmt: skip
+        lines += [
+            "",
+            f"Reading: the best compiled variant ({best}) takes {compiled[best]:.2f}x "
+            f"production's time; {verdict}.",
+        ]
     return "\n".join(lines) + "\n"
 
 

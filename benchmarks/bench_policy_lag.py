@@ -56,17 +56,38 @@ def lag_run(
 ) -> dict[str, Any]:
     name = f"lag-a{actors}-w{every}-c{chunk_steps}"
     argv = [
-        str(EXE), "up", "--preset", TASK, "--actors", str(actors), "--evaluators", "none",
-        "--steps", str(steps), "--init-steps", str(init_steps), "--run", name,
-        "--runs-dir", str(runs), "--no-live",
-        "--set", f"network.listen=tcp/127.0.0.1:{free_port()}",
-        "--set", f"learner.weights_every={every}",
-        "--set", f"actor.chunk_steps={chunk_steps}",
-        "--set", "learner.log_every=10",
-        "--set", f"agent.threads={threads}",
-        "--set", "learner.checkpoint_every_s=100000",  # only the final one
-        "--set", "learner.save_replay=false",
-    ]  # fmt: skip
+        str(EXE),
+        "up",
+        "--preset",
+        TASK,
+        "--actors",
+        str(actors),
+        "--evaluators",
+        "none",
+        "--steps",
+        str(steps),
+        "--init-steps",
+        str(init_steps),
+        "--run",
+        name,
+        "--runs-dir",
+        str(runs),
+        "--no-live",
+        "--set",
+        f"network.listen=tcp/127.0.0.1:{free_port()}",
+        "--set",
+        f"learner.weights_every={every}",
+        "--set",
+        f"actor.chunk_steps={chunk_steps}",
+        "--set",
+        "learner.log_every=10",
+        "--set",
+        f"agent.threads={threads}",
+        "--set",
+        "learner.checkpoint_every_s=100000",  # only the final one
+        "--set",
+        "learner.save_replay=false",
+    ]
     t0 = time.monotonic()
     log = (runs / f"{name}.log").open("w")
     up = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)

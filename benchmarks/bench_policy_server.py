@@ -85,8 +85,11 @@ def publish_child(endpoint: str, ready: Any, publishing: Any, stop: Any, every_s
 
     def message(version: int) -> bytes:
         tensors[first] += 1e-3  # new values: each broadcast is a different set (checksum)
-        return encode(Weights(run_id=RUN, sender="learner", seq=version,
-                              policy_version=version, tensors=tensors))  # fmt: skip
+        return encode(
+            Weights(
+                run_id=RUN, sender="learner", seq=version, policy_version=version, tensors=tensors
+            )
+        )
 
     latest = {"payload": message(1)}
     transport.serve_latest(keys.latest_weights_key(RUN), lambda: latest["payload"])
@@ -182,14 +185,20 @@ def bench_follow(args: argparse.Namespace) -> dict[str, Any]:
                 t0 = time.monotonic()
                 times = time_calls(request, args.follow_requests)
                 wall = time.monotonic() - t0
-                st = {**stats_ms(times), "max": float(np.max(times) * 1e3), "wall_s": wall,
-                      "versions": sorted(set(versions[-args.follow_requests:])),
-                      "requests": args.follow_requests}  # fmt: skip
+                st = {
+                    **stats_ms(times),
+                    "max": float(np.max(times) * 1e3),
+                    "wall_s": wall,
+                    "versions": sorted(set(versions[-args.follow_requests :])),
+                    "requests": args.follow_requests,
+                }
                 if phase not in best or st["p50"] < best[phase]["p50"]:
                     best[phase] = st
-                print(f"{phase}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms, max "
-                      f"{st['max']:.1f} ms over {wall:.1f} s; versions {st['versions'][0]}.."
-                      f"{st['versions'][-1]} ({len(st['versions'])})")  # fmt: skip
+                print(
+                    f"{phase}: p50 {st['p50']:.2f} ms, p99 {st['p99']:.2f} ms, max "
+                    f"{st['max']:.1f} ms over {wall:.1f} s; versions {st['versions'][0]}.."
+                    f"{st['versions'][-1]} ({len(st['versions'])})"
+                )
         client.close()
     finally:
         stop.set()
@@ -198,10 +207,16 @@ def bench_follow(args: argparse.Namespace) -> dict[str, Any]:
             if child.is_alive():
                 child.kill()
                 child.join(5)
-    return {"weights_bytes": nbytes, "weights_every_s": args.weights_every_s,
-            "load_ms": stats_ms(loads), "phases": best, "torch": torch.__version__,
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-            "machine": machine(), "rounds": args.rounds}  # fmt: skip
+    return {
+        "weights_bytes": nbytes,
+        "weights_every_s": args.weights_every_s,
+        "load_ms": stats_ms(loads),
+        "phases": best,
+        "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "machine": machine(),
+        "rounds": args.rounds,
+    }
 
 
 def render_pool() -> list[dict[str, np.ndarray]]:
@@ -219,8 +234,11 @@ def render_pool() -> list[dict[str, np.ndarray]]:
 
 def stats_ms(times_s: list[float]) -> dict[str, float]:
     a = np.asarray(times_s) * 1e3
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "mean": float(a.mean())}  # fmt: skip
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "mean": float(a.mean()),
+    }
 
 
 def time_calls(fn: Any, n: int, warmup: int = 20) -> list[float]:
@@ -251,8 +269,12 @@ def main() -> None:
         default=2000,
         help="timed requests per --follow phase and round",
     )
-    ap.add_argument("--weights-every-s", type=float, default=1.0,
-                    help="--follow: seconds between the stand-in learner's broadcasts")  # fmt: skip
+    ap.add_argument(
+        "--weights-every-s",
+        type=float,
+        default=1.0,
+        help="--follow: seconds between the stand-in learner's broadcasts",
+    )
     args = ap.parse_args()
     n = args.requests
     saved_json = ROOT / "benchmarks/results/bench_policy_server.json"
@@ -343,16 +365,32 @@ def main() -> None:
                 best[("handle", k, "-")],
                 best[("local", k, "-")],
             )
-            rows.append({"cameras": k, "codec": codec, "request_bytes": wire[(k, codec)],
-                         "round_trip_ms": rt, "handle_ms": h, "local_act_ms": la})  # fmt: skip
-            print(f"{k} camera(s), {codec}: round trip p50 {rt['p50']:.2f} ms, "
-                  f"p99 {rt['p99']:.2f} ms; handle p50 {h['p50']:.2f} ms; "
-                  f"local act p50 {la['p50']:.2f} ms, p99 {la['p99']:.2f} ms; "
-                  f"request {wire[(k, codec)]} B")  # fmt: skip
+            rows.append(
+                {
+                    "cameras": k,
+                    "codec": codec,
+                    "request_bytes": wire[(k, codec)],
+                    "round_trip_ms": rt,
+                    "handle_ms": h,
+                    "local_act_ms": la,
+                }
+            )
+            print(
+                f"{k} camera(s), {codec}: round trip p50 {rt['p50']:.2f} ms, "
+                f"p99 {rt['p99']:.2f} ms; handle p50 {h['p50']:.2f} ms; "
+                f"local act p50 {la['p50']:.2f} ms, p99 {la['p99']:.2f} ms; "
+                f"request {wire[(k, codec)]} B"
+            )
 
     date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    result = {"machine": machine(), "date": date, "requests": n, "rounds": args.rounds,
-              "rows": rows, "torch": torch.__version__}  # fmt: skip
+    result = {
+        "machine": machine(),
+        "date": date,
+        "requests": n,
+        "rounds": args.rounds,
+        "rows": rows,
+        "torch": torch.__version__,
+    }
     if saved_json.exists() and "follow" in json.loads(saved_json.read_text()):
         result["follow"] = json.loads(saved_json.read_text())["follow"]  # measured on its own
     out_dir = ROOT / "benchmarks" / "results"

@@ -83,26 +83,28 @@ def render(r: dict[str, Any]) -> str:
         saved = "-" if name == "Python's shutdown" else f"{base - cpu:.2f}"
         rows.append(f"| {name} | {cpu:.2f} | {wall:.2f} | {saved} |")
     saved = base - statistics.median(c for c, _ in r["samples"]["exit_without_final_gc"])
-    return "\n".join([
-        SECTION,
-        "",
-        "Command: `.venv/bin/python benchmarks/bench_process_exit.py --repeats "
-        f"{r['repeats']} --write-md`. Machine: {r['machine']}. Date: {r['date']}. JSON: "
-        "`benchmarks/results/process_exit.json`.",
-        "",
-        "One interpreter as a learner process before its loop (torch, the role modules, the "
-        "smoke `Learner` with its Adam, which imports torch._dynamo), then its exit; medians of "
-        f"{r['repeats']} samples per variant, alternating:",
-        "",
-        "| exit | CPU s | wall s | CPU s saved |",
-        "|---|---|---|---|",
-        *rows,
-        "",
-        f"Reading: Python's shutdown spends {saved:.2f} s of CPU per such process in garbage "
-        "collections over objects that are about to go; every role process and every "
-        "`mvd-cluster` command skips them (`gc.freeze()` as the last exit handler). A smoke "
-        "`up` has 3-7 such processes (an actor or evaluator saves less: no torch._dynamo).",
-    ])  # fmt: skip
+    return "\n".join(
+        [
+            SECTION,
+            "",
+            "Command: `.venv/bin/python benchmarks/bench_process_exit.py --repeats "
+            f"{r['repeats']} --write-md`. Machine: {r['machine']}. Date: {r['date']}. JSON: "
+            "`benchmarks/results/process_exit.json`.",
+            "",
+            "One interpreter as a learner process before its loop (torch, the role modules, the "
+            "smoke `Learner` with its Adam, which imports torch._dynamo), then its exit; medians "
+            f"of {r['repeats']} samples per variant, alternating:",
+            "",
+            "| exit | CPU s | wall s | CPU s saved |",
+            "|---|---|---|---|",
+            *rows,
+            "",
+            f"Reading: Python's shutdown spends {saved:.2f} s of CPU per such process in garbage "
+            "collections over objects that are about to go; every role process and every "
+            "`mvd-cluster` command skips them (`gc.freeze()` as the last exit handler). A smoke "
+            "`up` has 3-7 such processes (an actor or evaluator saves less: no torch._dynamo).",
+        ]
+    )
 
 
 def main() -> None:

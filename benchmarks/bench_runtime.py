@@ -120,16 +120,42 @@ def actor_scaling(task: str, seconds: float) -> dict[str, float]:
 def end_to_end(task: str, steps: int) -> dict[str, float]:
     runs = Path(tempfile.mkdtemp(prefix="bench-runtime-"))
     common = [
-        "--preset", task, "--steps", str(steps), "--runs-dir", str(runs),
-        "--init-steps", str(steps // 3), "--eval-every", str(10 * steps), "--eval-episodes", "1",
-        "--set", "agent.batch_size=32", "--set", "learner.weights_every=20",
-    ]  # fmt: skip
+        "--preset",
+        task,
+        "--steps",
+        str(steps),
+        "--runs-dir",
+        str(runs),
+        "--init-steps",
+        str(steps // 3),
+        "--eval-every",
+        str(10 * steps),
+        "--eval-episodes",
+        "1",
+        "--set",
+        "agent.batch_size=32",
+        "--set",
+        "learner.weights_every=20",
+    ]
     out: dict[str, float] = {}
     for mode, extra in (
-        ("up", ["up", "--actors", "2", "--run", "up", "--no-live", "--evaluators", "none",
-                "--listen", f"tcp/127.0.0.1:{free_port()}"]),
+        (
+            "up",
+            [
+                "up",
+                "--actors",
+                "2",
+                "--run",
+                "up",
+                "--no-live",
+                "--evaluators",
+                "none",
+                "--listen",
+                f"tcp/127.0.0.1:{free_port()}",
+            ],
+        ),
         ("serial", ["serial", "--run", "serial", "--evaluators", "none"]),
-    ):  # fmt: skip
+    ):
         t0 = time.monotonic()
         r = subprocess.run([str(EXE), *extra, *common], capture_output=True, text=True)
         wall = time.monotonic() - t0
@@ -217,8 +243,13 @@ def weight_latency(task: str, n: int = 5) -> dict[str, float]:
     encode_s = []
     for k in range(n):
         t0 = time.perf_counter()
-        w = Weights(run_id="bench", sender=f"learner-{int(time.time() * 1e6)}", seq=k,
-                    policy_version=k + 1, tensors=tensors)  # fmt: skip
+        w = Weights(
+            run_id="bench",
+            sender=f"learner-{int(time.time() * 1e6)}",
+            seq=k,
+            policy_version=k + 1,
+            tensors=tensors,
+        )
         payload = encode(w)
         encode_s.append(time.perf_counter() - t0)
         t.publish(keys.weights_key("bench"), payload)

@@ -57,8 +57,12 @@ def _agent(method: str, precision: str, threads: int, layout: str, size: int) ->
 
     torch.set_num_threads(threads)
     cfg = replace(preset("panda-reach").agent, batch_size=128, threads=threads)
-    cfg = replace(cfg, precision=precision, method=method,  # type: ignore[arg-type]
-                  channels_last=layout == "channels_last")  # fmt: skip
+    cfg = replace(
+        cfg,
+        precision=precision,
+        method=method,  # type: ignore[arg-type]
+        channels_last=layout == "channels_last",
+    )
     spec = ObsSpec(CAMERAS if method != "single" else CAMERAS[:1], (3, size, size), 3)
     return make_agent(cfg, spec, seed=0), random_batch(spec, 128, 0, reward_shift=-1.0)
 
@@ -102,10 +106,21 @@ def _spawn(
     size: int = 84,
 ) -> Any:
     env = {k: v for k, v in os.environ.items() if k not in TUNED} | TUNED
-    cmd = [sys.executable, __file__, "--worker", method, precision, str(threads), layout,
-           str(updates), str(window_s), str(size)]  # fmt: skip
-    return subprocess.Popen(cmd, env=env, cwd=ROOT, stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        method,
+        precision,
+        str(threads),
+        layout,
+        str(updates),
+        str(window_s),
+        str(size),
+    ]
+    return subprocess.Popen(
+        cmd, env=env, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
 
 
 def _last(p: Any) -> dict[str, Any]:
@@ -123,8 +138,9 @@ def measure(
     from mvd import kernels
 
     precisions = ["float32", *(["bfloat16"] if kernels._CPU_BF16 else [])]
-    alone = [(m, p, t, "channels_last") for p in precisions for m in ("mvd", "single")
-             for t in (2, 1)]  # fmt: skip
+    alone = [
+        (m, p, t, "channels_last") for p in precisions for m in ("mvd", "single") for t in (2, 1)
+    ]
     alone.append(("mvd", "float32", 2, "nchw"))  # the layout question, in fp32
     if size != 84:
         alone.append(("vib", precisions[-1], 1, "channels_last"))
@@ -189,11 +205,16 @@ def markdown(r: dict[str, Any]) -> str:
         "| update | precision | threads | layout | s / update |",
         "|---|---|---|---|---|",
     ]
-    label = {"mvd": "SAC-AE + decoder + MVD, 3 cameras", "single": "single camera SAC-AE",
-             "vib": "VIB (SAC-AE + decoder), 3 cameras"}  # fmt: skip
+    label = {
+        "mvd": "SAC-AE + decoder + MVD, 3 cameras",
+        "single": "single camera SAC-AE",
+        "vib": "VIB (SAC-AE + decoder), 3 cameras",
+    }
     for x in r["alone"]:
-        lines.append(f"| {label[x['method']]} | {x['precision']} | {x['threads']} | "
-                     f"{x['layout']} | {x['s_per_update']:.2f} |")  # fmt: skip
+        lines.append(
+            f"| {label[x['method']]} | {x['precision']} | {x['threads']} | "
+            f"{x['layout']} | {x['s_per_update']:.2f} |"
+        )
     lines += [
         "",
         f"The study's arrangement (an MVD and a single-camera learner side by side, one thread "
@@ -206,17 +227,24 @@ def markdown(r: dict[str, Any]) -> str:
     ]
     for p, pair in r["side_by_side"].items():
         m, s = pair["mvd"]["s_per_update"], pair["single"]["s_per_update"]
-        lines.append(f"| {p} | {m:.2f} | {s:.2f} | {m * run_steps / 3600:.1f} | "
-                     f"{s * run_steps / 3600:.1f} |")  # fmt: skip
+        lines.append(
+            f"| {p} | {m:.2f} | {s:.2f} | {m * run_steps / 3600:.1f} | {s * run_steps / 3600:.1f} |"
+        )
     for p, pair in r["side_by_side"].items():
         key = ("mvd", p, 2, "channels_last")
-        alone = [x["s_per_update"] for x in r["alone"]
-                 if (x["method"], x["precision"], x["threads"], x["layout"]) == key]  # fmt: skip
+        alone = [
+            x["s_per_update"]
+            for x in r["alone"]
+            if (x["method"], x["precision"], x["threads"], x["layout"]) == key
+        ]
         if alone:
             side, both = pair["mvd"]["s_per_update"], alone[0]
-            lines += ["", f"Reading ({p}): side by side an MVD update costs one core {side:.2f} s, "
-                      f"alone on both cores two cores {both:.2f} s: two runs side by side do "
-                      f"{2 * both / side:.2f}x the work of one run on two threads."]  # fmt: skip
+            lines += [
+                "",
+                f"Reading ({p}): side by side an MVD update costs one core {side:.2f} s, "
+                f"alone on both cores two cores {both:.2f} s: two runs side by side do "
+                f"{2 * both / side:.2f}x the work of one run on two threads.",
+            ]
     return "\n".join(lines) + "\n"
 
 

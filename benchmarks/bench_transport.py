@@ -104,13 +104,22 @@ def chunk_pool(frames: dict[str, np.ndarray]) -> list[TransitionChunk]:
         first = (i % 5) * T  # 50-step episodes of 5 chunks
         K = T + 1 if first == 0 else T
         s = i * T
-        pool.append(TransitionChunk(
-            run_id=RUN, sender="actor-0", seq=i, policy_version=1, episode_id=i // 5,
-            first_step=first, frames={c: np.ascontiguousarray(f[s : s + K]) for c, f in items},
-            actions=rng.uniform(-1, 1, (T, 4)).astype(np.float32),
-            rewards=rng.standard_normal(T).astype(np.float32), terminated=np.zeros(T, bool),
-            truncated=np.asarray([first + t == 49 for t in range(T)]), success=np.zeros(T, bool),
-        ))  # fmt: skip
+        pool.append(
+            TransitionChunk(
+                run_id=RUN,
+                sender="actor-0",
+                seq=i,
+                policy_version=1,
+                episode_id=i // 5,
+                first_step=first,
+                frames={c: np.ascontiguousarray(f[s : s + K]) for c, f in items},
+                actions=rng.uniform(-1, 1, (T, 4)).astype(np.float32),
+                rewards=rng.standard_normal(T).astype(np.float32),
+                terminated=np.zeros(T, bool),
+                truncated=np.asarray([first + t == 49 for t in range(T)]),
+                success=np.zeros(T, bool),
+            )
+        )
     return pool
 
 
@@ -142,8 +151,12 @@ def child_micro(pool_path: str, reps: int, out_path: str) -> None:
             dec = min(dec, (time.perf_counter() - t0) / block)
         raw = sum(sum(f.nbytes for f in c.frames.values()) for c in pool) / POOL
         wire = sum(map(len, payloads)) / POOL
-        res[codec] = {"encode_us": enc * 1e6, "decode_us": dec * 1e6, "raw_bytes": raw,
-                      "wire_bytes": wire}  # fmt: skip
+        res[codec] = {
+            "encode_us": enc * 1e6,
+            "decode_us": dec * 1e6,
+            "raw_bytes": raw,
+            "wire_bytes": wire,
+        }
     Path(out_path).write_text(json.dumps(res))
 
 
@@ -161,8 +174,9 @@ def child_sender(port: int, pool_path: str, n: int, codec: str, out_path: str) -
             t1 = time.perf_counter()
             t.publish(key, payload)
             enc, pub = enc + t1 - t0, pub + time.perf_counter() - t1
-        Path(out_path).write_text(json.dumps({"start": start, "encode_s": enc, "publish_s": pub,
-                                              "end": time.monotonic()}))  # fmt: skip
+        Path(out_path).write_text(
+            json.dumps({"start": start, "encode_s": enc, "publish_s": pub, "end": time.monotonic()})
+        )
         time.sleep(1.0)  # let the last puts leave before closing
 
 
@@ -185,9 +199,18 @@ def child_receiver(port: int, n: int, ready_path: str, out_path: str) -> None:
             got, wire = got + 1, wire + len(s.payload)
             raw += sum(f.nbytes for f in m.frames.values()) + m.actions.nbytes + 9 * m.steps
             last = time.monotonic()
-        Path(out_path).write_text(json.dumps({"received": got, "last": last, "decode_s": dec,
-                                              "wire_bytes": wire, "raw_bytes": raw,
-                                              "dropped": sub.dropped_overflow}))  # fmt: skip
+        Path(out_path).write_text(
+            json.dumps(
+                {
+                    "received": got,
+                    "last": last,
+                    "decode_s": dec,
+                    "wire_bytes": wire,
+                    "raw_bytes": raw,
+                    "dropped": sub.dropped_overflow,
+                }
+            )
+        )
 
 
 def spawn(env: dict[str, str], target: Any, *args: Any) -> Any:
@@ -229,13 +252,17 @@ def throughput(
     secs = recv["last"] - send["start"]
     steps = recv["received"] * T
     return {
-        "codec": codec, "chunks": n, "received": recv["received"], "dropped": recv["dropped"],
-        "seconds": secs, "steps_per_s": steps / secs,
+        "codec": codec,
+        "chunks": n,
+        "received": recv["received"],
+        "dropped": recv["dropped"],
+        "seconds": secs,
+        "steps_per_s": steps / secs,
         "raw_MB_per_s": recv["raw_bytes"] / secs / 1e6,
         "wire_MB_per_s": recv["wire_bytes"] / secs / 1e6,
         "actor_encode_publish_us_per_step": (send["encode_s"] + send["publish_s"]) / (n * T) * 1e6,
         "learner_decode_us_per_step": recv["decode_s"] / max(1, steps) * 1e6,
-    }  # fmt: skip
+    }
 
 
 # ---- report ----------------------------------------------------------------------------------
@@ -292,16 +319,26 @@ def main() -> None:
                     rounds.append(r)
                     prog.advance(task)
     thr = [
-        max((r for r in rounds if r["malloc"] == label and r["codec"] == codec),
-            key=lambda r: r["steps_per_s"])
-        for label in envs for codec in CODECS
-    ]  # fmt: skip
+        max(
+            (r for r in rounds if r["malloc"] == label and r["codec"] == codec),
+            key=lambda r: r["steps_per_s"],
+        )
+        for label in envs
+        for codec in CODECS
+    ]
 
     shutil.rmtree(tmp, ignore_errors=True)
     date = subprocess.run(["date"], capture_output=True, text=True).stdout.strip()
-    result = {"date": date, "machine": machine(), "frames": source, "env_step_ms": step_ms,
-              "chunk": {"steps": T, "cameras": len(CAMS), "side": SIDE}, "micro": micro,
-              "throughput_best": thr, "throughput_all_rounds": rounds}  # fmt: skip
+    result = {
+        "date": date,
+        "machine": machine(),
+        "frames": source,
+        "env_step_ms": step_ms,
+        "chunk": {"steps": T, "cameras": len(CAMS), "side": SIDE},
+        "micro": micro,
+        "throughput_best": thr,
+        "throughput_all_rounds": rounds,
+    }
     out_dir = ROOT / "benchmarks" / "results"
     out_dir.mkdir(exist_ok=True)
     (out_dir / "bench_transport.json").write_text(json.dumps(result, indent=2))
@@ -310,18 +347,20 @@ def main() -> None:
     if (args.chunks, args.reps, args.rounds) != (1500, 1000, 3):
         cmd = cmd[:-1] + f" --chunks {args.chunks} --reps {args.reps} --rounds {args.rounds}`"
     lines = [
-        SECTION, "",
+        SECTION,
+        "",
         f"Command: {cmd}. Machine: {machine()}. Date: {date}.",
         f"Chunk: {T} steps x {len(CAMS)} cameras x 3x{SIDE}x{SIDE} uint8 (new frames only, ~"
         f"{micro['glibc malloc defaults']['none']['raw_bytes'] / 1e3:.0f} KB raw), action dim 4. "
-        f"Frames: {source}. Env step: {step_note}.", "",
+        f"Frames: {source}. Env step: {step_note}.",
+        "",
         "One process, per chunk (encode = `protocol.encode`, decode = `protocol.decode` with "
         f"run check; mean over the pool, best of 5 blocks x {args.rounds} alternating rounds):",
         "",
         "| codec | malloc | wire bytes | ratio | encode µs | decode µs "
         "| enc+dec per step, % of an env step |",
         "|---|---|---|---|---|---|---|",
-    ]  # fmt: skip
+    ]
     for label, res in micro.items():
         for codec, r in res.items():
             per_step = (r["encode_us"] + r["decode_us"]) / T
@@ -332,14 +371,16 @@ def main() -> None:
                 f"{per_step / (step_ms * 1e3) * 100:.2f} % |"
             )
     lines += [
-        "", f"Two processes over Zenoh (peer, tcp/127.0.0.1, CongestionControl.BLOCK), "
+        "",
+        f"Two processes over Zenoh (peer, tcp/127.0.0.1, CongestionControl.BLOCK), "
         f"{args.chunks} chunks each, sender and receiver on the same 2 cores (with Zenoh's "
         "threads): steps/s from the sender's first put to the receiver's last decode; best of "
-        f"{args.rounds} alternating rounds.", "",
+        f"{args.rounds} alternating rounds.",
+        "",
         "| codec | malloc | steps/s | raw MB/s | wire MB/s | actor: encode+put per step "
         "| learner: decode per step | lost |",
         "|---|---|---|---|---|---|---|---|",
-    ]  # fmt: skip
+    ]
     for r in thr:
         frac = r["actor_encode_publish_us_per_step"] / (step_ms * 1e3) * 100
         lines.append(

@@ -28,8 +28,11 @@ import types
 from pathlib import Path
 from typing import Any
 
-_TUNED = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": "100000000000",
-          "OMP_WAIT_POLICY": "PASSIVE"}  # fmt: skip
+_TUNED = {
+    "MALLOC_MMAP_MAX_": "0",
+    "MALLOC_TRIM_THRESHOLD_": "100000000000",
+    "OMP_WAIT_POLICY": "PASSIVE",
+}
 if any(k not in os.environ for k in _TUNED):  # glibc's malloc reads them at process start:
     os.execve(sys.executable, [sys.executable, *sys.argv], {**_TUNED, **os.environ})
 
@@ -45,11 +48,27 @@ RESULTS = ROOT / "benchmarks" / "results" / "vs_official.json"
 SECTION = "## Against the official update, one run (benchmarks/bench_vs_official.py, issue 31)"
 CAMERAS = ("first_person", "third_person_front", "third_person_side")
 PANDA_MVD_FLAGS = [
-    "--algorithm", "sac", "--domain_name", "Panda", "--task_name", "PandaReachDense-v3",
-    "--image_reconstruction_loss", "True", "--action_repeat", "1", "--cameras", *CAMERAS,
-    "--frame_stack", "1", "--feature_dim", "50", "--multi_view_disentanglement", "True",
-    "--device", "cpu",
-]  # fmt: skip
+    "--algorithm",
+    "sac",
+    "--domain_name",
+    "Panda",
+    "--task_name",
+    "PandaReachDense-v3",
+    "--image_reconstruction_loss",
+    "True",
+    "--action_repeat",
+    "1",
+    "--cameras",
+    *CAMERAS,
+    "--frame_stack",
+    "1",
+    "--feature_dim",
+    "50",
+    "--multi_view_disentanglement",
+    "True",
+    "--device",
+    "cpu",
+]
 
 
 class _Replay:
@@ -88,8 +107,7 @@ def official_case(path: Path, size: int, batch: int) -> Any:
         except ImportError:
             sys.modules["cv2"] = types.ModuleType("cv2")  # its envs' image code: not used here
     saved = sys.argv
-    sys.argv = ["train.py", *PANDA_MVD_FLAGS, "--image_size", str(size), "--batch_size",
-                str(batch)]  # fmt: skip
+    sys.argv = ["train.py", *PANDA_MVD_FLAGS, "--image_size", str(size), "--batch_size", str(batch)]
     try:
         from arguments import parse_args  # type: ignore[import-not-found]
 
@@ -117,8 +135,9 @@ def ours_case(size: int, batch: int, threads: int) -> Any:
     from mvd.envs import obs_spec_of
     from mvd.types import random_batch
 
-    cfg = preset("panda-reach", env={"image_size": size},
-                 agent={"batch_size": batch, "threads": threads})  # fmt: skip
+    cfg = preset(
+        "panda-reach", env={"image_size": size}, agent={"batch_size": batch, "threads": threads}
+    )
     spec = obs_spec_of(cfg.env)
     agent = make_agent(cfg.agent, spec, seed=0)
     data = random_batch(spec, batch, 0, reward_shift=-1.0)
@@ -136,8 +155,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     np.random.seed(0)
-    cases = {"official": official_case(args.official, args.size, args.batch),
-             "ours": ours_case(args.size, args.batch, args.threads)}  # fmt: skip
+    cases = {
+        "official": official_case(args.official, args.size, args.batch),
+        "ours": ours_case(args.size, args.batch, args.threads),
+    }
     times: dict[str, list[float]] = {k: [] for k in cases}
     for update in cases.values():  # warm-up cycle
         update()
@@ -152,21 +173,37 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in times.items()}
     ratio = med["official"] / med["ours"]
     when = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
-    info = {"when": when, "machine": machine(), "threads": args.threads, "size": args.size,
-            "batch": args.batch, "s_per_update": times, "median": med, "ratio": ratio}  # fmt: skip
+    info = {
+        "when": when,
+        "machine": machine(),
+        "threads": args.threads,
+        "size": args.size,
+        "batch": args.batch,
+        "s_per_update": times,
+        "median": med,
+        "ratio": ratio,
+    }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(info, indent=1) + "\n")
-    text = "\n".join([
-        SECTION, "",
-        f"`benchmarks/bench_vs_official.py --official <uoe-agents/MVD checkout> --threads "
-        f"{args.threads} --cycles {args.cycles} --size {args.size}` ({when}; {info['machine']}; "
-        f"torch {torch.__version__}, fp32, tuned malloc, passive OpenMP). Panda SAC + decoder + "
-        f"MVD, 3 cameras {args.size} px, batch {args.batch}, s per update (median of "
-        f"{args.cycles} odd/even cycles, the two alternating):", "",
-        "| update | s / update | cycles |", "|---|---|---|",
-        *(f"| {k} | {med[k]:.2f} | {', '.join(f'{t:.2f}' for t in times[k])} |" for k in cases),
-        "", f"Ours is **{ratio:.2f}x** the official update's speed here.", "",
-    ])  # fmt: skip
+    text = "\n".join(
+        [
+            SECTION,
+            "",
+            f"`benchmarks/bench_vs_official.py --official <uoe-agents/MVD checkout> --threads "
+            f"{args.threads} --cycles {args.cycles} --size {args.size}` ({when}; "
+            f"{info['machine']}; torch {torch.__version__}, fp32, tuned malloc, passive OpenMP). "
+            f"Panda SAC + decoder + MVD, 3 cameras {args.size} px, batch {args.batch}, s per "
+            f"update (median of "
+            f"{args.cycles} odd/even cycles, the two alternating):",
+            "",
+            "| update | s / update | cycles |",
+            "|---|---|---|",
+            *(f"| {k} | {med[k]:.2f} | {', '.join(f'{t:.2f}' for t in times[k])} |" for k in cases),
+            "",
+            f"Ours is **{ratio:.2f}x** the official update's speed here.",
+            "",
+        ]
+    )
     print(text)
     if args.write_md:
         write_section(ROOT / "BENCHMARKS.md", SECTION, text)

@@ -79,8 +79,10 @@ def schedule(seed: int, minutes: float, mean_gap_s: float, hosts: int = 1) -> li
             role, sig = rng.choice(ROLES), rng.choice(SIGNALS)
             out.append(Fault(round(t, 1), role, sig, round(rng.uniform(5, 15), 1)))
         else:
-            kind = rng.choices((*SIGNALS, "partition", "disk-full", "host-restart"),
-                               weights=(1, 1, 1, 0.7, 0.4, 0.5))[0]  # fmt: skip
+            kind = rng.choices(
+                (*SIGNALS, "partition", "disk-full", "host-restart"),
+                weights=(1, 1, 1, 0.7, 0.4, 0.5),
+            )[0]
             if kind in SIGNALS:
                 f = Fault(round(t, 1), rng.choice(ROLES), kind, round(rng.uniform(5, 15), 1))
             elif kind == "partition":
@@ -147,16 +149,36 @@ class TwoHosts:
         self.work, self.hosts = work, hosts
         self.runs = work / "runs"
         self.runs.mkdir()
-        subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(self.runs)],
-                       check=True, timeout=30)  # fmt: skip
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={DISK_MB}m", "tmpfs", str(self.runs)],
+            check=True,
+            timeout=30,
+        )
         self.folder = self.runs / RUN
         self.logs = work / "logs"
         self.logs.mkdir()
         common = ["--run", RUN, "--runs-dir", str(self.runs)]
-        subprocess.run([str(EXE), "prepare", "--preset", "smoke", *common, "--actors", "2",
-                        "--evaluators", "all", "--steps", "10000000",
-                        "--set", "learner.checkpoint_every_s=10"],
-                       check=True, capture_output=True, timeout=120, env=self.env)  # fmt: skip
+        subprocess.run(
+            [
+                str(EXE),
+                "prepare",
+                "--preset",
+                "smoke",
+                *common,
+                "--actors",
+                "2",
+                "--evaluators",
+                "all",
+                "--steps",
+                "10000000",
+                "--set",
+                "learner.checkpoint_every_s=10",
+            ],
+            check=True,
+            capture_output=True,
+            timeout=120,
+            env=self.env,
+        )
         endpoint = f"tcp/{A_IP}:7447"
         cfg = ["--config", str(self.folder / "config.json")]
         self.argv = {
@@ -175,9 +197,18 @@ class TwoHosts:
         self.steps: dict[int, int] = {}  # actor pid -> its last reported env steps
         self.outbox: dict[int, dict[str, int]] = {}  # actor pid -> its outbox counters
         self.watcher = subprocess.Popen(
-            [*hosts.on(hosts.a), sys.executable, __file__, "--watch", endpoint,
-             str(self.folder / "access")], stdout=subprocess.PIPE, text=True, env=self.env,
-        )  # fmt: skip
+            [
+                *hosts.on(hosts.a),
+                sys.executable,
+                __file__,
+                "--watch",
+                endpoint,
+                str(self.folder / "access"),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=self.env,
+        )
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()
         self.keeper = threading.Thread(target=self._keep, daemon=True)
@@ -192,9 +223,12 @@ class TwoHosts:
         ns = self.hosts.a if HOST_OF[role] == "A" else self.hosts.b
         with (self.logs / f"{role}.out").open("ab") as out:
             self.procs[role] = subprocess.Popen(
-                [*self.hosts.on(ns), *self.argv[role]], stdout=out, stderr=subprocess.STDOUT,
-                env=self.env, cwd=self.work,
-            )  # fmt: skip
+                [*self.hosts.on(ns), *self.argv[role]],
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                env=self.env,
+                cwd=self.work,
+            )
 
     def _keep(self) -> None:
         """The restart policy: an exited role starts again after 1 s, unless its host is down."""
@@ -324,8 +358,9 @@ def watch(endpoint: str, access: str) -> None:
         for s in hb.drain():
             m = decode(s.payload)
             if isinstance(m, Heartbeat):
-                print(json.dumps({"role": m.role, "pid": m.pid, "counters": m.counters}),
-                      flush=True)  # fmt: skip
+                print(
+                    json.dumps({"role": m.role, "pid": m.pid, "counters": m.counters}), flush=True
+                )
 
 
 # -- the run -----------------------------------------------------------------------------------
@@ -338,8 +373,9 @@ def run(minutes: float, seed: int, mean_gap_s: float, work: Path, hosts: Hosts |
     out = Outcome(minutes, seed, 1 if hosts is None else 2, [asdict(f) for f in plan])
     if hosts is None:
         work.joinpath("runs").mkdir()
-        one = Cluster(work / "runs", RUN, 10_000_000, True, checkpoint_every_s=10.0,
-                      evaluators="all")  # fmt: skip
+        one = Cluster(
+            work / "runs", RUN, 10_000_000, True, checkpoint_every_s=10.0, evaluators="all"
+        )
         pids: Callable[[str], list[int]] = one.pids
         folder = one.folder
     else:
@@ -363,8 +399,7 @@ def run(minutes: float, seed: int, mean_gap_s: float, work: Path, hosts: Hosts |
                 time.sleep(0.2)
             if f.fault in SIGNALS and not pids(f.target):
                 continue
-            print(f"{time.monotonic() - t0:7.1f} s: {f.fault} {f.target} ({f.dur_s} s)",
-                  flush=True)  # fmt: skip
+            print(f"{time.monotonic() - t0:7.1f} s: {f.fault} {f.target} ({f.dur_s} s)", flush=True)
             out.injected += 1
             out.kinds[f.fault] = out.kinds.get(f.fault, 0) + 1
             if hosts is None:

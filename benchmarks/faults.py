@@ -94,12 +94,33 @@ class Cluster:
         # watcher joins with them, as `status` does
         self.access = self.folder / "access" if access else None
         self.proc = subprocess.Popen(
-            [str(EXE), "up", "--preset", "smoke", "--run", run, "--runs-dir", str(runs),
-             "--listen", self.endpoint, "--no-live", "--actors", "2", "--evaluators", evaluators,
-             "--steps", str(steps), "--set", f"learner.checkpoint_every_s={checkpoint_every_s}",
-             "--set", f"network.access_control={str(access).lower()}"],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        )  # fmt: skip
+            [
+                str(EXE),
+                "up",
+                "--preset",
+                "smoke",
+                "--run",
+                run,
+                "--runs-dir",
+                str(runs),
+                "--listen",
+                self.endpoint,
+                "--no-live",
+                "--actors",
+                "2",
+                "--evaluators",
+                evaluators,
+                "--steps",
+                str(steps),
+                "--set",
+                f"learner.checkpoint_every_s={checkpoint_every_s}",
+                "--set",
+                f"network.access_control={str(access).lower()}",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.output: list[str] = []
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()
@@ -340,16 +361,33 @@ CASES = [
     Case("none", "no fault (baseline)"),
     Case("actor-sigkill", "SIGKILL actor0 mid-run", sigkill_actor),
     Case("learner-sigkill", "SIGKILL the learner after a checkpoint", sigkill_learner),
-    Case("learner-sigkill-late", "SIGKILL the learner 5 s after a checkpoint (every 10 s), "
-         "4,000 steps", sigkill_learner_late, steps=4000, checkpoint_every_s=10.0),
+    Case(
+        "learner-sigkill-late",
+        "SIGKILL the learner 5 s after a checkpoint (every 10 s), 4,000 steps",
+        sigkill_learner_late,
+        steps=4000,
+        checkpoint_every_s=10.0,
+    ),
     Case("learner-sigstop", "SIGSTOP the learner 12 s, then SIGCONT", sigstop_learner),
-    Case("fake-done", "a client puts done=True progress (access control off)",
-         fake_done_and_weights, access=False),
-    Case("access-control", "access on (the default): anonymous join; actor creds put done "
-         "progress", rogue_with_access),
-    Case("disk-full", "the run's disk full for 20 s (a 64 MB tmpfs filled), 2,000 steps",
-         disk_full, disk_mb=64, steps=2000),
-]  # fmt: skip
+    Case(
+        "fake-done",
+        "a client puts done=True progress (access control off)",
+        fake_done_and_weights,
+        access=False,
+    ),
+    Case(
+        "access-control",
+        "access on (the default): anonymous join; actor creds put done progress",
+        rogue_with_access,
+    ),
+    Case(
+        "disk-full",
+        "the run's disk full for 20 s (a 64 MB tmpfs filled), 2,000 steps",
+        disk_full,
+        disk_mb=64,
+        steps=2000,
+    ),
+]
 
 
 def run_case(case: Case, steps: int, runs: Path) -> Result:
@@ -358,8 +396,11 @@ def run_case(case: Case, steps: int, runs: Path) -> Result:
     if case.disk_mb:
         runs = runs / f"{case.name}-disk"
         runs.mkdir()
-        subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={case.disk_mb}m", "tmpfs",
-                        str(runs)], check=True, timeout=30)  # fmt: skip
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={case.disk_mb}m", "tmpfs", str(runs)],
+            check=True,
+            timeout=30,
+        )
     c = Cluster(runs, case.name, case.steps or steps, case.access, case.checkpoint_every_s)
     try:
         t_fault = case.inject(c) if case.inject else None

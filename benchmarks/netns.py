@@ -28,8 +28,21 @@ class Hosts:
     def create(self) -> None:
         self.run("ip", "netns", "add", self.a)
         self.run("ip", "netns", "add", self.b)
-        self.run("ip", "-n", self.a, "link", "add", "vA", "type", "veth", "peer", "name", "vB",
-                 "netns", self.b)  # fmt: skip
+        self.run(
+            "ip",
+            "-n",
+            self.a,
+            "link",
+            "add",
+            "vA",
+            "type",
+            "veth",
+            "peer",
+            "name",
+            "vB",
+            "netns",
+            self.b,
+        )
         self.run("ip", "-n", self.a, "addr", "add", f"{A_IP}/24", "dev", "vA")
         self.run("ip", "-n", self.b, "addr", "add", f"{B_IP}/24", "dev", "vB")
         for ns, dev in ((self.a, "vA"), (self.b, "vB")):

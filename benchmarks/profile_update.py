@@ -38,14 +38,35 @@ SECTION = "## Where the update's time goes (benchmarks/profile_update.py, issue 
 
 KINDS = [
     ("conv backward", ("convolution_backward", "mkldnn_convolution_backward")),
-    ("conv forward", ("convolution", "mkldnn_convolution", "_convolution", "conv2d",
-                      "_convolution_pointwise")),
+    (
+        "conv forward",
+        ("convolution", "mkldnn_convolution", "_convolution", "conv2d", "_convolution_pointwise"),
+    ),
     ("matmul (MLP heads, InfoNCE)", ("addmm", "mm", "bmm", "linear", "matmul", "baddbmm")),
     ("optimiser (fused Adam, Polyak)", ("_fused_adam", "_foreach", "lerp")),
-    ("casts and copies", ("copy_", "_to_copy", "to", "clone", "contiguous", "cat", "stack",
-                          "empty_like", "fill_", "zero_", "zeros", "index", "select_backward",
-                          "slice_backward", "pad", "constant_pad_nd", "as_strided")),
-]  # fmt: skip
+    (
+        "casts and copies",
+        (
+            "copy_",
+            "_to_copy",
+            "to",
+            "clone",
+            "contiguous",
+            "cat",
+            "stack",
+            "empty_like",
+            "fill_",
+            "zero_",
+            "zeros",
+            "index",
+            "select_backward",
+            "slice_backward",
+            "pad",
+            "constant_pad_nd",
+            "as_strided",
+        ),
+    ),
+]
 
 
 def kind_of(name: str) -> str:

@@ -60,13 +60,33 @@ def main() -> None:
     runs = Path(tempfile.mkdtemp(prefix="soak-"))
     run = runs / "soak"
     up = subprocess.Popen(
-        [str(EXE), "up", "--preset", args.preset, "--actors", "2", "--run", "soak",
-         "--runs-dir", str(runs), "--steps", "100000000", "--no-live",
-         "--listen", f"tcp/127.0.0.1:{free_port()}",
-         "--set", f"learner.replay_capacity={args.capacity}",
-         "--set", "learner.checkpoint_every_s=120", "--eval-every", "2000"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "up",
+            "--preset",
+            args.preset,
+            "--actors",
+            "2",
+            "--run",
+            "soak",
+            "--runs-dir",
+            str(runs),
+            "--steps",
+            "100000000",
+            "--no-live",
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--set",
+            f"learner.replay_capacity={args.capacity}",
+            "--set",
+            "learner.checkpoint_every_s=120",
+            "--eval-every",
+            "2000",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     samples: list[dict[str, object]] = []
     t0 = time.monotonic()
     try:

@@ -169,10 +169,21 @@ def config(
 
 # The commands, in the order of `mvd-cluster --help`.
 for _fn in (
-    cluster.up, cluster.prepare, cluster.learner, cluster.actor, evaluate.evaluate, policies.serve,
-    policies.export, policies.video, cluster.serial, cluster.status, cluster.router, tools.plot,
-    policies.saliency, tools.sweep,
-):  # fmt: skip
+    cluster.up,
+    cluster.prepare,
+    cluster.learner,
+    cluster.actor,
+    evaluate.evaluate,
+    policies.serve,
+    policies.export,
+    policies.video,
+    cluster.serial,
+    cluster.status,
+    cluster.router,
+    tools.plot,
+    policies.saliency,
+    tools.sweep,
+):
     app.command()(usage_errors(_fn))
 envs_app.command("show")(usage_errors(tools.envs_show))
 

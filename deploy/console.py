@@ -111,8 +111,18 @@ def table(cfg: RunConfig, state: LiveState, processes: list[tuple[str, str, int]
         p = state.progress
         evals = dict(state.evals)
     top = Table(title=f"mvd-cluster run {cfg.run_id} ({cfg.env.task})", expand=False)
-    for col in ("env steps", "progress", "ETA", "env steps/s", "updates", "updates/s", "UTD",
-                "policy lag", "replay", "dropped"):  # fmt: skip
+    for col in (
+        "env steps",
+        "progress",
+        "ETA",
+        "env steps/s",
+        "updates",
+        "updates/s",
+        "UTD",
+        "policy lag",
+        "replay",
+        "dropped",
+    ):
         top.add_column(col, justify="right")
     if p is not None:
         rate, left = eta(cfg, state, p)
@@ -141,8 +151,12 @@ def table(cfg: RunConfig, state: LiveState, processes: list[tuple[str, str, int]
         r = evals.get(key)
         cells = ("-",) * 4
         if r is not None:
-            cells = (f"{r.env_step:,}", str(r.policy_version), f"{r.success_rate:.2f}",
-                     f"{r.mean_return:.1f}")  # fmt: skip
+            cells = (
+                f"{r.env_step:,}",
+                str(r.policy_version),
+                f"{r.success_rate:.2f}",
+                f"{r.mean_return:.1f}",
+            )
         ev.add_row(key[0], key[1] or "-", *cells)
     procs = Table(title="processes")
     for col in ("process", "alive", "restarts"):
@@ -152,5 +166,13 @@ def table(cfg: RunConfig, state: LiveState, processes: list[tuple[str, str, int]
     return Group(top, ev, procs)
 
 
-__all__ = ["EvalSeries", "LiveState", "eta", "eval_series", "label", "progress_line", "summary",
-           "table"]  # fmt: skip
+__all__ = [
+    "EvalSeries",
+    "LiveState",
+    "eta",
+    "eval_series",
+    "label",
+    "progress_line",
+    "summary",
+    "table",
+]

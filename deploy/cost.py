@@ -54,14 +54,25 @@ def _key(cfg: RunConfig) -> str:
 
     a = cfg.agent
     return json.dumps(
-        {"cpu": cpu_model(), "code_version": code_version(), "task": cfg.env.task,
-         "image_size": cfg.env.image_size, "cameras": len(train_cameras(cfg)),  # not names
-         "frame_stack": cfg.env.frame_stack, "method": a.method, "base": a.base,
-         "batch_size": a.batch_size, "hidden_dim": a.hidden_dim, "feature_dim": a.feature_dim,
-         "num_filters": a.num_filters, "threads": a.threads, "precision": a.precision,
-         "device": a.device},
+        {
+            "cpu": cpu_model(),
+            "code_version": code_version(),
+            "task": cfg.env.task,
+            "image_size": cfg.env.image_size,
+            "cameras": len(train_cameras(cfg)),  # not names
+            "frame_stack": cfg.env.frame_stack,
+            "method": a.method,
+            "base": a.base,
+            "batch_size": a.batch_size,
+            "hidden_dim": a.hidden_dim,
+            "feature_dim": a.feature_dim,
+            "num_filters": a.num_filters,
+            "threads": a.threads,
+            "precision": a.precision,
+            "device": a.device,
+        },
         sort_keys=True,
-    )  # fmt: skip
+    )
 
 
 def _read_cache() -> dict[str, float]:
@@ -80,8 +91,14 @@ def measure_update(cfg: RunConfig, work_dir: Path) -> float:
     # the environment `up` gives its learner (tuned malloc, passive OpenMP, its thread count)
     env = {**os.environ, **CHILD_ENV, "OMP_NUM_THREADS": str(max(cfg.agent.threads, 1))}
     code = f"from deploy.cost import _probe; _probe({str(path)!r})"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         timeout=1800, check=False)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        check=False,
+    )
     if out.returncode != 0:
         raise RuntimeError(f"the pace probe failed: {out.stderr.strip().splitlines()[-1:]}")
     return float(json.loads(out.stdout.strip().splitlines()[-1])["s_per_update"])
@@ -146,9 +163,11 @@ class Estimate:
         if self.s_per_update is None:
             return steps
         how = "measured once for this CPU and cached" if self.cached else "measured just now"
-        return (f"{steps}; the updates alone take {duration(self.hours or 0.0)} on this machine "
-                f"({self.s_per_update:.2f} s each, {how}; rendering and evaluation come on "
-                "top)")  # fmt: skip
+        return (
+            f"{steps}; the updates alone take {duration(self.hours or 0.0)} on this machine "
+            f"({self.s_per_update:.2f} s each, {how}; rendering and evaluation come on "
+            "top)"
+        )
 
 
 def estimate(cfg: RunConfig, from_steps: int = 0, *, say: object = None) -> Estimate:
@@ -161,8 +180,10 @@ def estimate(cfg: RunConfig, from_steps: int = 0, *, say: object = None) -> Esti
     s, cached = seconds_per_update(cfg, measure=False)
     if s is None:
         if callable(say):
-            say("measuring this run's update on this machine (once per CPU: seconds to a minute; "
-                f"{NO_ESTIMATE_ENV}=1 skips it)")  # fmt: skip
+            say(
+                "measuring this run's update on this machine (once per CPU: seconds to a minute; "
+                f"{NO_ESTIMATE_ENV}=1 skips it)"
+            )
         try:
             s, cached = seconds_per_update(cfg)
         except (RuntimeError, OSError) as e:
@@ -183,8 +204,10 @@ def total_line(what: str, runs: list[tuple[RunConfig, int]], *, say: object = No
     if timed:
         hours = sum(p.hours or 0.0 for p in timed)
         cover = "" if len(timed) == len(parts) else f" (of {len(timed)} runs measured)"
-        line += (f"; the updates alone take {duration(hours)} on this machine{cover}, one run at "
-                 "a time (rendering and evaluation come on top)")  # fmt: skip
+        line += (
+            f"; the updates alone take {duration(hours)} on this machine{cover}, one run at "
+            "a time (rendering and evaluation come on top)"
+        )
     return line
 
 

@@ -181,8 +181,10 @@ def build_config(
     """Preset (or `saved`, a saved run's config), then the config file, then --set
     overrides, then named options (None = unset)."""
     if saved is None and preset not in PRESETS:
-        raise ConfigError(f"--preset={preset!r} is invalid{did_you_mean([preset], PRESETS)}: "
-                          f"allowed one of {', '.join(PRESETS)}")  # fmt: skip
+        raise ConfigError(
+            f"--preset={preset!r} is invalid{did_you_mean([preset], PRESETS)}: "
+            f"allowed one of {', '.join(PRESETS)}"
+        )
     data: dict[str, Any] = saved if saved is not None else PRESETS[preset]
     if config_file is not None:
         if not config_file.exists():
@@ -214,8 +216,12 @@ def one_camera_set(text: str, option: str = "--cameras") -> tuple[str, ...]:
     names = tuple(c.strip() for c in text.replace(",", "+").split("+") if c.strip())
     if "," in text and "+" not in text and len(names) > 1:
         new = "+".join(names)
-        print(f"note: {option} {text}: a camera set is written {new} (',' separates sets); "
-              f"read as {new}", file=sys.stderr, flush=True)  # fmt: skip
+        print(
+            f"note: {option} {text}: a camera set is written {new} (',' separates sets); "
+            f"read as {new}",
+            file=sys.stderr,
+            flush=True,
+        )
     return names
 
 

@@ -100,8 +100,14 @@ def main(argv: list[str] | None = None) -> int:
         def actor(transport: Any, stop: threading.Event) -> Any:
             return run_actor(cfg, args.index, transport, stop, incarnation=args.incarnation)
 
-        run_role(cfg, "actor", f"actor{args.index}", actor, access=args.access,
-                 process_id=actor_id(args.index))  # fmt: skip
+        run_role(
+            cfg,
+            "actor",
+            f"actor{args.index}",
+            actor,
+            access=args.access,
+            process_id=actor_id(args.index),
+        )
         return 0
     from actors.worker import run_evaluator
 

@@ -319,11 +319,15 @@ def up_config(
         point = resume_point(folder)
         ckpts = folder / "checkpoints"
         if point is None and (any(ckpts.glob("*.pt")) or any(ckpts.glob("*.corrupt"))):
-            say(f"run {run}: no checkpoint in {ckpts} reads; the learner starts the run over "
-                "only with --fresh")  # fmt: skip
+            say(
+                f"run {run}: no checkpoint in {ckpts} reads; the learner starts the run over "
+                "only with --fresh"
+            )
         elif point is None:
-            say(f"run {run}: no checkpoint in {ckpts}; starting it from step 0 "
-                "with its saved config")  # fmt: skip
+            say(
+                f"run {run}: no checkpoint in {ckpts}; starting it from step 0 "
+                "with its saved config"
+            )
         elif point.env_steps >= cfg.total_steps:
             raise ConfigError(finished_message(run, point, cfg.total_steps))
         else:
@@ -374,8 +378,9 @@ def join_config(
         folder = folder_of(runs_dir or "runs", run)
         if (folder / "config.json").is_file():
             saved = load_config_file(folder / "config.json")
-            cfg = o.build_config("smoke", config_file, sets, saved=saved, runs_dir=runs_dir,
-                                 connect=connect, **named)  # fmt: skip
+            cfg = o.build_config(
+                "smoke", config_file, sets, saved=saved, runs_dir=runs_dir, connect=connect, **named
+            )
             eps = read_endpoints(folder) if connect is None else None
             if eps is not None:
                 cfg = apply_overrides(cfg, {"network.connect": ",".join(eps)})
@@ -388,8 +393,9 @@ def join_config(
             f"--run={run!r} is invalid: no run folder here ({where} is missing); pass "
             "--runs-dir to find it, or --connect to join a run on another host"
         )
-    return o.build_config(preset, config_file, sets, run=run, runs_dir=runs_dir, connect=connect,
-                          **named)  # fmt: skip
+    return o.build_config(
+        preset, config_file, sets, run=run, runs_dir=runs_dir, connect=connect, **named
+    )
 
 
 JOIN_WAIT_S = 30.0
@@ -433,8 +439,11 @@ def fetch_run_config(
             if left <= 0:
                 return None
             if not said:
-                print(f"waiting up to {wait_s:.0f} s for run {cfg.run_id}'s learner to send its "
-                      "config", file=sys.stderr)  # fmt: skip
+                print(
+                    f"waiting up to {wait_s:.0f} s for run {cfg.run_id}'s learner to send its "
+                    "config",
+                    file=sys.stderr,
+                )
                 said = True
             time.sleep(min(0.5, left))
     finally:
@@ -476,13 +485,15 @@ def _join_remote(
             f"--preset {preset}",
             file=sys.stderr,
         )
-        return o.build_config(preset, config_file, sets, run=run, runs_dir=runs_dir,
-                              connect=connect, **named)  # fmt: skip
+        return o.build_config(
+            preset, config_file, sets, run=run, runs_dir=runs_dir, connect=connect, **named
+        )
     remote = {k: v for k, v in info.config_dict().items() if k not in REMOTE_DROPPED}
     try:
         saved = RunConfig.from_dict(remote)
-        cfg = o.build_config("smoke", config_file, sets, saved=remote, runs_dir=runs_dir,
-                             connect=connect, **named)  # fmt: skip
+        cfg = o.build_config(
+            "smoke", config_file, sets, saved=remote, runs_dir=runs_dir, connect=connect, **named
+        )
     except ConfigError as e:
         raise ConfigError(
             f"run {run}'s config from its learner at {connect} does not load here ({e}); is "

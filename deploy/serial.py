@@ -32,8 +32,15 @@ def run_serial(cfg: RunConfig, *, show_progress: bool = True) -> list[EvalResult
     torch.manual_seed(cfg.seed)
     torch_threads(cfg.agent.threads)
     bus = InProcessBus()
-    learner = LearnerLoop(cfg, InProcessTransport(bus), resume=False, progress_every_s=0.0,
-                          idle_s=0.0, updates_per_tick=None, done_wait_s=0.0)  # fmt: skip
+    learner = LearnerLoop(
+        cfg,
+        InProcessTransport(bus),
+        resume=False,
+        progress_every_s=0.0,
+        idle_s=0.0,
+        updates_per_tick=None,
+        done_wait_s=0.0,
+    )
     actors: list[ActorLoop] = []
     evaluators: list[EvaluatorLoop] = []
     results: list[EvalResult] = []

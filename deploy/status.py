@@ -60,8 +60,17 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
     t.add_column("field")
     t.add_column("value", justify="right")
     t.add_row("task, method", f"{cfg.env.task}, {cfg.agent.method} ({cfg.agent.base})")
-    for name in ("env_steps", "updates", "policy_version", "replay_size", "utd",
-                 "updates_per_s", "policy_lag_avg", "learner_wait_s", "done"):  # fmt: skip
+    for name in (
+        "env_steps",
+        "updates",
+        "policy_version",
+        "replay_size",
+        "utd",
+        "updates_per_s",
+        "policy_lag_avg",
+        "learner_wait_s",
+        "done",
+    ):
         v = getattr(progress, name)
         t.add_row(name, f"{v:.3g}" if isinstance(v, float) else str(v))
     window = _windowed_rate(Path(cfg.runs_dir) / run / "progress.csv")
@@ -74,8 +83,9 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
         for col in ("camera set", "cameras failing", "env step", "success", "return"):
             e.add_column(col)
         for (name, fail), r in sorted(evals.items()):
-            e.add_row(name, fail or "-", str(r.env_step), f"{r.success_rate:.2f}",
-                      f"{r.mean_return:.1f}")  # fmt: skip
+            e.add_row(
+                name, fail or "-", str(r.env_step), f"{r.success_rate:.2f}", f"{r.mean_return:.1f}"
+            )
         console.print(e)
     console.print("processes alive: " + ", ".join(sorted(f"{r}/{p}" for r, p in alive)))
     return True

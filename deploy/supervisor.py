@@ -176,10 +176,12 @@ class Supervisor:
         learner_threads = max(1, cfg.agent.threads or os.cpu_count() or 1)
         role = [py, "-m", "deploy.roles"]
         self.learner = Child(
-            "learner", "learner", [*role, "learner", *cfg_arg, *(["--fresh"] if fresh else [])],
+            "learner",
+            "learner",
+            [*role, "learner", *cfg_arg, *(["--fresh"] if fresh else [])],
             logs / "learner.log",
             threads=learner_threads,
-        )  # fmt: skip
+        )
         self.actors = [
             Child(
                 f"actor{k}",
@@ -246,8 +248,11 @@ class Supervisor:
                 self.console.print(
                     f"error: cannot reach the learner at {eps} ({one_line(e).split(': ')[-1]})"
                     f"{f'; its log says: {why}' if why else ''}; see {self.learner.log_path}",
-                    style="red", markup=False, highlight=False, soft_wrap=True,
-                )  # fmt: skip
+                    style="red",
+                    markup=False,
+                    highlight=False,
+                    soft_wrap=True,
+                )
                 return 1
             finally:
                 gone.set()
@@ -336,8 +341,11 @@ class Supervisor:
             self.console.print(
                 f"{hb.process_id} cannot write its files ({what}; disk full?): it goes on and "
                 f"retries, holding what it could not write; check the disk of {self.path}",
-                style="red", markup=False, highlight=False, soft_wrap=True,
-            )  # fmt: skip
+                style="red",
+                markup=False,
+                highlight=False,
+                soft_wrap=True,
+            )
             self._write_errors[hb.process_id] = (errors, time.monotonic())
 
     def _stopping_or_learner_gone(self) -> threading.Event:
@@ -361,8 +369,11 @@ class Supervisor:
         why = _last_error(self.learner.log_path)
         self.console.print(
             f"learner exited at start{f' ({why})' if why else ''}; see {self.learner.log_path}",
-            style="red", markup=False, highlight=False, soft_wrap=True,
-        )  # fmt: skip
+            style="red",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
         return 1
 
     def _no_readable_checkpoint(self) -> bool:
@@ -375,8 +386,11 @@ class Supervisor:
             f"error: run {self.cfg.run_id} has checkpoints but none reads (moved aside as "
             f"*.corrupt); `mvd-cluster up --run {self.cfg.run_id} --fresh` starts it over from "
             f"step 0; see {self.learner.log_path}",
-            style="red", markup=False, highlight=False, soft_wrap=True,
-        )  # fmt: skip
+            style="red",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
         return True
 
     def _loop(self, live: bool, log_every_s: float) -> int:
@@ -515,8 +529,11 @@ class Supervisor:
             f"{CRASH_LOOP_UPTIME_S:.0f} s of its start (exit status {code}): not restarted "
             f"again{f'; its log says: {why}' if why else ''}; see {c.log_path}"
             + ("; the run stops" if fatal else "; the run goes on without it"),
-            style="red", markup=False, highlight=False, soft_wrap=True,
-        )  # fmt: skip
+            style="red",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
         if fatal:
             self.failure = f"{c.name} in a crash loop"
             self.stopping.set()

@@ -62,9 +62,24 @@ Status = Literal["done", "held", "skipped", "waiting", "running", "ready"]
 Action = Literal["start", "resume", "restart", "refuse"]
 
 _TOP_KEYS = (
-    "name", "title", "note", "preset", "steps", "seeds", "methods", "actors", "parallel",
-    "learner_threads", "nice", "eval", "config", "held", "extend", "slice", "requires",
-)  # fmt: skip
+    "name",
+    "title",
+    "note",
+    "preset",
+    "steps",
+    "seeds",
+    "methods",
+    "actors",
+    "parallel",
+    "learner_threads",
+    "nice",
+    "eval",
+    "config",
+    "held",
+    "extend",
+    "slice",
+    "requires",
+)
 _EVAL_KEYS = ("every", "episodes", "camera_sets")
 _EXTEND_KEYS = ("methods", "seed", "below", "steps", "measure")
 _SLICE_KEYS = ("stop_margin_s", "min_run_s", "progress_every_s")
@@ -333,8 +348,12 @@ def _flatten(prefix: str, value: Any) -> list[str]:
 
 
 def _named(study: Study, e: Entry, runs_dir: str | Path) -> dict[str, Any]:
-    named: dict[str, Any] = {"run": e.run_id, "seed": e.seed, "steps": e.steps,
-                             "runs_dir": str(runs_dir)}  # fmt: skip
+    named: dict[str, Any] = {
+        "run": e.run_id,
+        "seed": e.seed,
+        "steps": e.steps,
+        "runs_dir": str(runs_dir),
+    }
     if e.method.startswith("single:"):
         named |= {"method": "single", "cameras": e.method.split(":", 1)[1]}
     else:
@@ -391,8 +410,11 @@ def entries(study: Study) -> list[Entry]:
         if ext is not None and ext.seed == seed:
             # right after the last of its inputs: nothing else starts before it is decided
             last = max(i for i, e in enumerate(block) if e.method in ext.methods)
-            longer = [Entry(e.run_id, e.method, seed, ext.steps, extension=True)
-                      for e in block if e.method in ext.methods]  # fmt: skip
+            longer = [
+                Entry(e.run_id, e.method, seed, ext.steps, extension=True)
+                for e in block
+                if e.method in ext.methods
+            ]
             block = block[: last + 1] + longer + block[last + 1 :]
         out += block
     return out

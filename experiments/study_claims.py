@@ -72,15 +72,35 @@ def paper_claims(task: str) -> list[tuple[str, str, tuple[tuple[str, Want], ...]
     third = [c for c in cams if c != FIRST_PERSON] if FIRST_PERSON in cams else []
     out: list[tuple[str, str, tuple[tuple[str, Want], ...]]] = []
     if FIRST_PERSON in cams:
-        out.append(("Single camera: first-person learns", f"single:{FIRST_PERSON}",
-                    ((FIRST_PERSON, "succeeds"),)))  # fmt: skip
+        out.append(
+            (
+                "Single camera: first-person learns",
+                f"single:{FIRST_PERSON}",
+                ((FIRST_PERSON, "succeeds"),),
+            )
+        )
     for c in third:
-        out.append((f"Single camera: {pretty_camera_set(c)} does not learn", f"single:{c}",
-                    ((c, "fails"),)))  # fmt: skip
-    out.append(("VIB succeeds on all cameras and fails on each single camera", "vib",
-                (("all", "succeeds"), *((c, "fails") for c in cams))))  # fmt: skip
-    out.append(("MVD succeeds on all cameras and on each single camera", "mvd",
-                (("all", "succeeds"), *((c, "succeeds") for c in cams))))  # fmt: skip
+        out.append(
+            (
+                f"Single camera: {pretty_camera_set(c)} does not learn",
+                f"single:{c}",
+                ((c, "fails"),),
+            )
+        )
+    out.append(
+        (
+            "VIB succeeds on all cameras and fails on each single camera",
+            "vib",
+            (("all", "succeeds"), *((c, "fails") for c in cams)),
+        )
+    )
+    out.append(
+        (
+            "MVD succeeds on all cameras and on each single camera",
+            "mvd",
+            (("all", "succeeds"), *((c, "succeeds") for c in cams)),
+        )
+    )
     return out
 
 
@@ -102,8 +122,11 @@ def check_claims(
             continue
         missing = [c for c, _ in checks if c not in row.values]
         if row.step is None or missing:
-            what = "no evaluation yet" if row.step is None else (
-                "not evaluated on " + ", ".join(pretty_camera_set(c) for c in missing))  # fmt: skip
+            what = (
+                "no evaluation yet"
+                if row.step is None
+                else ("not evaluated on " + ", ".join(pretty_camera_set(c) for c in missing))
+            )
             out.append(Claim(text, method, checks, "not yet", what, row.step))
             continue
         measured = "; ".join(

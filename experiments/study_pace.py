@@ -49,10 +49,17 @@ def slowest_method(study: Study) -> str:
 
 def _key(cfg: RunConfig, version: str) -> dict[str, object]:
     agent = cfg.agent
-    return {"cpu": cpu_model(), "code_version": version, "image_size": cfg.env.image_size,
-            "method": agent.method, "base": agent.base, "batch_size": agent.batch_size,
-            "cameras": list(cfg.env.cameras), "threads": agent.threads,
-            "precision": agent.precision}  # fmt: skip
+    return {
+        "cpu": cpu_model(),
+        "code_version": version,
+        "image_size": cfg.env.image_size,
+        "method": agent.method,
+        "base": agent.base,
+        "batch_size": agent.batch_size,
+        "cameras": list(cfg.env.cameras),
+        "threads": agent.threads,
+        "precision": agent.precision,
+    }
 
 
 def study_pace(study: Study, state_dir: Path, version: str) -> Pace:
@@ -83,9 +90,11 @@ def fits_here(study: Study, state_dir: Path, version: str) -> tuple[bool, str]:
         return True, f"study {study.name}: no pace requirement"
     p = study_pace(study, state_dir, version)
     how = "cached" if p.cached else "measured"
-    line = (f"study {study.name}: a {p.method} run's updates project {p.run_hours:,.1f} h on this "
-            f"CPU ({p.cpu}: {p.s_per_update:.2f} s per update, {how}; limit "
-            f"{study.max_run_hours:g} h, [requires] max_run_hours)")  # fmt: skip
+    line = (
+        f"study {study.name}: a {p.method} run's updates project {p.run_hours:,.1f} h on this "
+        f"CPU ({p.cpu}: {p.s_per_update:.2f} s per update, {how}; limit "
+        f"{study.max_run_hours:g} h, [requires] max_run_hours)"
+    )
     return p.run_hours <= study.max_run_hours, line
 
 

@@ -157,8 +157,9 @@ def training_windows(
 
     def of(part: list[tuple[int, float, float]]) -> TrainingWindow:
         n = len(part)
-        return TrainingWindow(n, part[0][0], part[-1][0], sum(r[1] for r in part) / n,
-                              sum(r[2] for r in part) / n)  # fmt: skip
+        return TrainingWindow(
+            n, part[0][0], part[-1][0], sum(r[1] for r in part) / n, sum(r[2] for r in part) / n
+        )
 
     return of(rows[:window]), of(rows[-window:])
 
@@ -261,13 +262,23 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
     if learning:
         title = (study.title or study.name) + ": the learner's numbers vs env steps"
         target = -float(task_spec(task).action_dim)
-        save_learning(draw_learning(learning, title=title,
-                                    target_entropy=dict.fromkeys(learning, target)),
-                      results_dir / LEARNING_FIGURE)  # fmt: skip
+        save_learning(
+            draw_learning(learning, title=title, target_entropy=dict.fromkeys(learning, target)),
+            results_dir / LEARNING_FIGURE,
+        )
     rows = success_table(data, task)
     write_json(results_dir / STATE_FILE, state.to_dict())
-    text = readme(study, state, rows, data, figure=figure, source=source, thinned=thinned,
-                  results_dir=results_dir, learning=learning)  # fmt: skip
+    text = readme(
+        study,
+        state,
+        rows,
+        data,
+        figure=figure,
+        source=source,
+        thinned=thinned,
+        results_dir=results_dir,
+        learning=learning,
+    )
     (results_dir / "README.md").write_text(text)
     return Report(results_dir, figure, rows, source)
 
@@ -299,9 +310,11 @@ def table_markdown(rows: Sequence[TableRow], columns: Sequence[str]) -> list[str
             r.label,
             ", ".join(map(str, r.seeds)),
             "-" if r.step is None else f"{r.step:,}",
-            *(f"{r.values[c][0]:.2f} ± {r.values[c][1]:.2f}" if c in r.values else "-"
-              for c in columns),
-        ]  # fmt: skip
+            *(
+                f"{r.values[c][0]:.2f} ± {r.values[c][1]:.2f}" if c in r.values else "-"
+                for c in columns
+            ),
+        ]
         out.append("| " + " | ".join(cells) + " |")
     return out
 
@@ -317,9 +330,11 @@ def _pace(rec: RunRecord, progress: Path | None) -> str:
     if rec.finished_at >= rec.target > 0 or progress is None or not progress.is_file():
         return "-"
     try:
-        rows = [(float(r["time"]), float(r["env_steps"]))
-                for r in CsvLog(progress, ["time", "env_steps", "updates"]).read()
-                if float(r.get("updates") or 0) > 0]  # fmt: skip
+        rows = [
+            (float(r["time"]), float(r["env_steps"]))
+            for r in CsvLog(progress, ["time", "env_steps", "updates"]).read()
+            if float(r.get("updates") or 0) > 0
+        ]
     except (OSError, ValueError, KeyError):
         return "-"
     if len(rows) < 2:
@@ -337,8 +352,18 @@ def _pace(rec: RunRecord, progress: Path | None) -> str:
 
 
 def _runs_markdown(study: Study, state: StudyState, results_dir: Path | None) -> list[str]:
-    head = ["run", "status", "env steps (target)", "wall time", "slices", "commits",
-            "code version", "precision", "pace (latest hour)", "notes"]  # fmt: skip
+    head = [
+        "run",
+        "status",
+        "env steps (target)",
+        "wall time",
+        "slices",
+        "commits",
+        "code version",
+        "precision",
+        "pace (latest hour)",
+        "notes",
+    ]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for rid in study.run_ids():
         rec = state.runs[rid]
@@ -352,18 +377,28 @@ def _runs_markdown(study: Study, state: StudyState, results_dir: Path | None) ->
         notes = []
         if rec.method in study.held:
             notes.append(f"held: {study.held[rec.method]}")
-        notes += [f"lost {x['steps']:,} steps with the state dir ({x['time'][:10]}); started "
-                  "over from zero" for x in rec.lost]  # fmt: skip
-        notes += [f"restarted at {x['steps']:,} steps ({x['why']}, {x['time'][:10]})"
-                  for x in rec.restarts]  # fmt: skip
+        notes += [
+            f"lost {x['steps']:,} steps with the state dir ({x['time'][:10]}); started "
+            "over from zero"
+            for x in rec.lost
+        ]
+        notes += [
+            f"restarted at {x['steps']:,} steps ({x['why']}, {x['time'][:10]})"
+            for x in rec.restarts
+        ]
         pace = _pace(rec, results_dir and results_dir / "runs" / rid / "progress.csv")
         cells = [
-            rid, rec.status, f"{rec.steps:,} ({rec.target:,})", _duration(rec.wall_s),
+            rid,
+            rec.status,
+            f"{rec.steps:,} ({rec.target:,})",
+            _duration(rec.wall_s),
             str(len(rec.slices)),
             ", ".join(f"{c}{' (dirty)' if d else ''}" for c, d in commits.items()) or "-",
-            ", ".join(versions) or "-", ", ".join(precisions) or "-", pace,
+            ", ".join(versions) or "-",
+            ", ".join(precisions) or "-",
+            pace,
             "; ".join(notes),
-        ]  # fmt: skip
+        ]
         out.append("| " + " | ".join(cells) + " |")
     return out
 
@@ -393,8 +428,11 @@ def _training_markdown(study: Study, results_dir: Path) -> list[str]:
     for rid, (first, last) in found.items():
         cells = [rid]
         for part in (first, last):
-            cells += [f"{part.first_step:,}-{part.last_step:,} ({part.episodes})",
-                      f"{part.mean_return:.2f}", f"{part.success_rate:.2f}"]  # fmt: skip
+            cells += [
+                f"{part.first_step:,}-{part.last_step:,} ({part.episodes})",
+                f"{part.mean_return:.2f}",
+                f"{part.success_rate:.2f}",
+            ]
         n, again = repeated_episodes(results_dir / "runs" / rid / "episodes.csv")
         cells.append(f"{n:,} ({again:,})")
         out.append("| " + " | ".join(cells) + " |")
@@ -422,8 +460,7 @@ def _learning_markdown(learning: Mapping[str, Mapping[str, Series]], task: str) 
         ends = first_and_latest(series)
         any_q = next(iter(series.values()))
         cells = [rid, f"{int(any_q.steps[0]):,} -> {int(any_q.steps[-1]):,}"]
-        cells += [f"{_num(ends[q][0])} -> {_num(ends[q][1])}" if q in ends else "-"
-                  for q in shown]  # fmt: skip
+        cells += [f"{_num(ends[q][0])} -> {_num(ends[q][1])}" if q in ends else "-" for q in shown]
         out.append("| " + " | ".join(cells) + " |")
     return [*out, ""]
 
@@ -479,8 +516,10 @@ def readme(
     if figure is not None:
         lines += [f"![success rate vs env steps]({figure.name})", ""]
     if results_dir is not None and (results_dir / RETURN_FIGURE).is_file():
-        lines += [f"![mean return vs env steps, evaluations and training episodes]"
-                  f"({RETURN_FIGURE})", ""]  # fmt: skip
+        lines += [
+            f"![mean return vs env steps, evaluations and training episodes]({RETURN_FIGURE})",
+            "",
+        ]
     lines += ["## Success rate", ""]
     if rows:
         lines += [
@@ -500,8 +539,10 @@ def readme(
     lines += [f"## Runs ({len(state.slices)} slice(s), {_duration(wall)} in all)", ""]
     lines += [*_runs_markdown(study, state, results_dir), ""]
     if thinned:
-        lines += [f"progress.csv thinned to at most {MAX_PROGRESS_ROWS} rows: "
-                  f"{', '.join(thinned)}.", ""]  # fmt: skip
+        lines += [
+            f"progress.csv thinned to at most {MAX_PROGRESS_ROWS} rows: {', '.join(thinned)}.",
+            "",
+        ]
     if study.held:
         lines += ["## Held methods", ""]
         lines += [f"- {m}: {why}" for m, why in study.held.items()]

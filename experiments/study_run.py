@@ -220,8 +220,9 @@ class SliceRunner:
             if status in ("done", "held", "skipped") or e.run_id in {r for r, _ in refused}:
                 continue
             started = has_checkpoint(self.runs_dir / e.run_id)
-            act = resume_action(started=started, trained_under=rec.code_version,
-                                current=self.version, restart=False)  # fmt: skip
+            act = resume_action(
+                started=started, trained_under=rec.code_version, current=self.version, restart=False
+            )
             if act == "refuse":
                 refused.append((e.run_id, rec.code_version))
         if refused:
@@ -241,9 +242,16 @@ class SliceRunner:
             dest.parent.mkdir(parents=True, exist_ok=True)
             folder.rename(dest)
             moved = str(dest)
-        rec.restarts.append({"time": now_iso(), "why": why, "steps": rec.steps,
-                             "code_version": rec.code_version, "moved_to": moved,
-                             "wall_s": rec.wall_s})  # fmt: skip
+        rec.restarts.append(
+            {
+                "time": now_iso(),
+                "why": why,
+                "steps": rec.steps,
+                "code_version": rec.code_version,
+                "moved_to": moved,
+                "wall_s": rec.wall_s,
+            }
+        )
         state.note(f"{rec.run_id} started over ({why}) at {rec.steps:,} steps")
         if state.extension is not None and rec.run_id in {
             e.run_id for e in extension_inputs(self.study)
@@ -259,10 +267,15 @@ class SliceRunner:
             t0 = time.monotonic()
             self.deadline = t0 + self.for_s
             self.slice: dict[str, Any] = {
-                "start": now_iso(), "for_s": self.for_s, "commit": self.commit,
-                "dirty": self.dirty, "code_version": self.version, "runs": [],
-                "host": socket.gethostname(), "cpu": cpu_model(),
-            }  # fmt: skip
+                "start": now_iso(),
+                "for_s": self.for_s,
+                "commit": self.commit,
+                "dirty": self.dirty,
+                "code_version": self.version,
+                "runs": [],
+                "host": socket.gethostname(),
+                "cpu": cpu_model(),
+            }
             self.state.slices.append(self.slice)
             self._save()
             self.console.print(self._cost_line())
@@ -344,8 +357,12 @@ class SliceRunner:
     def _launch(self, e: Entry) -> None:
         rec = self.state.runs[e.run_id]
         folder = self.runs_dir / e.run_id
-        act = resume_action(started=has_checkpoint(folder), trained_under=rec.code_version,
-                            current=self.version, restart=False)  # fmt: skip
+        act = resume_action(
+            started=has_checkpoint(folder),
+            trained_under=rec.code_version,
+            current=self.version,
+            restart=False,
+        )
         if act == "start":
             if rec.steps or rec.finished_at or folder.exists():  # a trajectory without checkpoint
                 self._restart(self.state, rec, "no checkpoint to resume from")
@@ -359,10 +376,18 @@ class SliceRunner:
         cmd = [*nice, self.python, "-m", "deploy.cli", "up", *args]
         log_path = self.state_dir / "logs" / f"{e.run_id}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        record = {"start": now_iso(), "commit": self.commit, "dirty": self.dirty,
-                  "code_version": self.version, "target": e.steps, "steps_from": rec.steps,
-                  "listen": listen, "action": act, "log": str(log_path),
-                  "precision": compute_precision(self.study, e, self.runs_dir)}  # fmt: skip
+        record = {
+            "start": now_iso(),
+            "commit": self.commit,
+            "dirty": self.dirty,
+            "code_version": self.version,
+            "target": e.steps,
+            "steps_from": rec.steps,
+            "listen": listen,
+            "action": act,
+            "log": str(log_path),
+            "precision": compute_precision(self.study, e, self.runs_dir),
+        }
         rec.slices.append(record)
         self.slice["runs"].append(e.run_id)
         with log_path.open("ab") as log:
@@ -388,9 +413,13 @@ class SliceRunner:
             NO_ESTIMATE_ENV: "1",
         }  # fmt: skip (the study said it)
         return subprocess.Popen(
-            cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+            cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
             start_new_session=True,  # Ctrl-C at the terminal reaches the study, which decides
-        )  # fmt: skip
+        )
 
     def _poll(self) -> None:
         for a in list(self.active):
@@ -438,13 +467,22 @@ class SliceRunner:
             rows = CsvLog(path, EVAL_COLUMNS).read()
             eval_every = run_config(self.study, e, runs_dir=self.runs_dir).evaluator.eval_every
             successes[e.run_id] = own_success(
-                rows, own_camera_set(e.method), up_to=e.steps, eval_every=eval_every,
+                rows,
+                own_camera_set(e.method),
+                up_to=e.steps,
+                eval_every=eval_every,
                 measure=ext.measure,
-            )  # fmt: skip
+            )
         extend = decide_extension(ext, successes)
-        self.state.extension = {"extend": extend, "successes": successes, "decided": now_iso(),
-                                "measure": ext.measure, "below": ext.below,
-                                "at_steps": self.study.steps, "to_steps": ext.steps}  # fmt: skip
+        self.state.extension = {
+            "extend": extend,
+            "successes": successes,
+            "decided": now_iso(),
+            "measure": ext.measure,
+            "below": ext.below,
+            "at_steps": self.study.steps,
+            "to_steps": ext.steps,
+        }
         sync_runs(self.state, self.study)
         shown = ", ".join(f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in successes.items())
         verdict = f"extend to {ext.steps:,} steps" if extend else "no extension"
@@ -595,8 +633,10 @@ def slurm_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[str
         if status in ("done", "held", "skipped"):
             continue
         if status == "waiting":
-            lines.append(f"# {e.run_id} -> {e.steps:,} steps: waiting on the runs before it "
-                         "(`study run --slurm` again once they are done)")  # fmt: skip
+            lines.append(
+                f"# {e.run_id} -> {e.steps:,} steps: waiting on the runs before it "
+                "(`study run --slurm` again once they are done)"
+            )
             continue
         args = up_args(study, e, runs_dir=runs, listen="-")
         keep: list[str] = []

@@ -156,8 +156,14 @@ def new_state(study: Study, snapshot: StudyState | None) -> StudyState:
             kept.append(rid)
         elif rec.steps > 0 or rec.slices:
             restarted.append(f"{rid} ({rec.steps:,} steps)")
-            rec.lost.append({"time": now_iso(), "steps": rec.steps, "wall_s": rec.wall_s,
-                             "code_version": rec.code_version})  # fmt: skip
+            rec.lost.append(
+                {
+                    "time": now_iso(),
+                    "steps": rec.steps,
+                    "wall_s": rec.wall_s,
+                    "code_version": rec.code_version,
+                }
+            )
             rec.reset()
         state.runs[rid] = rec
     state.note(
@@ -229,12 +235,18 @@ def has_checkpoint(folder: Path) -> bool:
 def git_info(root: Path = ROOT) -> tuple[str, bool]:
     """(HEAD commit, dirty: tracked files differ from it) of the code's checkout."""
     try:
-        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"],
-                              capture_output=True, text=True, timeout=20)  # fmt: skip
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
         status = subprocess.run(
             ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=20,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
     except (OSError, subprocess.TimeoutExpired):
         return "unknown", False
     if head.returncode != 0:

@@ -145,8 +145,10 @@ def plan(
     """The runs of the grid, each with its resolved config; ConfigError names the bad option."""
     for t in tasks:
         if t not in PRESETS:
-            raise ConfigError(f"--tasks={t!r} is invalid{did_you_mean([t], PRESETS)}: allowed "
-                              f"one of {', '.join(PRESETS)}")  # fmt: skip
+            raise ConfigError(
+                f"--tasks={t!r} is invalid{did_you_mean([t], PRESETS)}: allowed "
+                f"one of {', '.join(PRESETS)}"
+            )
     if not isinstance(seeds, int) or seeds < 1:
         raise ConfigError(f"--seeds={seeds!r} is invalid: allowed an integer >= 1")
     runs: list[SweepRun] = []
@@ -360,8 +362,9 @@ def _launch(
     console.print(f"start {run.run_id}: mvd-cluster {' '.join(cmd[3:])}")
     with log.open("ab") as f:
         env = {**os.environ, NO_ESTIMATE_ENV: "1"}  # the sweep said the cost of all its runs
-        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=env)  # fmt: skip
+        proc = subprocess.Popen(
+            cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+        )
     return _Active(run, rec, proc, time.monotonic(), slot)
 
 

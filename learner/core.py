@@ -45,8 +45,9 @@ LEARNER_ID = LEARNER_SENDER
 log = logging.getLogger("mvd.learner")
 MAX_SEQ_JUMP = 10**6
 """A sequence number further than this past the sender's last one is dropped (`ingest`)."""
-NOT_MESSAGES = frozenset(["seq_gaps", "replay_unlinked", "actor_restarts",
-                          "checkpoint_write_errors", "duplicate_chunks"])  # fmt: skip
+NOT_MESSAGES = frozenset(
+    ["seq_gaps", "replay_unlinked", "actor_restarts", "checkpoint_write_errors", "duplicate_chunks"]
+)
 """Progress `drops` entries that count something else than dropped messages."""
 
 
@@ -471,16 +472,24 @@ class Learner:
         replay = self.replay.state_dict(copy=False) if self.cfg.learner.save_replay else None
         try:
             path = save_checkpoint(
-                folder, self.counters.updates, state, self.cfg.learner.keep_checkpoints,
-                replay=replay, log=report, verified=self._verified, **kw,
-            )  # fmt: skip
+                folder,
+                self.counters.updates,
+                state,
+                self.cfg.learner.keep_checkpoints,
+                replay=replay,
+                log=report,
+                verified=self._verified,
+                **kw,
+            )
             self.checkpointed = dict(state["last_seq"])
             return path
         except CheckpointWriteError as e:
             self.checkpoint_write_errors += 1
             self.last_checkpoint_error = str(e)
-            report(f"{e} (write error {self.checkpoint_write_errors}; training goes on, "
-                   "the next checkpoint tries again)")  # fmt: skip
+            report(
+                f"{e} (write error {self.checkpoint_write_errors}; training goes on, "
+                "the next checkpoint tries again)"
+            )
             return None
 
     def resume(
@@ -514,8 +523,10 @@ class Learner:
                     "start it fresh on purpose with fresh=True (mvd-cluster up --fresh)"
                 )
             if aside:
-                say(f"no readable checkpoint in {folder} ({len(aside)} kept as *.corrupt): "
-                    "starting over from 0 (fresh)")  # fmt: skip
+                say(
+                    f"no readable checkpoint in {folder} ({len(aside)} kept as *.corrupt): "
+                    "starting over from 0 (fresh)"
+                )
             return None
         path, state = found
         replay = None if replay_lost else read_replay(path, state)

@@ -104,9 +104,16 @@ class TrainingEpisodes:
         success = bool(chunk.success[-1])
         self.recent.append((ep.ret, success))
         self.ended += 1
-        return {"time": time.time(), "env_steps": env_steps, "actor": sender,
-                "episode_id": ep.episode_id, "steps": ep.steps, "return": ep.ret,
-                "success": int(success), "policy_version": chunk.policy_version}  # fmt: skip
+        return {
+            "time": time.time(),
+            "env_steps": env_steps,
+            "actor": sender,
+            "episode_id": ep.episode_id,
+            "steps": ep.steps,
+            "return": ep.ret,
+            "success": int(success),
+            "policy_version": chunk.policy_version,
+        }
 
     def columns(self) -> dict[str, float | int]:
         n = len(self.recent)
@@ -142,8 +149,13 @@ def wandb_mirror(cfg: RunConfig, path: Path) -> WandbScalars | None:
     if not cfg.logging.wandb:
         return None
     try:
-        return WandbScalars(cfg.run_id, path, project=cfg.logging.wandb_project,
-                            mode=cfg.logging.wandb_mode, config=cfg.to_dict())  # fmt: skip
+        return WandbScalars(
+            cfg.run_id,
+            path,
+            project=cfg.logging.wandb_project,
+            mode=cfg.logging.wandb_mode,
+            config=cfg.to_dict(),
+        )
     except ImportError:
         log.warning("logging.wandb is on but wandb is not installed: pip install '.[tracking]'")
     except Exception as e:  # no login, no network in online mode: train without it
@@ -186,17 +198,23 @@ class LearnerLoop:
         try:
             save_config(cfg, path / "config.json")
             self.learner = learner = Learner(cfg, obs_spec_of(cfg.env))  # no simulator needed
-            log.info("precision %s (agent.precision=%s on %s)", learner.agent.precision,
-                     cfg.agent.precision, cfg.agent.device)  # fmt: skip
+            log.info(
+                "precision %s (agent.precision=%s on %s)",
+                learner.agent.precision,
+                cfg.agent.precision,
+                cfg.agent.device,
+            )
             if resume:
                 t0 = time.monotonic()
                 ckpt = learner.resume(path / "checkpoints", log=log.warning, fresh=fresh)
                 if ckpt:
                     log.info(
                         "resumed from %s: %d updates, %d transitions in the replay (%.1f s)",
-                        ckpt, learner.counters.updates, len(learner.replay),
+                        ckpt,
+                        learner.counters.updates,
+                        len(learner.replay),
                         time.monotonic() - t0,
-                    )  # fmt: skip
+                    )
         except BaseException:  # no checkpoint reads (NoReadableCheckpointError), ...: not live
             if self.lock is not None:
                 self.lock.close()
@@ -218,8 +236,15 @@ class LearnerLoop:
         self.latest = encode(learner.weights_message())
         transport.serve_latest(keys.latest_weights_key(run), lambda: self.latest)
         # Joining commands on hosts without the run folder take the config from here.
-        info = encode(RunInfo(run_id=run, sender=LEARNER_ID, seq=0, code_version=code_version(),
-                              config=json.dumps(cfg.to_dict())))  # fmt: skip
+        info = encode(
+            RunInfo(
+                run_id=run,
+                sender=LEARNER_ID,
+                seq=0,
+                code_version=code_version(),
+                config=json.dumps(cfg.to_dict()),
+            )
+        )
         transport.serve_latest(keys.config_key(run), lambda: info)
         transport.publish(keys.weights_key(run), self.latest)
         self.last_progress = self.last_row = 0.0
@@ -280,10 +305,14 @@ class LearnerLoop:
                 self.progress_log.append(self._row(p))
                 self.last_row = now
             self.last_progress = now
-        self.beats.beat("done" if learner.done else "running",
-                        {"updates": learner.counters.updates,
-                         "env_steps": learner.counters.env_steps,
-                         **self._write_errors()})  # fmt: skip
+        self.beats.beat(
+            "done" if learner.done else "running",
+            {
+                "updates": learner.counters.updates,
+                "env_steps": learner.counters.env_steps,
+                **self._write_errors(),
+            },
+        )
         if now - self.last_ckpt >= self.cfg.learner.checkpoint_every_s:
             self._checkpoint()
             self.last_ckpt = now
@@ -318,19 +347,23 @@ class LearnerLoop:
                 if ended is not None:
                     self.episode_log.append(ended)
                     self.scalars.add(
-                        {"charts/episodic_return": float(ended["return"]),
-                         "charts/episodic_success": float(ended["success"]),
-                         f"charts/{msg.sender}/episodic_return": float(ended["return"]),
-                         f"charts/{msg.sender}/episodic_success": float(ended["success"])},
+                        {
+                            "charts/episodic_return": float(ended["return"]),
+                            "charts/episodic_success": float(ended["success"]),
+                            f"charts/{msg.sender}/episodic_return": float(ended["return"]),
+                            f"charts/{msg.sender}/episodic_success": float(ended["success"]),
+                        },
                         learner.counters.env_steps,
-                    )  # fmt: skip
+                    )
         for msg in receive(self.eval_sub, self.limits, run, self.eval_counters):
             if isinstance(msg, EvalResult):
                 self.scalars.add(
-                    {f"eval/{msg.camera_set}/success": msg.success_rate,
-                     f"eval/{msg.camera_set}/return": msg.mean_return},
+                    {
+                        f"eval/{msg.camera_set}/success": msg.success_rate,
+                        f"eval/{msg.camera_set}/return": msg.mean_return,
+                    },
                     msg.env_step,
-                )  # fmt: skip
+                )
 
     def _publish_weights(self) -> None:
         self.latest = encode(self.learner.weights_message())
@@ -346,9 +379,11 @@ class LearnerLoop:
 
     def _write_errors(self) -> dict[str, int]:
         """Failed writes so far (disk full...), for the supervisor's console (heartbeats)."""
-        n = {"csv_write_errors": self.progress_log.write_errors + self.episode_log.write_errors,
-             "tensorboard_write_errors": self.scalars.write_errors,
-             "checkpoint_write_errors": self.learner.checkpoint_write_errors}  # fmt: skip
+        n = {
+            "csv_write_errors": self.progress_log.write_errors + self.episode_log.write_errors,
+            "tensorboard_write_errors": self.scalars.write_errors,
+            "checkpoint_write_errors": self.learner.checkpoint_write_errors,
+        }
         return {k: v for k, v in n.items() if v}
 
     def _checkpoint(self) -> bool:

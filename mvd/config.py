@@ -688,8 +688,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 def preset(name: str, **overrides: Any) -> RunConfig:
     """The config of a preset, with nested dict overrides applied (e.g. env={"image_size": 32})."""
     if name not in PRESETS:
-        raise ConfigError(f"preset={name!r} is invalid{did_you_mean([name], PRESETS)}: allowed "
-                          f"one of {', '.join(PRESETS)}")  # fmt: skip
+        raise ConfigError(
+            f"preset={name!r} is invalid{did_you_mean([name], PRESETS)}: allowed "
+            f"one of {', '.join(PRESETS)}"
+        )
     return RunConfig.from_dict(merge_dicts(PRESETS[name], overrides))
 
 
@@ -769,10 +771,14 @@ def apply_overrides(cfg: RunConfig, overrides: Mapping[str, Any]) -> RunConfig:
             known = [k for k, v in node.items() if not isinstance(v, dict)]
             elsewhere = [p for p in _dotted(data) if p.rsplit(".", 1)[-1] == parts[-1]]
             here = [".".join([*parts[:-1], k]) for k in known]
-            hint = (f" (did you mean {' or '.join(map(repr, elsewhere))}?)" if elsewhere
-                    else did_you_mean([key], here))  # fmt: skip
-            raise ConfigError(f"{key}: unknown config field{hint}; known fields here: "
-                              f"{', '.join(known)}")  # fmt: skip
+            hint = (
+                f" (did you mean {' or '.join(map(repr, elsewhere))}?)"
+                if elsewhere
+                else did_you_mean([key], here)
+            )
+            raise ConfigError(
+                f"{key}: unknown config field{hint}; known fields here: {', '.join(known)}"
+            )
         node[parts[-1]] = value
     return RunConfig.from_dict(data)
 

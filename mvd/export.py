@@ -335,8 +335,9 @@ def save(
     config (the task, for offline evaluation). `mvd-cluster export` also puts the run's
     evaluations and provenance into the model card."""
     prov = Provenance(source="policy", run_id=run_config.run_id, policy_version=0, env_steps=0)
-    return write_policy_dir(Path(folder), policy.tensors(), run_config, policy.spec, prov,
-                            dtype=dtype)  # fmt: skip
+    return write_policy_dir(
+        Path(folder), policy.tensors(), run_config, policy.spec, prov, dtype=dtype
+    )
 
 
 # -- the model card -------------------------------------------------------------------------------
@@ -349,12 +350,18 @@ def code_commit() -> str:
     try:
         head = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True, text=True, timeout=10, check=True,
-        ).stdout.strip()  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
         dirty = subprocess.run(
             ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=10, check=True,
-        ).stdout.strip()  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return ""
     return head + ("+dirty" if dirty else "")

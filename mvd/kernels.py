@@ -62,8 +62,10 @@ def resolve_precision(precision: str, device: torch.device | str) -> Literal["fl
         what = "this GPU has no bfloat16"
     else:
         has, fast = _CPU_BF16, _CPU_BF16_FAST
-        what = (f"this CPU ({torch.backends.cpu.get_cpu_capability()}) has no oneDNN bfloat16 "
-                "convolution (it needs AVX-512 BW/VL/DQ or AVX-NE-CONVERT)")  # fmt: skip
+        what = (
+            f"this CPU ({torch.backends.cpu.get_cpu_capability()}) has no oneDNN bfloat16 "
+            "convolution (it needs AVX-512 BW/VL/DQ or AVX-NE-CONVERT)"
+        )
     if precision == "auto":
         return "bfloat16" if fast else "float32"
     if not has:

@@ -122,8 +122,9 @@ def _nce(
     given as a list of (B, M_i, D) tensors (concatenated along M)."""
 
     def nce(q: Tensor, k: Tensor, negs: list[Tensor]) -> Tensor:
-        return info_nce(q, k, torch.cat(negs, dim=1), temperature=tau, similarity=similarity,
-                        weight=W)  # fmt: skip
+        return info_nce(
+            q, k, torch.cat(negs, dim=1), temperature=tau, similarity=similarity, weight=W
+        )
 
     return nce
 
@@ -152,8 +153,7 @@ def mvd_loss_paper(
     ablations). With `p_BND=None` (MVD-SharedOnly) L^P is 0 and the private negatives must be
     off. `tau`, `similarity` and `W` are every InfoNCE's (see `info_nce`).
     """
-    N = _check_mvd(s_BND, {"p": p_BND, "p_next": p_next_BND}, shared_negatives,
-                   private_negatives)  # fmt: skip
+    N = _check_mvd(s_BND, {"p": p_BND, "p_next": p_next_BND}, shared_negatives, private_negatives)
     zero = s_BND.new_zeros(())
 
     nce = _nce(tau, similarity, W)
@@ -204,9 +204,12 @@ def mvd_loss_reference(
     switch removes one of the two averaged cross-entropies of L^S; `p_BND=None`
     (MVD-SharedOnly) makes L^P 0 and needs `private_negatives=False`.
     """
-    N = _check_mvd(s_BND, {"p": p_BND, "s_key": s_key_BND, "p_key": p_key_BND,
-                           "p_next_key": p_next_key_BND}, shared_negatives,
-                   private_negatives)  # fmt: skip
+    N = _check_mvd(
+        s_BND,
+        {"p": p_BND, "s_key": s_key_BND, "p_key": p_key_BND, "p_next_key": p_next_key_BND},
+        shared_negatives,
+        private_negatives,
+    )
     if not 0 <= positive < N:
         raise ValueError(f"positive={positive}: allowed a camera index in [0, {N})")
     zero = s_BND.new_zeros(())
@@ -218,8 +221,13 @@ def mvd_loss_reference(
     for a in queries:
         parts = []
         if shared_negatives:
-            parts.append(nce(s_BND[:, a], s_key_BND[:, positive],
-                             [in_batch_negatives(s_key_BND[:, positive])]))  # fmt: skip
+            parts.append(
+                nce(
+                    s_BND[:, a],
+                    s_key_BND[:, positive],
+                    [in_batch_negatives(s_key_BND[:, positive])],
+                )
+            )
         if private_negatives:
             assert p_key_BND is not None
             parts.append(nce(s_BND[:, a], s_key_BND[:, positive], [p_key_BND]))

@@ -146,8 +146,11 @@ class CsvLog:
             self.write_errors += 1
             self.last_error = f"{self.path}: {e.strerror or e}"
             if self.write_errors == 1 or self.write_errors % 100 == 0:
-                log.warning("cannot write %s (%d rows held, retried with the next row)",
-                            self.last_error, len(self.pending))  # fmt: skip
+                log.warning(
+                    "cannot write %s (%d rows held, retried with the next row)",
+                    self.last_error,
+                    len(self.pending),
+                )
             return False
         self.pending.clear()
         return True
@@ -288,8 +291,12 @@ class Scalars:
         """A write error: counted, said, and the writer dropped (reopened after `retry_s`)."""
         self.write_errors += 1
         self._retry_at = time.monotonic() + self.retry_s
-        log.warning("cannot write TensorBoard scalars to %s: %s (trying again in %.0f s)",
-                    self.logdir, e, self.retry_s)  # fmt: skip
+        log.warning(
+            "cannot write TensorBoard scalars to %s: %s (trying again in %.0f s)",
+            self.logdir,
+            e,
+            self.retry_s,
+        )
         self._drop_writer()
 
     def _drop_writer(self) -> None:
@@ -332,15 +339,21 @@ class WandbScalars:
     resumed run continues its W&B run. An error of wandb (no network, no login) is logged once
     and turns the mirror off: training never stops for it."""
 
-    def __init__(self, run_id: str, folder: str | Path, *, project: str, mode: str,
-                 config: Mapping[str, Any]) -> None:  # fmt: skip
+    def __init__(
+        self, run_id: str, folder: str | Path, *, project: str, mode: str, config: Mapping[str, Any]
+    ) -> None:
         import wandb  # the `tracking` extra
 
         self._wandb = wandb
         self.run: Any = wandb.init(
-            project=project, name=run_id, id=run_id, resume="allow", dir=str(folder),
-            config=dict(config), mode=os.environ.get("WANDB_MODE") or mode,  # type: ignore[arg-type]
-        )  # fmt: skip
+            project=project,
+            name=run_id,
+            id=run_id,
+            resume="allow",
+            dir=str(folder),
+            config=dict(config),
+            mode=os.environ.get("WANDB_MODE") or mode,  # type: ignore[arg-type]
+        )
         self.run.define_metric("env_step")
         self.run.define_metric("*", step_metric="env_step")
         self.failed = False

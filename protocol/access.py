@@ -111,25 +111,39 @@ def grants(run: str, p: Principal) -> list[_Grant]:
         if p.role in w.publishers:
             key = _fill(w.key, p)
             if w.kind == "put":
-                out += [("ingress", "put", key), ("ingress", "delete", key),
-                        ("egress", "declare_subscriber", w.subscribe)]  # fmt: skip
+                out += [
+                    ("ingress", "put", key),
+                    ("ingress", "delete", key),
+                    ("egress", "declare_subscriber", w.subscribe),
+                ]
             elif w.kind == "queryable":
-                out += [("ingress", "declare_queryable", key), ("egress", "query", key),
-                        ("ingress", "reply", key)]  # fmt: skip
+                out += [
+                    ("ingress", "declare_queryable", key),
+                    ("egress", "query", key),
+                    ("ingress", "reply", key),
+                ]
             else:
                 out += [("ingress", "liveliness_token", key)]
         if p.role in w.subscribers:
             sub = w.subscribe
             if w.kind == "put":
-                out += [("ingress", "declare_subscriber", sub), ("egress", "put", sub),
-                        ("egress", "delete", sub)]  # fmt: skip
+                out += [
+                    ("ingress", "declare_subscriber", sub),
+                    ("egress", "put", sub),
+                    ("egress", "delete", sub),
+                ]
             elif w.kind == "queryable":
-                out += [("ingress", "query", sub), ("egress", "reply", sub),
-                        ("egress", "declare_queryable", sub)]  # fmt: skip
+                out += [
+                    ("ingress", "query", sub),
+                    ("egress", "reply", sub),
+                    ("egress", "declare_queryable", sub),
+                ]
             else:
-                out += [("ingress", "declare_liveliness_subscriber", sub),
-                        ("ingress", "liveliness_query", sub),
-                        ("egress", "liveliness_token", sub)]  # fmt: skip
+                out += [
+                    ("ingress", "declare_liveliness_subscriber", sub),
+                    ("ingress", "liveliness_query", sub),
+                    ("egress", "liveliness_token", sub),
+                ]
     return list(dict.fromkeys(out))  # unique, in wiring order
 
 
@@ -153,13 +167,25 @@ def access_control(
         ids = []
         for (flow, message), key_exprs in by_kind.items():
             rid = f"{p.user}:{flow}:{message}"
-            rules.append({"id": rid, "permission": "allow", "flows": [flow],
-                          "messages": [message], "key_exprs": key_exprs})  # fmt: skip
+            rules.append(
+                {
+                    "id": rid,
+                    "permission": "allow",
+                    "flows": [flow],
+                    "messages": [message],
+                    "key_exprs": key_exprs,
+                }
+            )
             ids.append(rid)
         subjects.append({"id": p.user, match: [p.user]})
         policies.append({"id": p.user, "rules": ids, "subjects": [p.user]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}  # fmt: skip
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 # -- credentials -----------------------------------------------------------------------------
@@ -195,12 +221,15 @@ def write_credentials(folder: str | Path, run: str, principals: Iterable[Princip
     users: dict[str, dict[str, Any]] = dict(old.get("users", {}))
     for p in principals:
         if p.user not in users:
-            users[p.user] = {"role": p.role, "process_id": p.process_id,
-                             "password": secrets.token_urlsafe(24)}  # fmt: skip
-    _write_private(folder / DICTIONARY_FILE,
-                   "".join(f"{u}:{v['password']}\n" for u, v in users.items()))  # fmt: skip
-    _write_private(folder / MANIFEST_FILE,
-                   json.dumps({"run_id": run, "users": users}, indent=1))  # fmt: skip
+            users[p.user] = {
+                "role": p.role,
+                "process_id": p.process_id,
+                "password": secrets.token_urlsafe(24),
+            }
+    _write_private(
+        folder / DICTIONARY_FILE, "".join(f"{u}:{v['password']}\n" for u, v in users.items())
+    )
+    _write_private(folder / MANIFEST_FILE, json.dumps({"run_id": run, "users": users}, indent=1))
     return folder
 
 
@@ -221,8 +250,12 @@ class AccessFolder:
             data = json.loads((path / MANIFEST_FILE).read_text())
             users = data["users"]
             principals = tuple(Principal(v["role"], v["process_id"]) for v in users.values())
-            return cls(path, str(data["run_id"]), principals,
-                       {u: str(v["password"]) for u, v in users.items()})  # fmt: skip
+            return cls(
+                path,
+                str(data["run_id"]),
+                principals,
+                {u: str(v["password"]) for u, v in users.items()},
+            )
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ValueError(f"access folder {str(path)!r} is unusable: {e}") from None
 

@@ -49,9 +49,14 @@ MAX_DIMS: Final = 8
 MiB: Final = 1 << 20
 
 Reason = Literal[
-    "malformed", "oversized", "foreign_run", "old_schema", "bad_checksum", "unknown_camera",
+    "malformed",
+    "oversized",
+    "foreign_run",
+    "old_schema",
+    "bad_checksum",
+    "unknown_camera",
     "wrong_type",
-]  # fmt: skip
+]
 
 
 class DecodeError(ValueError):
@@ -94,36 +99,86 @@ DEFAULT_LIMITS: Final = Limits()
 # Wire schema of each message: its type tag and each field's kind. The map holds exactly these.
 _HEADER_FIELDS: Final = {"schema_version": "int", "run_id": "str", "sender": "str", "seq": "int"}
 _SCHEMAS: Final[dict[type[Any], tuple[int, dict[str, str]]]] = {
-    TransitionChunk: (1, {
-        "policy_version": "int", "episode_id": "int", "first_step": "int", "frames": "frames",
-        "actions": "array", "rewards": "array", "terminated": "array", "truncated": "array",
-        "success": "array", "proprio": "opt_array", "incarnation": "int",
-    }),
+    TransitionChunk: (
+        1,
+        {
+            "policy_version": "int",
+            "episode_id": "int",
+            "first_step": "int",
+            "frames": "frames",
+            "actions": "array",
+            "rewards": "array",
+            "terminated": "array",
+            "truncated": "array",
+            "success": "array",
+            "proprio": "opt_array",
+            "incarnation": "int",
+        },
+    ),
     Weights: (2, {"policy_version": "int", "tensors": "tensors", "checksum": "str"}),
-    Progress: (3, {
-        "policy_version": "int", "env_steps": "int", "updates": "int", "replay_size": "int",
-        "replay_bytes": "int", "utd": "float", "policy_lag_min": "int",
-        "policy_lag_avg": "float", "policy_lag_max": "int", "ingest_steps_per_s": "float",
-        "updates_per_s": "float", "learner_waiting": "bool", "learner_wait_s": "float",
-        "actors_should_pause": "bool", "allowed_env_steps": "int", "init_steps_done": "bool",
-        "drops": "int_map", "done": "bool", "received": "int_map", "checkpointed": "int_map",
-    }),
-    EvalResult: (4, {
-        "policy_version": "int", "env_step": "int", "camera_set": "str", "cameras": "cameras",
-        "episodes": "int", "mean_return": "float", "std_return": "float",
-        "success_rate": "float", "any_success_rate": "float", "fail_schedule": "str",
-        "wall_s": "float",
-    }),
-    Heartbeat: (5, {
-        "role": "str", "process_id": "str", "pid": "int", "status": "str",
-        "counters": "int_map",
-    }),
+    Progress: (
+        3,
+        {
+            "policy_version": "int",
+            "env_steps": "int",
+            "updates": "int",
+            "replay_size": "int",
+            "replay_bytes": "int",
+            "utd": "float",
+            "policy_lag_min": "int",
+            "policy_lag_avg": "float",
+            "policy_lag_max": "int",
+            "ingest_steps_per_s": "float",
+            "updates_per_s": "float",
+            "learner_waiting": "bool",
+            "learner_wait_s": "float",
+            "actors_should_pause": "bool",
+            "allowed_env_steps": "int",
+            "init_steps_done": "bool",
+            "drops": "int_map",
+            "done": "bool",
+            "received": "int_map",
+            "checkpointed": "int_map",
+        },
+    ),
+    EvalResult: (
+        4,
+        {
+            "policy_version": "int",
+            "env_step": "int",
+            "camera_set": "str",
+            "cameras": "cameras",
+            "episodes": "int",
+            "mean_return": "float",
+            "std_return": "float",
+            "success_rate": "float",
+            "any_success_rate": "float",
+            "fail_schedule": "str",
+            "wall_s": "float",
+        },
+    ),
+    Heartbeat: (
+        5,
+        {
+            "role": "str",
+            "process_id": "str",
+            "pid": "int",
+            "status": "str",
+            "counters": "int_map",
+        },
+    ),
     ActRequest: (6, {"frames": "frames", "proprio": "opt_array", "deterministic": "bool"}),
-    ActReply: (7, {
-        "action": "array", "policy_version": "int", "cameras_used": "cameras", "error": "str",
-    }),
+    ActReply: (
+        7,
+        {
+            "action": "array",
+            "policy_version": "int",
+            "cameras_used": "cameras",
+            "error": "str",
+        },
+    ),
     RunInfo: (8, {"config": "str", "code_version": "str"}),
-}  # fmt: skip
+}
 _FIELDS: Final = {t: {**_HEADER_FIELDS, **s} for t, (_, s) in _SCHEMAS.items()}
 _BY_TAG: Final = {tag: t for t, (tag, _) in _SCHEMAS.items()}
 _TAG: Final = {t: bytes([tag]) for t, (tag, _) in _SCHEMAS.items()}

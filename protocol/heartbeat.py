@@ -81,9 +81,15 @@ class Heartbeats:
                 counters = {**counters, "loop_s": int(now - self._reported)}
             run, role, process_id = self.args
             hb = Heartbeat(
-                run_id=run, sender=process_id, seq=self.seq, role=role, process_id=process_id,
-                pid=os.getpid(), status=status, counters=counters,
-            )  # fmt: skip
+                run_id=run,
+                sender=process_id,
+                seq=self.seq,
+                role=role,
+                process_id=process_id,
+                pid=os.getpid(),
+                status=status,
+                counters=counters,
+            )
             self.transport.publish(self.key, encode(hb))
 
     def _run(self) -> None:

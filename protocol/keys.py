@@ -159,35 +159,91 @@ def wiring(run: str) -> tuple[Wire, ...]:
     watchers = ("supervisor", "status")
     return (
         # Actors stream new frames + actions to the learner's replay; loss would leave holes.
-        Wire(t_key, transitions_all_key(run), "put", "TransitionChunk",
-             ("actor",), ("learner",), "block"),
+        Wire(
+            t_key,
+            transitions_all_key(run),
+            "put",
+            "TransitionChunk",
+            ("actor",),
+            ("learner",),
+            "block",
+        ),
         # The learner broadcasts encoders + actor every `weights_every` updates (20.5 MB Panda MVD).
-        Wire(weights_key(run), weights_key(run), "put", "Weights",
-             ("learner",), ("actor", "evaluator", "policy_server"), "block"),
+        Wire(
+            weights_key(run),
+            weights_key(run),
+            "put",
+            "Weights",
+            ("learner",),
+            ("actor", "evaluator", "policy_server"),
+            "block",
+        ),
         # Late joiners `get` the newest weights instead of waiting for the next broadcast.
-        Wire(latest_weights_key(run), latest_weights_key(run), "queryable", "Weights",
-             ("learner",), ("actor", "evaluator", "policy_server"), "block"),
+        Wire(
+            latest_weights_key(run),
+            latest_weights_key(run),
+            "queryable",
+            "Weights",
+            ("learner",),
+            ("actor", "evaluator", "policy_server"),
+            "block",
+        ),
         # Commands joining from a host without the run folder ask the learner for the config.
-        Wire(config_key(run), config_key(run), "queryable", "RunInfo",
-             ("learner",), ("evaluator", "status", "policy_server"), "block"),
+        Wire(
+            config_key(run),
+            config_key(run),
+            "queryable",
+            "RunInfo",
+            ("learner",),
+            ("evaluator", "status", "policy_server"),
+            "block",
+        ),
         # Counters + the rate limiter: actors pause while env steps > allowed_env_steps. Block:
         # the pause and the final `done` must arrive (a few hundred bytes every 0.5 s).
-        Wire(progress_key(run), progress_key(run), "put", "Progress",
-             ("learner",), ("actor", "evaluator", *watchers), "block"),
+        Wire(
+            progress_key(run),
+            progress_key(run),
+            "put",
+            "Progress",
+            ("learner",),
+            ("actor", "evaluator", *watchers),
+            "block",
+        ),
         # Evaluators report return and success per camera set; the learner logs them.
-        Wire(set_key, eval_all_key(run), "put", "EvalResult",
-             ("evaluator",), ("learner", *watchers), "block"),
+        Wire(
+            set_key,
+            eval_all_key(run),
+            "put",
+            "EvalResult",
+            ("evaluator",),
+            ("learner", *watchers),
+            "block",
+        ),
         # Every process says what it is doing; only the latest matters.
         Wire(hb_key, heartbeat_all_key(run), "put", "Heartbeat", every, watchers, "drop"),
         # Liveliness: the token vanishes within ms of a crash (lease for a frozen process).
         # Actors watch the learner's: they hold their chunks while it is gone. The learner
         # watches the actors' and evaluators': past its budget it stays up until they have gone.
-        Wire(live_key, alive_all_key(run), "liveliness", "", every,
-             (*watchers, "actor", "learner"), "-"),
+        Wire(
+            live_key,
+            alive_all_key(run),
+            "liveliness",
+            "",
+            every,
+            (*watchers, "actor", "learner"),
+            "-",
+        ),
         # A policy server answers single observations with actions (for rollouts elsewhere).
-        Wire(policy_act_key(run), policy_act_key(run), "queryable", "ActRequest/ActReply",
-             ("policy_server",), ("client",), "block"),
-    )  # fmt: skip
+        Wire(
+            policy_act_key(run),
+            policy_act_key(run),
+            "queryable",
+            "ActRequest/ActReply",
+            ("policy_server",),
+            ("client",),
+            "block",
+        ),
+    )
 
 
 def check_key_expr(expr: object) -> str:

@@ -42,9 +42,21 @@ _CAMERA_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,63}")
 _TENSOR_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-/:]{0,255}")
 
 TENSOR_DTYPES: Final = frozenset(
-    ["float16", "float32", "float64", "int8", "int16", "int32", "int64",
-     "uint8", "uint16", "uint32", "uint64", "bool"]
-)  # fmt: skip
+    [
+        "float16",
+        "float32",
+        "float64",
+        "int8",
+        "int16",
+        "int32",
+        "int64",
+        "uint8",
+        "uint16",
+        "uint32",
+        "uint64",
+        "bool",
+    ]
+)
 
 
 def check_camera(name: object, what: str = "camera") -> str:
@@ -197,8 +209,10 @@ class TransitionChunk(_Header):
         for name in ("policy_version", "episode_id", "first_step", "incarnation"):
             _int(self, name)
         if self.seq > MAX_SEQ or self.incarnation > MAX_INCARNATION:
-            raise ValueError(f"seq {self.seq} or incarnation {self.incarnation} out of range "
-                             f"(seq <= {MAX_SEQ}, incarnation <= {MAX_INCARNATION})")  # fmt: skip
+            raise ValueError(
+                f"seq {self.seq} or incarnation {self.incarnation} out of range "
+                f"(seq <= {MAX_SEQ}, incarnation <= {MAX_INCARNATION})"
+            )
         a = _array("actions", self.actions, "float32", 2)
         T = a.shape[0]
         if T < 1 or a.shape[1] < 1:
@@ -339,11 +353,24 @@ class Progress(_Header):
 
     def __post_init__(self) -> None:
         self._check_header()
-        for name in ("policy_version", "env_steps", "updates", "replay_size", "replay_bytes",
-                     "policy_lag_min", "policy_lag_max", "allowed_env_steps"):  # fmt: skip
+        for name in (
+            "policy_version",
+            "env_steps",
+            "updates",
+            "replay_size",
+            "replay_bytes",
+            "policy_lag_min",
+            "policy_lag_max",
+            "allowed_env_steps",
+        ):
             _int(self, name)
-        for name in ("utd", "policy_lag_avg", "ingest_steps_per_s", "updates_per_s",
-                     "learner_wait_s"):  # fmt: skip
+        for name in (
+            "utd",
+            "policy_lag_avg",
+            "ingest_steps_per_s",
+            "updates_per_s",
+            "learner_wait_s",
+        ):
             _float(self, name, lo=0.0)
         for name in ("learner_waiting", "actors_should_pause", "init_steps_done", "done"):
             _bool(self, name)
@@ -489,5 +516,12 @@ Message = (
     TransitionChunk | Weights | Progress | EvalResult | Heartbeat | ActRequest | ActReply | RunInfo
 )
 MESSAGE_TYPES: Final[tuple[type[Any], ...]] = (
-    TransitionChunk, Weights, Progress, EvalResult, Heartbeat, ActRequest, ActReply, RunInfo
-)  # fmt: skip
+    TransitionChunk,
+    Weights,
+    Progress,
+    EvalResult,
+    Heartbeat,
+    ActRequest,
+    ActReply,
+    RunInfo,
+)

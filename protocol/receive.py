@@ -49,8 +49,13 @@ class ReceiveCounters:
         now = time.monotonic()
         last_t, last_total = self._last_log.get(reason, (-float("inf"), 0))
         if now - last_t >= self.log_every_s:
-            log.warning("dropped %d message(s) (%s; %d in all): %s",
-                        total - last_total, reason, total, detail)  # fmt: skip
+            log.warning(
+                "dropped %d message(s) (%s; %d in all): %s",
+                total - last_total,
+                reason,
+                total,
+                detail,
+            )
             self._last_log[reason] = (now, total)
 
     @property
@@ -59,8 +64,11 @@ class ReceiveCounters:
 
     def as_dict(self) -> dict[str, int]:
         """Flat counters for a `Heartbeat` or `Progress.drops`."""
-        return {"received": self.received, "decoded": self.decoded,
-                **{f"dropped_{k}": v for k, v in self.dropped.items()}}  # fmt: skip
+        return {
+            "received": self.received,
+            "decoded": self.decoded,
+            **{f"dropped_{k}": v for k, v in self.dropped.items()},
+        }
 
 
 def receive(
@@ -75,8 +83,9 @@ def receive(
     """Decode what `sub` holds now (up to `max_items`), count every drop, return the good ones."""
     _, seen = counters._overflow_seen.get(id(sub), (sub, 0))
     overflow = sub.dropped_overflow
-    counters.add_drops("overflow", overflow - seen,
-                       f"subscription {sub.key_expr} full ({sub.maxsize})")  # fmt: skip
+    counters.add_drops(
+        "overflow", overflow - seen, f"subscription {sub.key_expr} full ({sub.maxsize})"
+    )
     counters._overflow_seen[id(sub)] = (sub, overflow)
     out: list[Message] = []
     for sample in sub.drain(max_items):

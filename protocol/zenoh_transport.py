@@ -115,8 +115,11 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     if settings.lease_ms is not None:
         config.insert_json5("transport/link/tx/lease", json.dumps(int(settings.lease_ms)))
     if settings.reconnect_max_ms is not None:
-        retry = {"period_init_ms": 1000, "period_max_ms": int(settings.reconnect_max_ms),
-                 "period_increase_factor": 2}  # fmt: skip
+        retry = {
+            "period_init_ms": 1000,
+            "period_max_ms": int(settings.reconnect_max_ms),
+            "period_increase_factor": 2,
+        }
         config.insert_json5("connect/retry", json.dumps(retry))
     for path, value in settings.overrides:
         config.insert_json5(path, value)

@@ -77,10 +77,25 @@ def start_up(
     port: (process, endpoint)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
-        [str(EXE), "up", "--preset", preset, "--run", run, "--runs-dir", str(runs),
-         "--listen", endpoint, "--no-live", *(QUICK if quick else ()), *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "up",
+            "--preset",
+            preset,
+            "--run",
+            run,
+            "--runs-dir",
+            str(runs),
+            "--listen",
+            endpoint,
+            "--no-live",
+            *(QUICK if quick else ()),
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     return proc, endpoint
 
 

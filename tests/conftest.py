@@ -12,12 +12,25 @@ import torch
 from netns_helpers import Hosts, Procs, make_hosts
 
 CLUSTER_GROUPS = {
-    "clusters-a": ("test_cluster", "test_multihost", "test_niceness", "test_runs_cluster",
-                   "test_runs_fresh", "test_partition"),
-    "clusters-b": ("test_faults", "test_runs_access", "test_runs_join_remote",
-                   "test_runs_orphans", "test_serve_follow", "test_study", "test_sweep",
-                   "test_chaos"),
-}  # fmt: skip
+    "clusters-a": (
+        "test_cluster",
+        "test_multihost",
+        "test_niceness",
+        "test_runs_cluster",
+        "test_runs_fresh",
+        "test_partition",
+    ),
+    "clusters-b": (
+        "test_faults",
+        "test_runs_access",
+        "test_runs_join_remote",
+        "test_runs_orphans",
+        "test_serve_follow",
+        "test_study",
+        "test_sweep",
+        "test_chaos",
+    ),
+}
 """Modules whose tests run whole clusters of processes (`up`, routers, studies), in two groups
 of about equal time (measured with --durations)."""
 GROUP_OF = {m: g for g, mods in CLUSTER_GROUPS.items() for m in mods}

@@ -72,9 +72,11 @@ class FaultProxy:
             self.stats["target_refused"] += 1
             writer.transport.abort()
             return
-        pipes = [asyncio.ensure_future(self._pipe(reader, up_w, "up")),
-                 asyncio.ensure_future(self._pipe(up_r, writer, "down")),
-                 asyncio.ensure_future(self._reset_later())]  # fmt: skip
+        pipes = [
+            asyncio.ensure_future(self._pipe(reader, up_w, "up")),
+            asyncio.ensure_future(self._pipe(up_r, writer, "down")),
+            asyncio.ensure_future(self._reset_later()),
+        ]
         self._tasks.update(pipes)
         await asyncio.wait(pipes, return_when=asyncio.FIRST_COMPLETED)
         for p in pipes:
@@ -129,8 +131,9 @@ def main() -> None:
     ap.add_argument("--rate-mbps", type=float, default=10.0)
     ap.add_argument("--reset-per-s", type=float, default=0.01)
     args = ap.parse_args()
-    proxy = FaultProxy(args.listen, args.target, args.latency_s, args.rate_mbps * 1e6,
-                       args.reset_per_s).start()  # fmt: skip
+    proxy = FaultProxy(
+        args.listen, args.target, args.latency_s, args.rate_mbps * 1e6, args.reset_per_s
+    ).start()
     try:
         while True:
             time.sleep(10)

@@ -128,37 +128,79 @@ def all_messages(run: str = "test-run", seed: int = 0) -> list[Message]:
         make_chunk(rng, run=run, seq=1, first_step=10, end=True),
         make_weights(rng, run=run),
         Progress(
-            run_id=run, sender="learner", seq=2, policy_version=4, env_steps=1200, updates=200,
-            replay_size=1200, replay_bytes=76_000_000, utd=1.0, policy_lag_min=0,
-            policy_lag_avg=1.5, policy_lag_max=3, ingest_steps_per_s=88.5, updates_per_s=0.9,
-            learner_waiting=False, learner_wait_s=12.25, actors_should_pause=True,
-            allowed_env_steps=1300, init_steps_done=True, drops={"malformed": 2}, done=False,
+            run_id=run,
+            sender="learner",
+            seq=2,
+            policy_version=4,
+            env_steps=1200,
+            updates=200,
+            replay_size=1200,
+            replay_bytes=76_000_000,
+            utd=1.0,
+            policy_lag_min=0,
+            policy_lag_avg=1.5,
+            policy_lag_max=3,
+            ingest_steps_per_s=88.5,
+            updates_per_s=0.9,
+            learner_waiting=False,
+            learner_wait_s=12.25,
+            actors_should_pause=True,
+            allowed_env_steps=1300,
+            init_steps_done=True,
+            drops={"malformed": 2},
+            done=False,
         ),
         EvalResult(
-            run_id=run, sender="eval-all", seq=0, policy_version=4, env_step=1000,
+            run_id=run,
+            sender="eval-all",
+            seq=0,
+            policy_version=4,
+            env_step=1000,
             camera_set="first_person+third_person_side",
-            cameras=("first_person", "third_person_side"), episodes=20, mean_return=-3.5,
-            std_return=1.25, success_rate=0.45, any_success_rate=0.6, fail_schedule="",
+            cameras=("first_person", "third_person_side"),
+            episodes=20,
+            mean_return=-3.5,
+            std_return=1.25,
+            success_rate=0.45,
+            any_success_rate=0.6,
+            fail_schedule="",
             wall_s=31.0,
         ),
         Heartbeat(
-            run_id=run, sender="actor-0", seq=9, role="actor", process_id="actor-0",
-            pid=4242, status="running", counters={"env_steps": 500, "chunks": 50},
+            run_id=run,
+            sender="actor-0",
+            seq=9,
+            role="actor",
+            process_id="actor-0",
+            pid=4242,
+            status="running",
+            counters={"env_steps": 500, "chunks": 50},
         ),
         ActRequest(
-            run_id=run, sender="client-1", seq=0,
+            run_id=run,
+            sender="client-1",
+            seq=0,
             frames={c: synthetic_frames(rng, 1)[0] for c in CAMERAS},
-            proprio=np.zeros(4, np.float32), deterministic=True,
+            proprio=np.zeros(4, np.float32),
+            deterministic=True,
         ),
         ActReply(
-            run_id=run, sender="policy", seq=0, action=np.asarray([0.1, -0.2, 0.3], np.float32),
-            policy_version=4, cameras_used=("first_person",), error="",
+            run_id=run,
+            sender="policy",
+            seq=0,
+            action=np.asarray([0.1, -0.2, 0.3], np.float32),
+            policy_version=4,
+            cameras_used=("first_person",),
+            error="",
         ),
         RunInfo(
-            run_id=run, sender="learner", seq=0, code_version="60b2343cb37d",
+            run_id=run,
+            sender="learner",
+            seq=0,
+            code_version="60b2343cb37d",
             config=json.dumps({"run_id": run, "seed": 3, "env": {"cameras": list(CAMERAS)}}),
         ),
-    ]  # fmt: skip
+    ]
 
 
 def key_for(msg: Message) -> str:
@@ -282,8 +324,15 @@ def child_publish_heartbeats(port: int, run: str, n: int, done: Any) -> None:
         key = keys.heartbeat_key(run, "actor", "a0")
         if t.wait_for_subscribers(key, 15.0):
             for i in range(n):
-                hb = Heartbeat(run_id=run, sender="a0", seq=i, role="actor", process_id="a0",
-                               pid=os.getpid(), status="running")  # fmt: skip
+                hb = Heartbeat(
+                    run_id=run,
+                    sender="a0",
+                    seq=i,
+                    role="actor",
+                    process_id="a0",
+                    pid=os.getpid(),
+                    status="running",
+                )
                 t.publish(key, encode(hb))
         done.wait(30.0)
 
@@ -291,8 +340,10 @@ def child_publish_heartbeats(port: int, run: str, n: int, done: Any) -> None:
 def child_rogue(port: int, run: str, n_good: int, done: Any) -> None:
     """Interleave garbage with good chunks on transitions/x, and a foreign run's chunk."""
     rng = np.random.default_rng(1)
-    good = [encode(make_chunk(rng, run=run, sender="x", seq=i, T=2, first_step=2 * i + 2))
-            for i in range(n_good)]  # fmt: skip
+    good = [
+        encode(make_chunk(rng, run=run, sender="x", seq=i, T=2, first_step=2 * i + 2))
+        for i in range(n_good)
+    ]
     bad = [
         b"",
         b"garbage",

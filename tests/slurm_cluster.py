@@ -113,20 +113,39 @@ def slurm_cluster(folder: Path, ready_s: float = 30.0) -> Iterator[SlurmCluster]
     os.chmod(key, 0o600)
     host = socket.gethostname().split(".")[0]
     conf = folder / "slurm.conf"
-    conf.write_text(CONF.format(host=host, folder=folder, ctld_port=_free_port(),
-                                slurmd_port=_free_port(), cpus=os.cpu_count() or 2))  # fmt: skip
+    conf.write_text(
+        CONF.format(
+            host=host,
+            folder=folder,
+            ctld_port=_free_port(),
+            slurmd_port=_free_port(),
+            cpus=os.cpu_count() or 2,
+        )
+    )
     env = {**os.environ, "SLURM_CONF": str(conf)}
     started: list[Path] = []
     try:
-        subprocess.run([_binary("munged"), "--force", f"--socket={folder}/munge.sock",
-                        f"--key-file={key}", f"--log-file={folder}/munged.log",
-                        f"--pid-file={folder}/munged.pid", f"--seed-file={folder}/munged.seed"],
-                       check=True, env=env, timeout=20, capture_output=True)  # fmt: skip
+        subprocess.run(
+            [
+                _binary("munged"),
+                "--force",
+                f"--socket={folder}/munge.sock",
+                f"--key-file={key}",
+                f"--log-file={folder}/munged.log",
+                f"--pid-file={folder}/munged.pid",
+                f"--seed-file={folder}/munged.seed",
+            ],
+            check=True,
+            env=env,
+            timeout=20,
+            capture_output=True,
+        )
         started.append(folder / "munged.pid")
         subprocess.run([_binary("slurmctld"), "-f", str(conf)], check=True, env=env, timeout=20)
         started.append(folder / "slurmctld.pid")
-        subprocess.run([_binary("slurmd"), "-f", str(conf), "-N", host], check=True, env=env,
-                       timeout=20)  # fmt: skip
+        subprocess.run(
+            [_binary("slurmd"), "-f", str(conf), "-N", host], check=True, env=env, timeout=20
+        )
         started.append(folder / "slurmd.pid")
         cluster = SlurmCluster(folder, env)
         end = time.monotonic() + ready_s

@@ -223,32 +223,52 @@ def test_policy_is_the_wiring_table() -> None:
 def test_mutual_tls_with_a_certificate_per_role_applies_the_same_rules(tmp_path: Path) -> None:
     certs = tmp_path / "certs"
     subprocess.run(
-        ["bash", str(REPO / "deploy/zenoh/make_certs.sh"), "--out", str(certs),
-         "--clients", "actor-actor0"],
-        check=True, capture_output=True, timeout=60,
-    )  # fmt: skip
+        [
+            "bash",
+            str(REPO / "deploy/zenoh/make_certs.sh"),
+            "--out",
+            str(certs),
+            "--clients",
+            "actor-actor0",
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
 
     def tls(**files: str) -> tuple[tuple[str, str], ...]:
         conf: dict[str, object] = {k: str(certs / v) for k, v in files.items()}
-        conf |= {"root_ca_certificate": str(certs / "ca.pem"), "enable_mtls": True,
-                 "verify_name_on_connect": True}  # fmt: skip
+        conf |= {
+            "root_ca_certificate": str(certs / "ca.pem"),
+            "enable_mtls": True,
+            "verify_name_on_connect": True,
+        }
         return (("transport/link/tls", json.dumps(conf)),)
 
     ep = f"tls/localhost:{free_port()}"
     acl = access_control(RUN, run_principals(1), match="cert_common_names")
-    router = ZenohTransport(ZenohSettings(
-        mode="router", listen=(ep,),
-        overrides=(*tls(listen_private_key="router.key", listen_certificate="router.pem"),
-                   ("access_control", json.dumps(acl))),
-    ))  # fmt: skip
+    router = ZenohTransport(
+        ZenohSettings(
+            mode="router",
+            listen=(ep,),
+            overrides=(
+                *tls(listen_private_key="router.key", listen_certificate="router.pem"),
+                ("access_control", json.dumps(acl)),
+            ),
+        )
+    )
     try:
         chunks = router.subscribe(keys.transitions_all_key(RUN))
         progress = router.subscribe(keys.progress_key(RUN))
-        actor = ZenohTransport(ZenohSettings(
-            mode="client", connect=(ep,),
-            overrides=tls(connect_private_key="actor-actor0.key",
-                          connect_certificate="actor-actor0.pem"),
-        ))  # fmt: skip
+        actor = ZenohTransport(
+            ZenohSettings(
+                mode="client",
+                connect=(ep,),
+                overrides=tls(
+                    connect_private_key="actor-actor0.key", connect_certificate="actor-actor0.pem"
+                ),
+            )
+        )
         try:
             assert actor.wait_for_subscribers(keys.transitions_key(RUN, "actor0"), 5.0)
             actor.publish(keys.progress_key(RUN), b"fake done")

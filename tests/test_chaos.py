@@ -22,14 +22,26 @@ KINDS = {"SIGKILL", "SIGTERM", "SIGSTOP", "partition", "disk-full", "host-restar
 
 
 @pytest.mark.timeout(480)
-@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
-                    reason="two hosts need network namespaces (root, iproute2)")  # fmt: skip
+@pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("ip") is None,
+    reason="two hosts need network namespaces (root, iproute2)",
+)
 def test_four_minutes_of_every_fault_over_two_hosts_lose_nothing() -> None:
     r = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "chaos.py"), "--minutes", "4", "--seed", "373",
-         "--mean-gap-s", "20"],
-        capture_output=True, text=True, timeout=450,
-    )  # fmt: skip
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "chaos.py"),
+            "--minutes",
+            "4",
+            "--seed",
+            "373",
+            "--mean-gap-s",
+            "20",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=450,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     o = json.loads(r.stdout.strip().splitlines()[-1])
     assert set(o["kinds"]) == KINDS, o["kinds"]

@@ -15,9 +15,25 @@ from cluster_helpers import EXE, cli_here
 ROOT = Path(__file__).resolve().parents[1]
 
 SUBCOMMANDS = [
-    "up", "learner", "actor", "evaluate", "serve", "serial", "status", "router", "plot",
-    "saliency", "sweep", "presets", "envs", "config", "study", "export", "video", "prepare",
-]  # fmt: skip
+    "up",
+    "learner",
+    "actor",
+    "evaluate",
+    "serve",
+    "serial",
+    "status",
+    "router",
+    "plot",
+    "saliency",
+    "sweep",
+    "presets",
+    "envs",
+    "config",
+    "study",
+    "export",
+    "video",
+    "prepare",
+]
 
 
 def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -172,8 +188,11 @@ def test_cuda_is_refused_at_once_where_torch_has_none() -> None:
 
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
-    for cmd in (["up", "--preset", "smoke", "--steps", "10"], ["serial", "--steps", "10", "--set"],
-                ["learner", "--preset", "smoke"]):  # fmt: skip
+    for cmd in (
+        ["up", "--preset", "smoke", "--steps", "10"],
+        ["serial", "--steps", "10", "--set"],
+        ["learner", "--preset", "smoke"],
+    ):
         device = ["agent.device=cuda"] if cmd[-1] == "--set" else ["--device", "cuda"]
         r = cli_here(*cmd, *device, "--runs-dir", "/nonexistent/runs")
         assert r.returncode == 2, (cmd, r.stderr)
@@ -199,9 +218,23 @@ def test_config_builds_as_up_does_each_layer_over_the_one_before(tmp_path: Path)
     """preset < --config file < --set < named options, the order --help and docs/config.md state."""
     file = tmp_path / "c.toml"
     file.write_text("total_steps = 111\n[agent]\nbatch_size = 48\n[env]\nimage_size = 24\n")
-    r = cli_here("config", "--preset", "smoke", "--config", str(file),
-                 "--set", "total_steps=222", "--set", "agent.batch_size=40",
-                 "--steps", "333", "--method", "single", "--cameras", "cam_a")  # fmt: skip
+    r = cli_here(
+        "config",
+        "--preset",
+        "smoke",
+        "--config",
+        str(file),
+        "--set",
+        "total_steps=222",
+        "--set",
+        "agent.batch_size=40",
+        "--steps",
+        "333",
+        "--method",
+        "single",
+        "--cameras",
+        "cam_a",
+    )
     assert r.returncode == 0, r.stderr
     cfg = json.loads(r.stdout)
     assert cfg["total_steps"] == 333  # the option over --set over the file
@@ -213,8 +246,10 @@ def test_config_builds_as_up_does_each_layer_over_the_one_before(tmp_path: Path)
 def test_one_camera_set_grammar_a_plus_b_everywhere(tmp_path: Path) -> None:
     """A set is a+b, sets are separated by ',' (mvd.config.CAMERA_SETS); a one-set option reads
     the older a,b and says what it read."""
-    for args in (["--cameras", "first_person+third_person_side"],
-                 ["--set", "env.cameras=first_person+third_person_side"]):  # fmt: skip
+    for args in (
+        ["--cameras", "first_person+third_person_side"],
+        ["--set", "env.cameras=first_person+third_person_side"],
+    ):
         r = cli_here("config", *args)
         assert r.returncode == 0 and "note:" not in r.stderr, r.stderr
         assert json.loads(r.stdout)["env"]["cameras"] == ["first_person", "third_person_side"]
@@ -225,8 +260,9 @@ def test_one_camera_set_grammar_a_plus_b_everywhere(tmp_path: Path) -> None:
     toml.write_text('[evaluator]\ncamera_sets = ["all", "first_person+third_person_side"]\n')
     r = cli_here("config", "--config", str(toml))
     assert json.loads(r.stdout)["evaluator"]["camera_sets"] == [
-        "all", "first_person+third_person_side",
-    ]  # fmt: skip
+        "all",
+        "first_person+third_person_side",
+    ]
     bad = cli_here("config", "--cameras", "first_person+thrid_person_side")
     assert bad.returncode == 2 and "did you mean 'third_person_side'" in bad.stderr
 
@@ -236,10 +272,17 @@ def test_shell_completion_is_there() -> None:
     tree, so under make's sh they say 'not supported'); the completion itself: bash's."""
     assert "--install-completion" in run("--help").stdout
     r = subprocess.run(
-        [str(EXE)], env={**os.environ, "_MVD_CLUSTER_COMPLETE": "complete_bash",
-                         "COMP_WORDS": "mvd-cluster pre", "COMP_CWORD": "1"},
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        [str(EXE)],
+        env={
+            **os.environ,
+            "_MVD_CLUSTER_COMPLETE": "complete_bash",
+            "COMP_WORDS": "mvd-cluster pre",
+            "COMP_CWORD": "1",
+        },
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert {"prepare", "presets"} <= set(r.stdout.split()), r.stdout
 
 

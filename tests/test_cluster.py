@@ -28,10 +28,24 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     common = ["--preset", "smoke", "--run", "e2e", "--runs-dir", str(runs)]
     up = subprocess.Popen(
-        [str(EXE), "up", "--actors", "2", "--steps", str(STEPS), "--listen", endpoint, "--no-live",
-         "--set", "evaluator.video_every=2", *common],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "up",
+            "--actors",
+            "2",
+            "--steps",
+            str(STEPS),
+            "--listen",
+            endpoint,
+            "--no-live",
+            "--set",
+            "evaluator.video_every=2",
+            *common,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         progress = runs / "e2e" / "progress.csv"
         deadline = time.monotonic() + 120
@@ -41,10 +55,21 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
             time.sleep(0.2)
         # a second shell joins the running cluster and evaluates one camera
         ev = subprocess.run(
-            [str(EXE), "evaluate", "--cameras", "cam_b", "--connect", endpoint,
-             "--eval-episodes", "2", *common],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
+            [
+                str(EXE),
+                "evaluate",
+                "--cameras",
+                "cam_b",
+                "--connect",
+                endpoint,
+                "--eval-episodes",
+                "2",
+                *common,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert ev.returncode == 0, ev.stdout + ev.stderr
         assert "cam_b: env step" in ev.stdout
         out, _ = up.communicate(timeout=300)
@@ -69,8 +94,9 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     # is at step 0 only if it started before the learner's first update: not on a busy machine;
     # a busy evaluator skips the steps it could not evaluate in time, so at least 4 of 6)
     for ev_name in ("eval-all", "eval-cam_a", "eval-cam_b"):
-        filmed = sorted(int(p.stem.rsplit("-step", 1)[1])
-                        for p in (run / "videos").glob(f"{ev_name}-step*.mp4"))  # fmt: skip
+        filmed = sorted(
+            int(p.stem.rsplit("-step", 1)[1]) for p in (run / "videos").glob(f"{ev_name}-step*.mp4")
+        )
         steps = [int(r["env_step"]) for r in evals if r["evaluator"].split("@")[0] == ev_name]
         due = [s for i, s in enumerate(steps) if i % 2 == 0 or s >= STEPS]
         assert len(steps) >= 4 and filmed == due and filmed[-1] >= STEPS, (ev_name, steps, filmed)

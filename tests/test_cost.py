@@ -66,5 +66,11 @@ def test_a_probe_measures_the_runs_own_update_once(cache_home: Path) -> None:
 
 def test_durations_read_as_a_person_says_them() -> None:
     assert [cost.duration(h) for h in (0.001, 0.5, 1.0, 5.44, 47.9, 48.0, 100.0)] == [
-        "1 min", "30 min", "1.0 h", "5.4 h", "47.9 h", "2.0 days", "4.2 days",
-    ]  # fmt: skip
+        "1 min",
+        "30 min",
+        "1.0 h",
+        "5.4 h",
+        "47.9 h",
+        "2.0 days",
+        "4.2 days",
+    ]

@@ -16,8 +16,21 @@ DEMO = ROOT / "demo" / "smoke-mvd"
 def test_the_shipped_policy_succeeds_on_every_camera_set(tmp_path: Path) -> None:
     assert sum(p.stat().st_size for p in DEMO.iterdir()) < 20 * 2**20  # the bound
     out = tmp_path / "eval.csv"
-    r = cli_here("evaluate", "--checkpoint", str(DEMO), "--cameras", "all", "--cameras", "each",
-                 "--episodes", "20", "--seed", "7", "--csv", str(out))  # fmt: skip
+    r = cli_here(
+        "evaluate",
+        "--checkpoint",
+        str(DEMO),
+        "--cameras",
+        "all",
+        "--cameras",
+        "each",
+        "--episodes",
+        "20",
+        "--seed",
+        "7",
+        "--csv",
+        str(out),
+    )
     assert r.returncode == 0, r.stderr
     import csv
 

@@ -78,8 +78,11 @@ def tiny_disk(tmp_path: Path) -> Iterator[Path]:
     """A real 64 KiB filesystem (tmpfs; needs root and mount(2), else the test is skipped)."""
     where = tmp_path / "disk"
     where.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(where)],
-                             capture_output=True, text=True)  # fmt: skip
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(where)],
+        capture_output=True,
+        text=True,
+    )
     if mounted.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
     try:
@@ -122,8 +125,13 @@ def test_a_role_whose_log_is_on_a_full_device_goes_on() -> None:
         "sys.exit(7)\n"
     )
     with open("/dev/full", "w") as full:
-        done = subprocess.run([sys.executable, "-c", code], stdout=full, stderr=full,
-                              env={**os.environ, "PYTHONUNBUFFERED": "1"}, timeout=60)  # fmt: skip
+        done = subprocess.run(
+            [sys.executable, "-c", code],
+            stdout=full,
+            stderr=full,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            timeout=60,
+        )
     assert done.returncode == 7  # reached its end (an assertion error would be 1)
 
 

@@ -164,11 +164,21 @@ def test_the_best_policy_is_the_best_all_camera_evaluation(run: Path, tmp_path: 
 
 def result(success: float, ret: float, cameras: tuple[str, ...] = CAMS, fail: str = "") -> Any:
     return EvalResult(
-        run_id=RUN, sender="eval-all", seq=1, policy_version=int(100 * success + ret),
-        env_step=10, camera_set="all" if len(cameras) == 2 else cameras[0], cameras=cameras,
-        episodes=2, mean_return=ret, std_return=0.0, success_rate=success,
-        any_success_rate=success, fail_schedule=fail, wall_s=0.1,
-    )  # fmt: skip
+        run_id=RUN,
+        sender="eval-all",
+        seq=1,
+        policy_version=int(100 * success + ret),
+        env_step=10,
+        camera_set="all" if len(cameras) == 2 else cameras[0],
+        cameras=cameras,
+        episodes=2,
+        mean_return=ret,
+        std_return=0.0,
+        success_rate=success,
+        any_success_rate=success,
+        fail_schedule=fail,
+        wall_s=0.1,
+    )
 
 
 def test_offer_best_keeps_the_better_of_all_camera_evaluations_only(tmp_path: Path) -> None:
@@ -253,9 +263,23 @@ def test_offline_evaluation_reproduces_the_live_evaluators_numbers(run: Path) ->
 def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_path: Path) -> None:
     csv = tmp_path / "offline.csv"
     r = cli_here(
-        "evaluate", "--checkpoint", str(run), "--last", "--episodes", "2", "--seed", "5",
-        "--cameras", "all", "--cameras", "cam_b", "--fail", "cam_a@4", "--csv", str(csv),
-    )  # fmt: skip
+        "evaluate",
+        "--checkpoint",
+        str(run),
+        "--last",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--cameras",
+        "all",
+        "--cameras",
+        "cam_b",
+        "--fail",
+        "cam_a@4",
+        "--csv",
+        str(csv),
+    )
     assert r.returncode == 0, r.stderr
     assert "offline evaluation" in r.stdout and "cam_a@4" in r.stdout
     rows = CsvLog(csv, OFFLINE_COLUMNS).read()

@@ -100,8 +100,11 @@ def test_parse_errors_name_the_bad_part_and_the_grammar(text: str, part: str) ->
 def test_config_validates_schedules_with_the_parser() -> None:
     for text in VALID:
         parse_schedule(text)
-    for task, text in (("panda-reach", "first_person@25-40,third_person_side@10"),
-                       ("smoke", "random:p=0.02,seed=3"), ("smoke", "cam_a+cam_b@3")):  # fmt: skip
+    for task, text in (
+        ("panda-reach", "first_person@25-40,third_person_side@10"),
+        ("smoke", "random:p=0.02,seed=3"),
+        ("smoke", "cam_a+cam_b@3"),
+    ):
         assert preset(task, evaluator={"fail_schedule": text}).evaluator.fail_schedule == text
     for text, _ in (*SYNTAX_ERRORS, *SEMANTIC_ERRORS):
         with pytest.raises(ConfigError, match=r"evaluator\.fail_schedule"):
@@ -188,8 +191,13 @@ def test_feed_drops_failed_cameras_and_restarts_a_recovered_stack() -> None:
     feed = CameraFeed(parse_schedule("first_person@2-4").timeline(CAMS, 6))
     seen = [feed.observe(t, frames_of(t, CAMS, 3)) for t in range(6)]
     assert [tuple(k for k in x if k != "proprio") for x in seen] == [
-        (a, f, s), (a, f, s), (f, s), (f, s), (a, f, s), (a, f, s),
-    ]  # fmt: skip
+        (a, f, s),
+        (a, f, s),
+        (f, s),
+        (f, s),
+        (a, f, s),
+        (a, f, s),
+    ]
     # back at step 4: copies of its frame of step 4 (it never delivered frames 2 and 3)
     assert [int(seen[4][a][3 * i, 0, 0]) for i in range(3)] == [4, 4, 4]
     assert [int(seen[5][a][3 * i, 0, 0]) for i in range(3)] == [4, 4, 5]
@@ -284,10 +292,16 @@ def test_run_evaluator_reports_the_schedule_in_the_result_and_eval_csv(tmp_path:
     out: list[Any] = []
     worker = threading.Thread(
         target=lambda: out.extend(
-            run_evaluator(cfg, ("cam_a", "cam_b"), InProcessTransport(hub.bus), stop,
-                          follow=False, fail_schedule="cam_b@2-4, cam_a@6")
+            run_evaluator(
+                cfg,
+                ("cam_a", "cam_b"),
+                InProcessTransport(hub.bus),
+                stop,
+                follow=False,
+                fail_schedule="cam_b@2-4, cam_a@6",
+            )
         )
-    )  # fmt: skip
+    )
     worker.start()
     progress = encode(learner.progress_message({}))
     while worker.is_alive():  # until the evaluator has subscribed and run once

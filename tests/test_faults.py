@@ -33,8 +33,9 @@ def test_a_sigkilled_actor_is_restarted_a_sigkilled_learner_resumes_and_the_run_
     # A budget far past the two kills (they come within ~200 updates, ~800 env steps at QUICK's
     # pace): the learner must still be running when it is killed, on an idle machine too.
     steps = 3000
-    up, _ = start_up(runs, "kill", "--actors", "2", "--steps", str(steps), "--evaluators", "none",
-                     *FAST_CKPT)  # fmt: skip
+    up, _ = start_up(
+        runs, "kill", "--actors", "2", "--steps", str(steps), "--evaluators", "none", *FAST_CKPT
+    )
     run = runs / "kill"
     actor0 = f"roles actor --config {run}/config.json --index 0"
     learner = f"roles learner --config {run}/config.json"
@@ -50,8 +51,11 @@ def test_a_sigkilled_actor_is_restarted_a_sigkilled_learner_resumes_and_the_run_
         assert new and back_s < 10
         wait_for(lambda: updates(run) > before + 20, 60, "updates to keep rising")
         # the learner killed: a new one resumes from the newest checkpoint
-        wait_for(lambda: len(list_checkpoints(run / "checkpoints")) >= 1 and updates(run) > 50,
-                 120, "a checkpoint")  # fmt: skip
+        wait_for(
+            lambda: len(list_checkpoints(run / "checkpoints")) >= 1 and updates(run) > 50,
+            120,
+            "a checkpoint",
+        )
         alive = pids(learner)
         assert len(alive) == 1, f"learner processes {alive}: finished before the kill?"
         (victim,) = alive
@@ -92,10 +96,24 @@ def _rogue(endpoint: str, run: str, n: int) -> None:
 
     t = ZenohTransport(ZenohSettings(mode="client", connect=(endpoint,)))
     rng = np.random.default_rng(0)
-    good = encode(Weights(run_id=run, sender="rogue", seq=0, policy_version=999,
-                          tensors={"w": np.zeros(4, np.float32)}))  # fmt: skip
-    foreign = encode(Weights(run_id="other", sender="rogue", seq=0, policy_version=1,
-                             tensors={"w": np.zeros(4, np.float32)}))  # fmt: skip
+    good = encode(
+        Weights(
+            run_id=run,
+            sender="rogue",
+            seq=0,
+            policy_version=999,
+            tensors={"w": np.zeros(4, np.float32)},
+        )
+    )
+    foreign = encode(
+        Weights(
+            run_id="other",
+            sender="rogue",
+            seq=0,
+            policy_version=1,
+            tensors={"w": np.zeros(4, np.float32)},
+        )
+    )
     variants = [
         lambda: rng.bytes(int(rng.integers(1, 300))),  # malformed
         lambda: good[: len(good) // 2],  # truncated
@@ -120,8 +138,18 @@ def test_garbage_on_the_wire_is_counted_and_dropped_and_ctrl_c_stops_every_proce
     # access control off: the garbage must reach the processes (with it on, Zenoh refuses the
     # rogue session before anything is decoded; tests/test_runs_access.py)
     # A budget no test reaches: the run trains through the garbage and on, then Ctrl-C.
-    up, endpoint = start_up(runs, "rogue", "--actors", "2", "--steps", "100000", "--evaluators",
-                            "all", "--set", "network.access_control=false")  # fmt: skip
+    up, endpoint = start_up(
+        runs,
+        "rogue",
+        "--actors",
+        "2",
+        "--steps",
+        "100000",
+        "--evaluators",
+        "all",
+        "--set",
+        "network.access_control=false",
+    )
     run = runs / "rogue"
     marker = f"--config {run}/config.json"
 

@@ -55,11 +55,31 @@ def best(evals: dict[int, dict[str, float]], sets: set[str]) -> float:
 def test_mvd_on_both_cameras_succeeds_on_each_camera_alone(tmp_path: Path) -> None:
     common = ("--actors", "2")  # the budget and the evaluations: the preset's
     runs: dict[str, tuple[subprocess.Popen[str], str]] = {
-        "mvd": start_up(tmp_path, "mvd", *common, "--method", "mvd", "--evaluators", "each",
-                        quick=False, preset="smoke-learn"),
-        "single": start_up(tmp_path, "single", *common, "--method", "single", "--cameras",
-                           "cam_a", "--evaluators", "cam_a", quick=False, preset="smoke-learn"),
-    }  # fmt: skip
+        "mvd": start_up(
+            tmp_path,
+            "mvd",
+            *common,
+            "--method",
+            "mvd",
+            "--evaluators",
+            "each",
+            quick=False,
+            preset="smoke-learn",
+        ),
+        "single": start_up(
+            tmp_path,
+            "single",
+            *common,
+            "--method",
+            "single",
+            "--cameras",
+            "cam_a",
+            "--evaluators",
+            "cam_a",
+            quick=False,
+            preset="smoke-learn",
+        ),
+    }
     outs = {name: finish(proc, timeout=540) for name, (proc, _) in runs.items()}
     for name, (proc, _) in runs.items():
         assert proc.returncode == 0, outs[name]

@@ -19,13 +19,16 @@ def _progress(path: Path, rows: list[dict[str, object]]) -> Path:
 
 
 def test_rows_are_averaged_per_env_step_bin_and_missing_values_left_out(tmp_path: Path) -> None:
-    path = _progress(tmp_path / "progress.csv", [
-        {"env_steps": 0, "updates": 0, "critic_loss": 9.0},  # before the first update: none
-        {"env_steps": 1000, "updates": 1, "critic_loss": 1.0, "q": -1.0, "alpha": 0.1},
-        {"env_steps": 1040, "updates": 40, "critic_loss": 3.0, "q": float("nan")},
-        {"env_steps": 1100, "updates": 100, "critic_loss": 0.5, "q": -2.0, "alpha": 0.05},
-        {"env_steps": 1250, "updates": 250, "critic_loss": 0.25, "q": -3.0},
-    ])  # fmt: skip
+    path = _progress(
+        tmp_path / "progress.csv",
+        [
+            {"env_steps": 0, "updates": 0, "critic_loss": 9.0},  # before the first update: none
+            {"env_steps": 1000, "updates": 1, "critic_loss": 1.0, "q": -1.0, "alpha": 0.1},
+            {"env_steps": 1040, "updates": 40, "critic_loss": 3.0, "q": float("nan")},
+            {"env_steps": 1100, "updates": 100, "critic_loss": 0.5, "q": -2.0, "alpha": 0.05},
+            {"env_steps": 1250, "updates": 250, "critic_loss": 0.25, "q": -3.0},
+        ],
+    )
     with path.open("a") as f:
         f.write("1,oops\n")  # a half-written row: skipped
     s = learning_series(path, bin_width=100)
@@ -43,14 +46,32 @@ def test_rows_are_averaged_per_env_step_bin_and_missing_values_left_out(tmp_path
 
 
 def test_figure_has_a_panel_per_logged_quantity_and_a_line_per_run(tmp_path: Path) -> None:
-    a = learning_series(_progress(tmp_path / "a.csv", [
-        {"env_steps": 100 * k, "updates": k, "critic_loss": 1 / k, "entropy": 2 - k / 10,
-         "mvd_shared": 5 - k / 10} for k in range(1, 11)
-    ]), 200)  # fmt: skip
-    b = learning_series(_progress(tmp_path / "b.csv", [
-        {"env_steps": 100 * k, "updates": k, "critic_loss": 2 / k, "entropy": 1.0}
-        for k in range(1, 6)
-    ]), 200)  # fmt: skip
+    a = learning_series(
+        _progress(
+            tmp_path / "a.csv",
+            [
+                {
+                    "env_steps": 100 * k,
+                    "updates": k,
+                    "critic_loss": 1 / k,
+                    "entropy": 2 - k / 10,
+                    "mvd_shared": 5 - k / 10,
+                }
+                for k in range(1, 11)
+            ],
+        ),
+        200,
+    )
+    b = learning_series(
+        _progress(
+            tmp_path / "b.csv",
+            [
+                {"env_steps": 100 * k, "updates": k, "critic_loss": 2 / k, "entropy": 1.0}
+                for k in range(1, 6)
+            ],
+        ),
+        200,
+    )
     fig = draw_learning({"mvd": a, "single": b}, target_entropy={"mvd": -3.0, "single": -3.0})
     axes = fig.axes
     titles = [ax.get_title() for ax in axes]
@@ -78,8 +99,12 @@ def test_a_vib_learner_logs_its_kl_term_and_an_mvd_one_its_infonce_terms(tmp_pat
         ("vib", "vib_kl", "mvd_shared"),
         ("mvd", "mvd_shared", "vib_kl"),
     ):
-        cfg = preset("smoke", runs_dir=str(tmp_path), agent={"method": method},
-                     learner={"init_steps": 0, "log_every": 1})  # fmt: skip
+        cfg = preset(
+            "smoke",
+            runs_dir=str(tmp_path),
+            agent={"method": method},
+            learner={"init_steps": 0, "log_every": 1},
+        )
         actor = Actor(cfg, 0)
         learner = Learner(cfg, actor.spec)
         while learner.maybe_update() is None:

@@ -196,9 +196,13 @@ def feats() -> dict[str, torch.Tensor]:
 def test_mvd_paper_matches_naive_loop(feats, shared_neg: bool, private_neg: bool) -> None:
     f = feats
     out = mvd_loss_paper(
-        f["s"], f["p"], f["pn"], tau=0.1, shared_negatives=shared_neg,
+        f["s"],
+        f["p"],
+        f["pn"],
+        tau=0.1,
+        shared_negatives=shared_neg,
         private_negatives=private_neg,
-    )  # fmt: skip
+    )
     sh, pr = _naive_paper(
         f["s"].tolist(),
         f["p"].tolist(),
@@ -240,9 +244,15 @@ def test_mvd_paper_bilinear_matches_naive_loop(feats, similarity: str, tau: floa
 def test_mvd_reference_matches_naive_loop(feats, positive, shared_neg, private_neg) -> None:
     f = feats
     out = mvd_loss_reference(
-        f["s"], f["p"], f["sk"], f["pk"], f["pnk"], positive=positive,
-        shared_negatives=shared_neg, private_negatives=private_neg,
-    )  # fmt: skip
+        f["s"],
+        f["p"],
+        f["sk"],
+        f["pk"],
+        f["pnk"],
+        positive=positive,
+        shared_negatives=shared_neg,
+        private_negatives=private_neg,
+    )
     sh, pr = _naive_reference(
         *(f[n].tolist() for n in ("s", "p", "sk", "pk", "pnk")),
         positive,

@@ -77,13 +77,15 @@ def test_a_run_over_a_slow_lossy_link_finishes_with_weights_reaching_the_actor(
     run = runs / "lossy"
     common = ("--preset", "smoke", "--run", "lossy", "--runs-dir", str(runs))
     learner_port, proxy_port = free_port(), free_port()
-    proxy = FaultProxy(proxy_port, learner_port, latency_s=0.2, rate_bps=10e6,
-                       reset_per_s=0.01, seed=3).start()  # fmt: skip
+    proxy = FaultProxy(
+        proxy_port, learner_port, latency_s=0.2, rate_bps=10e6, reset_per_s=0.01, seed=3
+    ).start()
     try:
         listen = f"tcp/127.0.0.1:{learner_port}"
         budget = ("--set", "total_steps=1500", "--listen", listen)
-        learner = procs.start("learner", [str(EXE), "learner", *common, *QUICK, *budget],
-                              cwd=tmp_path)  # fmt: skip
+        learner = procs.start(
+            "learner", [str(EXE), "learner", *common, *QUICK, *budget], cwd=tmp_path
+        )
         connect = ("--connect", f"tcp/127.0.0.1:{proxy_port}")
         actor = procs.start("actor", [str(EXE), "actor", *common, *connect], cwd=tmp_path)
         assert learner.wait(240) == 0, procs.output(learner)[-3000:]

@@ -38,8 +38,12 @@ MAKE_CERTS = ZDIR / "make_certs.sh"
 
 def make_certs(out: Path, *sans: str) -> dict[str, str]:
     """Run deploy/zenoh/make_certs.sh into `out`; returns the credentials it wrote."""
-    r = subprocess.run(["bash", str(MAKE_CERTS), "--out", str(out), *sans],
-                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        ["bash", str(MAKE_CERTS), "--out", str(out), *sans],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     creds = (out / "credentials.txt").read_text().split()
     return dict(line.split(":", 1) for line in creds)
@@ -67,18 +71,26 @@ def start_router(
 def client(endpoint: str, config: Path | None = None) -> ZenohTransport:
     """A client session as mvd-cluster opens one (scouting forced off)."""
     return ZenohTransport(
-        ZenohSettings(mode="client", connect=(endpoint,),
-                      config_file=str(config) if config else None, close_timeout_s=3.0)
-    )  # fmt: skip
+        ZenohSettings(
+            mode="client",
+            connect=(endpoint,),
+            config_file=str(config) if config else None,
+            close_timeout_s=3.0,
+        )
+    )
 
 
 def rogue_peer(endpoint: str, config: Path | None) -> zenoh.Session:
     """A peer with `config`'s credentials: unlike a client it opens even if its only link
     is refused. No listener of its own (a tls-only config has no tcp for Zenoh's default)."""
     c = zenoh.Config.from_file(str(config)) if config else zenoh.Config()
-    for key, value in (("mode", "peer"), ("listen/endpoints", []),
-                       ("connect/endpoints", [endpoint]), ("scouting/multicast/enabled", False),
-                       ("scouting/gossip/enabled", False)):  # fmt: skip
+    for key, value in (
+        ("mode", "peer"),
+        ("listen/endpoints", []),
+        ("connect/endpoints", [endpoint]),
+        ("scouting/multicast/enabled", False),
+        ("scouting/gossip/enabled", False),
+    ):
         c.insert_json5(key, json.dumps(value))
     return zenoh.open(c)
 
@@ -134,9 +146,17 @@ def json5_files() -> list[Path]:
 
 def test_the_shipped_configs_exist() -> None:
     names = {p.name for p in json5_files()}
-    assert {"peer.json5", "client.json5", "router.json5", "router-tls.json5", "client-tls.json5",
-            "router-auth.json5", "client-auth.json5", "router-tls-auth.json5",
-            "client-tls-auth.json5"} <= names  # fmt: skip
+    assert {
+        "peer.json5",
+        "client.json5",
+        "router.json5",
+        "router-tls.json5",
+        "client-tls.json5",
+        "router-auth.json5",
+        "client-auth.json5",
+        "router-tls-auth.json5",
+        "client-tls-auth.json5",
+    } <= names
 
 
 @pytest.mark.timeout(30)
@@ -159,8 +179,9 @@ def test_every_zenoh_config_loads_and_keeps_scouting_off(path: Path) -> None:
         auth = json.loads(config.get_json("transport/auth/usrpwd/dictionary_file"))
         assert (mtls and tls_only) or auth, f"{path.name} listens on {wide} without credentials"
     # and mvd-cluster's own config builder keeps it off whatever the file says
-    forced = zenoh_config(ZenohSettings(mode=mode, config_file=str(path),
-                                        connect=("tcp/127.0.0.1:1",)))  # fmt: skip
+    forced = zenoh_config(
+        ZenohSettings(mode=mode, config_file=str(path), connect=("tcp/127.0.0.1:1",))
+    )
     assert forced.get_json("scouting/multicast/enabled") == "false"
 
 
@@ -170,8 +191,9 @@ def test_default_endpoints_are_loopback_only() -> None:
     assert DEFAULT_LISTEN == ("tcp/127.0.0.1:7447",)
     assert router_settings().listen == DEFAULT_LISTEN
     assert router_settings(config_file=ZDIR / "router.json5").listen == ()  # the file's
-    assert json.loads(zenoh.Config.from_file(str(ZDIR / "router.json5")).get_json(
-        "listen/endpoints")) == ["tcp/127.0.0.1:7447"]  # fmt: skip
+    assert json.loads(
+        zenoh.Config.from_file(str(ZDIR / "router.json5")).get_json("listen/endpoints")
+    ) == ["tcp/127.0.0.1:7447"]
     assert router_settings(("tcp/0.0.0.0:9",)).listen == ("tcp/0.0.0.0:9",)
 
 
@@ -181,8 +203,9 @@ def test_a_learner_behind_a_router_does_not_listen(tmp_path: Path, procs: Procs)
     port); clients take the config file's connect endpoints when --connect is not given."""
     port = free_port()
     start_router(procs, tmp_path, "--listen", f"tcp/127.0.0.1:{port}")
-    net = NetworkConfig(learner_mode="client", listen=(f"tcp/127.0.0.1:{port}",),
-                        connect=(f"tcp/127.0.0.1:{port}",))  # fmt: skip
+    net = NetworkConfig(
+        learner_mode="client", listen=(f"tcp/127.0.0.1:{port}",), connect=(f"tcp/127.0.0.1:{port}",)
+    )
     with open_transport(net, "learner") as t:  # listening on the router's port would fail
         assert [str(x.whatami) for x in t.session.info.transports()] == ["router"]
     with pytest.raises(SessionConfigError, match=r"network\.connect"):
@@ -224,8 +247,9 @@ def test_router_reports_sessions_and_stops_cleanly_on_sigterm(tmp_path: Path, pr
     with client(ep), client(ep):
         wait_for(lambda: "2 sessions (2 client)" in procs.output(r), 10, "the session count")
     wait_for(lambda: "0 sessions" in procs.output(r), 10, "the sessions to leave")
-    busy = subprocess.run([str(EXE), "router", "--listen", ep], capture_output=True, text=True,
-                          timeout=30)  # fmt: skip
+    busy = subprocess.run(
+        [str(EXE), "router", "--listen", ep], capture_output=True, text=True, timeout=30
+    )
     assert busy.returncode == 1 and "Address already in use" in busy.stderr, busy.stderr
     assert len(busy.stderr.strip().splitlines()) == 1
     t0 = time.monotonic()
@@ -237,9 +261,12 @@ def test_router_reports_sessions_and_stops_cleanly_on_sigterm(tmp_path: Path, pr
 
 
 def test_router_usage_errors_are_one_line(tmp_path: Path) -> None:
-    cases = [(["--listen", "nonsense"], "--listen"), (["--config", "nope.json5"], "--config"),
-             (["--config", str(ZDIR / "client.json5")], "router config"),
-             (["--interval", "0"], "--interval")]  # fmt: skip
+    cases = [
+        (["--listen", "nonsense"], "--listen"),
+        (["--config", "nope.json5"], "--config"),
+        (["--config", str(ZDIR / "client.json5")], "router config"),
+        (["--interval", "0"], "--interval"),
+    ]
     for args, needle in cases:
         r = cli_here("router", *args)
         assert r.returncode == 2, (args, r.stderr)
@@ -260,10 +287,14 @@ def test_with_passwords_only_the_right_password_gets_in(
     start_router(procs, tmp_path, "--config", str(ZDIR / "router-auth.json5"), "--listen", ep)
     good = variant("client-auth.json5", tmp_path / "good.json5", **{"CHANGE-ME": creds["mvd"]})
     wrong = variant("client-auth.json5", tmp_path / "wrong.json5", **{"CHANGE-ME": "guess"})
-    nouser = variant("client-auth.json5", tmp_path / "nouser.json5",
-                     **{'user: "mvd"': 'user: "eve"', "CHANGE-ME": creds["mvd"]})  # fmt: skip
-    assert_guarded(ep, good, [("wrong password", wrong), ("unknown user", nouser),
-                              ("no credentials", None)])  # fmt: skip
+    nouser = variant(
+        "client-auth.json5",
+        tmp_path / "nouser.json5",
+        **{'user: "mvd"': 'user: "eve"', "CHANGE-ME": creds["mvd"]},
+    )
+    assert_guarded(
+        ep, good, [("wrong password", wrong), ("unknown user", nouser), ("no credentials", None)]
+    )
 
 
 @pytest.mark.timeout(90)
@@ -277,23 +308,48 @@ def test_with_mutual_tls_only_a_certificate_of_the_ca_gets_in(
     start_router(procs, tmp_path, "--config", str(ZDIR / "router-tls.json5"), "--listen", ep)
     good = variant("client-tls.json5", tmp_path / "good.json5")
     other = str(tmp_path / "other")
-    foreign = variant("client-tls.json5", tmp_path / "foreign.json5",
-                      **{"deploy/zenoh/certs/client": other + "/client"})  # fmt: skip
-    rogue_ca = variant("client-tls.json5", tmp_path / "rogue.json5",
-                       **{"deploy/zenoh/certs/": other + "/"})  # fmt: skip
+    foreign = variant(
+        "client-tls.json5",
+        tmp_path / "foreign.json5",
+        **{"deploy/zenoh/certs/client": other + "/client"},
+    )
+    rogue_ca = variant(
+        "client-tls.json5", tmp_path / "rogue.json5", **{"deploy/zenoh/certs/": other + "/"}
+    )
     no_cert = tmp_path / "nocert.json5"
-    no_cert.write_text(json.dumps({
-        "mode": "client", "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tls": {"root_ca_certificate": "deploy/zenoh/certs/ca.pem"}}},
-    }))  # fmt: skip
-    assert_guarded(ep, good, [("foreign client cert", foreign), ("foreign CA", rogue_ca),
-                              ("no client cert", no_cert)])  # fmt: skip
+    no_cert.write_text(
+        json.dumps(
+            {
+                "mode": "client",
+                "scouting": {"multicast": {"enabled": False}},
+                "transport": {
+                    "link": {"tls": {"root_ca_certificate": "deploy/zenoh/certs/ca.pem"}}
+                },
+            }
+        )
+    )
+    assert_guarded(
+        ep,
+        good,
+        [("foreign client cert", foreign), ("foreign CA", rogue_ca), ("no client cert", no_cert)],
+    )
     with pytest.raises(RuntimeError, match="Unable to connect"):  # plain tcp to the tls port
         client(ep.replace("tls/", "tcp/"))
     # the TLS config refuses a plain tcp listener (protocols: ["tls"])
-    r = subprocess.run([str(EXE), "router", "--config", str(ZDIR / "router-tls.json5"),
-                        "--listen", f"tcp/127.0.0.1:{free_port()}"],
-                       capture_output=True, text=True, timeout=30, cwd=tmp_path)  # fmt: skip
+    r = subprocess.run(
+        [
+            str(EXE),
+            "router",
+            "--config",
+            str(ZDIR / "router-tls.json5"),
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        cwd=tmp_path,
+    )
     assert r.returncode == 1 and "Unsupported protocol: tcp" in r.stderr, r.stderr
 
 
@@ -308,8 +364,9 @@ def test_tls_and_passwords_together(
     good = variant("client-tls-auth.json5", tmp_path / "good.json5", **{"CHANGE-ME": creds["mvd"]})
     cert_only = variant("client-tls.json5", tmp_path / "cert-only.json5")
     wrong = variant("client-tls-auth.json5", tmp_path / "wrong.json5", **{"CHANGE-ME": "x"})
-    assert_guarded(ep, good, [("certificate, no password", cert_only),
-                              ("certificate, wrong password", wrong)])  # fmt: skip
+    assert_guarded(
+        ep, good, [("certificate, no password", cert_only), ("certificate, wrong password", wrong)]
+    )
 
 
 # -- two hosts in network namespaces ----------------------------------------------------------
@@ -340,9 +397,11 @@ def test_default_sessions_listen_on_loopback_only(
 ) -> None:
     """On host A, the default learner session and the default router accept host A's own
     connections on 127.0.0.1:7447 but refuse host B's at A's address."""
-    code = ("from protocol.session import open_transport; from mvd.config import NetworkConfig; "
-            "import time; t = open_transport(NetworkConfig(), 'learner'); print('up', flush=True);"
-            " time.sleep(60)")  # fmt: skip
+    code = (
+        "from protocol.session import open_transport; from mvd.config import NetworkConfig; "
+        "import time; t = open_transport(NetworkConfig(), 'learner'); print('up', flush=True);"
+        " time.sleep(60)"
+    )
     learner = procs.start("learner", [*hosts.on(hosts.a), PY, "-c", code], cwd=REPO)
     wait_for(lambda: "up" in procs.output(learner), 30, "the default learner session")
     assert hosts.reach(hosts.a, "127.0.0.1", 7447)
@@ -362,15 +421,41 @@ def test_two_hosts_router_and_learner_on_a_actor_on_b(
     runs = tmp_path / "runs"
     router = start_router(procs, tmp_path, "--listen", "tcp/0.0.0.0:7447", prefix=hosts.on(hosts.a))
     common = (*SMOKE, "--runs-dir", str(runs))
-    learner = procs.start("learner", [*hosts.on(hosts.a), str(EXE), "learner", *common,
-                                      "--set", "network.learner_mode=client",
-                                      "--connect", "tcp/127.0.0.1:7447"], cwd=tmp_path)  # fmt: skip
-    actor = procs.start("actor", [*hosts.on(hosts.b), str(EXE), "actor", *common,
-                                  "--connect", f"tcp/{A_IP}:7447"], cwd=tmp_path)  # fmt: skip
+    learner = procs.start(
+        "learner",
+        [
+            *hosts.on(hosts.a),
+            str(EXE),
+            "learner",
+            *common,
+            "--set",
+            "network.learner_mode=client",
+            "--connect",
+            "tcp/127.0.0.1:7447",
+        ],
+        cwd=tmp_path,
+    )
+    actor = procs.start(
+        "actor",
+        [*hosts.on(hosts.b), str(EXE), "actor", *common, "--connect", f"tcp/{A_IP}:7447"],
+        cwd=tmp_path,
+    )
     wait_for(lambda: rows(runs / RUN / "progress.csv"), 90, "the learner's progress")
-    status = subprocess.run([*hosts.on(hosts.b), str(EXE), "status", *SMOKE,
-                             "--connect", f"tcp/{A_IP}:7447", "--wait", "10"],
-                            capture_output=True, text=True, timeout=60)  # fmt: skip
+    status = subprocess.run(
+        [
+            *hosts.on(hosts.b),
+            str(EXE),
+            "status",
+            *SMOKE,
+            "--connect",
+            f"tcp/{A_IP}:7447",
+            "--wait",
+            "10",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     _learner_done(procs, learner, 150)
     assert actor.wait(30) == 0, procs.output(actor)[-3000:]
     _check_run(runs / RUN)
@@ -395,27 +480,80 @@ def test_two_hosts_learner_as_tls_and_password_router(
     common = (*SMOKE, "--runs-dir", str(runs))
     # QUICK's pace, a budget that outlasts the evaluate below (it joins after the first
     # progress row; the learner ends as soon as no actor or evaluator is left)
-    learner = procs.start("learner", [*hosts.on(hosts.a), str(EXE), "learner", *common, *QUICK,
-                                      "--set", "total_steps=1500",
-                                      "--listen", f"tls/{A_IP}:7447", "--set",
-                                      f"network.config_file={ZDIR / 'router-tls-auth.json5'}"],
-                          cwd=tmp_path)  # fmt: skip
+    learner = procs.start(
+        "learner",
+        [
+            *hosts.on(hosts.a),
+            str(EXE),
+            "learner",
+            *common,
+            *QUICK,
+            "--set",
+            "total_steps=1500",
+            "--listen",
+            f"tls/{A_IP}:7447",
+            "--set",
+            f"network.config_file={ZDIR / 'router-tls-auth.json5'}",
+        ],
+        cwd=tmp_path,
+    )
     cfg = variant("client-tls-auth.json5", tmp_path / "client.json5", **{"CHANGE-ME": creds["mvd"]})
-    actor = procs.start("actor", [*hosts.on(hosts.b), str(EXE), "actor", *common,
-                                  "--connect", f"tls/{A_IP}:7447",
-                                  "--set", f"network.config_file={cfg}"], cwd=tmp_path)  # fmt: skip
+    actor = procs.start(
+        "actor",
+        [
+            *hosts.on(hosts.b),
+            str(EXE),
+            "actor",
+            *common,
+            "--connect",
+            f"tls/{A_IP}:7447",
+            "--set",
+            f"network.config_file={cfg}",
+        ],
+        cwd=tmp_path,
+    )
     wait_for(lambda: rows(runs / RUN / "progress.csv"), 90, "the learner's progress")
     # evaluate on host B: runs/RUN/config.json (shared here) names the learner's router file;
     # --set gives this client its own
-    evaluate = subprocess.run([*hosts.on(hosts.b), str(EXE), "evaluate", *SMOKE, "--runs-dir",
-                               str(runs), "--connect", f"tls/{A_IP}:7447", "--eval-episodes", "1",
-                               "--set", f"network.config_file={cfg}"],
-                              capture_output=True, text=True, timeout=90, cwd=tmp_path)  # fmt: skip
+    evaluate = subprocess.run(
+        [
+            *hosts.on(hosts.b),
+            str(EXE),
+            "evaluate",
+            *SMOKE,
+            "--runs-dir",
+            str(runs),
+            "--connect",
+            f"tls/{A_IP}:7447",
+            "--eval-episodes",
+            "1",
+            "--set",
+            f"network.config_file={cfg}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+        cwd=tmp_path,
+    )
     wrong = variant("client-tls-auth.json5", tmp_path / "wrong.json5", **{"CHANGE-ME": "nope"})
-    refused = subprocess.run([*hosts.on(hosts.b), str(EXE), "status", *SMOKE, "--connect",
-                              f"tls/{A_IP}:7447", "--set", f"network.config_file={wrong}",
-                              "--wait", "2"],
-                             capture_output=True, text=True, timeout=60, cwd=tmp_path)  # fmt: skip
+    refused = subprocess.run(
+        [
+            *hosts.on(hosts.b),
+            str(EXE),
+            "status",
+            *SMOKE,
+            "--connect",
+            f"tls/{A_IP}:7447",
+            "--set",
+            f"network.config_file={wrong}",
+            "--wait",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
     _learner_done(procs, learner, 150)
     assert actor.wait(30) == 0, procs.output(actor)[-3000:]
     _check_run(runs / RUN)
@@ -431,8 +569,17 @@ def test_a_client_gives_up_on_its_router_after_network_router_wait_s(
     """`network.router_wait_s` bounds a role's wait for the learner at start: it exits with an
     error that names the endpoints (its supervisor or engine starts it again), not after 120 s."""
     nobody = f"tcp/127.0.0.1:{free_port()}"
-    argv = [str(EXE), "actor", *SMOKE, "--runs-dir", str(tmp_path / "runs"), "--connect", nobody,
-            "--set", "network.router_wait_s=2"]  # fmt: skip
+    argv = [
+        str(EXE),
+        "actor",
+        *SMOKE,
+        "--runs-dir",
+        str(tmp_path / "runs"),
+        "--connect",
+        nobody,
+        "--set",
+        "network.router_wait_s=2",
+    ]
     t0 = time.monotonic()
     actor = procs.start("actor", argv)
     code = actor.wait(30)

@@ -35,16 +35,34 @@ def test_a_partition_loses_nothing_and_the_run_finishes(
     run = runs / RUN
     common = ("--preset", "smoke", "--run", RUN, "--runs-dir", str(runs))
     endpoint = f"tcp/{A_IP}:7447"
-    learner = procs.start("learner", [*hosts.on(hosts.a), str(EXE), "learner", *common, *QUICK,
-                                      "--set", "total_steps=3000", "--listen", endpoint],
-                          cwd=tmp_path)  # fmt: skip
-    actor = procs.start("actor", [*hosts.on(hosts.b), str(EXE), "actor", *common,
-                                  "--connect", endpoint], cwd=tmp_path)  # fmt: skip
+    learner = procs.start(
+        "learner",
+        [
+            *hosts.on(hosts.a),
+            str(EXE),
+            "learner",
+            *common,
+            *QUICK,
+            "--set",
+            "total_steps=3000",
+            "--listen",
+            endpoint,
+        ],
+        cwd=tmp_path,
+    )
+    actor = procs.start(
+        "actor",
+        [*hosts.on(hosts.b), str(EXE), "actor", *common, "--connect", endpoint],
+        cwd=tmp_path,
+    )
     wait_for(lambda: env_steps(run) >= 600, 120, "the learner's progress past 600 steps")
     evaluate = [str(EXE), "evaluate", "--follow", *common, "--connect", endpoint]
     evaluator = procs.start("evaluator", [*hosts.on(hosts.b), *evaluate], cwd=tmp_path)
-    wait_for(lambda: [r for r in rows(run / "eval.csv") if int(r["env_step"]) >= 600], 60,
-             "an evaluation from host B")  # fmt: skip
+    wait_for(
+        lambda: [r for r in rows(run / "eval.csv") if int(r["env_step"]) >= 600],
+        60,
+        "an evaluation from host B",
+    )
     before = env_steps(run)
     hosts.link(up=False)
     cut_at = time.monotonic()

@@ -84,8 +84,16 @@ def reply_of(payload: bytes) -> ActReply:
 
 def raw_request(frames_map: dict[str, Any], **fields: Any) -> bytes:
     """An ActRequest payload built by hand (what a buggy or hostile client could send)."""
-    body = {"schema_version": SCHEMA_VERSION, "run_id": RUN, "sender": "robot", "seq": 0,
-            "frames": frames_map, "proprio": None, "deterministic": True, **fields}  # fmt: skip
+    body = {
+        "schema_version": SCHEMA_VERSION,
+        "run_id": RUN,
+        "sender": "robot",
+        "seq": 0,
+        "frames": frames_map,
+        "proprio": None,
+        "deterministic": True,
+        **fields,
+    }
     return b"MVD\x06" + msgpack.packb(body, use_bin_type=True)
 
 
@@ -134,8 +142,9 @@ def act_as_served(
     p = loaded.policy
     own, p.generator = p.generator, request_generator(f, None, device=p.generator.device)
     try:
-        return p.act(f, cameras=cams or tuple(c for c in p.spec.cameras if c in f),
-                     deterministic=True)  # fmt: skip
+        return p.act(
+            f, cameras=cams or tuple(c for c in p.spec.cameras if c in f), deterministic=True
+        )
     finally:
         p.generator = own
 
@@ -265,9 +274,11 @@ def test_serve_answers_another_process_over_zenoh(run_folder: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen(
         [str(EXE), "serve", str(run_folder), "--listen", endpoint],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         env={**os.environ, "MVD_LOG_LEVEL": "INFO"},
-    )  # fmt: skip
+    )
     local = fresh(run_folder)  # the same checkpoint and seed as the server's copy
     try:
         settings = ZenohSettings(mode="client", connect=(endpoint,), close_timeout_s=5.0)
@@ -300,10 +311,24 @@ def test_serve_answers_another_process_over_zenoh(run_folder: Path) -> None:
             r = client.act(both, timeout=10.0)
             same(r.action, act_as_served(local, both))
         example = subprocess.run(
-            [sys.executable, str(REPO / "examples" / "robot_client.py"), "--connect", endpoint,
-             "--run", RUN, "--cameras", "cam_a", "--size", "16", "--steps", "2"],
-            capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            [
+                sys.executable,
+                str(REPO / "examples" / "robot_client.py"),
+                "--connect",
+                endpoint,
+                "--run",
+                RUN,
+                "--cameras",
+                "cam_a",
+                "--size",
+                "16",
+                "--steps",
+                "2",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert example.returncode == 0, example.stdout + example.stderr
         assert "step 1: action" in example.stdout and "cameras cam_a" in example.stdout
         proc.send_signal(signal.SIGINT)

@@ -75,8 +75,13 @@ def test_frames_compress_and_big_endian_input_is_normalised() -> None:
     rng = np.random.default_rng(0)
     chunk = make_chunk(rng)
     assert len(encode(chunk, codec="zstd")) < len(encode(chunk, codec="none")) / 10
-    w = Weights(run_id=RUN, sender="l", seq=0, policy_version=1,
-                tensors={"w": np.arange(6, dtype=">f4").reshape(2, 3)})  # fmt: skip
+    w = Weights(
+        run_id=RUN,
+        sender="l",
+        seq=0,
+        policy_version=1,
+        tensors={"w": np.arange(6, dtype=">f4").reshape(2, 3)},
+    )
     out = decode(encode(w))
     assert isinstance(out, Weights)
     assert out.tensors["w"].dtype == np.dtype("<f4")
@@ -89,11 +94,19 @@ def test_frames_compress_and_big_endian_input_is_normalised() -> None:
 def chunk_kwargs(**over: Any) -> dict[str, Any]:
     T = 4
     kw: dict[str, Any] = dict(
-        run_id=RUN, sender="a0", seq=0, policy_version=0, episode_id=0, first_step=0,
+        run_id=RUN,
+        sender="a0",
+        seq=0,
+        policy_version=0,
+        episode_id=0,
+        first_step=0,
         frames={"cam_a": np.zeros((T + 1, 3, 8, 8), np.uint8)},
-        actions=np.zeros((T, 2), np.float32), rewards=np.zeros(T, np.float32),
-        terminated=np.zeros(T, bool), truncated=np.zeros(T, bool), success=np.zeros(T, bool),
-    )  # fmt: skip
+        actions=np.zeros((T, 2), np.float32),
+        rewards=np.zeros(T, np.float32),
+        terminated=np.zeros(T, bool),
+        truncated=np.zeros(T, bool),
+        success=np.zeros(T, bool),
+    )
     kw.update(over)
     return kw
 
@@ -107,8 +120,15 @@ def chunk_kwargs(**over: Any) -> dict[str, Any]:
         ({"frames": {"cam_a": np.zeros((5, 3, 8, 8), np.float32)}}, r"dtype uint8"),
         ({"frames": {}}, r"non-empty"),
         ({"frames": {"bad name": np.zeros((5, 3, 8, 8), np.uint8)}}, r"camera name"),
-        ({"frames": {"a": np.zeros((5, 3, 8, 8), np.uint8), "b": np.zeros((5, 3, 4, 4), np.uint8)}},
-         r"other cameras"),
+        (
+            {
+                "frames": {
+                    "a": np.zeros((5, 3, 8, 8), np.uint8),
+                    "b": np.zeros((5, 3, 4, 4), np.uint8),
+                }
+            },
+            r"other cameras",
+        ),
         ({"actions": np.zeros((4, 2), np.float64)}, r"actions must have dtype float32"),
         ({"actions": np.zeros((0, 2), np.float32)}, r"T >= 1"),
         ({"rewards": np.zeros(3, np.float32)}, r"rewards has shape"),
@@ -120,7 +140,7 @@ def chunk_kwargs(**over: Any) -> dict[str, Any]:
         ({"run_id": "a/b"}, r"run_id 'a/b'"),
         ({"schema_version": 0}, r"schema_version"),
     ],
-)  # fmt: skip
+)
 def test_chunk_validation(over: dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         TransitionChunk(**chunk_kwargs(**over))
@@ -137,8 +157,9 @@ def test_weights_checksum_is_computed_and_verified() -> None:
     w = make_weights(np.random.default_rng(0))
     assert len(w.checksum) == 32
     with pytest.raises(ValueError, match="checksum"):
-        Weights(run_id=RUN, sender="l", seq=0, policy_version=1, tensors=w.tensors,
-                checksum="0" * 32)  # fmt: skip
+        Weights(
+            run_id=RUN, sender="l", seq=0, policy_version=1, tensors=w.tensors, checksum="0" * 32
+        )
     # a flipped bit inside a tensor's raw bytes, re-packed consistently: bad_checksum
     payload = encode(w)
     obj = body(payload)
@@ -298,8 +319,12 @@ def test_zip_bomb_is_rejected_without_allocating(codec: str) -> None:
     for bomb in bombs:
         assert len(bomb) < 8 << 20
         for claimed in (shape, [1024, 1024, 1024]):  # honest small shape, or honest huge one
-            obj["frames"]["first_person"] = {"dtype": "uint8", "shape": claimed, "codec": codec,
-                                              "data": bomb}  # fmt: skip
+            obj["frames"]["first_person"] = {
+                "dtype": "uint8",
+                "shape": claimed,
+                "codec": codec,
+                "data": bomb,
+            }
             t0 = time.perf_counter()
             r = reason(repack(payload, obj))
             assert time.perf_counter() - t0 < 0.5

@@ -82,9 +82,13 @@ def test_byte_splices(payload: bytes, data: st.DataObject) -> None:
 
 
 scalars = st.one_of(
-    st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(allow_nan=True),
-    st.text(max_size=20), st.binary(max_size=64),
-)  # fmt: skip
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(allow_nan=True),
+    st.text(max_size=20),
+    st.binary(max_size=64),
+)
 values = st.recursive(
     scalars,
     lambda inner: st.one_of(

@@ -143,8 +143,7 @@ def test_receive_counts_and_drops_with_one_log_line_per_reason(
     key = keys.transitions_key(RUN, "x")
     rng = np.random.default_rng(0)
     good = [make_chunk(rng, run=RUN, seq=i, T=2, first_step=2 + 2 * i) for i in range(5)]
-    hb = Heartbeat(run_id=RUN, sender="x", seq=0, role="actor", process_id="x", pid=1,
-                   status="ok")  # fmt: skip
+    hb = Heartbeat(run_id=RUN, sender="x", seq=0, role="actor", process_id="x", pid=1, status="ok")
     for g in good:
         t.publish(key, b"garbage")
         t.publish(key, b"more garbage")
@@ -181,7 +180,9 @@ def test_heartbeats_hold_the_token_and_are_rate_limited() -> None:
     beats.beat("stopped", {"env_steps": 3}, force=True)  # the last one always goes
     got = [decode(s.payload) for s in sub.drain()]
     assert [(m.seq, m.status, m.counters["env_steps"]) for m in got] == [  # type: ignore[union-attr]
-        (1, "running", 1), (2, "stopped", 3)]  # fmt: skip
+        (1, "running", 1),
+        (2, "stopped", 3),
+    ]
     assert all(isinstance(m, Heartbeat) and m.process_id == "actor0" for m in got)
     beats.close()
     assert t.bus.tokens[alive] == 0

@@ -35,9 +35,23 @@ def test_valid_names(name: str) -> None:
 
 @pytest.mark.parametrize(
     "bad",
-    ["", "a b", "a/b", "a*", "**", "$x", "a$*", "#frag", "what?", "tab\there", "new\nline",
-     "@admin", "café", "x" * 200],
-)  # fmt: skip
+    [
+        "",
+        "a b",
+        "a/b",
+        "a*",
+        "**",
+        "$x",
+        "a$*",
+        "#frag",
+        "what?",
+        "tab\there",
+        "new\nline",
+        "@admin",
+        "café",
+        "x" * 200,
+    ],
+)
 def test_invalid_names_raise_naming_the_value(bad: str) -> None:
     for build in (
         lambda: keys.transitions_key(bad, "a"),

@@ -196,8 +196,19 @@ def test_actor_index_errors_are_usage_errors() -> None:
 
 def test_prepare_writes_a_run_folder_and_says_how_to_start_its_roles(tmp_path: Path) -> None:
     runs = str(tmp_path / "runs")
-    r = cli_here("prepare", "--run", "r1", "--runs-dir", runs, "--preset", "smoke",
-                 "--actors", "3", "--steps", "500")  # fmt: skip
+    r = cli_here(
+        "prepare",
+        "--run",
+        "r1",
+        "--runs-dir",
+        runs,
+        "--preset",
+        "smoke",
+        "--actors",
+        "3",
+        "--steps",
+        "500",
+    )
     assert r.returncode == 0, r.stderr
     folder = tmp_path / "runs" / "r1"
     config = yaml.safe_load((folder / "config.json").read_text())

@@ -27,8 +27,13 @@ from protocol.transport import InProcessBus, InProcessTransport
 
 def smoke(tmp_path: Path) -> RunConfig:
     # checkpoints only when the test says; a budget past what the test steps
-    return preset("smoke", runs_dir=str(tmp_path), run_id="r", total_steps=10_000,
-                  learner={"checkpoint_every_s": 1e9, "init_steps": 10_000})  # fmt: skip
+    return preset(
+        "smoke",
+        runs_dir=str(tmp_path),
+        run_id="r",
+        total_steps=10_000,
+        learner={"checkpoint_every_s": 1e9, "init_steps": 10_000},
+    )
 
 
 def chunks(actor: Actor, n: int) -> list[TransitionChunk]:
@@ -154,8 +159,9 @@ def test_a_learner_killed_after_a_checkpoint_resumes_with_every_chunk(tmp_path: 
         if loop.lock is not None:
             loop.lock.close()
 
-        again = LearnerLoop(cfg, InProcessTransport(bus), progress_every_s=0.0, idle_s=0.0,
-                            done_wait_s=0.0)  # fmt: skip
+        again = LearnerLoop(
+            cfg, InProcessTransport(bus), progress_every_s=0.0, idle_s=0.0, done_wait_s=0.0
+        )
         assert ingested(again) == 4  # resumed from the checkpoint
         run(again, 12)
         c = again.learner.counters
@@ -205,8 +211,9 @@ def test_an_actor_killed_with_a_learner_that_lost_its_chunks_loses_none_with_its
     """The double fault of the chaos schedule: the learner dies after its checkpoint, and the
     actor holding what that checkpoint lacks dies too (SIGKILL: nothing of it runs again).
     With the spool its successor sends those chunks first; without, they are gone."""
-    cfg = dataclasses.replace(smoke(tmp_path), actor=dataclasses.replace(
-        smoke(tmp_path).actor, spool=spool))  # fmt: skip
+    cfg = dataclasses.replace(
+        smoke(tmp_path), actor=dataclasses.replace(smoke(tmp_path).actor, spool=spool)
+    )
     bus = InProcessBus()
     learner_t = InProcessTransport(bus)
     loop = LearnerLoop(cfg, learner_t, progress_every_s=0.0, idle_s=0.0, done_wait_s=0.0)
@@ -228,8 +235,9 @@ def test_an_actor_killed_with_a_learner_that_lost_its_chunks_loses_none_with_its
     if loop.lock is not None:
         loop.lock.close()
     actor.transport.close()  # the actor dies: its outbox with it
-    again = LearnerLoop(cfg, InProcessTransport(bus), progress_every_s=0.0, idle_s=0.0,
-                        done_wait_s=0.0)  # fmt: skip
+    again = LearnerLoop(
+        cfg, InProcessTransport(bus), progress_every_s=0.0, idle_s=0.0, done_wait_s=0.0
+    )
     successor = ActorLoop(cfg, 0, InProcessTransport(bus), wait_s=0.0)
     try:
         for _ in range(2_000):

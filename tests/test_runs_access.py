@@ -28,10 +28,28 @@ def acting_version(folder: Path) -> int:
 def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     proc = subprocess.Popen(  # access control: the default; trains until Ctrl-C below
-        [str(EXE), "up", "--run", "acl", "--runs-dir", str(runs), "--preset", "smoke",
-         "--actors", "1", "--steps", "100000", "--evaluators", "all", "--log-every", "2"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "up",
+            "--run",
+            "acl",
+            "--runs-dir",
+            str(runs),
+            "--preset",
+            "smoke",
+            "--actors",
+            "1",
+            "--steps",
+            "100000",
+            "--evaluators",
+            "all",
+            "--log-every",
+            "2",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         folder = runs / "acl"
         wait_for(lambda: len(rows(folder / "progress.csv")) >= 2, 150, "the run's progress")
@@ -43,8 +61,10 @@ def test_up_with_access_control_trains_joins_and_refuses_strangers(tmp_path: Pat
             open_transport(NetworkConfig(connect=connect), "status", wait_s=0.0)
         status = subprocess.run(  # joins by name with the run's credentials
             [str(EXE), "status", "--run", "acl", "--runs-dir", str(runs)],
-            capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert status.returncode == 0, status.stdout + status.stderr
         assert "learner" in status.stdout
         # the evaluator (a child with the run's credentials) was admitted: its results arrive

@@ -19,17 +19,35 @@ from cluster_helpers import EXE, QUICK, cli_here, pids, rows, wait_for
 def up(runs: Path, run: str, *extra: str) -> subprocess.Popen[str]:
     """`up` with no --listen and piped output (no terminal: progress lines)."""
     return subprocess.Popen(
-        [str(EXE), "up", "--run", run, "--runs-dir", str(runs), "--actors", "1",
-         "--log-every", "2", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "up",
+            "--run",
+            run,
+            "--runs-dir",
+            str(runs),
+            "--actors",
+            "1",
+            "--log-every",
+            "2",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def cli(
     *args: str, timeout: float = 120, env: dict[str, str] | None = None
 ) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, **(env or {})})  # fmt: skip
+    return subprocess.run(
+        [str(EXE), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def stop(proc: subprocess.Popen[str]) -> None:
@@ -81,8 +99,17 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
         again = cli_here("up", "--run", "a", "--runs-dir", str(runs), "--preset", "smoke")
         assert again.returncode == 2 and "run a is live" in again.stderr, again.stderr
         # joined by name: the run's config and endpoints, no --preset, no --connect
-        ev = cli("evaluate", "--run", "a", "--runs-dir", str(runs), "--cameras", "cam_b",
-                 "--eval-episodes", "1")  # fmt: skip
+        ev = cli(
+            "evaluate",
+            "--run",
+            "a",
+            "--runs-dir",
+            str(runs),
+            "--cameras",
+            "cam_b",
+            "--eval-episodes",
+            "1",
+        )
         assert ev.returncode == 0, ev.stdout + ev.stderr
         assert "cam_b: env step" in ev.stdout
         joined = [
@@ -92,11 +119,24 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
         # from "another host": no run folder, only --connect and the run's credentials (a
         # copy of runs/a/access); the learner serves the config
         far, creds = tmp_path / "other-host", {"MVD_ACCESS_DIR": str(runs / "a" / "access")}
-        st = cli("status", "--run", "a", "--runs-dir", str(far), "--connect", eps["a"][0],
-                 env=creds)  # fmt: skip
+        st = cli(
+            "status", "--run", "a", "--runs-dir", str(far), "--connect", eps["a"][0], env=creds
+        )
         assert st.returncode == 0 and "smoke" in st.stdout, st.stdout + st.stderr
-        ev = cli("evaluate", "--run", "a", "--runs-dir", str(far), "--connect", eps["a"][0],
-                 "--cameras", "cam_a", "--eval-episodes", "1", env=creds)  # fmt: skip
+        ev = cli(
+            "evaluate",
+            "--run",
+            "a",
+            "--runs-dir",
+            str(far),
+            "--connect",
+            eps["a"][0],
+            "--cameras",
+            "cam_a",
+            "--eval-episodes",
+            "1",
+            env=creds,
+        )
         assert ev.returncode == 0 and "cam_a: env step" in ev.stdout, ev.stdout + ev.stderr
         assert "warning" not in ev.stderr, ev.stderr  # same install: same code version
         out_b = output(b, 240)

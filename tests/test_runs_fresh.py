@@ -21,10 +21,22 @@ from mvd.runlog import run_dir
 
 def up(runs: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [str(EXE), "up", "--run", "f", "--runs-dir", str(runs), "--actors", "1", "--no-live",
-         *extra],
-        capture_output=True, text=True, timeout=200,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "up",
+            "--run",
+            "f",
+            "--runs-dir",
+            str(runs),
+            "--actors",
+            "1",
+            "--no-live",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=200,
+    )
 
 
 @pytest.mark.timeout(420)
@@ -76,8 +88,15 @@ def test_a_learner_that_cannot_listen_ends_up_at_once(tmp_path: Path) -> None:
         port = squatter.getsockname()[1]
         t0 = time.monotonic()
         try:
-            out = up(tmp_path / "runs", "--preset", "smoke", "--evaluators", "none",
-                     "--listen", f"tcp/127.0.0.1:{port}")  # fmt: skip
+            out = up(
+                tmp_path / "runs",
+                "--preset",
+                "smoke",
+                "--evaluators",
+                "none",
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+            )
         finally:
             stop.set()
     took = time.monotonic() - t0

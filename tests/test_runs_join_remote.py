@@ -43,15 +43,28 @@ def learner() -> Iterator[tuple[str, dict[str, bytes]]]:
 def far_config(**over: object) -> str:
     cfg = apply_overrides(
         preset("smoke"),
-        {"run_id": "far", "seed": 7, "evaluator.eval_episodes": 3, "runs_dir": "/elsewhere/runs",
-         "network.listen": "tcp/10.9.9.9:7000", **over},
-    )  # fmt: skip
+        {
+            "run_id": "far",
+            "seed": 7,
+            "evaluator.eval_episodes": 3,
+            "runs_dir": "/elsewhere/runs",
+            "network.listen": "tcp/10.9.9.9:7000",
+            **over,
+        },
+    )
     return json.dumps(cfg.to_dict())
 
 
 def info(run: str, config: str, version: str | None = None) -> bytes:
-    return encode(RunInfo(run_id=run, sender="learner", seq=0, config=config,
-                          code_version=version or code_version()))  # fmt: skip
+    return encode(
+        RunInfo(
+            run_id=run,
+            sender="learner",
+            seq=0,
+            config=config,
+            code_version=version or code_version(),
+        )
+    )
 
 
 def test_the_learners_config_with_this_hosts_network_and_folders(
@@ -59,8 +72,9 @@ def test_the_learners_config_with_this_hosts_network_and_folders(
 ) -> None:
     ep, served = learner
     served["far"] = info("far", far_config(), version="0123456789ab")
-    cfg = r.join_config(str(tmp_path), "far", None, None, None, connect=ep, role="evaluator",
-                        eval_episodes=2)  # fmt: skip
+    cfg = r.join_config(
+        str(tmp_path), "far", None, None, None, connect=ep, role="evaluator", eval_episodes=2
+    )
     assert (cfg.run_id, cfg.seed, cfg.env.task) == ("far", 7, "smoke")
     assert cfg.evaluator.eval_episodes == 2  # the command's own option over the learner's
     assert cfg.network.connect == (ep,) and cfg.network.listen != ("tcp/10.9.9.9:7000",)
@@ -70,8 +84,11 @@ def test_the_learners_config_with_this_hosts_network_and_folders(
     served["far"] = info("far", far_config(seed=0))
     assert r.join_config(str(tmp_path), "far", "smoke", None, None, connect=ep).seed == 0
     served["far"] = info("far", far_config())
-    with pytest.raises(ConfigError, match=r"--preset smoke contradicts run far's config .* seed "
-                       r"is 7 in the run, 0 in the preset"):  # fmt: skip
+    with pytest.raises(
+        ConfigError,
+        match=r"--preset smoke contradicts run far's config .* seed "
+        r"is 7 in the run, 0 in the preset",
+    ):
         r.join_config(str(tmp_path), "far", "smoke", None, None, connect=ep)
     # a config this build cannot load names the likely cause
     served["far"] = info("far", json.dumps({"agent": {"no_such_field": 1}}))
@@ -128,11 +145,12 @@ def test_a_router_bridges_a_loopback_run_to_other_hosts(
     bridge = endpoint(free_port())
     router = subprocess.Popen(
         [str(EXE), "router", "--run", "far", "--runs-dir", str(tmp_path), "--listen", bridge],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
-        cfg = r.join_config(str(tmp_path / "other-host"), "far", None, None, None,
-                            connect=bridge)  # fmt: skip
+        cfg = r.join_config(str(tmp_path / "other-host"), "far", None, None, None, connect=bridge)
         assert cfg.seed == 7 and cfg.network.connect == (bridge,)
     finally:
         router.send_signal(signal.SIGINT)

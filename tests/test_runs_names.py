@@ -46,8 +46,9 @@ def smoke_run(runs: Path, run: str = "a", *, steps: int = 300, done: int | None 
     (folder / "checkpoints").mkdir(parents=True)
     save_config(cfg, folder / "config.json")
     if done is not None:
-        state = {"counters": {"env_steps": done, "updates": done - 50, "policy_version": 3},
-                 }  # fmt: skip
+        state = {
+            "counters": {"env_steps": done, "updates": done - 50, "policy_version": 3},
+        }
         replay = {"frames_0": np.zeros((2, 3), np.uint8)}
         save_checkpoint(folder / "checkpoints", done - 50, state, keep=1, replay=replay)
         CsvLog(folder / "progress.csv", PROGRESS_COLUMNS).append(
@@ -201,20 +202,45 @@ def test_connection_errors_are_one_line_without_rust_paths() -> None:
 
 def progress(env_steps: int, seq: int) -> Progress:
     return Progress(
-        run_id="a", sender="learner", seq=seq, policy_version=2, env_steps=env_steps, updates=9,
-        replay_size=env_steps, replay_bytes=0, utd=1.0, policy_lag_min=0, policy_lag_avg=0.0,
-        policy_lag_max=0, ingest_steps_per_s=0.0, updates_per_s=0.0, learner_waiting=False,
-        learner_wait_s=0.0, actors_should_pause=False, allowed_env_steps=1000,
-        init_steps_done=True, drops={},
-    )  # fmt: skip
+        run_id="a",
+        sender="learner",
+        seq=seq,
+        policy_version=2,
+        env_steps=env_steps,
+        updates=9,
+        replay_size=env_steps,
+        replay_bytes=0,
+        utd=1.0,
+        policy_lag_min=0,
+        policy_lag_avg=0.0,
+        policy_lag_max=0,
+        ingest_steps_per_s=0.0,
+        updates_per_s=0.0,
+        learner_waiting=False,
+        learner_wait_s=0.0,
+        actors_should_pause=False,
+        allowed_env_steps=1000,
+        init_steps_done=True,
+        drops={},
+    )
 
 
 def result(success: float, step: int, fail: str = "") -> EvalResult:
     return EvalResult(
-        run_id="a", sender="eval-all", seq=step, policy_version=2, env_step=step,
-        camera_set="all", cameras=("cam_a", "cam_b"), episodes=2, mean_return=1.0,
-        std_return=0.0, success_rate=success, any_success_rate=success, fail_schedule=fail,
-    )  # fmt: skip
+        run_id="a",
+        sender="eval-all",
+        seq=step,
+        policy_version=2,
+        env_step=step,
+        camera_set="all",
+        cameras=("cam_a", "cam_b"),
+        episodes=2,
+        mean_return=1.0,
+        std_return=0.0,
+        success_rate=success,
+        any_success_rate=success,
+        fail_schedule=fail,
+    )
 
 
 def test_evaluator_rows_are_keyed_by_camera_set_and_failures(tmp_path: Path) -> None:
@@ -256,17 +282,25 @@ def test_env_steps_per_s_is_a_windowed_average_never_a_spurious_zero() -> None:
 # -- training episodes, per actor --------------------------------------------------------------
 
 
-def chunk(sender: str, seq: int, first: int, rewards: list[float], end: bool, success: bool
-          ) -> TransitionChunk:  # fmt: skip
+def chunk(
+    sender: str, seq: int, first: int, rewards: list[float], end: bool, success: bool
+) -> TransitionChunk:
     n = len(rewards)
     k = n + 1 if first == 0 else n
     return TransitionChunk(
-        run_id="a", sender=sender, seq=seq, policy_version=1, episode_id=7, first_step=first,
+        run_id="a",
+        sender=sender,
+        seq=seq,
+        policy_version=1,
+        episode_id=7,
+        first_step=first,
         frames={"cam_a": np.zeros((k, 3, 4, 4), np.uint8)},
-        actions=np.zeros((n, 2), np.float32), rewards=np.array(rewards, np.float32),
-        terminated=np.zeros(n, bool), truncated=np.array([False] * (n - 1) + [end]),
+        actions=np.zeros((n, 2), np.float32),
+        rewards=np.array(rewards, np.float32),
+        terminated=np.zeros(n, bool),
+        truncated=np.array([False] * (n - 1) + [end]),
         success=np.array([False] * (n - 1) + [success]),
-    )  # fmt: skip
+    )
 
 
 def test_training_episode_return_and_success_per_actor() -> None:

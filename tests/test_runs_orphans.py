@@ -15,7 +15,10 @@ from cluster_helpers import EXE, pids, rows, wait_for
 def test_a_child_dies_with_the_parent_named_in_its_environment(tmp_path: Path) -> None:
     marker = tmp_path / "child.pid"
     parent = subprocess.Popen(
-        [sys.executable, "-c", f"""
+        [
+            sys.executable,
+            "-c",
+            f"""
 import os, subprocess, sys, time
 child = subprocess.Popen(
     [sys.executable, "-c",
@@ -24,9 +27,10 @@ child = subprocess.Popen(
     env={{**os.environ, "MVD_PARENT_PID": str(os.getpid())}},
 )
 time.sleep(60)
-"""],
+""",
+        ],
         cwd=Path(__file__).resolve().parents[1],
-    )  # fmt: skip
+    )
     try:
         wait_for(lambda: marker.exists() and marker.read_text(), 30, "the child's pid")
         child = int(marker.read_text())
@@ -53,10 +57,26 @@ def _zombie(pid: int) -> bool:
 def test_killing_up_with_sigkill_stops_its_children(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     up = subprocess.Popen(
-        [str(EXE), "up", "--run", "orphan", "--runs-dir", str(runs), "--preset", "smoke",
-         "--actors", "1", "--steps", "100000", "--evaluators", "all", "--no-live"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "up",
+            "--run",
+            "orphan",
+            "--runs-dir",
+            str(runs),
+            "--preset",
+            "smoke",
+            "--actors",
+            "1",
+            "--steps",
+            "100000",
+            "--evaluators",
+            "all",
+            "--no-live",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     config = str(runs / "orphan" / "config.json")
     try:
         wait_for(lambda: len(rows(runs / "orphan" / "progress.csv")) >= 1, 120, "progress")

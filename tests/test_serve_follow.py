@@ -52,8 +52,13 @@ def other_policy(cfg: RunConfig, seed: int) -> Policy:
 
 def weights(policy: Policy, version: int, **tensors: np.ndarray) -> Weights:
     arrays = {k: v.numpy().copy() for k, v in policy.tensors().items()}
-    return Weights(run_id=RUN, sender="learner", seq=version, policy_version=version,
-                   tensors={**arrays, **tensors})  # fmt: skip
+    return Weights(
+        run_id=RUN,
+        sender="learner",
+        seq=version,
+        policy_version=version,
+        tensors={**arrays, **tensors},
+    )
 
 
 def frame(seed: int) -> dict[str, np.ndarray]:
@@ -61,8 +66,11 @@ def frame(seed: int) -> dict[str, np.ndarray]:
 
 
 def ask(server: PolicyServer, f: dict[str, np.ndarray]) -> ActReply:
-    r = decode(server.handle(encode(ActRequest(run_id=RUN, sender="r", seq=0, frames=f))),
-               expected_run=RUN, expect=ActReply)  # fmt: skip
+    r = decode(
+        server.handle(encode(ActRequest(run_id=RUN, sender="r", seq=0, frames=f))),
+        expected_run=RUN,
+        expect=ActReply,
+    )
     assert isinstance(r, ActReply) and not r.error, r
     return r
 
@@ -167,12 +175,12 @@ def test_weights_that_do_not_fit_are_counted_and_dropped(tmp_path: Path) -> None
         assert not follower.poll()
     bus.publish(keys.weights_key(RUN), b"\x00not weights")
     assert not follower.poll()
-    other_run = Weights(run_id="other", sender="learner", seq=1, policy_version=9,
-                        tensors=good.tensors)  # fmt: skip
+    other_run = Weights(
+        run_id="other", sender="learner", seq=1, policy_version=9, tensors=good.tensors
+    )
     bus.publish(keys.weights_key(RUN), encode(other_run))
     assert not follower.poll()
-    rogue = Weights(run_id=RUN, sender="actor0", seq=1, policy_version=99,
-                    tensors=good.tensors)  # fmt: skip
+    rogue = Weights(run_id=RUN, sender="actor0", seq=1, policy_version=99, tensors=good.tensors)
     bus.publish(keys.weights_key(RUN), encode(rogue))  # fits, but not from the learner
     assert not follower.poll()
     assert follower.counters.dropped["bad_tensors"] == 2
@@ -208,13 +216,31 @@ def test_serve_follows_a_live_smoke_cluster(tmp_path: Path) -> None:
     (`--connect` to the learner and no run folder: the config comes from the learner's
     queryable). Each answers with the run's newest weights while it trains."""
     learner_ep = f"tcp/127.0.0.1:{free_port()}"
-    popen: dict[str, Any] = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                 start_new_session=True)  # fmt: skip
+    popen: dict[str, Any] = dict(
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
     up = subprocess.Popen(
-        [str(EXE), "up", "--preset", "smoke", "--actors", "1", "--evaluators", "none",
-         "--steps", "3000", "--run", RUN, "--runs-dir", str(tmp_path), "--listen", learner_ep,
-         "--no-live"], **popen,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "up",
+            "--preset",
+            "smoke",
+            "--actors",
+            "1",
+            "--evaluators",
+            "none",
+            "--steps",
+            "3000",
+            "--run",
+            RUN,
+            "--runs-dir",
+            str(tmp_path),
+            "--listen",
+            learner_ep,
+            "--no-live",
+        ],
+        **popen,
+    )
     joins = ("folder", "another_host")
     servers: dict[str, subprocess.Popen[str]] = {}
     versions: dict[str, list[int]] = {j: [] for j in joins}
@@ -227,16 +253,19 @@ def test_serve_follows_a_live_smoke_cluster(tmp_path: Path) -> None:
             time.sleep(0.2)
         where = {
             "folder": (["--runs-dir", str(tmp_path)], {}),
-            "another_host": (["--runs-dir", str(tmp_path / "elsewhere"), "--connect", learner_ep],
-                             {"MVD_ACCESS_DIR": str(access)}),
-        }  # fmt: skip
+            "another_host": (
+                ["--runs-dir", str(tmp_path / "elsewhere"), "--connect", learner_ep],
+                {"MVD_ACCESS_DIR": str(access)},
+            ),
+        }
         serve_eps = {j: f"tcp/127.0.0.1:{free_port()}" for j in joins}
         for j in joins:
             args, creds = where[j]
             servers[j] = subprocess.Popen(
-                [str(EXE), "serve", "--follow", RUN, *args, "--listen", serve_eps[j]], **popen,
+                [str(EXE), "serve", "--follow", RUN, *args, "--listen", serve_eps[j]],
+                **popen,
                 env={**os.environ, "MVD_LOG_LEVEL": "INFO", **creds},
-            )  # fmt: skip
+            )
         clients: dict[str, PolicyClient] = {}
         for j in joins:
             settings = ZenohSettings(mode="client", connect=(serve_eps[j],), close_timeout_s=5.0)

@@ -33,10 +33,20 @@ def slurm(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SlurmCluster]:
 def submit(slurm: SlurmCluster, workdir: Path, run: str, *args: str) -> str:
     """sbatch the recipe in `workdir` (its runs/ is the run folder), loopback only."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = {**slurm.env, "MVD_CLUSTER": str(Path(sys.executable).parent / "mvd-cluster"),
-           "MVD_RUN": run, "MVD_LISTEN": endpoint, "MVD_CONNECT": endpoint}  # fmt: skip
-    r = subprocess.run(["sbatch", "--parsable", f"--chdir={workdir}", str(SCRIPT), *args],
-                       env=env, capture_output=True, text=True, timeout=30)  # fmt: skip
+    env = {
+        **slurm.env,
+        "MVD_CLUSTER": str(Path(sys.executable).parent / "mvd-cluster"),
+        "MVD_RUN": run,
+        "MVD_LISTEN": endpoint,
+        "MVD_CONNECT": endpoint,
+    }
+    r = subprocess.run(
+        ["sbatch", "--parsable", f"--chdir={workdir}", str(SCRIPT), *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 0, r.stderr
     return r.stdout.strip().split(";")[0]
 

@@ -126,11 +126,16 @@ def test_the_gpu_study_is_drq_mvd_against_each_camera_on_cuda() -> None:
     ]
     for c in cfgs:
         assert (c.agent.base, c.agent.device, c.env.frame_stack, c.env.render) == (
-            "drq", "cuda", 3, "paper"
-        )  # fmt: skip
+            "drq",
+            "cuda",
+            3,
+            "paper",
+        )
         assert (c.agent.batch_size, c.learner.updates_per_step, c.learner.init_steps) == (
-            128, 1.0, 1000
-        )  # fmt: skip
+            128,
+            1.0,
+            1000,
+        )
     assert cfgs[0].agent.method == "mvd" and study.parallel == 3 and study.actors == 3
 
 
@@ -142,13 +147,19 @@ def test_the_gpu_study_is_drq_mvd_against_each_camera_on_cuda() -> None:
         ('vib = "waits', 'sac = "x"\nvib = "waits', "held.sac='x' is invalid: allowed a reason"),
         ("nice = 1", "parallel = 0", "parallel=0 is invalid: allowed an integer >= 1"),
         ("every = 200", "every = -5", "eval.every=-5 is invalid: allowed an integer >= 1"),
-        ("[slice]", '[config.agent]\nbatch_size = "big"\n[slice]',
-         "config of run smoke-mvd-s0: agent.batch_size='big' is invalid: allowed an integer"),
-        ("[slice]", '[extend]\nmethods = ["mvd"]\nseed = 7\nbelow = 0.5\nsteps = 900\n[slice]',
-         "extend.seed=7 is invalid: allowed one of the study's seeds [0]"),
+        (
+            "[slice]",
+            '[config.agent]\nbatch_size = "big"\n[slice]',
+            "config of run smoke-mvd-s0: agent.batch_size='big' is invalid: allowed an integer",
+        ),
+        (
+            "[slice]",
+            '[extend]\nmethods = ["mvd"]\nseed = 7\nbelow = 0.5\nsteps = 900\n[slice]',
+            "extend.seed=7 is invalid: allowed one of the study's seeds [0]",
+        ),
         ("stop_margin_s = 6", "margin = 3", "unknown key 'slice.margin'; allowed: stop_margin_s"),
     ],
-)  # fmt: skip
+)
 def test_bad_study_files_name_the_key_and_what_is_allowed(
     tmp_path: Path, old: str, new: str, message: str
 ) -> None:
@@ -187,8 +198,13 @@ def test_study_commands_have_help_and_dry_run_needs_no_duration() -> None:
 
 def test_durations() -> None:
     assert [parse_duration(t) for t in ("150m", "20s", "2h", "1h30m", "90", "1.5h")] == [
-        9000, 20, 7200, 5400, 90, 5400
-    ]  # fmt: skip
+        9000,
+        20,
+        7200,
+        5400,
+        90,
+        5400,
+    ]
     for bad in ("", "soon", "10x", "-5m", "0s", "m"):
         with pytest.raises(ConfigError, match="--for="):
             parse_duration(bad)
@@ -200,9 +216,12 @@ def test_durations() -> None:
 def test_runs_go_seed_by_seed_in_file_order_and_held_methods_are_skipped(tmp_path: Path) -> None:
     study = panda_vib_held(tmp_path)
     assert study.run_ids()[:5] == [
-        f"{P}-mvd-s0", f"{P}-single-first_person-s0", f"{P}-single-third_person_front-s0",
-        f"{P}-vib-s0", f"{P}-single-third_person_side-s0",
-    ]  # fmt: skip
+        f"{P}-mvd-s0",
+        f"{P}-single-first_person-s0",
+        f"{P}-single-third_person_front-s0",
+        f"{P}-vib-s0",
+        f"{P}-single-third_person_side-s0",
+    ]
     assert study.run_ids()[5:] == [r.replace("-s0", "-s1") for r in study.run_ids()[:5]] + [
         r.replace("-s0", "-s2") for r in study.run_ids()[:5]
     ]
@@ -250,14 +269,21 @@ def test_extension_rule_runs_before_any_seed_1_run(tmp_path: Path) -> None:
 
 def test_own_success_reads_the_budget_evaluation_of_the_own_cameras() -> None:
     def row(step: int, cams: str, success: float, fail: str = "") -> dict[str, str]:
-        return {"env_step": str(step), "camera_set": cams, "success_rate": str(success),
-                "fail_schedule": fail}  # fmt: skip
+        return {
+            "env_step": str(step),
+            "camera_set": cams,
+            "success_rate": str(success),
+            "fail_schedule": fail,
+        }
 
     rows = [
-        row(27_500, "all", 0.6), row(30_000, "all", 0.2), row(30_000, "all", 0.4),
-        row(30_000, "first_person", 0.9), row(30_000, "all", 1.0, "first_person@5"),
+        row(27_500, "all", 0.6),
+        row(30_000, "all", 0.2),
+        row(30_000, "all", 0.4),
+        row(30_000, "first_person", 0.9),
+        row(30_000, "all", 1.0, "first_person@5"),
         row(35_000, "all", 1.0),  # past the budget's evaluation (an extended run)
-    ]  # fmt: skip
+    ]
     kw = {"up_to": 30_000, "eval_every": 2500}
     assert own_success(rows, "all", **kw) == pytest.approx(0.3)
     assert own_success(rows, "all", measure="best", **kw) == 0.6
@@ -267,8 +293,12 @@ def test_own_success_reads_the_budget_evaluation_of_the_own_cameras() -> None:
 
 def test_resume_is_refused_across_a_code_version_change_unless_restarted() -> None:
     def act(**kw: object) -> str:
-        base: dict[str, object] = {"started": True, "trained_under": "a", "current": "a",
-                                   "restart": False}  # fmt: skip
+        base: dict[str, object] = {
+            "started": True,
+            "trained_under": "a",
+            "current": "a",
+            "restart": False,
+        }
         return resume_action(**{**base, **kw})  # type: ignore[arg-type]
 
     assert act() == "resume"
@@ -307,8 +337,17 @@ def test_a_code_change_refuses_the_slice_and_restart_starts_the_run_over(tmp_pat
     study = _smoke_study(tmp_path)
     state_dir = tmp_path / "state"
     rid = _fake_started_run(state_dir, study, version="old000000000")
-    out = cli_here("study", "run", str(study.path), "--for", "30s", "--state-dir", str(state_dir),
-                   "--results-dir", str(tmp_path / "results"))  # fmt: skip
+    out = cli_here(
+        "study",
+        "run",
+        str(study.path),
+        "--for",
+        "30s",
+        "--state-dir",
+        str(state_dir),
+        "--results-dir",
+        str(tmp_path / "results"),
+    )
     assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stdout + out.stderr
     assert f"refusing to resume {rid} (trained under old000000000)" in out.stderr
     assert "--restart" in out.stderr and not (state_dir / "logs").exists()  # nothing started
@@ -339,8 +378,13 @@ def test_a_code_change_refuses_the_slice_and_restart_starts_the_run_over(tmp_pat
 
 def test_one_slice_at_a_time_per_state_directory(tmp_path: Path) -> None:
     study = _smoke_study(tmp_path)
-    runner = SliceRunner(study, state_dir=tmp_path / "state", results_dir=tmp_path / "r",
-                         for_s=5, code_version=lambda: "v")  # fmt: skip
+    runner = SliceRunner(
+        study,
+        state_dir=tmp_path / "state",
+        results_dir=tmp_path / "r",
+        for_s=5,
+        code_version=lambda: "v",
+    )
     with state_lock(tmp_path / "state"), pytest.raises(StudyBusyError, match="holds"):
         runner.run()
 
@@ -349,12 +393,23 @@ def test_a_lost_state_keeps_finished_runs_and_restarts_unfinished_ones(tmp_path:
     study = load_study(PANDA)
     snap = new_state(study, None)
     mvd0, fp0 = study.run_ids()[:2]
-    snap.runs[mvd0] = RunRecord(mvd0, "mvd", 0, steps=30_000, finished_at=30_000, code_version="a",
-                                slices=[{"start": "2026-01-01T00:00:00+00:00",
-                                         "end": "2026-01-01T09:00:00+00:00"}])  # fmt: skip
-    snap.runs[fp0] = RunRecord(fp0, "single:first_person", 0, steps=12_000, code_version="a",
-                               slices=[{"start": "2026-01-02T00:00:00+00:00",
-                                        "end": "2026-01-02T04:00:00+00:00"}])  # fmt: skip
+    snap.runs[mvd0] = RunRecord(
+        mvd0,
+        "mvd",
+        0,
+        steps=30_000,
+        finished_at=30_000,
+        code_version="a",
+        slices=[{"start": "2026-01-01T00:00:00+00:00", "end": "2026-01-01T09:00:00+00:00"}],
+    )
+    snap.runs[fp0] = RunRecord(
+        fp0,
+        "single:first_person",
+        0,
+        steps=12_000,
+        code_version="a",
+        slices=[{"start": "2026-01-02T00:00:00+00:00", "end": "2026-01-02T04:00:00+00:00"}],
+    )
     snap.slices = [{"start": "2026-01-01T00:00:00+00:00", "end": "2026-01-02T04:00:00+00:00"}]
     snap.save(tmp_path)
     assert new_state(study, StudyState(study.name, "x")).events == []  # a report before any run
@@ -397,8 +452,17 @@ def test_the_slice_decides_the_extension_from_the_runs_evaluations(
             log.append({"env_step": step, "camera_set": cams, "success_rate": value})
     state.save(state_dir)
     # 10 s < min_run_s + stop_margin_s: the slice decides but starts nothing (in this process)
-    out = cli_here("study", "run", str(path), "--for", "10s", "--state-dir", str(state_dir),
-                   "--results-dir", str(tmp_path / "results"))  # fmt: skip
+    out = cli_here(
+        "study",
+        "run",
+        str(path),
+        "--for",
+        "10s",
+        "--state-dir",
+        str(state_dir),
+        "--results-dir",
+        str(tmp_path / "results"),
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     verdict = "extend to 900 steps" if extend else "no extension"
     assert f"smoke-mvd-s0 {mvd:.2f}, smoke-single-cam_a-s0 {cam_a:.2f}: {verdict}" in out.stdout
@@ -445,29 +509,46 @@ def test_a_slice_walks_the_schedule_in_order_with_a_stand_in_for_up(tmp_path: Pa
     fake.chmod(0o755)
     path = tmp_path / "ext.toml"
     text = EXTENDED_STUDY.format(steps=600).replace("seeds = [0]", "seeds = [0, 1]")
-    path.write_text(text.replace("stop_margin_s = 6", "stop_margin_s = 1").replace(
-        "min_run_s = 5", "min_run_s = 0"))  # fmt: skip
+    path.write_text(
+        text.replace("stop_margin_s = 6", "stop_margin_s = 1").replace(
+            "min_run_s = 5", "min_run_s = 0"
+        )
+    )
     study = load_study(path)
     out = io.StringIO()
-    runner = SliceRunner(study, state_dir=tmp_path / "state", results_dir=tmp_path / "results",
-                         for_s=60, python=str(fake), console=Console(file=out))  # fmt: skip
+    runner = SliceRunner(
+        study,
+        state_dir=tmp_path / "state",
+        results_dir=tmp_path / "results",
+        for_s=60,
+        python=str(fake),
+        console=Console(file=out),
+    )
     assert runner.run() == 0
     calls = (tmp_path / "state" / "calls.txt").read_text().splitlines()
     assert calls == [
-        "smoke-mvd-s0 600", "smoke-single-cam_a-s0 600",  # seed 0 (vib held)
-        "smoke-mvd-s0 900", "smoke-single-cam_a-s0 900",  # neither reached 0.5: extended
-        "smoke-mvd-s1 600", "smoke-single-cam_a-s1 600",  # then seed 1
-    ]  # fmt: skip
+        "smoke-mvd-s0 600",
+        "smoke-single-cam_a-s0 600",  # seed 0 (vib held)
+        "smoke-mvd-s0 900",
+        "smoke-single-cam_a-s0 900",  # neither reached 0.5: extended
+        "smoke-mvd-s1 600",
+        "smoke-single-cam_a-s1 600",  # then seed 1
+    ]
     state = load_state(tmp_path / "state")
     assert state is not None and state.extension is not None and state.extension["extend"]
     assert {r: x.status for r, x in state.runs.items()} == {
-        "smoke-mvd-s0": "done", "smoke-single-cam_a-s0": "done", "smoke-vib-s0": "held",
-        "smoke-mvd-s1": "done", "smoke-single-cam_a-s1": "done", "smoke-vib-s1": "held",
-    }  # fmt: skip
+        "smoke-mvd-s0": "done",
+        "smoke-single-cam_a-s0": "done",
+        "smoke-vib-s0": "held",
+        "smoke-mvd-s1": "done",
+        "smoke-single-cam_a-s1": "done",
+        "smoke-vib-s1": "held",
+    }
     mvd0 = state.runs["smoke-mvd-s0"]
     assert [(s["action"], s["target"], s["outcome"]) for s in mvd0.slices] == [
-        ("start", 600, "done"), ("resume", 900, "done")
-    ]  # fmt: skip
+        ("start", 600, "done"),
+        ("resume", 900, "done"),
+    ]
     assert (mvd0.finished_at, mvd0.target, state.runs["smoke-mvd-s1"].target) == (900, 900, 600)
     assert state.slices[-1]["ended_by"] == "nothing left to run"
     assert "extension rule: smoke-mvd-s0 0.00, smoke-single-cam_a-s0 0.00: extend" in out.getvalue()
@@ -484,8 +565,15 @@ def _fake_run(study: Study, state_dir: Path, seed: int, last: int) -> str:
     log = CsvLog(folder / "eval.csv", EVAL_COLUMNS)
     for step in range(0, last + 1, 200):
         for cams in ("all", "cam_a", "cam_b"):
-            log.append({"env_step": step, "camera_set": cams, "episodes": 2,
-                        "success_rate": step / 1000 + seed / 10, "mean_return": 0.0})  # fmt: skip
+            log.append(
+                {
+                    "env_step": step,
+                    "camera_set": cams,
+                    "episodes": 2,
+                    "success_rate": step / 1000 + seed / 10,
+                    "mean_return": 0.0,
+                }
+            )
     (folder / "progress.csv").write_text(  # critic loss 1 / updates from the first update on
         "time,env_steps,updates,critic_loss\n"
         + "".join(f"{k},{k},{max(0, k - 100)},{1 / max(1, k - 100)}\n" for k in range(3000)),
@@ -498,8 +586,16 @@ def test_training_windows_average_the_first_and_latest_episodes(tmp_path: Path) 
     path = tmp_path / "episodes.csv"
     log = CsvLog(path, EPISODE_COLUMNS)
     for k in range(30):  # returns -30, -29, ..., -1; the last 5 successful
-        log.append({"env_steps": 1000 + 50 * k, "actor": "actor0", "episode_id": k,
-                    "steps": 50, "return": k - 30.0, "success": int(k >= 25)})  # fmt: skip
+        log.append(
+            {
+                "env_steps": 1000 + 50 * k,
+                "actor": "actor0",
+                "episode_id": k,
+                "steps": 50,
+                "return": k - 30.0,
+                "success": int(k >= 25),
+            }
+        )
     with path.open("a") as f:
         f.write("1,oops,actor0\n")  # a foreign row: skipped, not a crash
     first, last = training_windows(path, window=10)  # type: ignore[misc]
@@ -527,10 +623,18 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     for k in range(3):
         log.append({"env_steps": 100 * (k + 1), "return": -float(k), "success": k % 2})
     state = new_state(study, None)
-    state.runs[r0].slices = [{"start": "2026-01-01T00:00:00+00:00", "commit": "abc1234567890",
-                              "dirty": True, "code_version": "v1", "steps_from": 0,
-                              "steps_to": 600, "precision": "float32",
-                              "end": "2026-01-01T00:10:00+00:00"}]  # fmt: skip
+    state.runs[r0].slices = [
+        {
+            "start": "2026-01-01T00:00:00+00:00",
+            "commit": "abc1234567890",
+            "dirty": True,
+            "code_version": "v1",
+            "steps_from": 0,
+            "steps_to": 600,
+            "precision": "float32",
+            "end": "2026-01-01T00:10:00+00:00",
+        }
+    ]
     state.save(state_dir)
     report = write_report(study, state_dir=state_dir, results_dir=results)
     (row,) = report.rows
@@ -626,8 +730,18 @@ def _kill_leftovers(config: Path) -> list[int]:
 def _slice(
     study: Study, tmp_path: Path, for_: str, timeout: float
 ) -> subprocess.CompletedProcess[str]:
-    cmd = [str(EXE), "study", "run", str(study.path), "--for", for_, "--state-dir",
-           str(tmp_path / "state"), "--results-dir", str(tmp_path / "results")]  # fmt: skip
+    cmd = [
+        str(EXE),
+        "study",
+        "run",
+        str(study.path),
+        "--for",
+        for_,
+        "--state-dir",
+        str(tmp_path / "state"),
+        "--results-dir",
+        str(tmp_path / "results"),
+    ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 

@@ -31,15 +31,22 @@ def test_each_claim_gets_its_verdict_from_the_measured_success() -> None:
     assert mvd.verdict == "holds" and mvd.step == 30_000
     assert mvd.measured.startswith("all cameras 0.95 ± 0.10; first-person 0.85 ± 0.10")
     # one single camera below the bar is enough for MVD's claim not to hold
-    worse = row("mvd", 30_000, all=0.95, first_person=0.9, third_person_front=0.9,
-                third_person_side=SUCCEEDS - 0.01)  # fmt: skip
+    worse = row(
+        "mvd",
+        30_000,
+        all=0.95,
+        first_person=0.9,
+        third_person_front=0.9,
+        third_person_side=SUCCEEDS - 0.01,
+    )
     (mvd,) = [c for c in check_claims([worse], "panda-reach", 30_000) if c.method == "mvd"]
     assert mvd.verdict == "does not hold"
 
 
 def test_vib_must_fail_on_every_single_camera_and_missing_columns_are_not_yet() -> None:
-    vib = row("vib", 30_000, all=0.9, first_person=FAILS, third_person_front=0.1,
-              third_person_side=0.0)  # fmt: skip
+    vib = row(
+        "vib", 30_000, all=0.9, first_person=FAILS, third_person_front=0.1, third_person_side=0.0
+    )
     (c,) = [c for c in check_claims([vib], "panda-reach", 30_000) if c.method == "vib"]
     assert c.verdict == "holds"  # FAILS itself counts as failing
     partial = row("vib", 30_000, all=0.9)  # the single-camera evaluators never ran
@@ -49,12 +56,16 @@ def test_vib_must_fail_on_every_single_camera_and_missing_columns_are_not_yet() 
     (c,) = [c for c in check_claims([none], "panda-reach", 30_000) if c.method == "vib"]
     assert (c.verdict, c.measured) == ("not yet", "no evaluation yet")
     lines = claims_markdown([c], {"vib": (0, 1)})
-    assert lines[2] == ("| VIB succeeds on all cameras and fails on each single camera | vib | "
-                        "0, 1 | - | no evaluation yet | not yet |")  # fmt: skip
+    assert lines[2] == (
+        "| VIB succeeds on all cameras and fails on each single camera | vib | "
+        "0, 1 | - | no evaluation yet | not yet |"
+    )
 
 
 def test_metaworld_has_one_third_person_camera_and_smoke_no_first_person() -> None:
     texts = [c.text for c in check_claims([], "metaworld-soccer", 1)]
-    assert texts[:2] == ["Single camera: first-person learns",
-                         "Single camera: third-person does not learn"]  # fmt: skip
+    assert texts[:2] == [
+        "Single camera: first-person learns",
+        "Single camera: third-person does not learn",
+    ]
     assert [c.method for c in check_claims([], "smoke", 1)] == ["vib", "mvd"]

@@ -122,9 +122,16 @@ def test_evaluators_subsets_spawns_one_evaluator_per_non_empty_subset(tmp_path: 
     sup = Supervisor(cfg)
     names = sorted(c.name for c in sup.evaluators)
     assert names == sorted(
-        ["eval-all", f"eval-{FP}", f"eval-{FRONT}", f"eval-{SIDE}", f"eval-{FP}+{FRONT}",
-         f"eval-{FP}+{SIDE}", f"eval-{FRONT}+{SIDE}"]
-    )  # fmt: skip
+        [
+            "eval-all",
+            f"eval-{FP}",
+            f"eval-{FRONT}",
+            f"eval-{SIDE}",
+            f"eval-{FP}+{FRONT}",
+            f"eval-{FP}+{SIDE}",
+            f"eval-{FRONT}+{SIDE}",
+        ]
+    )
     side = next(c for c in sup.evaluators if c.name == f"eval-{FP}+{SIDE}")
     assert side.argv[side.argv.index("--cameras") + 1] == f"{FP},{SIDE}"
 

@@ -29,18 +29,35 @@ pytestmark = pytest.mark.timeout(60)
 
 def progress(env_steps: int, *, sender: str = "learner", done: bool = False) -> Progress:
     return Progress(
-        run_id="a", sender=sender, seq=env_steps, policy_version=2, env_steps=env_steps,
-        updates=env_steps // 2, replay_size=env_steps, replay_bytes=0, utd=1.0,
-        policy_lag_min=0, policy_lag_avg=0.0, policy_lag_max=0, ingest_steps_per_s=0.0,
-        updates_per_s=0.0, learner_waiting=False, learner_wait_s=0.0, actors_should_pause=False,
-        allowed_env_steps=1000, init_steps_done=True, drops={}, done=done,
-    )  # fmt: skip
+        run_id="a",
+        sender=sender,
+        seq=env_steps,
+        policy_version=2,
+        env_steps=env_steps,
+        updates=env_steps // 2,
+        replay_size=env_steps,
+        replay_bytes=0,
+        utd=1.0,
+        policy_lag_min=0,
+        policy_lag_avg=0.0,
+        policy_lag_max=0,
+        ingest_steps_per_s=0.0,
+        updates_per_s=0.0,
+        learner_waiting=False,
+        learner_wait_s=0.0,
+        actors_should_pause=False,
+        allowed_env_steps=1000,
+        init_steps_done=True,
+        drops={},
+        done=done,
+    )
 
 
 def beat(name: str) -> Heartbeat:
     role = "learner" if name == "learner" else "actor" if name.startswith("actor") else "evaluator"
-    return Heartbeat(run_id="a", sender=name, seq=0, role=role, process_id=name, pid=1,
-                     status="running")  # fmt: skip
+    return Heartbeat(
+        run_id="a", sender=name, seq=0, role=role, process_id=name, pid=1, status="running"
+    )
 
 
 @pytest.fixture

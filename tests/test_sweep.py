@@ -16,10 +16,13 @@ from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
 
 EXE = Path(sys.executable).with_name("mvd-cluster")
 TINY = [
-    "--set", "learner.init_steps=50",
-    "--set", "evaluator.eval_every=50",
-    "--set", "evaluator.eval_episodes=1",
-]  # fmt: skip
+    "--set",
+    "learner.init_steps=50",
+    "--set",
+    "evaluator.eval_every=50",
+    "--set",
+    "evaluator.eval_episodes=1",
+]
 
 
 def test_methods_map_onto_config_fields() -> None:
@@ -62,8 +65,13 @@ def test_commands_resolve_to_the_planned_config() -> None:
     assert serial[3] == "serial" and "--no-live" not in serial
     assert "--new" in serial  # the sweep set the partial folder aside already
     joined = " ".join(serial)
-    for part in ("--run smoke-mvd-no_private_neg-s0", "--steps 300", "--method mvd",
-                 "--set agent.lr=1e-4", "--set agent.mvd.private_negatives=false"):  # fmt: skip
+    for part in (
+        "--run smoke-mvd-no_private_neg-s0",
+        "--steps 300",
+        "--method mvd",
+        "--set agent.lr=1e-4",
+        "--set agent.mvd.private_negatives=false",
+    ):
         assert part in joined
 
 
@@ -91,8 +99,20 @@ def test_unfinished_serial_runs_are_set_aside(tmp_path: Path) -> None:
 
 def sweep(root: Path, *, here: bool = False) -> subprocess.CompletedProcess[str]:
     """The smoke sweep; `here`: in this process (only when it starts no run)."""
-    args = ["--serial", "--tasks", "smoke", "--methods", "mvd,single:cam_a", "--seeds", "1",
-            "--steps", "150", *TINY, "--runs-dir", str(root)]  # fmt: skip
+    args = [
+        "--serial",
+        "--tasks",
+        "smoke",
+        "--methods",
+        "mvd,single:cam_a",
+        "--seeds",
+        "1",
+        "--steps",
+        "150",
+        *TINY,
+        "--runs-dir",
+        str(root),
+    ]
     if here:
         return cli_here("sweep", *args)
     return subprocess.run([str(EXE), "sweep", *args], capture_output=True, text=True, timeout=150)

@@ -18,13 +18,33 @@ wandb = pytest.importorskip("wandb", reason="the tracking extra is not installed
 def test_a_run_logs_every_tensorboard_scalar_to_wandb_too(tmp_path: Path) -> None:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true",
-           "WANDB_DIR": str(tmp_path), "WANDB_CONFIG_DIR": str(tmp_path / "cfg")}  # fmt: skip
+    env = {
+        **os.environ,
+        "WANDB_MODE": "offline",
+        "WANDB_SILENT": "true",
+        "WANDB_DIR": str(tmp_path),
+        "WANDB_CONFIG_DIR": str(tmp_path / "cfg"),
+    }
     r = subprocess.run(
-        [str(EXE), "serial", "--preset", "smoke", "--steps", "300", "--run", "w", "--runs-dir",
-         str(tmp_path / "runs"), "--set", "logging.wandb=true"],
-        env=env, capture_output=True, text=True, timeout=180,
-    )  # fmt: skip
+        [
+            str(EXE),
+            "serial",
+            "--preset",
+            "smoke",
+            "--steps",
+            "300",
+            "--run",
+            "w",
+            "--runs-dir",
+            str(tmp_path / "runs"),
+            "--set",
+            "logging.wandb=true",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     folder = tmp_path / "runs" / "w"
     logs = list((folder / "wandb").glob("offline-run-*-w/run-w.wandb"))

@@ -112,8 +112,18 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_mvd_cluster_video_renders_one_episode(exported: Path, tmp_path: Path) -> None:
     out = tmp_path / "x.mp4"
-    r = cli_here("video", str(exported), "--cameras", "cam_b,cam_a", "--fail", "cam_b@3-10",
-                 "--seed", "4", "--out", str(out))  # fmt: skip
+    r = cli_here(
+        "video",
+        str(exported),
+        "--cameras",
+        "cam_b,cam_a",
+        "--fail",
+        "cam_b@3-10",
+        "--seed",
+        "4",
+        "--out",
+        str(out),
+    )
     assert r.returncode == 0, r.stderr
     frames, (w, h), _ = read_video(out)
     assert len(frames) == 21 and f"{len(frames)} frames {w}x{h}" in r.stdout

@@ -88,11 +88,24 @@ def up(
     if run is None:
         run = f"{preset_name or 'panda-reach'}-{time.strftime('%Y%m%d-%H%M%S')}"
     named = dict(
-        actors=actors, evaluators=evaluators, steps=steps, run=run, seed=seed, method=method,
-        base=base, cameras=cameras, device=device, precision=precision, init_steps=init_steps,
-        utd=utd, eval_every=eval_every, eval_episodes=eval_episodes, fail=fail, listen=listen,
+        actors=actors,
+        evaluators=evaluators,
+        steps=steps,
+        run=run,
+        seed=seed,
+        method=method,
+        base=base,
+        cameras=cameras,
+        device=device,
+        precision=precision,
+        init_steps=init_steps,
+        utd=utd,
+        eval_every=eval_every,
+        eval_episodes=eval_episodes,
+        fail=fail,
+        listen=listen,
         runs_dir=runs_dir,
-    )  # fmt: skip
+    )
     if not r.listen_given(listen, sets, config_file):
         named["listen"] = r.free_listen()
     folder = r.folder_of(runs_dir or "runs", run)
@@ -104,15 +117,18 @@ def up(
                 from mvd.config import load_config_file
 
                 base = "its saved config"
-                cfg = o.build_config("smoke", config_file, sets, saved=load_config_file(saved),
-                                     **named)  # fmt: skip
+                cfg = o.build_config(
+                    "smoke", config_file, sets, saved=load_config_file(saved), **named
+                )
             else:
                 base = f"preset {preset_name or 'panda-reach'}"
                 cfg = o.build_config(preset_name or "panda-reach", config_file, sets, **named)
             o.check_up(cfg)
             aside = r.replace_aside(folder)
-            err.print(f"--new: moved the old run {run} to {aside}; starting it over from {base}",
-                      markup=False)  # fmt: skip
+            err.print(
+                f"--new: moved the old run {run} to {aside}; starting it over from {base}",
+                markup=False,
+            )
         else:
             cfg = r.up_config(folder, preset_name, config_file, sets, named, say=say)
         o.check_device(cfg)
@@ -190,8 +206,10 @@ def prepare(
     from deploy.recipes import role_lines
     from mvd.config import camera_set_name, eval_camera_sets, train_cameras
 
-    say(f"run {run}: {folder / 'config.json'} ({cfg.total_steps:,} env steps, "
-        f"{cfg.actor.num_actors} actors)")  # fmt: skip
+    say(
+        f"run {run}: {folder / 'config.json'} ({cfg.total_steps:,} env steps, "
+        f"{cfg.actor.num_actors} actors)"
+    )
     if access is not None:
         say(f"credentials: {access} (every role gets MVD_ACCESS_DIR={access})")
     if show == "camera-sets":
@@ -357,8 +375,7 @@ def status(
         raise ConfigError("--run is missing: allowed the name of a run (a folder under --runs-dir)")
     from deploy.runs import join_config
 
-    cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect,
-                      role="status")  # fmt: skip
+    cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect, role="status")
     folder = folder_of(runs_dir or "runs", run)
     if connect is None and (folder / "config.json").is_file() and not is_live(folder):
         show_finished(cfg, folder)  # no live supervisor holds the run: say what it left

@@ -147,8 +147,15 @@ def run_role_command(cfg: RunConfig, role: Role, log_name: str, body: Any) -> An
     from protocol.access import PER_PROCESS_ROLES
 
     pid = log_name if role in PER_PROCESS_ROLES else None  # an actor authenticates as itself
-    return run_role(cfg, role, log_name, body, access=_joining_access(cfg, role), process_id=pid,
-                    on_open_error=lambda e: _cannot_open(cfg, role, e))  # fmt: skip
+    return run_role(
+        cfg,
+        role,
+        log_name,
+        body,
+        access=_joining_access(cfg, role),
+        process_id=pid,
+        on_open_error=lambda e: _cannot_open(cfg, role, e),
+    )
 
 
 def open_role_transport(cfg: RunConfig, role: Role) -> Any:

@@ -82,8 +82,9 @@ def evaluate(
     if episodes is not None and episodes < 1:
         raise ConfigError(f"--episodes={episodes} is invalid: allowed an integer >= 1")
     if checkpoint is not None:
-        _evaluate_offline(checkpoint, cameras, episodes or eval_episodes, seed, fail, csv, last,
-                          follow=follow)  # fmt: skip
+        _evaluate_offline(
+            checkpoint, cameras, episodes or eval_episodes, seed, fail, csv, last, follow=follow
+        )
         return
     if run is None and connect is None:
         raise ConfigError(
@@ -98,8 +99,17 @@ def evaluate(
     eval_episodes = episodes or eval_episodes
     from deploy.runs import join_config
 
-    cfg = join_config(runs_dir, run, preset_name, config_file, sets, connect=connect,
-                      role="evaluator", eval_episodes=eval_episodes, fail=fail)  # fmt: skip
+    cfg = join_config(
+        runs_dir,
+        run,
+        preset_name,
+        config_file,
+        sets,
+        connect=connect,
+        role="evaluator",
+        eval_episodes=eval_episodes,
+        fail=fail,
+    )
     cams = check_cameras(cameras[0] if cameras else None, cfg)
     o.check_fail_schedule(cfg)
     o.check_fail_leaves_camera(cfg.evaluator.fail_schedule, cams)
@@ -109,8 +119,12 @@ def evaluate(
     # A joined evaluator has an id of its own: its rows never pass for (or overwrite) those of
     # the run's evaluator of the same camera set.
     name = f"eval-{camera_set_name(cams, train_cameras(cfg))}-joined{os.getpid()}"
-    results = run_role_command(cfg, "evaluator", "evaluate", lambda t, stop: run_evaluator(
-        cfg, cams, t, stop, follow=follow, name=name))  # fmt: skip
+    results = run_role_command(
+        cfg,
+        "evaluator",
+        "evaluate",
+        lambda t, stop: run_evaluator(cfg, cams, t, stop, follow=follow, name=name),
+    )
     for r in results:
         print(
             f"{r.camera_set}: env step {r.env_step}, policy {r.policy_version}, "
@@ -176,8 +190,12 @@ def _evaluate_offline(
         table.add_column(col)
     for r in results:
         table.add_row(
-            r.camera_set, str(r.episodes), f"{r.success_rate:.2f}", f"{r.any_success_rate:.2f}",
-            f"{r.mean_return:.2f} ± {r.std_return:.2f}", r.fail_schedule or "-",
-        )  # fmt: skip
+            r.camera_set,
+            str(r.episodes),
+            f"{r.success_rate:.2f}",
+            f"{r.any_success_rate:.2f}",
+            f"{r.mean_return:.2f} ± {r.std_return:.2f}",
+            r.fail_schedule or "-",
+        )
     Console(width=120).print(table)
     print(f"wrote {out}")

@@ -135,16 +135,18 @@ def serve(
 
             eps = None if connect else read_endpoints(folder)  # the live run's own port
             follow_cfg = o.build_config(
-                "smoke", saved=load_config_file(saved),
+                "smoke",
+                saved=load_config_file(saved),
                 connect=connect or (",".join(eps) if eps else None),
-            )  # fmt: skip
+            )
         elif loaded is not None and loaded.cfg.run_id == follow:  # another host: no run folder
             follow_cfg = o.build_config("smoke", saved=loaded.cfg.to_dict(), connect=connect)
         elif connect is not None:  # another host: the run's learner serves its config
             from deploy.runs import join_config
 
-            follow_cfg = join_config(runs_dir, follow, None, None, None, connect=connect,
-                                     role="policy_server")  # fmt: skip
+            follow_cfg = join_config(
+                runs_dir, follow, None, None, None, connect=connect, role="policy_server"
+            )
         else:
             raise ConfigError(
                 f"--follow={follow!r} is invalid: allowed a run folder or a run id under "
@@ -329,8 +331,12 @@ def saliency(
         raise ConfigError(f"--mode={mode!r} is invalid: allowed one of {', '.join(MODES)}")
     if scale not in SCALES:
         raise ConfigError(f"--scale={scale!r} is invalid: allowed one of {', '.join(SCALES)}")
-    limits = {"--steps": (steps, 0), "--seed": (seed, 0), "--ig-steps": (ig_steps, 1),
-              "--nt-samples": (nt_samples, 1)}  # fmt: skip
+    limits = {
+        "--steps": (steps, 0),
+        "--seed": (seed, 0),
+        "--ig-steps": (ig_steps, 1),
+        "--nt-samples": (nt_samples, 1),
+    }
     for name, (value, low) in limits.items():
         if value < low:
             raise ConfigError(f"{name}={value} is invalid: allowed an integer >= {low}")

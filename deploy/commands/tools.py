@@ -93,8 +93,10 @@ def sweep(
     task_list = [t.strip() for t in tasks.split(",") if t.strip()]
     method_list = [m.strip() for m in methods.split(",") if m.strip()]
     if not task_list:
-        raise ConfigError(f"--tasks={tasks!r} is invalid{did_you_mean([tasks], PRESETS)}: "
-                          f"allowed one of {', '.join(PRESETS)}")  # fmt: skip
+        raise ConfigError(
+            f"--tasks={tasks!r} is invalid{did_you_mean([tasks], PRESETS)}: "
+            f"allowed one of {', '.join(PRESETS)}"
+        )
     if not method_list:
         raise ConfigError(f"--methods={methods!r} is invalid: allowed a comma-separated list")
     runs = plan(task_list, method_list, seeds, steps=steps, sets=sets or [], runs_dir=runs_dir)
@@ -105,8 +107,15 @@ def sweep(
             cmd = command(r, serial=serial, slot=k % parallel, parallel=parallel)
             print(f"{r.run_id}: mvd-cluster {' '.join(cmd[3:])}")
         return
-    meta = {"tasks": task_list, "methods": method_list, "seeds": seeds, "serial": serial,
-            "parallel": parallel, "steps": steps, "sets": sets or []}  # fmt: skip
+    meta = {
+        "tasks": task_list,
+        "methods": method_list,
+        "seeds": seeds,
+        "serial": serial,
+        "parallel": parallel,
+        "steps": steps,
+        "sets": sets or [],
+    }
     records = run_sweep(runs, runs_dir=runs_dir, serial=serial, parallel=parallel, meta=meta)
     failed = [r.run_id for r in records if r.status == "failed"]
     if failed:
@@ -249,8 +258,10 @@ def study_run(
     from experiments.study_run import dry_run_lines, run_study_slice
 
     if len(study_files) > 1 and (restart or state_dir or results_dir):
-        raise ConfigError("--restart, --state-dir and --results-dir are invalid with several "
-                          "study files: allowed with one")  # fmt: skip
+        raise ConfigError(
+            "--restart, --state-dir and --results-dir are invalid with several "
+            "study files: allowed with one"
+        )
     if dry_run or slurm:
         from experiments.study_run import slurm_lines
 

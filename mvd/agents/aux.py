@@ -138,19 +138,33 @@ class MVDAux(Auxiliary):
         p = None if self.shared_only else f.private_BND
         if c.variant == "paper":
             p_next = None if self.shared_only else inputs.next_private_BND
-            out = mvd_loss_paper(f.shared_BND, p, p_next, tau=tau, shared_negatives=shn,
-                                 private_negatives=prn, similarity=c.similarity, W=W)  # fmt: skip
+            out = mvd_loss_paper(
+                f.shared_BND,
+                p,
+                p_next,
+                tau=tau,
+                shared_negatives=shn,
+                private_negatives=prn,
+                similarity=c.similarity,
+                W=W,
+            )
         else:
             keys = inputs.keys
             assert keys is not None and keys.shared_BND is not None, "the keys' features"
             positive = int(torch.randint(N, (1,), generator=generator, device=generator.device))
             out = mvd_loss_reference(
-                f.shared_BND, p, keys.shared_BND,
+                f.shared_BND,
+                p,
+                keys.shared_BND,
                 None if self.shared_only else keys.private_BND,
                 None if self.shared_only else inputs.next_private_keys_BND,
-                positive=positive, tau=tau, shared_negatives=shn, private_negatives=prn,
-                similarity=c.similarity, W=W,
-            )  # fmt: skip
+                positive=positive,
+                tau=tau,
+                shared_negatives=shn,
+                private_negatives=prn,
+                similarity=c.similarity,
+                W=W,
+            )
         return AuxOutput(c.weight * out.total, mvd_shared=out.shared, mvd_private=out.private)
 
 

@@ -94,10 +94,18 @@ def reference_update(agent: Agent, batch: Batch, opts: Optimizers) -> None:
     # 3. L_Q (eq. 7): y from the target critic on the target encoders, a' ~ π(z')
     with torch.no_grad():
         a_next = st.actor.sample(z(st.encoders, next_V, batch.next_proprio, actor=True), gen)
-        tq1, tq2 = st.critic_target(z(st.target_encoders, next_V, batch.next_proprio),
-                                    a_next.action_BA)  # fmt: skip
-        y = critic_target(reward.repeat(K, 1), not_done.repeat(K, 1), tq1, tq2,
-                          a_next.log_pi_B1, alpha=alpha, discount=cfg.discount)  # fmt: skip
+        tq1, tq2 = st.critic_target(
+            z(st.target_encoders, next_V, batch.next_proprio), a_next.action_BA
+        )
+        y = critic_target(
+            reward.repeat(K, 1),
+            not_done.repeat(K, 1),
+            tq1,
+            tq2,
+            a_next.log_pi_B1,
+            alpha=alpha,
+            discount=cfg.discount,
+        )
         y = y.view(K, B, 1).mean(0)
     z_obs = z(st.encoders, obs_V, batch.proprio)
     q1, q2 = st.critic(z_obs, action.repeat(M, 1))
@@ -152,8 +160,10 @@ def reference_update(agent: Agent, batch: Batch, opts: Optimizers) -> None:
     # 7. Polyak averages
     if step % cfg.target_update_every == 0:
         with torch.no_grad():
-            pairs = [(st.critic_target, st.critic, cfg.critic_tau),
-                     (st.target_encoders, st.encoders, cfg.encoder_tau)]  # fmt: skip
+            pairs = [
+                (st.critic_target, st.critic, cfg.critic_tau),
+                (st.target_encoders, st.encoders, cfg.encoder_tau),
+            ]
             if st.key_encoders is not None:
                 pairs.append((st.key_encoders, st.encoders, cfg.mvd.key_tau))
             for target, online, tau in pairs:

@@ -109,9 +109,16 @@ def draw_learning(
     width, height = 3.2 * ncols + 0.4, 2.5 * nrows + 1.0
     fig = Figure(figsize=(width, height), dpi=120)
     FigureCanvasAgg(fig)
-    gs = fig.add_gridspec(nrows, ncols, left=0.5 / width, right=1 - 0.15 / width,
-                          bottom=0.9 / height, top=1 - 0.55 / height, wspace=0.3,
-                          hspace=0.55)  # fmt: skip
+    gs = fig.add_gridspec(
+        nrows,
+        ncols,
+        left=0.5 / width,
+        right=1 - 0.15 / width,
+        bottom=0.9 / height,
+        top=1 - 0.55 / height,
+        wspace=0.3,
+        hspace=0.55,
+    )
     colours = {label: f"C{i % 10}" for i, label in enumerate(runs)}
     handles: dict[str, Line2D] = {}
     for i, q in enumerate(shown):
@@ -136,8 +143,14 @@ def draw_learning(
         ax.grid(alpha=0.3, lw=0.5)
         if i // ncols == nrows - 1 or i + ncols >= len(shown):
             ax.set_xlabel("environment steps", fontsize=8)
-    fig.legend(list(handles.values()), list(handles.keys()), loc="lower center",
-               ncol=min(3, len(handles)), frameon=False, fontsize=8)  # fmt: skip
+    fig.legend(
+        list(handles.values()),
+        list(handles.keys()),
+        loc="lower center",
+        ncol=min(3, len(handles)),
+        frameon=False,
+        fontsize=8,
+    )
     fig.suptitle(title or "Learner diagnostics vs env steps", fontsize=11)
     return fig
 

@@ -483,14 +483,25 @@ def draw(data: FigureData, *, title: str | None = None) -> Figure:
                 curve = data.curves[(task, col, label)]
                 key = _colour_key(label)
                 (line,) = ax.plot(
-                    curve.steps, curve.mean, label=label, color=colours[key], lw=1.6,
-                    marker=markers[key], ms=5, mfc="none", mew=1.2,  # open: two on one point show
+                    curve.steps,
+                    curve.mean,
+                    label=label,
+                    color=colours[key],
+                    lw=1.6,
+                    marker=markers[key],
+                    ms=5,
+                    mfc="none",
+                    mew=1.2,  # open: two on one point show
                     markevery=_mark_every(len(curve.steps), order[key]),
-                )  # fmt: skip
+                )
                 ax.fill_between(
-                    curve.steps, curve.mean - curve.std, curve.mean + curve.std,
-                    color=colours[key], alpha=0.2, lw=0,
-                )  # fmt: skip
+                    curve.steps,
+                    curve.mean - curve.std,
+                    curve.mean + curve.std,
+                    color=colours[key],
+                    alpha=0.2,
+                    lw=0,
+                )
                 handles.setdefault(_colour_key(label), line)
             if r == 0 or columns[task] != columns[tasks[0]]:
                 ax.set_title(pretty_camera_set(col), fontsize=10)
@@ -509,9 +520,15 @@ def draw(data: FigureData, *, title: str | None = None) -> Figure:
             bottoms, tops, lefts, rights = gs.get_grid_positions(fig)
             x = (lefts[1] + rights[1]) / 2
             fig.add_artist(
-                Line2D([x, x], [bottoms[r] - 0.02, tops[r] + 0.02], transform=fig.transFigure,
-                       color="0.3", ls="--", lw=1.2)
-            )  # fmt: skip
+                Line2D(
+                    [x, x],
+                    [bottoms[r] - 0.02, tops[r] + 0.02],
+                    transform=fig.transFigure,
+                    color="0.3",
+                    ls="--",
+                    lw=1.2,
+                )
+            )
     fig.legend(
         list(handles.values()),
         list(handles.keys()),

@@ -357,9 +357,14 @@ def draw_saliency(
             else:
                 shown[r] = ax.imshow(normalise(m), cmap="inferno", vmin=0, vmax=1, alpha=0.75)
             ax.text(
-                0.02, 0.02, f"max {m.max():.2g}", transform=ax.transAxes, fontsize=7,
-                color="white", va="bottom",
-            )  # fmt: skip
+                0.02,
+                0.02,
+                f"max {m.max():.2g}",
+                transform=ax.transAxes,
+                fontsize=7,
+                color="white",
+                va="bottom",
+            )
     for r, mappable in shown.items():
         # an inset of the row's last panel, so that fig.axes stays one axes per panel
         cax = axes[r][-1].inset_axes((1.06, 0.0, 0.07, 1.0))
