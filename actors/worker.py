@@ -17,6 +17,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from actors.actor import Actor
@@ -318,7 +319,12 @@ class ActorLoop:
         self.watch = LearnerWatch(transport, cfg.run_id)
         spool = None
         if cfg.actor.spool:
-            spool = Spool(run_dir(cfg.runs_dir, cfg.run_id) / "spool" / actor.name)
+            where = (
+                Path(cfg.actor.spool_dir) / cfg.run_id
+                if cfg.actor.spool_dir
+                else run_dir(cfg.runs_dir, cfg.run_id) / "spool"
+            )
+            spool = Spool(where / actor.name)
         self.outbox = Outbox(cfg.actor.outbox_chunks, cfg.actor.outbox_mib * 2**20, spool)
         if spool is not None and (newest := self.outbox.restore()) >= 0:
             # a predecessor's chunks go first; ours must follow theirs in the stream

@@ -140,7 +140,8 @@ def rss_kib(pid: int) -> int:
 class TwoHosts:
     """`prepare`, then the learner on host A, actors 0 and 1 and the all-camera evaluator on
     host B (network namespaces joined by a veth pair), the run folder on a tmpfs of DISK_MB both
-    see (shared storage, and a disk that can fill). The harness plays the engine's restart
+    see (shared storage, and a disk that can fill; the actors' spool is on host B's own disk,
+    `actor.spool_dir`, as its docstring advises). The harness plays the engine's restart
     policy (compose's `restart: always`, a pod's): a role process that exits while the run is
     on starts again 1 s later, or once its host is back. A watcher on host A (a Zenoh client
     with the supervisor's credentials, in its own process) reports the heartbeats."""
@@ -173,6 +174,8 @@ class TwoHosts:
                 "10000000",
                 "--set",
                 "learner.checkpoint_every_s=10",
+                "--set",
+                f"actor.spool_dir={work / 'host-b-disk'}",
             ],
             check=True,
             capture_output=True,

@@ -292,10 +292,15 @@ class ActorConfig:
     """How long an actor whose learner is back waits for its progress (what it has) before it
     sends only the chunks it holds unsent."""
     spool: bool = True
-    """Keep the outbox on disk too (<run>/spool/<actor>/, a file per chunk until the learner's
-    checkpoint holds it): an actor started again after a crash or its host's restart sends its
-    predecessor's chunks first, so a chunk the learner lacks does not die with the process that
-    stepped it (actors/spool.py). A full disk keeps chunks in memory only (spool_errors)."""
+    """Keep the outbox on disk too (a file per chunk until the learner's checkpoint holds it):
+    an actor started again after a crash or its host's restart sends its predecessor's chunks
+    first, so a chunk the learner lacks does not die with the process that stepped it
+    (actors/spool.py). A full disk keeps chunks in memory only (counted: spool_errors)."""
+    spool_dir: str = ""
+    """Where the spool lives: <spool_dir>/<run>/<actor>/; "" = the run folder's spool/<actor>/.
+    With the run folder on shared storage, a folder on the actor host's own disk keeps the
+    spool when the shared one fills up (the learner's checkpoints cannot be written then
+    either, so that is when it is needed)."""
 
     def __post_init__(self) -> None:
         for name in ("outbox_chunks", "outbox_mib"):

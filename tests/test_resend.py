@@ -204,16 +204,20 @@ def test_the_spool_keeps_chunks_on_disk_and_sets_aside_what_does_not_read(tmp_pa
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("spool", [True, False], ids=["spool", "no-spool"])
+@pytest.mark.parametrize("spool", ["run folder", "own disk", "off"])
 def test_an_actor_killed_with_a_learner_that_lost_its_chunks_loses_none_with_its_spool(
-    tmp_path: Path, spool: bool
+    tmp_path: Path, spool: str
 ) -> None:
     """The double fault of the chaos schedule: the learner dies after its checkpoint, and the
     actor holding what that checkpoint lacks dies too (SIGKILL: nothing of it runs again).
-    With the spool its successor sends those chunks first; without, they are gone."""
-    cfg = dataclasses.replace(
-        smoke(tmp_path), actor=dataclasses.replace(smoke(tmp_path).actor, spool=spool)
+    With the spool (in the run folder, or `actor.spool_dir`) its successor sends those chunks
+    first; without, they are gone."""
+    base = smoke(tmp_path)
+    own = tmp_path / "actor-host-disk"
+    actor_cfg = dataclasses.replace(
+        base.actor, spool=spool != "off", spool_dir=str(own) if spool == "own disk" else ""
     )
+    cfg = dataclasses.replace(base, actor=actor_cfg)
     bus = InProcessBus()
     learner_t = InProcessTransport(bus)
     loop = LearnerLoop(cfg, learner_t, progress_every_s=0.0, idle_s=0.0, done_wait_s=0.0)
@@ -247,9 +251,12 @@ def test_an_actor_killed_with_a_learner_that_lost_its_chunks_loses_none_with_its
                 break
         c = again.learner.counters
         assert c.sender_restarts == 1  # the successor's own chunks began
-        if spool:
+        if spool != "off":
             assert successor.outbox.restored >= 5
             assert c.seq_gaps == 0 and c.env_steps >= stepped, (c, stepped)
+            where = own / "r" if spool == "own disk" else tmp_path / "r" / "spool"
+            assert successor.outbox.spool is not None
+            assert successor.outbox.spool.folder == where / "actor0"
         else:
             assert successor.outbox.restored == 0 and c.env_steps < stepped
         again.close()
