@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -19,6 +19,10 @@ from deploy.commands.common import (
     open_role_transport,
 )
 from mvd.config import ConfigError, RunConfig
+
+if TYPE_CHECKING:
+    from actors.policy_server import LoadedPolicy
+    from protocol.zenoh_transport import ZenohSettings
 
 
 def serve(
@@ -82,41 +86,13 @@ def serve(
     cameras, the pair i, j that builds z is drawn from a generator seeded by a hash of the
     request's frames and proprio, never from state shared between requests. deterministic=False
     requests sample the action, their pair drawn from the policy's generator (run seed)."""
-    from protocol.zenoh_transport import ZenohSettings
-
-    if mode not in ("router", "peer"):
-        raise ConfigError(f"--mode={mode!r} is invalid: allowed one of 'router', 'peer'")
-    if threads < 1:
-        raise ConfigError(f"--threads={threads!r} is invalid: allowed an integer >= 1")
-    if not insecure and not loopback_only(listen):
-        raise ConfigError(
-            f"--listen={listen!r} is invalid without --insecure: the policy server has no "
-            "access control, so an address other than loopback (127.0.0.1, ::1, localhost) "
-            "opens it to every host that reaches the port; allowed a loopback endpoint, or add "
-            "--insecure on a network you trust"
-        )
+    settings = serve_settings(listen, mode, connect, follow, threads, insecure=insecure)
     if checkpoint is None and follow is None:
         raise ConfigError(
             "CHECKPOINT is missing: allowed a checkpoint, run folder or exported folder, "
             "or --follow RUN"
         )
-    try:
-        settings = ZenohSettings(
-            mode=mode,  # type: ignore[arg-type]
-            listen=(listen,),
-            connect=()
-            if follow
-            else tuple(e.strip() for e in (connect or "").split(",") if e.strip()),
-        )
-    except ValueError as e:
-        raise ConfigError(f"--listen/--connect is invalid: {e}") from None
-    from actors.policy_server import (
-        PolicyServer,
-        WeightsFollower,
-        fresh_policy,
-        run_policy_server,
-        tensor_mismatch,
-    )
+    from actors.policy_server import PolicyServer, WeightsFollower, run_policy_server
     from runtime.process import setup_logging, stop_on_signals, torch_threads
 
     # the same rule as export, video and evaluate --checkpoint: a run folder means its best
@@ -124,45 +100,7 @@ def serve(
     loaded = None if checkpoint is None else load_source(checkpoint, "CHECKPOINT", best=not last)
     follow_cfg = None
     if follow is not None:
-        from mvd.config import load_config_file
-
-        folder = Path(follow)
-        if not (folder / "config.json").is_file():
-            folder = Path(runs_dir or "runs") / follow
-        saved = folder / "config.json"
-        if saved.is_file():
-            from deploy.runs import read_endpoints
-
-            eps = None if connect else read_endpoints(folder)  # the live run's own port
-            follow_cfg = o.build_config(
-                "smoke",
-                saved=load_config_file(saved),
-                connect=connect or (",".join(eps) if eps else None),
-            )
-        elif loaded is not None and loaded.cfg.run_id == follow:  # another host: no run folder
-            follow_cfg = o.build_config("smoke", saved=loaded.cfg.to_dict(), connect=connect)
-        elif connect is not None:  # another host: the run's learner serves its config
-            from deploy.runs import join_config
-
-            follow_cfg = join_config(
-                runs_dir, follow, None, None, None, connect=connect, role="policy_server"
-            )
-        else:
-            raise ConfigError(
-                f"--follow={follow!r} is invalid: allowed a run folder or a run id under "
-                f"--runs-dir with a config.json (no {saved}), or a run id with --connect (its "
-                "learner serves the config)"
-            )
-        if loaded is None:
-            from actors.policy_server import LoadError, load_policy
-
-            try:
-                loaded = load_policy(folder)  # its newest checkpoint: a good start
-            except LoadError:
-                loaded = fresh_policy(follow_cfg)
-        mismatch = tensor_mismatch(loaded.policy, follow_cfg)
-        if mismatch:
-            raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: {mismatch}")
+        follow_cfg, loaded = follow_run(follow, runs_dir, connect, loaded, checkpoint)
     assert loaded is not None
     try:
         server = PolicyServer(
@@ -198,6 +136,86 @@ def serve(
     finally:
         if run_transport is not None:
             run_transport.close()
+
+
+def serve_settings(
+    listen: str,
+    mode: str,
+    connect: str | None,
+    follow: str | None,
+    threads: int,
+    *,
+    insecure: bool,
+) -> ZenohSettings:
+    """The policy server's own session (robots connect to it), its options checked."""
+    from protocol.zenoh_transport import ZenohSettings
+
+    if mode not in ("router", "peer"):
+        raise ConfigError(f"--mode={mode!r} is invalid: allowed one of 'router', 'peer'")
+    if threads < 1:
+        raise ConfigError(f"--threads={threads!r} is invalid: allowed an integer >= 1")
+    if not insecure and not loopback_only(listen):
+        raise ConfigError(
+            f"--listen={listen!r} is invalid without --insecure: the policy server has no "
+            "access control, so an address other than loopback (127.0.0.1, ::1, localhost) "
+            "opens it to every host that reaches the port; allowed a loopback endpoint, or add "
+            "--insecure on a network you trust"
+        )
+    # with --follow, --connect names the live run's endpoints (follow_run), not a router's
+    eps = () if follow else tuple(e.strip() for e in (connect or "").split(",") if e.strip())
+    try:
+        return ZenohSettings(mode=mode, listen=(listen,), connect=eps)  # type: ignore[arg-type]
+    except ValueError as e:
+        raise ConfigError(f"--listen/--connect is invalid: {e}") from None
+
+
+def follow_run(
+    follow: str,
+    runs_dir: str | None,
+    connect: str | None,
+    loaded: LoadedPolicy | None,
+    checkpoint: Path | None,
+) -> tuple[RunConfig, LoadedPolicy]:
+    """`serve --follow`: the live run's config (its folder here, else the checkpoint's own run,
+    else what its learner serves at --connect) and the policy to serve until its weights come
+    (`loaded`, else the run folder's newest checkpoint, else version 0)."""
+    from actors.policy_server import LoadError, fresh_policy, load_policy, tensor_mismatch
+    from mvd.config import load_config_file
+
+    folder = Path(follow)
+    if not (folder / "config.json").is_file():
+        folder = Path(runs_dir or "runs") / follow
+    saved = folder / "config.json"
+    if saved.is_file():
+        from deploy.runs import read_endpoints
+
+        eps = None if connect else read_endpoints(folder)  # the live run's own port
+        cfg = o.build_config(
+            "smoke",
+            saved=load_config_file(saved),
+            connect=connect or (",".join(eps) if eps else None),
+        )
+    elif loaded is not None and loaded.cfg.run_id == follow:  # another host: no run folder
+        cfg = o.build_config("smoke", saved=loaded.cfg.to_dict(), connect=connect)
+    elif connect is not None:  # another host: the run's learner serves its config
+        from deploy.runs import join_config
+
+        cfg = join_config(runs_dir, follow, None, None, None, connect=connect, role="policy_server")
+    else:
+        raise ConfigError(
+            f"--follow={follow!r} is invalid: allowed a run folder or a run id under "
+            f"--runs-dir with a config.json (no {saved}), or a run id with --connect (its "
+            "learner serves the config)"
+        )
+    if loaded is None:
+        try:
+            loaded = load_policy(folder)  # its newest checkpoint: a good start
+        except LoadError:
+            loaded = fresh_policy(cfg)
+    mismatch = tensor_mismatch(loaded.policy, cfg)
+    if mismatch:
+        raise ConfigError(f"CHECKPOINT={str(checkpoint)!r} is invalid: {mismatch}")
+    return cfg, loaded
 
 
 def loopback_only(endpoint: str) -> bool:
