@@ -300,6 +300,30 @@ def resume_point(folder: Path) -> ResumePoint | None:
     return ResumePoint(path, int(c["updates"]), int(c["env_steps"]), replay)
 
 
+def start_over(
+    folder: Path,
+    preset: str | None,
+    config_file: Path | None,
+    sets: list[str] | None,
+    named: dict[str, Any],
+    *,
+    say: Callable[[str], object] = print,
+) -> RunConfig:
+    """`up --new` on a run that exists: its saved config with the options over it (the same
+    experiment from step 0) unless --preset names another; the old folder moved aside."""
+    saved = folder / "config.json"
+    if preset is None and saved.is_file():
+        base = "its saved config"
+        cfg = o.build_config("smoke", config_file, sets, saved=load_config_file(saved), **named)
+    else:
+        base = f"preset {preset or 'panda-reach'}"
+        cfg = o.build_config(preset or "panda-reach", config_file, sets, **named)
+    o.check_up(cfg)
+    aside = replace_aside(folder)
+    say(f"--new: moved the old run {named['run']} to {aside}; starting it over from {base}")
+    return cfg
+
+
 def up_config(
     folder: Path,
     preset: str | None,

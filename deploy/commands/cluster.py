@@ -112,23 +112,7 @@ def up(
     try:
         r.check_not_live(folder, run)  # nothing is created before the config is valid
         if new and r.exists(folder):
-            saved = folder / "config.json"
-            if preset_name is None and saved.is_file():  # the same experiment, from step 0
-                from mvd.config import load_config_file
-
-                base = "its saved config"
-                cfg = o.build_config(
-                    "smoke", config_file, sets, saved=load_config_file(saved), **named
-                )
-            else:
-                base = f"preset {preset_name or 'panda-reach'}"
-                cfg = o.build_config(preset_name or "panda-reach", config_file, sets, **named)
-            o.check_up(cfg)
-            aside = r.replace_aside(folder)
-            err.print(
-                f"--new: moved the old run {run} to {aside}; starting it over from {base}",
-                markup=False,
-            )
+            cfg = r.start_over(folder, preset_name, config_file, sets, named, say=say)
         else:
             cfg = r.up_config(folder, preset_name, config_file, sets, named, say=say)
         o.check_device(cfg)
