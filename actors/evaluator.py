@@ -1,41 +1,6 @@
 """The evaluator: owns one camera set and tests the newest policy on it while training runs.
 
-Every `eval_every` env steps of learner progress (and once more when the run is done) it plays
-`eval_episodes` deterministic episodes, with z built only from its cameras
-(one camera -> (s_c, p_c); a subset -> i, j drawn from the subset, the paper's act-time rule), and
-reports return, final-step success (the paper's metric) and any-step success.
-
-Episode seeds (the goals): those of the evaluation's slot on the schedule,
-`eval_seed(cfg, env_step)` = run seed + EVAL_SEED_OFFSET + 1000 * (env_step // eval_every), so
-every camera set's evaluator, every method with the same run seed, and a run resumed in a new
-process test the same goals at the same point: the curves
-compare paired episodes. Evaluations further along meet new goals.
-
-With a fail schedule (`evaluator.fail_schedule`, grammar in `mvd.failures`) cameras stop
-and resume delivering frames *during* each episode: at every decision the policy acts on the
-cameras still delivering, and the episode plays on to its end (no restart).
-`camera_subset` puts a user's camera list in the run's camera order (the CLI uses it), so that
-`evaluate --cameras b,a` is the set `up --evaluators subsets` calls "a+b" (or "all").
-
-Beside its result, an evaluation leaves artefacts in the run folder (`artefacts=True`, the
-default of the live evaluator): the first episode of every `evaluator.video_every`-th
-evaluation, and of the final one, as an MP4 in runs/<run>/videos/ and an animated GIF in the
-run's TensorBoard (tag video/<evaluator>; actors/video.py); and, for an evaluation on every
-training camera with none failing, the policy evaluated as the run's best policy when it beats
-the best so far (actors/best_policy.py). No artefact can fail an evaluation: an error is
-logged once per kind and the evaluation goes on.
-
-    ev = Evaluator(cfg, cameras=("third_person_front",), fail_schedule="third_person_front@25")
-    ev.on_weights(w); ev.on_progress(p)
-    if ev.due(): result = ev.evaluate(); publish(result); eval_csv.append(eval_row(result))
-
-A run resumed in new processes goes on with its schedule: an evaluator given its run's eval.csv
-rows (`past`; `EvaluatorLoop` passes them) counts its own earlier evaluations as done, so the
-resume step is no evaluation of its own (it would cost every camera set's episodes at each
-resume, off the schedule's grid) unless the slot it falls in has none on record.
-
-`play` is the episode loop itself; offline evaluation (actors/offline.py) calls it on a
-policy loaded from a checkpoint or an exported folder, with no learner and no network.
+The design in full: docs/design/actors.evaluator.md.
 """
 
 from __future__ import annotations

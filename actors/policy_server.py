@@ -1,38 +1,6 @@
 """The policy server: a trained policy answering single observations over Zenoh, for robots.
 
-A robot sends the frames of whichever cameras it has right now (any subset of the training
-cameras) in an `ActRequest` to the queryable `keys.policy_act_key(run)` and gets an `ActReply`:
-the action, the policy version and the cameras used. z is built from exactly those cameras
-(one camera -> (s_c, p_c); several -> i, j drawn from them, the paper's
-act-time rule). `deterministic` (the default) acts with the actor's mean, and draws i, j from a
-generator seeded by a hash of the request's frames and proprio (`request_generator`): the same
-frames always give the same action, whatever came before. `deterministic=False` samples the
-action and draws i, j from the policy's own generator (seeded by the run seed, carried on across
-requests and weight swaps), so a sequence of requests is answered reproducibly.
-
-`PolicyServer.handle(request bytes) -> reply bytes` is pure (no network) and never raises: a
-bad request (not decodable, another run, an unknown camera, a wrong shape or dtype, proprio
-missing or unexpected) gets an `ActReply` with `error` set and an empty action, and is counted
-by reason. `serve` is the process shell: its own Zenoh session (a router by default, so a
-robot-side client or peer connects straight to it), the queryable, a liveliness token
-`mvd/<run>/alive/policy_server/<id>`, a status line, and a clean stop on Ctrl-C / SIGTERM.
-
-Following a live run (`mvd-cluster serve --follow RUN`): a `WeightsFollower` on a second session,
-a client of the run's learner as an actor is, takes the learner's latest weights (its queryable)
-and then every broadcast, and `PolicyServer.load_weights` swaps them in *between* requests: they
-are loaded into a spare copy of the networks while requests go on, and only the swap (two
-references and the version) waits for the request in progress, so every request is answered by
-one consistent set of weights and its reply carries that set's version. Weights with unknown
-tensor names or wrong shapes are counted and dropped; the served policy stays as it was.
-
-    loaded = load_policy(Path("runs/reach1"))            # newest readable checkpoint
-    loaded = load_policy(Path("exported/reach1"))        # a folder of `mvd-cluster export`
-    server = PolicyServer(loaded.policy, run_id=loaded.cfg.run_id, version=loaded.version)
-    reply_bytes = server.handle(request_bytes)           # pure: tests, benchmarks
-    run_policy_server(server, ZenohSettings(mode="router", listen=("tcp/0.0.0.0:7448",)), stop)
-
-    follower = WeightsFollower(server, run_transport, cfg)  # run_transport: client of the learner
-    run_policy_server(server, settings, stop, follower=follower)
+The design in full: docs/design/actors.policy_server.md.
 """
 
 from __future__ import annotations

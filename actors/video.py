@@ -1,23 +1,6 @@
 """Episode videos: every camera the policy uses, side by side, with what happened drawn on.
 
-`EpisodeVideo` collects one episode as the evaluator plays it (`add` once per decision with
-the observation the policy acted on and the step's outcome, then `finish` with the final
-observation) and `write`s an H.264 MP4 (yuv420p: every player and browser shows it) through
-imageio-ffmpeg's bundled ffmpeg binary. It keeps only each camera's newest raw frame per step
-(a 500-step MetaWorld episode: ~20 MB) and draws the video frames one at a time while writing.
-
-Each frame:
-    title bar     run, camera set, policy version, env step of training (and the fail schedule)
-    panels        each camera's newest frame (the last 3 channels of its stack), upscaled with
-                  nearest neighbours to about `PANEL_PX` (an 84 px frame 4x); a camera that is
-                  not delivering at that decision (`--fail`) is a grey panel saying so
-    labels        the camera names (red "failed" when failed)
-    status bar    decision k/T, the reward of the action taken there, the return so far, and
-                  success (the env's is_success after the step)
-A video of T decisions has T + 1 frames: one per decision and the final observation.
-Width and height are padded to multiples of 16 (what H.264 encoders want).
-
-`TensorBoardVideos` puts the same frames, halved and as an animated GIF, into TensorBoard.
+The design in full: docs/design/actors.video.md.
 """
 
 from __future__ import annotations

@@ -1,46 +1,7 @@
-"""A learning study: a TOML file in `studies/` and the pure decisions of
-its schedule.
+"""A learning study: a TOML file in `studies/` and the pure decisions of its schedule (which
+run next, to what target, whether the extension is due), tested without processes.
 
-A study names a task preset, methods, seeds, an env-step budget and an evaluation schedule;
-`mvd-cluster study run` (experiments/study_run.py) advances it in time-boxed slices and
-`study report` (experiments/study_report.py) writes `results/<name>/`. Everything here is a
-function of the study file and of what is known about each run (`RunView`), so the schedule is
-tested without processes:
-
-- `entries`: the runs in order: for each seed, the methods in file order; the runs that the
-  extension rule may lengthen come again (with the longer budget) right after the last of them
-  in their seed's block (so they go on before any other run starts).
-- `plan` / `next_runs`: which entries are done, held, waiting or ready; the next ones to start.
-  A held method (`[held]`, with its reason) is skipped and the next run goes on. Nothing after
-  the extension block starts before the extension is decided and, if it is on, run.
-- `decide_extension` / `own_success`: "if neither of these runs reached `below` success on its
-  own cameras at the budget, extend them to `steps`".
-- `resume_action`: start, resume, restart, or refuse to resume a run trained under another
-  `mvd.golden.code_version()` (the math of the update changed) unless `--restart RUN`.
-
-TOML schema (unknown keys and bad values are refused with the key and what is allowed):
-
-    name = "panda-reach-cpu"      # default: the file's stem; names results/<name>/, the state
-    title = "..."                 # one line, the report's heading
-    note = "..."                  # the scale, what differs from the paper (into the report)
-    preset = "panda-reach"        # the task preset (mvd-cluster presets)
-    steps = 30_000                # env-step budget per run
-    seeds = [0, 1, 2]
-    methods = ["mvd", "single:first_person", ...]   # experiments/sweep.py names; single:each
-    actors = 1                    # actors per run (default: the preset's)
-    parallel = 1                  # runs at a time
-    learner_threads = 2           # torch threads of each run's learner (agent.threads)
-    nice = 10                     # niceness of the runs (0 = not niced)
-    [eval]       every = 2_500, episodes = 20, camera_sets = ["all", "each"]
-    [config]     a partial run config merged over the preset (as `up --config`), e.g.
-                 [config.env] image_size = 84, render = "paper"
-    [held]       method = "why it waits"   (skipped for now)
-    [extend]     methods = [...], seed = 0, below = 0.5, steps = 60_000, measure = "last"|"best"
-    [requires]   max_run_hours = 24 (runs only where the slowest run's updates project under
-                 this many hours: experiments/study_pace.py; `study run A B` takes the first
-                 that fits)
-    [slice]      stop_margin_s = 120 (SIGINT this long before the deadline), min_run_s = 600
-                 (no run is started with less time left), progress_every_s = 60
+The TOML schema and the rules in full: docs/design/experiments.study.md.
 """
 
 from __future__ import annotations

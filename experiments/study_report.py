@@ -1,25 +1,6 @@
 """`mvd-cluster study report`: write `results/<name>/` from a study's state.
 
-    results/<name>/
-      runs/<run_id>/{config.json, eval.csv, episodes.csv, progress.csv}   copied from the run
-                    folders (progress.csv thinned to at most MAX_PROGRESS_ROWS rows, the last kept)
-      success.png   the paper's layout (mvd.analysis.plot): success vs env steps, panels
-                    all cameras | each single camera, mean ± std over the seeds done so far
-      return.png    the same for the evaluations' mean return, and a last panel with the
-                    training episodes' returns (episodes.csv, binned to the evaluation interval)
-      learning.png  the learner's own numbers per run (mvd.analysis.learning): critic loss, Q,
-                    α, entropy, reconstruction, MVD's InfoNCE terms against env steps
-      README.md     the table (success per camera set per method at the last step all of the
-                    method's runs reached), the training episodes (return and success of the
-                    first and the latest TRAINING_WINDOW), the runs (steps, wall time, commits,
-                    code versions), the learner's numbers (first and latest bin), held methods,
-                    the extension decision, events
-      HISTORY.md    (by hand, optional) what happened to the study: its README's History
-      study.json    a copy of the state (a new machine continues from it:
-                    experiments/study_state.py)
-
-Runs whose folder is not in the state (finished on a machine whose state is gone) keep what
-results/ already holds. The figure and table are computed from results/ itself.
+The design in full: docs/design/experiments.study_report.md.
 """
 
 from __future__ import annotations

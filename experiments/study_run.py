@@ -1,23 +1,6 @@
 """`mvd-cluster study run`: advance a study (experiments/study.py) for at most `--for`, then stop.
 
-A slice starts the schedule's next runs (`study.parallel` at a time), each as a subprocess
-
-    nice -n <nice> python -m deploy.cli up --preset P --run <preset>-<method>-s<seed>
-        --runs-dir <state>/runs --steps <target> ... --listen tcp/127.0.0.1:<free port> --no-live
-
-in its own session (`up` on an existing run id resumes it from its newest checkpoint, replay
-included). A run that reaches its budget (its learner's progress.csv at the target and `up`
-exited 0) is finished and the next one starts while at least `slice.min_run_s` +
-`slice.stop_margin_s` is left. At `deadline - stop_margin_s` (or on Ctrl-C/SIGTERM of the study)
-every run gets SIGINT: its supervisor stops the roles and the learner writes a final checkpoint.
-A run still alive at the deadline (at least 15 s after the SIGINT) gets SIGTERM, then
-`KILL_AFTER_S` later SIGKILL, with every process of its run (found by its config path); the
-previous checkpoint is then the one that resumes.
-
-Before anything starts: `--restart RUN` moves RUN's folder to `<state>/discarded/` and starts it
-over; a run with checkpoints trained under another `mvd.golden.code_version()` is refused (the
-whole slice, exit 2) unless restarted. Every run slice and the study slice record the commit
-(dirty flag) and code_version in study.json (experiments/study_state.py).
+The design in full: docs/design/experiments.study_run.md.
 """
 
 from __future__ import annotations

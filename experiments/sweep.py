@@ -1,25 +1,6 @@
 """`mvd-cluster sweep`: the paper's grid of runs (tasks x methods x seeds), then its figure.
 
-Each run is a subprocess, ``mvd-cluster up ...`` (default) or ``mvd-cluster serial ...``
-(``--serial``), one after another or N at a time (``--parallel``), with the run id
-``<task>-<method>-s<seed>`` (':' in a method becomes '-': ``panda-reach-single-first_person-s0``).
-Output of each run goes to ``<runs-dir>/logs/<run_id>.log``.
-
-Resumable: a run is skipped when it is finished, i.e. its ``DONE`` marker (written here after
-the run exits 0) records at least the requested total_steps, or its progress.csv's last row has
-env_steps >= total_steps. An unfinished run is started again with the same run id: ``up``
-resumes it from its checkpoint; ``serial`` cannot resume, so its partial
-folder is first moved to ``<runs-dir>/partial/`` (`set_aside_partial`) and the run starts over.
-
-Methods (`METHODS`, plus ``single:<camera>`` and ``single:each`` = one single-camera run per
-camera of the task) map onto config fields; ``--set`` overrides are applied to every run first,
-the method's fields after them. Every ``up`` run takes a free learner port of its own (written
-to its ``endpoints.json``), so parallel runs and other runs on the machine never collide.
-
-The sweep ends by drawing ``<runs-dir>/figures/sweep.png`` (mvd.analysis.plot) and writes
-``<runs-dir>/sweeps/sweep-<start time>.json``, one record per invocation (every run with its
-status: done, skipped, failed, interrupted; exit code, wall time, command and log file), and
-``<runs-dir>/sweep.json``, a copy of the latest invocation's.
+The design in full: docs/design/experiments.sweep.md.
 """
 
 from __future__ import annotations

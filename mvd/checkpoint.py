@@ -1,37 +1,8 @@
 """Learner checkpoints: atomic (temporary file, fsync, rename), the last K readable kept.
 
-Never losing the good one (issue 17): a new checkpoint is read back before anything is pruned;
-pruning deletes only checkpoints that read (`check_readable`) and keeps at least the newest;
-unreadable ones are renamed `*.corrupt`, never deleted; a write error (disk full) removes the
-save's temporary files, touches nothing older and raises `CheckpointWriteError` (the learner
-reports it and retries at the next checkpoint).
-
-A checkpoint is one `torch.save` of the learner's state dict (tensors, plain numbers, dicts) plus
-the resolved config, `learner-<updates>.pt`. Loading uses `weights_only=True`: a checkpoint file
-is data, never code. With a replay (`learner.save_replay`), the replay buffer's state goes into
-a sibling file, written and renamed into place *before* the .pt, which names it with its size and
-SHA-256; so a .pt is only ever visible with its replay complete, and reading a .pt alone stays
-cheap (a policy server never touches the replay). The replay's name carries the start of its
-hash, `learner-<updates>.<sha256[:16]>.replay`: a checkpoint re-written at the same update count
-never overwrites a replay that the older .pt still names.
-
-Replay file, format 1 (no pickle anywhere; every number little-endian):
-
-    MAGIC                                    8 bytes, b"MVDRPLY1"
-    blocks                                   zstd frames (content size + checksum), back to back
-    index                                    UTF-8 JSON, below
-    len(index)                               uint64
-    MAGIC                                    8 bytes
-
-    index = {"format": 1, "arrays": [{"name": "frames_0", "dtype": "|u1",
-              "shape": [F, 3, H, W], "blocks": [[offset, nbytes, rows], ...]}, ...]}
-
-Each array of `ReplayBuffer.state_dict()` is cut along its first axis into blocks of at most
-`BLOCK_BYTES` raw bytes (about 400 frames of one 84x84 camera) compressed independently at zstd
-level `LEVEL` on a few threads; loading decodes the blocks on threads too, straight into the
-replay's frame pool. Dtypes are restricted to bool, integers, floats and fixed-width unicode, so
-an array is always `np.frombuffer` of its bytes. Since blocks are independent, zstd can only
-match content within one block (a few MB): repeated episodes far apart do not compress better.
+The replay goes beside the checkpoint in its own file (`learner-N.<hash>.replay`), named by its
+content; a checkpoint that does not read is moved aside (`*.corrupt`) and the one before it
+used. The format and the rules in full: docs/design/mvd.checkpoint.md.
 """
 
 from __future__ import annotations

@@ -1,26 +1,6 @@
 """A trained policy in a standard format: safetensors weights, a JSON config, a model card.
 
-An exported policy is a folder that loads anywhere with `mvd.export.load(folder)`, no Zenoh,
-no learner code, no pickle:
-
-    policy.safetensors   encoders.* + actor.* (`Agent.policy_tensors()`), float32 or bfloat16;
-                         header metadata {"format": "mvd-policy", "format_version": "1", ...}
-    config.json          {"format", "format_version", "dtype",
-                          "policy": what acting needs (cameras, image_shape, frame_stack,
-                                    action_dim, proprio_dim, method, base, seed, ...),
-                          "provenance": where it came from (run, policy version, env steps,
-                                    updates, the evaluation it was chosen by, commit),
-                          "run_config": the resolved RunConfig of the run (offline evaluation
-                                    rebuilds the task from it)}
-    README.md            a model card: task, cameras, training steps, evaluation table, commit
-
-The best policy of a run (`BEST_POLICY_FILE`, beside the checkpoints) is one safetensors file
-whose metadata carries the run config and its provenance (`write_best_policy`): the
-all-camera evaluator writes it when an evaluation beats the best so far (actors/best_policy.py).
-
-    from mvd import export
-    policy = export.load("exported/reach1")
-    action = policy.act({"first_person": frame}, deterministic=True)  # uint8 (3*stack, H, W)
+The design in full: docs/design/mvd.export.md.
 """
 
 from __future__ import annotations

@@ -1,46 +1,7 @@
 """Camera failures during an episode: a schedule of which cameras deliver frames at each step.
 
-The evaluator plays an episode to its end while cameras stop (and maybe resume) delivering
-frames; at every decision step the policy acts on the cameras still delivering
-(`Policy.act(obs, cameras=available)`: z from that subset). Everything
-here is pure: parse a schedule, compute an episode's per-step availability, filter observations.
-
-    schedule = parse_schedule("first_person@25-40,third_person_side@10")
-    check_schedule_cameras(schedule, train_cameras(cfg))
-    feed = CameraFeed(schedule.timeline(cameras, steps=50, episode=seed))
-    obs = env.reset(seed=seed)[0]; t = 0
-    while not done:
-        seen = feed.observe(t, obs)                        # only the delivering cameras
-        action = policy.act(seen, cameras=feed.cameras(t), deterministic=True)
-        obs, ... = env.step(action); t += 1
-
-Grammar (whitespace is ignored; `GRAMMAR` is quoted in every parse error):
-
-    SCHEDULE := ""                                  no failures
-              | EVENT ("," EVENT)*                  fixed outages
-              | "random:" PARAM ("," PARAM)*        random outages
-    EVENT    := CAMERAS "@" STEP ["-" STEP]         fail at the first STEP, back at the second
-    CAMERAS  := CAMERA ("+" CAMERA)*                several cameras failing together
-    PARAM    := "p=" PROB | "r=" PROB | "seed=" INT
-
-- Steps count agent decisions from 0 (decision 0 acts on the reset observation).
-  "first_person@25" = first_person delivers nothing from decision 25 to the end of the episode;
-  "first_person@25-40" = nothing for decisions 25..39, frames again from decision 40.
-  Events may overlap (a camera is out while any of its outages covers the step).
-- "random:p=0.02,r=0.1,seed=3": before every decision (the first included), each delivering
-  camera fails with probability p and each failed camera comes back with probability r
-  (default r = p: the same mechanism both ways), independently: a two-state Markov chain per
-  camera. p is required, seed defaults to 0. Each episode has its own draw, from
-  `numpy.random.default_rng([seed, episode])` with episode = the episode's env seed, so an
-  evaluation is reproducible and its episodes differ.
-- The last camera is never removed: a step that would leave no camera keeps the first (in the
-  given camera order) of the cameras that delivered at the previous step; in a random schedule
-  that camera's failure simply did not happen.
-- Events naming a camera outside the evaluated set are ignored there (that camera is not
-  delivering anyway), so one schedule serves every evaluator of `up --evaluators subsets`;
-  names must still be training cameras (`check_schedule_cameras`).
-- A camera that comes back restarts its frame stack from its first new frame (copies of it, as
-  at reset): the frames it missed were never delivered (`CameraFeed`).
+`parse_schedule("first_person@25-40,third_person_side@10")`, `"random:p=0.02,seed=3"`; the
+config, the evaluator and the plots share it. The grammar in full: docs/design/mvd.failures.md.
 """
 
 from __future__ import annotations

@@ -1,50 +1,9 @@
 """Multi-camera replay: every camera frame stored once, stacks and next observations by index.
 
-Actors send chunks of consecutive steps of one episode holding only the *new* frames (the next
-observation of step t is the observation of step t + 1), so the buffer never sees a stacked
-observation and never stores one. It keeps two pools and links them by index:
-
-Frame pool (``F = frame_capacity`` slots, shared by all cameras and all streams)
-    ``frames[c]`` uint8 (F, 3, H, W) per camera and ``proprio_FP`` float32 (F, P): one slot holds
-    one observation of one step (all cameras + its proprio). Slots are handed out from a free
-    list and carry a reference count: +1 for every transition index that points at the slot,
-    +1 while the slot is in a stream's stack history (below). A slot returns to the free list
-    only when its count drops to 0, so a frame that a stored transition (its stack history or
-    its next frame) still needs is never overwritten; nothing has to be checked at sample time.
-
-Transition ring (``C = capacity`` slots, FIFO over all streams in arrival order)
-    ``frame_idx_CS`` int32 (C, f + 1): the frame slots of observations j-f+1 .. j+1 of the
-    transition at step j of its episode (f = frame stack), indices below 0 clipped to the
-    episode's reset frame (the first frame repeated, never stacking across episodes). Columns
-    0..f-1 are the obs stack (oldest first) and columns 1..f the next-obs stack, so
-    ``obs = frames[frame_idx[i, :f]]`` and ``next_obs = frames[frame_idx[i, 1:]]``.
-    Plus action (C, A), reward (C,), terminated (C,), truncated (C,). The valid transitions are
-    exactly the ``len(buffer)`` newest ring slots; sampling is uniform over them.
-
-Linking chunks. Per stream (actor id) the buffer keeps the episode id, the step the next chunk
-must start at and the frame slots of the last f observations (pinned in the frame pool). A
-chunk continues the stream when it has the same episode id and starts at that step; its
-transitions then index the pinned history plus the chunk's new frames. A chunk that starts an
-episode (first_step == 0, K = T + 1 frames) always starts afresh. Any other chunk (a missing
-chunk, first_step > 0 for an unseen episode, data after the episode ended) is a *gap*: its
-transitions whose stack would reach behind the chunk's first frame cannot be linked and are
-dropped (``min(T, f)`` of them; counted in ``dropped``), the rest are kept, and the stream
-carries on from the chunk's frames as if from a fresh start of the history (stacks are never
-padded there: padding is only right at the reset frame). A late or duplicate chunk (same
-episode, first_step before the expected step) is dropped whole and leaves the stream as it was.
-
-Sizing. An episode of n transitions uses n + 1 frames (its reset frame); an episode cut by FIFO
-eviction holds up to f - 1 more history frames. ``frame_capacity = capacity +
-ceil(capacity / min_episode_len) + max_streams * (f + 2) + f + 1`` therefore keeps
-``capacity`` transitions sampleable while episodes are at least ``min_episode_len`` long and at most
-``max_streams`` actors interleave. With shorter episodes or more streams the pool runs out
-first: the oldest transitions are then evicted early (counted in ``frame_evictions``) and
-``len(buffer)`` stays below ``capacity``; nothing invalid is ever sampled.
-
-Threading: one lock serialises ingest and sampling, so an ingest thread and an update thread
-may share a buffer. Speed: `sample` gathers with np.take into fresh arrays (tens of MB at batch
-128); under glibc's default malloc those pages are faulted in anew on every call, about 4x
-slower than with the Makefile's MALLOC_MMAP_MAX_=0 / MALLOC_TRIM_THRESHOLD_ (BENCHMARKS.md).
+Chunks carry only new frames; a reference-counted frame pool holds them and a transition ring
+indexes its slots (obs and next-obs stacks), so nothing sampled is ever overwritten; a chunk
+that does not continue its stream (a gap) loses the transitions whose stack would reach behind
+it, counted in `dropped`. The design in full: docs/design/mvd.replay.md.
 """
 
 from __future__ import annotations

@@ -1,32 +1,6 @@
 """Per-role access control with Zenoh's own mechanisms, generated from `keys.wiring()`.
 
-Opt-in: a session opened without an access folder behaves as before (no authentication, no
-rules). With one, the router (the learner's session by default) requires a user/password of
-the folder's dictionary (Zenoh `transport/auth/usrpwd`) and applies an `access_control` policy
-that allows each user exactly what `wiring()` gives its role, everything else denied:
-
-    folder = write_credentials(run_dir / "access", run_id, run_principals(n_actors=2))
-    router = ZenohSettings(mode="router", listen=..., overrides=router_overrides(folder))
-    actor0 = ZenohSettings(mode="client", connect=...,
-                           overrides=client_overrides(folder, Principal("actor", "actor0")))
-
-One user per process role, and one per actor (`actor-actor0`, ...): an actor may put only its
-own transitions, heartbeats and liveliness token; evaluators share the user `evaluator` (they
-may put any `eval/<camera_set>`); `status` puts nothing. What a rule allows, per `Wire` kind:
-
-- put: the publisher may put (ingress) and learns of the receivers' subscriptions (egress
-  declare_subscriber, on the receivers' key expression: Zenoh matches a declaration's whole
-  expression); a subscriber may declare its subscriber (ingress) and is sent the puts
-  (egress).
-- queryable: the publisher declares it (ingress) and is sent the queries (egress) and answers
-  them (ingress reply); a subscriber may query (ingress) and is sent replies (egress).
-- liveliness: the publisher declares its token (ingress); a subscriber may subscribe to or
-  query tokens (ingress) and is sent them (egress).
-
-The router's own session (the learner's) is not filtered: Zenoh's ACL applies on links to
-remote sessions. Files are written mode 0600 in a folder of mode 0700, so another local user
-can neither read a password nor join. The traffic itself is not encrypted (use TLS between
-hosts: `deploy/zenoh/router-tls-auth.json5`).
+The design in full: docs/design/protocol.access.md.
 """
 
 from __future__ import annotations

@@ -1,28 +1,6 @@
 """How each method turns camera images into the RL input z (strategies, one per family).
 
-- `SharedPrivate` (mvd, randomised): a shared encoder f_θ and a private encoder g_φ, each of
-  feature_dim, weights shared across cameras; z = (s^{c_i}, p^{c_j}) (section 4.3).
-- `SharedOnly` (mvd_shared_only, single): one encoder of `shared_only_dim` (default
-  2 * feature_dim, so that z has the same size as MVD's; the single-camera baselines of the
-  official configs use feature_dim 100); z = s^{c_i}. `single` is this with N = 1, and its
-  actor has its own Linear + LayerNorm head on the encoder's detached convs (the official
-  single-camera baseline, as SAC-AE; `agent.actor_head`).
-- `VIBConcat` (vib, Hsu et al. 2022, as their `meta_drqv2.py`): one encoder per camera, each
-  of feature_dim. A third-person camera's encoder ends in Linear -> LayerNorm -> tanh to
-  2 * feature_dim, split into (mu, log_std), both in (-1, 1) (so σ >= 1/e); its slot of z is
-  mu + σ·ε, sampled in every pass of an update (o_t, and o_{t+1} for the targets) and when
-  acting to explore, the mean when acting deterministically (evaluation). The first-person
-  camera's encoder is a plain encoder. z = the per-camera vectors concatenated in camera order
-  (N * feature_dim). SAC-AE's decoder reconstructs camera n from pre-bottleneck features: a
-  separate Linear -> LayerNorm -> tanh on the third-person conv map (a `FeatureHead`), so the
-  reconstruction shapes the convs without pushing against the bottleneck. Hsu's learned
-  switching of the third-person stream (`SwitchNet`) is their other method, not VIB: left
-  out. A camera missing at act time contributes zeros (VIB has no mechanism for it: the paper's
-  point is that it fails then). Third-person = every camera not named "first_person" (all but
-  the first camera if none is).
-
-Shared-weight encoders run on (B*N, C, H, W): every camera of a batch in one conv call (VIB's
-per-camera encoders run one call each).
+The design in full: docs/design/mvd.agents.representation.md.
 """
 
 # Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):

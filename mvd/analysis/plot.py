@@ -1,29 +1,6 @@
 """The paper's result figures from run folders: gather the numbers, then draw them.
 
-Layout (the paper's Figures 3-6): one row per task; columns "all cameras" | each single camera
-(a dashed vertical line after the "all cameras" column) | other camera sets
-(``first_person+third_person_side``); y = final-step success rate (or mean return) against
-environment steps; one line per method, mean ± std (shaded) over seeds.
-
-Grouping: runs are grouped by (task, method label) from their ``config.json`` (`method_label`);
-seeds are the runs' ``seed`` values. A single-camera run is drawn only in its camera's column.
-
-Seed alignment: seeds (and evaluators of a cluster) evaluate at slightly different env steps
-(an evaluation starts when the learner has passed a multiple of ``evaluator.eval_every``). Each
-evaluation at env step t is put in the bin ``floor(t / eval_every) * eval_every``; evaluations
-of one seed in one bin are averaged; mean and std (ddof 0) over the seeds that have the bin.
-``Curve.n_seeds`` says how many seeds each point averages.
-
-Markers: each method has its own open marker (and colour), drawn on about `MARKERS_PER_LINE`
-points of its line, the points shifted per method, so lines that lie on top of each other (two
-methods both at success 1.0) stay told apart, in print and in grey; on short lines every point
-is marked and open markers on one point still show both.
-
-Warnings (`FigureData.notes`) are said once each: a warning met again (another row, another run
-folder) is folded into the first, which names the folders and counts the rows.
-
-`collect` and `collect_failures` are pure (files in, arrays out) so tests check the numbers
-behind the lines; `draw` turns a `FigureData` into a matplotlib `Figure` (no pyplot state).
+The design in full: docs/design/mvd.analysis.plot.md.
 """
 
 from __future__ import annotations

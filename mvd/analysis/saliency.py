@@ -1,29 +1,7 @@
 """Policy saliency maps through the shared and the private representation (the paper's appendix
 "Representation analysis", Figure 9).
 
-For each camera c the policy sees z = (s^c, p^c) = (f_θ(o^c), g_φ(o^c)) (+ proprio, held fixed),
-as when acting from camera c alone. The policy output is the deterministic action
-tanh(μ(z)) (A dims). Attribution method: Integrated Gradients (Sundararajan et al. 2017) with
-SmoothGrad-Squared (Hooker et al. 2019) via captum's
-``NoiseTunnel(IntegratedGradients(...)).attribute(nt_type="smoothgrad_sq", nt_samples=5)``,
-black-image baseline, pixels scaled to [0, 1] with Gaussian noise of std 0.1 (10% of the range).
-
-mode="weighted" (the paper's text, the default):
-  1. policy attribution of each representation dimension: IG of each action dim with respect
-     to z, baseline z of the black image; w_d = Σ_a |IG_a(z)_d| (plain IG: z is not an image);
-  2. pixel attribution of each dimension d of s (and of p): IG + SmoothGrad² of f_θ(x)_d
-     (g_φ(x)_d) with respect to the image;
-  3. map = Σ_d w_d · Σ_channels attribution_d, over the shared (private) dimensions.
-mode="direct" (cheaper by D / A): IG + SmoothGrad² of the policy output with respect to the
-  image through the shared path, the private input held at p^c (and vice versa), Σ over action
-  dims and channels. Not the paper's procedure: it attributes end to end instead of weighting
-  per-dimension attributions.
-
-Maps are abs-summed over channels (every stacked frame). `saliency_maps` normalises them to
-[0, 1] per camera and representation (the paper's figure); `raw_saliency` keeps the raw values
-for comparing them, and `draw_saliency` draws either (one colour scale per row in raw units, or
-per-panel [0, 1]) with a colour bar saying which. SmoothGrad's noise is drawn from a forked,
-seeded global RNG (captum draws from it): the caller's RNG state is untouched.
+The design in full: docs/design/mvd.analysis.saliency.md.
 """
 
 from __future__ import annotations

@@ -1,27 +1,6 @@
 """The multi-camera env every task shares: cameras, frame stacks, action repeat, success flags.
 
-Each task family supplies a `Simulator` (physics plus cameras, one env step at a time, no gym
-bookkeeping); `MultiViewEnv` turns it into a gymnasium env whose observation is a dict of
-``uint8 (3 * frame_stack, H, W)`` images, one per camera (frames oldest first), plus ``proprio``
-(float32) when the run uses it.
-
-Episode protocol, the same for every task:
-- An episode runs `TaskSpec.episode_steps` env steps and is then truncated, unless the task ends
-  on success (`TaskSpec.ends_on_success`: Panda Cube Grasping, as in Hsu et al.'s env): the env
-  step that succeeds then returns terminated=True and the episode is over. Panda Reach does not
-  end on success (the paper's protocol), MetaWorld never terminates. As gymnasium's TimeLimit, a
-  success on the last allowed step is both terminated and truncated.
-- ``info["is_success"]`` is the success flag of the last env step (the paper's metric is this flag
-  at the final step, so an episode that ended on success counts as a success);
-  ``info["any_success"]`` is True once any env step of the episode succeeded.
-- Action repeat k applies each action k times: rewards are summed and success is checked after
-  every inner step; the repeat stops at the step that terminates the episode or reaches
-  `episode_steps`. The presets use k = 1: the paper's "action repeat 2" for MetaWorld only
-  relabelled the x-axis in the official code (`mvd.config.PRESETS`), so a real repeat would halve
-  the decisions per episode and change what the agent learns from.
-- Seeding: ``make(..., seed=s)`` and ``reset(seed=s)`` seed the env's generator; every reset draws
-  the episode's seed (goal, object and arm placement) from it, so the same seed and the same
-  actions give the same observations.
+The design in full: docs/design/mvd.envs.core.md.
 """
 
 from __future__ import annotations

@@ -1,48 +1,6 @@
 """Panda Cube Grasping: Hsu et al. 2022's task ("panda-cube-grasp") and our shaped variant.
 
-Both run on panda-gym's robot and controller with the gripper enabled (4-D action: end-effector
-displacement of 0.05 m per unit, finger-gap change of 0.2 m per unit, 20 x 2 ms of physics per
-step) on panda-gym's table, whose top is z = 0; the robot base is at (-0.6, 0, 0), facing +x.
-
-"panda-cube-grasp" is the task of Hsu et al., "Vision-based manipulators need to also see from
-their hands" (ICLR 2022), as released in github.com/moojink/cube-grasping (commit 9f8cccd):
-- Reward per step (``PandaEnv.step`` in ``cube_grasping/env/panda_env.py``)::
-
-      -d + 10 * holding + [holding] * 100 * (lift - lift_ref) + 1000 * success - 0.5
-
-  d = distance from the end-effector (``panda_grasptarget``) to the cube's centre;
-  lift = (cube centre z - start z) / 0.25, their ``target_z_scaled`` (0 at rest, 1 at the goal
-  height); lift_ref is that value at the last step that was *holding*, 0 at the start of an
-  episode, and only moves on holding steps (``_old_target_z_scaled``). So the lift term is 100
-  per 0.25 m (400 per metre, not 100), and dropping and re-grasping the cube does not pay twice.
-- holding (``Panda.get_is_holding`` in ``cube_grasping/env/panda.py``): both finger links touch
-  the cube, the step's action closed the gripper (gripper action < 0) and the finger gap is
-  still above 0.015 m: the gripper stalled on the cube while closing. A touch with an open or
-  still gripper is not holding.
-- success (``PandaEnv.get_info``): holding with lift >= 1, i.e. the cube's centre raised from
-  0.05 to 0.3 m in their frame (table top at 0.025 there): 0.25 m here, centre at >= 0.275.
-- Episodes end on success (``terminated = info['success']``) and are otherwise truncated at 40
-  steps (``max_episode_steps=40`` in ``cube_grasping/env/__init__.py``).
-- The cube (``cube_grasping/asset/cube.urdf`` loaded with ``globalScaling=0.05``): 5 cm, 1 kg,
-  lateral friction 1.0 (pybullet ignores the URDF's inertia without URDF_USE_INERTIA_FROM_FILE,
-  so the box inertia panda-gym computes is the one their cube had). It starts at rest, uniform
-  in x in [-0.1, 0.1], y in [-0.4, -0.2] of their frame (``sample_target_init_pos``); the
-  end-effector starts uniform in x in [-0.1, 0.1], y in [-0.2, 0], z in [0.15, 0.25]
-  (``sample_panda_init_pos``) with the fingers fully open (``Panda.reset``: 0.04 each).
-- Their frame to ours: their robot base is at (0, 0.3, 0) facing -y, so forward = 0.3 - y and
-  sideways = x; heights are taken relative to the table top. Cube: x, y in [-0.1, 0.1] here;
-  end-effector: x in [-0.3, -0.1], y in [-0.1, 0.1], z in [0.125, 0.225]. Their base sits 2.5 cm
-  below their table top, ours level with it: relative to the robot, the scene is 2.5 cm lower.
-
-Not taken from their code: their own PyBullet Panda (IK-driven, 0.1 m and 0.05 m gap per unit
-action, 24 x 1/240 s per step), their table, camera and textured brown cube. We keep
-panda-gym's robot and controller (as Panda Reach), the MVD cameras and a green cube.
-
-"panda-cube-grasp-shaped" is the variant this project used before (constants ours, neither the
-paper nor any released code gives them): a 4 cm cube with the default friction, the
-end-effector box EE_LOW..EE_HIGH, 50 steps without termination and the reward
-``-d + GRASP_BONUS * grasped + LIFT_BONUS * lifted``, where grasped = both fingers touch the cube
-and lifted = grasped with its bottom LIFT_HEIGHT above the table; success = lifted.
+The design in full: docs/design/mvd.envs.cube_grasp.md.
 """
 
 from __future__ import annotations

@@ -1,48 +1,6 @@
 """MetaWorld 3.x tasks (MuJoCo) with the paper's two cameras, patched on the loaded model.
 
-Goals, as the official MVD code and Meta-World's MT1 protocol have them: one MT1 task set per
-run, ``metaworld.MT1(env_name, seed=task_seed)`` (50 goal and object configurations) built
-from the run's seed, so that the actors, the evaluators and the learner of a run share it and
-evaluation uses the configurations trained on. Each episode takes one configuration, uniformly
-and with replacement, from its episode seed: ``np.random.default_rng(seed).integers(50)`` in
-`MetaWorldSim.reset`. (The official code builds ``MT1(task, seed=cfg.seed)`` for both its train
-and its eval env and calls ``env.set_task(random.choice(env.tasks))`` before every reset, Python's
-global ``random`` seeded with the run seed: the same set and the same uniform draw.) Building
-the set takes about 0.8 s (50 resets of a throw-away env), so it is built once per process and
-task seed (`task_set`); a configuration is then a `set_task` (unpickling a small dict) before
-the reset. Episodes are 500 steps, never terminated. Proprio = hand xyz + gripper opening
-(MetaWorld's observation [0:4]) of the same step as the image.
-
-Cameras (the official code added them to its vendored XML; here the stock ones are edited on the
-loaded model, so MetaWorld is used as installed):
-- ``first_person``: the stock ``gripperPOV`` on the hand body, moved to pos (0.045, -0.06, 0)
-  with fovy 100.
-- ``third_person``: the stock ``corner2`` with fovy 25. Its up vector points down, so its image
-  is rotated by 180 degrees to stand upright. (The official code flipped it vertically only,
-  which leaves it mirrored left to right.)
-
-Render modes, one ``mujoco.Renderer`` per env (closed by `close`):
-- "fast": shadows, reflections, skybox and MSAA off, offscreen buffer = image size (about 8 ms
-  per image on a 2-core CPU).
-- "paper": MuJoCo's default settings at 480x480 (the official code's size), area-resized to the
-  image size (about 100 ms per image on CPU).
-The GL backend is ``$MUJOCO_GL``; when unset it is set to "egl" (headless; Mesa llvmpipe on a
-CPU machine, the GPU where there is one) before mujoco is imported.
-
-v3 (installed: metaworld 3.1.1, MuJoCo 3.3.0) against v2 (the paper's; the official code
-vendored Farama Metaworld 185775b1 and ran MuJoCo 2.3.7), table in docs/metaworld-v3-vs-v2.md:
-- Same on soccer, basketball, pick-place and peg-insert-side: the reward (v3's default
-  ``reward_function_version="v2"`` is v2's reward line for line), the success tests and their
-  thresholds (soccer and pick-place: object within 0.07 of the goal; basketball: 0.08, z
-  weighted 2; peg: peg head within 0.07, y and z weighted 2), object and goal ranges, 500-step
-  episodes truncated and never terminated, action scale and hand bounds. So "success" means the
-  same and the wrapper changes nothing.
-- v3 runs ``mj_forward`` before it reads the observation after each step; v2 read positions one
-  physics substep (2.5 ms of the 12.5 ms step) old. Reward and success follow the observation.
-- v3's reset runs ``reset_model`` twice, so building MT1 draws two configurations per reset and
-  the same seed should give a different 50-set than v2 (same distribution).
-- The physics engine: MuJoCo 3.3.0 against 2.3.7 (contact handling differs between MuJoCo
-  releases; metaworld 3.1.1 pins 3.3.0 for that reason). Not something a wrapper can undo.
+The design in full: docs/design/mvd.envs.metaworld_tasks.md.
 """
 
 from __future__ import annotations
