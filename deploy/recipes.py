@@ -21,9 +21,12 @@ import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
+
+if TYPE_CHECKING:
+    from mvd.config import RunConfig
 
 PORT = 7447
 """The learner's (router's) port inside a container network or a Slurm job's default base."""
@@ -102,11 +105,10 @@ def service_name(camera_set: str) -> str:
     return "evaluator-" + camera_set.replace("_", "-").replace(",", "-").replace("+", "-")
 
 
-def role_lines(cfg: object, folder: Path, learner_host: str = "LEARNER_HOST") -> list[str]:
+def role_lines(cfg: RunConfig, folder: Path, learner_host: str = "LEARNER_HOST") -> list[str]:
     """The commands that start run `cfg`'s roles by hand, one line each (`prepare` prints them)."""
-    from mvd.config import RunConfig, camera_set_name, eval_camera_sets, train_cameras
+    from mvd.config import camera_set_name, eval_camera_sets, train_cameras
 
-    assert isinstance(cfg, RunConfig)
     s = Slots(
         run=cfg.run_id,
         runs=str(folder.parent),
