@@ -394,7 +394,7 @@ class SliceRunner:
             "MALLOC_TRIM_THRESHOLD_": "100000000000",
             "PYTHONUNBUFFERED": "1",
             NO_ESTIMATE_ENV: "1",
-        }  # fmt: skip (the study said it)
+        }  # NO_ESTIMATE: the study said the cost of all its runs
         return subprocess.Popen(
             cmd,
             stdout=log,
