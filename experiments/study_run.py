@@ -17,15 +17,15 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from deploy.cost import NO_ESTIMATE_ENV
 from deploy.runs import free_port
 from deploy.supervisor import nice_session
+from experiments.launch import spawn_run
 from experiments.study import (
     Entry,
     Study,
@@ -376,7 +376,8 @@ class SliceRunner:
         with log_path.open("ab") as log:
             log.write(f"\n== {now_iso()} study {self.study.name}: {' '.join(cmd)}\n".encode())
             log.flush()
-            proc = self._popen(cmd, log)
+            # its own session: Ctrl-C at the terminal reaches the study, which decides
+            proc = spawn_run(cmd, log, own_session=True)
         nice_session(proc.pid, self.study.nice)  # `nice` alone ranks it only within its session
         config_path = folder / "config.json"  # what `up` writes and its roles get as --config
         self.active.append(Active(e, proc, record, config_path, time.monotonic()))
@@ -386,23 +387,6 @@ class SliceRunner:
             markup=False,
         )
         self._save()
-
-    def _popen(self, cmd: list[str], log: IO[bytes]) -> subprocess.Popen[bytes]:
-        env = {
-            **os.environ,
-            "MALLOC_MMAP_MAX_": "0",
-            "MALLOC_TRIM_THRESHOLD_": "100000000000",
-            "PYTHONUNBUFFERED": "1",
-            NO_ESTIMATE_ENV: "1",
-        }  # NO_ESTIMATE: the study said the cost of all its runs
-        return subprocess.Popen(
-            cmd,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            start_new_session=True,  # Ctrl-C at the terminal reaches the study, which decides
-        )
 
     def _poll(self) -> None:
         for a in list(self.active):

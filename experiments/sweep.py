@@ -6,7 +6,6 @@ The design in full: docs/design/experiments.sweep.md.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -21,7 +20,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from deploy import options as o
-from deploy.cost import NO_ESTIMATE_ENV
+from experiments.launch import spawn_run
 from mvd.config import PRESETS, ConfigError, RunConfig
 from mvd.envs.specs import task_spec
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
@@ -342,10 +341,7 @@ def _launch(
     rec.status, rec.command, rec.log = "running", cmd, str(log)
     console.print(f"start {run.run_id}: mvd-cluster {' '.join(cmd[3:])}")
     with log.open("ab") as f:
-        env = {**os.environ, NO_ESTIMATE_ENV: "1"}  # the sweep said the cost of all its runs
-        proc = subprocess.Popen(
-            cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
-        )
+        proc = spawn_run(cmd, f, own_session=False)
     return _Active(run, rec, proc, time.monotonic(), slot)
 
 
