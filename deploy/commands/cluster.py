@@ -87,25 +87,7 @@ def up(
 
     if run is None:
         run = f"{preset_name or 'panda-reach'}-{time.strftime('%Y%m%d-%H%M%S')}"
-    named = dict(
-        actors=actors,
-        evaluators=evaluators,
-        steps=steps,
-        run=run,
-        seed=seed,
-        method=method,
-        base=base,
-        cameras=cameras,
-        device=device,
-        precision=precision,
-        init_steps=init_steps,
-        utd=utd,
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        fail=fail,
-        listen=listen,
-        runs_dir=runs_dir,
-    )
+    named = o.named_options(locals())
     if not r.listen_given(listen, sets, config_file):
         named["listen"] = r.free_listen()
     folder = r.folder_of(runs_dir or "runs", run)
