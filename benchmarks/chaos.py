@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.common import machine, write_section  # noqa: E402
-from benchmarks.faults import EXE, Cluster  # noqa: E402
+from benchmarks.faults import EXE, Cluster, fill_disk  # noqa: E402
 from benchmarks.netns import A_IP, Hosts  # noqa: E402
 
 SECTION = "## Chaos schedule (benchmarks/chaos.py, issue 35)"
@@ -274,15 +274,7 @@ class TwoHosts:
             time.sleep(f.dur_s)
             self.hosts.link(up=True)
         elif f.fault == "disk-full":
-            ballast = self.runs / "ballast"
-            fd = os.open(ballast, os.O_WRONLY | os.O_CREAT)
-            try:
-                while True:
-                    os.write(fd, b"\0" * (1 << 16))
-            except OSError:
-                pass
-            finally:
-                os.close(fd)
+            ballast = fill_disk(self.runs)
             time.sleep(f.dur_s)
             ballast.unlink()
         else:  # host-restart: power off (every process at once), boot, start the roles

@@ -322,12 +322,10 @@ def rogue_with_access(c: Cluster) -> float | None:
     return t
 
 
-def disk_full(c: Cluster) -> float | None:
-    """Fill the run's disk (its own tmpfs) to the last byte for 20 s (ten checkpoint
-    intervals, many progress rows), then free it."""
-    if not c.wait(lambda: c.updates() > 30 and any(c.folder.glob("checkpoints/*.pt")), 120):
-        return None
-    ballast = c.runs / "ballast"
+def fill_disk(folder: Path) -> Path:
+    """Fill the filesystem of `folder` to its last byte with a ballast file (returned: unlink
+    it to free the disk)."""
+    ballast = folder / "ballast"
     fd = os.open(ballast, os.O_WRONLY | os.O_CREAT)
     try:
         while True:
@@ -336,6 +334,15 @@ def disk_full(c: Cluster) -> float | None:
         pass
     finally:
         os.close(fd)
+    return ballast
+
+
+def disk_full(c: Cluster) -> float | None:
+    """Fill the run's disk (its own tmpfs) to the last byte for 20 s (ten checkpoint
+    intervals, many progress rows), then free it."""
+    if not c.wait(lambda: c.updates() > 30 and any(c.folder.glob("checkpoints/*.pt")), 120):
+        return None
+    ballast = fill_disk(c.runs)
     t = time.monotonic()
     time.sleep(20.0)
     ballast.unlink()
