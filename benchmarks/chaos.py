@@ -263,12 +263,7 @@ class TwoHosts:
 
     def inject(self, f: Fault) -> None:
         if f.fault in SIGNALS:
-            for pid in self.pids(f.target):
-                os.kill(pid, getattr(signal, f.fault))
-            if f.fault == "SIGSTOP":
-                time.sleep(f.dur_s)
-                for pid in self.pids(f.target):
-                    os.kill(pid, signal.SIGCONT)
+            signal_role(self.pids, f)
         elif f.fault == "partition":
             self.hosts.link(up=False)
             time.sleep(f.dur_s)
@@ -398,7 +393,7 @@ def run(minutes: float, seed: int, mean_gap_s: float, work: Path, hosts: Hosts |
             out.injected += 1
             out.kinds[f.fault] = out.kinds.get(f.fault, 0) + 1
             if hosts is None:
-                inject_one(pids, f)
+                signal_role(pids, f)
             else:
                 two.inject(f)
         while time.monotonic() - t0 < minutes * 60:
@@ -467,10 +462,11 @@ def run(minutes: float, seed: int, mean_gap_s: float, work: Path, hosts: Hosts |
     return out
 
 
-def inject_one(pids: Callable[[str], list[int]], f: Fault) -> None:
-    """A signal fault on one host (`up`'s supervisor restarts what dies)."""
-    pid = pids(f.target)[0]
-    os.kill(pid, getattr(signal, f.fault))
+def signal_role(pids: Callable[[str], list[int]], f: Fault) -> None:
+    """A signal fault on the role's (first) process; a SIGSTOP is followed by SIGCONT after
+    `f.dur_s`. Whatever dies is restarted by `up`'s supervisor or the two-host harness."""
+    for pid in pids(f.target)[:1]:
+        os.kill(pid, getattr(signal, f.fault))
     if f.fault == "SIGSTOP":
         time.sleep(f.dur_s)
         for p in pids(f.target):
