@@ -16,7 +16,7 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from mvd.checkpoint import (
 )
 from mvd.config import RunConfig, min_decisions_per_episode
 from mvd.replay import ReplayBuffer
+from mvd.runlog import WindowRate
 from mvd.types import Batch, ObsSpec
 from protocol.messages import Progress, TransitionChunk, Weights, split_position
 from protocol.receive import ReceiveCounters
@@ -67,22 +68,6 @@ class Counters:
     duplicate_chunks: int = 0
     """Chunks already ingested, or from an actor's earlier incarnation: an actor resends what
     came after a learner's checkpoint when it is back, and this learner may have had some."""
-
-
-@dataclass
-class _Rates:
-    """Throughput over the last reporting interval."""
-
-    t: float = field(default_factory=time.monotonic)
-    env_steps: int = 0
-    updates: int = 0
-
-    def rates(self, env_steps: int, updates: int) -> tuple[float, float]:
-        now = time.monotonic()
-        dt = max(now - self.t, 1e-6)
-        out = ((env_steps - self.env_steps) / dt, (updates - self.updates) / dt)
-        self.t, self.env_steps, self.updates = now, env_steps, updates
-        return out
 
 
 class Learner:
@@ -139,7 +124,8 @@ class Learner:
         self._previous_stats: UpdateStats | None = None
         self.acting_version = 0
         """The newest policy version that chose actions in an ingested chunk."""
-        self._rates = _Rates()
+        self._interval_rates = (WindowRate(0.0, min_span_s=1e-6), WindowRate(0.0, min_span_s=1e-6))
+        """Env steps and updates per second since the previous progress message."""
         self._progress_seq = 0
         self._weights_seq = 0
 
@@ -345,7 +331,10 @@ class Learner:
 
     def progress_message(self, drops: dict[str, int], *, done: bool | None = None) -> Progress:
         c = self.counters
-        ingest_rate, update_rate = self._rates.rates(c.env_steps, c.updates)
+        now = time.monotonic()
+        ingest, update = self._interval_rates
+        ingest_rate = ingest.add(now, c.env_steps) or 0.0
+        update_rate = update.add(now, c.updates) or 0.0
         lags = list(self.lags) or [0]
         self._progress_seq += 1
         return Progress(

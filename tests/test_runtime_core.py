@@ -275,3 +275,24 @@ def test_an_actor_counts_its_steps_the_progress_has_not_seen(tmp_path) -> None:
             actor.on_progress(learner.progress_message({}))
     assert actor.env_steps == 40  # not one chunk more
     actor.close()
+
+
+def test_progress_rates_cover_the_interval_since_the_previous_message(
+    tmp_path, monkeypatch
+) -> None:
+    import learner.core as core
+
+    clock = iter([100.0, 102.0, 106.0])
+    monkeypatch.setattr(core.time, "monotonic", lambda: next(clock))
+    cfg = smoke(runs_dir=str(tmp_path))
+    learner = Learner(cfg, Actor(cfg, 0).spec)
+    learner.counters.env_steps, learner.counters.updates = 5_000, 1_000  # as resumed
+    first = learner.progress_message({})
+    # nothing to measure yet: not 5,000 steps "in" the time since the learner started
+    assert (first.ingest_steps_per_s, first.updates_per_s) == (0.0, 0.0)
+    learner.counters.env_steps, learner.counters.updates = 5_100, 1_010
+    second = learner.progress_message({})
+    assert (second.ingest_steps_per_s, second.updates_per_s) == (50.0, 5.0)
+    learner.counters.env_steps += 40
+    third = learner.progress_message({})  # the last interval only, not since the first
+    assert (third.ingest_steps_per_s, third.updates_per_s) == (10.0, 0.0)
