@@ -14,7 +14,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from deploy import options as o
-from experiments.sweep import METHODS, cameras_of
+from experiments.launch import METHODS, method_options
+from experiments.launch import up_args as cli_args
+from experiments.sweep import cameras_of
 from experiments.sweep import run_id as sweep_run_id
 from mvd.config import PRESETS, ConfigError, RunConfig
 
@@ -315,10 +317,7 @@ def _named(study: Study, e: Entry, runs_dir: str | Path) -> dict[str, Any]:
         "steps": e.steps,
         "runs_dir": str(runs_dir),
     }
-    if e.method.startswith("single:"):
-        named |= {"method": "single", "cameras": e.method.split(":", 1)[1]}
-    else:
-        named["method"] = METHODS[e.method]["agent.method"]
+    named |= method_options(e.method)[0]
     if study.actors is not None:
         named["actors"] = study.actors
     if study.eval_every is not None:
@@ -331,11 +330,10 @@ def _named(study: Study, e: Entry, runs_dir: str | Path) -> dict[str, Any]:
 
 
 def _sets(study: Study, e: Entry) -> list[str]:
-    extra = {k: v for k, v in METHODS.get(e.method, {}).items() if k != "agent.method"}
     return [
         *_flatten("", dict(study.config)),
         f"agent.threads={study.learner_threads}",
-        *(f"{k}={v}" for k, v in extra.items()),
+        *method_options(e.method)[1],
     ]
 
 
@@ -346,11 +344,7 @@ def run_config(study: Study, e: Entry, *, runs_dir: str | Path) -> RunConfig:
 
 def up_args(study: Study, e: Entry, *, runs_dir: str | Path, listen: str) -> list[str]:
     """`mvd-cluster up` arguments of an entry: `up` on an existing run id resumes it."""
-    args = ["--preset", study.preset]
-    for name, value in _named(study, e, runs_dir).items():
-        args += [f"--{name.replace('_', '-')}", str(value)]
-    for item in _sets(study, e):
-        args += ["--set", item]
+    args = cli_args(study.preset, _named(study, e, runs_dir), _sets(study, e))
     return [*args, "--listen", listen, "--no-live"]
 
 

@@ -10,15 +10,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from experiments.records import RunRecord, now_iso, seconds_between
 from experiments.study import Study
 from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, claims_markdown
 from experiments.study_state import (
     STATE_FILE,
-    RunRecord,
     StudyState,
     load_state,
-    now_iso,
-    seconds_between,
     sync_runs,
     update_statuses,
 )

@@ -26,6 +26,7 @@ from rich.table import Table
 from deploy.runs import free_port
 from deploy.supervisor import nice_session
 from experiments.launch import spawn_run
+from experiments.records import RunRecord, now_iso
 from experiments.study import (
     Entry,
     Study,
@@ -41,13 +42,11 @@ from experiments.study import (
     up_args,
 )
 from experiments.study_state import (
-    RunRecord,
     StudyState,
     git_info,
     has_checkpoint,
     load_state,
     new_state,
-    now_iso,
     read_steps,
     sync_runs,
     update_statuses,

@@ -18,7 +18,6 @@ results/), unfinished ones start over from zero and their lost steps are recorde
 from __future__ import annotations
 
 import dataclasses
-import datetime as dt
 import json
 import os
 import subprocess
@@ -26,20 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from experiments.records import RunRecord, now_iso
 from experiments.study import RunView, Study, entries, plan, target_steps
 from mvd.runlog import write_json
 
 STATE_FILE = "study.json"
 ROOT = Path(__file__).resolve().parents[1]
 """The checkout the code runs from (its commit is recorded with every slice)."""
-
-
-def now_iso() -> str:
-    return dt.datetime.now().astimezone().isoformat(timespec="seconds")
-
-
-def seconds_between(start: str, end: str) -> float:
-    return (dt.datetime.fromisoformat(end) - dt.datetime.fromisoformat(start)).total_seconds()
 
 
 def default_state_dir(name: str) -> Path:
@@ -52,39 +44,6 @@ def default_results_dir(study: Study) -> Path:
     folder = study.path.resolve().parent
     root = folder.parent if folder.name == "studies" else folder
     return root / "results" / study.name
-
-
-@dataclass
-class RunRecord:
-    run_id: str
-    method: str
-    seed: int
-    status: str = "pending"
-    """pending, running, stopped, waiting, held, done, failed."""
-    steps: int = 0
-    target: int = 0
-    finished_at: int = 0
-    code_version: str | None = None
-    """code_version() the run's current trajectory was trained under (None: not started)."""
-    slices: list[dict[str, Any]] = field(default_factory=list)
-    restarts: list[dict[str, Any]] = field(default_factory=list)
-    """Trajectories dropped by --restart (time, steps, code_version, folder moved to)."""
-    lost: list[dict[str, Any]] = field(default_factory=list)
-    """Trajectories lost with the state directory (time, steps): started over from zero."""
-    note: str = ""
-
-    def view(self) -> RunView:
-        return RunView(finished_at=self.finished_at, steps=self.steps)
-
-    @property
-    def wall_s(self) -> float:
-        return sum(seconds_between(s["start"], s["end"]) for s in self.slices if s.get("end"))
-
-    def reset(self) -> None:
-        """The trajectory starts over from zero (slices go with it)."""
-        self.steps = self.finished_at = 0
-        self.code_version = None
-        self.slices = []
 
 
 @dataclass
@@ -103,7 +62,7 @@ class StudyState:
         return None if self.extension is None else bool(self.extension["extend"])
 
     def views(self) -> dict[str, RunView]:
-        return {k: r.view() for k, r in self.runs.items()}
+        return {k: RunView(r.finished_at, r.steps) for k, r in self.runs.items()}
 
     def note(self, what: str) -> None:
         self.events.append({"time": now_iso(), "what": what})
@@ -256,7 +215,6 @@ def git_info(root: Path = ROOT) -> tuple[str, bool]:
 
 __all__ = [
     "STATE_FILE",
-    "RunRecord",
     "StudyState",
     "default_results_dir",
     "default_state_dir",
@@ -265,7 +223,6 @@ __all__ = [
     "last_row",
     "load_state",
     "new_state",
-    "now_iso",
     "read_steps",
     "sync_runs",
     "update_statuses",

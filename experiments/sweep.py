@@ -5,6 +5,7 @@ The design in full: docs/design/experiments.sweep.md.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -12,7 +13,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,27 +21,14 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from deploy import options as o
-from experiments.launch import spawn_run
+from deploy.runs import progress_steps
+from experiments.launch import METHODS, method_options, spawn_run, up_args
+from experiments.records import RunRecord, now_iso
 from mvd.config import PRESETS, ConfigError, RunConfig
 from mvd.envs.specs import task_spec
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
 from mvd.suggest import did_you_mean
 
-METHODS: dict[str, dict[str, str]] = {
-    "mvd": {"agent.method": "mvd"},
-    "mvd_shared_only": {"agent.method": "mvd_shared_only"},
-    "randomised": {"agent.method": "randomised"},
-    "vib": {"agent.method": "vib"},
-    "mvd:reference": {"agent.method": "mvd", "agent.mvd.variant": "reference"},
-    "mvd:bilinear": {"agent.method": "mvd", "agent.mvd.similarity": "bilinear"},
-    "mvd:bilinear_normalised": {
-        "agent.method": "mvd",
-        "agent.mvd.similarity": "bilinear_normalised",
-    },
-    "mvd:no_shared_neg": {"agent.method": "mvd", "agent.mvd.shared_negatives": "false"},
-    "mvd:no_private_neg": {"agent.method": "mvd", "agent.mvd.private_negatives": "false"},
-}
-"""Method name -> dotted config overrides (agent.method goes on the command line as --method)."""
 DONE = "DONE"
 POLL_S = 0.5
 
@@ -104,7 +92,7 @@ def expand_methods(methods: Sequence[str], tasks: Sequence[str]) -> dict[str, li
 
 def skipped_combinations(methods: Sequence[str], tasks: Sequence[str]) -> list[str]:
     """'single:<camera>' x task pairs left out because the task has no such camera (tasks are
-    known task names: call after `plan`)."""
+    known task names: call after `grid`)."""
     out = []
     for m in methods:
         kind, _, cam = m.partition(":")
@@ -113,7 +101,7 @@ def skipped_combinations(methods: Sequence[str], tasks: Sequence[str]) -> list[s
     return out
 
 
-def plan(
+def grid(
     tasks: Sequence[str],
     methods: Sequence[str],
     seeds: int,
@@ -134,12 +122,7 @@ def plan(
     runs: list[SweepRun] = []
     for task, task_methods in expand_methods(methods, tasks).items():
         for method in task_methods:
-            extra = dict(METHODS.get(method, {}))
-            if method.startswith("single:"):
-                named: dict[str, Any] = {"method": "single", "cameras": method.split(":", 1)[1]}
-            else:
-                named = {"method": extra.pop("agent.method")}
-            method_sets = [f"{k}={v}" for k, v in extra.items()]
+            named, method_sets = method_options(method)
             for seed in range(seeds):
                 rid = run_id(task, method, seed)
                 named_all = {**named, "run": rid, "seed": seed, "runs_dir": runs_dir}
@@ -147,11 +130,7 @@ def plan(
                     named_all["steps"] = steps
                 all_sets = [*sets, *method_sets]
                 cfg = o.build_config(task, None, all_sets, **named_all)
-                args = ["--preset", task]
-                for name, value in named_all.items():
-                    args += [f"--{name.replace('_', '-')}", str(value)]
-                for item in all_sets:
-                    args += ["--set", item]
+                args = up_args(task, named_all, all_sets)
                 runs.append(SweepRun(task, method, seed, cfg, tuple(args)))
     return runs
 
@@ -202,27 +181,9 @@ def set_aside_partial(path: Path, runs_dir: Path) -> Path | None:
 
 
 @dataclass
-class SweepRecord:
-    """What one sweep invocation did with one run (its `sweeps/` record; a study keeps a
-    longer-lived `study_state.RunRecord` per trajectory)."""
-
-    run_id: str
-    task: str
-    method: str
-    seed: int
-    status: str = "pending"
-    """pending, running, done, skipped, failed, interrupted."""
-    returncode: int | None = None
-    wall_s: float = 0.0
-    command: list[str] = field(default_factory=list)
-    log: str = ""
-    note: str = ""
-
-
-@dataclass
 class _Active:
     run: SweepRun
-    record: SweepRecord
+    record: RunRecord
     proc: subprocess.Popen[bytes]
     t0: float
     slot: int
@@ -236,12 +197,14 @@ def run_sweep(
     parallel: int = 1,
     console: Console | None = None,
     meta: dict[str, Any] | None = None,
-) -> list[SweepRecord]:
+) -> list[RunRecord]:
     """Run (or skip) every run, N at a time; write sweep.json as it goes; draw the figure."""
     console = console or Console(highlight=False, soft_wrap=True)
     root = Path(runs_dir)
     (root / "logs").mkdir(parents=True, exist_ok=True)
-    records = [SweepRecord(r.run_id, r.task, r.method, r.seed) for r in runs]
+    records = [
+        RunRecord(r.run_id, r.method, r.seed, task=r.task, target=r.cfg.total_steps) for r in runs
+    ]
     started = time.time()
     summary = root / "sweep.json"
     stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(started))
@@ -259,12 +222,12 @@ def run_sweep(
             "wall_s": round(time.time() - started, 3),
             "figure": figure,
             "record": str(record),
-            "runs": [vars(r) for r in records],
+            "runs": [dataclasses.asdict(r) for r in records],
         }
         write_json(record, data)
         write_json(summary, data)
 
-    pending: deque[tuple[SweepRun, SweepRecord]] = deque()
+    pending: deque[tuple[SweepRun, RunRecord]] = deque()
     for run, rec in zip(runs, records, strict=True):
         why = finished(run.path, run.cfg.total_steps)
         if why:
@@ -275,7 +238,6 @@ def run_sweep(
     save()
     if pending:
         from deploy.cost import total_line
-        from deploy.runs import progress_steps
 
         todo = [(run.cfg, progress_steps(run.path)) for run, _ in pending]
         console.print(total_line("sweep", todo, say=console.print))
@@ -313,8 +275,7 @@ def run_sweep(
             except subprocess.TimeoutExpired:
                 a.proc.terminate()
                 a.proc.wait()
-            a.record.status, a.record.returncode = "interrupted", a.proc.returncode
-            a.record.wall_s = round(time.monotonic() - a.t0, 3)
+            _end_slice(a, "interrupted")
         save()
         raise
     figure = _figure(runs, root / "figures" / "sweep.png", console)
@@ -325,7 +286,7 @@ def run_sweep(
 
 def _launch(
     run: SweepRun,
-    rec: SweepRecord,
+    rec: RunRecord,
     root: Path,
     serial: bool,
     slot: int,
@@ -338,27 +299,37 @@ def _launch(
         if aside is not None:
             console.print(f"note: serial runs do not resume: moved {run.path} to {aside}")
     log = root / "logs" / f"{run.run_id}.log"
-    rec.status, rec.command, rec.log = "running", cmd, str(log)
+    rec.status = "running"
+    rec.slices.append({"start": now_iso(), "command": cmd, "log": str(log)})
     console.print(f"start {run.run_id}: mvd-cluster {' '.join(cmd[3:])}")
     with log.open("ab") as f:
         proc = spawn_run(cmd, f, own_session=False)
     return _Active(run, rec, proc, time.monotonic(), slot)
 
 
+def _end_slice(a: _Active, outcome: str) -> float:
+    """Close the run's slice with its exit and outcome (its status too); the wall seconds."""
+    wall_s = round(time.monotonic() - a.t0, 3)
+    rec = a.record
+    rec.status = outcome
+    rec.steps = progress_steps(a.run.path)
+    rec.slices[-1].update(end=now_iso(), exit=a.proc.returncode, outcome=outcome)
+    return wall_s
+
+
 def _finish(a: _Active, console: Console) -> None:
     rec = a.record
-    rec.returncode = a.proc.returncode
-    rec.wall_s = round(time.monotonic() - a.t0, 3)
-    if rec.returncode == 0:
-        rec.status = "done"
+    if a.proc.returncode == 0:
+        wall_s = _end_slice(a, "done")
         write_json(
             a.run.path / DONE,
-            {"total_steps": a.run.cfg.total_steps, "finished": time.time(), "wall_s": rec.wall_s},
+            {"total_steps": a.run.cfg.total_steps, "finished": time.time(), "wall_s": wall_s},
         )
-        console.print(f"done {rec.run_id} in {rec.wall_s:.0f} s")
+        console.print(f"done {rec.run_id} in {wall_s:.0f} s")
     else:
-        rec.status = "failed"
-        console.print(f"[red]FAILED[/] {rec.run_id} (exit {rec.returncode}); log: {rec.log}")
+        _end_slice(a, "failed")
+        log = rec.slices[-1]["log"]
+        console.print(f"[red]FAILED[/] {rec.run_id} (exit {rec.exit}); log: {log}")
 
 
 def _figure(runs: Sequence[SweepRun], out: Path, console: Console) -> str:
@@ -376,14 +347,12 @@ def _figure(runs: Sequence[SweepRun], out: Path, console: Console) -> str:
 
 __all__ = [
     "DONE",
-    "METHODS",
-    "SweepRecord",
     "SweepRun",
     "allowed_methods",
     "command",
     "expand_methods",
     "finished",
-    "plan",
+    "grid",
     "run_id",
     "run_sweep",
     "set_aside_partial",

@@ -19,6 +19,7 @@ import pytest
 from cluster_helpers import EXE, cli_here
 from rich.console import Console
 
+from experiments.records import RunRecord
 from experiments.study import (
     Entry,
     RunView,
@@ -49,7 +50,7 @@ from experiments.study_report import (
     write_report,
 )
 from experiments.study_run import SliceRunner, StudyBusyError, run_processes, state_lock
-from experiments.study_state import RunRecord, StudyState, load_state, new_state, read_steps
+from experiments.study_state import StudyState, load_state, new_state, read_steps
 from mvd.analysis.plot import collect
 from mvd.config import ConfigError, save_config
 from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog

@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 from cluster_helpers import cli_here
 
-from experiments.sweep import DONE, METHODS, command, finished, plan, set_aside_partial
+from experiments.launch import METHODS
+from experiments.records import RunRecord
+from experiments.sweep import DONE, command, finished, grid, set_aside_partial
 from mvd.config import ConfigError
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
 
@@ -26,7 +28,7 @@ TINY = [
 
 
 def test_methods_map_onto_config_fields() -> None:
-    runs = plan(["panda-reach"], [*METHODS, "single:each"], 2, steps=1000, sets=["agent.lr=3e-4"])
+    runs = grid(["panda-reach"], [*METHODS, "single:each"], 2, steps=1000, sets=["agent.lr=3e-4"])
     by_id = {r.run_id: r.cfg for r in runs}
     assert len(runs) == 2 * (len(METHODS) + 3)
     mvd = by_id["panda-reach-mvd-s1"]
@@ -44,19 +46,19 @@ def test_methods_map_onto_config_fields() -> None:
 
 def test_unknown_names_are_config_errors_naming_the_allowed_ones() -> None:
     with pytest.raises(ConfigError, match=r"--methods='dreamer'.*mvd:bilinear"):
-        plan(["smoke"], ["dreamer"], 1)
+        grid(["smoke"], ["dreamer"], 1)
     with pytest.raises(ConfigError, match=r"--tasks='atari'.*panda-reach"):
-        plan(["atari"], ["mvd"], 1)
+        grid(["atari"], ["mvd"], 1)
     with pytest.raises(ConfigError, match=r"single:first_person.*cam_a"):
-        plan(["smoke"], ["single:first_person"], 1)
+        grid(["smoke"], ["single:first_person"], 1)
     # a camera of another task of the sweep is skipped for this one
-    assert [r.run_id for r in plan(["smoke", "panda-reach"], ["single:cam_a"], 1)] == [
+    assert [r.run_id for r in grid(["smoke", "panda-reach"], ["single:cam_a"], 1)] == [
         "smoke-single-cam_a-s0"
     ]
 
 
 def test_commands_resolve_to_the_planned_config() -> None:
-    (run,) = plan(["smoke"], ["mvd:no_private_neg"], 1, steps=300, sets=["agent.lr=1e-4"])
+    (run,) = grid(["smoke"], ["mvd:no_private_neg"], 1, steps=300, sets=["agent.lr=1e-4"])
     up = command(run, serial=False, slot=1, parallel=2)
     assert up[:4] == [sys.executable, "-m", "deploy.cli", "up"]
     # every `up` takes a free port of its own (issue 16: no fixed 7447 + slot)
@@ -124,7 +126,11 @@ def test_a_smoke_sweep_runs_then_skips_finished_runs(tmp_path: Path) -> None:
     assert first.returncode == 0, first.stdout + first.stderr
     summary = json.loads((tmp_path / "sweep.json").read_text())
     assert [(r["run_id"], r["status"]) for r in summary["runs"]] == [(i, "done") for i in ids]
-    assert all(r["wall_s"] > 0 and r["returncode"] == 0 for r in summary["runs"])
+    for r in summary["runs"]:  # one slice each: the `up` that ran it to its target
+        (one,) = r["slices"]
+        assert (one["exit"], one["outcome"], r["target"]) == (0, "done", 150)
+        assert r["steps"] >= 150  # the last chunk may go past the target
+        assert RunRecord(**r).wall_s > 0 and Path(one["log"]).is_file()
     assert (tmp_path / "figures" / "sweep.png").stat().st_size > 1000
     files = [tmp_path / i / name for i in ids for name in ("eval.csv", "progress.csv", DONE)]
     before = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in files}

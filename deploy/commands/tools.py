@@ -86,7 +86,7 @@ def sweep(
     """Run the paper's grid (tasks x methods x seeds), skipping finished runs, then draw
     <runs-dir>/figures/sweep.png and write <runs-dir>/sweeps/sweep-<time>.json (every
     invocation its own; <runs-dir>/sweep.json is the latest)."""
-    from experiments.sweep import command, plan, run_sweep, skipped_combinations
+    from experiments.sweep import command, grid, run_sweep, skipped_combinations
 
     if parallel < 1:
         raise ConfigError(f"--parallel={parallel} is invalid: allowed an integer >= 1")
@@ -99,7 +99,7 @@ def sweep(
         )
     if not method_list:
         raise ConfigError(f"--methods={methods!r} is invalid: allowed a comma-separated list")
-    runs = plan(task_list, method_list, seeds, steps=steps, sets=sets or [], runs_dir=runs_dir)
+    runs = grid(task_list, method_list, seeds, steps=steps, sets=sets or [], runs_dir=runs_dir)
     for combo in skipped_combinations(method_list, task_list):
         err.print(f"note: no run for {combo} (no such camera)", markup=False)
     if dry_run:
