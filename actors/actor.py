@@ -1,19 +1,6 @@
 """The actor: one env, a local copy of the policy, transitions out in chunks.
 
-`Actor` is the loop body without a network: `step()` advances the env by one decision and
-returns a `TransitionChunk` when one is complete (every `chunk_steps` steps and at episode end).
-`actors.worker` (or the serial runner) feeds it `Weights` and `Progress` and ships the chunks.
-
-    actor = Actor(cfg, index=0)
-    while not progress.done:
-        actor.on_weights(w)  /  actor.on_progress(p)       # whenever they arrive
-        if actor.paused(): wait
-        else: chunk = actor.step(); if chunk: publish(chunk)
-
-Actions: uniform random for the run's first `init_steps` env steps (counted over all actors from
-the learner's progress plus the steps this actor took since), then the newest policy it holds,
-sampled stochastically (SAC exploration). Each chunk is stamped with the policy version that
-chose its actions (the oldest one, if weights changed mid-chunk).
+The design in full: docs/design/actors.actor.md.
 """
 
 from __future__ import annotations

@@ -1,19 +1,6 @@
 """The best policy of a run, kept beside its checkpoints by the all-camera evaluator.
 
-Why the evaluator and not the learner: the evaluator holds the very tensors it evaluated (the
-version in its `EvalResult`), while the learner has moved on by the time a result arrives
-(tens of broadcasts later) and would have to keep every recent version in memory to save the
-one evaluated. So after each evaluation on *every* training camera with no camera failing, the
-evaluator offers its policy here; it replaces `runs/<run>/checkpoints/best-policy.safetensors`
-when its final-step success rate is higher than the stored one's, or equal with a higher mean
-return (the first of equals stays). The file's header holds its score, the run config and the
-provenance (`mvd.export.write_best_policy`), so a restarted evaluator, a second evaluator of
-the same set (`evaluate --follow`) or a resumed run compare against it: the compare-and-write
-runs under an exclusive flock of a lock file beside it, and the write is atomic.
-
-Writing never fails an evaluation: an error is logged and the evaluation goes on. On several
-hosts the file lies in the run folder of the host the all-camera evaluator runs on, beside the
-eval.csv that evaluator appends to (export reads both from there).
+The design in full: docs/design/actors.best_policy.md.
 """
 
 from __future__ import annotations

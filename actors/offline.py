@@ -1,17 +1,6 @@
 """A trained policy without a cluster: export it, evaluate it, film it. No Zenoh, no learner.
 
-    loaded = load_policy(Path("runs/reach1"), best=True)        # actors.policy_server
-    export_policy(Path("runs/reach1"), Path("exported/reach1"))  # `mvd-cluster export`
-    results = evaluate_offline(loaded, [("cam_a",), ("cam_a", "cam_b")], episodes=10)
-    info = render_video(loaded, ("cam_a", "cam_b"), Path("x.mp4"), fail_schedule="cam_a@5")
-
-Offline evaluation *is* the live evaluator: an `Evaluator` per camera set (the run's env
-settings, z from the set's cameras, the fail-schedule grammar, deterministic actions), whose
-episode loop `Evaluator.play` runs on the loaded weights instead of broadcast ones. Seeds: env
-seeds `seed`, `seed` + 1, ... (default: those of the live evaluator's first evaluation, run
-seed + 10**6); the act generator (which cameras give z's shared and private parts) is the live
-evaluator's, seeded per set. Results go to a CSV with eval.csv's columns plus `seed` and
-`source`.
+The design in full: docs/design/actors.offline.md.
 """
 
 from __future__ import annotations

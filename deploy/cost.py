@@ -1,16 +1,7 @@
 """What a run will cost, said before it starts (issue 32): `up`, `sweep` and `study run` print
 the env steps and the time the learner's updates take on this machine.
 
-The time is measured, not guessed: `measure_update` times the run's own update
-(its networks, batch, cameras, image size and thread count, on a random batch, in a fresh
-interpreter with the learner's environment). The result is cached per CPU model, code version
-and update shape in `~/.cache/mvd-cluster/pace.json`, so each shape is measured once per
-machine. A run whose updates are few (under `PROBE_MIN_UPDATES`: the smoke runs, tests) is not
-probed, and neither is one with `MVD_NO_ESTIMATE=1`: the line then says the steps only.
-
-The estimate counts updates (`(steps - init_steps) x updates_per_step x s/update`) on the
-learner's threads: rendering, evaluation and the actors come on top where they share its
-cores, so it is a lower bound, and says so.
+The design in full: docs/design/deploy.cost.md.
 """
 
 from __future__ import annotations

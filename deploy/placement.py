@@ -1,18 +1,7 @@
 """Which actor am I? `mvd-cluster actor --index auto` under an engine that starts N copies of
 one command (Slurm steps, a Kubernetes StatefulSet, `docker compose --scale actor=N`).
 
-An actor's index names it (`actor3`), seeds its environment and picks its credentials, so two
-actors must never share one. The engines number their copies in different ways; `auto` takes
-the first of these that is there (`actor_index`):
-
-1. `MVD_ACTOR_INDEX`: set by hand or by a recipe that knows better.
-2. `SLURM_PROCID`: the task's rank in an `srun --ntasks=N` step (0-based).
-3. `JOB_COMPLETION_INDEX`: a Kubernetes Indexed Job (0-based).
-4. The host name `NAME-K` of a StatefulSet pod (`mvd-actor-3`: 0-based).
-5. The Compose container name `PROJECT-actor-K`, 1-based, found by a reverse look-up of the
-   container's own address (Docker's DNS answers with the container name): K - 1.
-
-Nothing fits: a ValueError that says what was looked at, never a guess.
+The design in full: docs/design/deploy.placement.md.
 """
 
 from __future__ import annotations

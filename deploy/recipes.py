@@ -2,15 +2,7 @@
 image (deploy/Dockerfile), Compose (deploy/compose.yaml), Slurm (deploy/slurm/mvd-cluster.sbatch)
 and Kubernetes (deploy/k8s/*.yaml).
 
-    python -m deploy.recipes           # (re)write them
-    python -m deploy.recipes --check   # exit 1 naming each committed file that differs
-
-Every recipe starts the same processes with the same command lines (`ROLES` below): `prepare`
-writes the run folder (config + credentials), then the learner (the Zenoh router of the run,
-listening on `PORT`), the actors (`--index auto`: each engine's copy number, see
-deploy/placement.py) and one evaluator per camera set connect to it. Only how an engine names
-the run, the learner's address and the copy number differs (`Slots`). A test parses every
-command line of every committed recipe with the CLI and checks the files equal this output.
+The design in full: docs/design/deploy.recipes.md.
 """
 
 from __future__ import annotations

@@ -1,14 +1,7 @@
 """Every role process starts and ends here: logging, signals, the Zenoh session of its role, its
 loop, the session's close.
 
-    python -m deploy.roles learner --config runs/RUN/config.json [--no-resume] [--fresh]
-    python -m deploy.roles actor --config runs/RUN/config.json --index K [--incarnation N]
-    python -m deploy.roles evaluator --config runs/RUN/config.json --cameras a,b
-
-is what `up`'s supervisor spawns (one interpreter per role, `deploy/supervisor.py`); the
-`mvd-cluster learner | actor | evaluate` commands run their role through the same `run_role`.
-The loops themselves are the roles' (`learner.worker.run_learner`, `actors.worker.run_actor`,
-`actors.worker.run_evaluator`); exit statuses are `runtime.process.EXIT_*`.
+The design in full: docs/design/deploy.roles.md.
 """
 
 from __future__ import annotations

@@ -1,12 +1,6 @@
 """`mvd-cluster router`: a Zenoh router inside a Python process (no `zenohd` needed).
 
-The hub of a multi-host cluster: the learner (`network.learner_mode=client`), actors,
-evaluators and `status` connect to it as clients and it routes between them. A stock `zenohd`
-with the same json5 file (deploy/zenoh/router*.json5) does the same job (deploy/README.md).
-
-Endpoints: `--listen` (comma separated) replaces the config file's listen endpoints; without
-either the router listens on tcp/127.0.0.1:7447 only, never on every interface by default.
-Multicast and gossip scouting are always off (`protocol.zenoh_transport.zenoh_config`).
+The design in full: docs/design/deploy.router.md.
 """
 
 from __future__ import annotations

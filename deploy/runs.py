@@ -1,22 +1,6 @@
 """Run names: the run folder as the one place a run is found, protected and resumed from.
 
-    runs/<run>/
-      config.json        the resolved config (written by `up`/`serial`, rewritten on resume)
-      endpoints.json     where the run's learner listens (`up` writes it at start): every
-                         command that joins a run by name connects there
-      supervisor.lock    flock(2)-held by the live `up`/`serial` of the run (pid inside)
-
-- `up` with no `--listen` takes a free port (`free_port`), so any number of
-  runs share one machine; `endpoints.json` says which.
-- A live run (its lock held) cannot be started twice (`RunBusyError`, one line).
-- `up` on an existing run resumes it: `resume_config` checks that the options do not contradict
-  the run's saved config on the fields that make the experiment (`IDENTITY`), and
-  `resume_point` reads what the newest checkpoint holds; a finished run needs a larger budget.
-- `--new` moves the old folder to `<runs-dir>/replaced/<run>-<time>/` (one level deeper than run
-  folders, so `plot runs/` does not pick it up) and starts over.
-- Joining commands (`evaluate`, `status`, `serve --follow`) take the run's config from its
-  folder, or on another host from its learner (queryable `mvd/<run>/config`, `RunInfo`):
-  `join_config`; `--preset` is never assumed.
+The design in full: docs/design/deploy.runs.md.
 """
 
 from __future__ import annotations

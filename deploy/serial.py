@@ -1,13 +1,6 @@
 """Serial mode: learner, actors and evaluators in one process, deterministic for a seed.
 
-The same loops as the cluster's processes (`learner.worker.LearnerLoop`,
-`actors.worker.ActorLoop`, `actors.worker.EvaluatorLoop`), ticked round-robin in a fixed order
-(evaluators, actors, learner) over one in-process bus. Every message travels as it would in the
-cluster: encoded, published on its key, received, validated and decoded, so serial runs
-exercise the wire format and the role loops too. The loops are paced for determinism: the
-learner announces its progress after every tick and does every update the rate limiter allows
-in its tick, and nothing waits on a clock. This is the debugging story: a failure here
-reproduces exactly with the same seed.
+The design in full: docs/design/deploy.serial.md.
 """
 
 from __future__ import annotations

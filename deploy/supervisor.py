@@ -1,14 +1,6 @@
 """`mvd-cluster up`: spawn the learner, N actors and the evaluators, watch them, show a live table.
 
-Children are separate interpreters (`python -m deploy.roles learner|actor|evaluator ...`:
-spawned, never forked from a process holding a Zenoh session), each with its log in
-`runs/<run>/logs/`. The learner starts first; the others once its liveliness token is up. A
-crashed actor or evaluator is restarted with exponential backoff (1 s doubling to 30 s), a
-crashed learner too (it resumes from its last checkpoint), unless it is in a crash loop (5
-crashes in a row within 5 min of its start: `CRASH_LOOP_CRASHES`). The run ends when the
-learner exits after spending the step budget; the evaluators get a bounded time for their final
-round. Ctrl-C stops everything within a bounded time (SIGTERM, then SIGKILL after
-`STOP_TIMEOUT_S`), the learner writing a final checkpoint.
+The design in full: docs/design/deploy.supervisor.md.
 """
 
 from __future__ import annotations

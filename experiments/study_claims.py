@@ -1,17 +1,6 @@
 """The paper's claims, one by one, against a study's success table (issue 30).
 
-MVD's paper (Dunion & Albrecht 2024, Figure 3 and section 5) says, for each task:
-1. a single-camera agent on the first-person camera learns the task;
-2. a single-camera agent on a third-person camera does not learn it (Panda: either one);
-3. VIB (Hsu et al. 2022) succeeds on all cameras together but fails on each single camera;
-4. MVD succeeds on all cameras and on each single camera (zero-shot: trained on all of them).
-
-Each claim is checked on the measured final-step success (mean ± std over seeds) at the last
-evaluation step that every run of its method reached (`study_report.success_table`):
-"succeeds" is a mean of at least SUCCEEDS, "fails" at most FAILS (in between neither holds).
-The verdict is "holds" or "does not hold" once the method's runs have all reached the study's
-step target, and "not yet" before (with the values so far); "not in this study" when the study
-has no run of the method.
+The design in full: docs/design/experiments.study_claims.md.
 """
 
 from __future__ import annotations

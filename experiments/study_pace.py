@@ -1,17 +1,6 @@
 """Does a study fit this machine? Its `[requires] max_run_hours` against a measured pace.
 
-A study that names `max_run_hours` (the 84 px Panda study: 24 h, an AMX machine's pace) runs only
-where its slowest run's updates project under that many hours: `study run A B --for 2h` takes
-the first study that fits and says why it passed over the others (issue 30).
-
-The pace is measured, not guessed: a subprocess (the learner's environment: tuned malloc,
-passive OpenMP, `learner_threads` threads) builds the study's slowest run's agent (MVD where the
-study has it: three encoders and the decoder), times `deploy.cost.measure_update` on a random
-batch of the run's shape. The projection counts updates only (`steps x updates_per_step x
-s/update`): rendering and evaluation come on top, so it is a lower bound. The result is kept in
-the study's state directory (`pace.json`) for the CPU model, code version and config it was
-measured for, so later slices on the same machine do not pay for it again (about 30 s for the
-84 px MVD update on one AVX2 core).
+The design in full: docs/design/experiments.study_pace.md.
 """
 
 from __future__ import annotations

@@ -1,18 +1,6 @@
 """The state of a study outside the work tree: `<state-dir>/study.json` and the run folders.
 
-    ~/.cache/mvd-cluster/studies/<name>/     (`--state-dir`)
-      study.json        per run: status, steps reached, target, the budget it finished, the
-                        code_version() its trajectory was trained under, every slice (start/end,
-                        commit, dirty, code_version, steps from/to, exit, outcome), restarts and
-                        lost trajectories; per study: the slices, the extension decision, events
-      runs/<run_id>/    `mvd-cluster up` run folders (checkpoints with the replay, CSVs, logs)
-      logs/<run_id>.log the output of each run's `up`
-      discarded/        folders of runs started over (`--restart`, or a start without checkpoint)
-      lock              held by the `study run` in progress
-
-`study report` copies study.json into `results/<name>/`; when the state directory is gone (a
-new machine) `new_state` starts from that copy: finished runs stay finished (their CSVs are in
-results/), unfinished ones start over from zero and their lost steps are recorded.
+The design in full: docs/design/experiments.study_state.md.
 """
 
 from __future__ import annotations

@@ -1,13 +1,6 @@
 """The learner as a pure state machine: ingest chunks, update at the configured ratio, report.
 
-No network here: `learner.worker` owns the transport and calls these methods.
-A test or the serial mode steps it directly.
-
-    learner = Learner(cfg, spec)
-    learner.ingest(chunk)              # TransitionChunk from an actor
-    stats = learner.maybe_update()     # None when the rate limiter says wait
-    if learner.weights_due(): publish(learner.weights_message())
-    publish(learner.progress_message())
+The design in full: docs/design/learner.core.md.
 """
 
 from __future__ import annotations

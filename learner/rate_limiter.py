@@ -1,16 +1,7 @@
 """Samples-per-insert rate limiting (Reverb's idea), so that a 2-core machine trains at the
 paper's update-to-data ratio whichever side is faster.
 
-After `init_steps` env steps the learner may run `ratio * (env_steps - init_steps)` updates in
-all: it waits when it has done them (data-bound). The actors may run ahead of the learner by at
-most `max_ahead` env steps: `allowed_env_steps = init_steps + updates / ratio + max_ahead`; they
-read it from `Progress` and pause beyond it (learner-bound).
-
-    limiter = RateLimiter(ratio=1.0, init_steps=1000, max_ahead=200)
-    while training:
-        if limiter.may_update(env_steps, updates): update(); updates += 1
-        else: limiter.note_wait(seconds_waited)
-        progress.allowed_env_steps = limiter.allowed_env_steps(updates)
+The design in full: docs/design/learner.rate_limiter.md.
 """
 
 from __future__ import annotations

@@ -1,17 +1,6 @@
 """The learner process: a thin shell around `learner.core.Learner`.
 
-It owns the transport (subscriptions, publishers, the latest-weights queryable, liveliness and
-heartbeats), the run folder (progress.csv, TensorBoard, checkpoints) and the loop:
-
-    ingest every chunk that arrived -> update if the rate limiter allows, else wait for data
-    -> broadcast weights every `weights_every` updates -> progress every 0.5 s -> checkpoint timer
-
-one `LearnerLoop.tick()` per iteration (serial mode drives the same ticks, deploy/serial.py).
-
-It stops when the budget is spent, announcing `done` until every actor and evaluator of the run
-has gone (their liveliness tokens: the evaluators' final evaluations are in, for TensorBoard
-and the supervisor, which hear them through this process's router), or when `stop` is set
-(SIGINT/SIGTERM), writing a final checkpoint.
+The design in full: docs/design/learner.worker.md.
 """
 
 from __future__ import annotations

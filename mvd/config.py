@@ -1,13 +1,6 @@
 """Typed, frozen, validated configuration: one dataclass per role, composed in `RunConfig`.
 
-Every field has a default and a docstring (the string literal under it); the CLI's `--help` is
-built from those docstrings (`field_doc`). Task presets are the paper's hyperparameter table
-(`PRESETS`). Derived values (the cameras a run trains on, the episode length in decisions) come
-from functions of the config and the task spec, never from mutating a config.
-
-Load a file with `load_config_file` (TOML or YAML), apply overrides with `apply_overrides`
-(dotted keys, e.g. ``agent.batch_size=32``), save with `save_config` (JSON) and reload with
-`RunConfig.from_dict`.
+The design in full: docs/design/mvd.config.md.
 """
 
 from __future__ import annotations

@@ -1,22 +1,6 @@
 """The learner's golden checksums: the math of the update, pinned to stored numbers.
 
-`compute()` runs `UPDATES` updates of the production configurations (84 px, the paper's
-networks; SAC-AE+MVD on Panda's 3 cameras and DrQ+MVD on MetaWorld's 2 cameras with frame
-stack 3 and proprio; fp32 and bf16 + channels_last) from a fixed seed on fixed random batches,
-one torch thread, and fingerprints what the updates did. `golden.json` beside this file holds
-the expected values; `tests/test_golden.py` compares them.
-
-What is compared: per parameter group, the change of the parameters over the updates (the
-init dominates the parameters themselves, so a checksum of θ would hide a wrong step), as its
-L2 norm and its projection on a fixed random direction. Low-order bits of conv kernels differ
-between CPUs and thread counts, so the comparison allows a relative tolerance (`RTOL`, tight in
-fp32, looser in bf16); the exact sha256 of the parameters is stored too and reported (it
-matches bitwise on the machine that wrote the file).
-
-A change to the math changes the fingerprints: the test fails and says how to accept the change
-on purpose (`python -m mvd.golden --write`, then commit golden.json). `code_version()` is the
-short hash of the stored file: the version of the update's math that a learning study records
-with every slice (and refuses to resume across).
+The design in full: docs/design/mvd.golden.md.
 """
 
 from __future__ import annotations

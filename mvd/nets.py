@@ -1,20 +1,7 @@
 """Networks of MVD (paper appendix B.1) and its baselines: encoder (+ extra heads), decoder, actor,
 critic, the bilinear W.
 
-Every module takes and returns plain tensors; which encoder output goes where (the camera
-sampling of z, VIB's bottleneck) lives in `mvd.agents.representation`.
-
-- Images enter the encoder as uint8 and are scaled to [0, 1] (as the official MVD code, DrQ and
-  SAC-AE's encoder do). SAC-AE's [-0.5, 0.5] 5-bit range is used only for the decoder's
-  *target* (`mvd.agents.sac_ae.preprocess_target`); the decoder has no output activation.
-- Encoders see one camera per image: a multi-camera batch (B, N, C, H, W) is reshaped to
-  (B*N, C, H, W) and goes through ONE conv call, so the weights are shared across cameras.
-- Initialisation (SAC-AE's `weight_init`): orthogonal Linear weights, delta-orthogonal convs
-  (zero kernel, orthogonal centre tap with ReLU gain), zero biases. All random draws come from an
-  explicit `torch.Generator` passed to `init_weights`.
-- Mixed precision: under a bf16 autocast the convs and the encoder's Linear run in bf16; the
-  LayerNorm, tanh and everything downstream are computed in fp32 (`Encoder.forward`). The
-  fused conv kernels and the hardware probing are in `mvd.kernels`.
+The design in full: docs/design/mvd.nets.md.
 """
 
 # Shape-suffixed names (z_shared_BND: batch B, cameras N, features D) and torch's `F`:

@@ -1,21 +1,6 @@
 """The run folder and its machine-readable logs.
 
-    runs/<run_id>/
-      config.json      the resolved RunConfig (+ project version)
-      endpoints.json   where the run's learner listens (written by `up`; deploy/runs.py)
-      supervisor.lock  flock(2)-held by the run's live `up`/`serial` (deploy/runs.py)
-      progress.csv     one row per learner log interval (PROGRESS_COLUMNS)
-      episodes.csv     one row per training episode of any actor, as the learner ingested it
-                       (EPISODE_COLUMNS)
-      eval.csv         one row per evaluation of one camera set (EVAL_COLUMNS), appended by every
-                       evaluator process (one write() per row under an exclusive flock)
-      tb/              TensorBoard events of the learner
-      checkpoints/     learner state
-      learner.lock     flock(2)-held by the run's live learner (its pid inside)
-      figures/
-
-CSV files are only ever appended to, so a resumed run continues them; a file begun by older
-code with fewer columns keeps its header (rows are written in the file's columns).
+The design in full: docs/design/mvd.runlog.md.
 """
 
 from __future__ import annotations

@@ -1,15 +1,6 @@
 """Bytes <-> messages: a 4-byte header (b"MVD" + type tag) then one msgpack map. Never pickle.
 
-Arrays travel as {"dtype", "shape", "codec", "data"}: raw little-endian bytes, compressed
-losslessly per array for frames (zstd level 1 by default; "lz4" = lz4.frame; "none"), raw for
-everything else (weights are incompressible floats). The codec is recorded per array, so
-`decode` needs no option. Sizes are computed from dtype and shape and checked against `Limits`
-*before* any decompression, and a compressed frame must declare exactly that content size in its
-header, so a zip bomb costs nothing.
-
-`decode` raises `DecodeError` (a ValueError with a `reason` for counters and the offending
-`field`) for anything invalid and never anything else. Decoded arrays are read-only views of
-the payload (np.frombuffer, no copy): copy them before writing into them.
+The design in full: docs/design/protocol.codec.md.
 """
 
 from __future__ import annotations

@@ -1,15 +1,6 @@
 """A process's liveliness token and heartbeats, the same for every role.
 
-beats = Heartbeats(transport, run, "actor", "actor0")   # declares mvd/<run>/alive/actor/actor0
-beats.beat("running", {"env_steps": 120})                # at most one a second
-beats.beat("stopped", counters, force=True)              # the last one, on exit
-beats.close()                                            # the token goes: watchers see it
-
-With `background=True` (the learner: one update can take longer than the supervisor's silence
-limit on a slow CPU) a thread publishes every `every_s` whatever the loop last reported, so a
-process busy in a long computation is not taken for a hung one; `beat()` then only records the
-loop's state, and each heartbeat carries `loop_s`, the whole seconds since the loop last did.
-A process frozen by SIGSTOP or gone still falls silent: all its threads stop with it.
+The design in full: docs/design/protocol.heartbeat.md.
 """
 
 from __future__ import annotations

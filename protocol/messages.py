@@ -1,16 +1,6 @@
 """The messages of the wire: frozen, validated dataclasses (no torch, no `mvd` import).
 
-Every message carries `schema_version`, `run_id`, `sender` (the process id) and `seq` (a
-per-sender, per-message-type counter from 0: the receiver detects gaps); the ones produced by
-or for a policy carry `policy_version` (0 = no weights received yet, i.e. the random initial
-policy; the learner's first broadcast is version 1).
-
-Construction validates everything (`__post_init__`): types, dtypes, shapes, ranges, finiteness
-and names, raising ValueError naming the field. Scalars are normalised (numpy ints and floats
-become Python ints and floats; an int is accepted for a float field), arrays are not: they must
-already have the documented dtype, so that a producer bug surfaces at the producer. Arrays are
-kept as given (no copy); arrays from `protocol.decode` are read-only views of the payload.
-Messages holding arrays compare by identity (`eq=False`).
+The design in full: docs/design/protocol.messages.md.
 """
 
 from __future__ import annotations

@@ -1,17 +1,6 @@
 """A robot-side client of a policy server (`mvd-cluster serve`): frames in, action out.
 
-No torch and no `mvd` here: a robot program needs numpy, zenoh and this package only.
-
-    settings = ZenohSettings(mode="client", connect=("tcp/192.168.1.10:7448",))
-    with PolicyClient(settings, "reach1") as policy:
-        policy.wait_for_server(10.0)
-        while True:
-            frames = {"first_person": grab()}          # uint8 (3 * frame_stack, H, W) each
-            reply = policy.act(frames, timeout=1.0)    # ActReply; raises on error or timeout
-            robot.apply(reply.action)                  # float32 (action_dim,) in [-1, 1]
-
-Send the cameras the robot has *right now*: any non-empty subset of the training cameras (a
-camera that stopped delivering is simply left out). The reply names the cameras used.
+The design in full: docs/design/protocol.policy_client.md.
 """
 
 from __future__ import annotations

@@ -1,12 +1,6 @@
 """Drain a subscription, decode, count, drop: what every receiving loop does.
 
-    counters = ReceiveCounters()
-    for msg in receive(sub, limits, run_id, counters, expect=TransitionChunk):
-        replay.add(msg)
-    progress.drops = counters.dropped            # reason -> count
-
-A bad payload is dropped and counted under its `DecodeError.reason`; each reason is logged at
-most once per `log_every_s` (with the count since the last line), so a flood costs no log spam.
+The design in full: docs/design/protocol.receive.md.
 """
 
 from __future__ import annotations

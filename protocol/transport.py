@@ -1,21 +1,6 @@
 """The `Transport` interface, its bounded subscription queue, and the in-process implementation.
 
-A process holds one transport and runs its own loop around it:
-
-    t = ZenohTransport(settings)                      # or InProcessTransport(bus) for --serial
-    sub = t.subscribe(keys.transitions_all_key(run), maxsize=4096)
-    t.serve_latest(keys.latest_weights_key(run), lambda: latest_weights_payload)
-    token = t.declare_token(keys.alive_key(run, "learner", "learner"))
-    while running:
-        for msg in receive(sub, limits, run, counters):   # drain + decode + count drops
-            ...
-        t.publish(keys.weights_key(run), encode(weights))
-    t.close()                                           # bounded in time
-
-Receiving never blocks the transport's threads: a callback only appends the payload to the
-subscription's bounded queue, which drops the *oldest* item on overflow and counts it.
-Callbacks of `declare_queryable`/`serve_latest`/`watch_liveliness` run on the transport's
-thread: keep them short (return cached bytes, set a flag).
+The design in full: docs/design/protocol.transport.md.
 """
 
 from __future__ import annotations

@@ -1,14 +1,6 @@
 """Checks of what a role receives against the run, before it is used (issue 17).
 
-The codec already checks every message's shape and run id (`decode`); these are the checks that
-need the run's facts. Each refusal is counted in a `ReceiveCounters` under its reason and the
-message dropped: no role exits because of what it received.
-
-    if learner_message_ok(msg, counters, total_steps=cfg.total_steps):
-        role.on_progress(msg)
-
-With access control on (`protocol.access`), Zenoh itself keeps any other session from putting
-on the weights and progress keys; these checks hold without it too.
+The design in full: docs/design/protocol.trust.md.
 """
 
 from __future__ import annotations

@@ -1,16 +1,6 @@
 """`ZenohTransport`: the `Transport` over an Eclipse Zenoh session, and its config builder.
 
-Open it *in* the process that uses it (after a "spawn" start, never across a fork): the session
-starts Zenoh's threads. Scouting is always off (no multicast, no gossip): a session talks only
-to the endpoints it listens on or connects to.
-
-Topology trap (measured with zenoh 1.10, pinned by a test): with gossip off, nothing is relayed
-between two sessions that are not directly linked unless a *router* sits between them with
-*clients* around it. In a peer star (everyone connects to the learner) the learner talks with
-everyone, but a supervisor connected to the learner sees neither the actors' heartbeats nor
-their liveliness tokens; peers around a router are not relayed either. So: a hub process (the
-learner or the supervisor) with `mode="router"` and every other process `mode="client"`, or
-explicit links between every pair that must talk.
+The design in full: docs/design/protocol.zenoh_transport.md.
 """
 
 from __future__ import annotations

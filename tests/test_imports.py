@@ -153,3 +153,19 @@ def test_the_circle_finder_finds_a_circle_through_a_lazy_import() -> None:
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert circles(graph) == [["a", "b", "c"]]
     assert circles({"a": {"b"}, "b": set()}) == []
+
+
+def test_every_design_page_a_module_points_to_exists() -> None:
+    import re
+
+    pages = {
+        (path, page)
+        for package in PACKAGES
+        for path in sources(package)
+        for page in re.findall(r"docs/design/[\w.]+?\.md", path.read_text())
+    }
+    assert len(pages) > 40  # the checker sees the pointers
+    missing = sorted(
+        f"{p.relative_to(ROOT)} -> {page}" for p, page in pages if not (ROOT / page).is_file()
+    )
+    assert not missing

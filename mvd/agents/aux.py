@@ -1,19 +1,6 @@
 """Auxiliary representation losses as strategies: MVD, MVD-SharedOnly, VIB, none.
 
-Each strategy says which extra encoder outputs it needs (the orchestrator computes them once,
-together with the RL passes), owns its extra parameters (the bilinear W) and computes its loss
-from tensors with the pure functions of `mvd.losses`.
-
-- `mvd` (paper variant): eqs. 3-5 on the online features, keys from the same encoders, p_{t+1}
-  from the online private encoder **with gradient** (the literal L = L_RL + L_MVD with
-  p_{t+1} = g_φ(o_{t+1})); summed into the RL loss, every `mvd.update_every` updates.
-- `mvd` (reference variant): keys from the EMA key encoders (the target encoders unless
-  `mvd.key_tau` differs from `encoder_tau`), one random positive camera per update, its own
-  Adam (lr `lr`, betas (0.9, 0.999)), every `mvd.update_every` updates.
-- `mvd_shared_only`: z = s only (`SharedOnly` representation); the shared loss with in-batch
-  negatives only (there are no private parts to push away from), no private loss.
-- `vib`: beta * KL of the third-person bottleneck (see `mvd.losses.vib_loss`).
-- `none` (`randomised`, `single`): no auxiliary loss.
+The design in full: docs/design/mvd.agents.aux.md.
 """
 
 # Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):
@@ -98,12 +85,8 @@ class MVDAux(Auxiliary):
     `mvd.similarity` (the paper's ablation swaps sim(q, k) of eq. 2, citing CURL):
       "cosine": the method, τ = `mvd.temperature`;
       "bilinear": CURL's logits qᵀWk, unnormalised, W (D, D) learned from CURL's U[0, 1) init
-        (`nets.Bilinear`), with **no temperature** (τ = 1, `mvd.temperature` unused), as CURL.
-        Why: CURL, the formulation cited, has none; with a learned unnormalised W a τ is only a
-        reparameterisation (qᵀ(W/τ)k) that scales the init and, under Adam (steps of ~lr per
-        entry whatever W's scale), the logits' learning rate by 1/τ; and at τ = 0.1 CURL's init
-        would start saturated (random tanh(LayerNorm) features, D = 50, batch 128: logit std ~6
-        at τ = 1 and ~60 at τ = 0.1, InfoNCE ~15 vs ~140, a near one-hot softmax);
+        (`nets.Bilinear`), with **no temperature** (τ = 1, `mvd.temperature` unused), as CURL
+        (why: docs/design/mvd.agents.aux.md);
       "bilinear_normalised": q̂ᵀWk̂ on unit vectors, W from I (starts equal to "cosine"), τ =
         `mvd.temperature`.
     W belongs to `build()`'s module: stepped with L^MVD (the critic Adam in the paper variant,

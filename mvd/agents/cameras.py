@@ -1,13 +1,6 @@
 """Which cameras build z = (s^{c_i}, p^{c_j}) (paper section 4.3).
 
-The paper samples "one shared representation s^{c_i} and private representation p^{c_j} ...
-randomly for each update step"; the official code draws one (i, j) for the whole batch on every
-forward call. Decided here: i and j are drawn **per sample**, uniform and independent (i = j is
-allowed), from an explicit `torch.Generator`, once per update, and the same draw is reused for
-every view and loss of that update (critic on o_t, target on o_{t+1}, actor). Per-sample draws
-cost one gather and expose each update to every camera pair instead of one.
-With one camera available the pick is that camera for both (z = (s_c, p_c)); with a subset the
-indices are drawn from the subset only.
+The design in full: docs/design/mvd.agents.cameras.md.
 """
 
 # Shape-suffixed field names (z_shared_BND: batch B, cameras N, features D):

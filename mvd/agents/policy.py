@@ -1,14 +1,6 @@
 """The acting side: z from whichever cameras are available, then the actor.
 
-`Policy` is what an actor or evaluator process holds: encoders + actor only (never the critic),
-filled from the learner's broadcast with `load_tensors`, or read from an exported folder with
-`mvd.export.load(folder)` (safetensors + config.json). `Agent.act` runs the same code
-on the learner's own modules. Acting is fp32, one observation at a time.
-
-Cameras at act time (the paper's section 4.3; the official code's acting does the same): one
-camera c -> z = (s_c, p_c);
-a subset -> i, j drawn uniformly from the subset with the policy's act generator on every call
-(a fresh draw each env step); 'all cameras' is the same with the full set.
+The design in full: docs/design/mvd.agents.policy.md.
 """
 
 from __future__ import annotations

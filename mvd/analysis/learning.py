@@ -1,17 +1,7 @@
 """What the learner itself says about learning: its losses and SAC's own numbers against env
 steps, from a run's progress.csv.
 
-A success curve that has not left zero does not say why. These do: a bounded critic loss, Q
-values that follow the returns, α falling toward its target entropy, the reconstruction error
-and MVD's InfoNCE terms falling (an InfoNCE term starts near log(number of candidates): chance).
-
-progress.csv logs one update's numbers every `learner.log_every` updates, so single rows are
-noisy: `learning_series` puts each row in the bin ``floor(env_steps / bin_width) * bin_width``
-and averages the bin (rows with a missing or non-finite value are left out of that column;
-rows before the first update carry none). `draw_learning` turns the series of several runs into
-one figure, a panel per quantity that any run logged, a line per run.
-
-Pure: files in, arrays out (tests check the numbers behind the lines); no pyplot state.
+The design in full: docs/design/mvd.analysis.learning.md.
 """
 
 from __future__ import annotations

@@ -191,9 +191,8 @@ def make(
     action_repeat 1; proprio False (Panda, smoke) or True (MetaWorld); render "fast" (low-poly
     Panda meshes without shadows; MuJoCo without shadows, reflections, skybox and MSAA).
     render "paper" is the official look: stock Panda meshes with shadows; MuJoCo's default
-    settings at 480x480, area-resized to `image_size`. "fast" is the default because it keeps
-    the scene, the views and the colours and is about 9x (Panda) and 25x (MetaWorld) cheaper
-    on a CPU (BENCHMARKS.md); in "fast" images are rendered straight at `image_size`.
+    settings at 480x480, area-resized to `image_size`. "fast" (the default: the same scene, views
+    and colours, far cheaper on a CPU, BENCHMARKS.md) renders straight at `image_size`.
     `task_seed` is the run's: what every process of a run must agree on (MetaWorld's set of 50
     goal configurations); `seed` is this env's (its episodes).
     Unknown task or camera names raise a ValueError that lists the known ones.

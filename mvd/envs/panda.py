@@ -1,22 +1,6 @@
 """Panda tasks on panda-gym 3.0.7 (PyBullet DIRECT, TinyRenderer) and their three cameras.
 
-Cameras (the official MVD code's placements), all fov 60, near 0.01, far 1000,
-rendered straight at the image size with ``ER_NO_SEGMENTATION_MASK``:
-- ``first_person`` rides on the ``panda_grasptarget`` link: eye = pos - 0.08 z - 0.15 x,
-  target = pos + 0.1 z, up = x of the link frame (the fingers show at the top of the image).
-- ``third_person_front``: yaw 90, pitch -20, distance 1.0, target (-0.2, 0, 0).
-- ``third_person_side``: yaw 35, pitch -32, distance 0.41, target (0.1, -0.3, 0.23).
-The static cameras' view matrices and the projection are computed once.
-
-Render modes: "paper" = stock meshes with shadows, the official images (its
-``ER_BULLET_HARDWARE_OPENGL`` in DIRECT mode is TinyRenderer, bit for bit); "fast" = the low-poly
-Panda of `mvd.envs.panda_lowpoly` without shadows, about 9x cheaper (BENCHMARKS.md).
-
-Panda Reach is ``PandaReachDense-v3`` built from its parts (the same robot, task and settings):
-3-D end-effector action (the gripper is blocked, as in panda-gym and the official code; the paper's
-"1D gripper control" is not in either), dense reward -distance, success at distance < 0.05, the
-goal uniform in a 0.3 m box, the arm reset to panda-gym's neutral pose (the paper says the
-end-effector start is randomised; neither panda-gym nor the official code does that for Reach).
+The design in full: docs/design/mvd.envs.panda.md.
 """
 
 from __future__ import annotations

@@ -1,18 +1,6 @@
 """A low-poly Panda for fast TinyRenderer images: collision meshes as visuals, in stock colours.
 
-PyBullet's TinyRenderer is triangle-bound: the stock visual meshes (about 100k triangles) cost
-about 60 ms per three 84-px images on a 2-core CPU; the collision meshes (about 3.4k triangles)
-about 8 ms. Collision meshes carry no colours, so used as they are the arm renders flat grey and
-loses the dark joint caps and hand parts of the stock look. `lowpoly_urdf` therefore builds a
-copy of pybullet_data's ``franka_panda`` whose visual meshes are the collision meshes with each
-triangle coloured like the stock mesh underneath it: the colour of the nearest stock triangles
-(read from the stock texture), averaged over a few points of the triangle; triangles that
-straddle a colour edge are split once so that the edge stays visible. The colours go in a small
-palette texture. Physics is untouched (collision shapes are the stock ones).
-
-The copy is built once per machine (about 1 s) into a cache folder (``$MVD_CACHE_DIR``, else
-``$XDG_CACHE_HOME/mvd-cluster``, else ``~/.cache/mvd-cluster``) and renamed into place
-atomically, so concurrent actors can race for it safely.
+The design in full: docs/design/mvd.envs.panda_lowpoly.md.
 """
 
 from __future__ import annotations
