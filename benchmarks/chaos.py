@@ -18,7 +18,7 @@ a tmpfs both see; the harness is the engine's restart policy), and the faults ad
 B SIGKILLed, the host off the network 10-30 s, then its processes start again).
 
     .venv/bin/python benchmarks/chaos.py --minutes 120 --seed 0 --write     # BENCHMARKS.md
-    .venv/bin/python benchmarks/chaos.py --minutes 4 --seed 3               # tests/test_chaos.py
+    .venv/bin/python benchmarks/chaos.py --minutes 2.5 --seed 605 --mean-gap-s 5  # the test
 Prints JSON (the result) last; `--write` puts a section into BENCHMARKS.md.
 """
 

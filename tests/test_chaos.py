@@ -1,10 +1,10 @@
 """A chaos schedule in miniature (issue 35; benchmarks/chaos.py, whose 2-hour run is in
-BENCHMARKS.md): 4 minutes of a smoke run deployed over two hosts (network namespaces) with
-seed 373's faults: every role signalled (SIGKILL, SIGTERM, SIGSTOP; the learner killed twice),
-a 50 s partition, a full disk for 31 s and a restart of the actors' host. Nothing is lost but
-the unfinished chunks of the actor processes that ended, every checkpoint reads, no process
-grows, the evaluations keep their schedule (but for those due while the evaluator's host was
-down), and the processes said what happened."""
+BENCHMARKS.md): 2.5 minutes of a smoke run deployed over two hosts (network namespaces) with
+seed 605's faults (mean gap 5 s): every role signalled (SIGKILL, SIGTERM, SIGSTOP; the learner
+killed twice), a 35 s partition, a restart of the actors' host, a full disk for 18 s, then a
+burst of kills. Nothing is lost but the unfinished chunks of the actor processes that ended,
+every checkpoint reads, no process grows, the evaluations keep their schedule (but for those
+due while the evaluator's host was down), and the processes said what happened."""
 
 from __future__ import annotations
 
@@ -21,26 +21,26 @@ ROOT = Path(__file__).resolve().parents[1]
 KINDS = {"SIGKILL", "SIGTERM", "SIGSTOP", "partition", "disk-full", "host-restart"}
 
 
-@pytest.mark.timeout(480)
+@pytest.mark.timeout(360)
 @pytest.mark.skipif(
     os.geteuid() != 0 or shutil.which("ip") is None,
     reason="two hosts need network namespaces (root, iproute2)",
 )
-def test_four_minutes_of_every_fault_over_two_hosts_lose_nothing() -> None:
+def test_minutes_of_every_fault_over_two_hosts_lose_nothing() -> None:
     r = subprocess.run(
         [
             sys.executable,
             str(ROOT / "benchmarks" / "chaos.py"),
             "--minutes",
-            "4",
+            "2.5",
             "--seed",
-            "373",
+            "605",
             "--mean-gap-s",
-            "20",
+            "5",
         ],
         capture_output=True,
         text=True,
-        timeout=450,
+        timeout=330,
     )
     assert r.returncode == 0, r.stderr[-3000:]
     o = json.loads(r.stdout.strip().splitlines()[-1])
@@ -51,7 +51,7 @@ def test_four_minutes_of_every_fault_over_two_hosts_lose_nothing() -> None:
     assert o["restarts"] >= 6, o
     assert o["seq_gaps"] == 0 and not o["drops"], o
     assert o["lost"] <= o["lost_bound"], o  # the actors' unfinished chunks at most
-    assert o["ingested"] > 1500, o
+    assert o["ingested"] > 600, o  # the run went on (1,560 env steps when run alone)
     assert o["checkpoints"] >= 1 and o["unreadable"] == 0, o
     assert o["rss_ratio"] and max(o["rss_ratio"].values()) < 1.5, o["rss_ratio"]
     # a restarted evaluator evaluates the newest weights: what fell due while it was away (a
