@@ -665,7 +665,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The smoke task at a size that learns it within minutes on 2 CPU cores: the suite's
     # learning test (tests/test_learning.py) and the first part of `make demo`. Batch 64, MLPs
     # of 64, features 16, 16 filters, γ 0.9 (20-step episodes). Measured at 2,000-3,000 env
-    # steps: MVD on both cameras 0.65-1.00 success on each camera alone, single cam_a 1.00.
+    # steps: MVD on both cameras 0.65-1.00 success on each camera alone, single cam_a 1.00; MVD
+    # by 4,500 steps 0.90-1.00 on each (the learning test gives it 4,500).
     "smoke-learn": merge_dicts(
         _SMOKE,
         {

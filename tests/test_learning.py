@@ -3,12 +3,10 @@ task (actors, learner and evaluators as processes over Zenoh; no proprio: the ag
 goal's positions come from the pixels alone) learns, and MVD trained on both cameras succeeds
 on each camera alone, zero-shot, as a policy trained on one camera does on that camera.
 
-Both runs train side by side, from the same seed, on the `smoke-learn` preset (the smoke task
-with networks a little larger than the smoke preset's, measured to learn it within the budget:
-mvd/config.py), evaluated as the preset says (every 500 env steps, 20 episodes per camera
-set, the same goals for every set at a step). "Reaches" is read as the paper's curves are: at some
-evaluation from FROM on, every camera set of the run at once (the learning is not monotonic
-from one evaluation to the next: final evaluations of 0.75 to 1.00 were seen at 2,500 steps).
+Both runs train side by side on the `smoke-learn` preset (mvd/config.py), evaluated as it says
+(every 500 env steps, 20 episodes per camera set, the same goals for every set at a step); MVD
+gets 4,500 env steps to the single run's 3,000 (measured below). "Reaches" is read as the
+paper's curves are: at some evaluation from FROM on, every camera set of the run at once.
 Guards every later change to the update, the replay, the wire and the roles: a change that
 breaks learning fails here, where the other cluster tests only see processes.
 """
@@ -25,14 +23,15 @@ from mvd.config import preset
 
 LEARN = preset("smoke-learn")
 STEPS = LEARN.total_steps
+MVD_STEPS = 4500
+"""MVD's budget. Measured (AMD EPYC, 2026-12-23, the best evaluation's worse camera from 1,500
+steps on): within 3,000 steps 0.95, 0.75, 0.75, 0.85 in four runs of the test, 0.75, 0.85,
+0.90 for seeds 0-2 (0.8 would fail every other run); within 4,500 steps 0.90, 1.00, 1.00
+(seeds 0-2, `up --preset smoke-learn --method mvd --evaluators each --steps 4500`). MVD climbs
+more slowly than the single-camera run, which is at 1.00 from 1,500 steps in every run."""
 FROM = 1500
 SUCCESS = 0.8
-"""The single-camera run's bar (measured: 1.00 from 1,500 steps in every run)."""
-MVD_SUCCESS = 0.6
-"""MVD's bar on each camera alone. Issue 30 asks 0.8; measured in four runs of this budget the
-best evaluation's worse camera was 0.95, 0.75, 0.75 and 0.85 (returns plateau near -3.5 where
-the single-camera run reaches -1.7), so 0.8 would fail one CI run in two: 0.6 keeps a margin
-and still fails a run that does not learn (0.0-0.2) or does not transfer to a camera."""
+"""Issue 30's bar, for both runs: MVD on each camera alone, single cam_a on cam_a."""
 
 pytestmark = [pytest.mark.timeout(600)]
 
@@ -63,6 +62,8 @@ def test_mvd_on_both_cameras_succeeds_on_each_camera_alone(tmp_path: Path) -> No
             "mvd",
             "--evaluators",
             "each",
+            "--steps",
+            str(MVD_STEPS),
             quick=False,
             preset="smoke-learn",
         ),
@@ -84,6 +85,6 @@ def test_mvd_on_both_cameras_succeeds_on_each_camera_alone(tmp_path: Path) -> No
     for name, (proc, _) in runs.items():
         assert proc.returncode == 0, outs[name]
     mvd, single = by_step(tmp_path / "mvd"), by_step(tmp_path / "single")
-    assert max(mvd) >= STEPS and max(single) >= STEPS, (mvd, single)  # the final evaluation
-    assert best(mvd, {"cam_a", "cam_b"}) >= MVD_SUCCESS, mvd  # each camera alone, zero-shot
+    assert max(mvd) >= MVD_STEPS and max(single) >= STEPS, (mvd, single)  # the final evaluations
+    assert best(mvd, {"cam_a", "cam_b"}) >= SUCCESS, mvd  # each camera alone, zero-shot
     assert best(single, {"cam_a"}) >= SUCCESS, single
