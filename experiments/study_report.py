@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiments.records import RunRecord, now_iso, seconds_between
-from experiments.study import Study
+from experiments.study import Study, entries
 from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, claims_markdown
 from experiments.study_state import (
     STATE_FILE,
@@ -39,7 +39,7 @@ from mvd.analysis.plot import (
 )
 from mvd.config import PRESETS
 from mvd.envs.specs import task_spec
-from mvd.runlog import EPISODE_COLUMNS, CsvLog, write_json
+from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog, write_json
 
 MAX_PROGRESS_ROWS = 2000
 FIGURE = "success.png"
@@ -257,9 +257,94 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
         thinned=thinned,
         results_dir=results_dir,
         learning=learning,
+        runs_dir=state_dir / "runs" if own else None,
     )
     (results_dir / "README.md").write_text(text)
     return Report(results_dir, figure, rows, source)
+
+
+@dataclass(frozen=True)
+class DemoCandidate:
+    """A run's best evaluation for issue 30's demo rule: its worst camera set at that step."""
+
+    run_id: str
+    method: str
+    env_step: int
+    worst_set: str
+    success: float
+    sets: int
+
+
+def demo_candidates(study: Study, runs: Path) -> list[DemoCandidate]:
+    """Per run with evaluations under `runs/<run_id>/eval.csv` (no camera failing): the
+    evaluation whose worst camera set is best, over the steps where every camera set the run
+    evaluates has a row (an MVD run: all cameras and each alone; a single-camera run: its
+    camera). MVD runs first, then the others in study order."""
+    out = []
+    for e in entries(study):
+        path = runs / e.run_id / "eval.csv"
+        if e.extension or not path.is_file():
+            continue
+        by_step: dict[int, dict[str, list[float]]] = {}
+        for r in CsvLog(path, EVAL_COLUMNS).read():
+            if r.get("fail_schedule"):
+                continue
+            try:
+                step, value = int(float(r["env_step"])), float(r["success_rate"])
+            except (KeyError, TypeError, ValueError):
+                continue
+            by_step.setdefault(step, {}).setdefault(r["camera_set"], []).append(value)
+        sets = set().union(*(v.keys() for v in by_step.values())) if by_step else set()
+        best: DemoCandidate | None = None
+        for step, values in sorted(by_step.items()):
+            if set(values) != sets:
+                continue
+            means = {k: sum(v) / len(v) for k, v in values.items()}
+            worst = min(means, key=lambda k: means[k])
+            if best is None or means[worst] > best.success:
+                best = DemoCandidate(e.run_id, e.method, step, worst, means[worst], len(sets))
+        if best is not None:
+            out.append(best)
+    return sorted(out, key=lambda c: c.method != "mvd")
+
+
+def _demo_markdown(candidates: Sequence[DemoCandidate], runs: Path | None) -> list[str]:
+    """The demo section; `runs`: where the run folders (their checkpoints) are, if here."""
+    lines = [
+        "## Demo policy",
+        "",
+        f"Issue 30 ships a policy once one reaches {SUCCEEDS} final-step success on every "
+        "camera set it is evaluated on at one evaluation: an MVD run (all cameras and each "
+        "alone), until then a single-camera run on its camera. Each run's best evaluation:",
+        "",
+    ]
+    if not candidates:
+        return [*lines, "No evaluations yet.", ""]
+    lines += [
+        "| run | env step | camera sets | worst set | its success | meets the bar |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in candidates:
+        meets = "yes" if c.success >= SUCCEEDS else "no"
+        lines.append(
+            f"| {c.run_id} | {c.env_step:,} | {c.sets} | {c.worst_set} | {c.success:.2f} | "
+            f"{meets} |"
+        )
+    ready = [c for c in candidates if c.success >= SUCCEEDS]
+    mvd = [c for c in ready if c.method == "mvd"]
+    pick = mvd[0] if mvd else ready[0] if ready else None
+    lines.append("")
+    if pick is None:
+        lines.append("None meets the bar yet.")
+    elif runs is None:
+        lines.append(f"Ship {pick.run_id}: its checkpoints are on the machine that ran it.")
+    else:
+        lines.append(
+            f"Ship {pick.run_id}: `mvd-cluster export {runs / pick.run_id} --out "
+            f"demo/{pick.run_id}` (the run's best all-camera policy; check its model card's "
+            "table), then point `make demo` at it."
+        )
+    return [*lines, ""]
 
 
 # -- README ---------------------------------------------------------------------------------
@@ -459,6 +544,7 @@ def readme(
     thinned: Sequence[str] = (),
     results_dir: Path | None = None,
     learning: Mapping[str, Mapping[str, Series]] | None = None,
+    runs_dir: Path | None = None,
 ) -> str:
     task = PRESETS[study.preset]["env"]["task"]
     columns = data.columns(task) if data.curves else []
@@ -492,6 +578,8 @@ def readme(
         *claims_markdown(claims, {r.label: r.seeds for r in rows}),
         "",
     ]
+    if results_dir is not None:
+        lines += _demo_markdown(demo_candidates(study, results_dir / "runs"), runs_dir)
     if figure is not None:
         lines += [f"![success rate vs env steps]({figure.name})", ""]
     if results_dir is not None and (results_dir / RETURN_FIGURE).is_file():

@@ -40,7 +40,9 @@ from experiments.study_report import (
     LEARNING_FIGURE,
     RETURN_FIGURE,
     TRAINING_COLUMN,
+    _demo_markdown,
     _pace,
+    demo_candidates,
     learning_data,
     repeated_episodes,
     return_data,
@@ -815,3 +817,52 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         assert (results / "runs" / rid / "eval.csv").is_file()
     finally:
         assert not _kill_leftovers(run / "config.json")
+
+
+def test_the_demo_section_names_the_first_run_at_the_bar_on_every_camera_set(
+    tmp_path: Path,
+) -> None:
+    text = SMOKE_STUDY.format(steps=600).replace('["mvd", "vib"]', '["mvd", "single:cam_a"]')
+    (tmp_path / "s.toml").write_text(text.replace("vib = ", "mvd = "))
+    study = load_study(tmp_path / "s.toml")
+    runs = tmp_path / "runs"
+    mvd, single = study.run_id("mvd", 0), study.run_id("single:cam_a", 0)
+    evals = {
+        mvd: [
+            (200, "all", 0.9, ""),
+            (200, "cam_a", 0.9, ""),
+            (200, "cam_b", 0.5, ""),  # worst 0.5
+            (400, "all", 0.85, ""),
+            (400, "cam_a", 0.75, ""),
+            (400, "cam_a", 0.85, ""),  # two rows at a step: their mean, 0.8
+            (400, "cam_b", 0.9, ""),
+            (400, "all", 0.0, "cam_a@3"),  # a camera failing mid-episode: not the question
+            (600, "all", 1.0, ""),  # cam_a and cam_b not evaluated (yet): not a candidate
+        ],
+        single: [(200, "cam_a", 0.95, ""), (400, "cam_a", 0.7, "")],
+    }
+    for rid, rows in evals.items():
+        log = CsvLog(runs / rid / "eval.csv", EVAL_COLUMNS)
+        for step, cams, success, fail in rows:
+            log.append(
+                {
+                    "env_step": step,
+                    "camera_set": cams,
+                    "success_rate": success,
+                    "fail_schedule": fail,
+                }
+            )
+    found = demo_candidates(study, runs)
+    assert [(c.run_id, c.env_step, c.worst_set, c.sets) for c in found] == [
+        (mvd, 400, "cam_a", 3),
+        (single, 200, "cam_a", 1),
+    ]
+    assert found[0].success == pytest.approx(0.8)
+    section = "\n".join(_demo_markdown(found, tmp_path / "state" / "runs"))
+    assert f"| {mvd} | 400 | 3 | cam_a | 0.80 | yes |" in section
+    assert f"Ship {mvd}: `mvd-cluster export {tmp_path / 'state' / 'runs' / mvd} --out" in section
+    below = [dataclasses.replace(c, success=0.5) for c in found]
+    assert "None meets the bar yet." in "\n".join(_demo_markdown(below, None))
+    # MVD short of the bar: the single-camera run is the one to ship until then
+    only_single = [dataclasses.replace(found[0], success=0.5), found[1]]
+    assert f"Ship {single}" in "\n".join(_demo_markdown(only_single, None))
