@@ -12,7 +12,7 @@ export MALLOC_TRIM_THRESHOLD_ := 100000000000
 # roles' imports: 2.26 -> 2.16 s of CPU, median of 8 runs here; ~150 processes per `make test`).
 unexport PYTHONDONTWRITEBYTECODE
 
-.PHONY: demo test test-slow install check-render lint
+.PHONY: demo test test-quick test-slow install check-render lint
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -55,6 +55,10 @@ lint: $(STAMP)
 # modules are two groups, one per worker (tests/conftest.py).
 test: install lint
 	$(BIN)/pytest -q -m "not slow" -n 2 --dist loadgroup
+
+# The edit loop: the same but for the system tests (tests/conftest.py SYSTEM); CI runs `test`.
+test-quick: install lint
+	$(BIN)/pytest -q -m "not slow and not system" -n 2 --dist loadgroup
 
 test-slow: install
 	$(BIN)/pytest -q -m slow

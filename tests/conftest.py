@@ -34,6 +34,9 @@ CLUSTER_GROUPS = {
 """Modules whose tests run whole clusters of processes (`up`, routers, studies), in two groups
 of about equal time (measured with --durations)."""
 GROUP_OF = {m: g for g, mods in CLUSTER_GROUPS.items() for m in mods}
+SYSTEM = {*GROUP_OF, "test_learning", "test_slurm", "test_lossy_link"}
+"""Modules of system tests (marked `system`: `make test-quick` leaves them out): clusters,
+learning, Slurm, a lossy link. About four fifths of the suite's time."""
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -45,6 +48,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         module = item.module.__name__ if item.module is not None else item.nodeid
         item.add_marker(pytest.mark.xdist_group(GROUP_OF.get(module, module)))
+        if module in SYSTEM:
+            item.add_marker(pytest.mark.system)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
