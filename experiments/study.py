@@ -44,21 +44,28 @@ _TOP_KEYS = (
     "requires",
 )
 _EVAL_KEYS = ("every", "episodes", "camera_sets")
-_EXTEND_KEYS = ("methods", "seed", "below", "steps", "measure")
+_EXTEND_KEYS = ("methods", "seed", "below", "steps", "measure", "decide_by")
 _SLICE_KEYS = ("stop_margin_s", "min_run_s", "progress_every_s")
 _REQUIRES_KEYS = ("max_run_hours",)
 
 
 @dataclass(frozen=True)
 class Extension:
-    """Lengthen `methods`' runs of `seed` to `steps` when none reached `below` success on its
-    own cameras at the study budget (`measure`: the last evaluation, or the best one)."""
+    """Lengthen `methods`' runs of `seed` to `steps` when none of `decide_by`'s runs (default:
+    `methods`) reached `below` success on its own cameras at the study budget (`measure`: the
+    last evaluation, or the best one). The decision is due once the `decide_by` runs finished."""
 
     methods: tuple[str, ...]
     seed: int
     below: float
     steps: int
     measure: Measure = "last"
+    decide_by: tuple[str, ...] = ()
+    """The runs whose success decides (empty: `methods`)."""
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        return self.decide_by or self.methods
 
 
 @dataclass(frozen=True)
@@ -292,7 +299,11 @@ def _extension(
     if measure not in ("last", "best"):
         raise c.fail("extend.measure", measure, "'last' or 'best'")
     below = c.num("extend.below", t["below"], 0.0, 1.0)
-    return Extension(ext_methods, seed, below, ext_steps, measure)
+    decide_by = c.str_list("extend.decide_by", t["decide_by"]) if "decide_by" in t else ()
+    for m in decide_by:
+        if m not in ext_methods:
+            raise c.fail("extend.decide_by", m, f"one of extend.methods ({', '.join(ext_methods)})")
+    return Extension(ext_methods, seed, below, ext_steps, measure, decide_by)
 
 
 # -- the runs' configs and commands ----------------------------------------------------------
@@ -392,7 +403,7 @@ def extension_inputs(study: Study) -> list[Entry]:
     return [
         e
         for e in entries(study)
-        if not e.extension and e.seed == ext.seed and e.method in ext.methods
+        if not e.extension and e.seed == ext.seed and e.method in ext.inputs
     ]
 
 

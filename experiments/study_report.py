@@ -553,8 +553,8 @@ def readme(
     if study.note:
         lines += [study.note, ""]
     extension = (
-        f" ({', '.join(ext.methods)} seed {ext.seed}: {ext.steps:,} if none reached "
-        f"{ext.below} success on its own cameras)"
+        f" ({', '.join(ext.methods)} seed {ext.seed}: {ext.steps:,} if none of "
+        f"{', '.join(ext.inputs)} reached {ext.below} success on its own cameras)"
         if ext
         else ""
     )

@@ -27,6 +27,7 @@ from experiments.study import (
     decide_extension,
     entries,
     extension_due,
+    extension_inputs,
     load_study,
     next_runs,
     own_success,
@@ -866,3 +867,29 @@ def test_the_demo_section_names_the_first_run_at_the_bar_on_every_camera_set(
     # MVD short of the bar: the single-camera run is the one to ship until then
     only_single = [dataclasses.replace(found[0], success=0.5), found[1]]
     assert f"Ship {single}" in "\n".join(_demo_markdown(only_single, None))
+
+
+def test_an_extension_decided_by_one_run_lets_it_go_on_while_the_others_train(
+    tmp_path: Path,
+) -> None:
+    text = panda_vib_held(tmp_path).path.read_text()
+    assert "\n[extend]\n" in text
+    path = tmp_path / "decided-by-one.toml"
+    path.write_text(
+        text.replace("\n[extend]\n", '\n[extend]\ndecide_by = ["single:first_person"]\n')
+    )
+    study = load_study(path)
+    mvd0, fp0 = f"{P}-mvd-s0", f"{P}-single-first_person-s0"
+    views = {fp0: RunView(30_000, 30_000), mvd0: RunView(0, 8_000)}  # mvd still training
+    assert [e.run_id for e in extension_inputs(study)] == [fp0]
+    assert extension_due(study, views, None)
+    assert not extension_due(study, {mvd0: views[mvd0]}, None)
+    # extended: first_person goes on to 60k beside mvd (seed 1 and vib s0 still wait)
+    nxt = next_runs(study, views, True, {mvd0}, 1)
+    assert [(e.run_id, e.steps) for e in nxt] == [(fp0, 60_000)]
+    assert target_steps(study, mvd0, True) == 60_000
+    # not extended: the study goes on as the budget says
+    assert ids(next_runs(study, views, False, {mvd0}, 1)) == [f"{P}-single-third_person_front-s0"]
+    path.write_text(text.replace("\n[extend]\n", '\n[extend]\ndecide_by = ["vib"]\n'))
+    with pytest.raises(ConfigError, match=r"extend\.decide_by='vib' is invalid"):
+        load_study(path)
