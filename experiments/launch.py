@@ -1,7 +1,7 @@
-"""How a study or a sweep starts one of its runs: `mvd-cluster up ...` (or `serial`) as a
-subprocess whose output goes to the run's log, told not to print its own cost (the study or
-sweep said the cost of all its runs), in a session of its own when the caller decides about
-Ctrl-C itself (a study: it stops its runs with SIGINT at the end of a slice)."""
+"""What a study and a sweep share to start a run: the method names (`METHODS`,
+'single:<camera>') as `up` options, the run ids, the `up` command line, and `spawn_run`: `up`
+(or `serial`) as a subprocess logging to the run's log, told not to print its own cost, in a
+session of its own when the caller handles Ctrl-C itself (a study stops its runs with SIGINT)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,8 @@ from collections.abc import Mapping, Sequence
 from typing import IO, Any
 
 from deploy.cost import NO_ESTIMATE_ENV
+from mvd.config import PRESETS
+from mvd.envs.specs import task_spec
 
 METHODS: dict[str, dict[str, str]] = {
     "mvd": {"agent.method": "mvd"},
@@ -27,6 +29,16 @@ METHODS: dict[str, dict[str, str]] = {
     "mvd:no_private_neg": {"agent.method": "mvd", "agent.mvd.private_negatives": "false"},
 }
 """Method name -> dotted config overrides (agent.method goes on the command line as --method)."""
+
+
+def cameras_of(preset_name: str) -> tuple[str, ...]:
+    """The cameras of a task preset's task (what 'single:<camera>' may name)."""
+    return task_spec(PRESETS[preset_name]["env"]["task"]).cameras
+
+
+def run_id(preset: str, method: str, seed: int) -> str:
+    """A run's id in a study or a sweep: ``<preset>-<method, ':' as '-'>-s<seed>``."""
+    return f"{preset}-{method.replace(':', '-')}-s{seed}"
 
 
 def method_options(method: str) -> tuple[dict[str, Any], list[str]]:

@@ -14,10 +14,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from deploy import options as o
-from experiments.launch import METHODS, method_options
+from experiments.launch import METHODS, cameras_of, method_options
+from experiments.launch import run_id as launch_run_id
 from experiments.launch import up_args as cli_args
-from experiments.sweep import cameras_of
-from experiments.sweep import run_id as sweep_run_id
 from mvd.config import PRESETS, ConfigError, RunConfig
 
 Measure = Literal["last", "best"]
@@ -105,7 +104,7 @@ class Study:
     hours of updates (`[requires]`, experiments/study_pace.py); None: anywhere."""
 
     def run_id(self, method: str, seed: int) -> str:
-        return sweep_run_id(self.preset, method, seed)
+        return launch_run_id(self.preset, method, seed)
 
     def run_ids(self) -> list[str]:
         return [e.run_id for e in entries(self) if not e.extension]

@@ -22,10 +22,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from deploy import options as o
 from deploy.runs import progress_steps
-from experiments.launch import METHODS, method_options, spawn_run, up_args
+from experiments.launch import METHODS, cameras_of, method_options, run_id, spawn_run, up_args
 from experiments.records import RunRecord, now_iso
 from mvd.config import PRESETS, ConfigError, RunConfig
-from mvd.envs.specs import task_spec
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog, write_json
 from mvd.suggest import did_you_mean
 
@@ -54,15 +53,6 @@ class SweepRun:
 
 def allowed_methods() -> str:
     return ", ".join([*METHODS, "single:<camera>", "single:each"])
-
-
-def cameras_of(preset_name: str) -> tuple[str, ...]:
-    """The cameras of a task preset's task."""
-    return task_spec(PRESETS[preset_name]["env"]["task"]).cameras
-
-
-def run_id(task: str, method: str, seed: int) -> str:
-    return f"{task}-{method.replace(':', '-')}-s{seed}"
 
 
 def expand_methods(methods: Sequence[str], tasks: Sequence[str]) -> dict[str, list[str]]:
