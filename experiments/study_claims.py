@@ -94,11 +94,16 @@ def paper_claims(task: str) -> list[tuple[str, str, tuple[tuple[str, Want], ...]
 
 
 def check_claims(
-    rows: Sequence[TableRow], task: str, target_steps: int, methods: Sequence[str] = ()
+    rows: Sequence[TableRow],
+    task: str,
+    target_steps: int,
+    methods: Sequence[str] = (),
+    extending: Mapping[str, int] | None = None,
 ) -> list[Claim]:
     """Each claim of `paper_claims(task)` against the success table `rows`; a method's runs
     count as finished when their common last evaluation step is at least `target_steps`.
-    `methods`: the study's (a method in it with no row yet is "not yet", not "not in")."""
+    `methods`: the study's (a method in it with no row yet is "not yet", not "not in").
+    `extending`: method -> the steps its extended run is still training to ("not yet")."""
     by_label = {r.label: r for r in rows}
     out = []
     for text, method, checks in paper_claims(task):
@@ -122,7 +127,7 @@ def check_claims(
             f"{pretty_camera_set(c)} {row.values[c][0]:.2f} ± {row.values[c][1]:.2f}"
             for c, _ in checks
         )
-        if row.step < target_steps:
+        if row.step < target_steps or method in (extending or {}):
             verdict: Verdict = "not yet"
         elif all(_meets(row.values[c][0], want) for c, want in checks):
             verdict = "holds"

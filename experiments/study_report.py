@@ -567,13 +567,21 @@ def readme(
         f"Written by `mvd-cluster study report` on {now_iso()} from {source}.",
         "",
     ]
-    claims = check_claims(rows, task, study.steps, study.methods)
+    extending = {
+        e.method: e.steps
+        for e in entries(study)
+        if e.extension and state.extend and state.runs[e.run_id].finished_at < e.steps
+    }
+    claims = check_claims(rows, task, study.steps, study.methods, extending)
     lines += [
         "## The paper's claims",
         "",
         f"Each claim on the final-step success of the deterministic evaluations at the last step "
         f"all of the method's runs reached: 'succeeds' is a mean >= {SUCCEEDS}, 'fails' <= "
-        f"{FAILS}; a verdict once the runs reached {study.steps:,} env steps, 'not yet' before.",
+        f"{FAILS}; a verdict once the runs reached {study.steps:,} env steps, 'not yet' before "
+        "and while a method's run is extended"
+        + "".join(f"; {m} to {n:,}" for m, n in extending.items())
+        + ".",
         "",
         *claims_markdown(claims, {r.label: r.seeds for r in rows}),
         "",

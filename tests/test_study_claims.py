@@ -41,6 +41,19 @@ def test_each_claim_gets_its_verdict_from_the_measured_success() -> None:
     )
     (mvd,) = [c for c in check_claims([worse], "panda-reach", 30_000) if c.method == "mvd"]
     assert mvd.verdict == "does not hold"
+    # a method whose run is extended past the budget has no verdict until it gets there
+    short = row("single:first_person", 35_000, first_person=0.15)
+    extending = {"single:first_person": 60_000}
+    (fp,) = [
+        c
+        for c in check_claims([short], "panda-reach", 30_000, (), extending)
+        if c.method == "single:first_person"
+    ]
+    assert (fp.verdict, fp.measured) == ("not yet", "first-person 0.15 ± 0.10")
+    (fp,) = [
+        c for c in check_claims([short], "panda-reach", 30_000) if c.method == "single:first_person"
+    ]
+    assert fp.verdict == "does not hold"
 
 
 def test_vib_must_fail_on_every_single_camera_and_missing_columns_are_not_yet() -> None:
