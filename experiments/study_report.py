@@ -33,6 +33,7 @@ from mvd.analysis.plot import (
     aggregate,
     collect,
     draw,
+    finite_value,
     load_run,
     pretty_camera_set,
     save_figure,
@@ -287,13 +288,10 @@ def demo_candidates(study: Study, runs: Path) -> list[DemoCandidate]:
             continue
         by_step: dict[int, dict[str, list[float]]] = {}
         for r in CsvLog(path, EVAL_COLUMNS).read():
-            if r.get("fail_schedule"):
+            step, value = finite_value(r, "env_step"), finite_value(r, "success_rate")
+            if r.get("fail_schedule") or step is None or value is None:
                 continue
-            try:
-                step, value = int(float(r["env_step"])), float(r["success_rate"])
-            except (KeyError, TypeError, ValueError):
-                continue
-            by_step.setdefault(step, {}).setdefault(r["camera_set"], []).append(value)
+            by_step.setdefault(int(step), {}).setdefault(r["camera_set"], []).append(value)
         sets = set().union(*(v.keys() for v in by_step.values())) if by_step else set()
         best: DemoCandidate | None = None
         for step, values in sorted(by_step.items()):
