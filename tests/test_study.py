@@ -752,30 +752,37 @@ def _slice(
 SMOKE_STEPS = 3000
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(420)
 def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path) -> None:
     # A budget the first 15 s slice cannot reach (it trains ~5 s of it: ~1,500 env steps at
-    # QUICK's pace on an idle machine), so that the second one resumes a learner.
+    # QUICK's pace on an idle machine), so that the second one resumes a learner. On a loaded
+    # machine the SIGINT (9 s into the run) can come before the learner has anything to keep:
+    # then no checkpoint, and the next 15 s slice starts the run over (at most 3 tries).
     n = SMOKE_STEPS
     study = _smoke_study(tmp_path, steps=n, quick=True)
     rid = study.run_ids()[0]
     run = tmp_path / "state" / "runs" / rid
     try:
-        t0 = time.monotonic()
-        first = _slice(study, tmp_path, "15s", timeout=90)
-        took = time.monotonic() - t0
-        assert first.returncode == 0, first.stdout + first.stderr
-        assert took < 15 + 20, f"the slice overran: {took:.0f} s"
-        assert (
-            f"start {rid} at 0 -> {n:,}" in first.stdout
-            and "slice ended (deadline)" in first.stdout
-        )
-        assert not run_processes(run / "config.json")  # every role stopped
+        tries = 0
+        while tries < 3 and not any((run / "checkpoints").glob("learner-*.pt")):
+            tries += 1
+            t0 = time.monotonic()
+            first = _slice(study, tmp_path, "15s", timeout=90)
+            took = time.monotonic() - t0
+            assert first.returncode == 0, first.stdout + first.stderr
+            assert took < 15 + 20, f"the slice overran: {took:.0f} s"
+            assert (
+                f"start {rid} at 0 -> {n:,}" in first.stdout
+                and "slice ended (deadline)" in first.stdout
+            )
+            assert not run_processes(run / "config.json")  # every role stopped
         state = json.loads((tmp_path / "state" / "study.json").read_text())
         rec = state["runs"][rid]
-        assert rec["status"] in ("stopped", "pending") and rec["slices"][0]["outcome"] == "stopped"
+        assert rec["status"] in ("stopped", "pending")
+        assert [s["outcome"] for s in rec["slices"]] == ["stopped"]  # a restart drops its slices
+        assert [r["why"] for r in rec["restarts"]] == ["no checkpoint to resume from"] * (tries - 1)
         assert state["runs"][study.run_ids()[1]]["status"] == "held"
-        assert any((run / "checkpoints").glob("learner-*.pt"))
+        assert any((run / "checkpoints").glob("learner-*.pt")), f"no checkpoint in {tries} slices"
         steps_after_first = read_steps(run)
         assert steps_after_first < SMOKE_STEPS  # the second slice resumes a learner
 
@@ -792,7 +799,7 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         for s in [*rec["slices"], *state["slices"]]:
             assert len(s["commit"]) == 40 and isinstance(s["dirty"], bool)
             assert len(s["code_version"]) == 12
-        assert len(state["slices"]) == 2 and all("end" in s for s in state["slices"])
+        assert len(state["slices"]) == tries + 1 and all("end" in s for s in state["slices"])
         # what the learner computed in on this machine (agent.precision 'auto' resolved), and where
         assert {s["precision"] for s in rec["slices"]} <= {"float32", "bfloat16"}
         assert all(s["cpu"] for s in state["slices"])
