@@ -782,7 +782,11 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         assert [s["outcome"] for s in rec["slices"]] == ["stopped"]  # a restart drops its slices
         assert [r["why"] for r in rec["restarts"]] == ["no checkpoint to resume from"] * (tries - 1)
         assert state["runs"][study.run_ids()[1]]["status"] == "held"
-        assert any((run / "checkpoints").glob("learner-*.pt")), f"no checkpoint in {tries} slices"
+        learner_log = run / "logs" / "learner.log"
+        assert any((run / "checkpoints").glob("learner-*.pt")), (
+            f"no checkpoint in {tries} slices; the learner said: "
+            + (learner_log.read_text()[-3000:] if learner_log.is_file() else "(no log)")
+        )
         steps_after_first = read_steps(run)
         assert steps_after_first < SMOKE_STEPS  # the second slice resumes a learner
 
