@@ -18,6 +18,7 @@ from experiments.launch import METHODS, cameras_of, method_options
 from experiments.launch import run_id as launch_run_id
 from experiments.launch import up_args as cli_args
 from mvd.config import PRESETS, ConfigError, RunConfig
+from mvd.runlog import finite_value
 
 Measure = Literal["last", "best"]
 Status = Literal["done", "held", "skipped", "waiting", "running", "ready"]
@@ -477,18 +478,16 @@ def own_success(
     measure: Measure = "last",
 ) -> float | None:
     """Success on `camera_set` at the budget `up_to` from eval.csv rows (rows with a
-    fail_schedule, or past the budget's evaluation bin, are left out): the evaluation at the
-    largest env step ('last'; several rows there are averaged) or the best one; None if none."""
+    fail_schedule, past the budget's evaluation bin, or without a finite step and success are
+    left out): the evaluation at the largest env step ('last'; several rows there are averaged)
+    or the best one; None if none."""
     points: list[tuple[int, float]] = []
     for r in rows:
         if r.get("camera_set") != camera_set or r.get("fail_schedule"):
             continue
-        try:
-            step, value = int(float(r["env_step"])), float(r["success_rate"])
-        except (KeyError, TypeError, ValueError):
-            continue
-        if step < up_to + eval_every:
-            points.append((step, value))
+        step, value = finite_value(r, "env_step"), finite_value(r, "success_rate")
+        if step is not None and value is not None and step < up_to + eval_every:
+            points.append((int(step), value))
     if not points:
         return None
     if measure == "best":

@@ -33,14 +33,13 @@ from mvd.analysis.plot import (
     aggregate,
     collect,
     draw,
-    finite_value,
     load_run,
     pretty_camera_set,
     save_figure,
 )
 from mvd.config import PRESETS
 from mvd.envs.specs import task_spec
-from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog, write_json
+from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog, finite_value, write_json
 
 MAX_PROGRESS_ROWS = 2000
 FIGURE = "success.png"

@@ -11,6 +11,7 @@ import fcntl
 import io
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -20,6 +21,16 @@ from pathlib import Path
 from typing import Any
 
 log = logging.getLogger("mvd.runlog")
+
+
+def finite_value(row: Mapping[str, str], column: str) -> float | None:
+    """A CSV cell as a finite float; None if missing, not a number, NaN or infinite."""
+    try:
+        v = float(row[column])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
 
 PROGRESS_COLUMNS = (
     "time",  # unix seconds

@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import io
 import json
+import math
 import os
 import shutil
 import signal
@@ -287,11 +288,15 @@ def test_own_success_reads_the_budget_evaluation_of_the_own_cameras() -> None:
         row(30_000, "first_person", 0.9),
         row(30_000, "all", 1.0, "first_person@5"),
         row(35_000, "all", 1.0),  # past the budget's evaluation (an extended run)
+        row(30_000, "first_person", math.nan),  # an evaluation that measured nothing
+        row(30_000, "third_person_front", math.nan),
+        {"env_step": "", "camera_set": "all", "success_rate": "1.0", "fail_schedule": ""},
     ]
     kw = {"up_to": 30_000, "eval_every": 2500}
     assert own_success(rows, "all", **kw) == pytest.approx(0.3)
     assert own_success(rows, "all", measure="best", **kw) == 0.6
-    assert own_success(rows, "first_person", **kw) == 0.9
+    assert own_success(rows, "first_person", **kw) == 0.9  # the NaN row does not poison it
+    assert own_success(rows, "third_person_front", **kw) is None
     assert own_success(rows, "third_person_side", **kw) is None
 
 

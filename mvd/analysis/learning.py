@@ -19,8 +19,8 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter
 from numpy.typing import NDArray
 
-from mvd.analysis.plot import finite_value, steps_formatter
-from mvd.runlog import PROGRESS_COLUMNS, CsvLog
+from mvd.analysis.plot import steps_formatter
+from mvd.runlog import PROGRESS_COLUMNS, CsvLog, finite_value
 
 QUANTITIES: dict[str, str] = {
     "critic_loss": "critic loss (TD, both Qs)",

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from mvd.config import PRESETS, MVDConfig, RunConfig, load_config_file, train_cameras
 from mvd.envs.specs import TASKS, task_spec
 from mvd.failures import RandomFailures, parse_schedule
-from mvd.runlog import EVAL_COLUMNS, CsvLog
+from mvd.runlog import EVAL_COLUMNS, CsvLog, finite_value
 
 Metric = Literal["success", "return"]
 METRICS: dict[str, tuple[str, str]] = {
@@ -179,15 +179,6 @@ def column_name(camera_set: str, run_cameras: Sequence[str], task: str) -> str:
 
 def _rows(run: RunInfo) -> list[dict[str, str]]:
     return CsvLog(run.path / "eval.csv", EVAL_COLUMNS).read()
-
-
-def finite_value(row: Mapping[str, str], column: str) -> float | None:
-    """A CSV cell as a finite float; None if missing, not a number, NaN or infinite."""
-    try:
-        v = float(row[column])
-    except (KeyError, TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
 
 
 # -- aggregation --------------------------------------------------------------------------------
@@ -565,7 +556,6 @@ __all__ = [
     "column_name",
     "draw",
     "find_runs",
-    "finite_value",
     "load_run",
     "method_label",
     "parse_fail_schedule",
