@@ -44,8 +44,8 @@ class Provenance:
     """Where a policy came from."""
 
     source: str
-    """'best' (the run's best all-camera evaluation so far) or 'checkpoint' (a learner
-    checkpoint's policy)."""
+    """'best' (the run's best evaluation so far on all its training cameras) or 'checkpoint'
+    (a learner checkpoint's policy)."""
     run_id: str
     policy_version: int
     env_steps: int
@@ -389,8 +389,8 @@ def model_card(
 ) -> str:
     cams = ", ".join(f"`{c}`" for c in train_cameras(cfg))
     chosen = {
-        "best": "the best all-camera evaluation of the run so far (final-step success, then "
-        "return)",
+        "best": "the run's best evaluation so far on the cameras it trained on, together "
+        "(final-step success, then return)",
         "checkpoint": "a learner checkpoint's policy",
         "policy": "a policy written with `mvd.export.save`",
     }.get(prov.source, prov.source)
