@@ -422,12 +422,18 @@ def plan(
     active: Collection[str] = (),
 ) -> list[tuple[Entry, Status]]:
     """Every entry with its status: done, held, skipped (extension decided off), waiting
-    (behind the extension), running (`active`), ready."""
+    (on the extension's decision, or behind extension runs not started yet), running
+    (`active`), ready. The extension runs start before any run after them; once each is done
+    or running, a free slot takes the next run (a core does not idle while the longest
+    extension run finishes)."""
     out: list[tuple[Entry, Status]] = []
     inputs_held = any(e.method in study.held for e in extension_inputs(study))
     ext_entries = [e for e in entries(study) if e.extension]
-    ext_done = all(views.get(e.run_id, RunView()).finished_at >= e.steps for e in ext_entries)
-    barrier_open = extend is False or inputs_held or (extend is True and ext_done)
+    ext_started = all(
+        e.run_id in active or views.get(e.run_id, RunView()).finished_at >= e.steps
+        for e in ext_entries
+    )
+    barrier_open = extend is False or inputs_held or (extend is True and ext_started)
     past_barrier = False
     for e in entries(study):
         view = views.get(e.run_id, RunView())

@@ -262,8 +262,14 @@ def test_extension_rule_runs_before_any_seed_1_run(tmp_path: Path) -> None:
     assert target_steps(study, mvd0, True) == 60_000 and target_steps(study, mvd0, None) == 30_000
     nxt = next_runs(study, views, True, (), 2)
     assert [(e.run_id, e.steps) for e in nxt] == [(mvd0, 60_000), (fp0, 60_000)]
+    # an extension run not started yet comes first; seed 1 waits for it
+    assert ids(next_runs(study, views, True, {mvd0}, 1)) == [fp0]
     views[mvd0] = RunView(60_000, 60_000)
-    assert ids(next_runs(study, views, True, {fp0}, 1)) == []  # seed 1 waits for first_person
+    assert ids(next_runs(study, views, True, (), 1)) == [fp0]
+    # every extension run done or running: a free slot takes seed 1 (no core idles for hours)
+    assert ids(next_runs(study, views, True, {fp0}, 1)) == [f"{P}-mvd-s1"]
+    statuses = {e.run_id: s for e, s in plan(study, views, True, {fp0})}
+    assert statuses[fp0] == "running" and statuses[f"{P}-mvd-s1"] == "ready"
     views[fp0] = RunView(60_000, 60_000)
     assert ids(next_runs(study, views, True, (), 1)) == [f"{P}-mvd-s1"]
     # one of them reached it: no extension, seed 1 goes on
