@@ -165,6 +165,8 @@ class ServerCounters:
     """Weight sets swapped in (`load_weights`)."""
     weights_dropped: int = 0
     """Weight sets a `WeightsFollower` received and dropped (undecodable, other tensors)."""
+    weights_superseded: int = 0
+    """Weight sets a newer broadcast replaced before the follower read them (not drops)."""
     following: str = ""
     """The run whose weights a `WeightsFollower` loads ("" : none)."""
 
@@ -333,8 +335,9 @@ class WeightsFollower:
     arrived it loads the newest only, even with a lower version than the served one (a restarted
     learner resumes from its checkpoint). Undecodable weights and weights that do not fit the
     served networks, and weights not sent by the learner, are counted in `counters.dropped`
-    (reasons: the `DecodeError` reasons, "overflow", "bad_tensors", "not_from_learner") with a
-    log line at most every 10 s per reason.
+    (reasons: the `DecodeError` reasons, "bad_tensors", "not_from_learner") with a log line at
+    most every 10 s per reason; broadcasts a newer one replaced while the follower was busy, in
+    `counters.superseded`.
     """
 
     def __init__(
@@ -355,7 +358,7 @@ class WeightsFollower:
         self.fetch_every_s, self.fetch_timeout_s = fetch_every_s, fetch_timeout_s
         self.broadcast_seen = False
         self._last_fetch = -float("inf")
-        self.sub = transport.subscribe(keys.weights_key(self.run_id), maxsize=4)
+        self.sub = transport.subscribe(keys.weights_key(self.run_id), maxsize=4, newest_wins=True)
         server.counters.following = self.run_id
 
     def poll(self, wait_s: float = 0.0) -> bool:
@@ -373,6 +376,7 @@ class WeightsFollower:
             newest = self._fetch_latest()
         loaded = newest is not None and self._load(newest)
         self.server.counters.weights_dropped = self.counters.total_dropped
+        self.server.counters.weights_superseded = self.counters.superseded
         return loaded
 
     def _fetch_latest(self) -> Weights | None:
@@ -421,7 +425,7 @@ def status_text(server: PolicyServer, where: str) -> str:
     errors = ", ".join(f"{k} {v}" for k, v in sorted(c.errors.items())) or "none"
     follow = (
         f"; following {c.following}: {c.weights_loaded} weight sets loaded, "
-        f"{c.weights_dropped} dropped"
+        f"{c.weights_dropped} dropped, {c.weights_superseded} superseded"
         if c.following
         else ""
     )

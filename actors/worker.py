@@ -49,8 +49,12 @@ class _Inbox:
         self.transport = transport
         self.limits = Limits(cameras=frozenset(train_cameras(cfg)))
         self.counters = ReceiveCounters()
-        self.weights: Subscription = transport.subscribe(keys.weights_key(self.run), maxsize=4)
-        self.progress: Subscription = transport.subscribe(keys.progress_key(self.run), maxsize=16)
+        self.weights: Subscription = transport.subscribe(
+            keys.weights_key(self.run), maxsize=4, newest_wins=True
+        )
+        self.progress: Subscription = transport.subscribe(
+            keys.progress_key(self.run), maxsize=16, newest_wins=True
+        )
 
     def fetch_latest_weights(self, timeout: float) -> Weights | None:
         payload = self.transport.get(keys.latest_weights_key(self.run), timeout=timeout)

@@ -26,7 +26,7 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
     )
     alive: set[tuple[str, str]] = set()
     try:
-        progress_sub = transport.subscribe(keys.progress_key(run), maxsize=4)
+        progress_sub = transport.subscribe(keys.progress_key(run), maxsize=4, newest_wins=True)
         eval_sub = transport.subscribe(keys.eval_all_key(run), maxsize=64)
 
         def on_alive(key: str, up: bool) -> None:

@@ -266,7 +266,7 @@ class Supervisor:
         limits = Limits(cameras=frozenset(train_cameras(self.cfg)))
         counters = ReceiveCounters()
         self._subs = [
-            transport.subscribe(keys.progress_key(run), maxsize=8),
+            transport.subscribe(keys.progress_key(run), maxsize=8, newest_wins=True),
             transport.subscribe(keys.eval_all_key(run), maxsize=64),
             transport.subscribe(keys.heartbeat_all_key(run), maxsize=256),
         ]

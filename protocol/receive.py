@@ -25,6 +25,9 @@ class ReceiveCounters:
     """Payloads taken from the subscription (not counting those lost to overflow)."""
     decoded: int = 0
     dropped: dict[str, int] = field(default_factory=dict)
+    superseded: int = 0
+    """Samples a newer one pushed out of a `newest_wins` subscription: not drops (a busy
+    evaluator skips the weights broadcast while it evaluated and loads the newest)."""
     log_every_s: float = 10.0
     _overflow_seen: dict[int, tuple[Subscription, int]] = field(default_factory=dict, repr=False)
     """Per subscription (by id, the subscription held so the id stays its own): the overflow
@@ -61,6 +64,7 @@ class ReceiveCounters:
         return {
             "received": self.received,
             "decoded": self.decoded,
+            "superseded": self.superseded,
             **{f"dropped_{k}": v for k, v in self.dropped.items()},
         }
 
@@ -77,9 +81,12 @@ def receive(
     """Decode what `sub` holds now (up to `max_items`), count every drop, return the good ones."""
     _, seen = counters._overflow_seen.get(id(sub), (sub, 0))
     overflow = sub.dropped_overflow
-    counters.add_drops(
-        "overflow", overflow - seen, f"subscription {sub.key_expr} full ({sub.maxsize})"
-    )
+    if sub.newest_wins:
+        counters.superseded += overflow - seen
+    else:
+        counters.add_drops(
+            "overflow", overflow - seen, f"subscription {sub.key_expr} full ({sub.maxsize})"
+        )
     counters._overflow_seen[id(sub)] = (sub, overflow)
     out: list[Message] = []
     for sample in sub.drain(max_items):

@@ -54,13 +54,19 @@ class Handle:
 
 
 class Subscription:
-    """A bounded FIFO of received samples; on overflow the oldest is dropped and counted."""
+    """A bounded FIFO of received samples; on overflow the oldest is dropped and counted.
+    `newest_wins`: the reader wants the newest sample only (weights, progress), so what a
+    newer one pushes out is superseded, not lost (`protocol.receive` counts it apart from drops).
+    """
 
-    def __init__(self, key_expr: str, maxsize: int = DEFAULT_MAXSIZE) -> None:
+    def __init__(
+        self, key_expr: str, maxsize: int = DEFAULT_MAXSIZE, *, newest_wins: bool = False
+    ) -> None:
         if maxsize < 1:
             raise ValueError(f"maxsize must be >= 1, got {maxsize}")
         self.key_expr = key_expr
         self.maxsize = maxsize
+        self.newest_wins = newest_wins
         self._queue: collections.deque[Sample] = collections.deque()
         self._cond = threading.Condition(threading.Lock())
         self._received = 0
@@ -135,8 +141,10 @@ class Transport(Protocol):
         `keys.wiring()` gives the key unless `congestion` says otherwise."""
         ...
 
-    def subscribe(self, key_expr: str, *, maxsize: int = DEFAULT_MAXSIZE) -> Subscription:
-        """Receive every put matching `key_expr` into a bounded queue."""
+    def subscribe(
+        self, key_expr: str, *, maxsize: int = DEFAULT_MAXSIZE, newest_wins: bool = False
+    ) -> Subscription:
+        """Receive every put matching `key_expr` into a bounded queue (`Subscription`)."""
         ...
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> Handle:
@@ -221,9 +229,11 @@ class InProcessTransport(Transport):
         for s in subs:
             s.push(sample)
 
-    def subscribe(self, key_expr: str, *, maxsize: int = DEFAULT_MAXSIZE) -> Subscription:
+    def subscribe(
+        self, key_expr: str, *, maxsize: int = DEFAULT_MAXSIZE, newest_wins: bool = False
+    ) -> Subscription:
         self._check_open()
-        sub = Subscription(check_key_expr(key_expr), maxsize)
+        sub = Subscription(check_key_expr(key_expr), maxsize, newest_wins=newest_wins)
 
         def remove() -> None:
             with self.bus.lock:

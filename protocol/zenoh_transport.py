@@ -173,9 +173,11 @@ class ZenohTransport(Transport):
         self._check_open()
         self._publisher(key, congestion or congestion_for(key)).put(payload)
 
-    def subscribe(self, key_expr: str, *, maxsize: int = DEFAULT_MAXSIZE) -> Subscription:
+    def subscribe(
+        self, key_expr: str, *, maxsize: int = DEFAULT_MAXSIZE, newest_wins: bool = False
+    ) -> Subscription:
         self._check_open()
-        sub = Subscription(check_key_expr(key_expr), maxsize)
+        sub = Subscription(check_key_expr(key_expr), maxsize, newest_wins=newest_wins)
 
         def on_sample(s: zenoh.Sample) -> None:  # on a Zenoh thread: copy and queue only
             sub.push(Sample(str(s.key_expr), s.payload.to_bytes()))

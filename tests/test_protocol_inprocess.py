@@ -167,6 +167,33 @@ def test_receive_counts_and_drops_with_one_log_line_per_reason(
     t.close()
 
 
+def test_a_newest_wins_subscription_counts_what_newer_samples_replaced_apart_from_drops(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # an evaluator busy for minutes while weights keep coming loads the newest; the ones in
+    # between are superseded, not lost: no drop counted, no warning logged
+    t = InProcessTransport()
+    key = keys.transitions_key(RUN, "x")
+    sub = t.subscribe(key, maxsize=4, newest_wins=True)
+    plain = t.subscribe(key, maxsize=4)
+    rng = np.random.default_rng(0)
+    sent = [make_chunk(rng, run=RUN, seq=k, T=2, H=8, W=8) for k in range(10)]
+    for m in sent:
+        t.publish(key, encode(m))
+    counters, plain_counters = ReceiveCounters(), ReceiveCounters()
+    with caplog.at_level(logging.WARNING, logger="protocol.receive"):
+        got = receive(sub, None, RUN, counters)
+    assert [m.seq for m in got] == [6, 7, 8, 9]
+    assert counters.superseded == 6 and counters.dropped == {} and not caplog.records
+    assert counters.as_dict()["superseded"] == 6
+    assert len(receive(plain, None, RUN, plain_counters)) == 4  # the same queue, counted as lost
+    assert plain_counters.dropped == {"overflow": 6} and plain_counters.superseded == 0
+    t.publish(key, encode(sent[0]))
+    receive(sub, None, RUN, counters)
+    assert counters.superseded == 6  # counted once
+    t.close()
+
+
 def test_heartbeats_hold_the_token_and_are_rate_limited() -> None:
     from protocol.heartbeat import Heartbeats
 

@@ -304,12 +304,14 @@ def test_serve_follows_a_live_smoke_cluster(tmp_path: Path) -> None:
         assert len(set(v)) >= 4, (j, v, out, up_out[-3000:])
         assert v == sorted(v) and v[-1] > 1, (j, v)
         assert servers[j].returncode == 0, out
-        # nothing dropped but superseded sets: a follower that lags behind on a loaded machine
-        # loses the oldest of its queued broadcasts ("overflow"), never a bad or foreign one
-        found = re.search(rf"following {RUN}: \d+ weight sets loaded, (\d+) dropped", out)
+        # nothing dropped: a follower that lags behind on a loaded machine skips the oldest of
+        # its queued broadcasts (superseded, not dropped), and none is bad or foreign
+        found = re.search(
+            rf"following {RUN}: \d+ weight sets loaded, (\d+) dropped, \d+ superseded", out
+        )
         assert found, (j, out)
-        reasons = set(re.findall(r"dropped \d+ message\(s\) \((\w+);", out))
-        assert int(found.group(1)) == 0 or reasons == {"overflow"}, (j, reasons, out)
+        assert int(found.group(1)) == 0, (j, out)
+        assert not re.search(r"dropped \d+ message\(s\)", out), (j, out)  # no drop logged
 
 
 def test_serve_follow_rejects_bad_arguments_in_one_line(tmp_path: Path) -> None:
