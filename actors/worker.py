@@ -36,6 +36,9 @@ from runtime.process import torch_threads
 
 log = logging.getLogger("mvd.actors")
 MAX_ENV_FAILURES = 3
+FIRST_MATCH_S = 5.0
+"""How long an actor's first chunk waits for the learner's subscription to reach it (the
+learner's progress can arrive before its transitions subscriber is matched)."""
 """Consecutive failed steps after which an actor gives up and exits (to be restarted)."""
 
 
@@ -346,6 +349,8 @@ class ActorLoop:
         """(when, the progress then) since the learner is back and not yet resynced."""
         self._partition_since: float | None = None
         """When the learner became unreachable (None: it is reachable)."""
+        self._published = False
+        """Whether this process has published a chunk (the first waits `FIRST_MATCH_S`)."""
         w = self.inbox.fetch_latest_weights(timeout=10.0)
         if w is not None:
             actor.on_weights(w)
@@ -389,13 +394,15 @@ class ActorLoop:
             # the learner went while this chunk was stepped, or its subscription is gone
             # already (it closes before the token's loss reaches us): keep it
             watch = self.watch
+            match_s = 0.0 if self._published else FIRST_MATCH_S
             away = watch.gone() or (
-                watch.seen and not self.transport.wait_for_subscribers(self.key, 0)
+                watch.seen and not self.transport.wait_for_subscribers(self.key, match_s)
             )
             if away:
                 log.warning("%s: learner unreachable: holding chunks", actor.name)
             else:
                 self.transport.publish(self.key, payload)
+                self._published = True
             out.add(chunk.position, payload, sent=not away)
         beats.beat(
             "running",

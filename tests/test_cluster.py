@@ -100,6 +100,10 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
         steps = [int(r["env_step"]) for r in evals if r["evaluator"].split("@")[0] == ev_name]
         due = [s for i, s in enumerate(steps) if i % 2 == 0 or s >= STEPS]
         assert len(steps) >= 4 and filmed == due and filmed[-1] >= STEPS, (ev_name, steps, filmed)
+    # a run without faults: no actor ever found the learner unreachable (at start its progress
+    # can come before its transitions subscription is matched: the first chunk waits for it)
+    for log_file in (run / "logs").glob("actor*.log"):
+        assert "learner unreachable" not in log_file.read_text(), log_file.read_text()[-2000:]
     assert not leftover_processes(str(run / "config.json"))
 
 
