@@ -13,7 +13,7 @@ from rich.table import Table
 
 from mvd.config import RunConfig, camera_set_name, eval_camera_sets, train_cameras
 from mvd.failures import parse_schedule
-from mvd.runlog import WindowRate
+from mvd.runlog import RATE_MIN_STEPS, WindowRate
 from protocol.messages import EvalResult, Progress
 
 EvalSeries = tuple[str, str]
@@ -27,7 +27,7 @@ class LiveState:
     """The latest result per camera set and failure schedule."""
     best: dict[EvalSeries, EvalResult] = field(default_factory=dict)
     """The best final-step success per camera set and failure schedule (the earliest on ties)."""
-    rate: WindowRate = field(default_factory=WindowRate)
+    rate: WindowRate = field(default_factory=lambda: WindowRate(min_count=RATE_MIN_STEPS))
     alive: set[str] = field(default_factory=set)
     heartbeats: dict[str, float] = field(default_factory=dict)
     """process id -> monotonic time of its last heartbeat."""

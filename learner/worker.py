@@ -22,6 +22,7 @@ from mvd.runlog import (
     EPISODE_COLUMNS,
     LEARNER_LOCK,
     PROGRESS_COLUMNS,
+    RATE_MIN_STEPS,
     CsvLog,
     Scalars,
     WandbScalars,
@@ -211,7 +212,7 @@ class LearnerLoop:
         self.progress_log = CsvLog(path / "progress.csv", PROGRESS_COLUMNS)
         self.episode_log = CsvLog(path / "episodes.csv", EPISODE_COLUMNS)
         self.episodes = TrainingEpisodes()
-        self.rate = WindowRate()
+        self.rate = WindowRate(min_count=RATE_MIN_STEPS)
         self.scalars = Scalars(path / "tb", mirror=wandb_mirror(cfg, path))
         self.run = run = cfg.run_id
         self.limits = Limits(cameras=frozenset(train_cameras(cfg)))

@@ -59,8 +59,9 @@ PROGRESS_COLUMNS = (
     "recon_loss",
     "policy_lag_updates_avg",  # updates from the broadcast of the acting weights to the ingest
     "policy_lag_updates_max",
-    "ingest_steps_per_s_window",  # env steps ingested per second over the last 30 s (never a
-    # spurious 0 between two bursts of chunks; ingest_steps_per_s is the last interval's)
+    "ingest_steps_per_s_window",  # env steps ingested per second over the last 30 s, or the
+    # last RATE_MIN_STEPS steps when they took longer (never a spurious 0 between two bursts of
+    # chunks; ingest_steps_per_s is the last interval's)
     "episodes",  # training episodes ended (all actors) since this learner process started
     "episode_return",  # mean return of the last 10 training episodes (all actors; CleanRL's
     # charts/episodic_return); per actor: episodes.csv and TensorBoard charts/<actor>/...
@@ -198,16 +199,31 @@ def _fmt(v: Any) -> Any:
 
 
 RATE_WINDOW_S = 30.0
+RATE_MIN_STEPS = 100
+"""The env-step rates people read (`up`'s line and table, progress.csv's window column) span
+at least this many steps: ten chunks of 10."""
 
 
 class WindowRate:
     """Steps per second over the last `window_s` seconds of (time, count) points: chunks come in
     bursts, so never a spurious 0 between two; a count that goes back (a learner resumed from an
     older checkpoint) starts the window again. None until two points span `min_span_s`. The
-    learner's `ingest_steps_per_s_window` column and the supervisor's steps/s."""
+    learner's `ingest_steps_per_s_window` column and the supervisor's steps/s.
 
-    def __init__(self, window_s: float = RATE_WINDOW_S, min_span_s: float = 1.0) -> None:
+    `min_count`: the window also reaches back until it spans that many counts (at most
+    `max_window_s`): a slow run (an MVD run at 0.3 env steps/s sends a 10-step chunk every
+    30 s) reads a steady rate instead of 0.0, 0.3 and 0.6 in turn."""
+
+    def __init__(
+        self,
+        window_s: float = RATE_WINDOW_S,
+        min_span_s: float = 1.0,
+        *,
+        min_count: int = 0,
+        max_window_s: float = 1800.0,
+    ) -> None:
         self.window_s, self.min_span_s = window_s, min_span_s
+        self.min_count, self.max_window_s = min_count, max_window_s
         self.points: deque[tuple[float, int]] = deque()
 
     def add(self, t: float, count: int) -> float | None:
@@ -215,7 +231,11 @@ class WindowRate:
         if self.points and count < self.points[-1][1]:
             self.points.clear()
         self.points.append((t, count))
-        while len(self.points) > 2 and t - self.points[1][0] >= self.window_s:
+        while len(self.points) > 2:
+            t1, c1 = self.points[1]  # the window's start if the oldest point goes
+            spans = t - t1 >= self.window_s and count - c1 >= self.min_count
+            if not (spans or t - self.points[0][0] > self.max_window_s):
+                break
             self.points.popleft()
         return self.per_s()
 

@@ -279,6 +279,32 @@ def test_env_steps_per_s_is_a_windowed_average_never_a_spurious_zero() -> None:
     assert w.per_s() is None and w.add(6.0, 25) == pytest.approx(20.0)
 
 
+def test_a_slow_run_reads_a_steady_rate_over_its_last_min_count_steps() -> None:
+    # an MVD run at ~0.33 env steps/s: a 10-step chunk 15 or 45 s after the one before (updates
+    # of uneven length), progress every second
+    chunk_at = [0]
+    while chunk_at[-1] < 1200:
+        chunk_at.append(chunk_at[-1] + (15 if len(chunk_at) % 2 else 45))
+    plain, steady = WindowRate(window_s=30), WindowRate(window_s=30, min_count=100)
+    seen_plain, seen_steady = [], []
+    for t in range(1200):
+        steps = 10 * sum(1 for c in chunk_at if c <= t)
+        a, b = plain.add(float(t), steps), steady.add(float(t), steps)
+        if t >= 600:
+            seen_plain.append(a or 0.0)
+            seen_steady.append(b or 0.0)
+    assert min(seen_plain) == 0.0 and max(seen_plain) > 0.6  # 0.0, 0.3 and 0.6 in turn
+    assert 0.28 < min(seen_steady) and max(seen_steady) < 0.40  # 100-110 steps over ~300 s
+    # a run that stopped: the rate falls to 0 once the last steps are max_window_s old
+    w = WindowRate(window_s=30, min_count=100, max_window_s=600)
+    for t in range(300):
+        w.add(float(t), 10 * (t // 30))
+    assert (w.per_s() or 0.0) > 0.3
+    for t in range(300, 1000):
+        w.add(float(t), 90)
+    assert w.per_s() == 0.0
+
+
 # -- training episodes, per actor --------------------------------------------------------------
 
 
