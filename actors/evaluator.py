@@ -224,12 +224,14 @@ class Evaluator:
         base_seed: int,
         *,
         on_step: Callable[[], None] | None = None,
+        on_episode: Callable[[float, bool, bool], None] | None = None,
         record: bool = False,
         env_step: int | None = None,
     ) -> Episodes:
         """`episodes` deterministic episodes on env seeds base_seed, base_seed + 1, ... with the
         policy held now; `record`: keep the first episode's video frames (`env_step` goes into
-        its title). Writes nothing."""
+        its title); `on_episode(return, final-step success, any-step success)` after each.
+        Writes nothing."""
         returns, final, anyst = [], [], []
         steps = decisions_per_episode(self.cfg)
         first: EpisodeVideo | None = None
@@ -269,6 +271,8 @@ class Evaluator:
             returns.append(ret)
             final.append(success)
             anyst.append(any_success)
+            if on_episode is not None:
+                on_episode(ret, success, any_success)
         return Episodes(returns, final, anyst, first)
 
     def _new_video(self, env_step: int | None) -> EpisodeVideo:

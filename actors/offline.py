@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from actors.evaluator import EVAL_SEED_OFFSET, Evaluator, eval_row
@@ -81,6 +82,45 @@ def default_seed(loaded: LoadedPolicy) -> int:
     return loaded.cfg.seed + EVAL_SEED_OFFSET
 
 
+@dataclass
+class SetProgress:
+    """One camera set's episodes so far in `evaluate_offline` (what a live table shows)."""
+
+    camera_set: str
+    episodes: int
+    """How many it plays."""
+    returns: list[float] = field(default_factory=list)
+    final_success: list[bool] = field(default_factory=list)
+    any_success: list[bool] = field(default_factory=list)
+    wall_s: float = 0.0
+    """Seconds since its first episode began (0: not begun)."""
+    started: float | None = None
+    """time.monotonic() when its first episode began."""
+
+    @property
+    def done(self) -> int:
+        return len(self.returns)
+
+    def add(self, ret: float, final: bool, anyst: bool) -> None:
+        self.returns.append(ret)
+        self.final_success.append(final)
+        self.any_success.append(anyst)
+        self.wall_s = time.monotonic() - (self.started or time.monotonic())
+
+
+def _recorder(
+    prog: SetProgress,
+    progress: list[SetProgress],
+    on_progress: Callable[[list[SetProgress]], None] | None,
+) -> Callable[[float, bool, bool], None]:
+    def episode_done(ret: float, final: bool, anyst: bool) -> None:
+        prog.add(ret, final, anyst)
+        if on_progress is not None:
+            on_progress(progress)
+
+    return episode_done
+
+
 def evaluate_offline(
     loaded: LoadedPolicy,
     camera_sets: Sequence[tuple[str, ...]],
@@ -89,20 +129,27 @@ def evaluate_offline(
     seed: int | None = None,
     fail_schedule: str | None = None,
     csv: Path | None = None,
+    on_progress: Callable[[list[SetProgress]], None] | None = None,
 ) -> list[EvalResult]:
     """Evaluate `loaded` on each camera set: `episodes` (default the run's eval_episodes)
     deterministic episodes from env seed `seed` on; rows appended to `csv` when given.
-    `fail_schedule` None: the run's own."""
+    `fail_schedule` None: the run's own. `on_progress(every set's progress)` when a set begins
+    and after each episode."""
     n = episodes or loaded.cfg.evaluator.eval_episodes
     base = default_seed(loaded) if seed is None else seed
     env_step = loaded.provenance.env_steps if loaded.provenance else 0
     out = CsvLog(csv, OFFLINE_COLUMNS) if csv else None
+    cams = train_cameras(loaded.cfg)
+    progress = [SetProgress(camera_set_name(c, cams), n) for c in camera_sets]
     results = []
-    for cameras in camera_sets:
+    for cameras, prog in zip(camera_sets, progress, strict=True):
         ev = _evaluator(loaded, cameras, fail_schedule)
         try:
-            t0 = time.monotonic()
-            r = ev.result(ev.play(n, base), env_step, time.monotonic() - t0)
+            t0 = prog.started = time.monotonic()
+            if on_progress is not None:
+                on_progress(progress)
+            played = ev.play(n, base, on_episode=_recorder(prog, progress, on_progress))
+            r = ev.result(played, env_step, time.monotonic() - t0)
         finally:
             ev.close()
         results.append(r)
@@ -136,6 +183,7 @@ def render_video(
 
 __all__ = [
     "OFFLINE_COLUMNS",
+    "SetProgress",
     "default_seed",
     "evaluate_offline",
     "export_policy",

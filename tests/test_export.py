@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 import torch
 from cluster_helpers import cli_here
+from rich.console import Console
 
 from actors.best_policy import offer_best
-from actors.offline import OFFLINE_COLUMNS, evaluate_offline, export_policy
+from actors.offline import OFFLINE_COLUMNS, SetProgress, evaluate_offline, export_policy
 from actors.policy_server import PolicyServer, load_policy
+from deploy.commands.evaluate import live_table
 from deploy.serial import run_serial
 from mvd import Policy, export
 from mvd.agents import make_agent
@@ -252,12 +254,30 @@ def test_offline_evaluation_reproduces_the_live_evaluators_numbers(run: Path) ->
     loaded = load_policy(run)
     rows = CsvLog(run / "eval.csv", EVAL_COLUMNS).read()
     final = {r["camera_set"]: r for r in rows if int(r["env_step"]) == 400}
-    results = evaluate_offline(loaded, [("cam_a",), ("cam_b",)], seed=10**6 + 2000)
+    seen: list[list[tuple[str, int, bool]]] = []
+
+    def on_progress(ps: list[SetProgress]) -> None:
+        seen.append([(p.camera_set, p.done, p.started is not None) for p in ps])
+
+    results = evaluate_offline(
+        loaded, [("cam_a",), ("cam_b",)], seed=10**6 + 2000, on_progress=on_progress
+    )
     for r in results:
         want = final[r.camera_set]
         assert int(want["policy_version"]) == r.policy_version
         assert r.episodes == int(want["episodes"])
         assert f"{r.mean_return:.6g}" == want["mean_return"], (r, want)
+    # what a live table shows: each set as it begins, then after each of its episodes
+    n = results[0].episodes
+    assert seen[0] == [("cam_a", 0, True), ("cam_b", 0, False)]
+    assert seen[n] == [("cam_a", n, True), ("cam_b", 0, False)]
+    assert seen[-1] == [("cam_a", n, True), ("cam_b", n, True)] and len(seen) == 2 * (n + 1)
+    table = live_table([SetProgress("cam_a", 4, [-1.0, -3.0], [True, False], [True, True])])
+    console = Console(width=120, record=True)
+    console.print(table)
+    assert "│ cam_a      │ 2/4      │ 0.50    │ 1.00             │ -2.00  │ waiting │" in (
+        console.export_text()
+    )
 
 
 def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_path: Path) -> None:
@@ -282,6 +302,9 @@ def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_pa
     )
     assert r.returncode == 0, r.stderr
     assert "offline evaluation" in r.stdout and "cam_a@4" in r.stdout
+    # not a terminal: a line per camera set as it ends, in the order evaluated
+    ended = [ln.split(":")[0] for ln in r.stderr.splitlines() if " episodes, success " in ln]
+    assert ended == ["all", "cam_b"], r.stderr
     rows = CsvLog(csv, OFFLINE_COLUMNS).read()
     assert [row["camera_set"] for row in rows] == ["all", "cam_b"]
     assert all(row["seed"] == "5" and row["episodes"] == "2" for row in rows)

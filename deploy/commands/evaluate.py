@@ -3,12 +3,15 @@ or exported policy."""
 
 from __future__ import annotations
 
+import functools
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
+from rich.live import Live
 from rich.table import Table
 
 from deploy import options as o
@@ -25,6 +28,9 @@ from deploy.commands.common import (
     run_role_command,
 )
 from mvd.config import ConfigError, RunConfig, camera_set_name, train_cameras
+
+if TYPE_CHECKING:
+    from actors.offline import SetProgress
 
 
 def evaluate(
@@ -155,6 +161,42 @@ def _camera_sets(values: list[str] | None, cfg: RunConfig) -> list[tuple[str, ..
     return out
 
 
+def live_table(progress: list[SetProgress]) -> Table:
+    """The offline evaluation so far: a row per camera set (episodes done, success, return)."""
+    table = Table(title="offline evaluation (deterministic episodes)")
+    for col in ("camera set", "episodes", "success", "any-step success", "return", "time"):
+        table.add_column(col)
+    for p in progress:
+        n = p.done
+        table.add_row(
+            p.camera_set,
+            f"{n}/{p.episodes}",
+            f"{sum(p.final_success) / n:.2f}" if n else "-",
+            f"{sum(p.any_success) / n:.2f}" if n else "-",
+            f"{sum(p.returns) / n:.2f}" if n else "-",
+            f"{p.wall_s:.0f} s" if p.started is not None else "waiting",
+        )
+    return table
+
+
+def progress_lines() -> Callable[[list[SetProgress]], None]:
+    """An `on_progress` that prints one line per camera set once its episodes are done."""
+    said: set[str] = set()
+
+    def show(progress: list[SetProgress]) -> None:
+        for p in progress:
+            if p.done == p.episodes and p.camera_set not in said:
+                said.add(p.camera_set)
+                err.print(
+                    f"{p.camera_set}: {p.done} episodes, success "
+                    f"{sum(p.final_success) / p.done:.2f}, return "
+                    f"{sum(p.returns) / p.done:.2f} ({p.wall_s:.0f} s)",
+                    markup=False,
+                )
+
+    return show
+
+
 def _evaluate_offline(
     source: Path,
     cameras: list[str] | None,
@@ -182,9 +224,14 @@ def _evaluate_offline(
     folder = run_folder_of(loaded) or (source if source.is_dir() else source.parent)
     out = csv or folder / "eval-offline.csv"
     err.print(f"evaluating {describe(loaded)}", markup=False)
-    results = evaluate_offline(
-        loaded, sets, episodes=episodes, seed=seed, fail_schedule=schedule, csv=out
+    run = functools.partial(
+        evaluate_offline, loaded, sets, episodes=episodes, seed=seed, fail_schedule=schedule
     )
+    if err.is_terminal:  # the table fills in as episodes end
+        with Live(live_table([]), console=err, transient=True, refresh_per_second=4) as live:
+            results = run(csv=out, on_progress=lambda ps: live.update(live_table(ps)))
+    else:  # a log: a line per camera set as it ends
+        results = run(csv=out, on_progress=progress_lines())
     table = Table(title=f"{loaded.cfg.run_id}: offline evaluation, policy v{loaded.version}")
     for col in ("camera set", "episodes", "success", "any-step success", "return", "failing"):
         table.add_column(col)
