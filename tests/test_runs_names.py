@@ -294,7 +294,7 @@ def test_a_slow_run_reads_a_steady_rate_over_its_last_min_count_steps() -> None:
             seen_plain.append(a or 0.0)
             seen_steady.append(b or 0.0)
     assert min(seen_plain) == 0.0 and max(seen_plain) > 0.6  # 0.0, 0.3 and 0.6 in turn
-    assert 0.28 < min(seen_steady) and max(seen_steady) < 0.40  # 100-110 steps over ~300 s
+    assert min(seen_steady) > 0.28 and max(seen_steady) < 0.40  # 100-110 steps over ~300 s
     # a run that stopped: the rate falls to 0 once the last steps are max_window_s old
     w = WindowRate(window_s=30, min_count=100, max_window_s=600)
     for t in range(300):
