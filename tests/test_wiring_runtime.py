@@ -46,9 +46,11 @@ class Recording(InProcessTransport):
         self._note("put", key, congestion or keys.congestion_for(key))
         super().publish(key, payload, congestion=congestion)
 
-    def subscribe(self, key_expr: str, *, maxsize: int = 1024) -> Subscription:
+    def subscribe(
+        self, key_expr: str, *, maxsize: int = 1024, newest_wins: bool = False
+    ) -> Subscription:
         self._note("subscribe", key_expr)
-        return super().subscribe(key_expr, maxsize=maxsize)
+        return super().subscribe(key_expr, maxsize=maxsize, newest_wins=newest_wins)
 
     def declare_queryable(self, key: str, handler: Callable[[bytes], bytes | None]) -> Handle:
         self._note("queryable", key)
