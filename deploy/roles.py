@@ -12,7 +12,7 @@ import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from mvd.config import RunConfig, load_config_file
+from mvd.config import RunConfig, camera_set_name, load_config_file, train_cameras
 from runtime.process import (
     EXIT_NO_READABLE_CHECKPOINT,
     EXIT_STOPPED,
@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     def evaluator(transport: Any, stop: threading.Event) -> Any:
         return run_evaluator(cfg, cams, transport, stop)
 
-    run_role(cfg, "evaluator", f"eval-{'+'.join(cams)}", evaluator, access=args.access)
+    name = f"eval-{camera_set_name(cams, train_cameras(cfg))}"  # as its log file and eval.csv
+    run_role(cfg, "evaluator", name, evaluator, access=args.access)
     return 0
 
 

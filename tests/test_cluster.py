@@ -104,6 +104,9 @@ def test_up_smoke_cluster_with_a_standalone_evaluator(tmp_path: Path) -> None:
     # can come before its transitions subscription is matched: the first chunk waits for it)
     for log_file in (run / "logs").glob("actor*.log"):
         assert "learner unreachable" not in log_file.read_text(), log_file.read_text()[-2000:]
+    # each evaluator's lines carry its camera set's name, as its log file and eval.csv do
+    said = (run / "logs" / "eval-all.log").read_text().splitlines()
+    assert said and all(ln.split()[1] == "eval-all" for ln in said if ln[:2].isdigit()), said[:3]
     assert not leftover_processes(str(run / "config.json"))
 
 
