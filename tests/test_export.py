@@ -302,6 +302,10 @@ def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_pa
     )
     assert r.returncode == 0, r.stderr
     assert "offline evaluation" in r.stdout and "cam_a@4" in r.stdout
+    # what it will cost, before it starts: 2 sets x 2 episodes x 20 steps, 3 cameras' images
+    assert "2 camera set(s) x 2 episodes of up to 20 env steps (80 env steps, 120 camera" in (
+        r.stderr
+    )
     # not a terminal: a line per camera set as it ends, in the order evaluated
     ended = [ln.split(":")[0] for ln in r.stderr.splitlines() if " episodes, success " in ln]
     assert ended == ["all", "cam_b"], r.stderr

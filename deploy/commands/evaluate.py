@@ -27,7 +27,14 @@ from deploy.commands.common import (
     offline_fail,
     run_role_command,
 )
-from mvd.config import ConfigError, RunConfig, camera_set_name, train_cameras
+from mvd.config import (
+    ConfigError,
+    RunConfig,
+    camera_set_name,
+    decisions_per_episode,
+    train_cameras,
+)
+from mvd.envs.specs import task_spec
 
 if TYPE_CHECKING:
     from actors.offline import SetProgress
@@ -223,7 +230,14 @@ def _evaluate_offline(
 
     folder = run_folder_of(loaded) or (source if source.is_dir() else source.parent)
     out = csv or folder / "eval-offline.csv"
-    err.print(f"evaluating {describe(loaded)}", markup=False)
+    n = episodes or loaded.cfg.evaluator.eval_episodes
+    steps = task_spec(loaded.cfg.env.task).episode_steps
+    images = sum(len(c) for c in sets) * n * decisions_per_episode(loaded.cfg)  # one per decision
+    err.print(
+        f"evaluating {describe(loaded)}: {len(sets)} camera set(s) x {n} episodes of up to "
+        f"{steps} env steps ({len(sets) * n * steps:,} env steps, {images:,} camera images)",
+        markup=False,
+    )
     run = functools.partial(
         evaluate_offline, loaded, sets, episodes=episodes, seed=seed, fail_schedule=schedule
     )
