@@ -227,11 +227,13 @@ class Evaluator:
         on_episode: Callable[[float, bool, bool], None] | None = None,
         record: bool = False,
         env_step: int | None = None,
+        deterministic: bool = True,
     ) -> Episodes:
-        """`episodes` deterministic episodes on env seeds base_seed, base_seed + 1, ... with the
-        policy held now; `record`: keep the first episode's video frames (`env_step` goes into
-        its title); `on_episode(return, final-step success, any-step success)` after each.
-        Writes nothing."""
+        """`episodes` episodes on env seeds base_seed, base_seed + 1, ... with the policy held
+        now, its deterministic action (the paper's evaluation; `deterministic=False`: sampled
+        from the policy's own seeded generator); `record`: keep the first episode's video
+        frames (`env_step` goes into its title); `on_episode(return, final-step success,
+        any-step success)` after each. Writes nothing."""
         returns, final, anyst = [], [], []
         steps = decisions_per_episode(self.cfg)
         first: EpisodeVideo | None = None
@@ -244,7 +246,10 @@ class Evaluator:
                 seen = feed.observe(t, obs)  # only the cameras delivering at decision t
                 with torch.no_grad():
                     action = self.policy.act(
-                        seen, seen.get("proprio"), cameras=feed.cameras(t), deterministic=True
+                        seen,
+                        seen.get("proprio"),
+                        cameras=feed.cameras(t),
+                        deterministic=deterministic,
                     )
                 # the newest frames, copied: the env may reuse its arrays on the next step
                 shown = {c: np.array(obs[c][-3:]) for c in self.cameras} if rec is not None else {}

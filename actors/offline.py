@@ -20,8 +20,9 @@ from mvd.runlog import EVAL_COLUMNS, CsvLog
 from protocol.messages import EvalResult
 
 log = logging.getLogger("mvd.offline")
-OFFLINE_COLUMNS = (*EVAL_COLUMNS, "seed", "source")
-"""eval.csv's columns, the first env seed and the policy's source path."""
+OFFLINE_COLUMNS = (*EVAL_COLUMNS, "seed", "source", "actions")
+"""eval.csv's columns, the first env seed, the policy's source path and its actions
+("deterministic", as the live evaluators, or "sampled")."""
 
 
 def run_folder_of(loaded: LoadedPolicy) -> Path | None:
@@ -130,11 +131,12 @@ def evaluate_offline(
     fail_schedule: str | None = None,
     csv: Path | None = None,
     on_progress: Callable[[list[SetProgress]], None] | None = None,
+    deterministic: bool = True,
 ) -> list[EvalResult]:
     """Evaluate `loaded` on each camera set: `episodes` (default the run's eval_episodes)
     deterministic episodes from env seed `seed` on; rows appended to `csv` when given.
     `fail_schedule` None: the run's own. `on_progress(every set's progress)` when a set begins
-    and after each episode."""
+    and after each episode. `deterministic=False`: sampled actions (`Evaluator.play`)."""
     n = episodes or loaded.cfg.evaluator.eval_episodes
     base = default_seed(loaded) if seed is None else seed
     env_step = loaded.provenance.env_steps if loaded.provenance else 0
@@ -148,13 +150,25 @@ def evaluate_offline(
             t0 = prog.started = time.monotonic()
             if on_progress is not None:
                 on_progress(progress)
-            played = ev.play(n, base, on_episode=_recorder(prog, progress, on_progress))
+            played = ev.play(
+                n,
+                base,
+                on_episode=_recorder(prog, progress, on_progress),
+                deterministic=deterministic,
+            )
             r = ev.result(played, env_step, time.monotonic() - t0)
         finally:
             ev.close()
         results.append(r)
         if out is not None:
-            out.append({**eval_row(r), "seed": base, "source": str(loaded.path or "")})
+            out.append(
+                {
+                    **eval_row(r),
+                    "seed": base,
+                    "source": str(loaded.path or ""),
+                    "actions": "deterministic" if deterministic else "sampled",
+                }
+            )
     return results
 
 

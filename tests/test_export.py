@@ -315,6 +315,21 @@ def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_pa
     assert list(rows[0]) == list(OFFLINE_COLUMNS)
     bad = cli_here("evaluate", "--checkpoint", str(run), "--cameras", "cam_z")
     assert bad.returncode == 2 and "--cameras" in bad.stderr
+    assert all(row["actions"] == "deterministic" for row in rows)
+    live = cli_here("evaluate", "--run", "x", "--sampled")
+    assert live.returncode == 2 and "--sampled is invalid here" in live.stderr
+
+
+def test_sampled_actions_are_seeded_and_differ_from_the_deterministic_ones(run: Path) -> None:
+    """`evaluate --sampled`: the policy's sampled actions (the seeded act-time generator of a
+    fresh evaluator), reproducible, and not the deterministic tanh(mu)."""
+    loaded = load_policy(run)
+    kw: dict[str, Any] = {"episodes": 3, "seed": 7}
+    (det,) = evaluate_offline(loaded, [("cam_a",)], **kw)
+    (s1,) = evaluate_offline(load_policy(run), [("cam_a",)], **kw, deterministic=False)
+    (s2,) = evaluate_offline(load_policy(run), [("cam_a",)], **kw, deterministic=False)
+    assert s1.mean_return == s2.mean_return
+    assert s1.mean_return != det.mean_return
 
 
 @pytest.mark.parametrize("cmd", ["export", "video", "evaluate"])

@@ -83,6 +83,14 @@ def evaluate(
         ),
     ] = None,
     last: LastOpt = False,
+    sampled: Annotated[
+        bool,
+        typer.Option(
+            "--sampled",
+            help="With --checkpoint: act with actions sampled from the policy (seeded) instead "
+            "of its deterministic action, the paper's and the live evaluators' evaluation.",
+        ),
+    ] = False,
     fail: o.FailOpt = None,
     runs_dir: o.RunsDirOpt = None,
     config_file: o.ConfigOpt = None,
@@ -96,9 +104,19 @@ def evaluate(
         raise ConfigError(f"--episodes={episodes} is invalid: allowed an integer >= 1")
     if checkpoint is not None:
         _evaluate_offline(
-            checkpoint, cameras, episodes or eval_episodes, seed, fail, csv, last, follow=follow
+            checkpoint,
+            cameras,
+            episodes or eval_episodes,
+            seed,
+            fail,
+            csv,
+            last,
+            follow=follow,
+            sampled=sampled,
         )
         return
+    if sampled:
+        raise ConfigError("--sampled is invalid here: allowed only with --checkpoint")
     if run is None and connect is None:
         raise ConfigError(
             "nothing to evaluate: pass --run RUN (join a running run; --connect ENDPOINT on "
@@ -170,7 +188,7 @@ def _camera_sets(values: list[str] | None, cfg: RunConfig) -> list[tuple[str, ..
 
 def live_table(progress: list[SetProgress]) -> Table:
     """The offline evaluation so far: a row per camera set (episodes done, success, return)."""
-    table = Table(title="offline evaluation (deterministic episodes)")
+    table = Table(title="offline evaluation")
     for col in ("camera set", "episodes", "success", "any-step success", "return", "time"):
         table.add_column(col)
     for p in progress:
@@ -214,6 +232,7 @@ def _evaluate_offline(
     last: bool,
     *,
     follow: bool,
+    sampled: bool = False,
 ) -> None:
     if follow:
         raise ConfigError("--follow is invalid with --checkpoint: allowed only for a live run")
@@ -239,14 +258,23 @@ def _evaluate_offline(
         markup=False,
     )
     run = functools.partial(
-        evaluate_offline, loaded, sets, episodes=episodes, seed=seed, fail_schedule=schedule
+        evaluate_offline,
+        loaded,
+        sets,
+        episodes=episodes,
+        seed=seed,
+        fail_schedule=schedule,
+        deterministic=not sampled,
     )
     if err.is_terminal:  # the table fills in as episodes end
         with Live(live_table([]), console=err, transient=True, refresh_per_second=4) as live:
             results = run(csv=out, on_progress=lambda ps: live.update(live_table(ps)))
     else:  # a log: a line per camera set as it ends
         results = run(csv=out, on_progress=progress_lines())
-    table = Table(title=f"{loaded.cfg.run_id}: offline evaluation, policy v{loaded.version}")
+    actions = "sampled actions" if sampled else "deterministic actions"
+    table = Table(
+        title=f"{loaded.cfg.run_id}: offline evaluation, policy v{loaded.version}, {actions}"
+    )
     for col in ("camera set", "episodes", "success", "any-step success", "return", "failing"):
         table.add_column(col)
     for r in results:
