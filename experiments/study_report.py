@@ -37,7 +37,7 @@ from mvd.analysis.plot import (
     pretty_camera_set,
     save_figure,
 )
-from mvd.config import PRESETS
+from mvd.config import PRESETS, ConfigError
 from mvd.envs.specs import task_spec
 from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog, finite_value, write_json
 
@@ -149,6 +149,27 @@ class Report:
     figure: Path | None
     rows: list[TableRow]
     source: str
+    claims: list[str]
+    """The claims table's Markdown lines."""
+
+
+def claims_markers(study: Study) -> tuple[str, str]:
+    """The lines between which `study report --readme FILE` writes the claims table."""
+    return f"<!-- study claims: {study.name} -->", f"<!-- end of study claims: {study.name} -->"
+
+
+def replace_claims(text: str, study: Study, table: Sequence[str]) -> str:
+    """`text` with the lines between `claims_markers(study)` replaced by `table`; a ConfigError
+    that names the markers when they are not there once each, in order."""
+    start, end = claims_markers(study)
+    lines = text.splitlines()
+    if lines.count(start) != 1 or lines.count(end) != 1 or lines.index(start) > lines.index(end):
+        raise ConfigError(
+            f"it has no place for the claims table: allowed a file with the line {start!r} "
+            f"and, below it, the line {end!r}, once each, where the table goes"
+        )
+    i, j = lines.index(start), lines.index(end)
+    return "\n".join([*lines[: i + 1], *table, *lines[j:]]) + "\n"
 
 
 def success_table(data: FigureData, task: str) -> list[TableRow]:
@@ -260,7 +281,7 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
         runs_dir=state_dir / "runs" if own else None,
     )
     (results_dir / "README.md").write_text(text)
-    return Report(results_dir, figure, rows, source)
+    return Report(results_dir, figure, rows, source, claims_table(study, state, rows))
 
 
 @dataclass(frozen=True)
@@ -530,6 +551,22 @@ def _num(v: float) -> str:
     return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
 
 
+def _extending(study: Study, state: StudyState) -> dict[str, int]:
+    """Method -> the extension's step target, for each method whose run is being extended."""
+    return {
+        e.method: e.steps
+        for e in entries(study)
+        if e.extension and state.extend and state.runs[e.run_id].finished_at < e.steps
+    }
+
+
+def claims_table(study: Study, state: StudyState, rows: Sequence[TableRow]) -> list[str]:
+    """The paper's claims as a Markdown table (the report's and, with `--readme`, the README's)."""
+    task = PRESETS[study.preset]["env"]["task"]
+    claims = check_claims(rows, task, study.steps, study.methods, _extending(study, state))
+    return claims_markdown(claims, {r.label: r.seeds for r in rows})
+
+
 def readme(
     study: Study,
     state: StudyState,
@@ -564,12 +601,7 @@ def readme(
         f"Written by `mvd-cluster study report` on {now_iso()} from {source}.",
         "",
     ]
-    extending = {
-        e.method: e.steps
-        for e in entries(study)
-        if e.extension and state.extend and state.runs[e.run_id].finished_at < e.steps
-    }
-    claims = check_claims(rows, task, study.steps, study.methods, extending)
+    extending = _extending(study, state)
     lines += [
         "## The paper's claims",
         "",
@@ -580,7 +612,7 @@ def readme(
         + "".join(f"; {m} to {n:,}" for m, n in extending.items())
         + ".",
         "",
-        *claims_markdown(claims, {r.label: r.seeds for r in rows}),
+        *claims_table(study, state, rows),
         "",
     ]
     if results_dir is not None:

@@ -44,9 +44,11 @@ from experiments.study_report import (
     TRAINING_COLUMN,
     _demo_markdown,
     _pace,
+    claims_markers,
     demo_candidates,
     learning_data,
     repeated_episodes,
+    replace_claims,
     return_data,
     success_table,
     thin_csv,
@@ -823,6 +825,9 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         ]
         assert steps == sorted(steps) and steps[-1] == SMOKE_STEPS  # resumed, not started over
 
+        project_readme = tmp_path / "README.md"
+        start, end = claims_markers(study)
+        project_readme.write_text(f"# Results\n\n{start}\nold table\n{end}\n\nafter\n")
         report = cli_here(
             "study",
             "report",
@@ -831,15 +836,54 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
             str(tmp_path / "state"),
             "--results-dir",
             str(tmp_path / "results"),
+            "--readme",
+            str(project_readme),
         )
         assert report.returncode == 0, report.stdout + report.stderr
         results = tmp_path / "results"
+        # the claims table, as the report's, between the README's markers; the rest kept
+        written = project_readme.read_text()
+        assert "old table" not in written and written.endswith(f"{end}\n\nafter\n")
+        table = written.split(start + "\n")[1].split("\n" + end)[0]
+        assert table.startswith("| claim | method |") and "| mvd | 0 | " in table
+        assert table in (results / "README.md").read_text()
         assert (results / "success.png").stat().st_size > 10_000
         text = (results / "README.md").read_text()
         assert f"| mvd | 0 | {n:,} |" in text and f"| {rid} | done | {n:,} ({n:,}) |" in text
         assert (results / "runs" / rid / "eval.csv").is_file()
     finally:
         assert not _kill_leftovers(run / "config.json")
+
+
+def test_the_claims_table_goes_between_the_readme_markers_or_the_error_names_them(
+    tmp_path: Path,
+) -> None:
+    study = _smoke_study(tmp_path)
+    start, end = claims_markers(study)
+    text = f"a\n{start}\nold\n{end}\nb\n"
+    assert (
+        replace_claims(text, study, ["| x |", "| y |"]) == f"a\n{start}\n| x |\n| y |\n{end}\nb\n"
+    )
+    for bad in ("no markers\n", f"{end}\n{start}\n", f"{start}\n{start}\n{end}\n"):
+        with pytest.raises(ConfigError, match="no place for the claims table"):
+            replace_claims(bad, study, [])
+    readme_file = tmp_path / "README.md"
+    readme_file.write_text("no markers\n")
+    results = tmp_path / "results"
+    r = cli_here(
+        "study",
+        "report",
+        str(study.path),
+        "--state-dir",
+        str(tmp_path / "state"),
+        "--results-dir",
+        str(results),
+        "--readme",
+        str(readme_file),
+    )
+    assert r.returncode == 2 and "--readme=" in r.stderr and start in r.stderr, r.stderr
+    assert readme_file.read_text() == "no markers\n"  # refused before any work
+    assert not results.exists()
 
 
 def test_the_demo_section_names_the_first_run_at_the_bar_on_every_camera_set(

@@ -294,14 +294,36 @@ def study_run(
 
 
 def study_report(
-    study_file: StudyArg, state_dir: StateDirOpt = None, results_dir: ResultsDirOpt = None
+    study_file: StudyArg,
+    state_dir: StateDirOpt = None,
+    results_dir: ResultsDirOpt = None,
+    readme: Annotated[
+        Path | None,
+        typer.Option(
+            help="Also write the claims table into this Markdown file (the project's README), "
+            "between the lines '<!-- study claims: NAME -->' and '<!-- end of study claims: "
+            "NAME -->'.",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Write results/<name>/: each run's eval.csv and progress.csv, the figure in the paper's
     layout and a README.md with the success table, the runs, commits and code versions."""
-    from experiments.study_report import write_report
+    from experiments.study_report import replace_claims, write_report
 
     study, state, results = _study_dirs(study_file, state_dir, results_dir)
+    if readme is not None and not readme.is_file():
+        raise ConfigError(f"--readme={str(readme)!r} is invalid: allowed an existing file")
+    text = readme.read_text() if readme is not None else ""
+    if readme is not None:
+        try:  # the markers are there: checked before any work
+            replace_claims(text, study, [])
+        except ConfigError as e:
+            raise ConfigError(f"--readme={str(readme)!r} is invalid: {e}") from None
     report = write_report(study, state_dir=state, results_dir=results)
+    if readme is not None:
+        readme.write_text(replace_claims(text, study, report.claims))
+        print(f"wrote the claims table into {readme}")
     for r in report.rows:
         cells = ", ".join(f"{c} {m:.2f}±{s:.2f}" for c, (m, s) in r.values.items())
         at = "-" if r.step is None else f"{r.step:,}"
