@@ -762,6 +762,21 @@ def _slice(
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
+def _report(study: Study, tmp_path: Path, readme: Path) -> subprocess.CompletedProcess[str]:
+    """`study report` of the study under tmp_path (state/, results/), into `readme` too."""
+    return cli_here(
+        "study",
+        "report",
+        str(study.path),
+        "--state-dir",
+        str(tmp_path / "state"),
+        "--results-dir",
+        str(tmp_path / "results"),
+        "--readme",
+        str(readme),
+    )
+
+
 SMOKE_STEPS = 3000
 
 
@@ -828,17 +843,7 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         project_readme = tmp_path / "README.md"
         start, end = claims_markers(study)
         project_readme.write_text(f"# Results\n\n{start}\nold table\n{end}\n\nafter\n")
-        report = cli_here(
-            "study",
-            "report",
-            str(study.path),
-            "--state-dir",
-            str(tmp_path / "state"),
-            "--results-dir",
-            str(tmp_path / "results"),
-            "--readme",
-            str(project_readme),
-        )
+        report = _report(study, tmp_path, project_readme)
         assert report.returncode == 0, report.stdout + report.stderr
         results = tmp_path / "results"
         # the claims table, as the report's, between the README's markers; the rest kept
@@ -870,17 +875,7 @@ def test_the_claims_table_goes_between_the_readme_markers_or_the_error_names_the
     readme_file = tmp_path / "README.md"
     readme_file.write_text("no markers\n")
     results = tmp_path / "results"
-    r = cli_here(
-        "study",
-        "report",
-        str(study.path),
-        "--state-dir",
-        str(tmp_path / "state"),
-        "--results-dir",
-        str(results),
-        "--readme",
-        str(readme_file),
-    )
+    r = _report(study, tmp_path, readme_file)
     assert r.returncode == 2 and "--readme=" in r.stderr and start in r.stderr, r.stderr
     assert readme_file.read_text() == "no markers\n"  # refused before any work
     assert not results.exists()
