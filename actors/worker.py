@@ -36,10 +36,10 @@ from runtime.process import torch_threads
 
 log = logging.getLogger("mvd.actors")
 MAX_ENV_FAILURES = 3
+"""Consecutive failed steps after which an actor gives up and exits (to be restarted)."""
 FIRST_MATCH_S = 5.0
 """How long an actor's first chunk waits for the learner's subscription to reach it (the
 learner's progress can arrive before its transitions subscriber is matched)."""
-"""Consecutive failed steps after which an actor gives up and exits (to be restarted)."""
 
 
 class _Inbox:
