@@ -312,11 +312,12 @@ def study_report(
     from experiments.study_report import replace_claims, write_report
 
     study, state, results = _study_dirs(study_file, state_dir, results_dir)
-    if readme is not None and not readme.is_file():
-        raise ConfigError(f"--readme={str(readme)!r} is invalid: allowed an existing file")
-    text = readme.read_text() if readme is not None else ""
-    if readme is not None:
-        try:  # the markers are there: checked before any work
+    text = ""
+    if readme is not None:  # checked before any work
+        if not readme.is_file():
+            raise ConfigError(f"--readme={str(readme)!r} is invalid: allowed an existing file")
+        text = readme.read_text()
+        try:
             replace_claims(text, study, [])
         except ConfigError as e:
             raise ConfigError(f"--readme={str(readme)!r} is invalid: {e}") from None
