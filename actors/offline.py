@@ -102,6 +102,19 @@ class SetProgress:
     def done(self) -> int:
         return len(self.returns)
 
+    @property
+    def success_rate(self) -> float | None:
+        """Final-step success over the episodes so far (None before the first)."""
+        return sum(self.final_success) / self.done if self.done else None
+
+    @property
+    def any_success_rate(self) -> float | None:
+        return sum(self.any_success) / self.done if self.done else None
+
+    @property
+    def mean_return(self) -> float | None:
+        return sum(self.returns) / self.done if self.done else None
+
     def add(self, ret: float, final: bool, anyst: bool) -> None:
         self.returns.append(ret)
         self.final_success.append(final)

@@ -158,9 +158,9 @@ def claims_markers(study: Study) -> tuple[str, str]:
     return f"<!-- study claims: {study.name} -->", f"<!-- end of study claims: {study.name} -->"
 
 
-def replace_claims(text: str, study: Study, table: Sequence[str]) -> str:
-    """`text` with the lines between `claims_markers(study)` replaced by `table`; a ConfigError
-    that names the markers when they are not there once each, in order."""
+def claims_span(text: str, study: Study) -> tuple[int, int]:
+    """The line numbers of `claims_markers(study)` in `text`; a ConfigError that names the
+    markers when they are not there once each, in order."""
     start, end = claims_markers(study)
     lines = text.splitlines()
     if lines.count(start) != 1 or lines.count(end) != 1 or lines.index(start) > lines.index(end):
@@ -168,7 +168,14 @@ def replace_claims(text: str, study: Study, table: Sequence[str]) -> str:
             f"it has no place for the claims table: allowed a file with the line {start!r} "
             f"and, below it, the line {end!r}, once each, where the table goes"
         )
-    i, j = lines.index(start), lines.index(end)
+    return lines.index(start), lines.index(end)
+
+
+def replace_claims(text: str, study: Study, table: Sequence[str]) -> str:
+    """`text` with the lines between `claims_markers(study)` replaced by `table`
+    (`claims_span`'s ConfigError when they are missing)."""
+    i, j = claims_span(text, study)
+    lines = text.splitlines()
     return "\n".join([*lines[: i + 1], *table, *lines[j:]]) + "\n"
 
 

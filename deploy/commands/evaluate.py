@@ -191,14 +191,17 @@ def live_table(progress: list[SetProgress]) -> Table:
     table = Table(title="offline evaluation")
     for col in ("camera set", "episodes", "success", "any-step success", "return", "time"):
         table.add_column(col)
+
+    def cell(v: float | None) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
     for p in progress:
-        n = p.done
         table.add_row(
             p.camera_set,
-            f"{n}/{p.episodes}",
-            f"{sum(p.final_success) / n:.2f}" if n else "-",
-            f"{sum(p.any_success) / n:.2f}" if n else "-",
-            f"{sum(p.returns) / n:.2f}" if n else "-",
+            f"{p.done}/{p.episodes}",
+            cell(p.success_rate),
+            cell(p.any_success_rate),
+            cell(p.mean_return),
             f"{p.wall_s:.0f} s" if p.started is not None else "waiting",
         )
     return table
@@ -213,9 +216,8 @@ def progress_lines() -> Callable[[list[SetProgress]], None]:
             if p.done == p.episodes and p.camera_set not in said:
                 said.add(p.camera_set)
                 err.print(
-                    f"{p.camera_set}: {p.done} episodes, success "
-                    f"{sum(p.final_success) / p.done:.2f}, return "
-                    f"{sum(p.returns) / p.done:.2f} ({p.wall_s:.0f} s)",
+                    f"{p.camera_set}: {p.done} episodes, success {p.success_rate:.2f}, return "
+                    f"{p.mean_return:.2f} ({p.wall_s:.0f} s)",
                     markup=False,
                 )
 
@@ -261,7 +263,7 @@ def _evaluate_offline(
         evaluate_offline,
         loaded,
         sets,
-        episodes=episodes,
+        episodes=n,  # the count said above
         seed=seed,
         fail_schedule=schedule,
         deterministic=not sampled,

@@ -309,7 +309,7 @@ def study_report(
 ) -> None:
     """Write results/<name>/: each run's eval.csv and progress.csv, the figure in the paper's
     layout and a README.md with the success table, the runs, commits and code versions."""
-    from experiments.study_report import replace_claims, write_report
+    from experiments.study_report import claims_span, replace_claims, write_report
 
     study, state, results = _study_dirs(study_file, state_dir, results_dir)
     text = ""
@@ -318,7 +318,7 @@ def study_report(
             raise ConfigError(f"--readme={str(readme)!r} is invalid: allowed an existing file")
         text = readme.read_text()
         try:
-            replace_claims(text, study, [])
+            claims_span(text, study)
         except ConfigError as e:
             raise ConfigError(f"--readme={str(readme)!r} is invalid: {e}") from None
     report = write_report(study, state_dir=state, results_dir=results)
