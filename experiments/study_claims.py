@@ -47,6 +47,8 @@ class Claim:
     measured: str
     """The measured success per column, 'first-person 0.85 ± 0.05', or why there is none."""
     step: int | None
+    seeds: tuple[int, ...] = ()
+    """The seeds `measured` is over (none: no row)."""
 
 
 def _meets(mean: float, want: Want) -> bool:
@@ -121,7 +123,7 @@ def check_claims(
                 if row.step is None
                 else ("not evaluated on " + ", ".join(pretty_camera_set(c) for c in missing))
             )
-            out.append(Claim(text, method, checks, "not yet", what, row.step))
+            out.append(Claim(text, method, checks, "not yet", what, row.step, row.seeds))
             continue
         measured = "; ".join(
             f"{pretty_camera_set(c)} {row.values[c][0]:.2f} ± {row.values[c][1]:.2f}"
@@ -133,18 +135,18 @@ def check_claims(
             verdict = "holds"
         else:
             verdict = "does not hold"
-        out.append(Claim(text, method, checks, verdict, measured, row.step))
+        out.append(Claim(text, method, checks, verdict, measured, row.step, row.seeds))
     return out
 
 
-def claims_markdown(claims: Sequence[Claim], seeds: Mapping[str, tuple[int, ...]]) -> list[str]:
+def claims_markdown(claims: Sequence[Claim]) -> list[str]:
     """The claims table: claim, method, seeds, env steps, measured success, verdict."""
     out = [
         "| claim | method | seeds | env steps | success (mean ± std over seeds) | verdict |",
         "|---|---|---|---|---|---|",
     ]
     for c in claims:
-        s = ", ".join(map(str, seeds.get(c.method, ()))) or "-"
+        s = ", ".join(map(str, c.seeds)) or "-"
         step = "-" if c.step is None else f"{c.step:,}"
         out.append(f"| {c.text} | {c.method} | {s} | {step} | {c.measured} | {c.verdict} |")
     return out

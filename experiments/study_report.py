@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from experiments.records import RunRecord, now_iso, seconds_between
@@ -274,12 +274,14 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
             results_dir / LEARNING_FIGURE,
         )
     rows = success_table(data, task)
+    claims = claims_table(study, state, rows, extension_rows(study, state, results_dir / "runs"))
     write_json(results_dir / STATE_FILE, state.to_dict())
     text = readme(
         study,
         state,
         rows,
         data,
+        claims=claims,
         figure=figure,
         source=source,
         thinned=thinned,
@@ -288,7 +290,7 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
         runs_dir=state_dir / "runs" if own else None,
     )
     (results_dir / "README.md").write_text(text)
-    return Report(results_dir, figure, rows, source, claims_table(study, state, rows))
+    return Report(results_dir, figure, rows, source, claims)
 
 
 @dataclass(frozen=True)
@@ -567,11 +569,40 @@ def _extending(study: Study, state: StudyState) -> dict[str, int]:
     }
 
 
-def claims_table(study: Study, state: StudyState, rows: Sequence[TableRow]) -> list[str]:
-    """The paper's claims as a Markdown table (the report's and, with `--readme`, the README's)."""
+def extension_rows(study: Study, state: StudyState, runs: Path) -> list[TableRow]:
+    """The success table of the extended runs alone (the extension's seed), once the study
+    decided to extend; `runs`: the folder holding the run folders."""
+    if study.extend is None or not state.extend:
+        return []
+    dirs = [runs / e.run_id for e in entries(study) if e.extension]
+    data = collect([d for d in dirs if (d / "config.json").is_file()])
+    return success_table(data, PRESETS[study.preset]["env"]["task"])
+
+
+def claims_table(
+    study: Study, state: StudyState, rows: Sequence[TableRow], extended: Sequence[TableRow] = ()
+) -> list[str]:
+    """The paper's claims as a Markdown table (the report's and, with `--readme`, the README's).
+
+    A claim is judged at the last step all of the method's runs reached, so once another seed's
+    run of an extended method has evaluations, its row is at that run's steps (the study's
+    target at most). The extended run's own claim follows it (`extended`: `extension_rows`),
+    judged at the extension's target: what the extension measured stays in the table."""
     task = PRESETS[study.preset]["env"]["task"]
-    claims = check_claims(rows, task, study.steps, study.methods, _extending(study, state))
-    return claims_markdown(claims, {r.label: r.seeds for r in rows})
+    extending = _extending(study, state)
+    claims = check_claims(rows, task, study.steps, study.methods, extending)
+    ext = study.extend
+    if ext is not None:
+        seeds = {r.label: r.seeds for r in rows}
+        apart = [r for r in extended if seeds.get(r.label, r.seeds) != r.seeds]
+        labels = {r.label for r in apart}
+        longer = [
+            replace(c, text=f"{c.text} (seed {ext.seed}, extended to {ext.steps:,})")
+            for c in check_claims(apart, task, ext.steps, (), extending)
+            if c.method in labels
+        ]
+        claims = [x for c in claims for x in (c, *(e for e in longer if e.method == c.method))]
+    return claims_markdown(claims)
 
 
 def readme(
@@ -580,6 +611,7 @@ def readme(
     rows: Sequence[TableRow],
     data: FigureData,
     *,
+    claims: Sequence[str],
     figure: Path | None,
     source: str,
     thinned: Sequence[str] = (),
@@ -617,9 +649,15 @@ def readme(
         f"{FAILS}; a verdict once the runs reached {study.steps:,} env steps, 'not yet' before "
         "and while a method's run is extended"
         + "".join(f"; {m} to {n:,}" for m, n in extending.items())
-        + ".",
+        + "."
+        + (
+            f" Once another seed of an extended method has evaluations, the seed {ext.seed} "
+            f"run's own claim, judged at {ext.steps:,}, follows the method's."
+            if ext is not None
+            else ""
+        ),
         "",
-        *claims_table(study, state, rows),
+        *claims,
         "",
     ]
     if results_dir is not None:

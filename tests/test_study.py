@@ -705,6 +705,50 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert "abc1234567 (dirty)" in (results / "README.md").read_text()
 
 
+def test_an_extended_run_keeps_its_own_claim_once_another_seed_has_evaluations(
+    tmp_path: Path,
+) -> None:
+    """A claim is judged at the last step all of the method's runs reached: seed 1's, once it
+    has evaluations. The extended seed 0's result at the extension's target stays in the table,
+    as its own row, judged there."""
+    path = tmp_path / "extended.toml"
+    text = EXTENDED_STUDY.format(steps=600).replace("seeds = [0]", "seeds = [0, 1]")
+    path.write_text(text.replace("steps = 900", "steps = 800"))  # a multiple of eval every
+    study = load_study(path)
+    state_dir, results = tmp_path / "state", tmp_path / "results"
+    r0 = _fake_run(study, state_dir, 0, 800)  # success = step / 1000 (+ 0.1 for seed 1)
+    state = new_state(study, None)
+    state.extension = {
+        "extend": True,
+        "successes": {},
+        "decided": "x",
+        "measure": "last",
+        "below": 0.5,
+    }
+    state.runs[r0].finished_at = 800
+    state.save(state_dir)
+    whole = "| MVD succeeds on all cameras and on each single camera | mvd | 0 | 800 | "
+    alone = write_report(study, state_dir=state_dir, results_dir=results).claims
+    assert [ln for ln in alone if ln.startswith(whole)] == [
+        whole + "all cameras 0.80 ± 0.00; cam_a 0.80 ± 0.00; cam_b 0.80 ± 0.00 | holds |"
+    ]
+    assert not any("extended to" in ln for ln in alone)  # seed 0 alone: the method's row is it
+    _fake_run(study, state_dir, 1, 400)
+    both = write_report(study, state_dir=state_dir, results_dir=results).claims
+    mvd = [ln for ln in both if "| mvd |" in ln]
+    assert mvd == [
+        "| MVD succeeds on all cameras and on each single camera | mvd | 0, 1 | 400 | "
+        "all cameras 0.45 ± 0.05; cam_a 0.45 ± 0.05; cam_b 0.45 ± 0.05 | not yet |",
+        "| MVD succeeds on all cameras and on each single camera (seed 0, extended to 800) | "
+        "mvd | 0 | 800 | all cameras 0.80 ± 0.00; cam_a 0.80 ± 0.00; cam_b 0.80 ± 0.00 | holds |",
+    ]
+    assert mvd[1] in (results / "README.md").read_text()
+    state.runs[r0].finished_at = 700  # still training to 800: no verdict for it yet
+    state.save(state_dir)
+    again = write_report(study, state_dir=state_dir, results_dir=results).claims
+    assert [ln.rsplit("|", 2)[1] for ln in again if "| mvd |" in ln] == [" not yet "] * 2
+
+
 def test_the_pace_is_the_latest_hour_of_training(tmp_path: Path) -> None:
     """Not the random initial steps (fast: no updates), not across the gap between slices."""
     rec = RunRecord("r", "mvd", 0, steps=2_000, target=30_000)

@@ -68,7 +68,7 @@ def test_vib_must_fail_on_every_single_camera_and_missing_columns_are_not_yet() 
     none = row("vib", None)
     (c,) = [c for c in check_claims([none], "panda-reach", 30_000) if c.method == "vib"]
     assert (c.verdict, c.measured) == ("not yet", "no evaluation yet")
-    lines = claims_markdown([c], {"vib": (0, 1)})
+    lines = claims_markdown([c])
     assert lines[2] == (
         "| VIB succeeds on all cameras and fails on each single camera | vib | "
         "0, 1 | - | no evaluation yet | not yet |"
