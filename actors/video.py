@@ -30,6 +30,13 @@ MAX_SECONDS = 20.0
 MIN_FPS = 10
 
 
+_WIDEST_STATUS = (
+    "step 1000/1000   reward -10.000   return -1000.00   success yes",
+    "end of episode (1000 steps)   return -1000.00   success yes",
+)
+"""The longest status lines `EpisodeVideo` draws (episodes of up to 1,000 decisions)."""
+
+
 def _font(size: int) -> Any:
     try:
         return ImageFont.load_default(size=size)  # FreeType (Pillow >= 10.1)
@@ -76,10 +83,13 @@ class EpisodeVideo:
         self.side = image_side * self.scale
         self.title = title
         n = len(self.cameras)
-        self.width = _up16(n * self.side + (n + 1) * GAP)
+        self.font = _font(15)
+        # as wide as the title and the longest status line too: one 32 px camera is 320 px
+        probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+        text = max(probe.textlength(t, font=self.font) for t in (title, *_WIDEST_STATUS))
+        self.width = _up16(max(n * self.side + (n + 1) * GAP, math.ceil(text) + 2 * GAP))
         self.height = _up16(3 * BAR + self.side + GAP)
         self.steps: list[_Step] = []
-        self.font = _font(15)
         self.big = _font(max(15, self.side // 10))
         self.ret = 0.0
 

@@ -48,6 +48,24 @@ def test_frames_show_the_cameras_side_by_side_upscaled_and_a_failed_one_grey() -
     assert not np.array_equal(v.frame(1)[top : top + 40, x_b : x_b + 40], corner_b)
 
 
+def test_a_small_single_camera_frame_is_as_wide_as_its_text() -> None:
+    """One 32 px camera is a 320 px panel: the title and the status line decide the width."""
+    from PIL import Image, ImageDraw
+
+    obs = {"first_person": np.full((3, 32, 32), 200, dtype=np.uint8)}
+    title = "panda-reach-single-first_person-s0   cameras first_person   policy v5388"
+    v = EpisodeVideo(("first_person",), 32, title=title)
+    v.add(obs, ("first_person",), step=49, steps=50, reward=-0.123, success=True)
+    v.finish(obs, ("first_person",), success=True)
+    assert v.side == 320 and v.width > 320 + 2 * 8
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    status = "end of episode (1 steps)   return -0.12   success yes"
+    assert v.width >= max(probe.textlength(t, font=v.font) for t in (title, status)) + 16
+    f = v.frame(1)
+    right = f[:, v.width - 8 :].reshape(-1, 3)
+    assert (right == (18, 18, 18)).all()  # nothing drawn into the right margin: it fits
+
+
 def evaluator_with_weights(cfg: RunConfig) -> tuple[Evaluator, Learner]:
     ev = Evaluator(cfg, ("cam_a", "cam_b"))
     learner = Learner(cfg, ev.spec)
