@@ -33,12 +33,18 @@ check-render: $(STAMP)
 # Part 1 learns (the smoke task: the claim in miniature, as tests/test_learning.py); part 2 shows
 # the system on Panda Reach, which takes hours to learn here (README, Results).
 demo: install
-	@echo "== demo 0/2 (about 15 s): a shipped policy (demo/smoke-mvd: MVD trained on both cameras of the smoke"
-	@echo "   task, 6,000 env steps) on both cameras and on each alone, zero-shot (1.00 on each when exported),"
-	@echo "   then one episode as a video (runs/demo-episode.mp4) in which cam_b fails at step 5: cam_a alone from then on"
+	@echo "== demo 0/2 (about 1 min): two shipped policies, evaluated offline, each with a video"
+	@echo "   a) demo/smoke-mvd (about 15 s): MVD trained on both cameras of the smoke task (6,000 env steps), on"
+	@echo "      both cameras and on each alone, zero-shot (1.00 on each when exported), then one episode"
+	@echo "      (runs/demo-episode.mp4) in which cam_b fails at step 5: cam_a alone from then on"
 	@mkdir -p runs
 	$(BIN)/mvd-cluster evaluate --checkpoint demo/smoke-mvd --cameras all --cameras each --episodes 20 --csv runs/demo-eval.csv
 	$(BIN)/mvd-cluster video demo/smoke-mvd --fail cam_b@5 --out runs/demo-episode.mp4
+	@echo "   b) demo/panda-reach-first_person (about 45 s): Panda Reach learned from its first-person camera"
+	@echo "      at 32 px on this kind of CPU (the learning study's single-camera run, 57,500 env steps;"
+	@echo "      0.93 final-step success on 40 new goals when exported), 20 episodes, then one (runs/demo-panda-reach.mp4)"
+	$(BIN)/mvd-cluster evaluate --checkpoint demo/panda-reach-first_person --episodes 20 --csv runs/demo-panda-eval.csv
+	$(BIN)/mvd-cluster video demo/panda-reach-first_person --out runs/demo-panda-reach.mp4
 	@echo "== demo 1/2 (about 2 min on 2 CPU cores): MVD learns the smoke task from two 16-px cameras,"
 	@echo "   evaluated every 500 steps on both cameras and on each alone (0.6-1.0 success on each by the end)"
 	$(BIN)/mvd-cluster up --actors 2 --preset smoke-learn --evaluators all,each
