@@ -42,9 +42,10 @@ demo: install
 	$(BIN)/mvd-cluster video demo/smoke-mvd --fail cam_b@5 --out runs/demo-episode.mp4
 	@echo "   b) demo/panda-reach-first_person (about 45 s): Panda Reach learned from its first-person camera"
 	@echo "      at 32 px on this kind of CPU (the learning study's single-camera run, 57,500 env steps;"
-	@echo "      0.93 final-step success on 40 new goals when exported), 20 episodes, then one (runs/demo-panda-reach.mp4)"
+	@echo "      0.93 final-step success on 40 new goals when exported), 20 episodes, then one (runs/demo-panda-reach.mp4:"
+	@echo "      its camera beside a third-person one that the policy never sees)"
 	$(BIN)/mvd-cluster evaluate --checkpoint demo/panda-reach-first_person --episodes 20 --csv runs/demo-panda-eval.csv
-	$(BIN)/mvd-cluster video demo/panda-reach-first_person --out runs/demo-panda-reach.mp4
+	$(BIN)/mvd-cluster video demo/panda-reach-first_person --onlooker third_person_front --out runs/demo-panda-reach.mp4
 	@echo "== demo 1/2 (about 2 min on 2 CPU cores): MVD learns the smoke task from two 16-px cameras,"
 	@echo "   evaluated every 500 steps on both cameras and on each alone (0.6-1.0 success on each by the end)"
 	$(BIN)/mvd-cluster up --actors 2 --preset smoke-learn --evaluators all,each

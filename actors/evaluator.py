@@ -23,6 +23,7 @@ from actors.video import EpisodeVideo, TensorBoardVideos, VideoInfo
 from mvd.agents import Policy
 from mvd.config import RunConfig, camera_set_name, decisions_per_episode, train_cameras
 from mvd.envs import make, obs_spec
+from mvd.envs.specs import task_spec
 from mvd.failures import CameraFeed, check_schedule_cameras, parse_schedule
 from protocol.messages import EvalResult, Progress, Weights
 from protocol.receive import ReceiveCounters
@@ -73,11 +74,13 @@ class Evaluator:
         fail_schedule: str | None = None,
         artefacts: bool = True,
         past: Iterable[Mapping[str, str]] = (),
+        onlookers: tuple[str, ...] = (),
     ) -> None:
         """`fail_schedule` None: the config's `evaluator.fail_schedule`. `artefacts`: write
         videos and the best policy into the run folder (see the module docstring). `past`: the
         run's eval.csv rows; this evaluator's own (its name, camera set and fail schedule) are
-        the evaluations done before a resume (`on_progress`)."""
+        the evaluations done before a resume (`on_progress`). `onlookers`: other cameras of the
+        task, rendered into its videos only (never given to the policy)."""
         self.cfg = cfg
         all_cams = train_cameras(cfg)
         camera_subset(cameras, all_cams)  # validated; kept in the given order (process names)
@@ -90,10 +93,19 @@ class Evaluator:
         self.camera_set = camera_set_name(self.cameras, all_cams)
         self.name = name or f"eval-{self.camera_set}"
         e = cfg.env
-        # Render only the cameras evaluated; the policy is built for all training cameras.
+        task_cams = task_spec(e.task).cameras
+        bad = [c for c in onlookers if c not in task_cams or c in self.cameras]
+        if bad or len(set(onlookers)) != len(onlookers):
+            raise ValueError(
+                f"onlooker cameras {onlookers} must be cameras of {e.task} {task_cams}, each once, "
+                f"other than the evaluated ones {self.cameras}"
+            )
+        self.onlookers = tuple(onlookers)
+        # Render only the cameras evaluated (and onlookers); the policy is built for all
+        # training cameras.
         self.env = make(
             e.task,
-            cameras=self.cameras,
+            cameras=self.cameras + self.onlookers,
             image_size=e.image_size,
             frame_stack=e.frame_stack,
             action_repeat=e.action_repeat,
@@ -252,7 +264,8 @@ class Evaluator:
                         deterministic=deterministic,
                     )
                 # the newest frames, copied: the env may reuse its arrays on the next step
-                shown = {c: np.array(obs[c][-3:]) for c in self.cameras} if rec is not None else {}
+                drawn = self.cameras + self.onlookers
+                shown = {c: np.array(obs[c][-3:]) for c in drawn} if rec is not None else {}
                 obs, reward, terminated, truncated, info = self.env.step(action)
                 ret += float(reward)
                 if on_step is not None:
@@ -263,7 +276,7 @@ class Evaluator:
                 if rec is not None:
                     rec.add(
                         shown,
-                        feed.cameras(t),
+                        feed.cameras(t) + self.onlookers,
                         step=t,
                         steps=steps,
                         reward=float(reward),
@@ -271,7 +284,7 @@ class Evaluator:
                     )
                 t += 1
             if rec is not None:
-                rec.finish(obs, feed.cameras(t), success=success)
+                rec.finish(obs, feed.cameras(t) + self.onlookers, success=success)
                 first = rec
             returns.append(ret)
             final.append(success)
@@ -286,7 +299,12 @@ class Evaluator:
             parts.append(f"env step {env_step:,}")
         if self.fail_schedule:
             parts.append(f"failing {self.fail_schedule}")
-        return EpisodeVideo(self.cameras, self.spec.image_shape[-1], title="   ".join(parts))
+        return EpisodeVideo(
+            self.cameras + self.onlookers,
+            self.spec.image_shape[-1],
+            title="   ".join(parts),
+            onlookers=self.onlookers,
+        )
 
     def _guarded(self, what: str, fn: Callable[[], _T]) -> _T | None:
         """`fn()`, or None with one logged error per kind: artefacts never fail an evaluation."""

@@ -69,10 +69,17 @@ def export_policy(
     return loaded, notes
 
 
-def _evaluator(loaded: LoadedPolicy, cameras: tuple[str, ...], fail: str | None) -> Evaluator:
+def _evaluator(
+    loaded: LoadedPolicy,
+    cameras: tuple[str, ...],
+    fail: str | None,
+    onlookers: tuple[str, ...] = (),
+) -> Evaluator:
     cams = train_cameras(loaded.cfg)
     name = f"offline-{camera_set_name(cameras, cams)}"
-    ev = Evaluator(loaded.cfg, cameras, name=name, fail_schedule=fail, artefacts=False)
+    ev = Evaluator(
+        loaded.cfg, cameras, name=name, fail_schedule=fail, artefacts=False, onlookers=onlookers
+    )
     ev.policy.load_tensors(loaded.policy.tensors())
     ev.policy_version = loaded.version
     return ev
@@ -192,12 +199,14 @@ def render_video(
     *,
     seed: int | None = None,
     fail_schedule: str | None = None,
+    onlookers: tuple[str, ...] = (),
 ) -> tuple[VideoInfo, EvalResult]:
     """One episode of `loaded` on `cameras` (env seed `seed`) as an MP4 at `out`, drawn as the
-    evaluators draw theirs (actors/video.py)."""
+    evaluators draw theirs (actors/video.py); `onlookers`: other cameras of the task drawn
+    beside them for the viewer, never given to the policy."""
     base = default_seed(loaded) if seed is None else seed
     env_step = loaded.provenance.env_steps if loaded.provenance else None
-    ev = _evaluator(loaded, cameras, fail_schedule)
+    ev = _evaluator(loaded, cameras, fail_schedule, onlookers)
     try:
         t0 = time.monotonic()
         played = ev.play(1, base, record=True, env_step=env_step)

@@ -75,10 +75,13 @@ class EpisodeVideo:
         *,
         title: str,
         panel_px: int = PANEL_PX,
+        onlookers: Sequence[str] = (),
     ) -> None:
+        """`onlookers`: cameras among `cameras` drawn for whoever watches, not the policy's."""
         if not cameras:
             raise ValueError("a video needs at least one camera")
         self.cameras = tuple(cameras)
+        self.onlookers = tuple(onlookers)
         self.scale = max(1, round(panel_px / image_side))
         self.side = image_side * self.scale
         self.title = title
@@ -157,7 +160,9 @@ class EpisodeVideo:
                 frame = images[cam].transpose(1, 2, 0)  # HWC
                 big = frame.repeat(self.scale, axis=0).repeat(self.scale, axis=1)
                 img.paste(Image.fromarray(np.ascontiguousarray(big)), (x, top))
-            label = f"{cam}" + ("  (failed)" if failed else "")
+            label = cam + ("  (failed)" if failed else "")
+            if not failed and cam in self.onlookers:
+                label = f"{cam}  (not seen by the policy)"
             draw.text((x, top + self.side + 4), label, fill=RED if failed else TEXT, font=self.font)
         draw.text(
             (GAP, top + self.side + BAR + 4),

@@ -154,3 +154,30 @@ def test_mvd_cluster_video_renders_one_episode(exported: Path, tmp_path: Path) -
     assert np.abs(live.mean(0) - FAILED_RGB).max() > 30  # and back at decision 12
     bad = cli_here("video", str(exported), "--out", str(tmp_path / "x.gif"))
     assert bad.returncode == 2 and "--out" in bad.stderr
+
+
+def test_an_onlooker_camera_is_drawn_but_never_given_to_the_policy(
+    exported: Path, tmp_path: Path
+) -> None:
+    """`video --cameras cam_a --onlooker cam_b`: both panels, and the episode is the one the
+    policy plays on cam_a alone (same return, same success)."""
+    alone, watched = tmp_path / "alone.mp4", tmp_path / "watched.mp4"
+    a = cli_here("video", str(exported), "--cameras", "cam_a", "--seed", "3", "--out", str(alone))
+    w = cli_here(
+        "video", str(exported), "--cameras", "cam_a", "--onlooker", "cam_b", "--seed", "3",
+        "--out", str(watched),
+    )  # fmt: skip
+    assert a.returncode == 0 and w.returncode == 0, a.stderr + w.stderr
+    assert a.stdout.split("cameras cam_a: ")[1] == w.stdout.split("cameras cam_a: ")[1]
+    frames, (width, _), _ = read_video(watched)
+    assert width == EpisodeVideo(("cam_a", "cam_b"), 16, title="").width
+    assert width > read_video(alone)[1][0]
+    v = EpisodeVideo(("cam_a", "cam_b"), 16, title="")
+    x_b, top = 8 + v.side + 8, 26
+    panel = frames[0][top : top + v.side, x_b : x_b + v.side].reshape(-1, 3).astype(float)
+    assert np.abs(panel.mean(0) - FAILED_RGB).max() > 30 and panel.std() > 5  # a live image
+    same = cli_here("video", str(exported), "--cameras", "cam_a", "--onlooker", "cam_a")
+    assert same.returncode == 2 and "--onlooker='cam_a' is invalid" in same.stderr
+    assert "allowed cameras of cam_b" in same.stderr
+    every = cli_here("video", str(exported), "--onlooker", "cam_b")
+    assert every.returncode == 2 and "every camera of smoke" in every.stderr

@@ -14,6 +14,7 @@ from rich.console import Console
 
 from deploy import options as o
 from mvd.config import ConfigError, RunConfig, train_cameras
+from mvd.envs.specs import task_spec
 from mvd.suggest import did_you_mean
 
 if TYPE_CHECKING:
@@ -118,6 +119,28 @@ def check_cameras(cameras: str | None, cfg: RunConfig) -> tuple[str, ...]:
             f"--cameras={cameras!r} is invalid{did_you_mean(names, known)}: allowed one camera "
             f"set, cameras of {'+'.join(known)} joined by '+'"
         ) from None
+
+
+def check_onlookers(
+    onlookers: str | None, cfg: RunConfig, cameras: tuple[str, ...]
+) -> tuple[str, ...]:
+    """--onlooker of `video`: cameras of the run's task other than `cameras`, in task order."""
+    if onlookers is None:
+        return ()
+    task_cams = task_spec(cfg.env.task).cameras
+    allowed = [c for c in task_cams if c not in cameras]
+    names = o.one_camera_set(onlookers)
+    if not allowed or any(n not in allowed for n in names) or len(set(names)) != len(names):
+        raise ConfigError(
+            f"--onlooker={onlookers!r} is invalid"
+            f"{did_you_mean([n for n in names if n not in task_cams], allowed)}: allowed "
+            + (
+                f"cameras of {'+'.join(allowed)} (the task's not in --cameras), joined by '+'"
+                if allowed
+                else f"none: the policy acts on every camera of {cfg.env.task}"
+            )
+        )
+    return tuple(c for c in task_cams if c in names)
 
 
 def _joining_access(cfg: RunConfig, role: str) -> Any:

@@ -12,6 +12,7 @@ from deploy.commands.common import (
     LastOpt,
     SourceHelp,
     check_cameras,
+    check_onlookers,
     describe,
     err,
     load_source,
@@ -288,6 +289,14 @@ def video(
             help="Env seed of the episode (default the evaluator's first).", show_default=False
         ),
     ] = None,
+    onlooker: Annotated[
+        str | None,
+        typer.Option(
+            help="Other cameras of the task drawn beside the policy's for whoever watches, "
+            "never given to the policy (a+b): a single-camera policy seen from outside.",
+            show_default=False,
+        ),
+    ] = None,
     last: LastOpt = False,
 ) -> None:
     """Render one deterministic episode of a trained policy as an MP4: the frames of the cameras
@@ -299,9 +308,10 @@ def video(
     loaded = load_source(source, "SOURCE", best=not last)
     cams = check_cameras(cameras, loaded.cfg)
     schedule = offline_fail(fail, loaded.cfg)
+    watchers = check_onlookers(onlooker, loaded.cfg, cams)
     from actors.offline import render_video
 
-    info, r = render_video(loaded, cams, out, seed=seed, fail_schedule=schedule)
+    info, r = render_video(loaded, cams, out, seed=seed, fail_schedule=schedule, onlookers=watchers)
     print(
         f"wrote {info.path}: {info.frames} frames {info.size[0]}x{info.size[1]} at {info.fps} "
         f"fps; {describe(loaded)}, cameras {r.camera_set}: return {r.mean_return:.2f}, "
