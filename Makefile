@@ -40,7 +40,7 @@ demo: install
 	@mkdir -p runs
 	$(BIN)/mvd-cluster evaluate --checkpoint demo/smoke-mvd --cameras all --cameras each --episodes 20 --csv runs/demo-eval.csv
 	$(BIN)/mvd-cluster video demo/smoke-mvd --fail cam_b@5 --out runs/demo-episode.mp4
-	@echo "   b) demo/panda-reach-first_person (about 45 s): Panda Reach learned from its first-person camera"
+	@echo "   b) demo/panda-reach-first_person (about 50 s): Panda Reach learned from its first-person camera"
 	@echo "      at 32 px on this kind of CPU (the learning study's single-camera run, 57,500 env steps;"
 	@echo "      0.93 final-step success on 40 new goals when exported), 20 episodes, then one (runs/demo-panda-reach.mp4:"
 	@echo "      its camera beside a third-person one that the policy never sees)"
