@@ -249,6 +249,7 @@ class Evaluator:
         returns, final, anyst = [], [], []
         steps = decisions_per_episode(self.cfg)
         first: EpisodeVideo | None = None
+        drawn = self.cameras + self.onlookers  # what a recorded episode's video shows
         for k in range(episodes):
             obs, info = self.env.reset(seed=base_seed + k)
             feed = CameraFeed(self.failures.timeline(self.cameras, steps, episode=base_seed + k))
@@ -264,7 +265,6 @@ class Evaluator:
                         deterministic=deterministic,
                     )
                 # the newest frames, copied: the env may reuse its arrays on the next step
-                drawn = self.cameras + self.onlookers
                 shown = {c: np.array(obs[c][-3:]) for c in drawn} if rec is not None else {}
                 obs, reward, terminated, truncated, info = self.env.step(action)
                 ret += float(reward)
