@@ -64,6 +64,20 @@ def camera_subset(cameras: tuple[str, ...], all_cameras: tuple[str, ...]) -> tup
     return tuple(c for c in all_cameras if c in cameras)
 
 
+def onlooker_subset(
+    onlookers: tuple[str, ...], task_cameras: tuple[str, ...], cameras: tuple[str, ...]
+) -> tuple[str, ...]:
+    """`onlookers` in the order of `task_cameras`; ValueError unless each is a camera of the
+    task other than the evaluated `cameras`, named once."""
+    allowed = [c for c in task_cameras if c not in cameras]
+    if any(c not in allowed for c in onlookers) or len(set(onlookers)) != len(onlookers):
+        raise ValueError(
+            f"onlooker cameras {tuple(onlookers)} must be cameras of the task {task_cameras} "
+            f"other than the evaluated ones {cameras}, each camera once"
+        )
+    return tuple(c for c in task_cameras if c in onlookers)
+
+
 class Evaluator:
     def __init__(
         self,
@@ -93,14 +107,7 @@ class Evaluator:
         self.camera_set = camera_set_name(self.cameras, all_cams)
         self.name = name or f"eval-{self.camera_set}"
         e = cfg.env
-        task_cams = task_spec(e.task).cameras
-        bad = [c for c in onlookers if c not in task_cams or c in self.cameras]
-        if bad or len(set(onlookers)) != len(onlookers):
-            raise ValueError(
-                f"onlooker cameras {onlookers} must be cameras of {e.task} {task_cams}, each once, "
-                f"other than the evaluated ones {self.cameras}"
-            )
-        self.onlookers = tuple(onlookers)
+        self.onlookers = onlooker_subset(onlookers, task_spec(e.task).cameras, self.cameras)
         # Render only the cameras evaluated (and onlookers); the policy is built for all
         # training cameras.
         self.env = make(

@@ -14,7 +14,7 @@ import pytest
 import torch
 from cluster_helpers import cli_here
 
-from actors.evaluator import Evaluator, camera_subset
+from actors.evaluator import Evaluator, camera_subset, onlooker_subset
 from deploy.supervisor import Supervisor
 from learner.core import Learner
 from mvd.agents import Policy
@@ -95,6 +95,14 @@ def test_camera_subsets_follow_the_run_order_and_must_be_training_cameras() -> N
     for bad in [(), ("cam_z",), (FP, FP)]:
         with pytest.raises(ValueError, match="non-empty subset"):
             camera_subset(bad, PANDA_CAMERAS)
+
+
+def test_onlookers_follow_the_task_order_and_must_be_cameras_the_policy_is_not_given() -> None:
+    assert onlooker_subset((SIDE, FRONT), PANDA_CAMERAS, (FP,)) == (FRONT, SIDE)
+    assert onlooker_subset((), PANDA_CAMERAS, PANDA_CAMERAS) == ()
+    for bad in [(FP,), ("cam_z",), (SIDE, SIDE)]:
+        with pytest.raises(ValueError, match="other than the evaluated ones"):
+            onlooker_subset(bad, PANDA_CAMERAS, (FP,))
 
 
 @pytest.mark.parametrize("cameras", [("cam_b",), ("cam_a",), ("cam_a", "cam_b")])

@@ -125,12 +125,16 @@ def check_onlookers(
     onlookers: str | None, cfg: RunConfig, cameras: tuple[str, ...]
 ) -> tuple[str, ...]:
     """--onlooker of `video`: cameras of the run's task other than `cameras`, in task order."""
+    from actors.evaluator import onlooker_subset
+
     if onlookers is None:
         return ()
     task_cams = task_spec(cfg.env.task).cameras
     allowed = [c for c in task_cams if c not in cameras]
     names = o.one_camera_set(onlookers)
-    if not allowed or any(n not in allowed for n in names) or len(set(names)) != len(names):
+    try:
+        return onlooker_subset(names, task_cams, cameras)
+    except ValueError:
         raise ConfigError(
             f"--onlooker={onlookers!r} is invalid"
             f"{did_you_mean([n for n in names if n not in task_cams], allowed)}: allowed "
@@ -139,8 +143,7 @@ def check_onlookers(
                 if allowed
                 else f"none: the policy acts on every camera of {cfg.env.task}"
             )
-        )
-    return tuple(c for c in task_cams if c in names)
+        ) from None
 
 
 def _joining_access(cfg: RunConfig, role: str) -> Any:
