@@ -44,7 +44,7 @@ _TOP_KEYS = (
     "requires",
 )
 _EVAL_KEYS = ("every", "episodes", "camera_sets")
-_EXTEND_KEYS = ("methods", "seed", "below", "steps", "measure", "decide_by")
+_EXTEND_KEYS = ("methods", "seed", "below", "steps", "measure", "decide_by", "then_seeds")
 _SLICE_KEYS = ("stop_margin_s", "min_run_s", "progress_every_s")
 _REQUIRES_KEYS = ("max_run_hours",)
 
@@ -53,7 +53,8 @@ _REQUIRES_KEYS = ("max_run_hours",)
 class Extension:
     """Lengthen `methods`' runs of `seed` to `steps` when none of `decide_by`'s runs (default:
     `methods`) reached `below` success on its own cameras at the study budget (`measure`: the
-    last evaluation, or the best one). The decision is due once the `decide_by` runs finished."""
+    last evaluation, or the best one). The decision is due once the `decide_by` runs finished;
+    `then_seeds` (later seeds) take it too: their runs of `methods` go to `steps` as well."""
 
     methods: tuple[str, ...]
     seed: int
@@ -62,6 +63,13 @@ class Extension:
     measure: Measure = "last"
     decide_by: tuple[str, ...] = ()
     """The runs whose success decides (empty: `methods`)."""
+    then_seeds: tuple[int, ...] = ()
+    """Seeds after `seed` whose runs of `methods` follow the decision (no barrier of their own:
+    it is made before they start)."""
+
+    def covers(self, seed: int) -> bool:
+        """Whether the extension lengthens `methods`' runs of this seed."""
+        return seed == self.seed or seed in self.then_seeds
 
     @property
     def inputs(self) -> tuple[str, ...]:
@@ -303,7 +311,15 @@ def _extension(
     for m in decide_by:
         if m not in ext_methods:
             raise c.fail("extend.decide_by", m, f"one of extend.methods ({', '.join(ext_methods)})")
-    return Extension(ext_methods, seed, below, ext_steps, measure, decide_by)
+    raw_then = t.get("then_seeds", [])
+    if not isinstance(raw_then, list):
+        raise c.fail("extend.then_seeds", raw_then, "a list of the study's later seeds")
+    then_seeds = tuple(c.int_("extend.then_seeds", v, 0) for v in raw_then)
+    later = list(seeds)[list(seeds).index(seed) + 1 :]
+    for v in then_seeds:
+        if v not in later or then_seeds.count(v) > 1:
+            raise c.fail("extend.then_seeds", v, f"seeds after extend.seed, each once {later}")
+    return Extension(ext_methods, seed, below, ext_steps, measure, decide_by, then_seeds)
 
 
 # -- the runs' configs and commands ----------------------------------------------------------
@@ -373,8 +389,9 @@ def entries(study: Study) -> list[Entry]:
     ext = study.extend
     for seed in study.seeds:
         block = [Entry(study.run_id(m, seed), m, seed, study.steps) for m in study.methods]
-        if ext is not None and ext.seed == seed:
+        if ext is not None and ext.covers(seed):
             # right after the last of its inputs: nothing else starts before it is decided
+            # (a later seed's: its longer runs go on before the rest of its block)
             last = max(i for i, e in enumerate(block) if e.method in ext.methods)
             longer = [
                 Entry(e.run_id, e.method, seed, ext.steps, extension=True)
@@ -428,7 +445,9 @@ def plan(
     extension run finishes)."""
     out: list[tuple[Entry, Status]] = []
     inputs_held = any(e.method in study.held for e in extension_inputs(study))
-    ext_entries = [e for e in entries(study) if e.extension]
+    # the barrier is the deciding seed's extension runs (a later seed's come after it)
+    deciding = study.extend.seed if study.extend is not None else None
+    ext_entries = [e for e in entries(study) if e.extension and e.seed == deciding]
     ext_started = all(
         e.run_id in active or views.get(e.run_id, RunView()).finished_at >= e.steps
         for e in ext_entries
@@ -446,7 +465,11 @@ def plan(
             status = "skipped"
         elif view.finished_at >= e.steps:
             status = "done"
-        elif (extend is None) if e.extension else (past_barrier and not barrier_open):
+        elif (
+            (extend is None or (e.seed != deciding and not barrier_open))
+            if e.extension
+            else (past_barrier and not barrier_open)
+        ):
             status = "waiting"  # on the extension decision, or behind the extension runs
         elif e.run_id in active:
             status = "running"
@@ -456,6 +479,18 @@ def plan(
     # A run has one row that counts: a done base entry of a run still running its extension
     # stays done; two ready entries of one run (cannot happen with the barrier) would be one.
     return out
+
+
+def still_to_go(study: Study, views: Mapping[str, RunView], extend: bool | None) -> list[Entry]:
+    """One entry per run not finished: its longest (the extension's, unless decided off or
+    undecided), in schedule order; held runs are left out."""
+    longest: dict[str, Entry] = {}
+    for e, status in plan(study, views, extend):
+        if status in ("done", "held", "skipped") or (e.extension and not extend):
+            continue
+        if e.run_id not in longest or e.steps > longest[e.run_id].steps:
+            longest[e.run_id] = e
+    return list(longest.values())
 
 
 def next_runs(
@@ -557,6 +592,7 @@ __all__ = [
     "plan",
     "resume_action",
     "run_config",
+    "still_to_go",
     "target_steps",
     "up_args",
 ]

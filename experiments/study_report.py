@@ -560,21 +560,26 @@ def _num(v: float) -> str:
     return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
 
 
-def _extending(study: Study, state: StudyState) -> dict[str, int]:
-    """Method -> the extension's step target, for each method whose run is being extended."""
+def _extending(study: Study, state: StudyState, seed: int | None = None) -> dict[str, int]:
+    """Method -> the extension's step target, for each method with a run still being extended
+    (of `seed`; None: of any seed)."""
     return {
         e.method: e.steps
         for e in entries(study)
-        if e.extension and state.extend and state.runs[e.run_id].finished_at < e.steps
+        if e.extension
+        and state.extend
+        and seed in (None, e.seed)
+        and state.runs[e.run_id].finished_at < e.steps
     }
 
 
 def extension_rows(study: Study, state: StudyState, runs: Path) -> list[TableRow]:
-    """The success table of the extended runs alone (the extension's seed), once the study
+    """The success table of the extended runs of the deciding seed alone, once the study
     decided to extend; `runs`: the folder holding the run folders."""
-    if study.extend is None or not state.extend:
+    ext = study.extend
+    if ext is None or not state.extend:
         return []
-    dirs = [runs / e.run_id for e in entries(study) if e.extension]
+    dirs = [runs / e.run_id for e in entries(study) if e.extension and e.seed == ext.seed]
     data = collect([d for d in dirs if (d / "config.json").is_file()])
     return success_table(data, PRESETS[study.preset]["env"]["task"])
 
@@ -587,18 +592,25 @@ def claims_table(
     A claim is judged at the last step all of the method's runs reached, so once another seed's
     run of an extended method has evaluations, its row is at that run's steps (the study's
     target at most). The extended run's own claim follows it (`extended`: `extension_rows`),
-    judged at the extension's target: what the extension measured stays in the table."""
+    judged at the extension's target: what the extension measured stays in the table, until
+    the method's row itself is at that target (`then_seeds` extended too)."""
     task = PRESETS[study.preset]["env"]["task"]
     extending = _extending(study, state)
     claims = check_claims(rows, task, study.steps, study.methods, extending)
     ext = study.extend
     if ext is not None:
-        seeds = {r.label: r.seeds for r in rows}
-        apart = [r for r in extended if seeds.get(r.label, r.seeds) != r.seeds]
+        own = {r.label: r for r in rows}
+        apart = [
+            r
+            for r in extended
+            if r.label in own
+            and own[r.label].seeds != r.seeds
+            and (own[r.label].step or 0) < ext.steps
+        ]
         labels = {r.label for r in apart}
         longer = [
             replace(c, text=f"{c.text} (seed {ext.seed}, extended to {ext.steps:,})")
-            for c in check_claims(apart, task, ext.steps, (), extending)
+            for c in check_claims(apart, task, ext.steps, (), _extending(study, state, ext.seed))
             if c.method in labels
         ]
         claims = [x for c in claims for x in (c, *(e for e in longer if e.method == c.method))]
@@ -626,7 +638,9 @@ def readme(
     if study.note:
         lines += [study.note, ""]
     extension = (
-        f" ({', '.join(ext.methods)} seed {ext.seed}: {ext.steps:,} if none of "
+        f" ({', '.join(ext.methods)} seed {ext.seed}"
+        + "".join(f" and then seed {s}" for s in ext.then_seeds)
+        + f": {ext.steps:,} if none of "
         f"{', '.join(ext.inputs)} reached {ext.below} success on its own cameras)"
         if ext
         else ""
@@ -652,7 +666,12 @@ def readme(
         + "."
         + (
             f" Once another seed of an extended method has evaluations, the seed {ext.seed} "
-            f"run's own claim, judged at {ext.steps:,}, follows the method's."
+            f"run's own claim, judged at {ext.steps:,}, follows the method's"
+            + (
+                f" until seed {', '.join(map(str, ext.then_seeds))} reached {ext.steps:,} too."
+                if ext.then_seeds
+                else "."
+            )
             if ext is not None
             else ""
         ),

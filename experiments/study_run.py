@@ -39,6 +39,7 @@ from experiments.study import (
     plan,
     resume_action,
     run_config,
+    still_to_go,
     up_args,
 )
 from experiments.study_state import (
@@ -283,14 +284,13 @@ class SliceRunner:
         this machine's measured pace (deploy/cost.py: one probe per update shape, cached)."""
         from deploy.cost import total_line
 
-        todo = []
-        for e, status in plan(self.study, self.state.views(), self.state.extend):
-            if status in ("done", "held", "skipped") or (e.extension and not self.state.extend):
-                continue
-            cfg = run_config(self.study, e, runs_dir=self.runs_dir)
-            todo.append(
-                (cfg, self.state.runs[e.run_id].steps if e.run_id in self.state.runs else 0)
+        todo = [
+            (
+                run_config(self.study, e, runs_dir=self.runs_dir),
+                self.state.runs[e.run_id].steps if e.run_id in self.state.runs else 0,
             )
+            for e in still_to_go(self.study, self.state.views(), self.state.extend)
+        ]
         return total_line(f"study {self.study.name}", todo, say=self.console.print)
 
     def _on_signal(self, signum: int, _frame: object) -> None:

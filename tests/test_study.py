@@ -36,6 +36,7 @@ from experiments.study import (
     plan,
     resume_action,
     run_config,
+    still_to_go,
     target_steps,
 )
 from experiments.study_report import (
@@ -278,6 +279,54 @@ def test_extension_rule_runs_before_any_seed_1_run(tmp_path: Path) -> None:
     views = {r: RunView(30_000, 30_000) for r in seed0}
     assert ids(next_runs(study, views, False, (), 1)) == [f"{P}-mvd-s1"]
     assert {s for e, s in plan(study, views, False) if e.extension} == {"skipped"}
+
+
+def test_a_later_seed_takes_the_extension_decision_without_a_barrier_of_its_own() -> None:
+    """The 32 px study: seed 0 decides, seed 1's mvd and first_person runs go to 60k too."""
+    study = load_study(REPO / "studies" / "panda-reach-32px.toml")
+    assert study.extend is not None and study.extend.then_seeds == (1,)
+    mvd0, fp0 = f"{P}-mvd-s0", f"{P}-single-first_person-s0"
+    mvd1, fp1, vib1 = f"{P}-mvd-s1", f"{P}-single-first_person-s1", f"{P}-vib-s1"
+    assert study.run_ids()[5:7] == [fp1, mvd1]  # one entry per run; the longer ones extra
+    longer = [(e.run_id, e.steps) for e in entries(study) if e.extension]
+    assert longer == [(fp0, 60_000), (mvd0, 60_000), (fp1, 60_000), (mvd1, 60_000)]
+    assert target_steps(study, fp1, True) == 60_000 and target_steps(study, fp1, False) == 30_000
+    base = {r: RunView(30_000, 30_000) for r in study.run_ids()[:5]}
+    # while seed 0's longer runs have not all started, seed 1's wait behind them too
+    statuses = {(e.run_id, e.steps): s for e, s in plan(study, base, True)}
+    assert statuses[(fp1, 60_000)] == statuses[(mvd1, 60_000)] == "waiting"
+    # seed 0's extension runs done or running open the barrier: seed 1's are behind it
+    views = base | {fp0: RunView(60_000, 60_000)}
+    assert ids(next_runs(study, views, True, {mvd0}, 1)) == [fp1]
+    # seed 1's first_person done at 30k: it goes on to 60k before vib s1 starts
+    views |= {fp1: RunView(30_000, 30_000)}
+    nxt = next_runs(study, views, True, {mvd0, mvd1}, 1)
+    assert [(e.run_id, e.steps) for e in nxt] == [(fp1, 60_000)]
+    views |= {fp1: RunView(60_000, 60_000)}
+    assert ids(next_runs(study, views, True, {mvd0, mvd1}, 1)) == [vib1]
+    # what is left counts each run once, at its longest budget
+    left = [(e.run_id, e.steps) for e in still_to_go(study, base, True)]
+    assert left[:4] == [(fp0, 60_000), (mvd0, 60_000), (fp1, 60_000), (mvd1, 60_000)]
+    assert len(left) == 7
+    assert left[4] == (vib1, 30_000)
+    assert [e.steps for e in still_to_go(study, base, False)] == [30_000] * 5
+    # not extended: seed 1's longer runs are skipped like seed 0's
+    statuses = [(e.seed, s) for e, s in plan(study, base, False) if e.extension]
+    assert statuses == [(0, "skipped"), (0, "skipped"), (1, "skipped"), (1, "skipped")]
+    assert ids(next_runs(study, base, False, (), 2)) == [fp1, mvd1]
+
+
+@pytest.mark.parametrize(
+    ("then_seeds", "why"),
+    [("[0]", "seeds after extend.seed"), ("[1, 1]", "each once"), ("[5]", "[1]"), ("1", "list")],
+)
+def test_bad_then_seeds_name_the_allowed_values(tmp_path: Path, then_seeds: str, why: str) -> None:
+    path = tmp_path / "then.toml"
+    text = EXTENDED_STUDY.format(steps=600).replace("seeds = [0]", "seeds = [0, 1]")
+    path.write_text(text + f"then_seeds = {then_seeds}\n")
+    with pytest.raises(ConfigError, match=r"extend\.then_seeds=.*is invalid: allowed") as e:
+        load_study(path)
+    assert why in str(e.value)
 
 
 def test_own_success_reads_the_budget_evaluation_of_the_own_cameras() -> None:
@@ -747,6 +796,46 @@ def test_an_extended_run_keeps_its_own_claim_once_another_seed_has_evaluations(
     state.save(state_dir)
     again = write_report(study, state_dir=state_dir, results_dir=results).claims
     assert [ln.rsplit("|", 2)[1] for ln in again if "| mvd |" in ln] == [" not yet "] * 2
+
+
+def test_a_claim_measured_on_every_seed_at_the_extension_target_stands_alone(
+    tmp_path: Path,
+) -> None:
+    """With `then_seeds` seed 1 is extended too: its method's row waits for it ("not yet",
+    seed 0's own claim below it) and, once both reached the extension's target, the row is
+    the claim of both seeds there, with no seed-0 row beside it."""
+    path = tmp_path / "extended.toml"
+    text = EXTENDED_STUDY.format(steps=600).replace("seeds = [0]", "seeds = [0, 1]")
+    path.write_text(text.replace("steps = 900", "steps = 800") + "then_seeds = [1]\n")
+    study = load_study(path)
+    state_dir, results = tmp_path / "state", tmp_path / "results"
+    r0, r1 = _fake_run(study, state_dir, 0, 800), _fake_run(study, state_dir, 1, 600)
+    state = new_state(study, None)
+    state.extension = {
+        "extend": True,
+        "successes": {},
+        "decided": "x",
+        "measure": "last",
+        "below": 0.5,
+    }
+    state.runs[r0].finished_at, state.runs[r1].finished_at = 800, 600
+    state.save(state_dir)
+    verdicts = [
+        (ln.split(" | ")[2], ln.split(" | ")[3], ln.rsplit("|", 2)[1].strip())
+        for ln in write_report(study, state_dir=state_dir, results_dir=results).claims
+        if "| mvd |" in ln
+    ]
+    assert verdicts == [("0, 1", "600", "not yet"), ("0", "800", "holds")]
+    (state_dir / "runs" / r1).rename(tmp_path / "short")
+    r1 = _fake_run(study, state_dir, 1, 800)
+    state.runs[r1].finished_at = 800
+    state.save(state_dir)
+    both = write_report(study, state_dir=state_dir, results_dir=results).claims
+    assert [ln for ln in both if "| mvd |" in ln] == [
+        "| MVD succeeds on all cameras and on each single camera | mvd | 0, 1 | 800 | "
+        "all cameras 0.85 ± 0.05; cam_a 0.85 ± 0.05; cam_b 0.85 ± 0.05 | holds |"
+    ]
+    assert "seed 0 and then seed 1: 800" in (results / "README.md").read_text()
 
 
 def test_the_pace_is_the_latest_hour_of_training(tmp_path: Path) -> None:
