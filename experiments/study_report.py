@@ -562,13 +562,18 @@ def _num(v: float) -> str:
 
 def _extending(study: Study, state: StudyState, seed: int | None = None) -> dict[str, int]:
     """Method -> the extension's step target, for each method with a run still being extended
-    (of `seed`; None: of any seed)."""
+    (of `seed`; None: of any seed). A later seed's (`then_seeds`) counts once it has started:
+    until then the method's verdict is its other runs', as for any method whose next seed is
+    still to come."""
+    ext = study.extend
     return {
         e.method: e.steps
         for e in entries(study)
         if e.extension
+        and ext is not None
         and state.extend
         and seed in (None, e.seed)
+        and (e.seed == ext.seed or state.runs[e.run_id].steps > 0)
         and state.runs[e.run_id].finished_at < e.steps
     }
 

@@ -809,7 +809,7 @@ def test_a_claim_measured_on_every_seed_at_the_extension_target_stands_alone(
     path.write_text(text.replace("steps = 900", "steps = 800") + "then_seeds = [1]\n")
     study = load_study(path)
     state_dir, results = tmp_path / "state", tmp_path / "results"
-    r0, r1 = _fake_run(study, state_dir, 0, 800), _fake_run(study, state_dir, 1, 600)
+    r0 = _fake_run(study, state_dir, 0, 800)
     state = new_state(study, None)
     state.extension = {
         "extend": True,
@@ -818,7 +818,13 @@ def test_a_claim_measured_on_every_seed_at_the_extension_target_stands_alone(
         "measure": "last",
         "below": 0.5,
     }
-    state.runs[r0].finished_at, state.runs[r1].finished_at = 800, 600
+    state.runs[r0].finished_at = state.runs[r0].steps = 800
+    state.save(state_dir)
+    # seed 1 not started: seed 0's verdict, as for a method whose next seed is still to come
+    alone = write_report(study, state_dir=state_dir, results_dir=results).claims
+    assert [ln.rsplit("|", 2)[1] for ln in alone if "| mvd |" in ln] == [" holds "]
+    r1 = _fake_run(study, state_dir, 1, 600)
+    state.runs[r1].finished_at = state.runs[r1].steps = 600
     state.save(state_dir)
     verdicts = [
         (ln.split(" | ")[2], ln.split(" | ")[3], ln.rsplit("|", 2)[1].strip())
@@ -828,7 +834,7 @@ def test_a_claim_measured_on_every_seed_at_the_extension_target_stands_alone(
     assert verdicts == [("0, 1", "600", "not yet"), ("0", "800", "holds")]
     (state_dir / "runs" / r1).rename(tmp_path / "short")
     r1 = _fake_run(study, state_dir, 1, 800)
-    state.runs[r1].finished_at = 800
+    state.runs[r1].finished_at = state.runs[r1].steps = 800
     state.save(state_dir)
     both = write_report(study, state_dir=state_dir, results_dir=results).claims
     assert [ln for ln in both if "| mvd |" in ln] == [
