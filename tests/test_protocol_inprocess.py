@@ -156,7 +156,8 @@ def test_receive_counts_and_drops_with_one_log_line_per_reason(
     assert [m.seq for m in out] == [0, 1, 2, 3, 4]
     assert counters.received == 25 and counters.decoded == 5
     assert counters.dropped == {"malformed": 10, "foreign_run": 5, "wrong_type": 5}
-    assert len(caplog.records) == 3  # one line per reason, not one per message
+    # one line per reason, not one per message (other loggers: a thread another test left)
+    assert len([r for r in caplog.records if r.name == "protocol.receive"]) == 3
     # overflow is counted too
     for _ in range(60):
         t.publish(key, encode(good[0]))
@@ -184,7 +185,8 @@ def test_a_newest_wins_subscription_counts_what_newer_samples_replaced_apart_fro
     with caplog.at_level(logging.WARNING, logger="protocol.receive"):
         got = receive(sub, None, RUN, counters)
     assert [m.seq for m in got] == [6, 7, 8, 9]
-    assert counters.superseded == 6 and counters.dropped == {} and not caplog.records
+    assert counters.superseded == 6 and counters.dropped == {}
+    assert not [r for r in caplog.records if r.name == "protocol.receive"]
     assert counters.as_dict()["superseded"] == 6
     assert len(receive(plain, None, RUN, plain_counters)) == 4  # the same queue, counted as lost
     assert plain_counters.dropped == {"overflow": 6} and plain_counters.superseded == 0

@@ -311,8 +311,8 @@ def test_a_later_seed_takes_the_extension_decision_without_a_barrier_of_its_own(
     assert left[4] == (vib1, 30_000)
     assert [e.steps for e in still_to_go(study, base, False)] == [30_000] * 5
     # not extended: seed 1's longer runs are skipped like seed 0's
-    statuses = [(e.seed, s) for e, s in plan(study, base, False) if e.extension]
-    assert statuses == [(0, "skipped"), (0, "skipped"), (1, "skipped"), (1, "skipped")]
+    skipped = [(e.seed, s) for e, s in plan(study, base, False) if e.extension]
+    assert skipped == [(0, "skipped"), (0, "skipped"), (1, "skipped"), (1, "skipped")]
     assert ids(next_runs(study, base, False, (), 2)) == [fp1, mvd1]
 
 
@@ -754,17 +754,14 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert "abc1234567 (dirty)" in (results / "README.md").read_text()
 
 
-def test_an_extended_run_keeps_its_own_claim_once_another_seed_has_evaluations(
-    tmp_path: Path,
-) -> None:
-    """A claim is judged at the last step all of the method's runs reached: seed 1's, once it
-    has evaluations. The extended seed 0's result at the extension's target stays in the table,
-    as its own row, judged there."""
+def _extended_seed_0(tmp_path: Path, extend_more: str = "") -> tuple[Study, StudyState, str]:
+    """A two-seed smoke study whose mvd and cam_a runs are extended to 800 (`extend_more`: more
+    `[extend]` keys), decided on; seed 0's mvd run finished 800 steps in tmp_path/state."""
     path = tmp_path / "extended.toml"
     text = EXTENDED_STUDY.format(steps=600).replace("seeds = [0]", "seeds = [0, 1]")
-    path.write_text(text.replace("steps = 900", "steps = 800"))  # a multiple of eval every
+    path.write_text(text.replace("steps = 900", "steps = 800") + extend_more)  # eval multiple
     study = load_study(path)
-    state_dir, results = tmp_path / "state", tmp_path / "results"
+    state_dir = tmp_path / "state"
     r0 = _fake_run(study, state_dir, 0, 800)  # success = step / 1000 (+ 0.1 for seed 1)
     state = new_state(study, None)
     state.extension = {
@@ -774,8 +771,19 @@ def test_an_extended_run_keeps_its_own_claim_once_another_seed_has_evaluations(
         "measure": "last",
         "below": 0.5,
     }
-    state.runs[r0].finished_at = 800
+    state.runs[r0].finished_at = state.runs[r0].steps = 800
     state.save(state_dir)
+    return study, state, r0
+
+
+def test_an_extended_run_keeps_its_own_claim_once_another_seed_has_evaluations(
+    tmp_path: Path,
+) -> None:
+    """A claim is judged at the last step all of the method's runs reached: seed 1's, once it
+    has evaluations. The extended seed 0's result at the extension's target stays in the table,
+    as its own row, judged there."""
+    study, state, r0 = _extended_seed_0(tmp_path)
+    state_dir, results = tmp_path / "state", tmp_path / "results"
     whole = "| MVD succeeds on all cameras and on each single camera | mvd | 0 | 800 | "
     alone = write_report(study, state_dir=state_dir, results_dir=results).claims
     assert [ln for ln in alone if ln.startswith(whole)] == [
@@ -804,22 +812,8 @@ def test_a_claim_measured_on_every_seed_at_the_extension_target_stands_alone(
     """With `then_seeds` seed 1 is extended too: its method's row waits for it ("not yet",
     seed 0's own claim below it) and, once both reached the extension's target, the row is
     the claim of both seeds there, with no seed-0 row beside it."""
-    path = tmp_path / "extended.toml"
-    text = EXTENDED_STUDY.format(steps=600).replace("seeds = [0]", "seeds = [0, 1]")
-    path.write_text(text.replace("steps = 900", "steps = 800") + "then_seeds = [1]\n")
-    study = load_study(path)
+    study, state, _ = _extended_seed_0(tmp_path, "then_seeds = [1]\n")
     state_dir, results = tmp_path / "state", tmp_path / "results"
-    r0 = _fake_run(study, state_dir, 0, 800)
-    state = new_state(study, None)
-    state.extension = {
-        "extend": True,
-        "successes": {},
-        "decided": "x",
-        "measure": "last",
-        "below": 0.5,
-    }
-    state.runs[r0].finished_at = state.runs[r0].steps = 800
-    state.save(state_dir)
     # seed 1 not started: seed 0's verdict, as for a method whose next seed is still to come
     alone = write_report(study, state_dir=state_dir, results_dir=results).claims
     assert [ln.rsplit("|", 2)[1] for ln in alone if "| mvd |" in ln] == [" holds "]
