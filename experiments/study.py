@@ -35,6 +35,7 @@ _TOP_KEYS = (
     "actors",
     "parallel",
     "learner_threads",
+    "solo",
     "nice",
     "eval",
     "config",
@@ -102,6 +103,10 @@ class Study:
     actors: int | None = None
     parallel: int = 1
     learner_threads: int = 2
+    solo: tuple[str, ...] = ()
+    """Methods whose runs take the whole machine: each starts when no other run is active
+    (nothing behind it overtakes it), nothing starts beside it, and its learner gets every
+    slot's threads (`threads_of`)."""
     nice: int = 10
     eval_every: int | None = None
     eval_episodes: int | None = None
@@ -117,6 +122,10 @@ class Study:
 
     def run_ids(self) -> list[str]:
         return [e.run_id for e in entries(self) if not e.extension]
+
+    def threads_of(self, method: str) -> int:
+        """The learner threads of a run of `method`: a solo run's are all the slots'."""
+        return self.learner_threads * (self.parallel if method in self.solo else 1)
 
 
 @dataclass(frozen=True)
@@ -244,6 +253,7 @@ def load_study(path: str | Path) -> Study:
         actors=None if "actors" not in data else c.int_("actors", data["actors"], 1),
         parallel=c.int_("parallel", data.get("parallel", 1), 1),
         learner_threads=c.int_("learner_threads", data.get("learner_threads", 2), 1),
+        solo=_solo(c, data.get("solo", []), methods),
         nice=c.int_("nice", data.get("nice", 10), 0),
         eval_every=None if "every" not in ev else c.int_("eval.every", ev["every"], 1),
         eval_episodes=None if "episodes" not in ev else c.int_("eval.episodes", ev["episodes"], 1),
@@ -283,6 +293,15 @@ def _methods(c: _Checker, preset: str, raw: tuple[str, ...]) -> tuple[str, ...]:
     if len(set(out)) != len(out):
         raise c.fail("methods", list(raw), "each method once")
     return tuple(out)
+
+
+def _solo(c: _Checker, raw: Any, methods: Sequence[str]) -> tuple[str, ...]:
+    if not isinstance(raw, list) or not all(isinstance(m, str) for m in raw):
+        raise c.fail("solo", raw, f"a list of the study's methods ({', '.join(methods)})")
+    for m in raw:
+        if m not in methods or raw.count(m) > 1:
+            raise c.fail("solo", m, f"the study's methods, each once ({', '.join(methods)})")
+    return tuple(raw)
 
 
 def _extension(
@@ -359,7 +378,7 @@ def _named(study: Study, e: Entry, runs_dir: str | Path) -> dict[str, Any]:
 def _sets(study: Study, e: Entry) -> list[str]:
     return [
         *_flatten("", dict(study.config)),
-        f"agent.threads={study.learner_threads}",
+        f"agent.threads={study.threads_of(e.method)}",
         *method_options(e.method)[1],
     ]
 
@@ -499,14 +518,24 @@ def next_runs(
     extend: bool | None,
     active: Collection[str],
     slots: int,
+    failed: Collection[str] = (),
 ) -> list[Entry]:
-    """The next entries to start in `slots` free slots (file order; one entry per run)."""
+    """The next entries to start in `slots` free slots (file order; one entry per run), none of
+    `failed` (runs that failed in this slice: not started again). A solo method's run
+    (`Study.solo`) starts only with every slot free and alone; while one runs, or while the
+    first ready entry is one waiting for the others to end, none starts."""
     out: list[Entry] = []
-    for e, status in plan(study, views, extend, active):
+    schedule = plan(study, views, extend, {*active, *failed})
+    if any(e.run_id in active and e.method in study.solo for e, _ in schedule):
+        return []
+    for e, status in schedule:
         if len(out) >= slots:
             break
-        if status == "ready" and e.run_id not in {x.run_id for x in out}:
-            out.append(e)
+        if status != "ready" or e.run_id in {x.run_id for x in out}:
+            continue
+        if e.method in study.solo:
+            return [e] if not out and slots >= study.parallel else out
+        out.append(e)
     return out
 
 

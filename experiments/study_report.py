@@ -654,7 +654,12 @@ def readme(
         f"Study file `{_study_path(study)}`: preset {study.preset}, methods "
         f"{', '.join(study.methods)}; seeds {', '.join(map(str, study.seeds))}; "
         f"{study.steps:,} env steps per run{extension}; {study.parallel} run(s) at a time, "
-        f"{study.learner_threads} learner thread(s).",
+        f"{study.learner_threads} learner thread(s)"
+        + (
+            f"; {', '.join(study.solo)} alone, on {study.threads_of(study.solo[0])} threads."
+            if study.solo
+            else "."
+        ),
         "",
         f"Written by `mvd-cluster study report` on {now_iso()} from {source}.",
         "",

@@ -313,7 +313,9 @@ class SliceRunner:
                 self._launch_next(now)
                 if not self.active:
                     views, extend = self.state.views(), self.state.extend
-                    left = next_runs(self.study, views, extend, self.failed, 1)
+                    left = next_runs(
+                        self.study, views, extend, (), self.study.parallel, self.failed
+                    )
                     return "no time left for the next run" if left else "nothing left to run"
                 if view is not None:
                     view.update(self._table())
@@ -332,8 +334,9 @@ class SliceRunner:
         slots = self.study.parallel - len(self.active)
         if slots <= 0:
             return
-        busy = {a.entry.run_id for a in self.active} | self.failed
-        for e in next_runs(self.study, self.state.views(), self.state.extend, busy, slots):
+        active = {a.entry.run_id for a in self.active}
+        views, extend = self.state.views(), self.state.extend
+        for e in next_runs(self.study, views, extend, active, slots, self.failed):
             self._launch(e)
 
     def _launch(self, e: Entry) -> None:

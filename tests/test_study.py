@@ -9,6 +9,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -247,6 +248,53 @@ def test_runs_go_seed_by_seed_in_file_order_and_held_methods_are_skipped(tmp_pat
     # two at a time: the first two ready runs, never one run twice
     assert ids(next_runs(study, {}, None, (), 2)) == study.run_ids()[:2]
     assert ids(next_runs(study, {}, None, {f"{P}-mvd-s0"}, 1)) == [study.run_ids()[1]]
+
+
+SOLO_STUDY = """
+preset = "panda-reach"
+steps = 1_000
+seeds = [0]
+methods = ["single:first_person", "mvd", "vib", "single:third_person_front"]
+parallel = 2
+learner_threads = 1
+solo = ["mvd"]
+"""
+
+
+def test_a_solo_run_waits_for_the_machine_and_holds_it_alone(tmp_path: Path) -> None:
+    path = tmp_path / "solo.toml"
+    path.write_text(SOLO_STUDY)
+    study = load_study(path)
+    fp0, mvd0, vib0, front0 = study.run_ids()
+    # the first run starts; mvd (solo) is next: it waits for the machine, vib does not overtake
+    assert ids(next_runs(study, {}, None, (), 2)) == [fp0]
+    assert next_runs(study, {}, None, {fp0}, 1) == []
+    views = {fp0: RunView(1_000, 1_000)}
+    assert ids(next_runs(study, views, None, (), 2)) == [mvd0]
+    assert next_runs(study, views, None, (), 1) == []  # one slot is not the machine
+    assert next_runs(study, views, None, {mvd0}, 1) == []  # nothing beside it
+    # a solo run that failed in this slice blocks nothing: the others go on, two at a time
+    assert ids(next_runs(study, views, None, (), 2, failed={mvd0})) == [vib0, front0]
+    views[mvd0] = RunView(1_000, 1_000)
+    assert ids(next_runs(study, views, None, (), 2)) == [vib0, front0]
+    # its learner gets both slots' threads, the others one each
+    threads = {e.method: run_config(study, e, runs_dir="r").agent.threads for e in entries(study)}
+    assert threads == {m: 2 if m == "mvd" else 1 for m in study.methods}
+
+
+@pytest.mark.parametrize(
+    ("solo", "message"),
+    [
+        ('"mvd"', "solo='mvd' is invalid: allowed a list of the study's methods"),
+        ('["dqn"]', "solo='dqn' is invalid: allowed the study's methods, each once"),
+        ('["mvd", "mvd"]', "solo='mvd' is invalid: allowed the study's methods, each once"),
+    ],
+)
+def test_bad_solo_names_the_allowed_methods(tmp_path: Path, solo: str, message: str) -> None:
+    path = tmp_path / "solo.toml"
+    path.write_text(SOLO_STUDY.replace('solo = ["mvd"]', f"solo = {solo}"))
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_study(path)
 
 
 def test_extension_rule_runs_before_any_seed_1_run(tmp_path: Path) -> None:
