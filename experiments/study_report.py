@@ -16,6 +16,7 @@ from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, cl
 from experiments.study_state import (
     STATE_FILE,
     StudyState,
+    last_row,
     load_state,
     sync_runs,
     update_statuses,
@@ -216,19 +217,48 @@ def thin_csv(src: Path, dest: Path, max_rows: int = MAX_PROGRESS_ROWS) -> bool:
     return thinned
 
 
+EARLIER = "earlier"
+"""results/<study>/earlier/<run>-<k>/: the copies of a run's earlier attempts, the k-th."""
+
+
+def _first_row(path: Path) -> str | None:
+    """The first data row of a CSV (a run's start: its time), None without one."""
+    try:
+        with path.open() as f:
+            f.readline()
+            return f.readline().strip() or None
+    except OSError:
+        return None
+
+
+def _keep_earlier(copy: Path, out: Path) -> Path:
+    """Move a run's copy in results/ to earlier/<run>-<k>/ (k: the next free number)."""
+    k = 1
+    while (out / EARLIER / f"{copy.name}-{k}").exists():
+        k += 1
+    dest = out / EARLIER / f"{copy.name}-{k}"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(copy, dest)
+    return dest
+
+
 def _copy_runs(study: Study, state: StudyState | None, state_dir: Path, out: Path) -> list[str]:
-    """Copy the run folders' files. With a `state` (the state directory exists), the copies of
-    unfinished runs without a folder (started over: --restart, a lost state) are dropped; the
-    copies of finished runs whose folder is gone are kept."""
+    """Copy the run folders' files. A copy of an earlier attempt of a run (started over:
+    --restart, a lost state; its progress.csv starts elsewhere than the run folder's, or, with
+    a `state` (the state directory exists), the run is unfinished and has no folder) moves to
+    earlier/ rather than being overwritten; the copies of finished runs whose folder is gone
+    are kept."""
     thinned = []
     for rid in study.run_ids():
         src = state_dir / "runs" / rid
-        if not (src / "config.json").is_file():
-            stale = out / "runs" / rid
-            if state is not None and state.runs[rid].finished_at == 0 and stale.is_dir():
-                shutil.rmtree(stale)
-            continue
         dest = out / "runs" / rid
+        if not (src / "config.json").is_file():
+            if state is not None and state.runs[rid].finished_at == 0 and dest.is_dir():
+                _keep_earlier(dest, out)
+            continue
+        old = _first_row(dest / "progress.csv")
+        if old is not None and old != _first_row(src / "progress.csv"):
+            _keep_earlier(dest, out)
         dest.mkdir(parents=True, exist_ok=True)
         for name in ("config.json", "eval.csv", "episodes.csv"):
             if (src / name).is_file():
@@ -412,6 +442,49 @@ def table_markdown(rows: Sequence[TableRow], columns: Sequence[str]) -> list[str
 
 PACE_WINDOW_S = 3600.0
 """The pace of a run is measured over the latest hour of its progress.csv in which it trained."""
+
+
+def _earlier_markdown(results_dir: Path) -> list[str]:
+    """A row per earlier attempt kept under earlier/: how far it got, its last evaluation."""
+    folders = sorted(
+        (d for d in (results_dir / EARLIER).glob("*-*") if d.is_dir()),
+        key=lambda d: (d.name.rsplit("-", 1)[0], int(d.name.rsplit("-", 1)[1] or 0)),
+    )
+    if not folders:
+        return []
+    lines = [
+        "## Earlier attempts",
+        "",
+        f"Runs started over (a lost state directory, `--restart`): their copies, kept in "
+        f"`{EARLIER}/`, out of the tables and figures above.",
+        "",
+        "| run | attempt | env steps reached | last evaluation (env step: success) |",
+        "|---|---|---|---|",
+    ]
+    for d in folders:
+        row = last_row(d / "progress.csv")
+        steps = int(float(row["env_steps"])) if row and row.get("env_steps") else 0
+        rows = CsvLog(d / "eval.csv", EVAL_COLUMNS).read() if (d / "eval.csv").is_file() else []
+        evals = [
+            r
+            for r in rows
+            if not r.get("fail_schedule")
+            and finite_value(r, "env_step") is not None
+            and finite_value(r, "success_rate") is not None
+        ]
+        last = max((int(float(r["env_step"])) for r in evals), default=None)
+        shown = "none"
+        if last is not None:
+            at = sorted(
+                (r for r in evals if int(float(r["env_step"])) == last),
+                key=lambda r: (r["camera_set"] != "all", r["camera_set"]),
+            )
+            shown = f"{last:,}: " + "; ".join(
+                f"{pretty_camera_set(r['camera_set'])} {float(r['success_rate']):.2f}" for r in at
+            )
+        run, attempt = d.name.rsplit("-", 1)
+        lines.append(f"| {run} | {attempt} | {steps:,} | {shown} |")
+    return [*lines, ""]
 
 
 def _pace(rec: RunRecord, progress: Path | None) -> str:
@@ -716,6 +789,8 @@ def readme(
     wall = sum(seconds_between(s["start"], s["end"]) for s in state.slices if s.get("end"))
     lines += [f"## Runs ({len(state.slices)} slice(s), {_duration(wall)} in all)", ""]
     lines += [*_runs_markdown(study, state, results_dir), ""]
+    if results_dir is not None:
+        lines += _earlier_markdown(results_dir)
     if thinned:
         lines += [
             f"progress.csv thinned to at most {MAX_PROGRESS_ROWS} rows: {', '.join(thinned)}.",

@@ -696,6 +696,31 @@ def _fake_run(study: Study, state_dir: Path, seed: int, last: int) -> str:
     return e.run_id
 
 
+def test_a_run_started_over_keeps_its_earlier_attempt_out_of_the_tables(tmp_path: Path) -> None:
+    study = _smoke_study(tmp_path)
+    state_dir, results = tmp_path / "state", tmp_path / "results"
+    rid = _fake_run(study, state_dir, 0, 600)
+    new_state(study, None).save(state_dir)
+    write_report(study, state_dir=state_dir, results_dir=results)
+    assert not (results / "earlier").exists()
+    # the run starts over (a new machine): its folder holds a younger trajectory
+    shutil.rmtree(state_dir / "runs" / rid)
+    _fake_run(study, state_dir, 0, 200)
+    progress = state_dir / "runs" / rid / "progress.csv"
+    head, *body = progress.read_text().splitlines()
+    progress.write_text("\n".join([head, *(f"9{row}" for row in body[:500])]) + "\n")
+    for _ in range(2):  # a second report finds the same attempt: nothing more moves
+        report = write_report(study, state_dir=state_dir, results_dir=results)
+    assert [d.name for d in (results / "earlier").iterdir()] == [f"{rid}-1"]
+    old = CsvLog(results / "earlier" / f"{rid}-1" / "eval.csv", EVAL_COLUMNS).read()
+    assert max(int(r["env_step"]) for r in old) == 600
+    (row,) = report.rows
+    assert row.step == 200  # the tables are the new attempt's
+    text = (results / "README.md").read_text()
+    assert "## Earlier attempts" in text
+    assert f"| {rid} | 1 | 2,999 | 600: all cameras 0.60;" in text
+
+
 def test_training_windows_average_the_first_and_latest_episodes(tmp_path: Path) -> None:
     path = tmp_path / "episodes.csv"
     log = CsvLog(path, EPISODE_COLUMNS)
