@@ -521,18 +521,22 @@ def next_runs(
     failed: Collection[str] = (),
 ) -> list[Entry]:
     """The next entries to start in `slots` free slots (file order; one entry per run), none of
-    `failed` (runs that failed in this slice: not started again). A solo method's run
-    (`Study.solo`) starts only with every slot free and alone; while one runs, or while the
-    first ready entry is one waiting for the others to end, none starts."""
+    `failed` (runs that failed in this slice: not started again). Once the extension is decided
+    on, a run it lengthens goes straight to the longer budget (its extension entry), not to
+    the study's first. A solo method's run (`Study.solo`) starts only with every slot free and
+    alone; while one runs, or while the first ready entry is one waiting for the others to end,
+    none starts."""
     out: list[Entry] = []
     schedule = plan(study, views, extend, {*active, *failed})
     if any(e.run_id in active and e.method in study.solo for e, _ in schedule):
         return []
+    longer = {e.run_id: e for e, _ in schedule if e.extension} if extend else {}
     for e, status in schedule:
         if len(out) >= slots:
             break
         if status != "ready" or e.run_id in {x.run_id for x in out}:
             continue
+        e = longer.get(e.run_id, e)
         if e.method in study.solo:
             return [e] if not out and slots >= study.parallel else out
         out.append(e)

@@ -331,7 +331,9 @@ def test_extension_rule_runs_before_any_seed_1_run(tmp_path: Path) -> None:
 
 def test_a_later_seed_takes_the_extension_decision_without_a_barrier_of_its_own() -> None:
     """The 32 px study: seed 0 decides, seed 1's mvd and first_person runs go to 60k too."""
-    study = load_study(REPO / "studies" / "panda-reach-32px.toml")
+    as_filed = load_study(REPO / "studies" / "panda-reach-32px.toml")
+    assert as_filed.solo == ("mvd",)
+    study = dataclasses.replace(as_filed, solo=())  # the extension's rules alone first
     assert study.extend is not None and study.extend.then_seeds == (1,)
     mvd0, fp0 = f"{P}-mvd-s0", f"{P}-single-first_person-s0"
     mvd1, fp1, vib1 = f"{P}-mvd-s1", f"{P}-single-first_person-s1", f"{P}-vib-s1"
@@ -343,9 +345,19 @@ def test_a_later_seed_takes_the_extension_decision_without_a_barrier_of_its_own(
     # while seed 0's longer runs have not all started, seed 1's wait behind them too
     statuses = {(e.run_id, e.steps): s for e, s in plan(study, base, True)}
     assert statuses[(fp1, 60_000)] == statuses[(mvd1, 60_000)] == "waiting"
-    # seed 0's extension runs done or running open the barrier: seed 1's are behind it
+    # seed 0's extension runs done or running open the barrier: seed 1's are behind it, and
+    # go straight to the longer budget
     views = base | {fp0: RunView(60_000, 60_000)}
-    assert ids(next_runs(study, views, True, {mvd0}, 1)) == [fp1]
+    nxt = next_runs(study, views, True, {mvd0}, 1)
+    assert [(e.run_id, e.steps) for e in nxt] == [(fp1, 60_000)]
+    # as filed, mvd runs alone: seed 1's first_person waits for mvd s0, mvd s1 for it
+    assert next_runs(as_filed, views, True, {mvd0}, 1) == []
+    done0 = views | {mvd0: RunView(60_000, 60_000)}
+    assert [(e.run_id, e.steps) for e in next_runs(as_filed, done0, True, (), 2)] == [(fp1, 60_000)]
+    assert next_runs(as_filed, done0, True, {fp1}, 1) == []
+    done0 |= {fp1: RunView(60_000, 60_000)}
+    nxt = next_runs(as_filed, done0, True, (), 2)
+    assert [(e.run_id, e.steps) for e in nxt] == [(mvd1, 60_000)]
     # seed 1's first_person done at 30k: it goes on to 60k before vib s1 starts
     views |= {fp1: RunView(30_000, 30_000)}
     nxt = next_runs(study, views, True, {mvd0, mvd1}, 1)
