@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import re
 import tomllib
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -36,6 +36,7 @@ _TOP_KEYS = (
     "parallel",
     "learner_threads",
     "solo",
+    "backfill",
     "nice",
     "eval",
     "config",
@@ -107,6 +108,10 @@ class Study:
     """Methods whose runs take the whole machine: each starts when no other run is active
     (nothing behind it overtakes it), nothing starts beside it, and its learner gets every
     slot's threads (`threads_of`)."""
+    backfill: bool = False
+    """While a solo run waits for the runs ahead of it to end, a free slot takes a later run
+    whose projected time (`BACKFILL_MARGIN` x its method's measured pace) fits in the wait:
+    EASY backfill, the solo run's start is not delayed. A run with no measured pace waits."""
     nice: int = 10
     eval_every: int | None = None
     eval_episodes: int | None = None
@@ -176,6 +181,11 @@ class _Checker:
         if not ok or value < low or (high is not None and value > high):
             raise self.fail(key, value, f"a number in [{low}, {high}]" if high else f">= {low}")
         return float(value)
+
+    def bool_(self, key: str, value: Any) -> bool:
+        if not isinstance(value, bool):
+            raise self.fail(key, value, "true or false")
+        return value
 
     def str_(self, key: str, value: Any) -> str:
         if not isinstance(value, str):
@@ -254,6 +264,7 @@ def load_study(path: str | Path) -> Study:
         parallel=c.int_("parallel", data.get("parallel", 1), 1),
         learner_threads=c.int_("learner_threads", data.get("learner_threads", 2), 1),
         solo=_solo(c, data.get("solo", []), methods),
+        backfill=c.bool_("backfill", data.get("backfill", False)),
         nice=c.int_("nice", data.get("nice", 10), 0),
         eval_every=None if "every" not in ev else c.int_("eval.every", ev["every"], 1),
         eval_episodes=None if "episodes" not in ev else c.int_("eval.episodes", ev["episodes"], 1),
@@ -512,6 +523,14 @@ def still_to_go(study: Study, views: Mapping[str, RunView], extend: bool | None)
     return list(longest.values())
 
 
+BACKFILL_MARGIN = 1.25
+"""A run is backfilled only if this many times its projected time fits in the solo run's wait:
+a pace measured beside one run is not the pace beside another (BENCHMARKS.md, study pace)."""
+
+SecondsLeft = Callable[[Entry], float | None]
+"""Projected seconds until an entry's run reaches the entry's target (None: no measured pace)."""
+
+
 def next_runs(
     study: Study,
     views: Mapping[str, RunView],
@@ -519,28 +538,136 @@ def next_runs(
     active: Collection[str],
     slots: int,
     failed: Collection[str] = (),
+    seconds_left: SecondsLeft | None = None,
 ) -> list[Entry]:
     """The next entries to start in `slots` free slots (file order; one entry per run), none of
     `failed` (runs that failed in this slice: not started again). Once the extension is decided
     on, a run it lengthens goes straight to the longer budget (its extension entry), not to
     the study's first. A solo method's run (`Study.solo`) starts only with every slot free and
-    alone; while one runs, or while the first ready entry is one waiting for the others to end,
-    none starts."""
+    alone; while one runs, none starts; while the first ready entry is one waiting for the
+    others to end, none starts either, unless the study backfills (`Study.backfill`, with
+    `seconds_left`): then a later run starts if `BACKFILL_MARGIN` times its projected time fits
+    before the last of the runs ahead of the solo one is projected to end."""
     out: list[Entry] = []
     schedule = plan(study, views, extend, {*active, *failed})
     if any(e.run_id in active and e.method in study.solo for e, _ in schedule):
         return []
     longer = {e.run_id: e for e, _ in schedule if e.extension} if extend else {}
+    wait: float | None = None  # set: a solo run waits this long; only runs that fit start
     for e, status in schedule:
         if len(out) >= slots:
             break
         if status != "ready" or e.run_id in {x.run_id for x in out}:
             continue
         e = longer.get(e.run_id, e)
+        if wait is not None:
+            if e.method in study.solo or seconds_left is None:
+                continue
+            need = seconds_left(e)
+            if need is not None and need * BACKFILL_MARGIN <= wait:
+                out.append(e)
+            continue
         if e.method in study.solo:
-            return [e] if not out and slots >= study.parallel else out
+            if not out and slots >= study.parallel:
+                return [e]
+            wait = _solo_wait(study, schedule, active, out, seconds_left)
+            if wait is None:
+                return out
+            continue
         out.append(e)
     return out
+
+
+def _solo_wait(
+    study: Study,
+    schedule: Sequence[tuple[Entry, Status]],
+    active: Collection[str],
+    starting: Sequence[Entry],
+    seconds_left: SecondsLeft | None,
+) -> float | None:
+    """How long a solo run waits for the machine: until the last of the active and `starting`
+    runs is projected to end (their longest entries: the target each trains to); None where the
+    study does not backfill or a run's end cannot be projected."""
+    if not study.backfill or seconds_left is None:
+        return None
+    ahead = [e for e, status in schedule if e.run_id in active and status == "running"]
+    ahead += list(starting)
+    ends: list[float] = []
+    for rid in {e.run_id for e in ahead}:
+        left = [seconds_left(e) for e in ahead if e.run_id == rid]
+        if any(x is None for x in left):
+            return None
+        ends.append(max(x for x in left if x is not None))
+    return max(ends, default=0.0)
+
+
+@dataclass(frozen=True)
+class Projected:
+    """A run in a projection: when it starts and ends, in seconds of the machine from now."""
+
+    entry: Entry
+    start_s: float
+    end_s: float
+
+
+@dataclass(frozen=True)
+class Projection:
+    runs: tuple[Projected, ...]
+    unknown: tuple[Entry, ...] = ()
+    """Entries next in line that no measured pace projects: the projection stops before them."""
+    assumed_extension: bool = False
+    """The extension was undecided: projected as decided on (the longer case)."""
+
+    @property
+    def end_s(self) -> float:
+        return max((r.end_s for r in self.runs), default=0.0)
+
+
+def project(
+    study: Study,
+    views: Mapping[str, RunView],
+    extend: bool | None,
+    steps_per_s: Callable[[Entry], float | None],
+) -> Projection:
+    """The schedule played forward from a stopped state (no run active): `next_runs` with
+    backfill as the study has it, each run going at `steps_per_s` (its measured pace), the
+    undecided extension taken as decided on. Stops where the next run has no pace."""
+    views = dict(views)
+    now, assumed = 0.0, False
+    running: dict[str, tuple[Entry, float, float, int]] = {}  # id -> entry, start, pace, steps
+    runs: list[Projected] = []
+
+    def steps_at(rid: str) -> float:
+        e, start, pace, from_steps = running[rid]
+        return min(e.steps, from_steps + (now - start) * pace)
+
+    def left(e: Entry) -> float | None:
+        if e.run_id in running:
+            return max(0.0, e.steps - steps_at(e.run_id)) / running[e.run_id][2]
+        pace = steps_per_s(e)
+        steps = views.get(e.run_id, RunView()).steps
+        return None if pace is None or pace <= 0 else max(0, e.steps - steps) / pace
+
+    for _ in range(4 * len(entries(study)) + 4):
+        if extend is None and extension_due(study, views, None):
+            extend, assumed = True, True
+        solo = any(e.method in study.solo for e, *_ in running.values())
+        slots = 0 if solo else study.parallel - len(running)
+        for e in next_runs(study, views, extend, set(running), slots, (), left) if slots else []:
+            pace = steps_per_s(e)
+            if pace is None or pace <= 0:
+                return Projection(tuple(runs), (e,), assumed)
+            running[e.run_id] = (e, now, pace, views.get(e.run_id, RunView()).steps)
+        if not running:
+            break
+        rid, (e, start, pace, from_steps) = min(
+            running.items(), key=lambda kv: kv[1][1] + (kv[1][0].steps - kv[1][3]) / kv[1][2]
+        )
+        now = start + max(0, e.steps - from_steps) / pace
+        del running[rid]
+        runs.append(Projected(e, start, now))
+        views[rid] = RunView(max(views.get(rid, RunView()).finished_at, e.steps), e.steps)
+    return Projection(tuple(runs), (), assumed)
 
 
 def own_success(
@@ -607,9 +734,13 @@ def parse_duration(text: str) -> float:
 
 
 __all__ = [
+    "BACKFILL_MARGIN",
     "Entry",
     "Extension",
+    "Projected",
+    "Projection",
     "RunView",
+    "SecondsLeft",
     "SliceSettings",
     "Study",
     "allowed_methods",
@@ -623,6 +754,7 @@ __all__ = [
     "own_success",
     "parse_duration",
     "plan",
+    "project",
     "resume_action",
     "run_config",
     "still_to_go",

@@ -37,11 +37,13 @@ from experiments.study import (
     own_camera_set,
     own_success,
     plan,
+    project,
     resume_action,
     run_config,
     still_to_go,
     up_args,
 )
+from experiments.study_pace import MeasuredPaces, pace_of, seconds_left_of, study_folders
 from experiments.study_state import (
     StudyState,
     git_info,
@@ -60,6 +62,8 @@ POLL_S = 1.0
 MIN_STOP_WAIT_S = 15.0
 KILL_AFTER_S = 10.0
 SAVE_EVERY_S = 10.0
+PACES_EVERY_S = 600.0
+"""How often a slice that backfills measures its runs' paces again (progress.csv)."""
 
 
 class StudyBusyError(RuntimeError):
@@ -173,6 +177,7 @@ class SliceRunner:
         self.active: list[Active] = []
         self.failed: set[str] = set()
         self.stopping = False
+        self._paces: tuple[float, MeasuredPaces] | None = None
         self.state: StudyState
 
     # -- before anything starts ----------------------------------------------------------------
@@ -291,7 +296,9 @@ class SliceRunner:
             )
             for e in still_to_go(self.study, self.state.views(), self.state.extend)
         ]
-        return total_line(f"study {self.study.name}", todo, say=self.console.print)
+        line = total_line(f"study {self.study.name}", todo, say=self.console.print)
+        paces = MeasuredPaces.of(study_folders(self.study, self.state_dir, self.results_dir))
+        return "\n".join([line, *projection_lines(self.study, self.state, paces)[:1]])
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self.stopping = True
@@ -336,8 +343,25 @@ class SliceRunner:
             return
         active = {a.entry.run_id for a in self.active}
         views, extend = self.state.views(), self.state.extend
-        for e in next_runs(self.study, views, extend, active, slots, self.failed):
+        ends = seconds_left_of(self.study, self.paces(now), views) if self.study.backfill else None
+        chosen = next_runs(self.study, views, extend, active, slots, self.failed, ends)
+        in_order = next_runs(self.study, views, extend, active, slots, self.failed)
+        for e in chosen:
+            if e not in in_order:
+                self.console.print(
+                    f"backfill: {e.run_id} is projected to end before the solo run next in "
+                    "line could start",
+                    markup=False,
+                )
             self._launch(e)
+
+    def paces(self, now: float) -> MeasuredPaces:
+        """The runs' measured paces (experiments/study_pace.py), read again every
+        `PACES_EVERY_S`."""
+        if self._paces is None or now - self._paces[0] >= PACES_EVERY_S:
+            folders = study_folders(self.study, self.state_dir, self.results_dir)
+            self._paces = (now, MeasuredPaces.of(folders))
+        return self._paces[1]
 
     def _launch(self, e: Entry) -> None:
         rec = self.state.runs[e.run_id]
@@ -584,7 +608,36 @@ def dry_run_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[s
     for e in next_runs(study, state.views(), state.extend, (), study.parallel):
         args = up_args(study, e, runs_dir=state_dir / "runs", listen="tcp/127.0.0.1:<free port>")
         lines.append(f"next: mvd-cluster up {' '.join(args)}")
-    return lines
+    paces = MeasuredPaces.of(study_folders(study, state_dir, results_dir))
+    return lines + projection_lines(study, state, paces)
+
+
+def projection_lines(study: Study, state: StudyState, paces: MeasuredPaces) -> list[str]:
+    """What is left of the study in hours of this machine, played forward at the runs' measured
+    paces (`project`): a summary line, then each run's projected span."""
+    pr = project(study, state.views(), state.extend, pace_of(study, paces))
+    if not pr.runs and not pr.unknown:
+        return []
+    how = "the paces its runs went here (env steps/s over their training)"
+    if pr.assumed_extension:
+        how += ", the undecided extension taken as decided on"
+    head = f"study {study.name}: projected {pr.end_s / 3600:,.1f} h of this machine to the end"
+    head += f", at {how}"
+    if study.backfill:
+        head += "; with backfill"
+    if pr.unknown:
+        names = ", ".join(e.run_id for e in pr.unknown)
+        head = (
+            f"study {study.name}: projected {pr.end_s / 3600:,.1f} h until {names}, which no "
+            f"measured pace projects yet (no run like it has trained here for 30 min)"
+        )
+    out = [head]
+    for r in sorted(pr.runs, key=lambda r: (r.start_s, r.end_s)):
+        out.append(
+            f"  {r.entry.run_id} -> {r.entry.steps:,} steps: from {r.start_s / 3600:,.1f} h "
+            f"to {r.end_s / 3600:,.1f} h"
+        )
+    return out
 
 
 def slurm_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[str]:
@@ -631,6 +684,7 @@ __all__ = [
     "SliceRunner",
     "StudyBusyError",
     "dry_run_lines",
+    "projection_lines",
     "run_processes",
     "run_study_slice",
     "slurm_lines",

@@ -23,7 +23,9 @@ from rich.console import Console
 
 from experiments.records import RunRecord
 from experiments.study import (
+    BACKFILL_MARGIN,
     Entry,
+    Projection,
     RunView,
     Study,
     decide_extension,
@@ -35,11 +37,13 @@ from experiments.study import (
     own_success,
     parse_duration,
     plan,
+    project,
     resume_action,
     run_config,
     still_to_go,
     target_steps,
 )
+from experiments.study_pace import MeasuredPaces, pace_of, seconds_left_of, training_pace
 from experiments.study_report import (
     LEARNING_FIGURE,
     RETURN_FIGURE,
@@ -282,6 +286,129 @@ def test_a_solo_run_waits_for_the_machine_and_holds_it_alone(tmp_path: Path) -> 
     assert threads == {m: 2 if m == "mvd" else 1 for m in study.methods}
 
 
+def _solo_study(tmp_path: Path, extra: str = "") -> Study:
+    path = tmp_path / "solo.toml"
+    path.write_text(SOLO_STUDY + extra)
+    return load_study(path)
+
+
+def test_backfill_starts_a_later_run_only_where_it_ends_before_the_solo_run_could_start(
+    tmp_path: Path,
+) -> None:
+    study = _solo_study(tmp_path, "backfill = true\n")
+    fp0, mvd0, vib0, front0 = study.run_ids()
+    # fp0 has 600 of its 1,000 steps left at 0.1 steps/s: the solo mvd0 waits 6,000 s
+    views = {fp0: RunView(0, 400)}
+    hours = {fp0: 6_000.0, vib0: 5_000.0, front0: 4_000.0}
+
+    def left(e: Entry) -> float | None:
+        return hours.get(e.run_id)
+
+    # vib0 (5,000 s x 1.25 > 6,000 s) would delay mvd0; front0 (4,000 s x 1.25) fits
+    assert BACKFILL_MARGIN == 1.25
+    assert ids(next_runs(study, views, None, {fp0}, 1, seconds_left=left)) == [front0]
+    hours[front0] = 4_900.0  # 6,125 s: no longer fits
+    assert next_runs(study, views, None, {fp0}, 1, seconds_left=left) == []
+    hours[front0] = 4_000.0
+    # no pace for a run ahead of the solo one, or none for the candidate: nothing starts
+    assert next_runs(study, views, None, {fp0}, 1, seconds_left=lambda e: None) == []
+    del hours[front0]
+    assert next_runs(study, views, None, {fp0}, 1, seconds_left=left) == []
+    # without `backfill`, or without projections, the solo run holds its place
+    plain = _solo_study(tmp_path)
+    hours[front0] = 4_000.0
+    assert next_runs(plain, views, None, {fp0}, 1, seconds_left=left) == []
+    assert next_runs(study, views, None, {fp0}, 1) == []
+    # the machine free: the solo run starts, backfill or not
+    done = {fp0: RunView(1_000, 1_000)}
+    assert ids(next_runs(study, done, None, (), 2, seconds_left=left)) == [mvd0]
+
+
+def test_bad_backfill_names_the_allowed_values(tmp_path: Path) -> None:
+    with pytest.raises(
+        ConfigError, match=re.escape("backfill='yes' is invalid: allowed true or false")
+    ):
+        _solo_study(tmp_path, 'backfill = "yes"\n')
+
+
+def test_the_projection_plays_the_schedule_forward_and_backfill_fills_the_wait(
+    tmp_path: Path,
+) -> None:
+    """Steps per second: single camera 0.5, vib 0.1, mvd (solo, both threads) 0.2; 1,000-step
+    runs, seeds 0 and 1."""
+    pace = {"single:first_person": 0.5, "mvd": 0.2, "vib": 0.1, "single:third_person_front": 0.5}
+    text = SOLO_STUDY.replace("seeds = [0]\n", "seeds = [0, 1]\n")
+    (tmp_path / "p.toml").write_text(text)
+    plain = load_study(tmp_path / "p.toml")
+    (tmp_path / "b.toml").write_text(text + "backfill = true\n")
+    study = load_study(tmp_path / "b.toml")
+    views = {plain.run_id("single:first_person", 0): RunView(0, 500)}  # half done
+
+    def span(pr: Projection, method: str, seed: int) -> tuple[float, float]:
+        (r,) = [r for r in pr.runs if r.entry.run_id == plain.run_id(method, seed)]
+        return r.start_s, r.end_s
+
+    def steps_per_s(e: Entry) -> float:
+        return pace[e.method]
+
+    a = project(plain, views, None, steps_per_s)
+    # seed 0: fp0 ends at 1,000 s; mvd0 alone 1,000 -> 6,000; then vib0 beside front0
+    assert span(a, "single:first_person", 0) == (0, 1_000)
+    assert span(a, "mvd", 0) == (1_000, 6_000)
+    assert span(a, "vib", 0) == (6_000, 16_000)
+    assert span(a, "single:third_person_front", 0) == (6_000, 8_000)
+    # seed 1: fp1 takes the core front0 freed; mvd1 waits for vib0; the rest after it
+    assert span(a, "single:first_person", 1) == (8_000, 10_000)
+    assert span(a, "mvd", 1) == (16_000, 21_000)
+    assert span(a, "single:third_person_front", 1) == (21_000, 23_000)
+    assert span(a, "vib", 1) == (21_000, 31_000)
+    assert a.end_s == 31_000 and not a.unknown and not a.assumed_extension
+    b = project(study, views, None, steps_per_s)
+    # backfill: from 10,000 s mvd1 waits 6,000 s; front1 (2,000 s x 1.25) fits, vib1 does not
+    assert span(b, "single:third_person_front", 1) == (10_000, 12_000)
+    assert span(b, "mvd", 1) == span(a, "mvd", 1)  # never delayed
+    assert span(b, "vib", 1) == (21_000, 31_000)
+    # a run no pace projects stops the projection before it
+    c = project(plain, views, None, lambda e: None if e.method == "vib" else pace[e.method])
+    assert [e.method for e in c.unknown] == ["vib"] and c.end_s == 6_000
+
+
+def test_measured_paces_skip_pauses_and_project_a_run_by_the_runs_like_it(tmp_path: Path) -> None:
+    study = _solo_study(tmp_path)
+    fp0, mvd0, *_ = study.run_ids()
+    # random steps (no updates, fast), then 1,800 s at 0.5 steps/s, a 1-hour pause between
+    # slices, then 1,200 s at 0.25 steps/s: 1,200 steps in 3,000 s
+    rows = [(t, 10 * t, 0) for t in range(0, 100, 5)]
+    rows += [(100 + t, 1_000 + t // 2, 1 + t) for t in range(0, 1_801, 3)]
+    rows += [(5_500 + t, 1_900 + t // 4, 2_000 + t) for t in range(0, 1_201, 4)]
+    for rid in (fp0, mvd0):
+        folder = tmp_path / "runs" / rid
+        folder.mkdir(parents=True)
+        (folder / "progress.csv").write_text(
+            "time,env_steps,updates\n" + "".join(f"{t},{s},{u}\n" for t, s, u in rows)
+        )
+        e = next(e for e in entries(study) if e.run_id == rid)
+        save_config(run_config(study, e, runs_dir=tmp_path / "runs"), folder / "config.json")
+    assert training_pace(tmp_path / "runs" / fp0 / "progress.csv") == pytest.approx(
+        (900 + 300) / (1_800 + 1_200), rel=0.01
+    )
+    paces = MeasuredPaces.of(sorted((tmp_path / "runs").iterdir()))
+    pace = pace_of(study, paces)
+    by = {e.method: pace(e) for e in entries(study)}
+    # front0 trains like fp0 (one camera, one thread); vib like no run measured here
+    assert (
+        by["single:third_person_front"] == by["single:first_person"] == pytest.approx(0.4, rel=0.01)
+    )
+    assert by["vib"] is None and by["mvd"] == pytest.approx(0.4, rel=0.01)
+    left = seconds_left_of(study, paces, {fp0: RunView(0, 600)})
+    fp_entry = next(e for e in entries(study) if e.run_id == fp0)
+    assert left(fp_entry) == pytest.approx(400 / 0.4, rel=0.01)
+    # under 30 min of training: not a pace yet
+    short = tmp_path / "short.csv"
+    short.write_text("time,env_steps,updates\n0,0,1\n60,60,61\n")
+    assert training_pace(short) is None and training_pace(tmp_path / "none.csv") is None
+
+
 @pytest.mark.parametrize(
     ("solo", "message"),
     [
@@ -355,6 +482,13 @@ def test_a_later_seed_takes_the_extension_decision_without_a_barrier_of_its_own(
     done0 = views | {mvd0: RunView(60_000, 60_000)}
     assert [(e.run_id, e.steps) for e in next_runs(as_filed, done0, True, (), 2)] == [(fp1, 60_000)]
     assert next_runs(as_filed, done0, True, {fp1}, 1) == []
+    # ... but with its end projected, the free core takes a later run that ends before it
+    # (backfill): seed 1's front camera run (5 h x 1.25 in 10 h), not vib s1 (10 h)
+    assert as_filed.backfill
+    front1 = f"{P}-single-third_person_front-s1"
+    hours = {fp1: 10.0, vib1: 10.0, front1: 5.0, f"{P}-single-third_person_side-s1": 5.0}
+    nxt = next_runs(as_filed, done0, True, {fp1}, 1, (), lambda e: hours[e.run_id] * 3600)
+    assert ids(nxt) == [front1]
     done0 |= {fp1: RunView(60_000, 60_000)}
     nxt = next_runs(as_filed, done0, True, (), 2)
     assert [(e.run_id, e.steps) for e in nxt] == [(mvd1, 60_000)]
@@ -678,6 +812,89 @@ def test_a_slice_walks_the_schedule_in_order_with_a_stand_in_for_up(tmp_path: Pa
     assert (mvd0.finished_at, mvd0.target, state.runs["smoke-mvd-s1"].target) == (900, 900, 600)
     assert state.slices[-1]["ended_by"] == "nothing left to run"
     assert "extension rule: smoke-mvd-s0 0.00, smoke-single-cam_a-s0 0.00: extend" in out.getvalue()
+
+
+SLOW_UP = """#!{python}
+# Stands in for `up`: logs its start, takes the seconds sleep.json gives its run, logs its end.
+import json, sys, time
+from pathlib import Path
+
+args = sys.argv[1:]
+opt = lambda name: args[args.index(name) + 1]
+run, runs, steps = opt("--run"), Path(opt("--runs-dir")), int(opt("--steps"))
+calls = runs.parent / "calls.txt"
+with calls.open("a") as f:
+    f.write(f"start {{run}}\\n")
+time.sleep(json.loads((runs.parent / "sleep.json").read_text())[run])
+folder = runs / run
+(folder / "checkpoints").mkdir(parents=True, exist_ok=True)
+(folder / "checkpoints" / f"learner-{{steps:010d}}.pt").write_bytes(b"")
+(folder / "progress.csv").write_text(f"time,env_steps\\n0,{{steps}}\\n")
+with calls.open("a") as f:
+    f.write(f"end {{run}}\\n")
+"""
+
+BACKFILL_STUDY = """
+preset = "smoke"
+steps = 600
+seeds = [0]
+methods = ["single:cam_a", "mvd", "vib"]
+actors = 1
+parallel = 2
+learner_threads = 1
+solo = ["mvd"]
+backfill = {backfill}
+[slice]
+stop_margin_s = 1
+min_run_s = 0
+"""
+
+
+@pytest.mark.parametrize("backfill", [True, False])
+def test_a_slice_backfills_the_core_a_solo_run_leaves_idle(tmp_path: Path, backfill: bool) -> None:
+    """The report's copies of earlier runs give the paces: a one-camera run 1 step/s (cam_a's
+    600 steps: 600 s, what mvd waits), vib 20 steps/s (30 s x 1.25 fits): vib goes beside
+    cam_a, mvd after both; without backfill vib waits behind mvd."""
+    fake = tmp_path / "fake-python"
+    fake.write_text(SLOW_UP.format(python=sys.executable))
+    fake.chmod(0o755)
+    path = tmp_path / "bf.toml"
+    path.write_text(BACKFILL_STUDY.format(backfill=str(backfill).lower()))
+    study = load_study(path)
+    cam_a, mvd, vib = study.run_ids()
+    state_dir, results = tmp_path / "state", tmp_path / "results"
+    for rid, pace in ((cam_a, 1.0), (vib, 20.0)):  # an hour of training each, as measured
+        folder = results / "earlier" / f"{rid}-1"
+        folder.mkdir(parents=True)
+        e = next(e for e in entries(study) if e.run_id == rid)
+        save_config(run_config(study, e, runs_dir=results), folder / "config.json")
+        rows = "".join(f"{t},{t * pace},{t}\n" for t in range(0, 3_601, 10))
+        (folder / "progress.csv").write_text("time,env_steps,updates\n" + rows)
+    state_dir.mkdir()
+    (state_dir / "sleep.json").write_text(json.dumps({cam_a: 4, vib: 1, mvd: 0.5}))
+    out = io.StringIO()
+    runner = SliceRunner(
+        study,
+        state_dir=state_dir,
+        results_dir=results,
+        for_s=60,
+        python=str(fake),
+        console=Console(file=out, width=200),
+    )
+    assert runner.run() == 0
+    calls = (state_dir / "calls.txt").read_text().splitlines()
+    if backfill:
+        order = [("start", cam_a), ("start", vib), ("end", vib), ("end", cam_a)]
+        order += [("start", mvd), ("end", mvd)]
+        assert calls == [f"{what} {rid}" for what, rid in order]
+        assert f"backfill: {vib} is projected to end before the solo run" in out.getvalue()
+    else:
+        order = [("start", cam_a), ("end", cam_a), ("start", mvd), ("end", mvd)]
+        order += [("start", vib), ("end", vib)]
+        assert calls == [f"{what} {rid}" for what, rid in order]
+        assert "backfill:" not in out.getvalue()
+    # the slice's first line says what is left at those paces (mvd has none: it stops there)
+    assert f"projected 0.2 h until {mvd}, which no measured pace projects yet" in out.getvalue()
 
 
 # -- the report -------------------------------------------------------------------------------
