@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from deploy.cost import measure_update
-from experiments.study import Entry, RunView, SecondsLeft, Study, entries, run_config
+from experiments.study import Entry, RunView, SecondsLeft, Study, entries, project, run_config
+from experiments.study_state import StudyState
 from mvd.config import ConfigError, RunConfig, load_config_file, train_cameras
 from mvd.hardware import cpu_model
 
@@ -210,6 +211,34 @@ def seconds_left_of(
     return left
 
 
+def projection_lines(study: Study, state: StudyState, paces: MeasuredPaces) -> list[str]:
+    """What is left of the study in hours of this machine, played forward at the runs' measured
+    paces (`project`): a summary line, then each run's projected span."""
+    pr = project(study, state.views(), state.extend, pace_of(study, paces))
+    if not pr.runs and not pr.unknown:
+        return []
+    how = "the paces its runs went here (env steps/s over their training)"
+    if pr.assumed_extension:
+        how += ", the undecided extension taken as decided on"
+    head = f"study {study.name}: projected {pr.end_s / 3600:,.1f} h of this machine to the end"
+    head += f", at {how}"
+    if study.backfill:
+        head += "; with backfill"
+    if pr.unknown:
+        names = ", ".join(e.run_id for e in pr.unknown)
+        head = (
+            f"study {study.name}: projected {pr.end_s / 3600:,.1f} h until {names}, which no "
+            f"measured pace projects yet (no run like it has trained here for 30 min)"
+        )
+    out = [head]
+    for r in sorted(pr.runs, key=lambda r: (r.start_s, r.end_s)):
+        out.append(
+            f"  {r.entry.run_id} -> {r.entry.steps:,} steps: from {r.start_s / 3600:,.1f} h "
+            f"to {r.end_s / 3600:,.1f} h"
+        )
+    return out
+
+
 __all__ = [
     "PACE_FILE",
     "MeasuredPaces",
@@ -218,6 +247,7 @@ __all__ = [
     "fits_here",
     "pace_key",
     "pace_of",
+    "projection_lines",
     "seconds_left_of",
     "slowest_method",
     "study_folders",

@@ -7,17 +7,19 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from experiments.records import RunRecord, now_iso, seconds_between
-from experiments.study import Study, entries
+from experiments.study import Study, entries, project
 from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, claims_markdown
+from experiments.study_pace import MeasuredPaces, pace_of, study_folders
 from experiments.study_state import (
     STATE_FILE,
     StudyState,
     last_row,
     load_state,
+    slice_running,
     sync_runs,
     update_statuses,
 )
@@ -152,6 +154,8 @@ class Report:
     source: str
     claims: list[str]
     """The claims table's Markdown lines."""
+    progress: list[str] = field(default_factory=list)
+    """Where the study stands: each run's steps, latest evaluation and projected end."""
 
 
 def claims_markers(study: Study) -> tuple[str, str]:
@@ -281,7 +285,10 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
         state = StudyState(name=study.name, study_file=str(study.path))
         source = "nothing yet (no state directory, no earlier report)"
     sync_runs(state, study)
-    update_statuses(state, study, set(), set())
+    # a slice running now (the report takes no lock): its runs stay "running"
+    live = own is not None and slice_running(state_dir)
+    running = {r for r, rec in state.runs.items() if rec.status == "running"} if live else set()
+    update_statuses(state, study, running, set())
     results_dir.mkdir(parents=True, exist_ok=True)
     thinned = _copy_runs(study, own and state, state_dir, results_dir)
     dirs = [results_dir / "runs" / r for r in study.run_ids()]
@@ -306,6 +313,8 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
     rows = success_table(data, task)
     claims = claims_table(study, state, rows, extension_rows(study, state, results_dir / "runs"))
     write_json(results_dir / STATE_FILE, state.to_dict())
+    paces = MeasuredPaces.of(study_folders(study, state_dir, results_dir))
+    progress = progress_markdown(study, state, results_dir / "runs", paces)
     text = readme(
         study,
         state,
@@ -318,9 +327,10 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
         results_dir=results_dir,
         learning=learning,
         runs_dir=state_dir / "runs" if own else None,
+        progress=progress,
     )
     (results_dir / "README.md").write_text(text)
-    return Report(results_dir, figure, rows, source, claims)
+    return Report(results_dir, figure, rows, source, claims, progress)
 
 
 @dataclass(frozen=True)
@@ -444,6 +454,67 @@ PACE_WINDOW_S = 3600.0
 """The pace of a run is measured over the latest hour of its progress.csv in which it trained."""
 
 
+def last_evaluation(eval_csv: Path) -> str:
+    """'7,500: all cameras 0.05; first-person 0.00; ...': the success on each camera set at a
+    run's latest evaluation (no camera failing), 'none' without one."""
+    rows = CsvLog(eval_csv, EVAL_COLUMNS).read() if eval_csv.is_file() else []
+    evals = [
+        r
+        for r in rows
+        if not r.get("fail_schedule")
+        and finite_value(r, "env_step") is not None
+        and finite_value(r, "success_rate") is not None
+    ]
+    last = max((int(float(r["env_step"])) for r in evals), default=None)
+    if last is None:
+        return "none"
+    at = sorted(
+        (r for r in evals if int(float(r["env_step"])) == last),
+        key=lambda r: (r["camera_set"] != "all", r["camera_set"]),
+    )
+    return f"{last:,}: " + "; ".join(
+        f"{pretty_camera_set(r['camera_set'])} {float(r['success_rate']):.2f}" for r in at
+    )
+
+
+def progress_markdown(
+    study: Study, state: StudyState, runs: Path, paces: MeasuredPaces
+) -> list[str]:
+    """Where the study stands: a row per run (not held) with its env steps, its latest
+    evaluation (`runs/<run>/eval.csv`) and its end projected at the paces the runs went here
+    (`project`, in hours of this machine from the state now), and the projected total."""
+    pr = project(study, state.views(), state.extend, pace_of(study, paces))
+    ends = {r.entry.run_id: r.end_s for r in pr.runs}
+    rows = []
+    for rid in study.run_ids():
+        rec = state.runs[rid]
+        if rec.status == "held":
+            continue
+        done = rec.status == "done"
+        end = "done" if done else "-" if rid not in ends else f"{ends[rid] / 3600:,.1f} h"
+        steps = f"{rec.steps:,} ({rec.target:,})"
+        latest = last_evaluation(runs / rid / "eval.csv")
+        rows.append(f"| {rid} | {rec.status} | {steps} | {latest} | {end} |")
+    if pr.unknown:
+        total = (
+            f"no projection past {', '.join(e.run_id for e in pr.unknown)}: no run like it has "
+            "trained here for 30 min yet"
+        )
+    else:
+        total = f"the last run is projected to end in {pr.end_s / 3600:,.1f} h of this machine"
+    assumed = ", the undecided extension taken as on" if pr.assumed_extension else ""
+    return [
+        f"Where it stands ({now_iso()[:16].replace('T', ' ')} UTC): {total}, at the env steps per "
+        f"second its runs went here (their training, pauses left out){assumed}"
+        + ("; backfilling the core a solo run leaves idle." if study.backfill else "."),
+        "",
+        "| run | status | env steps (target) | latest evaluation (env step: success) "
+        "| projected end |",
+        "|---|---|---|---|---|",
+        *rows,
+    ]
+
+
 def _earlier_markdown(results_dir: Path) -> list[str]:
     """A row per earlier attempt kept under earlier/: how far it got, its last evaluation."""
     folders = sorted(
@@ -464,24 +535,7 @@ def _earlier_markdown(results_dir: Path) -> list[str]:
     for d in folders:
         row = last_row(d / "progress.csv")
         steps = int(float(row["env_steps"])) if row and row.get("env_steps") else 0
-        rows = CsvLog(d / "eval.csv", EVAL_COLUMNS).read() if (d / "eval.csv").is_file() else []
-        evals = [
-            r
-            for r in rows
-            if not r.get("fail_schedule")
-            and finite_value(r, "env_step") is not None
-            and finite_value(r, "success_rate") is not None
-        ]
-        last = max((int(float(r["env_step"])) for r in evals), default=None)
-        shown = "none"
-        if last is not None:
-            at = sorted(
-                (r for r in evals if int(float(r["env_step"])) == last),
-                key=lambda r: (r["camera_set"] != "all", r["camera_set"]),
-            )
-            shown = f"{last:,}: " + "; ".join(
-                f"{pretty_camera_set(r['camera_set'])} {float(r['success_rate']):.2f}" for r in at
-            )
+        shown = last_evaluation(d / "eval.csv")
         run, attempt = d.name.rsplit("-", 1)
         lines.append(f"| {run} | {attempt} | {steps:,} | {shown} |")
     return [*lines, ""]
@@ -708,6 +762,7 @@ def readme(
     results_dir: Path | None = None,
     learning: Mapping[str, Mapping[str, Series]] | None = None,
     runs_dir: Path | None = None,
+    progress: Sequence[str] = (),
 ) -> str:
     task = PRESETS[study.preset]["env"]["task"]
     columns = data.columns(task) if data.curves else []
@@ -762,6 +817,8 @@ def readme(
         *claims,
         "",
     ]
+    if progress:
+        lines += ["## Where it stands", "", *progress, ""]
     if results_dir is not None:
         lines += _demo_markdown(demo_candidates(study, results_dir / "runs"), runs_dir)
     if figure is not None:

@@ -37,13 +37,12 @@ from experiments.study import (
     own_camera_set,
     own_success,
     plan,
-    project,
     resume_action,
     run_config,
     still_to_go,
     up_args,
 )
-from experiments.study_pace import MeasuredPaces, pace_of, seconds_left_of, study_folders
+from experiments.study_pace import MeasuredPaces, projection_lines, seconds_left_of, study_folders
 from experiments.study_state import (
     StudyState,
     git_info,
@@ -612,34 +611,6 @@ def dry_run_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[s
     return lines + projection_lines(study, state, paces)
 
 
-def projection_lines(study: Study, state: StudyState, paces: MeasuredPaces) -> list[str]:
-    """What is left of the study in hours of this machine, played forward at the runs' measured
-    paces (`project`): a summary line, then each run's projected span."""
-    pr = project(study, state.views(), state.extend, pace_of(study, paces))
-    if not pr.runs and not pr.unknown:
-        return []
-    how = "the paces its runs went here (env steps/s over their training)"
-    if pr.assumed_extension:
-        how += ", the undecided extension taken as decided on"
-    head = f"study {study.name}: projected {pr.end_s / 3600:,.1f} h of this machine to the end"
-    head += f", at {how}"
-    if study.backfill:
-        head += "; with backfill"
-    if pr.unknown:
-        names = ", ".join(e.run_id for e in pr.unknown)
-        head = (
-            f"study {study.name}: projected {pr.end_s / 3600:,.1f} h until {names}, which no "
-            f"measured pace projects yet (no run like it has trained here for 30 min)"
-        )
-    out = [head]
-    for r in sorted(pr.runs, key=lambda r: (r.start_s, r.end_s)):
-        out.append(
-            f"  {r.entry.run_id} -> {r.entry.steps:,} steps: from {r.start_s / 3600:,.1f} h "
-            f"to {r.end_s / 3600:,.1f} h"
-        )
-    return out
-
-
 def slurm_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[str]:
     """An sbatch line of deploy/slurm/mvd-cluster.sbatch for each run of the schedule not yet
     finished, in order, its run folder in the study's (so that `study report` and the next
@@ -684,7 +655,6 @@ __all__ = [
     "SliceRunner",
     "StudyBusyError",
     "dry_run_lines",
-    "projection_lines",
     "run_processes",
     "run_study_slice",
     "slurm_lines",

@@ -6,6 +6,7 @@ The design in full: docs/design/experiments.study_state.md.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import os
 import subprocess
@@ -179,6 +180,21 @@ def has_checkpoint(folder: Path) -> bool:
     return any((folder / "checkpoints").glob("learner-*.pt"))
 
 
+def slice_running(state_dir: Path) -> bool:
+    """Whether a `study run` holds the state directory's lock (experiments/study_run.py
+    `state_lock`) now: then the statuses in its state are live."""
+    path = state_dir / "lock"
+    if not path.is_file():
+        return False
+    with path.open("r") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return False
+
+
 def git_info(root: Path = ROOT) -> tuple[str, bool]:
     """(HEAD commit, dirty: tracked files differ from it) of the code's checkout."""
     try:
@@ -212,6 +228,7 @@ __all__ = [
     "load_state",
     "new_state",
     "read_steps",
+    "slice_running",
     "sync_runs",
     "update_statuses",
 ]

@@ -62,7 +62,13 @@ from experiments.study_report import (
     write_report,
 )
 from experiments.study_run import SliceRunner, StudyBusyError, run_processes, state_lock
-from experiments.study_state import StudyState, load_state, new_state, read_steps
+from experiments.study_state import (
+    StudyState,
+    load_state,
+    new_state,
+    read_steps,
+    slice_running,
+)
 from mvd.analysis.plot import collect
 from mvd.config import ConfigError, save_config
 from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog
@@ -884,9 +890,10 @@ def test_a_slice_backfills_the_core_a_solo_run_leaves_idle(tmp_path: Path, backf
     assert runner.run() == 0
     calls = (state_dir / "calls.txt").read_text().splitlines()
     if backfill:
-        order = [("start", cam_a), ("start", vib), ("end", vib), ("end", cam_a)]
-        order += [("start", mvd), ("end", mvd)]
-        assert calls == [f"{what} {rid}" for what, rid in order]
+        # both start at once (in either order as the processes come up); mvd after both
+        assert sorted(calls[:2]) == sorted([f"start {cam_a}", f"start {vib}"])
+        order = [("end", vib), ("end", cam_a), ("start", mvd), ("end", mvd)]
+        assert calls[2:] == [f"{what} {rid}" for what, rid in order]
         assert f"backfill: {vib} is projected to end before the solo run" in out.getvalue()
     else:
         order = [("start", cam_a), ("end", cam_a), ("start", mvd), ("end", mvd)]
@@ -1012,6 +1019,18 @@ def test_report_table_is_at_the_last_step_all_runs_reached(tmp_path: Path) -> No
     assert report.figure is not None and report.figure.stat().st_size > 10_000
     text = (results / "README.md").read_text()
     assert "| mvd | 0, 1 | 400 | 0.45 ± 0.05 | 0.45 ± 0.05 | 0.45 ± 0.05 |" in text
+    # where it stands: 1 env step/s in progress.csv: mvd s0's 600 steps end at 600 s, then
+    # mvd s1's (one run at a time) at 1,200 s; each run's latest evaluation
+    stands = text.split("## Where it stands")[1].split("## ")[0]
+    assert "the last run is projected to end in 0.3 h of this machine" in stands
+    assert (
+        f"| {r0} | pending | 0 (600) | 600: all cameras 0.60; cam_a 0.60; cam_b 0.60 | 0.2 h |"
+        in stands
+    )
+    assert (
+        f"| {r1} | pending | 0 (600) | 400: all cameras 0.50; cam_a 0.50; cam_b 0.50 | 0.3 h |"
+        in stands
+    )
     claims = text.split("## The paper's claims")[1].split("## ")[0]
     assert (
         "| MVD succeeds on all cameras and on each single camera | mvd | 0, 1 | 400 | "
@@ -1138,6 +1157,25 @@ def test_a_claim_measured_on_every_seed_at_the_extension_target_stands_alone(
         "all cameras 0.85 ± 0.05; cam_a 0.85 ± 0.05; cam_b 0.85 ± 0.05 | holds |"
     ]
     assert "seed 0 and then seed 1: 800" in (results / "README.md").read_text()
+
+
+def test_a_report_beside_a_running_slice_keeps_its_runs_running(tmp_path: Path) -> None:
+    """`study report` takes no lock: while a slice holds it, the slice's "running" stands."""
+    study = _smoke_study(tmp_path)
+    state_dir, results = tmp_path / "state", tmp_path / "results"
+    rid = _fake_run(study, state_dir, 0, 400)
+    state = new_state(study, None)
+    state.runs[rid].status = "running"
+    state.runs[rid].steps = 400
+    state.save(state_dir)
+    assert not slice_running(state_dir)
+    with state_lock(state_dir):
+        assert slice_running(state_dir)
+        write_report(study, state_dir=state_dir, results_dir=results)
+        assert f"| {rid} | running | 400 (600) |" in (results / "README.md").read_text()
+    assert not slice_running(state_dir)
+    write_report(study, state_dir=state_dir, results_dir=results)
+    assert f"| {rid} | stopped | 400 (600) |" in (results / "README.md").read_text()
 
 
 def test_the_pace_is_the_latest_hour_of_training(tmp_path: Path) -> None:
@@ -1286,7 +1324,11 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         assert "old table" not in written and written.endswith(f"{end}\n\nafter\n")
         table = written.split(start + "\n")[1].split("\n" + end)[0]
         assert table.startswith("| claim | method |") and "| mvd | 0 | " in table
+        # then where the study stands: the run done, nothing left to project
+        table, stands = table.split("\n\nWhere it stands (")
         assert table in (results / "README.md").read_text()
+        assert stands in (results / "README.md").read_text()
+        assert f"| {rid} | done | {SMOKE_STEPS:,} ({SMOKE_STEPS:,}) |" in stands
         assert (results / "success.png").stat().st_size > 10_000
         text = (results / "README.md").read_text()
         assert f"| mvd | 0 | {n:,} |" in text and f"| {rid} | done | {n:,} ({n:,}) |" in text

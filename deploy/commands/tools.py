@@ -300,7 +300,8 @@ def study_report(
     readme: Annotated[
         Path | None,
         typer.Option(
-            help="Also write the claims table into this Markdown file (the project's README), "
+            help="Also write the claims table and where the study stands (each run's steps, "
+            "latest evaluation, projected end) into this Markdown file (the project's README), "
             "between the lines '<!-- study claims: NAME -->' and '<!-- end of study claims: "
             "NAME -->'.",
             show_default=False,
@@ -323,8 +324,8 @@ def study_report(
             raise ConfigError(f"--readme={str(readme)!r} is invalid: {e}") from None
     report = write_report(study, state_dir=state, results_dir=results)
     if readme is not None:
-        readme.write_text(replace_claims(text, study, report.claims))
-        print(f"wrote the claims table into {readme}")
+        readme.write_text(replace_claims(text, study, [*report.claims, "", *report.progress]))
+        print(f"wrote the claims table and where the study stands into {readme}")
     for r in report.rows:
         cells = ", ".join(f"{c} {m:.2f}±{s:.2f}" for c, (m, s) in r.values.items())
         at = "-" if r.step is None else f"{r.step:,}"
