@@ -6,7 +6,6 @@ The design in full: docs/design/experiments.study_state.md.
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import json
 import os
 import subprocess
@@ -17,6 +16,7 @@ from typing import Any
 from experiments.records import RunRecord, now_iso
 from experiments.study import RunView, Study, entries, plan, target_steps
 from mvd.runlog import write_json
+from runtime.locks import lock_holder
 
 STATE_FILE = "study.json"
 ROOT = Path(__file__).resolve().parents[1]
@@ -183,16 +183,7 @@ def has_checkpoint(folder: Path) -> bool:
 def slice_running(state_dir: Path) -> bool:
     """Whether a `study run` holds the state directory's lock (experiments/study_run.py
     `state_lock`) now: then the statuses in its state are live."""
-    path = state_dir / "lock"
-    if not path.is_file():
-        return False
-    with path.open("r") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return True
-        fcntl.flock(f, fcntl.LOCK_UN)
-    return False
+    return lock_holder(state_dir / "lock") is not None
 
 
 def git_info(root: Path = ROOT) -> tuple[str, bool]:
