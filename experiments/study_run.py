@@ -296,7 +296,7 @@ class SliceRunner:
             for e in still_to_go(self.study, self.state.views(), self.state.extend)
         ]
         line = total_line(f"study {self.study.name}", todo, say=self.console.print)
-        paces = MeasuredPaces.of(study_folders(self.study, self.state_dir, self.results_dir))
+        paces = self.paces(time.monotonic())
         return "\n".join([line, *projection_lines(self.study, self.state, paces)[:1]])
 
     def _on_signal(self, signum: int, _frame: object) -> None:
@@ -343,8 +343,10 @@ class SliceRunner:
         active = {a.entry.run_id for a in self.active}
         views, extend = self.state.views(), self.state.extend
         ends = seconds_left_of(self.study, self.paces(now), views) if self.study.backfill else None
-        chosen = next_runs(self.study, views, extend, active, slots, self.failed, ends)
         in_order = next_runs(self.study, views, extend, active, slots, self.failed)
+        chosen = in_order
+        if ends is not None:  # backfill: the runs not in `in_order` are the backfilled ones
+            chosen = next_runs(self.study, views, extend, active, slots, self.failed, ends)
         for e in chosen:
             if e not in in_order:
                 self.console.print(
