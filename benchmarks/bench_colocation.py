@@ -113,8 +113,9 @@ SETTINGS = [
 # -- bare: the update alone ----------------------------------------------------------------------
 
 
-def study_agent(threads: int) -> tuple[Any, Any]:
-    """(agent, random batch) of the study's first run, as its learner builds the agent."""
+def study_agent(threads: int, study_file: Path = STUDY) -> tuple[Any, Any]:
+    """(agent, random batch) of an MVD run of `study_file` (default: the 84 px study), as its
+    learner builds the agent."""
     import torch
 
     from mvd.agents import make_agent
@@ -122,7 +123,7 @@ def study_agent(threads: int) -> tuple[Any, Any]:
     from mvd.envs import obs_spec_of
     from mvd.types import random_batch
 
-    study = tomllib.loads(STUDY.read_text())
+    study = tomllib.loads(study_file.read_text())
     over = merge_dicts(study["config"], {"agent": {"threads": threads, "method": "mvd"}})
     cfg = preset(study["preset"], **over)
     torch.set_num_threads(threads)  # as the learner process does (runtime.process.torch_threads)

@@ -131,13 +131,13 @@ def instrument(agent: Any) -> None:
     torch.Tensor.backward = marked_backward  # type: ignore[method-assign]
 
 
-def profile(threads: int, cycles: int) -> dict[str, Any]:
+def profile(threads: int, cycles: int, study_file: Path) -> dict[str, Any]:
     import torch
     from torch.profiler import ProfilerActivity
 
     from benchmarks.bench_colocation import study_agent
 
-    agent, batch = study_agent(threads)
+    agent, batch = study_agent(threads, study_file)
     update = type(agent).update
     for _ in range(2):
         update(agent, batch)
@@ -176,6 +176,7 @@ def profile(threads: int, cycles: int) -> dict[str, Any]:
     return {
         "threads": threads,
         "cycles": cycles,
+        "image_size": agent.spec.image_shape[-1],
         "precision": agent.precision,
         "s_per_update_profiled": wall,
         "s_per_update_unprofiled": bare,
@@ -189,12 +190,13 @@ def profile(threads: int, cycles: int) -> dict[str, Any]:
 
 def _markdown(r: dict[str, Any]) -> str:
     total = r["update_marked_s"]
+    px = r.get("image_size", 84)
     lines = [
         SECTION,
         "",
         f"Command: `{r['command']}`. Machine: {r['machine']}. Date: {r['date']}. torch "
         f"{r['torch']}, {r['threads']} threads, malloc tuned. Panda SAC-AE + decoder + MVD "
-        f"(paper variant), 3 cameras 84x84, batch 128, {r.get('precision', 'bfloat16')} "
+        f"(paper variant), 3 cameras {px}x{px}, batch 128, {r.get('precision', 'bfloat16')} "
         "(agent.precision resolved); means over "
         f"{r['cycles']} odd/even cycles. An update takes {r['s_per_update_unprofiled']:.3f} s "
         f"unprofiled, {r['s_per_update_profiled']:.3f} s under the profiler.",
@@ -227,6 +229,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cycles", type=int, default=3)
+    ap.add_argument(
+        "--study",
+        type=Path,
+        default=ROOT / "studies" / "panda-reach-cpu.toml",
+        help="the study whose MVD run's update is profiled (its config: image size, batch)",
+    )
     ap.add_argument("--write-md", action="store_true")
     ap.add_argument("--render", action="store_true", help="only render the saved JSON")
     args = ap.parse_args()
@@ -235,7 +243,7 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(args.threads)
-        return profile(args.threads, args.cycles) | {
+        return profile(args.threads, args.cycles, args.study) | {
             "command": "benchmarks/profile_update.py " + " ".join(sys.argv[1:]),
             "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
             "machine": machine(),
@@ -243,10 +251,15 @@ def main() -> None:
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
         }
 
+    import tomllib
+
+    px = tomllib.loads(args.study.read_text()).get("config", {}).get("env", {}).get("image_size")
+    tag = "" if px in (None, 84) else f"_{px}px"
     r = measured_or_saved(
-        RESULTS_DIR / f"profile_update_{args.threads}t.json", args.render, measure
+        RESULTS_DIR / f"profile_update_{args.threads}t{tag}.json", args.render, measure
     )
-    publish(_markdown(r), SECTION, args.write_md, ROOT)
+    section = SECTION if not tag else f"{SECTION[:-1]}, {px} px)"
+    publish(_markdown(r).replace(SECTION, section, 1), section, args.write_md, ROOT)
 
 
 if __name__ == "__main__":

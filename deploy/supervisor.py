@@ -69,6 +69,24 @@ CHILD_ENV = {
 }
 
 
+ROLE_NICE = {"learner": 0, "actor": 9, "evaluator": 9}
+"""How much nicer than the supervisor each role's session runs (clamped at 19): the learner
+first. On a machine the roles share, the learner's OpenMP threads meet at a barrier in every
+op, so an actor or evaluator that takes one of its cores stalls both threads; at equal weights
+an MVD learner (32 px, 2 threads, 2 cores) went at 0.35-0.46 env steps/s during evaluations and
+0.76 with actors and evaluators 9 nicer (weights ~7:1), the evaluations taking 1.4x as long
+(BENCHMARKS.md, "The study's MVD run in place"). Nothing starves: a learner that waits for
+data (the rate limiter) leaves its cores to the actors. Where each role has cores of its own
+the values change nothing."""
+
+
+def role_nice(role: str, own: int | None = None) -> int:
+    """The nice value of a `role`'s session under a supervisor of nice `own` (default: this
+    process's): `own` + ROLE_NICE[role], at most 19."""
+    base = os.getpriority(os.PRIO_PROCESS, 0) if own is None else own
+    return min(19, base + ROLE_NICE[role])
+
+
 def nice_session(pid: int, nice: int | None = None) -> None:
     """Give the scheduler autogroup of `pid` (a process that leads a new session) the nice value
     `nice` (default: this process's). With Linux's autogroup scheduling (on by default) every
@@ -89,6 +107,8 @@ class Child:
     threads: int
     env: dict[str, str] = field(default_factory=dict)
     """Extra environment of the process (the run's access folder)."""
+    nice: int | None = None
+    """Its session's nice value (`role_nice`); None: the supervisor's own."""
     popen: subprocess.Popen[bytes] | None = None
     restarts: int = 0
     backoff_s: float = 1.0
@@ -118,7 +138,7 @@ class Child:
         self.popen = subprocess.Popen(
             argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
-        nice_session(self.popen.pid)
+        nice_session(self.popen.pid, self.nice)
         log.close()
         self.started_at = time.monotonic()
         self.restart_at = None
@@ -196,6 +216,9 @@ class Supervisor:
             for cams in eval_camera_sets(cfg)
         ]
 
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        for child in self.children:
+            child.nice = role_nice(child.role, own)
         if self.access is not None:
             for child in self.children:
                 child.env[ACCESS_ENV] = str(self.access)

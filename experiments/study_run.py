@@ -80,6 +80,14 @@ def compute_precision(study: Study, e: Entry, runs_dir: Path) -> str:
         return f"invalid: {err}"
 
 
+def nice_prefix(target: int, own: int) -> list[str]:
+    """The `nice -n K` that runs a child at nice `target` from a process at nice `own` (`nice`
+    adds to the caller's value: a study runner started niced would otherwise give its runs the
+    sum, clamped at 19, and leave `up` no room to run its learner first); [] at or above it."""
+    more = target - own
+    return ["nice", "-n", str(more)] if more > 0 else []
+
+
 @contextlib.contextmanager
 def state_lock(state_dir: Path) -> Iterator[None]:
     state_dir.mkdir(parents=True, exist_ok=True)
@@ -382,7 +390,7 @@ class SliceRunner:
             return
         listen = f"tcp/127.0.0.1:{free_port()}"
         args = up_args(self.study, e, runs_dir=self.runs_dir, listen=listen)
-        nice = ["nice", "-n", str(self.study.nice)] if self.study.nice else []
+        nice = nice_prefix(self.study.nice, os.getpriority(os.PRIO_PROCESS, 0))
         cmd = [*nice, self.python, "-m", "deploy.cli", "up", *args]
         log_path = self.state_dir / "logs" / f"{e.run_id}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)

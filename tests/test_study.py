@@ -61,7 +61,13 @@ from experiments.study_report import (
     training_windows,
     write_report,
 )
-from experiments.study_run import SliceRunner, StudyBusyError, run_processes, state_lock
+from experiments.study_run import (
+    SliceRunner,
+    StudyBusyError,
+    nice_prefix,
+    run_processes,
+    state_lock,
+)
 from experiments.study_state import (
     StudyState,
     load_state,
@@ -1431,3 +1437,9 @@ def test_an_extension_decided_by_one_run_lets_it_go_on_while_the_others_train(
     path.write_text(text.replace("\n[extend]\n", '\n[extend]\ndecide_by = ["vib"]\n'))
     with pytest.raises(ConfigError, match=r"extend\.decide_by='vib' is invalid"):
         load_study(path)
+
+
+def test_a_run_gets_the_studys_nice_not_the_sum_with_the_runners() -> None:
+    assert nice_prefix(10, 0) == ["nice", "-n", "10"]
+    assert nice_prefix(10, 4) == ["nice", "-n", "6"]
+    assert nice_prefix(10, 10) == [] and nice_prefix(10, 15) == []
