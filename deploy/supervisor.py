@@ -72,12 +72,13 @@ CHILD_ENV = {
 ROLE_NICE = {"learner": 0, "actor": 9, "evaluator": 9}
 """How much nicer than the supervisor each role's session runs (clamped at 19): the learner
 first. On a machine the roles share, the learner's OpenMP threads meet at a barrier in every
-op, so an actor or evaluator that takes one of its cores stalls both threads; at equal weights
-an MVD learner (32 px, 2 threads, 2 cores) went at 0.35-0.46 env steps/s during evaluations and
-0.76 with actors and evaluators 9 nicer (weights ~7:1), the evaluations taking 1.4x as long
-(BENCHMARKS.md, "The study's MVD run in place"). Nothing starves: a learner that waits for
-data (the rate limiter) leaves its cores to the actors. Where each role has cores of its own
-the values change nothing."""
+op, so an actor or evaluator that takes one of its cores stalls both threads. Measured on the
+32 px study's MVD run (2 threads, 2 cores; BENCHMARKS.md, "The study's MVD run in place"): with
+actors and evaluators 9 nicer (weights ~7:1) the learner went at 0.69 env steps/s during
+evaluation rounds against 0.41 at equal weights, the rounds taking 1.5x as long, and at the same
+pace between them: ~4 % of the run's wall time. Nothing starves: a learner that waits for data
+(the rate limiter) leaves its cores to the actors. Where each role has cores of its own the
+values change nothing."""
 
 
 def role_nice(role: str, own: int | None = None) -> int:
