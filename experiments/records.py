@@ -39,6 +39,9 @@ class RunRecord:
     """Trajectories dropped by --restart (time, steps, code_version, folder moved to)."""
     lost: list[dict[str, Any]] = field(default_factory=list)
     """Trajectories lost with the state directory (time, steps): started over from zero."""
+    carried: list[dict[str, Any]] = field(default_factory=list)
+    """Resumes from the study's carry after the state directory was lost (time, steps: where
+    the state last had it, carried: the carry's env steps it went on from)."""
     note: str = ""
 
     @property

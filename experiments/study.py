@@ -37,6 +37,7 @@ _TOP_KEYS = (
     "learner_threads",
     "solo",
     "backfill",
+    "carry_every",
     "nice",
     "eval",
     "config",
@@ -112,6 +113,10 @@ class Study:
     """While a solo run waits for the runs ahead of it to end, a free slot takes a later run
     whose projected time (`BACKFILL_MARGIN` x its method's measured pace) fits in the wait:
     EASY backfill, the solo run's start is not delayed. A run with no measured pace waits."""
+    carry_every: int = 0
+    """`study report` commits a slim copy of each unfinished run's checkpoint (its carry) once
+    per this many env steps, and a lost state directory resumes such runs from it
+    (experiments/study_carry.py); 0: no carries, a lost run starts over from zero."""
     nice: int = 10
     eval_every: int | None = None
     eval_episodes: int | None = None
@@ -265,6 +270,7 @@ def load_study(path: str | Path) -> Study:
         learner_threads=c.int_("learner_threads", data.get("learner_threads", 2), 1),
         solo=_solo(c, data.get("solo", []), methods),
         backfill=c.bool_("backfill", data.get("backfill", False)),
+        carry_every=c.int_("carry_every", data.get("carry_every", 0), 0),
         nice=c.int_("nice", data.get("nice", 10), 0),
         eval_every=None if "every" not in ev else c.int_("eval.every", ev["every"], 1),
         eval_episodes=None if "episodes" not in ev else c.int_("eval.episodes", ev["episodes"], 1),

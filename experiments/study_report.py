@@ -12,11 +12,13 @@ from pathlib import Path
 
 from experiments.records import RunRecord, now_iso, seconds_between
 from experiments.study import Study, entries, project
+from experiments.study_carry import drop_carry, write_carry
 from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, claims_markdown
 from experiments.study_pace import MeasuredPaces, pace_of, study_folders
 from experiments.study_state import (
     STATE_FILE,
     StudyState,
+    has_checkpoint,
     last_row,
     load_state,
     slice_running,
@@ -156,6 +158,8 @@ class Report:
     """The claims table's Markdown lines."""
     progress: list[str] = field(default_factory=list)
     """Where the study stands: each run's steps, latest evaluation and projected end."""
+    carries: list[str] = field(default_factory=list)
+    """What happened to the runs' carries (results/<study>/carry/): a line each."""
 
 
 def claims_markers(study: Study) -> tuple[str, str]:
@@ -274,6 +278,30 @@ def _copy_runs(study: Study, state: StudyState | None, state_dir: Path, out: Pat
     return thinned
 
 
+def _carries(study: Study, state: StudyState, state_dir: Path, out: Path) -> list[str]:
+    """Write the carry of each unfinished run that has trained `carry_every` env steps past its
+    last one; drop the carries of finished runs (experiments/study_carry.py)."""
+    if not study.carry_every:
+        return []
+    lines = []
+    for rid in study.run_ids():
+        rec = state.runs[rid]
+        if rec.finished_at > 0:
+            if drop_carry(out, rid):
+                lines.append(f"{rid}: finished, its carry removed")
+            continue
+        folder = state_dir / "runs" / rid
+        if rec.code_version is None or not has_checkpoint(folder):
+            continue
+        carry = write_carry(folder, out, rec.code_version, study.carry_every)
+        if carry is not None:
+            lines.append(
+                f"{rid}: carry written at {carry.env_steps:,} env steps "
+                f"({carry.bytes / 1e6:.1f} MB, from {carry.checkpoint})"
+            )
+    return lines
+
+
 def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
     state_dir = state_dir.expanduser()
     state = own = load_state(state_dir)
@@ -291,6 +319,7 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
     update_statuses(state, study, running, set())
     results_dir.mkdir(parents=True, exist_ok=True)
     thinned = _copy_runs(study, own and state, state_dir, results_dir)
+    carries = _carries(study, state, state_dir, results_dir) if own is not None else []
     dirs = [results_dir / "runs" / r for r in study.run_ids()]
     data = collect([d for d in dirs if (d / "config.json").is_file()])
     task = PRESETS[study.preset]["env"]["task"]
@@ -330,7 +359,7 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
         progress=progress,
     )
     (results_dir / "README.md").write_text(text)
-    return Report(results_dir, figure, rows, source, claims, progress)
+    return Report(results_dir, figure, rows, source, claims, progress, carries)
 
 
 @dataclass(frozen=True)
@@ -599,6 +628,11 @@ def _runs_markdown(study: Study, state: StudyState, results_dir: Path | None) ->
             f"lost {x['steps']:,} steps with the state dir ({x['time'][:10]}); started "
             "over from zero"
             for x in rec.lost
+        ]
+        notes += [
+            f"state dir lost at {x['steps']:,} steps ({x['time'][:10]}); went on from its carry "
+            f"at {x['carried']:,} (replay, target lag and Adam moments started over)"
+            for x in rec.carried
         ]
         notes += [
             f"restarted at {x['steps']:,} steps ({x['why']}, {x['time'][:10]})"

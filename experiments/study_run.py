@@ -42,6 +42,7 @@ from experiments.study import (
     still_to_go,
     up_args,
 )
+from experiments.study_carry import CarryError, restore_carry
 from experiments.study_pace import MeasuredPaces, projection_lines, seconds_left_of, study_folders
 from experiments.study_state import (
     StudyState,
@@ -198,7 +199,8 @@ class SliceRunner:
                 )
         state = load_state(self.state_dir)
         if state is None:
-            state = new_state(self.study, load_state(self.results_dir))
+            snapshot = load_state(self.results_dir)
+            state = new_state(self.study, snapshot, self._restore_carries(snapshot))
         sync_runs(state, self.study)
         for rid in self.restart:
             self._restart(
@@ -228,6 +230,29 @@ class SliceRunner:
                 "code it was trained with"
             )
         return state
+
+    def _restore_carries(self, snapshot: StudyState | None) -> dict[str, int]:
+        """The state directory is gone: make the run folder of each unfinished run with a carry
+        (of the code version it trained under) from it; run -> the env steps it goes on from."""
+        if snapshot is None or not self.study.carry_every:
+            return {}
+        out = {}
+        for rid, rec in snapshot.runs.items():
+            if rec.finished_at > 0 or rec.code_version is None:
+                continue
+            try:
+                carry = restore_carry(self.results_dir, rid, self.runs_dir / rid, rec.code_version)
+            except (CarryError, OSError) as e:
+                self.console.print(f"study {self.study.name}: {rid}: {e}: it starts over")
+                continue
+            if carry is not None:
+                out[rid] = carry.env_steps
+                self.console.print(
+                    f"study {self.study.name}: {rid} goes on from its carry at "
+                    f"{carry.env_steps:,} env steps (the state had {rec.steps:,}; the replay, "
+                    "the target networks' lag and Adam's moments start over)"
+                )
+        return out
 
     def _restart(self, state: StudyState, rec: RunRecord, why: str) -> None:
         folder = self.runs_dir / rec.run_id

@@ -9,6 +9,7 @@ import dataclasses
 import json
 import os
 import subprocess
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,20 +89,31 @@ def load_state(folder: Path) -> StudyState | None:
     return StudyState.from_dict(json.loads(path.read_text()))
 
 
-def new_state(study: Study, snapshot: StudyState | None) -> StudyState:
+def new_state(
+    study: Study, snapshot: StudyState | None, carried: Mapping[str, int] | None = None
+) -> StudyState:
     """A state for a missing state directory; from `snapshot` (results/<name>/study.json) when
-    there is one: finished runs stay finished, unfinished ones start over (recorded in `lost`)."""
+    there is one: finished runs stay finished, those in `carried` (run -> env steps: restored
+    from the study's carry, experiments/study_carry.py) go on from there (recorded in
+    `carried`), the other unfinished ones start over (recorded in `lost`)."""
+    carried = carried or {}
     state = StudyState(name=study.name, study_file=str(study.path))
     if snapshot is None or not snapshot.slices:  # a report written before any slice
         return sync_runs(state, study)
     state.extension = snapshot.extension
     state.slices = snapshot.slices
     state.events = snapshot.events
-    kept, restarted = [], []
+    kept, restarted, went_on = [], [], []
     for rid, old in snapshot.runs.items():
-        rec = dataclasses.replace(old, slices=list(old.slices), lost=list(old.lost))
+        rec = dataclasses.replace(
+            old, slices=list(old.slices), lost=list(old.lost), carried=list(old.carried)
+        )
         if rec.finished_at > 0:
             kept.append(rid)
+        elif rid in carried:
+            went_on.append(f"{rid} ({rec.steps:,} -> {carried[rid]:,} steps)")
+            rec.carried.append({"time": now_iso(), "steps": rec.steps, "carried": carried[rid]})
+            rec.steps = carried[rid]
         elif rec.steps > 0 or rec.slices:
             restarted.append(f"{rid} ({rec.steps:,} steps)")
             rec.lost.append(
@@ -118,6 +130,7 @@ def new_state(study: Study, snapshot: StudyState | None) -> StudyState:
         f"state directory missing: continued from results/{study.name}/{STATE_FILE}; "
         f"{len(kept)} finished run(s) kept (results in results/), "
         + (f"restarted from zero: {', '.join(restarted)}" if restarted else "none restarted")
+        + (f"; resumed from their carry: {', '.join(went_on)}" if went_on else "")
     )
     return sync_runs(state, study)
 

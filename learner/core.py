@@ -61,6 +61,10 @@ class Counters:
     duplicate_chunks: int = 0
     """Chunks already ingested, or from an actor's earlier incarnation: an actor resends what
     came after a learner's checkpoint when it is back, and this learner may have had some."""
+    refill_until: int = 0
+    """Resumed without a replay: no update before the run's env steps reach this (the resume's
+    env steps + `learner.init_steps`: the replay refills with the policy's own steps first, as a
+    new run's starts with random ones, rather than training on the first batch that arrives)."""
 
 
 class Learner:
@@ -212,8 +216,11 @@ class Learner:
 
     # -- updates -----------------------------------------------------------------------------
     def may_update(self) -> bool:
-        return len(self.replay) >= self.cfg.agent.batch_size and self.limiter.may_update(
-            self.counters.env_steps, self.counters.updates
+        c = self.counters
+        return (
+            len(self.replay) >= self.cfg.agent.batch_size
+            and c.env_steps >= c.refill_until
+            and self.limiter.may_update(c.env_steps, c.updates)
         )
 
     def maybe_update(self) -> dict[str, float] | None:
@@ -272,11 +279,15 @@ class Learner:
     def allowed_env_steps(self) -> int:
         """Where actors must pause: the rate limiter's bound, except while the replay holds too
         little for a batch (the learner cannot update: at the start, or resumed from a
-        checkpoint without its replay), when the actors must bring data or both sides wait."""
-        allowed = self.limiter.allowed_env_steps(self.counters.updates)
+        checkpoint without its replay, until `Counters.refill_until`), when the actors must bring
+        data or both sides wait."""
+        c = self.counters
+        allowed = self.limiter.allowed_env_steps(c.updates)
         missing = self.cfg.agent.batch_size - len(self.replay)
         if missing > 0:
-            allowed = max(allowed, self.counters.env_steps + missing + self.cfg.learner.max_ahead)
+            allowed = max(allowed, c.env_steps + missing + self.cfg.learner.max_ahead)
+        if c.env_steps < c.refill_until:
+            allowed = max(allowed, c.refill_until + self.cfg.learner.max_ahead)
         return allowed
 
     def weights_due(self) -> bool:
@@ -413,6 +424,7 @@ class Learner:
                 "replay_dropped": c.replay_dropped,
                 "sender_restarts": c.sender_restarts,
                 "duplicate_chunks": c.duplicate_chunks,
+                "refill_until": c.refill_until,
             },
             "limiter": self.limiter.state_dict(),
             # With a batch prefetched, the generator as it was before that draw: a resume draws
@@ -480,7 +492,9 @@ class Learner:
         """Restore the newest checkpoint in `folder` whose .pt and replay are intact, moving
         corrupt ones aside (`*.corrupt`) with a message (`log`, also kept in `resume_report`);
         None, and nothing changed, when the folder has no checkpoint. Falls back to the newest
-        readable .pt with an empty replay when no replay is intact (reported).
+        readable .pt with an empty replay when no replay is intact (reported). Resumed with an
+        empty replay, it waits for `learner.init_steps` more env steps before the next update
+        (`Counters.refill_until`).
 
         A folder with checkpoints none of which is readable raises
         `NoReadableCheckpointError` (starting from 0 would silently lose the run) unless
@@ -519,6 +533,18 @@ class Learner:
         else:
             self.replay.load_state_dict(replay)
         self.load_state_dict(state)
+        c = self.counters
+        if replay is None and c.env_steps > 0:
+            c.refill_until = max(c.refill_until, c.env_steps + self.cfg.learner.init_steps)
+            log(
+                f"no update before {c.refill_until:,} env steps: the replay refills with "
+                f"{self.cfg.learner.init_steps:,} steps of the policy first (learner.init_steps)"
+            )
+        if state["agent"].get("slim"):
+            log(
+                f"checkpoint {path} is slim (a study's carry): the target networks start as "
+                "the online ones and the optimisers' moments from zero"
+            )
         if len(list_checkpoints(folder)) and self.resume_report:
             say(f"resumed from {path.name} (a fallback: see the lines above)")
         return path

@@ -17,6 +17,7 @@ from torch import nn
 from mvd.agents import Agent, Policy, UpdateStats, make_agent
 from mvd.agents.cameras import draw_cameras
 from mvd.agents.drq import random_shift
+from mvd.agents.state import TARGETS, slim_state
 from mvd.config import AgentConfig, ConfigError, MVDConfig
 from mvd.types import Batch, ObsSpec
 
@@ -441,6 +442,48 @@ def test_state_dict_resume_is_exact(base: str, mvd: MVDConfig, fast: bool) -> No
     obs = obs_of(spec)
     proprio = np.zeros(2, np.float32) if base == "drq" else None
     np.testing.assert_array_equal(a.act(obs, proprio), b.act(obs, proprio))
+
+
+@pytest.mark.parametrize(
+    ("base", "mvd"),
+    [("sac_ae", MVDConfig()), ("drq", MVDConfig(variant="reference", key_tau=0.1))],
+)
+def test_slim_state_keeps_the_online_networks_and_rebuilds_the_rest(
+    base: str, mvd: MVDConfig
+) -> None:
+    """A study's carry (slim_state): the online modules, log α, step and generators exactly;
+    the EMA modules become the online ones, the optimisers' moments start from zero."""
+    spec = spec_for(proprio=2 if base == "drq" else 0)
+    cfg = tiny(base=base, mvd=mvd)
+    a = make_agent(cfg, spec, seed=0)
+    for i in range(3):
+        a.update(make_batch(spec, seed=i))
+    full, slim = io.BytesIO(), io.BytesIO()
+    torch.save(a.state_dict(), full)
+    torch.save(slim_state(a.state_dict()), slim)
+    assert len(slim.getvalue()) < 0.5 * len(full.getvalue())
+    slim.seek(0)
+    b = make_agent(cfg, spec, seed=42)
+    b.load_state_dict(torch.load(slim, weights_only=True))
+    mods_a, mods_b = a.state.modules(), b.state.modules()
+    for name, mod in mods_b.items():
+        want = mods_a[TARGETS.get(name, name)].state_dict()  # a target: its online module
+        for k, v in mod.state_dict().items():
+            assert torch.equal(v, want[k]), (name, k)
+    assert any(  # the EMA copies really did lag: the slim load moved them
+        not torch.equal(v, mods_a[name].state_dict()[k])
+        for name in TARGETS
+        if name in mods_a
+        for k, v in mods_a[TARGETS[name]].state_dict().items()
+    )
+    assert b.step == 3 and torch.equal(b.state.log_alpha, a.state.log_alpha)
+    assert all(not o.state for o in b.state.optimizers.values())
+    obs = obs_of(spec)
+    proprio = np.zeros(2, np.float32) if base == "drq" else None
+    np.testing.assert_array_equal(a.act(obs, proprio), b.act(obs, proprio))
+    stats = b.update(make_batch(spec, seed=3)).to_floats()  # and it trains on
+    assert all(math.isfinite(v) for v in stats.values())
+    assert any(o.state for o in b.state.optimizers.values())
 
 
 # -- a tiny end-to-end learning problem -----------------------------------------------------------

@@ -7,6 +7,7 @@ codec like every chunk in the cluster.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -187,8 +188,25 @@ def test_save_replay_false_writes_no_replay_and_resumes_empty(tmp_path: Path) ->
     said: list[str] = []
     fresh = Learner(cfg, spec)
     assert fresh.resume(tmp_path / "ckpt", log=said.append) == path
-    assert len(fresh.replay) == 0 and fresh.counters == learner.counters
-    assert "carries no replay" in said[0]
+    refill_until = learner.counters.env_steps + cfg.learner.init_steps
+    assert len(fresh.replay) == 0
+    assert fresh.counters == dataclasses.replace(learner.counters, refill_until=refill_until)
+    assert "carries no replay" in said[0] and f"no update before {refill_until:,}" in said[1]
+    # the replay refills with init_steps of the policy's own steps before the next update (not
+    # training at once on the first batch of 128 that comes in)
+    assert fresh.allowed_env_steps() >= refill_until + cfg.learner.max_ahead
+    updates = fresh.counters.updates
+    for c in actor_chunks(cfg, 40):  # actors restarted since: a new incarnation
+        assert fresh.ingest(dataclasses.replace(c, incarnation=1))
+        if fresh.counters.env_steps < refill_until:
+            assert not fresh.may_update()
+        while fresh.may_update():
+            fresh.maybe_update()
+    assert fresh.counters.env_steps >= refill_until and fresh.counters.updates > updates
+    # the refill mark survives a checkpoint taken during the refill
+    again = Learner(cfg, spec)
+    again.load_state_dict(fresh.state_dict())
+    assert again.counters.refill_until == refill_until
 
 
 def test_a_replay_file_is_checked_and_never_unpickled(tmp_path: Path) -> None:

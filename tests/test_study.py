@@ -1265,8 +1265,15 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
     # QUICK's pace on an idle machine), so that the second one resumes a learner. On a loaded
     # machine the SIGINT (9 s into the run) can come before the learner has anything to keep:
     # then no checkpoint, and the next 15 s slice starts the run over (at most 3 tries).
+    # Between the slices the machine is lost after a report: the second slice finds no state
+    # directory and goes on from the report's carry (experiments/study_carry.py).
     n = SMOKE_STEPS
     study = _smoke_study(tmp_path, steps=n, quick=True)
+    study.path.write_text(
+        study.path.read_text().replace("actors = 1\n", "actors = 1\ncarry_every = 1\n")
+    )
+    study = load_study(study.path)
+    assert study.carry_every == 1
     rid = study.run_ids()[0]
     run = tmp_path / "state" / "runs" / rid
     try:
@@ -1297,14 +1304,32 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         steps_after_first = read_steps(run)
         assert steps_after_first < SMOKE_STEPS  # the second slice resumes a learner
 
+        carrying = cli_here(
+            "study",
+            "report",
+            str(study.path),
+            "--state-dir",
+            str(tmp_path / "state"),
+            "--results-dir",
+            str(tmp_path / "results"),
+        )
+        assert carrying.returncode == 0, carrying.stdout + carrying.stderr
+        carry = json.loads((tmp_path / "results" / "carry" / f"{rid}.json").read_text())
+        assert 0 < carry["env_steps"] <= steps_after_first
+        assert f"{rid}: carry written at {carry['env_steps']:,} env steps" in carrying.stdout
+        shutil.rmtree(tmp_path / "state")  # the machine goes
+
         second = _slice(study, tmp_path, "170s", timeout=240)
         assert second.returncode == 0, second.stdout + second.stderr
-        assert f"resume {rid} at {steps_after_first:,} -> {SMOKE_STEPS:,}" in second.stdout
+        assert f"{rid} goes on from its carry at {carry['env_steps']:,} env steps" in second.stdout
+        assert f"resume {rid} at " in second.stdout and f" -> {SMOKE_STEPS:,}" in second.stdout
         assert "slice ended (nothing left to run)" in second.stdout
-        assert "resumed from" in (run / "logs" / "learner.log").read_text()
+        learner_said = (run / "logs" / "learner.log").read_text()
+        assert "resumed from" in learner_said and "is slim" in learner_said
         state = json.loads((tmp_path / "state" / "study.json").read_text())
         rec = state["runs"][rid]
         assert (rec["status"], rec["finished_at"], rec["steps"]) == ("done", n, n)
+        assert rec["carried"][0]["carried"] == carry["env_steps"] and rec["lost"] == []
         assert [s["outcome"] for s in rec["slices"]] == ["stopped", "done"]
         assert [s["action"] for s in rec["slices"]] == ["start", "resume"]
         for s in [*rec["slices"], *state["slices"]]:
@@ -1325,6 +1350,8 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         report = _report(study, tmp_path, project_readme)
         assert report.returncode == 0, report.stdout + report.stderr
         results = tmp_path / "results"
+        assert f"{rid}: finished, its carry removed" in report.stdout
+        assert not (results / "carry" / f"{rid}.pt").exists()
         # the claims table, as the report's, between the README's markers; the rest kept
         written = project_readme.read_text()
         assert "old table" not in written and written.endswith(f"{end}\n\nafter\n")

@@ -330,4 +330,6 @@ def study_report(
         cells = ", ".join(f"{c} {m:.2f}±{s:.2f}" for c, (m, s) in r.values.items())
         at = "-" if r.step is None else f"{r.step:,}"
         print(f"{r.label} (seeds {', '.join(map(str, r.seeds))}) at {at}: {cells or '-'}")
+    for line in report.carries:
+        print(line)
     print(f"wrote {report.folder} (from {report.source})")

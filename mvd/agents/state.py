@@ -17,6 +17,8 @@ from torch import Tensor, nn
 from mvd.nets import Actor, Critic, Decoder
 
 STATE_VERSION = 1
+TARGETS = {"target_encoders": "encoders", "critic_target": "critic", "key_encoders": "encoders"}
+"""EMA modules -> the online module each is a copy of at the start (and after a slim load)."""
 
 
 @dataclass
@@ -69,9 +71,15 @@ class TrainingState:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore exactly; a `slim_state` restores the online modules, log α, the step and the
+        generators, with the EMA copies set to the online modules and the optimisers' moments
+        fresh."""
         if state.get("version") != STATE_VERSION:
             raise ValueError(f"training state version {state.get('version')} != {STATE_VERSION}")
         mods = self.modules()
+        slim = bool(state.get("slim"))
+        if slim:
+            mods = {k: m for k, m in mods.items() if k not in TARGETS}
         if set(state["modules"]) != set(mods):
             raise ValueError(f"state has modules {sorted(state['modules'])}, agent {sorted(mods)}")
         if set(state["optimizers"]) != set(self.optimizers):
@@ -79,6 +87,10 @@ class TrainingState:
             raise ValueError(f"state has optimisers {have}, agent {want}")
         for k, m in mods.items():
             m.load_state_dict(state["modules"][k])
+        if slim:
+            for k, m in self.modules().items():
+                if k in TARGETS:
+                    m.load_state_dict(mods[TARGETS[k]].state_dict())
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         for k, o in self.optimizers.items():
@@ -88,4 +100,20 @@ class TrainingState:
         self.step = int(state["step"])
 
 
-__all__ = ["STATE_VERSION", "TrainingState"]
+def slim_state(state: dict[str, Any]) -> dict[str, Any]:
+    """`state` (a `TrainingState.state_dict()`) without what a restart can rebuild: the EMA
+    modules (`TARGETS`: set to their online module on load) and the optimisers' moments (their
+    hyperparameters kept). Under half the bytes (the 32 px MVD agent: 16 MB of 27 MB, and
+    Adam's 33 MB): what `experiments/study_carry.py` commits so that a run survives its
+    machine. Loading it is not the uninterrupted run: the targets jump to the online networks
+    and Adam starts over."""
+    opts = {k: {**o, "state": {}} for k, o in state["optimizers"].items()}
+    return {
+        **state,
+        "slim": True,
+        "modules": {k: v for k, v in state["modules"].items() if k not in TARGETS},
+        "optimizers": opts,
+    }
+
+
+__all__ = ["STATE_VERSION", "TARGETS", "TrainingState", "slim_state"]
