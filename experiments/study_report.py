@@ -12,7 +12,13 @@ from pathlib import Path
 
 from experiments.records import RunRecord, now_iso, seconds_between
 from experiments.study import Study, entries, project
-from experiments.study_carry import drop_carry, write_carry
+from experiments.study_carry import (
+    MAX_PROGRESS_ROWS,
+    carry_line,
+    drop_carry,
+    thin_csv,
+    write_carry,
+)
 from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, claims_markdown
 from experiments.study_pace import MeasuredPaces, pace_of, study_folders
 from experiments.study_state import (
@@ -46,7 +52,6 @@ from mvd.config import PRESETS, ConfigError
 from mvd.envs.specs import task_spec
 from mvd.runlog import EPISODE_COLUMNS, EVAL_COLUMNS, CsvLog, finite_value, write_json
 
-MAX_PROGRESS_ROWS = 2000
 FIGURE = "success.png"
 RETURN_FIGURE = "return.png"
 LEARNING_FIGURE = "learning.png"
@@ -209,22 +214,6 @@ def success_table(data: FigureData, task: str) -> list[TableRow]:
     return rows
 
 
-def thin_csv(src: Path, dest: Path, max_rows: int = MAX_PROGRESS_ROWS) -> bool:
-    """Copy a CSV keeping at most `max_rows` rows (evenly spaced, the last kept); True if
-    thinned. Line-based: progress.csv has no quoted newlines."""
-    lines = src.read_text().splitlines()
-    header, body = lines[:1], lines[1:]
-    thinned = len(body) > max_rows
-    if thinned:
-        every = -(-len(body) // max_rows)
-        keep = body[::every]
-        if keep[-1] != body[-1]:
-            keep = [*keep[: max_rows - 1], body[-1]]
-        body = keep
-    dest.write_text("\n".join(header + body) + "\n")
-    return thinned
-
-
 EARLIER = "earlier"
 """results/<study>/earlier/<run>-<k>/: the copies of a run's earlier attempts, the k-th."""
 
@@ -295,10 +284,7 @@ def _carries(study: Study, state: StudyState, state_dir: Path, out: Path) -> lis
             continue
         carry = write_carry(folder, out, rec.code_version, study.carry_every)
         if carry is not None:
-            lines.append(
-                f"{rid}: carry written at {carry.env_steps:,} env steps "
-                f"({carry.bytes / 1e6:.1f} MB, from {carry.checkpoint})"
-            )
+            lines.append(carry_line(carry))
     return lines
 
 

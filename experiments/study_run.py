@@ -42,9 +42,10 @@ from experiments.study import (
     still_to_go,
     up_args,
 )
-from experiments.study_carry import CarryError, restore_carry
+from experiments.study_carry import CarryError, drop_carry, read_carry, restore_carry
 from experiments.study_pace import MeasuredPaces, projection_lines, seconds_left_of, study_folders
 from experiments.study_state import (
+    ROOT,
     StudyState,
     git_info,
     has_checkpoint,
@@ -59,6 +60,8 @@ from mvd.hardware import cpu_model
 from mvd.runlog import EVAL_COLUMNS, CsvLog
 
 POLL_S = 1.0
+CARRY_WAIT_S = 300.0
+"""The longest a slice waits for a run's carry to be written when the run stops."""
 MIN_STOP_WAIT_S = 15.0
 KILL_AFTER_S = 10.0
 SAVE_EVERY_S = 10.0
@@ -186,6 +189,10 @@ class SliceRunner:
         self.failed: set[str] = set()
         self.stopping = False
         self._paces: tuple[float, MeasuredPaces] | None = None
+        self._carrying: dict[str, subprocess.Popen[bytes]] = {}
+        """Carries being written (`study_carry` subprocesses), by run."""
+        self._carried_at: dict[str, int] = {}
+        """Env steps of each run's newest carry (written or found), by run."""
         self.state: StudyState
 
     # -- before anything starts ----------------------------------------------------------------
@@ -231,22 +238,24 @@ class SliceRunner:
             )
         return state
 
-    def _restore_carries(self, snapshot: StudyState | None) -> dict[str, int]:
+    def _restore_carries(self, snapshot: StudyState | None) -> dict[str, tuple[int, str]]:
         """The state directory is gone: make the run folder of each unfinished run with a carry
-        (of the code version it trained under) from it; run -> the env steps it goes on from."""
+        (of the code version it trained under, or this code's for a run the snapshot has not
+        seen start) from it; run -> (the env steps it goes on from, its code version)."""
         if snapshot is None or not self.study.carry_every:
             return {}
         out = {}
         for rid, rec in snapshot.runs.items():
-            if rec.finished_at > 0 or rec.code_version is None:
+            if rec.finished_at > 0:
                 continue
+            version = rec.code_version or self.version
             try:
-                carry = restore_carry(self.results_dir, rid, self.runs_dir / rid, rec.code_version)
+                carry = restore_carry(self.results_dir, rid, self.runs_dir / rid, version)
             except (CarryError, OSError) as e:
                 self.console.print(f"study {self.study.name}: {rid}: {e}: it starts over")
                 continue
             if carry is not None:
-                out[rid] = carry.env_steps
+                out[rid] = (carry.env_steps, carry.code_version)
                 self.console.print(
                     f"study {self.study.name}: {rid} goes on from its carry at "
                     f"{carry.env_steps:,} env steps (the state had {rec.steps:,}; the replay, "
@@ -453,9 +462,76 @@ class SliceRunner:
             rec = self.state.runs[a.entry.run_id]
             rec.steps = max(rec.steps, read_steps(self.runs_dir / a.entry.run_id))
             if a.proc.poll() is None:
+                self._maybe_carry(a.entry.run_id, rec)
                 continue
             self.active.remove(a)
             self._finish(a, rec)
+
+    # -- carries (experiments/study_carry.py) --------------------------------------------------
+    def _carry_cmd(self, rid: str, code_version: str, every: int) -> list[str]:
+        folder, out = str(self.runs_dir / rid), str(self.results_dir)
+        return [sys.executable, "-m", "experiments.study_carry", folder, out,
+                "--code-version", code_version, "--every", str(every)]  # fmt: skip
+
+    def _reap_carry(self, rid: str, wait: float = 0.0) -> None:
+        """Say how a run's carry subprocess ended, once it has (waiting up to `wait` s)."""
+        proc = self._carrying.get(rid)
+        if proc is None or (wait <= 0 and proc.poll() is None):
+            return
+        try:
+            out, _ = proc.communicate(timeout=max(wait, 1.0))
+        except subprocess.TimeoutExpired:
+            return
+        del self._carrying[rid]
+        text = out.decode(errors="replace").strip()
+        if proc.returncode != 0:
+            text = f"{rid}: writing its carry failed (exit {proc.returncode}): {text[-800:]}"
+        if text:
+            self.console.print(text, markup=False)
+
+    def _maybe_carry(self, rid: str, rec: RunRecord) -> None:
+        """Once per `carry_every` env steps of a running run: its carry, in the background."""
+        every = self.study.carry_every
+        if not every or rec.code_version is None:
+            return
+        if rid in self._carrying:
+            self._reap_carry(rid)
+            return
+        if rid not in self._carried_at:
+            c = read_carry(self.results_dir, rid)
+            ok = c is not None and c.code_version == rec.code_version
+            self._carried_at[rid] = c.env_steps if c is not None and ok else -every
+        if rec.steps < self._carried_at[rid] + every:
+            return
+        self._carried_at[rid] = rec.steps
+        self._carrying[rid] = subprocess.Popen(
+            self._carry_cmd(rid, rec.code_version, every),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+        )
+
+    def _carry_at_stop(self, rid: str, rec: RunRecord, done: bool) -> None:
+        """A run ended: its carry from the final checkpoint (waited for), or, done, none."""
+        if not self.study.carry_every:
+            return
+        if done:
+            self._reap_carry(rid, wait=CARRY_WAIT_S)
+            if drop_carry(self.results_dir, rid):
+                self.console.print(f"{rid}: finished, its carry removed", markup=False)
+            return
+        if rec.code_version is None or not has_checkpoint(self.runs_dir / rid):
+            return
+        self._reap_carry(rid, wait=CARRY_WAIT_S)
+        if rid in self._carrying:  # the one in the background hangs: leave it
+            return
+        self._carrying[rid] = subprocess.Popen(
+            self._carry_cmd(rid, rec.code_version, 0),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+        )
+        self._reap_carry(rid, wait=CARRY_WAIT_S)
 
     def _finish(self, a: Active, rec: RunRecord) -> None:
         code = a.proc.returncode
@@ -474,6 +550,8 @@ class SliceRunner:
             outcome = "failed"
             self.failed.add(a.entry.run_id)
         a.record["outcome"] = outcome
+        if outcome != "failed":
+            self._carry_at_stop(a.entry.run_id, rec, done=outcome == "done")
         style = {"done": "green", "failed": "red"}.get(outcome, "yellow")
         self.console.print(
             f"[{style}]{outcome}[/] {a.entry.run_id} at {rec.steps:,}/{a.entry.steps:,} env "

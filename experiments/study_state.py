@@ -90,12 +90,14 @@ def load_state(folder: Path) -> StudyState | None:
 
 
 def new_state(
-    study: Study, snapshot: StudyState | None, carried: Mapping[str, int] | None = None
+    study: Study,
+    snapshot: StudyState | None,
+    carried: Mapping[str, tuple[int, str]] | None = None,
 ) -> StudyState:
     """A state for a missing state directory; from `snapshot` (results/<name>/study.json) when
-    there is one: finished runs stay finished, those in `carried` (run -> env steps: restored
-    from the study's carry, experiments/study_carry.py) go on from there (recorded in
-    `carried`), the other unfinished ones start over (recorded in `lost`)."""
+    there is one: finished runs stay finished, those in `carried` (run -> (env steps, code
+    version): restored from the study's carry, experiments/study_carry.py) go on from there
+    (recorded in `carried`), the other unfinished ones start over (recorded in `lost`)."""
     carried = carried or {}
     state = StudyState(name=study.name, study_file=str(study.path))
     if snapshot is None or not snapshot.slices:  # a report written before any slice
@@ -111,9 +113,10 @@ def new_state(
         if rec.finished_at > 0:
             kept.append(rid)
         elif rid in carried:
-            went_on.append(f"{rid} ({rec.steps:,} -> {carried[rid]:,} steps)")
-            rec.carried.append({"time": now_iso(), "steps": rec.steps, "carried": carried[rid]})
-            rec.steps = carried[rid]
+            steps, version = carried[rid]
+            went_on.append(f"{rid} ({rec.steps:,} -> {steps:,} steps)")
+            rec.carried.append({"time": now_iso(), "steps": rec.steps, "carried": steps})
+            rec.steps, rec.code_version = steps, version
         elif rec.steps > 0 or rec.slices:
             restarted.append(f"{rid} ({rec.steps:,} steps)")
             rec.lost.append(

@@ -1306,11 +1306,14 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         steps_after_first = read_steps(run)
         assert steps_after_first < SMOKE_STEPS  # the second slice resumes a learner
 
+        # the slice wrote the run's carry from its final checkpoint (0 env steps on a loaded
+        # machine: still a carry); the report that follows has nothing newer to write
+        carry = json.loads((tmp_path / "results" / "carry" / rid / "carry.json").read_text())
+        assert carry["env_steps"] <= steps_after_first
+        assert f"{rid}: carry written at {carry['env_steps']:,} env steps" in first.stdout
         carrying = _report(study, tmp_path)
         assert carrying.returncode == 0, carrying.stdout + carrying.stderr
-        carry = json.loads((tmp_path / "results" / "carry" / f"{rid}.json").read_text())
-        assert carry["env_steps"] <= steps_after_first  # 0 on a loaded machine: still a carry
-        assert f"{rid}: carry written at {carry['env_steps']:,} env steps" in carrying.stdout
+        assert "carry written" not in carrying.stdout
         shutil.rmtree(tmp_path / "state")  # the machine goes
 
         second = _slice(study, tmp_path, "170s", timeout=240)
@@ -1344,8 +1347,8 @@ def test_a_smoke_study_advances_in_two_slices_resumes_and_reports(tmp_path: Path
         report = _report(study, tmp_path, project_readme)
         assert report.returncode == 0, report.stdout + report.stderr
         results = tmp_path / "results"
-        assert f"{rid}: finished, its carry removed" in report.stdout
-        assert not (results / "carry" / f"{rid}.pt").exists()
+        assert f"{rid}: finished, its carry removed" in second.stdout  # the slice removed it
+        assert not (results / "carry" / rid).exists()
         # the claims table, as the report's, between the README's markers; the rest kept
         written = project_readme.read_text()
         assert "old table" not in written and written.endswith(f"{end}\n\nafter\n")

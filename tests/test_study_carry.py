@@ -15,8 +15,10 @@ from actors.actor import Actor
 from experiments.records import RunRecord
 from experiments.study import load_study
 from experiments.study_carry import (
+    CHECKPOINT,
+    META,
     CarryError,
-    carry_files,
+    carry_dir,
     drop_carry,
     read_carry,
     restore_carry,
@@ -61,19 +63,16 @@ def _trained(tmp_path: Path) -> tuple[RunConfig, Learner, Path]:
     return cfg, learner, folder
 
 
-def _copy_to_results(folder: Path, results: Path, last_step: int) -> None:
-    """The report's copy of the run: CSVs with rows every 100 env steps up to `last_step`."""
-    copy = results / "runs" / folder.name
-    copy.mkdir(parents=True)
-    (copy / "config.json").write_bytes((folder / "config.json").read_bytes())
+def _csvs_to(folder: Path, last_step: int) -> None:
+    """The run's CSVs, with rows every 100 env steps up to `last_step` (past its checkpoint)."""
     steps = range(0, last_step + 1, 100)
-    (copy / "progress.csv").write_text(
+    (folder / "progress.csv").write_text(
         "time,env_steps,updates\n" + "".join(f"{s},{s},{max(0, s - 60)}\n" for s in steps)
     )
-    (copy / "episodes.csv").write_text(
+    (folder / "episodes.csv").write_text(
         "time,env_steps,actor\n" + "".join(f"{s},{s},a\n" for s in steps)
     )
-    log = CsvLog(copy / "eval.csv", EVAL_COLUMNS)
+    log = CsvLog(folder / "eval.csv", EVAL_COLUMNS)
     for s in steps:
         log.append({"env_step": s, "camera_set": "all", "episodes": 2, "success_rate": 0.0})
 
@@ -81,28 +80,36 @@ def _copy_to_results(folder: Path, results: Path, last_step: int) -> None:
 def test_a_carry_resumes_the_learner_without_its_replay(tmp_path: Path) -> None:
     cfg, learner, folder = _trained(tmp_path)
     results = tmp_path / "results"
-    _copy_to_results(folder, results, 500)
+    _csvs_to(folder, 500)
     carry = write_carry(folder, results, "v1", every=1000)
     assert carry is not None
     assert (carry.env_steps, carry.updates) == (280, learner.counters.updates)
-    pt, meta = carry_files(results, folder.name)
+    d = carry_dir(results, folder.name)
     assert read_carry(results, folder.name) == carry
-    assert json.loads(meta.read_text())["checkpoint"] == carry.checkpoint
+    assert json.loads((d / META).read_text())["checkpoint"] == carry.checkpoint
     full = sum(p.stat().st_size for p in (folder / "checkpoints").glob("learner-*"))
-    assert carry.bytes == pt.stat().st_size < 0.5 * full  # no replay, no targets, no moments
-    # committed once per `every` env steps: the same checkpoint again writes nothing
+    assert carry.bytes == (d / CHECKPOINT).stat().st_size < 0.5 * full  # no replay, targets..
+    # the CSVs as they were, cut at the checkpoint's env steps
+    for name, column in (("progress.csv", "env_steps"), ("episodes.csv", "env_steps")):
+        assert [int(r[column]) for r in CsvLog(d / name, [column]).read()] == [0, 100, 200]
+    assert [int(r["env_step"]) for r in CsvLog(d / "eval.csv", EVAL_COLUMNS).read()] == [
+        0,
+        100,
+        200,
+    ]
+    # once per `every` env steps: the same checkpoint again writes nothing, even at every=0
     assert write_carry(folder, results, "v1", every=1000) is None
+    assert write_carry(folder, results, "v1", every=0) is None
     assert write_carry(folder, results, "v2", every=1000) is not None  # a new code version does
+    assert sorted(p.name for p in d.parent.iterdir()) == [folder.name]  # no .tmp/.old left
 
-    # the machine goes: a new run folder from the carry and the report's copies
+    # the machine goes: a new run folder from the carry
     new = tmp_path / "new-state" / "runs" / folder.name
     assert restore_carry(results, folder.name, new, "v1") is None  # another code version's
     restored = restore_carry(results, folder.name, new, "v2")
     assert restored is not None and restored.env_steps == 280
-    for name, column in (("progress.csv", "env_steps"), ("episodes.csv", "env_steps")):
-        rows = CsvLog(new / name, [column]).read()
-        assert [int(r[column]) for r in rows] == [0, 100, 200]  # rows after 280 dropped
-    assert [int(r["env_step"]) for r in CsvLog(new / "eval.csv", EVAL_COLUMNS).read()] == [
+    assert (new / "config.json").read_bytes() == (folder / "config.json").read_bytes()
+    assert [int(r["env_steps"]) for r in CsvLog(new / "progress.csv", ["env_steps"]).read()] == [
         0,
         100,
         200,
@@ -126,9 +133,8 @@ def test_a_carry_resumes_the_learner_without_its_replay(tmp_path: Path) -> None:
 def test_a_carry_that_does_not_check_out_writes_nothing(tmp_path: Path) -> None:
     _, _, folder = _trained(tmp_path)
     results = tmp_path / "results"
-    _copy_to_results(folder, results, 300)
     assert write_carry(folder, results, "v1", every=1) is not None
-    pt, _ = carry_files(results, folder.name)
+    pt = carry_dir(results, folder.name) / CHECKPOINT
     data = bytearray(pt.read_bytes())
     data[len(data) // 2] ^= 0xFF
     pt.write_bytes(bytes(data))
@@ -150,7 +156,7 @@ def test_a_lost_state_goes_on_from_the_carried_runs(tmp_path: Path) -> None:
             rid, method, 0, steps=12_000, code_version="a", slices=list(slices)
         )
     snap.slices = list(slices)
-    state = new_state(study, StudyState.from_dict(snap.to_dict()), {mvd0: 11_500})
+    state = new_state(study, StudyState.from_dict(snap.to_dict()), {mvd0: (11_500, "a")})
     mvd = state.runs[mvd0]
     assert (mvd.steps, mvd.code_version, len(mvd.slices), mvd.lost) == (11_500, "a", 1, [])
     assert mvd.carried[0]["steps"] == 12_000 and mvd.carried[0]["carried"] == 11_500
