@@ -90,9 +90,13 @@ def thin_csv(src: Path, dest: Path, max_rows: int = MAX_PROGRESS_ROWS) -> bool:
 
 def _truncate_csv(src: Path, dest: Path, column: str, steps: int) -> int:
     """Copy `src` without its rows past `steps` (by `column`); the rows kept. A row whose step
-    does not read is kept (it is not after the carry as far as anyone can tell)."""
+    does not read is kept (it is not after the carry as far as anyone can tell); a last line
+    without its newline (a role appending to it now) is not."""
     with src.open(newline="") as f:
-        rows = list(csv.reader(f))
+        text = f.read()
+    if not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    rows = list(csv.reader(io.StringIO(text, newline="")))
     if not rows:
         dest.write_text("")
         return 0

@@ -75,6 +75,8 @@ def _csvs_to(folder: Path, last_step: int) -> None:
     log = CsvLog(folder / "eval.csv", EVAL_COLUMNS)
     for s in steps:
         log.append({"env_step": s, "camera_set": "all", "episodes": 2, "success_rate": 0.0})
+    with (folder / "progress.csv").open("a") as f:
+        f.write("1.5,1")  # a row being written as the carry reads the file: left out
 
 
 def test_a_carry_resumes_the_learner_without_its_replay(tmp_path: Path) -> None:
