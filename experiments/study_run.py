@@ -504,8 +504,11 @@ class SliceRunner:
         if rec.steps < self._carried_at[rid] + every:
             return
         self._carried_at[rid] = rec.steps
+        # due by the run's progress; the newest checkpoint is a few minutes behind it, so the
+        # carry is of whatever checkpoint is newer than the last carry (not `every` past it:
+        # that skipped the carry when the checkpoint had not got there yet)
         self._carrying[rid] = subprocess.Popen(
-            self._carry_cmd(rid, rec.code_version, every),
+            self._carry_cmd(rid, rec.code_version, 0),
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             cwd=ROOT,
