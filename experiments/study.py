@@ -114,8 +114,9 @@ class Study:
     whose projected time (`BACKFILL_MARGIN` x its method's measured pace) fits in the wait:
     EASY backfill, the solo run's start is not delayed. A run with no measured pace waits."""
     carry_every: int = 0
-    """`study report` commits a slim copy of each unfinished run's checkpoint (its carry) once
-    per this many env steps, and a lost state directory resumes such runs from it
+    """`study run` keeps a slim copy of each running run's checkpoint (its carry) in
+    results/<name>/carry/ once per this many env steps and when the run stops (`study report`
+    writes one that is due), and a lost state directory resumes such runs from it
     (experiments/study_carry.py); 0: no carries, a lost run starts over from zero."""
     nice: int = 10
     eval_every: int | None = None

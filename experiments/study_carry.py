@@ -130,8 +130,11 @@ def write_carry(run_folder: Path, results_dir: Path, code_version: str, every: i
     steps = int(state["counters"]["env_steps"])
     rid = run_folder.name
     old = read_carry(results_dir, rid)
-    same = old is not None and old.code_version == code_version
-    if old is not None and same and (steps == old.env_steps or steps < old.env_steps + every):
+    if (
+        old is not None
+        and old.code_version == code_version
+        and (steps == old.env_steps or steps < old.env_steps + every)
+    ):
         return None
     import torch
 
@@ -192,7 +195,8 @@ def restore_carry(
     results_dir: Path, run_id: str, run_folder: Path, code_version: str | None
 ) -> Carry | None:
     """Make `run_folder` (which must not exist) the run as its carry left it: its config.json
-    and CSVs (rows after the carry's env steps dropped) and the carry as its one checkpoint.
+    and CSVs (cut at the carry's env steps when it was written) and the carry as its one
+    checkpoint.
     None when the run has no carry of `code_version`; CarryError when it has one that does not
     check out (nothing is written then)."""
     carry = read_carry(results_dir, run_id)
@@ -209,25 +213,24 @@ def restore_carry(
     tmp = run_folder.with_name(run_folder.name + ".carry-tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "checkpoints").mkdir(parents=True)
-    shutil.copyfile(src / "config.json", tmp / "config.json")
-    for name, column in STEP_COLUMNS.items():
+    for name in ("config.json", *STEP_COLUMNS):
         if (src / name).is_file():
-            _truncate_csv(src / name, tmp / name, column, carry.env_steps)
+            shutil.copyfile(src / name, tmp / name)
     (tmp / "checkpoints" / f"learner-{carry.updates:010d}.pt").write_bytes(data)
     os.replace(tmp, run_folder)
     return carry
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m experiments.study_carry RUN_FOLDER RESULTS_DIR --code-version V --every N`:
-    what `study run` spawns to write a carry (torch stays out of the study process)."""
+    """`python -m experiments.study_carry RUN_FOLDER RESULTS_DIR --code-version V`: what
+    `study run` spawns to write a carry from the newest checkpoint newer than the last carry
+    (torch stays out of the study process)."""
     ap = argparse.ArgumentParser(prog="python -m experiments.study_carry")
     ap.add_argument("run_folder", type=Path)
     ap.add_argument("results_dir", type=Path)
     ap.add_argument("--code-version", required=True)
-    ap.add_argument("--every", type=int, default=0)
     args = ap.parse_args(argv)
-    carry = write_carry(args.run_folder, args.results_dir, args.code_version, args.every)
+    carry = write_carry(args.run_folder, args.results_dir, args.code_version, every=0)
     if carry is not None:
         print(carry_line(carry))
     return 0

@@ -468,10 +468,17 @@ class SliceRunner:
             self._finish(a, rec)
 
     # -- carries (experiments/study_carry.py) --------------------------------------------------
-    def _carry_cmd(self, rid: str, code_version: str, every: int) -> list[str]:
+    def _spawn_carry(self, rid: str, code_version: str) -> None:
+        """Write the run's carry from its newest checkpoint newer than the last carry, in a
+        `study_carry` subprocess (torch stays out of this process)."""
         folder, out = str(self.runs_dir / rid), str(self.results_dir)
-        return [sys.executable, "-m", "experiments.study_carry", folder, out,
-                "--code-version", code_version, "--every", str(every)]  # fmt: skip
+        cmd = [sys.executable, "-m", "experiments.study_carry", folder, out]
+        self._carrying[rid] = subprocess.Popen(
+            [*cmd, "--code-version", code_version],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+        )
 
     def _reap_carry(self, rid: str, wait: float = 0.0) -> None:
         """Say how a run's carry subprocess ended, once it has (waiting up to `wait` s)."""
@@ -499,20 +506,15 @@ class SliceRunner:
             return
         if rid not in self._carried_at:
             c = read_carry(self.results_dir, rid)
-            ok = c is not None and c.code_version == rec.code_version
-            self._carried_at[rid] = c.env_steps if c is not None and ok else -every
+            same = c is not None and c.code_version == rec.code_version
+            self._carried_at[rid] = c.env_steps if c is not None and same else -every
         if rec.steps < self._carried_at[rid] + every:
             return
         self._carried_at[rid] = rec.steps
         # due by the run's progress; the newest checkpoint is a few minutes behind it, so the
         # carry is of whatever checkpoint is newer than the last carry (not `every` past it:
         # that skipped the carry when the checkpoint had not got there yet)
-        self._carrying[rid] = subprocess.Popen(
-            self._carry_cmd(rid, rec.code_version, 0),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            cwd=ROOT,
-        )
+        self._spawn_carry(rid, rec.code_version)
 
     def _carry_at_stop(self, rid: str, rec: RunRecord, done: bool) -> None:
         """A run ended: its carry from the final checkpoint (waited for), or, done, none."""
@@ -528,12 +530,7 @@ class SliceRunner:
         self._reap_carry(rid, wait=CARRY_WAIT_S)
         if rid in self._carrying:  # the one in the background hangs: leave it
             return
-        self._carrying[rid] = subprocess.Popen(
-            self._carry_cmd(rid, rec.code_version, 0),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            cwd=ROOT,
-        )
+        self._spawn_carry(rid, rec.code_version)
         self._reap_carry(rid, wait=CARRY_WAIT_S)
 
     def _finish(self, a: Active, rec: RunRecord) -> None:
