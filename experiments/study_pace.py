@@ -8,11 +8,14 @@ The design in full: docs/design/experiments.study_pace.md.
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import itertools
 import json
-from collections.abc import Callable, Iterable, Mapping
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from deploy.cost import measure_update
 from experiments.study import Entry, RunView, SecondsLeft, Study, entries, project, run_config
@@ -108,9 +111,14 @@ def pace_key(cfg: RunConfig) -> PaceKey:
     return (cfg.agent.method, len(train_cameras(cfg)), cfg.agent.threads, cfg.env.image_size)
 
 
-def training_pace(progress: Path) -> float | None:
+Window = tuple[float, float]
+"""(start, end) in seconds since the epoch, as progress.csv's `time`."""
+
+
+def training_pace(progress: Path, within: Sequence[Window] | None = None) -> float | None:
     """Env steps per second of a run over its training: progress.csv rows with updates, spans
-    without a gap over `GAP_S` (a slice's pause is not counted); None under `MIN_TRAINING_S`."""
+    without a gap over `GAP_S` (a slice's pause is not counted); only rows inside `within` when
+    given (one CPU's slices: `cpu_windows`); None under `MIN_TRAINING_S`."""
     try:
         with progress.open(newline="") as f:
             rows = [
@@ -120,6 +128,8 @@ def training_pace(progress: Path) -> float | None:
             ]
     except (OSError, ValueError, KeyError, TypeError):
         return None
+    if within is not None:
+        rows = [r for r in rows if any(t0 <= r[0] <= t1 for t0, t1 in within)]
     seconds = steps = 0.0
     for (t0, s0), (t1, s1) in itertools.pairwise(rows):
         if 0 < t1 - t0 <= GAP_S and s1 >= s0:
@@ -130,6 +140,23 @@ def training_pace(progress: Path) -> float | None:
     return steps / seconds
 
 
+def cpu_windows(slices: Iterable[Mapping[str, Any]], cpu: str) -> dict[str, list[Window]]:
+    """Run id -> the spans of the study's slices (`StudyState.slices`) that ran it on `cpu`
+    (`cpu_model()` as the slice recorded it; a slice still running ends at infinity)."""
+    out: dict[str, list[Window]] = {}
+    for s in slices:
+        if s.get("cpu") != cpu or not s.get("start"):
+            continue
+        try:
+            t0 = dt.datetime.fromisoformat(s["start"]).timestamp()
+            t1 = dt.datetime.fromisoformat(s["end"]).timestamp() if s.get("end") else math.inf
+        except (TypeError, ValueError):
+            continue
+        for rid in s.get("runs", ()):
+            out.setdefault(str(rid), []).append((t0, t1))
+    return out
+
+
 def _folder_key(folder: Path) -> PaceKey | None:
     try:
         return pace_key(RunConfig.from_dict(load_config_file(folder / "config.json")))
@@ -138,34 +165,78 @@ def _folder_key(folder: Path) -> PaceKey | None:
 
 
 @dataclass(frozen=True)
-class MeasuredPaces:
-    """How fast the study's runs went: each run's own pace, and per `PaceKey` the slowest run's
-    (a run not measured yet is projected at the pace of the slowest run like it)."""
-
+class _Paces:
     by_run: Mapping[str, tuple[PaceKey, float]]
     by_key: Mapping[PaceKey, float]
+    """The slowest run's pace per key."""
 
     @classmethod
-    def of(cls, folders: Iterable[Path]) -> MeasuredPaces:
-        """Paces from run folders (the first folder of each run name counts: list the state
-        directory's before the report's copies)."""
-        by_run: dict[str, tuple[PaceKey, float]] = {}
-        for d in folders:
-            if d.name in by_run:
-                continue
-            key, pace = _folder_key(d), training_pace(d / "progress.csv")
-            if key is not None and pace is not None:
-                by_run[d.name] = (key, pace)
+    def of(cls, by_run: dict[str, tuple[PaceKey, float]]) -> _Paces:
         by_key: dict[PaceKey, float] = {}
         for key, pace in by_run.values():
             by_key[key] = min(pace, by_key.get(key, pace))
         return cls(by_run, by_key)
 
+    def own(self, run_id: str, key: PaceKey) -> float | None:
+        got = self.by_run.get(run_id)
+        return got[1] if got is not None and got[0] == key else None
+
+
+@dataclass(frozen=True)
+class MeasuredPaces:
+    """How fast the study's runs went: each run's own pace, and per `PaceKey` the slowest run's
+    (a run not measured yet is projected at the pace of the slowest run like it). With a CPU
+    (`of(..., cpu=...)`), the spans its slices ran on that CPU come first (`here`), the rest of
+    the rows only where nothing like the run was measured on it (`anywhere`): a machine twice
+    as fast is not projected at the old one's pace."""
+
+    here: _Paces
+    anywhere: _Paces
+    cpu: str | None = None
+
+    @classmethod
+    def of(
+        cls,
+        folders: Iterable[Path],
+        *,
+        cpu: str | None = None,
+        slices: Iterable[Mapping[str, Any]] = (),
+    ) -> MeasuredPaces:
+        """Paces from run folders (the first folder of each run name counts: list the state
+        directory's before the report's copies); `cpu` and the study's `slices` to prefer the
+        spans that ran on `cpu` (without: every row counts alike)."""
+        windows = cpu_windows(slices, cpu) if cpu is not None else {}
+        here: dict[str, tuple[PaceKey, float]] = {}
+        anywhere: dict[str, tuple[PaceKey, float]] = {}
+        seen: set[str] = set()
+        for d in folders:
+            if d.name in seen:
+                continue
+            seen.add(d.name)
+            key = _folder_key(d)
+            if key is None:
+                continue
+            progress = d / "progress.csv"
+            pace = training_pace(progress)
+            if pace is not None:
+                anywhere[d.name] = (key, pace)
+            local = pace if cpu is None else training_pace(progress, windows.get(d.name, ()))
+            if local is not None:
+                here[d.name] = (key, local)
+        return cls(_Paces.of(here), _Paces.of(anywhere), cpu)
+
     def steps_per_s(self, run_id: str, key: PaceKey) -> float | None:
-        own = self.by_run.get(run_id)
-        if own is not None and own[0] == key:
-            return own[1]
-        return self.by_key.get(key)
+        return self.where(run_id, key)[0]
+
+    def where(self, run_id: str, key: PaceKey) -> tuple[float | None, bool]:
+        """(the pace a run is projected at, True when it was measured on this CPU)."""
+        for layer, local in ((self.here, True), (self.anywhere, False)):
+            pace = layer.own(run_id, key)
+            if pace is None:
+                pace = layer.by_key.get(key)
+            if pace is not None:
+                return pace, local
+        return None, False
 
 
 def study_folders(study: Study, state_dir: Path, results_dir: Path) -> list[Path]:
@@ -180,19 +251,60 @@ def study_folders(study: Study, state_dir: Path, results_dir: Path) -> list[Path
     return out + sorted(d for d in (results_dir / "earlier").glob("*") if d.is_dir())
 
 
-def pace_of(study: Study, paces: MeasuredPaces) -> Callable[[Entry], float | None]:
-    """Entry -> env steps per second its run is projected to go (None: not measured)."""
+def measured_paces(
+    study: Study, state: StudyState, state_dir: Path, results_dir: Path
+) -> MeasuredPaces:
+    """The study's paces, this CPU's spans first: what the runner, the dry run and the report
+    project with."""
+    folders = study_folders(study, state_dir, results_dir)
+    return MeasuredPaces.of(folders, cpu=cpu_model(), slices=state.slices)
+
+
+def _pace_lookup(
+    study: Study, paces: MeasuredPaces
+) -> Callable[[Entry], tuple[float | None, bool]]:
     keys: dict[str, PaceKey] = {}
 
-    def steps_per_s(e: Entry) -> float | None:
+    def where(e: Entry) -> tuple[float | None, bool]:
         if e.run_id not in keys:
             try:
                 keys[e.run_id] = pace_key(run_config(study, e, runs_dir="runs"))
             except ConfigError:
-                return None
-        return paces.steps_per_s(e.run_id, keys[e.run_id])
+                return None, False
+        return paces.where(e.run_id, keys[e.run_id])
 
-    return steps_per_s
+    return where
+
+
+def pace_of(study: Study, paces: MeasuredPaces) -> Callable[[Entry], float | None]:
+    """Entry -> env steps per second its run is projected to go (None: not measured)."""
+    where = _pace_lookup(study, paces)
+    return lambda e: where(e)[0]
+
+
+def measured_elsewhere(study: Study, paces: MeasuredPaces, es: Iterable[Entry]) -> list[str]:
+    """The run ids among `es` projected at a pace measured on another CPU than `paces.cpu`
+    (nothing like them has trained on this one for `MIN_TRAINING_S` yet)."""
+    if paces.cpu is None:
+        return []
+    where = _pace_lookup(study, paces)
+    return [e.run_id for e in es if (w := where(e))[0] is not None and not w[1]]
+
+
+def where_measured(study: Study, paces: MeasuredPaces, es: Sequence[Entry]) -> str:
+    """Where the paces projecting `es` come from, for a sentence: "here", "on this CPU (M)",
+    or which came from other CPUs."""
+    if paces.cpu is None:
+        return "here"
+    other = measured_elsewhere(study, paces, es)
+    if not other:
+        return f"on this CPU ({paces.cpu})"
+    if len(other) == len(es):
+        return (
+            f"on other CPUs than this one ({paces.cpu}: nothing like them has trained 30 min "
+            "on it yet)"
+        )
+    return f"on this CPU ({paces.cpu}; {', '.join(other)}: on other CPUs)"
 
 
 def seconds_left_of(
@@ -217,7 +329,8 @@ def projection_lines(study: Study, state: StudyState, paces: MeasuredPaces) -> l
     pr = project(study, state.views(), state.extend, pace_of(study, paces))
     if not pr.runs and not pr.unknown:
         return []
-    how = "the paces its runs went here (env steps/s over their training)"
+    where = where_measured(study, paces, [r.entry for r in pr.runs])
+    how = f"the env steps/s its runs went over their training {where}"
     if pr.assumed_extension:
         how += ", the undecided extension taken as decided on"
     head = f"study {study.name}: projected {pr.end_s / 3600:,.1f} h of this machine to the end"
@@ -244,7 +357,10 @@ __all__ = [
     "MeasuredPaces",
     "Pace",
     "PaceKey",
+    "cpu_windows",
     "fits_here",
+    "measured_elsewhere",
+    "measured_paces",
     "pace_key",
     "pace_of",
     "projection_lines",
@@ -253,4 +369,5 @@ __all__ = [
     "study_folders",
     "study_pace",
     "training_pace",
+    "where_measured",
 ]

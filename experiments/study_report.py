@@ -20,7 +20,7 @@ from experiments.study_carry import (
     write_carry,
 )
 from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, claims_markdown
-from experiments.study_pace import MeasuredPaces, pace_of, study_folders
+from experiments.study_pace import MeasuredPaces, measured_paces, pace_of, where_measured
 from experiments.study_state import (
     STATE_FILE,
     StudyState,
@@ -328,7 +328,7 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
     rows = success_table(data, task)
     claims = claims_table(study, state, rows, extension_rows(study, state, results_dir / "runs"))
     write_json(results_dir / STATE_FILE, state.to_dict())
-    paces = MeasuredPaces.of(study_folders(study, state_dir, results_dir))
+    paces = measured_paces(study, state, state_dir, results_dir)
     progress = progress_markdown(study, state, results_dir / "runs", paces)
     text = readme(
         study,
@@ -518,9 +518,10 @@ def progress_markdown(
     else:
         total = f"the last run is projected to end in {pr.end_s / 3600:,.1f} h of this machine"
     assumed = ", the undecided extension taken as on" if pr.assumed_extension else ""
+    where = where_measured(study, paces, [r.entry for r in pr.runs])
     return [
         f"Where it stands ({now_iso()[:16].replace('T', ' ')} UTC): {total}, at the env steps per "
-        f"second its runs went here (their training, pauses left out){assumed}"
+        f"second its runs went {where} (their training, pauses left out){assumed}"
         + ("; backfilling the core a solo run leaves idle." if study.backfill else "."),
         "",
         "| run | status | env steps (target) | latest evaluation (env step: success) "

@@ -43,7 +43,7 @@ from experiments.study import (
     up_args,
 )
 from experiments.study_carry import CarryError, drop_carry, read_carry, restore_carry
-from experiments.study_pace import MeasuredPaces, projection_lines, seconds_left_of, study_folders
+from experiments.study_pace import MeasuredPaces, measured_paces, projection_lines, seconds_left_of
 from experiments.study_state import (
     ROOT,
     StudyState,
@@ -402,8 +402,8 @@ class SliceRunner:
         """The runs' measured paces (experiments/study_pace.py), read again every
         `PACES_EVERY_S`."""
         if self._paces is None or now - self._paces[0] >= PACES_EVERY_S:
-            folders = study_folders(self.study, self.state_dir, self.results_dir)
-            self._paces = (now, MeasuredPaces.of(folders))
+            paces = measured_paces(self.study, self.state, self.state_dir, self.results_dir)
+            self._paces = (now, paces)
         return self._paces[1]
 
     def _launch(self, e: Entry) -> None:
@@ -720,7 +720,7 @@ def dry_run_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[s
     for e in next_runs(study, state.views(), state.extend, (), study.parallel):
         args = up_args(study, e, runs_dir=state_dir / "runs", listen="tcp/127.0.0.1:<free port>")
         lines.append(f"next: mvd-cluster up {' '.join(args)}")
-    paces = MeasuredPaces.of(study_folders(study, state_dir, results_dir))
+    paces = measured_paces(study, state, state_dir, results_dir)
     return lines + projection_lines(study, state, paces)
 
 

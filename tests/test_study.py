@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime as dt
 import io
 import json
 import math
@@ -43,7 +44,14 @@ from experiments.study import (
     still_to_go,
     target_steps,
 )
-from experiments.study_pace import MeasuredPaces, pace_of, seconds_left_of, training_pace
+from experiments.study_pace import (
+    MeasuredPaces,
+    measured_elsewhere,
+    pace_of,
+    seconds_left_of,
+    training_pace,
+    where_measured,
+)
 from experiments.study_report import (
     LEARNING_FIGURE,
     RETURN_FIGURE,
@@ -419,6 +427,56 @@ def test_measured_paces_skip_pauses_and_project_a_run_by_the_runs_like_it(tmp_pa
     short = tmp_path / "short.csv"
     short.write_text("time,env_steps,updates\n0,0,1\n60,60,61\n")
     assert training_pace(short) is None and training_pace(tmp_path / "none.csv") is None
+
+
+def test_measured_paces_prefer_the_spans_this_cpu_ran(tmp_path: Path) -> None:
+    study = _solo_study(tmp_path)
+    fp0, mvd0, _vib0, front0 = study.run_ids()
+    t0 = 1_800_000_000  # progress.csv's time is seconds since the epoch
+    # fp0: 2,000 s at 0.5 steps/s on an "old" CPU, a pause, then 2,000 s at 1 step/s on a "new" one
+    rows = [(t0 + t, t // 2, 1 + t) for t in range(0, 2_001, 4)]
+    rows += [(t0 + 2_200 + t, 1_000 + t, 2_000 + t) for t in range(0, 2_001, 4)]
+    # mvd0 trained on the old CPU only, at 0.25 steps/s
+    mvd_rows = [(t0 + t, t // 4, 1 + t) for t in range(0, 2_001, 4)]
+    for rid, rs in ((fp0, rows), (mvd0, mvd_rows)):
+        folder = tmp_path / "runs" / rid
+        folder.mkdir(parents=True)
+        (folder / "progress.csv").write_text(
+            "time,env_steps,updates\n" + "".join(f"{t},{s},{u}\n" for t, s, u in rs)
+        )
+        e = next(e for e in entries(study) if e.run_id == rid)
+        save_config(run_config(study, e, runs_dir=tmp_path / "runs"), folder / "config.json")
+
+    def iso(t: float) -> str:
+        return dt.datetime.fromtimestamp(t, dt.UTC).isoformat()
+
+    slices = [
+        {"cpu": "old", "start": iso(t0 - 5), "end": iso(t0 + 2_010), "runs": [fp0, mvd0]},
+        {"cpu": "new", "start": iso(t0 + 2_190), "runs": [fp0]},  # still running
+    ]
+    folders = sorted((tmp_path / "runs").iterdir())
+    by_cpu = {c: MeasuredPaces.of(folders, cpu=c, slices=slices) for c in ("old", "new", "zen")}
+    es = {e.run_id: e for e in entries(study)}
+    fp, front, mvd = es[fp0], es[front0], es[mvd0]
+    pace = {c: pace_of(study, p) for c, p in by_cpu.items()}
+    # each CPU's own spans: fp0 and the run like it (front0) at that CPU's pace
+    assert pace["new"](fp) == pace["new"](front) == pytest.approx(1.0, rel=0.01)
+    assert pace["old"](fp) == pace["old"](front) == pytest.approx(0.5, rel=0.01)
+    assert pace["old"](mvd) == pytest.approx(0.25, rel=0.01)
+    # nothing like mvd0 trained on the new CPU: its old pace, and said so
+    assert pace["new"](mvd) == pytest.approx(0.25, rel=0.01)
+    assert measured_elsewhere(study, by_cpu["new"], [fp, mvd, front]) == [mvd0]
+    assert where_measured(study, by_cpu["new"], [fp, mvd]) == (
+        f"on this CPU (new; {mvd0}: on other CPUs)"
+    )
+    assert where_measured(study, by_cpu["old"], [fp, mvd]) == "on this CPU (old)"
+    # a CPU no slice ran on: every row counts, and every pace is from elsewhere
+    assert pace["zen"](fp) == pytest.approx(3_000 / 4_000, rel=0.01)
+    assert where_measured(study, by_cpu["zen"], [fp, mvd]).startswith("on other CPUs than this")
+    # without a CPU, as before: all rows, "here"
+    plain = MeasuredPaces.of(folders)
+    assert pace_of(study, plain)(fp) == pytest.approx(0.75, rel=0.01)
+    assert where_measured(study, plain, [fp]) == "here"
 
 
 @pytest.mark.parametrize(
