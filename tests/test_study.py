@@ -393,6 +393,17 @@ def test_the_projection_plays_the_schedule_forward_and_backfill_fills_the_wait(
     assert [e.method for e in c.unknown] == ["vib"] and c.end_s == 6_000
 
 
+def _trained_run(study: Study, runs: Path, rid: str, rows: list[tuple[int, int, int]]) -> None:
+    """A run folder with its config and a progress.csv of (time, env_steps, updates) rows."""
+    folder = runs / rid
+    folder.mkdir(parents=True)
+    (folder / "progress.csv").write_text(
+        "time,env_steps,updates\n" + "".join(f"{t},{s},{u}\n" for t, s, u in rows)
+    )
+    e = next(e for e in entries(study) if e.run_id == rid)
+    save_config(run_config(study, e, runs_dir=runs), folder / "config.json")
+
+
 def test_measured_paces_skip_pauses_and_project_a_run_by_the_runs_like_it(tmp_path: Path) -> None:
     study = _solo_study(tmp_path)
     fp0, mvd0, *_ = study.run_ids()
@@ -402,13 +413,7 @@ def test_measured_paces_skip_pauses_and_project_a_run_by_the_runs_like_it(tmp_pa
     rows += [(100 + t, 1_000 + t // 2, 1 + t) for t in range(0, 1_801, 3)]
     rows += [(5_500 + t, 1_900 + t // 4, 2_000 + t) for t in range(0, 1_201, 4)]
     for rid in (fp0, mvd0):
-        folder = tmp_path / "runs" / rid
-        folder.mkdir(parents=True)
-        (folder / "progress.csv").write_text(
-            "time,env_steps,updates\n" + "".join(f"{t},{s},{u}\n" for t, s, u in rows)
-        )
-        e = next(e for e in entries(study) if e.run_id == rid)
-        save_config(run_config(study, e, runs_dir=tmp_path / "runs"), folder / "config.json")
+        _trained_run(study, tmp_path / "runs", rid, rows)
     assert training_pace(tmp_path / "runs" / fp0 / "progress.csv") == pytest.approx(
         (900 + 300) / (1_800 + 1_200), rel=0.01
     )
@@ -439,13 +444,7 @@ def test_measured_paces_prefer_the_spans_this_cpu_ran(tmp_path: Path) -> None:
     # mvd0 trained on the old CPU only, at 0.25 steps/s
     mvd_rows = [(t0 + t, t // 4, 1 + t) for t in range(0, 2_001, 4)]
     for rid, rs in ((fp0, rows), (mvd0, mvd_rows)):
-        folder = tmp_path / "runs" / rid
-        folder.mkdir(parents=True)
-        (folder / "progress.csv").write_text(
-            "time,env_steps,updates\n" + "".join(f"{t},{s},{u}\n" for t, s, u in rs)
-        )
-        e = next(e for e in entries(study) if e.run_id == rid)
-        save_config(run_config(study, e, runs_dir=tmp_path / "runs"), folder / "config.json")
+        _trained_run(study, tmp_path / "runs", rid, rs)
 
     def iso(t: float) -> str:
         return dt.datetime.fromtimestamp(t, dt.UTC).isoformat()
