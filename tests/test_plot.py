@@ -207,6 +207,18 @@ def test_figure_has_one_axis_per_task_and_camera_set(runs: dict[str, list[Path]]
     assert legend[0] == "mvd" and "single camera" in legend and "mvd (reference)" in legend
 
 
+def test_a_rows_axes_share_one_step_axis() -> None:
+    # the study's case: a short MVD run in every column, a long single-camera run in one
+    steps = np.arange(0, 40 * EVERY, EVERY)
+    long = Curve(steps, np.ones(40), np.zeros(40), np.ones(40, np.int64), (0,))
+    short = Curve(steps[:4], np.zeros(4), np.zeros(4), np.ones(4, np.int64), (0,))
+    curves = {("panda-reach", c, "mvd"): short for c in (ALL, "first_person", "side")}
+    curves[("panda-reach", "first_person", "single:first_person")] = long
+    fig = draw(FigureData("success", curves))
+    limits = {ax.get_xlim() for ax in fig.axes}
+    assert len(limits) == 1 and max(limits.pop()) >= steps[-1]
+
+
 def test_pdf_output_writes_png_too(runs: dict[str, list[Path]], tmp_path: Path) -> None:
     paths = save_figure(draw(collect(runs["mvd"])), tmp_path / "fig.pdf")
     assert paths == [tmp_path / "fig.pdf", tmp_path / "fig.png"]

@@ -445,7 +445,7 @@ def draw(data: FigureData, *, title: str | None = None) -> Figure:
         for k, col in enumerate(columns[task]):
             g = k + 1 if separator and k > 0 else k
             share = row_axes[0] if row_axes else None
-            ax = fig.add_subplot(gs[r, g], sharey=share)
+            ax = fig.add_subplot(gs[r, g], sharex=share, sharey=share)  # one step axis a row
             row_axes.append(ax)
             for label in data.methods(task, col):
                 curve = data.curves[(task, col, label)]
