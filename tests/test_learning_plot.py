@@ -90,6 +90,16 @@ def test_figure_has_a_panel_per_logged_quantity_and_a_line_per_run(tmp_path: Pat
         draw_learning({"x": {}})
 
 
+def test_every_panel_shares_the_longest_runs_step_axis(tmp_path: Path) -> None:
+    rows = [{"env_steps": 100 * k, "updates": k, "critic_loss": 1.0} for k in range(1, 41)]
+    long = learning_series(_progress(tmp_path / "long.csv", rows), 200)
+    rows = [{**r, "mvd_shared": 3.0} for r in rows[:8]]  # an MVD run at 800 steps
+    short = learning_series(_progress(tmp_path / "short.csv", rows), 200)
+    critic, mvd = draw_learning({"single": long, "mvd": short}).axes
+    assert mvd.get_title() == QUANTITIES["mvd_shared"]
+    assert mvd.get_xlim() == critic.get_xlim() and mvd.get_xlim()[1] >= 4_000
+
+
 def test_a_vib_learner_logs_its_kl_term_and_an_mvd_one_its_infonce_terms(tmp_path: Path) -> None:
     from actors.actor import Actor
     from learner.core import Learner

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
@@ -111,8 +112,10 @@ def draw_learning(
     )
     colours = {label: f"C{i % 10}" for i, label in enumerate(runs)}
     handles: dict[str, Line2D] = {}
+    first: Axes | None = None
     for i, q in enumerate(shown):
-        ax = fig.add_subplot(gs[i // ncols, i % ncols])
+        ax = fig.add_subplot(gs[i // ncols, i % ncols], sharex=first)  # one step axis for all
+        first = first or ax
         positive = True
         for label, series in runs.items():
             if q not in series:
