@@ -58,4 +58,9 @@ def test_minutes_of_every_fault_over_two_hosts_lose_nothing() -> None:
     # host restart: 30 s and its start) is skipped, not queued
     assert 0 < o["max_eval_gap"] <= 3 * 200, o
     said = o["said"]
-    assert said["partitioned"] >= 2 and said["back"] >= 2 and said["disk full"] >= 1, said
+    # "back" comes from an actor that outlives the learner's absence (a cut link or a killed
+    # learner: its liveliness token goes). How many do depends on how fast the learner starts
+    # again: the one killed at 77.6 s is back before actor1's kill at 82.8 s on an idle
+    # machine, not always on a loaded one (a clean clone beside the study once had 1).
+    # tests/test_partition.py checks the messages and the spell exactly.
+    assert said["partitioned"] >= 2 and said["back"] >= 1 and said["disk full"] >= 1, said
