@@ -4,10 +4,12 @@ printed and the exit status are the same; a subprocess per help page only costs 
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import subprocess
 from pathlib import Path
+from typing import Any
 
 import pytest
 from cluster_helpers import EXE, cli_here
@@ -133,23 +135,45 @@ def test_evaluate_with_nothing_to_evaluate_names_both_ways() -> None:
     assert "--run RUN" in out.stderr and "--checkpoint PATH" in out.stderr, out.stderr
 
 
-def every_option() -> set[str]:
-    """Every --option of every command and subcommand of the CLI."""
+def every_command() -> list[Any]:
+    """Every command and subcommand of the CLI (click objects), the top level first."""
     import typer.main
     from typer._click import Context
 
     from deploy.cli import app
 
-    found: set[str] = set()
-    stack = [typer.main.get_command(app)]
+    out, stack = [], [typer.main.get_command(app)]
     while stack:
         cmd = stack.pop()
-        for p in cmd.params:
-            found.update(o for o in p.opts if o.startswith("--"))
+        out.append(cmd)
         if hasattr(cmd, "list_commands"):
             ctx = Context(cmd)
             stack += [cmd.get_command(ctx, n) for n in cmd.list_commands(ctx)]  # type: ignore[attr-defined]
-    return found
+    return out
+
+
+def every_option() -> set[str]:
+    """Every --option of every command and subcommand of the CLI."""
+    return {o for cmd in every_command() for p in cmd.params for o in p.opts if o.startswith("--")}
+
+
+def test_help_texts_print_whole() -> None:
+    """--help renders texts as rich markup: "[requires]" in a help text printed as nothing
+    (`study run` said "the first whose  this machine meets"). No help text may hold markup."""
+    from rich.text import Text
+
+    texts = [
+        (cmd.name, name, inspect.cleandoc(text))
+        for cmd in every_command()
+        for name, text in [
+            ("help", cmd.help),
+            *((p.name, getattr(p, "help", None)) for p in cmd.params),
+        ]
+        if text
+    ]
+    assert len(texts) > 100  # every command's, every option's
+    eaten = [(c, n, t) for c, n, t in texts if Text.from_markup(t).plain != t]
+    assert not eaten, eaten
 
 
 def test_every_option_an_error_names_exists() -> None:

@@ -182,8 +182,9 @@ def _study_dirs(study_file: Path, state_dir: Path | None, results_dir: Path | No
 StudiesArg = Annotated[
     list[Path],
     typer.Argument(
-        help="Study files (studies/*.toml), in order of preference: the first whose [requires] "
-        "this machine meets is advanced, the others are said and passed over.",
+        help="Study files (studies/*.toml), in order of preference: the first whose "
+        "requires.max_run_hours this machine meets is advanced, the others are said and passed "
+        "over.",
         show_default=False,
     ),
 ]
@@ -253,7 +254,8 @@ def study_run(
 ) -> None:
     """Advance a study: start or resume its runs in order (niced `mvd-cluster up`
     subprocesses) until the time is up; the next call goes on where this one stopped. With
-    several study files, the first that fits this machine's measured pace ([requires])."""
+    several study files, the first whose requires.max_run_hours this machine's measured pace
+    meets."""
     from experiments.study import parse_duration
     from experiments.study_run import dry_run_lines, run_study_slice
 
