@@ -293,7 +293,7 @@ def measured_elsewhere(study: Study, paces: MeasuredPaces, es: Iterable[Entry]) 
 
 def where_measured(study: Study, paces: MeasuredPaces, es: Sequence[Entry]) -> str:
     """Where the paces projecting `es` come from, for a sentence: "here", "on this CPU (M)",
-    or which came from other CPUs."""
+    or the methods whose paces came from other CPUs."""
     if paces.cpu is None:
         return "here"
     other = measured_elsewhere(study, paces, es)
@@ -304,7 +304,8 @@ def where_measured(study: Study, paces: MeasuredPaces, es: Sequence[Entry]) -> s
             f"on other CPUs than this one ({paces.cpu}: nothing like them has trained 30 min "
             "on it yet)"
         )
-    return f"on this CPU ({paces.cpu}; {', '.join(other)}: on other CPUs)"
+    methods = dict.fromkeys(e.method for e in es if e.run_id in other)
+    return f"on this CPU ({paces.cpu}; {', '.join(methods)}: on other CPUs)"
 
 
 def seconds_left_of(

@@ -466,7 +466,7 @@ def test_measured_paces_prefer_the_spans_this_cpu_ran(tmp_path: Path) -> None:
     assert pace["new"](mvd) == pytest.approx(0.25, rel=0.01)
     assert measured_elsewhere(study, by_cpu["new"], [fp, mvd, front]) == [mvd0]
     assert where_measured(study, by_cpu["new"], [fp, mvd]) == (
-        f"on this CPU (new; {mvd0}: on other CPUs)"
+        "on this CPU (new; mvd: on other CPUs)"
     )
     assert where_measured(study, by_cpu["old"], [fp, mvd]) == "on this CPU (old)"
     # a CPU no slice ran on: every row counts, and every pace is from elsewhere
