@@ -119,15 +119,24 @@ def training_pace(progress: Path, within: Sequence[Window] | None = None) -> flo
     """Env steps per second of a run over its training: progress.csv rows with updates, spans
     without a gap over `GAP_S` (a slice's pause is not counted); only rows inside `within` when
     given (one CPU's slices: `cpu_windows`); None under `MIN_TRAINING_S`."""
+    rows = _training_rows(progress)
+    return None if rows is None else _pace(rows, within)
+
+
+def _training_rows(progress: Path) -> list[tuple[float, float]] | None:
+    """(time, env_steps) of the progress.csv rows with updates; None when unreadable."""
     try:
         with progress.open(newline="") as f:
-            rows = [
+            return [
                 (float(r["time"]), float(r["env_steps"]))
                 for r in csv.DictReader(f)
                 if float(r.get("updates") or 0) > 0
             ]
     except (OSError, ValueError, KeyError, TypeError):
         return None
+
+
+def _pace(rows: list[tuple[float, float]], within: Sequence[Window] | None) -> float | None:
     if within is not None:
         rows = [r for r in rows if any(t0 <= r[0] <= t1 for t0, t1 in within)]
     seconds = steps = 0.0
@@ -216,11 +225,13 @@ class MeasuredPaces:
             key = _folder_key(d)
             if key is None:
                 continue
-            progress = d / "progress.csv"
-            pace = training_pace(progress)
+            rows = _training_rows(d / "progress.csv")
+            if rows is None:
+                continue
+            pace = _pace(rows, None)
             if pace is not None:
                 anywhere[d.name] = (key, pace)
-            local = pace if cpu is None else training_pace(progress, windows.get(d.name, ()))
+            local = pace if cpu is None else _pace(rows, windows.get(d.name, ()))
             if local is not None:
                 here[d.name] = (key, local)
         return cls(_Paces.of(here), _Paces.of(anywhere), cpu)
