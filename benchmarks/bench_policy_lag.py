@@ -3,18 +3,20 @@ what a weight broadcast costs.
 
     .venv/bin/python benchmarks/bench_policy_lag.py [--every 5,10,20,50,100] [--actors 1,2]
         [--chunk-steps 10] [--steps 1600] [--init-steps 1000] [--threads 1] [--only lag|cost]
+        [--image-size 32]
 
 1. Lag: `mvd-cluster up` on Panda Reach (the preset: 3 cameras, MVD, the paper's 84 px networks,
-   batch 128, UTD 1), no evaluators, for each (actors, weights_every); stopped once the actors
-   have spent `--steps`. The learner's progress.csv gives the lag in updates
-   (`policy_lag_updates_*`: updates from the broadcast of the weights a chunk is stamped with
-   to the chunk's ingest) and in versions, over the steady state (from the first row where the
-   actors are back at the rate limiter's bound after the start-up burst, to the end of the
-   budget; the running means are differenced). That is staleness at ingest: a chunk is stamped
-   with the version of its first step, and at UTD 1 its steps are spread over about
-   `chunk_steps` x actors updates (and a pause, when it straddles one). With `--chunk-steps 1`
-   each chunk is one step, sent at once, so the lag at ingest is the acting lag + 1 (the
-   update in progress when it arrives): that is the number the default is chosen on.
+   batch 128, UTD 1; `--image-size` another image size), no evaluators, for each (actors,
+   weights_every); stopped once the actors have spent `--steps`. The learner's progress.csv
+   gives the lag in updates (`policy_lag_updates_*`: updates from the broadcast of the weights a
+   chunk is stamped with to the chunk's ingest) and in versions, over the steady state (from the
+   first row where the actors are back at the rate limiter's bound after the start-up burst, to
+   the end of the budget; the running means are differenced). That is staleness at ingest: a
+   chunk is stamped with the version of its first step, and at UTD 1 its steps are spread over
+   about `chunk_steps` x actors updates (and a pause, when it straddles one). With
+   `--chunk-steps 1` each chunk is one step, sent at once, so the lag at ingest is the acting
+   lag + 1 (the update in progress when it arrives): that is the number the default is chosen
+   on.
 2. Cost: in one process, the learner's `weights_message()` (tensors to numpy) + `encode` +
    Zenoh `publish`, and in an actor-like client process, `decode` (checksum) + `Policy.
    load_tensors`, for the same full-size policy.
@@ -48,13 +50,21 @@ EXE = Path(sys.executable).with_name("mvd-cluster")
 OUT = ROOT / "benchmarks" / "results" / "policy_lag.json"
 TASK = "panda-reach"
 MAX_AHEAD = 200  # learner.max_ahead, the default
+PRESET_IMAGE_SIZE = 84  # the panda-reach preset's (rows without "image_size" are at it)
 
 
 # -- 1. lag in real runs ---------------------------------------------------------------------
 def lag_run(
-    runs: Path, actors: int, every: int, steps: int, init_steps: int, chunk_steps: int, threads: int
+    runs: Path,
+    actors: int,
+    every: int,
+    steps: int,
+    init_steps: int,
+    chunk_steps: int,
+    threads: int,
+    image_size: int | None = None,
 ) -> dict[str, Any]:
-    name = f"lag-a{actors}-w{every}-c{chunk_steps}"
+    name = f"lag-a{actors}-w{every}-c{chunk_steps}" + (f"-{image_size}px" if image_size else "")
     argv = [
         str(EXE),
         "up",
@@ -88,6 +98,8 @@ def lag_run(
         "--set",
         "learner.save_replay=false",
     ]
+    if image_size:
+        argv += ["--set", f"env.image_size={image_size}"]
     t0 = time.monotonic()
     log = (runs / f"{name}.log").open("w")
     up = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
@@ -132,6 +144,7 @@ def lag_run(
         "actors": actors,
         "weights_every": every,
         "chunk_steps": chunk_steps,
+        "image_size": image_size or PRESET_IMAGE_SIZE,
         "steps": steps,
         "init_steps": init_steps,
         "wall_s": round(wall, 1),
@@ -247,16 +260,26 @@ def broadcast_cost(n: int = 10) -> dict[str, float]:
 
 
 # -- report -----------------------------------------------------------------------------------
+def _px(r: dict[str, Any]) -> int:
+    return int(r.get("image_size", PRESET_IMAGE_SIZE))
+
+
+def _key(r: dict[str, Any]) -> tuple[int, int, int, int, int]:
+    return (_px(r), r["actors"], r["weights_every"], r["chunk_steps"], r.get("threads", 1))
+
+
 def table(lag: list[dict[str, Any]], cost: dict[str, float] | None) -> str:
     lines = [
-        "| actors | weights_every | chunk_steps | lag avg (updates) | lag max (updates) "
+        "| px | learner threads | actors | weights_every | chunk_steps "
+        "| lag avg (updates) | lag max (updates) "
         "| lag avg / max (versions) | broadcasts | updates/s "
-        "| run-ahead avg / max (steps) | burst at start (steps) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| run-ahead avg / max (steps) | run-ahead max, whole run (steps) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in sorted(lag, key=lambda r: (r["chunk_steps"], r["actors"], r["weights_every"])):
+    for r in sorted(lag, key=lambda r: (_px(r), r["chunk_steps"], r["actors"], r["weights_every"])):
         lines.append(
-            f"| {r['actors']} | {r['weights_every']} | {r['chunk_steps']} "
+            f"| {_px(r)} | {r.get('threads', 1)} | {r['actors']} | {r['weights_every']} "
+            f"| {r['chunk_steps']} "
             f"| {r['lag_updates_avg']:.1f} | {r['lag_updates_max']} "
             f"| {r['lag_versions_avg']:.2f} / {r['lag_versions_max']} | {r['broadcasts']} "
             f"| {r['updates_per_s']:.3f} | {r['ahead_avg']:.0f} / {r['ahead_max']} "
@@ -284,6 +307,12 @@ def main() -> None:
     ap.add_argument("--init-steps", type=int, default=1000)
     ap.add_argument("--threads", type=int, default=1, help="learner torch threads")
     ap.add_argument("--only", choices=("lag", "cost"), default=None)
+    ap.add_argument(
+        "--image-size",
+        type=int,
+        default=None,
+        help=f"env.image_size (the preset: {PRESET_IMAGE_SIZE})",
+    )
     args = ap.parse_args()
     res: dict[str, Any] = json.loads(OUT.read_text()) if OUT.exists() else {}
     lag: list[dict[str, Any]] = res.get("lag", [])
@@ -292,10 +321,16 @@ def main() -> None:
         for n in map(int, args.actors.split(",")):
             for every in map(int, args.every.split(",")):
                 r = lag_run(
-                    runs, n, every, args.steps, args.init_steps, args.chunk_steps, args.threads
+                    runs,
+                    n,
+                    every,
+                    args.steps,
+                    args.init_steps,
+                    args.chunk_steps,
+                    args.threads,
+                    args.image_size,
                 )
-                key = (r["actors"], r["weights_every"], r["chunk_steps"])
-                lag = [x for x in lag if (x["actors"], x["weights_every"], x["chunk_steps"]) != key]
+                lag = [x for x in lag if _key(x) != _key(r)]
                 lag.append({**r, "date": time.strftime("%Y-%m-%d %H:%M"), "machine": machine()})
                 res["lag"] = lag
                 OUT.parent.mkdir(parents=True, exist_ok=True)
