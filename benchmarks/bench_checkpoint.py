@@ -55,7 +55,7 @@ def real_episodes(render: str, n: int) -> tuple[list[dict[str, Any]], float]:
     cfg = preset("panda-reach", env={"render": render})
     env = make_from_config(cfg.env, seed=0, task_seed=cfg.seed)
     env.action_space.seed(0)
-    cams = [c for c in env.observation_space.spaces if c != "proprio"]
+    cams = list(env.cameras)
     episodes, t0 = [], time.perf_counter()
     for e in range(n):
         obs, _ = env.reset(seed=e)
@@ -189,7 +189,7 @@ def main() -> None:
                 flat.update(
                     {f"{k}/{e}": ep[k] for k in ("actions", "rewards", "terminated", "truncated")}
                 )
-            np.savez(args.cache, **flat)
+            np.savez(args.cache, allow_pickle=False, **flat)
     n_frames = sum(len(next(iter(ep["frames"].values()))) for ep in episodes)
     cams = tuple(episodes[0]["frames"])
     side = episodes[0]["frames"][cams[0]].shape[-1]
@@ -254,6 +254,7 @@ def main() -> None:
         t0 = time.perf_counter()
         pt = learner.save_checkpoint(folder)
         saves.append(time.perf_counter() - t0)
+    assert pt is not None, "save_checkpoint wrote no checkpoint"
     save_s = statistics.median(saves)
     state = torch.load(pt, weights_only=True)
     replay_file = folder / state["replay"]["file"]

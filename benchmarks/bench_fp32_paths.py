@@ -152,6 +152,7 @@ def layers(size: int, images: int, gen: torch.Generator) -> list[tuple[str, dict
     out: list[tuple[str, dict[str, Step]]] = []
     x = torch.rand(images, 3, size, size, generator=gen)
     for k, conv in enumerate(enc.convs):
+        assert isinstance(conv, torch.nn.Conv2d)
         w = torch.randn(conv.weight.shape, generator=gen) * 0.1
         b = torch.zeros(conv.weight.shape[0])
         stride = conv.stride[0]

@@ -16,6 +16,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -32,7 +33,7 @@ def one_run(folder: Path, steps: int, lossy: bool) -> dict[str, float]:
     port = free_port()
     actor_port = free_port() if lossy else port
     proxy = FaultProxy(actor_port, port, seed=1, **LOSSY).start() if lossy else None
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    quiet: dict[str, Any] = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     t0 = time.monotonic()
     budget = ["--set", f"total_steps={steps}", "--listen", f"tcp/127.0.0.1:{port}"]
     learner = subprocess.Popen([str(EXE), "learner", *common, *QUICK, *budget], **quiet)

@@ -120,12 +120,11 @@ def lag_run(
     last = rows[-1]
     # env steps ingested beyond what the updates consumed (UTD 1): the rate limiter's max_ahead,
     # plus what actors step on a stale progress report (a burst during the first, slow update)
-    for r in rows:
-        r["ahead"] = int(r["env_steps"]) - init_steps - int(r["updates"])
+    ahead = [int(r["env_steps"]) - init_steps - int(r["updates"]) for r in rows]
     # steady state: from the first row (after 20 updates) where the actors are back at the
     # rate limiter's bound, to the last row before the budget is spent
     bound = MAX_AHEAD + chunk_steps * actors
-    start = next(i for i, r in enumerate(rows) if int(r["updates"]) >= 20 and r["ahead"] <= bound)
+    start = next(i for i, r in enumerate(rows) if int(r["updates"]) >= 20 and ahead[i] <= bound)
     end = max(i for i, r in enumerate(rows) if int(r["env_steps"]) < steps)
     a, b = rows[start], rows[end]
     ups = (int(b["updates"]) - int(a["updates"])) / max(float(b["time"]) - float(a["time"]), 1e-9)
@@ -139,7 +138,7 @@ def lag_run(
     (na, sa), (nb, sb) = lag_sum(a, "policy_lag_updates_avg"), lag_sum(b, "policy_lag_updates_avg")
     (_, va), (_, vb) = lag_sum(a, "policy_lag_avg"), lag_sum(b, "policy_lag_avg")
     assert int(last["env_steps"]) - init_steps < 1000 * chunk_steps, "past the learner's window"
-    steady = rows[start : end + 1]
+    steady_ahead = ahead[start : end + 1]
     out = {
         "actors": actors,
         "weights_every": every,
@@ -160,9 +159,9 @@ def lag_run(
         "lag_versions_max": int(last["policy_lag_max"]),
         "updates_per_s": ups,
         "threads": threads,
-        "ahead_avg": statistics.mean(r["ahead"] for r in steady),
-        "ahead_max": max(r["ahead"] for r in steady),
-        "ahead_max_whole_run": max(r["ahead"] for r in rows),
+        "ahead_avg": statistics.mean(steady_ahead),
+        "ahead_max": max(steady_ahead),
+        "ahead_max_whole_run": max(ahead),
         "dropped": int(last["dropped"]),
     }
     print(json.dumps(out), flush=True)
@@ -170,7 +169,7 @@ def lag_run(
 
 
 # -- 2. cost of one broadcast -----------------------------------------------------------------
-def _client(endpoint: str, n: int, q: mp.Queue) -> None:  # type: ignore[type-arg]
+def _client(endpoint: str, n: int, q: mp.Queue) -> None:
     import torch
 
     torch.set_num_threads(1)  # as an actor
@@ -220,7 +219,7 @@ def broadcast_cost(n: int = 10) -> dict[str, float]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     t = ZenohTransport(ZenohSettings(mode="router", listen=(endpoint,)))
     ctx = mp.get_context("spawn")
-    q: mp.Queue = ctx.Queue()  # type: ignore[type-arg]
+    q: mp.Queue = ctx.Queue()
     p = ctx.Process(target=_client, args=(endpoint, n, q))
     p.start()
     assert q.get(timeout=300) == "ready"

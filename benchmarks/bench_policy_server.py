@@ -38,13 +38,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.common import free_port, machine, write_section  # noqa: E402
+from protocol.codec import Codec  # noqa: E402
 
 SECTION = "## Policy server (actors/policy_server.py)"
 RUN = "bench-serve"
 CAMS = ("first_person", "third_person_front", "third_person_side")
 SUBSETS = {1: CAMS[:1], 2: (CAMS[0], CAMS[2]), 3: CAMS}
 POOL = 20
-CODECS = ("zstd", "none")
+CODECS: tuple[Codec, ...] = ("zstd", "none")
 
 
 def build_policy() -> Any:
@@ -322,7 +323,7 @@ def main() -> None:
         if not ready.wait(120):
             raise RuntimeError("the server process did not start")
         settings = ZenohSettings(mode="client", connect=(endpoint,))
-        clients = {c: PolicyClient(settings, RUN, codec=c) for c in CODECS}  # type: ignore[arg-type]
+        clients = {c: PolicyClient(settings, RUN, codec=c) for c in CODECS}
         if not clients["zstd"].wait_for_server(30):
             raise RuntimeError("no policy server seen")
         for _ in range(args.rounds):

@@ -27,6 +27,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from protocol.zenoh_transport import ZenohSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 EXE = Path(sys.executable).with_name("mvd-cluster")
@@ -38,7 +42,7 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _settings(endpoint: str, listen: bool):  # type: ignore[no-untyped-def]
+def _settings(endpoint: str, listen: bool) -> ZenohSettings:
     from protocol.zenoh_transport import ZenohSettings
 
     if listen:
@@ -46,7 +50,7 @@ def _settings(endpoint: str, listen: bool):  # type: ignore[no-untyped-def]
     return ZenohSettings(mode="client", connect=(endpoint,))
 
 
-def _receiver(endpoint: str, seconds: float, n_actors: int, out: mp.Queue) -> None:  # type: ignore[type-arg]
+def _receiver(endpoint: str, seconds: float, n_actors: int, out: mp.Queue) -> None:
     from protocol import keys
     from protocol.receive import ReceiveCounters, receive
     from protocol.zenoh_transport import ZenohTransport
@@ -98,7 +102,7 @@ def actor_scaling(task: str, seconds: float) -> dict[str, float]:
     out: dict[str, float] = {}
     for n in (1, 2):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
-        q: mp.Queue = ctx.Queue()  # type: ignore[type-arg]
+        q: mp.Queue = ctx.Queue()
         rx = ctx.Process(target=_receiver, args=(endpoint, seconds, n, q))
         rx.start()
         time.sleep(1.0)
@@ -184,7 +188,7 @@ def _lag(progress_csv: Path) -> dict[str, float]:
     }
 
 
-def _weights_receiver(endpoint: str, task: str, n: int, out: mp.Queue) -> None:  # type: ignore[type-arg]
+def _weights_receiver(endpoint: str, task: str, n: int, out: mp.Queue) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -235,7 +239,7 @@ def weight_latency(task: str, n: int = 5) -> dict[str, float]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     t = ZenohTransport(_settings(endpoint, listen=True))
     ctx = mp.get_context("spawn")
-    q: mp.Queue = ctx.Queue()  # type: ignore[type-arg]
+    q: mp.Queue = ctx.Queue()
     p = ctx.Process(target=_weights_receiver, args=(endpoint, task, n, q))
     p.start()
     assert q.get(timeout=120) == "ready"

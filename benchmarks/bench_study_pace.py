@@ -59,7 +59,7 @@ def _agent(method: str, precision: str, threads: int, layout: str, size: int) ->
     cfg = replace(preset("panda-reach").agent, batch_size=128, threads=threads)
     cfg = replace(
         cfg,
-        precision=precision,
+        precision=precision,  # type: ignore[arg-type]
         method=method,  # type: ignore[arg-type]
         channels_last=layout == "channels_last",
     )

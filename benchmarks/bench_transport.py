@@ -143,7 +143,7 @@ def child_micro(pool_path: str, reps: int, out_path: str) -> None:
         for _ in range(5):
             t0 = time.perf_counter()
             for i in range(block):
-                encode(pool[i % POOL], codec=codec)  # type: ignore[arg-type]
+                encode(pool[i % POOL], codec=codec)
             enc = min(enc, (time.perf_counter() - t0) / block)
             t0 = time.perf_counter()
             for i in range(block):
@@ -299,7 +299,7 @@ def main() -> None:
                 f"{step_ms} ms per 3-camera env step, measured on an idle machine (no env here)"
             )
         pool_path = str(tmp / "frames.npz")
-        np.savez(pool_path, **frames)
+        np.savez(pool_path, allow_pickle=False, **frames)
         prog.advance(task)
         # The machine is shared: alternate the malloc settings and keep each one's best round.
         for rnd in range(args.rounds):

@@ -109,12 +109,12 @@ def official_case(path: Path, size: int, batch: int) -> Any:
     saved = sys.argv
     sys.argv = ["train.py", *PANDA_MVD_FLAGS, "--image_size", str(size), "--batch_size", str(batch)]
     try:
-        from arguments import parse_args  # type: ignore[import-not-found]
+        from arguments import parse_args
 
         cfg = parse_args()
     finally:
         sys.argv = saved
-    import algorithms  # type: ignore[import-not-found]
+    import algorithms
 
     action_dim = 3
     obs_shape = (3 * len(CAMERAS), size, size)

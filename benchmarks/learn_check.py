@@ -201,7 +201,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     t0 = time.monotonic()
     budget_s = 60.0 * args.minutes
     step = updates = 0
-    ep_return, episodes = 0.0, []  # (return, final success) of finished training episodes
+    ep_return = 0.0
+    episodes: list[tuple[float, bool]] = []  # (return, final success) of finished episodes
     # the last updates' stats: the actor and α step every actor_update_every updates only
     recent_stats: deque[Any] = deque(maxlen=cfg.agent.actor_update_every)
     mark = {"t": t0, "step": 0, "updates": 0, "episodes": 0}
@@ -210,7 +211,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     def row() -> dict[str, Any]:
         now = time.monotonic()
         dt = max(now - mark["t"], 1e-9)
-        window = episodes[mark["episodes"] :]
+        window = episodes[int(mark["episodes"]) :]
         stats: dict[str, float] = {}
         for st in recent_stats:  # newest last: NaN (not computed) entries are left out
             stats.update(st.to_floats())

@@ -17,6 +17,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import cast
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -123,15 +124,15 @@ def main() -> None:
     }
     path = ROOT / "benchmarks" / "results" / "soak.json"
     path.write_text(json.dumps(result, indent=2) + "\n")
-    names = sorted({k for s in samples for k in s["rss_mb"]})  # type: ignore[attr-defined]
+    rss_of = [cast(dict[str, float], s["rss_mb"]) for s in samples]
+    names = sorted({k for rss in rss_of for k in rss})
     print("| minute | env steps | replay | dropped | " + " | ".join(names) + " |")
-    for s in samples:
-        rss = s["rss_mb"]
+    for s, rss in zip(samples, rss_of, strict=True):
         print(
             f"| {s['minute']} | {s['env_steps']} | {s['replay_size']} | {s['dropped']} | "
             + " | ".join(str(rss.get(n, "-")) for n in names)
             + " |"
-        )  # type: ignore[attr-defined]
+        )
     print(f"restarts: {restarts}")
 
 
