@@ -34,7 +34,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -189,7 +189,7 @@ def main() -> None:
                 flat.update(
                     {f"{k}/{e}": ep[k] for k in ("actions", "rewards", "terminated", "truncated")}
                 )
-            np.savez(args.cache, allow_pickle=False, **flat)
+            np.savez(args.cache, **cast(dict[str, Any], flat))  # names, not savez's options
     n_frames = sum(len(next(iter(ep["frames"].values()))) for ep in episodes)
     cams = tuple(episodes[0]["frames"])
     side = episodes[0]["frames"][cams[0]].shape[-1]

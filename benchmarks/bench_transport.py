@@ -25,7 +25,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from rich.console import Console
@@ -299,7 +299,7 @@ def main() -> None:
                 f"{step_ms} ms per 3-camera env step, measured on an idle machine (no env here)"
             )
         pool_path = str(tmp / "frames.npz")
-        np.savez(pool_path, allow_pickle=False, **frames)
+        np.savez(pool_path, **cast(dict[str, Any], frames))  # names, not savez's options
         prog.advance(task)
         # The machine is shared: alternate the malloc settings and keep each one's best round.
         for rnd in range(args.rounds):
