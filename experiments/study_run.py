@@ -58,6 +58,7 @@ from experiments.study_state import (
 from mvd.config import ConfigError
 from mvd.hardware import cpu_model
 from mvd.runlog import EVAL_COLUMNS, CsvLog
+from runtime.locks import lock_holder
 
 POLL_S = 1.0
 CARRY_WAIT_S = 300.0
@@ -713,13 +714,32 @@ def dry_run_lines(study: Study, *, state_dir: Path, results_dir: Path) -> list[s
     state = load_state(state_dir) or new_state(study, load_state(results_dir))
     sync_runs(state, study)
     lines = [f"study {study.name}: state {state_dir}"]
-    for e, status in plan(study, state.views(), state.extend):
+    # a slice running now: its runs are running, and a second `study run` is refused
+    holder = lock_holder(state_dir / "lock")
+    active = (
+        {r for r, rec in state.runs.items() if rec.status == "running"}
+        if holder is not None
+        else set()
+    )
+    schedule = plan(study, state.views(), state.extend, active)
+    solo = sorted({e.run_id for e, st in schedule if st == "running" and e.method in study.solo})
+    for e, status in schedule:
         why = f" ({study.held[e.method]})" if status == "held" else ""
+        if status == "ready" and solo:  # nothing starts beside a solo run (`next_runs`)
+            why = f" (after {', '.join(solo)}, which runs solo)"
         ext = " [extension]" if e.extension else ""
         lines.append(f"  {e.run_id} -> {e.steps:,} steps{ext}: {status}{why}")
-    for e in next_runs(study, state.views(), state.extend, (), study.parallel):
-        args = up_args(study, e, runs_dir=state_dir / "runs", listen="tcp/127.0.0.1:<free port>")
-        lines.append(f"next: mvd-cluster up {' '.join(args)}")
+    if holder is not None:
+        lines.append(
+            f"a slice is running now (`study run`, pid {holder or '?'}): a second one is refused "
+            "until it ends"
+        )
+    else:
+        for e in next_runs(study, state.views(), state.extend, (), study.parallel):
+            args = up_args(
+                study, e, runs_dir=state_dir / "runs", listen="tcp/127.0.0.1:<free port>"
+            )
+            lines.append(f"next: mvd-cluster up {' '.join(args)}")
     paces = measured_paces(study, state, state_dir, results_dir)
     return lines + projection_lines(study, state, paces)
 

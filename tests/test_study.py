@@ -72,6 +72,7 @@ from experiments.study_report import (
 from experiments.study_run import (
     SliceRunner,
     StudyBusyError,
+    dry_run_lines,
     nice_prefix,
     run_processes,
     state_lock,
@@ -310,6 +311,34 @@ def _solo_study(tmp_path: Path, extra: str = "") -> Study:
     path = tmp_path / "solo.toml"
     path.write_text(SOLO_STUDY + extra)
     return load_study(path)
+
+
+def test_the_dry_run_beside_a_live_slice_shows_its_runs_running_and_starts_nothing(
+    tmp_path: Path,
+) -> None:
+    """A dry run while a slice holds the state: the slice's runs read "running", the runs a
+    solo one holds back say so, and no `next:` command (a second slice would be refused)."""
+    study = _solo_study(tmp_path)
+    fp0, mvd0, vib0, front0 = study.run_ids()
+    state_dir, results = tmp_path / "state", tmp_path / "results"
+    state = new_state(study, None)
+    state.runs[fp0].finished_at = state.runs[fp0].steps = 1_000  # done
+    state.runs[mvd0].status, state.runs[mvd0].steps = "running", 400
+    state_dir.mkdir()
+    state.save(state_dir)
+
+    def status(lines: list[str], rid: str) -> str:
+        return next(line.split(": ", 1)[1] for line in lines if line.startswith(f"  {rid} "))
+
+    idle = dry_run_lines(study, state_dir=state_dir, results_dir=results)  # the slice ended
+    assert status(idle, mvd0) == "ready" and status(idle, vib0) == "ready"
+    assert any(line.startswith("next: mvd-cluster up ") and mvd0 in line for line in idle)
+    with state_lock(state_dir):
+        live = dry_run_lines(study, state_dir=state_dir, results_dir=results)
+    assert status(live, fp0) == "done" and status(live, mvd0) == "running"
+    assert status(live, vib0) == status(live, front0) == f"ready (after {mvd0}, which runs solo)"
+    assert not any(line.startswith("next:") for line in live)
+    assert f"a slice is running now (`study run`, pid {os.getpid()})" in "\n".join(live)
 
 
 def test_backfill_starts_a_later_run_only_where_it_ends_before_the_solo_run_could_start(
