@@ -61,6 +61,9 @@ class Counters:
     duplicate_chunks: int = 0
     """Chunks already ingested, or from an actor's earlier incarnation: an actor resends what
     came after a learner's checkpoint when it is back, and this learner may have had some."""
+    past_budget_steps: int = 0
+    """Env steps that arrived past `total_steps` and were not ingested: with several actors
+    each may take a chunk toward the budget's last steps (none sees another's unsent steps)."""
     refill_until: int = 0
     """Resumed without a replay: no update before the run's env steps reach this (the resume's
     env steps + `learner.init_steps`: the replay refills with the policy's own steps first, as a
@@ -127,7 +130,7 @@ class Learner:
         self._weights_seq = 0
 
     # -- data --------------------------------------------------------------------------------
-    def ingest(self, chunk: TransitionChunk) -> bool:
+    def ingest(self, chunk: TransitionChunk) -> TransitionChunk | None:
         """Insert an actor's chunk into the replay; count sequence gaps and policy lag.
 
         Never raises because of what a chunk holds; a chunk that does not fit is counted in
@@ -143,7 +146,9 @@ class Learner:
         could not know this learner had it, or from an earlier incarnation of the actor) is
         counted in `counters.duplicate_chunks` and dropped; one from a later incarnation
         begins the actor's stream again (`sender_restarts`; its open episode is forgotten).
-        Returns whether the chunk went into the replay.
+        The run ingests exactly `total_steps`: a chunk that crosses it goes in up to it, one past
+        it not at all (`counters.past_budget_steps`); both count as received.
+        Returns the chunk as it went into the replay (cut at the budget), or None.
         """
         prev = self.last_seq.get(chunk.sender)
         if prev is not None:
@@ -152,12 +157,12 @@ class Learner:
                 # resent while this learner had it (the actor cannot know what was in
                 # flight), or from an incarnation before the one this learner hears from now
                 self.counters.duplicate_chunks += 1
-                return False
+                return None
             if chunk.incarnation == prev_inc:
                 if chunk.seq > prev_seq + MAX_SEQ_JUMP:
                     why = f"{chunk.sender}: seq {chunk.seq} after {prev_seq}"
                     self.refused.drop("implausible_seq", why)
-                    return False
+                    return None
                 self.counters.seq_gaps += chunk.seq - prev_seq - 1
             else:
                 # the actor restarted (its sequence begins again at 1): its open episode is lost
@@ -165,6 +170,12 @@ class Learner:
                 self.replay.forget_stream(chunk.sender)
                 self.counters.seq_gaps += min(chunk.seq - 1, MAX_SEQ_JUMP)
         self.last_seq[chunk.sender] = chunk.position
+        left = self.cfg.total_steps - self.counters.env_steps
+        if chunk.steps > left:
+            self.counters.past_budget_steps += chunk.steps - max(left, 0)
+            if left <= 0:
+                return None
+            chunk = chunk.head(left)
         before = self.replay.dropped
         try:
             self.replay.add_chunk(
@@ -180,7 +191,7 @@ class Learner:
             )
         except ValueError as e:
             self.refused.drop(self._misfit(chunk), f"chunk {chunk.sender}#{chunk.seq}: {e}")
-            return False
+            return None
         self.counters.replay_dropped += self.replay.dropped - before
         steps = len(chunk.rewards)
         steps_before = self.counters.env_steps
@@ -194,7 +205,7 @@ class Learner:
             at = self._version_updates.get(chunk.policy_version)
             if at is not None:  # None: broadcast before a resume
                 self.lags_updates.append(self.counters.updates - at)
-        return True
+        return chunk
 
     def _misfit(self, chunk: TransitionChunk) -> str:
         """The reason the replay refused `chunk` (for the counters; the replay says the rest)."""
@@ -424,6 +435,7 @@ class Learner:
                 "replay_dropped": c.replay_dropped,
                 "sender_restarts": c.sender_restarts,
                 "duplicate_chunks": c.duplicate_chunks,
+                "past_budget_steps": c.past_budget_steps,
                 "refill_until": c.refill_until,
             },
             "limiter": self.limiter.state_dict(),

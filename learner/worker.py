@@ -332,8 +332,17 @@ class LearnerLoop:
     def _receive(self) -> None:
         learner, run = self.learner, self.run
         for msg in receive(self.chunks_sub, self.limits, run, self.counters):
-            if isinstance(msg, TransitionChunk) and learner.ingest(msg):
-                ended = self.episodes.add(msg, learner.counters.env_steps)
+            past = learner.counters.past_budget_steps
+            stored = learner.ingest(msg) if isinstance(msg, TransitionChunk) else None
+            if learner.counters.past_budget_steps > past:
+                log.info(
+                    "%d env steps of %s past the budget of %d left out",
+                    learner.counters.past_budget_steps - past,
+                    msg.sender,
+                    self.cfg.total_steps,
+                )
+            if stored is not None:  # as it went into the replay: cut at the budget
+                ended = self.episodes.add(stored, learner.counters.env_steps)
                 if ended is not None:
                     self.episode_log.append(ended)
                     self.scalars.add(

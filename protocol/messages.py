@@ -9,7 +9,7 @@ import hashlib
 import json
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Final
 
 import numpy as np
@@ -193,6 +193,23 @@ class TransitionChunk(_Header):
     @property
     def cameras(self) -> tuple[str, ...]:
         return tuple(self.frames)
+
+    def head(self, steps: int) -> TransitionChunk:
+        """The chunk's first `steps` steps with the frames and proprio that go with them (the
+        same header): what a learner ingests of a chunk that crosses the run's budget."""
+        if not 1 <= steps <= self.steps:
+            raise ValueError(f"head({steps}) of a chunk of {self.steps} steps")
+        k = steps + 1 if self.first_step == 0 else steps
+        return replace(
+            self,
+            frames={cam: f[:k] for cam, f in self.frames.items()},
+            actions=self.actions[:steps],
+            rewards=self.rewards[:steps],
+            terminated=self.terminated[:steps],
+            truncated=self.truncated[:steps],
+            success=self.success[:steps],
+            proprio=None if self.proprio is None else self.proprio[:k],
+        )
 
     def __post_init__(self) -> None:
         self._check_header()

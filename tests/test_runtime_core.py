@@ -11,6 +11,7 @@ from learner.core import Learner
 from learner.rate_limiter import RateLimiter
 from mvd.config import RunConfig, preset
 from protocol import decode, encode
+from protocol.messages import TransitionChunk
 
 
 def smoke(**over: object) -> RunConfig:
@@ -275,6 +276,45 @@ def test_an_actor_counts_its_steps_the_progress_has_not_seen(tmp_path) -> None:
             actor.on_progress(learner.progress_message({}))
     assert actor.env_steps == 40  # not one chunk more
     actor.close()
+
+
+def test_two_actors_toward_the_budget_end_it_exactly(tmp_path) -> None:
+    """Each actor sees only its own unsent steps: at the budget's last steps both may send a
+    chunk. The learner ingests up to the budget (the chunk that crosses it cut, the next one
+    left out), counts both chunks as received and says what it left out."""
+    cfg = smoke(runs_dir=str(tmp_path), total_steps=25)
+    actors = [Actor(cfg, 0), Actor(cfg, 1)]
+    learner = Learner(cfg, actors[0].spec)
+
+    def chunk(a: Actor) -> TransitionChunk:
+        while (c := a.step()) is None:
+            pass
+        m = decode(encode(c))
+        assert isinstance(m, TransitionChunk)
+        return m
+
+    first = [chunk(actors[0]), chunk(actors[1])]  # 10 steps each, each opening an episode
+    assert [c.steps for c in first] == [10, 10] and first[0].first_step == 0
+    for c in first:
+        assert learner.ingest(c) is not None
+    crossing, past = chunk(actors[0]), chunk(actors[1])
+    stored = learner.ingest(crossing)
+    assert stored is not None and stored.steps == 5  # 20 + 5 = the budget
+    assert np.array_equal(stored.actions, crossing.actions[:5])
+    assert all(f.shape[0] == 5 for f in stored.frames.values())  # not an episode's first chunk
+    assert learner.ingest(past) is None
+    c = learner.counters
+    assert c.env_steps == 25 == len(learner.replay) and c.past_budget_steps == 5 + 10
+    assert learner.done and c.seq_gaps == 0 and c.duplicate_chunks == 0
+    received = learner.progress_message({}).received
+    assert received == {"actor0": crossing.position, "actor1": past.position}
+    # an episode's first chunk keeps its reset frame: K = T + 1
+    head = first[0].head(3)
+    assert head.steps == 3 and all(f.shape[0] == 4 for f in head.frames.values())
+    with pytest.raises(ValueError, match="head"):
+        first[0].head(0)
+    for a in actors:
+        a.close()
 
 
 def test_progress_rates_cover_the_interval_since_the_previous_message(
