@@ -56,7 +56,7 @@ demo: install
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy protocol/ mvd/ learner/ actors/ deploy/ experiments/ runtime/ benchmarks/
+	$(BIN)/mypy protocol/ mvd/ learner/ actors/ deploy/ experiments/ runtime/ benchmarks/ tests/
 
 # Two workers; each test module runs whole on one of them, in file order, and the cluster
 # modules are two groups, one per worker (tests/conftest.py).

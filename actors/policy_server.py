@@ -269,7 +269,6 @@ class PolicyServer:
             req = decode(payload, limits=self.limits, expected_run=self.run_id, expect=ActRequest)
         except DecodeError as e:
             raise _BadRequestError(e.reason, str(e)) from None
-        assert isinstance(req, ActRequest)
         want = self.spec.image_shape
         for cam, frame in req.frames.items():
             if frame.shape != want:
@@ -390,7 +389,7 @@ class WeightsFollower:
         except DecodeError as e:
             self.counters.drop(e.reason, f"latest weights: {e}")
             return None
-        return msg if isinstance(msg, Weights) and self._trusted(msg) else None
+        return msg if self._trusted(msg) else None
 
     def _trusted(self, w: Weights) -> bool:
         """Only the learner's weights are served ("not_from_learner" otherwise, counted)."""

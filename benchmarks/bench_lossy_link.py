@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from cluster_helpers import EXE, QUICK, free_port  # noqa: E402
 from fault_proxy import FaultProxy  # noqa: E402
 
-LOSSY = {"latency_s": 0.2, "rate_bps": 10e6, "reset_per_s": 0.01}
+LOSSY: dict[str, Any] = {"latency_s": 0.2, "rate_bps": 10e6, "reset_per_s": 0.01}  # FaultProxy's
 
 
 def one_run(folder: Path, steps: int, lossy: bool) -> dict[str, float]:

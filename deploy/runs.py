@@ -441,7 +441,6 @@ def fetch_run_config(
                 except DecodeError:
                     pass  # not this run's config: ask again until the deadline
                 else:
-                    assert isinstance(info, RunInfo)
                     return info
             left = deadline - time.monotonic()
             if left <= 0:

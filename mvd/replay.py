@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from mvd.types import Batch, ObsSpec
 
@@ -182,7 +183,7 @@ class ReplayBuffer:
         self,
         stream: str,
         obs: Mapping[str, np.ndarray],
-        action: np.ndarray,
+        action: ArrayLike,
         reward: float,
         terminated: bool,
         truncated: bool,

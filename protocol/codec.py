@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, fields
-from typing import Any, Final, Literal
+from typing import Any, Final, Literal, TypeVar, overload
 
 import lz4.frame
 import msgpack
@@ -467,17 +467,41 @@ def _decode(
         raise DecodeError("malformed", str(e)) from None
 
 
+_M = TypeVar("_M")
+
+
+@overload
+def decode(
+    payload: bytes,
+    *,
+    limits: Limits | None = None,
+    expected_run: str | None = None,
+    expect: type[_M],
+) -> _M: ...
+
+
+@overload
+def decode(
+    payload: bytes,
+    *,
+    limits: Limits | None = None,
+    expected_run: str | None = None,
+    expect: tuple[type[Any], ...] | None = None,
+) -> Message: ...
+
+
 def decode(
     payload: bytes,
     *,
     limits: Limits | None = None,
     expected_run: str | None = None,
     expect: type[Any] | tuple[type[Any], ...] | None = None,
-) -> Message:
+) -> Any:
     """The message in `payload`, validated; `DecodeError` for anything else, never another error.
 
     expected_run: reject other runs' messages ("foreign_run") before decompressing anything.
-    expect: the accepted message class(es); another type is a "wrong_type" DecodeError.
+    expect: the accepted message class(es); another type is a "wrong_type" DecodeError. One
+    class types the result as that class.
     """
     try:
         return _decode(payload, limits or DEFAULT_LIMITS, expected_run, expect)

@@ -93,7 +93,6 @@ class PolicyClient:
             reply = decode(payload, expected_run=self.run, expect=ActReply)
         except DecodeError as e:
             raise PolicyError(f"unreadable reply from {self.key}: {e}") from None
-        assert isinstance(reply, ActReply)
         if reply.error:
             raise PolicyReplyError(reply)
         return reply

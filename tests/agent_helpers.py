@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import pytest
+from torch import nn
 
 from mvd import kernels
 from mvd.config import AgentConfig
@@ -25,6 +28,15 @@ TINY = AgentConfig(
 )
 CAMS3 = ("first_person", "third_person_front", "third_person_side")
 B = 8
+
+_Net = TypeVar("_Net", bound=nn.Module)
+
+
+def net(nets: nn.ModuleDict, name: str, kind: type[_Net]) -> _Net:
+    """`nets[name]`, checked to be a `kind` (and typed as one)."""
+    m = nets[name]
+    assert isinstance(m, kind), f"{name} is a {type(m).__name__}, not a {kind.__name__}"
+    return m
 
 
 def make_batch(spec: ObsSpec, seed: int = 0, size: int = B) -> Batch:

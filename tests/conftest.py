@@ -46,7 +46,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     Zenoh hub, keep their order), and the cluster modules are two groups, one per worker, so
     that never two clusters of a group start at once."""
     for item in items:
-        module = item.module.__name__ if item.module is not None else item.nodeid
+        owner = item.module if isinstance(item, pytest.Function) else None
+        module = owner.__name__ if owner is not None else item.nodeid
         item.add_marker(pytest.mark.xdist_group(GROUP_OF.get(module, module)))
         if module in SYSTEM:
             item.add_marker(pytest.mark.system)

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from agent_helpers import CAMS3, TINY, make_batch
+from agent_helpers import CAMS3, TINY, make_batch, net
 
 from mvd.agents import Policy, make_agent
 from mvd.config import AgentConfig, ConfigError
@@ -42,14 +42,14 @@ def test_auto_gives_single_its_own_head_and_every_other_method_none() -> None:
 
 def test_only_the_actor_adam_steps_the_head_and_only_l_pi_reaches_it() -> None:
     agent = make_agent(cfg(method="single"), SINGLE, seed=0)
-    head = {id(p) for p in agent.state.encoders["actor_head"].parameters()}
+    head = {id(p) for p in net(agent.state.encoders, "actor_head", FeatureHead).parameters()}
     for name, opt in agent.state.optimizers.items():
         owned = {id(p) for g in opt.param_groups for p in g["params"]}
         assert (head <= owned) == (name == "actor"), name
         assert not (head & owned) or name == "actor", name
     terms = agent.loss_terms(make_batch(SINGLE))
-    params = list(agent.state.encoders["actor_head"].parameters())
-    conv = list(agent.state.encoders["shared"].convs.parameters())
+    params = list(net(agent.state.encoders, "actor_head", FeatureHead).parameters())
+    conv = list(net(agent.state.encoders, "shared", Encoder).convs.parameters())
     g_actor = torch.autograd.grad(terms.actor, params + conv, retain_graph=True, allow_unused=True)
     assert all(g is not None and g.abs().sum() > 0 for g in g_actor[: len(params)])
     assert all(g is None for g in g_actor[len(params) :])  # the convs are detached for the actor
@@ -59,7 +59,7 @@ def test_only_the_actor_adam_steps_the_head_and_only_l_pi_reaches_it() -> None:
 
 def test_an_update_moves_the_head_on_actor_steps_only() -> None:
     agent = make_agent(cfg(method="single"), SINGLE, seed=0)
-    w = agent.state.encoders["actor_head"].linear.weight
+    w = net(agent.state.encoders, "actor_head", FeatureHead).linear.weight
     before = w.detach().clone()
     agent.update(make_batch(SINGLE, seed=1))  # step 0: an actor step (actor_update_every 2)
     after_actor = w.detach().clone()
@@ -96,6 +96,6 @@ def test_shared_only_dim_sets_the_width_of_z() -> None:
     assert narrow.rep.z_dim == 5
     narrow.update(make_batch(MULTI))  # the MVD loss, decoder and heads follow the width
     single = make_agent(cfg(method="single", shared_only_dim=6), SINGLE, seed=0)
-    assert single.state.encoders["actor_head"].linear.out_features == 6
+    assert net(single.state.encoders, "actor_head", FeatureHead).linear.out_features == 6
     with pytest.raises(ConfigError, match=r"agent\.shared_only_dim"):
         AgentConfig(shared_only_dim=-1)

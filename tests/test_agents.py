@@ -18,7 +18,7 @@ from mvd.agents import Agent, Policy, UpdateStats, make_agent
 from mvd.agents.cameras import draw_cameras
 from mvd.agents.drq import random_shift
 from mvd.agents.state import TARGETS, slim_state
-from mvd.config import AgentConfig, ConfigError, MVDConfig
+from mvd.config import AgentConfig, ConfigError, MVDConfig, Variant
 from mvd.types import Batch, ObsSpec
 
 
@@ -134,7 +134,7 @@ ENC = {"encoders.shared", "encoders.private"}
 
 
 @pytest.mark.parametrize("variant", ["paper", "reference"])
-def test_gradient_flow_mvd(variant: str) -> None:
+def test_gradient_flow_mvd(variant: Variant) -> None:
     spec = spec_for()
     agent = make_agent(tiny(mvd=MVDConfig(variant=variant)), spec, seed=0)
     terms = agent.loss_terms(make_batch(spec))

@@ -34,7 +34,7 @@ OVERRIDES = {"actor": {"chunk_steps": 7}, "learner": {"init_steps": 60, "keep_ch
 
 
 def smoke(tmp_path: Path, **over: object) -> RunConfig:
-    return preset("smoke", runs_dir=str(tmp_path), **{**OVERRIDES, **over})  # type: ignore[arg-type]
+    return preset("smoke", runs_dir=str(tmp_path), **{**OVERRIDES, **over})
 
 
 def actor_chunks(cfg: RunConfig, n: int) -> list[TransitionChunk]:
@@ -45,7 +45,7 @@ def actor_chunks(cfg: RunConfig, n: int) -> list[TransitionChunk]:
         for a in actors:
             c = a.step()
             if c is not None:
-                out.append(decode(encode(c)))
+                out.append(decode(encode(c), expect=TransitionChunk))
     for a in actors:
         a.close()
     return out[:n]
@@ -157,6 +157,7 @@ def test_a_damaged_replay_falls_back_to_the_previous_checkpoint(
     drive(learner, chunks[3:])
     learner.counters.updates = 2
     newest = learner.save_checkpoint(folder)
+    assert newest is not None
     replay = folder / load_checkpoint(newest)["replay"]["file"]
     if damage == "missing":
         replay.unlink()
@@ -183,6 +184,7 @@ def test_save_replay_false_writes_no_replay_and_resumes_empty(tmp_path: Path) ->
     learner = Learner(cfg, spec)
     drive(learner, actor_chunks(cfg, 20))
     path = learner.save_checkpoint(tmp_path / "ckpt")
+    assert path is not None
     assert [p.name for p in (tmp_path / "ckpt").iterdir()] == [path.name]
     assert "replay" not in load_checkpoint(path)
     said: list[str] = []

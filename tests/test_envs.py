@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 import mvd.envs as envs
 from mvd.config import PRESETS, apply_overrides, preset
 from mvd.envs import MultiViewEnv, make, make_from_config, obs_spec, obs_spec_of
+from mvd.envs.panda import PandaSim
 from mvd.envs.specs import TASKS, task_spec
 
 PANDA = ("panda-reach", "panda-cube-grasp", "panda-cube-grasp-shaped")
@@ -61,8 +62,9 @@ def test_every_task_builds_resets_and_steps(task: str) -> None:
     env = make_from_config(cfg, seed=1, task_seed=0) if cfg else make(task, seed=1)
     try:
         assert env.cameras == spec.cameras
-        assert env.action_space.shape == (spec.action_dim,)
-        assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
+        box = env.action_space
+        assert isinstance(box, gym.spaces.Box) and box.shape == (spec.action_dim,)
+        assert np.all(box.low == -1) and np.all(box.high == 1)
         obs, info = env.reset()
         assert env.observation_space.contains(obs)
         assert info == {"is_success": False, "any_success": False}
@@ -97,7 +99,7 @@ def test_first_person_moves_with_the_arm_and_third_person_background_does_not(ta
     env = make(task, cameras=["first_person", cam], seed=0)
     try:
         before, _ = env.reset()
-        action = np.zeros(env.action_space.shape, np.float32)
+        action = np.zeros(env.task.action_dim, np.float32)
         action[:3] = (0.0, 1.0, 1.0)  # sideways and up
         for _ in range(4):
             after, *_ = env.step(action)
@@ -138,7 +140,7 @@ def test_unknown_camera_raises_listing_known_cameras() -> None:
 
 def test_bad_settings_raise() -> None:
     with pytest.raises(ValueError, match="render"):
-        make("smoke", render="pretty")
+        make("smoke", render="pretty")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="proprio"):
         make("panda-reach", proprio=True)
     with pytest.raises(ValueError, match="frame_stack"):
@@ -184,8 +186,8 @@ def test_make_from_config_and_defaults() -> None:
 
 @pytest.mark.parametrize("task", ["smoke", *PANDA])
 def test_same_seed_same_observations(task: str) -> None:
-    actions = np.random.default_rng(0).uniform(-1, 1, (5, task_spec(task).action_dim))
-    actions = actions.astype(np.float32)
+    shape = (5, task_spec(task).action_dim)
+    actions = np.random.default_rng(0).uniform(-1, 1, shape).astype(np.float32)
     a, b = make(task, seed=7, image_size=32), make(task, seed=7, image_size=32)
     try:
         assert_same(rollout(a, actions), rollout(b, actions))
@@ -217,6 +219,7 @@ def test_different_seeds_give_different_goals(task: str) -> None:
 
 def reach_controller(env: MultiViewEnv) -> NDArray[np.float32]:
     # panda-gym moves the end-effector by 0.05 * action per step.
+    assert isinstance(env.sim, PandaSim)
     delta = env.sim.goal() - env.sim.ee_position()
     return np.clip(delta / 0.05, -1, 1).astype(np.float32)
 
@@ -247,10 +250,11 @@ def test_reach_scripted_controller_succeeds_and_random_policy_does_not() -> None
 
 
 def test_cube_grasp_scripted_policy_grasps_lifts_and_succeeds() -> None:
-    from mvd.envs.cube_grasp import GRASP_BONUS, LIFT_BONUS
+    from mvd.envs.cube_grasp import GRASP_BONUS, LIFT_BONUS, CubeGraspSim
 
     env = make("panda-cube-grasp-shaped", cameras=["first_person"], image_size=16, seed=0)
     sim = env.sim
+    assert isinstance(sim, CubeGraspSim)
     try:
         for _ in range(2):
             env.reset()

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from mvd.envs import MultiViewEnv, make
-from mvd.envs.metaworld_tasks import N_GOALS, task_set
+from mvd.envs.metaworld_tasks import N_GOALS, MetaWorldSim, task_set
 from mvd.envs.specs import TASKS
 
 if TYPE_CHECKING:
@@ -69,6 +69,7 @@ def test_same_task_seed_and_episode_seed_give_the_same_goal() -> None:
         for episode_seed in (0, 1, 2):
             a.reset(seed=episode_seed)
             b.reset(seed=episode_seed)
+            assert isinstance(a.sim, MetaWorldSim) and isinstance(b.sim, MetaWorldSim)
             assert a.sim.task_index == b.sim.task_index
             np.testing.assert_array_equal(a.sim.goal(), b.sim.goal())
     finally:
@@ -105,6 +106,7 @@ def test_a_different_task_seed_gives_a_different_set() -> None:
 def test_proprio_is_hand_and_gripper_of_the_same_step(soccer: MultiViewEnv) -> None:
     obs, _ = soccer.reset()
     sim = soccer.sim
+    assert isinstance(sim, MetaWorldSim)
     np.testing.assert_allclose(obs["proprio"][:3], sim.hand_position(), atol=1e-6)
     for action in ([1, 0, 0, 1], [0, -1, 1, -1], [0, 0, -1, -1]):
         before = obs["proprio"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ from mvd.analysis.learning import QUANTITIES, draw_learning, first_and_latest, l
 from mvd.runlog import PROGRESS_COLUMNS, CsvLog
 
 
-def _progress(path: Path, rows: list[dict[str, object]]) -> Path:
+def _progress(path: Path, rows: Sequence[Mapping[str, object]]) -> Path:
     log = CsvLog(path, PROGRESS_COLUMNS)
     for r in rows:
         log.append(r)

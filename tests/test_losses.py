@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from mvd.config import Similarity
 from mvd.losses import (
     actor_loss,
     alpha_loss,
@@ -88,7 +89,7 @@ def test_info_nce_bilinear_normalised_by_hand() -> None:
     # On unit vectors, W = diag(2, 1): row 1 q̂ᵀW = (2, 0) -> logits (4, 0) -> log(1 + e^-4)
     # = 0.0181499279; row 2 q̂ᵀW = (0, 1) -> unchanged 0.2176217216; mean = 0.1178858247.
     W = torch.tensor([[2.0, 0.0], [0.0, 1.0]])
-    sim = "bilinear_normalised"
+    sim: Similarity = "bilinear_normalised"
     got = info_nce(Q, K_POS, K_NEG, temperature=0.5, similarity=sim, weight=W)
     assert got.item() == pytest.approx(0.1178858247, abs=1e-7)
     eye = info_nce(Q, K_POS, K_NEG, temperature=0.5, similarity=sim, weight=torch.eye(2))
@@ -96,7 +97,7 @@ def test_info_nce_bilinear_normalised_by_hand() -> None:
 
 
 @pytest.mark.parametrize("similarity", ["bilinear", "bilinear_normalised"])
-def test_info_nce_needs_a_d_by_d_weight(similarity: str) -> None:
+def test_info_nce_needs_a_d_by_d_weight(similarity: Similarity) -> None:
     with pytest.raises(AssertionError, match="weight"):
         info_nce(Q, K_POS, K_NEG, similarity=similarity)
     with pytest.raises(AssertionError, match="weight"):
@@ -105,7 +106,7 @@ def test_info_nce_needs_a_d_by_d_weight(similarity: str) -> None:
 
 def test_info_nce_rejects_an_unknown_similarity() -> None:
     with pytest.raises(ValueError, match="bilinear_normalised"):
-        info_nce(Q, K_POS, K_NEG, similarity="l2")
+        info_nce(Q, K_POS, K_NEG, similarity="l2")  # type: ignore[arg-type]
 
 
 def test_in_batch_negatives_excludes_self() -> None:
@@ -219,7 +220,7 @@ def test_mvd_paper_matches_naive_loop(feats, shared_neg: bool, private_neg: bool
 @pytest.mark.parametrize(
     ("similarity", "tau"), [("bilinear", 1.0), ("bilinear", 0.1), ("bilinear_normalised", 0.1)]
 )
-def test_mvd_paper_bilinear_matches_naive_loop(feats, similarity: str, tau: float) -> None:
+def test_mvd_paper_bilinear_matches_naive_loop(feats, similarity: Similarity, tau: float) -> None:
     f = feats
     W = torch.eye(5, dtype=torch.float64) + 0.3 * torch.randn(
         5, 5, generator=torch.Generator().manual_seed(1), dtype=torch.float64
@@ -253,8 +254,13 @@ def test_mvd_reference_matches_naive_loop(feats, positive, shared_neg, private_n
         shared_negatives=shared_neg,
         private_negatives=private_neg,
     )
+    s, p, sk, pk, pnk = (f[n].tolist() for n in ("s", "p", "sk", "pk", "pnk"))
     sh, pr = _naive_reference(
-        *(f[n].tolist() for n in ("s", "p", "sk", "pk", "pnk")),
+        s,
+        p,
+        sk,
+        pk,
+        pnk,
         positive,
         tau=0.1,
         shared_neg=shared_neg,
@@ -282,16 +288,18 @@ def test_ablation_switches_change_only_the_shared_term(feats) -> None:
 
     # Without shared negatives the batch items do not interact: the loss is the mean of the
     # one-sample losses; with them it is not.
-    def per_sample(**kw: bool) -> float:
-        return (
-            sum(
-                mvd_loss_paper(
-                    f["s"][b : b + 1], f["p"][b : b + 1], f["pn"][b : b + 1], **kw
-                ).shared.item()
-                for b in range(4)
+    def per_sample(shared_negatives: bool = True, private_negatives: bool = True) -> float:
+        one = [
+            mvd_loss_paper(
+                f["s"][b : b + 1],
+                f["p"][b : b + 1],
+                f["pn"][b : b + 1],
+                shared_negatives=shared_negatives,
+                private_negatives=private_negatives,
             )
-            / 4
-        )
+            for b in range(4)
+        ]
+        return sum(o.shared.item() for o in one) / 4
 
     assert per_sample(shared_negatives=False) == pytest.approx(no_shared.shared.item(), rel=1e-12)
     assert per_sample(private_negatives=True) != pytest.approx(full.shared.item())

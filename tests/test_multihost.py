@@ -97,7 +97,7 @@ def rogue_peer(endpoint: str, config: Path | None) -> zenoh.Session:
 
 def drain(sub: Subscription, wait_s: float, until: int | None = None) -> list[bytes]:
     """What arrives in `wait_s` (or until `until` payloads have)."""
-    deadline, got = time.monotonic() + wait_s, []
+    deadline, got = time.monotonic() + wait_s, list[bytes]()
     while time.monotonic() < deadline and (until is None or len(got) < until):
         s = sub.get(timeout=0.05)
         if s is not None:

@@ -170,7 +170,7 @@ def test_init_is_delta_orthogonal_and_orthogonal() -> None:
             w = m.weight
             centre = w[:, :, 1, 1]
             assert torch.count_nonzero(w) == torch.count_nonzero(centre)
-            assert torch.count_nonzero(m.bias) == 0
+            assert m.bias is not None and torch.count_nonzero(m.bias) == 0
             # (out, in) centre with out >= in: orthonormal columns scaled by the ReLU gain.
             eye = torch.eye(centre.shape[1])
             torch.testing.assert_close(centre.T @ centre, gain**2 * eye, atol=1e-5, rtol=0)

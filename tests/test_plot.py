@@ -193,8 +193,8 @@ def test_figure_has_one_axis_per_task_and_camera_set(runs: dict[str, list[Path]]
         assert labels == data.methods(task, col)
         for line in ax.lines:
             curve = data.curves[(task, col, str(line.get_label()))]
-            np.testing.assert_allclose(line.get_xdata(), curve.steps)
-            np.testing.assert_allclose(line.get_ydata(), curve.mean)
+            np.testing.assert_allclose(np.asarray(line.get_xdata(), float), curve.steps)
+            np.testing.assert_allclose(np.asarray(line.get_ydata(), float), curve.mean)
         assert len(ax.collections) == len(ax.lines)  # one std band per line
     assert fig.axes[0].get_title() == "all cameras"
     assert fig.axes[2].get_title() == "third-person (front)"

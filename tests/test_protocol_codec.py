@@ -300,9 +300,8 @@ def test_zip_bomb_is_rejected_without_allocating(codec: str) -> None:
     if codec == "zstd":
         for size in (-1, gib):  # -1: no content size in the frame header
             buf = io.BytesIO()
-            kw = {} if size < 0 else {"size": size}
             with zstandard.ZstdCompressor(level=1, write_content_size=size > 0).stream_writer(
-                buf, closefd=False, **kw
+                buf, size=size, closefd=False
             ) as w:
                 for _ in range(1024):
                     w.write(zeros)

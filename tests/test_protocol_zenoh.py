@@ -46,6 +46,7 @@ from protocol import (
     receive,
     zenoh_config,
 )
+from protocol.zenoh_transport import Mode
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[1]
@@ -102,7 +103,8 @@ def test_every_config_has_scouting_off(tmp_path: Path) -> None:
         assert scouting_is_off(zenoh_config(s)), s
     c = zenoh_config(cases[2])
     assert setting(c, "mode") == "client" and setting(c, "transport/link/tx/lease") == 2000
-    assert setting(c, "connect/retry")["period_max_ms"] == 8000
+    retry = setting(c, "connect/retry")
+    assert isinstance(retry, dict) and retry["period_max_ms"] == 8000
     assert setting(zenoh_config(cases[4]), "mode") == "router"  # the file's own mode is kept
     # the project's shipped configs must say it themselves, not rely on zenoh_config
     shipped = sorted((REPO / "deploy" / "zenoh").glob("*.json5"))
@@ -266,7 +268,11 @@ def test_topology_router_hub_forwards_but_a_peer_hub_does_not() -> None:
     """
     run = run_id("topo")
     key, token_key = keys.heartbeat_key(run, "actor", "b"), keys.alive_key(run, "actor", "b")
-    for hub_mode, member_mode, relays in (("router", "client", True), ("peer", "peer", False)):
+    topologies: tuple[tuple[Mode, Mode, bool], ...] = (
+        ("router", "client", True),
+        ("peer", "peer", False),
+    )
+    for hub_mode, member_mode, relays in topologies:
         port = free_port()
         hub = ZenohTransport(ZenohSettings(mode=hub_mode, listen=(f"tcp/127.0.0.1:{port}",)))
         members = [

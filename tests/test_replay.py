@@ -35,7 +35,13 @@ def frame(cam: int, s: int, e: int, o: int) -> np.ndarray:
 
 
 def chunk(
-    s: int, e: int, first: int, T: int, end: str | None = None, cams: tuple[str, ...] = CAMS
+    s: int,
+    e: int,
+    first: int,
+    T: int,
+    end: str | None = None,
+    cams: tuple[str, ...] = CAMS,
+    proprio: bool = True,
 ) -> dict[str, Any]:
     """add_chunk kwargs for steps first .. first+T-1 of stream s, episode e."""
     obs = list(range(0 if first == 0 else first + 1, first + T + 1))
@@ -50,7 +56,7 @@ def chunk(
         rewards=np.arange(first, first + T, dtype=np.float32) + 0.5,
         terminated=done if end == "terminated" else np.zeros(T, bool),
         truncated=done if end == "truncated" else np.zeros(T, bool),
-        proprio=np.array([[s, e, o] for o in obs], np.float32),
+        proprio=np.array([[s, e, o] for o in obs], np.float32) if proprio else None,
     )
 
 
@@ -176,7 +182,7 @@ def _reference_run(buf: ReplayBuffer, steps: int, seed: int) -> list[tuple[int, 
         for s in range(2)
     ]
     pos = [0, 0]
-    first_obs = {}  # (s, e) -> first obs index of the contiguous run held
+    first_obs: dict[tuple[int, int], int] = {}  # (s, e) -> first obs index of the run held
     while len(stored) < steps:
         s = int(rng.integers(2))
         kw = plans[s][pos[s]]
@@ -370,10 +376,10 @@ def test_more_streams_than_the_pool_holds_releases_the_stalest_history() -> None
         kw["proprio"] = None
         assert buf.add_chunk(**kw) == 2
     assert buf.frame_evictions > 0
-    assert buf.add_chunk(**{**chunk(11, 0, 2, 2), "proprio": None}) == 2  # newest kept its history
-    assert buf.add_chunk(**{**chunk(0, 0, 2, 2), "proprio": None}) == 0  # stalest lost it: a gap
+    assert buf.add_chunk(**chunk(11, 0, 2, 2, proprio=False)) == 2  # newest kept its history
+    assert buf.add_chunk(**chunk(0, 0, 2, 2, proprio=False)) == 0  # stalest lost it: a gap
     assert buf.gaps == 1
     buf.forget_stream("actor11")
-    assert buf.add_chunk(**{**chunk(11, 0, 4, 4), "proprio": None}) == 1
+    assert buf.add_chunk(**chunk(11, 0, 4, 4, proprio=False)) == 1
     got = check(buf.sample(400, np.random.default_rng(0)), f)
     assert got <= {(s, 0, j) for s in range(12) for j in range(8)}

@@ -11,7 +11,7 @@ from learner.core import Learner
 from learner.rate_limiter import RateLimiter
 from mvd.config import RunConfig, preset
 from protocol import decode, encode
-from protocol.messages import TransitionChunk
+from protocol.messages import TransitionChunk, Weights
 
 
 def smoke(**over: object) -> RunConfig:
@@ -32,7 +32,7 @@ def test_slow_learner_pauses_the_actor_and_data_starved_learner_waits(tmp_path) 
     cfg = smoke(runs_dir=str(tmp_path), learner={"init_steps": 20, "max_ahead": 10})
     actor = Actor(cfg, 0)
     learner = Learner(cfg, actor.spec)
-    actor.on_weights(decode(encode(learner.weights_message())))
+    actor.on_weights(decode(encode(learner.weights_message()), expect=Weights))
     # the learner never updates: the actor must stop at init_steps + max_ahead
     for _ in range(200):
         actor.on_progress(learner.progress_message({}))
@@ -57,11 +57,11 @@ def test_slow_learner_pauses_the_actor_and_data_starved_learner_waits(tmp_path) 
 def test_chunks_carry_each_frame_once_and_rebuild_in_replay(tmp_path) -> None:
     cfg = smoke(runs_dir=str(tmp_path))
     actor = Actor(cfg, 0)
-    chunks = []
+    chunks: list[TransitionChunk] = []
     while len(chunks) < 5:
         c = actor.step()
         if c is not None:
-            chunks.append(decode(encode(c)))
+            chunks.append(decode(encode(c), expect=TransitionChunk))
     steps = sum(c.steps for c in chunks)
     frames = sum(next(iter(c.frames.values())).shape[0] for c in chunks)
     episodes_started = sum(c.first_step == 0 for c in chunks)
@@ -254,7 +254,7 @@ def test_an_actor_counts_its_steps_the_progress_has_not_seen(tmp_path) -> None:
     cfg = smoke(runs_dir=str(tmp_path), total_steps=40, learner={"init_steps": 10})
     actor = Actor(cfg, 0)
     learner = Learner(cfg, actor.spec)
-    chunks = []
+    chunks: list[TransitionChunk] = []
     while len(chunks) < 2:
         c = actor.step()
         if c is not None:
@@ -289,9 +289,7 @@ def test_two_actors_toward_the_budget_end_it_exactly(tmp_path) -> None:
     def chunk(a: Actor) -> TransitionChunk:
         while (c := a.step()) is None:
             pass
-        m = decode(encode(c))
-        assert isinstance(m, TransitionChunk)
-        return m
+        return decode(encode(c), expect=TransitionChunk)
 
     first = [chunk(actors[0]), chunk(actors[1])]  # 10 steps each, each opening an episode
     assert [c.steps for c in first] == [10, 10] and first[0].first_step == 0
@@ -303,9 +301,9 @@ def test_two_actors_toward_the_budget_end_it_exactly(tmp_path) -> None:
     assert np.array_equal(stored.actions, crossing.actions[:5])
     assert all(f.shape[0] == 5 for f in stored.frames.values())  # not an episode's first chunk
     assert learner.ingest(past) is None
-    c = learner.counters
-    assert c.env_steps == 25 == len(learner.replay) and c.past_budget_steps == 5 + 10
-    assert learner.done and c.seq_gaps == 0 and c.duplicate_chunks == 0
+    counts = learner.counters
+    assert counts.env_steps == 25 == len(learner.replay) and counts.past_budget_steps == 5 + 10
+    assert learner.done and counts.seq_gaps == 0 and counts.duplicate_chunks == 0
     received = learner.progress_message({}).received
     assert received == {"actor0": crossing.position, "actor1": past.position}
     # an episode's first chunk keeps its reset frame: K = T + 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 import pytest
@@ -22,7 +23,13 @@ from mvd.checkpoint import list_checkpoints, load_checkpoint
 from mvd.config import RunConfig, preset
 from mvd.types import ObsSpec
 
-FAST = {"ig_steps": 6, "nt_samples": 5}
+
+class _Fast(TypedDict):
+    ig_steps: int
+    nt_samples: int
+
+
+FAST: _Fast = {"ig_steps": 6, "nt_samples": 5}
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +74,9 @@ def test_policy_gives_the_agents_maps_and_a_seed_repeats(trained: tuple[RunConfi
     b = raw_saliency(policy, obs, ["cam_b"], seed=3, **FAST)
     assert list(a) == ["cam_b"]
     np.testing.assert_allclose(a["cam_b"].shared, b["cam_b"].shared, rtol=1e-4, atol=1e-8)
-    np.testing.assert_allclose(a["cam_b"].private, b["cam_b"].private, rtol=1e-4, atol=1e-8)
+    a_private, b_private = a["cam_b"].private, b["cam_b"].private
+    assert a_private is not None and b_private is not None
+    np.testing.assert_allclose(a_private, b_private, rtol=1e-4, atol=1e-8)
     fig = draw_saliency(obs, a)
     assert len(fig.axes) == 3  # images, shared, private for one camera
 

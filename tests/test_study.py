@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import TypedDict
 
 import pytest
 from cluster_helpers import EXE, cli_here
@@ -621,6 +622,11 @@ def test_bad_then_seeds_name_the_allowed_values(tmp_path: Path, then_seeds: str,
     assert why in str(e.value)
 
 
+class _Window(TypedDict):
+    up_to: int
+    eval_every: int
+
+
 def test_own_success_reads_the_budget_evaluation_of_the_own_cameras() -> None:
     def row(step: int, cams: str, success: float, fail: str = "") -> dict[str, str]:
         return {
@@ -641,7 +647,7 @@ def test_own_success_reads_the_budget_evaluation_of_the_own_cameras() -> None:
         row(30_000, "third_person_front", math.nan),
         {"env_step": "", "camera_set": "all", "success_rate": "1.0", "fail_schedule": ""},
     ]
-    kw = {"up_to": 30_000, "eval_every": 2500}
+    kw: _Window = {"up_to": 30_000, "eval_every": 2500}
     assert own_success(rows, "all", **kw) == pytest.approx(0.3)
     assert own_success(rows, "all", measure="best", **kw) == 0.6
     assert own_success(rows, "first_person", **kw) == 0.9  # the NaN row does not poison it

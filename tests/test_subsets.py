@@ -18,7 +18,7 @@ from actors.evaluator import Evaluator, camera_subset, onlooker_subset
 from deploy.supervisor import Supervisor
 from learner.core import Learner
 from mvd.agents import Policy
-from mvd.config import camera_set_name, eval_camera_sets, preset
+from mvd.config import Method, camera_set_name, eval_camera_sets, preset
 from mvd.envs.specs import PANDA_CAMERAS
 from mvd.types import ObsSpec
 
@@ -27,7 +27,7 @@ FP, FRONT, SIDE = PANDA_CAMERAS
 TINY = preset("smoke").agent  # small nets; the spec below gives them three Panda cameras
 
 
-def three_camera_policy(method: str = "mvd") -> Policy:
+def three_camera_policy(method: Method = "mvd") -> Policy:
     spec = ObsSpec(cameras=PANDA_CAMERAS, image_shape=(3, 16, 16), action_dim=3)
     return Policy(replace(TINY, method=method), spec, seed=0)
 
@@ -44,7 +44,7 @@ def z_at(policy: Policy, state: torch.Tensor, obs: dict[str, np.ndarray], cams: 
 
 
 @pytest.mark.parametrize("method", ["mvd", "mvd_shared_only"])
-def test_z_comes_only_from_the_evaluated_cameras(method: str) -> None:
+def test_z_comes_only_from_the_evaluated_cameras(method: Method) -> None:
     policy = three_camera_policy(method)
     subset = (FP, SIDE)
     obs = observation(0)

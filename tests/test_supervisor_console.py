@@ -69,7 +69,7 @@ def sup(tmp_path: Path) -> Iterator[tuple[Supervisor, Path]]:
     console = Console(width=200, file=open(screen, "w"))  # noqa: SIM115
     s = Supervisor(cfg, console=console)
     for c in s.children:
-        c.popen = subprocess.Popen(["sleep", "60"])  # type: ignore[assignment]
+        c.popen = subprocess.Popen(["sleep", "60"])
     try:
         yield s, screen
     finally:

@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from mvd.agents import Agent, make_agent
 from mvd.agents.reference_update import reference_optimizers, reference_update
-from mvd.config import MVDConfig
+from mvd.config import Method, MVDConfig
 from mvd.types import ObsSpec
 
 
@@ -85,7 +85,7 @@ def test_the_reference_would_catch_one_summed_adam() -> None:
 
 
 @pytest.mark.parametrize("method", ["mvd", "single"])
-def test_reconstruction_alone_moves_the_encoders_by_a_full_adam_step(method: str) -> None:
+def test_reconstruction_alone_moves_the_encoders_by_a_full_adam_step(method: Method) -> None:
     """With every other optimiser frozen (lr 0), one update still moves each encoder weight that
     L_rec reaches by ~lr (Adam's first step is lr · g/|g|): the reconstruction has a normalised
     step of its own. Summed into the critic's Adam it moved them by ~1e-4 of that."""

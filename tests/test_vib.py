@@ -7,11 +7,12 @@ from dataclasses import replace
 
 import numpy as np
 import torch
-from agent_helpers import CAMS3, TINY, make_batch
+from agent_helpers import CAMS3, TINY, make_batch, net
 
 from mvd.agents import Policy, make_agent
 from mvd.agents.representation import VIBConcat
 from mvd.config import AgentConfig
+from mvd.nets import Encoder, FeatureHead
 from mvd.types import ObsSpec
 
 SPEC = ObsSpec(CAMS3, (3, 16, 16), 2, 0)
@@ -60,7 +61,7 @@ def test_bottleneck_mean_and_log_std_pass_layernorm_and_tanh() -> None:
     rep = VIBConcat(vib(), SPEC)
     nets = rep.build()
     with torch.no_grad():
-        for p in nets["view1"].head.parameters():
+        for p in net(nets, "view1", Encoder).head.parameters():
             p.mul_(1e4)  # a head that would give huge raw outputs
     feats = rep.encode(nets, images())
     assert feats.mu_BKD is not None and feats.log_std_BKD is not None
@@ -130,10 +131,14 @@ def test_decoder_reads_pre_bottleneck_features() -> None:
     # The third-person reconstruction reaches the convs through its own head, never the
     # bottleneck's (mu, log_std) head.
     for n in (1, 2):
-        assert nets[f"view{n}"].head.weight.grad is None
-        assert nets[f"view{n}"].convs[0].weight.grad is not None
-        assert nets[f"recon{n}"].linear.weight.grad is not None
-    assert nets["view0"].head.weight.grad is not None  # first person: its z slot is pre-bottleneck
+        view = net(nets, f"view{n}", Encoder)
+        assert view.head.weight.grad is None
+        first_conv = view.convs[0]
+        assert isinstance(first_conv, torch.nn.Conv2d) and first_conv.weight.grad is not None
+        assert net(nets, f"recon{n}", FeatureHead).linear.weight.grad is not None
+    assert (
+        net(nets, "view0", Encoder).head.weight.grad is not None
+    )  # first person: its z slot is pre-bottleneck
 
 
 def test_drq_builds_no_decoder_heads_and_beta_defaults_to_hsu() -> None:

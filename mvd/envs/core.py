@@ -83,6 +83,7 @@ class MultiViewEnv(gym.Env[dict[str, Any], NDArray[np.float32]]):
     """
 
     metadata = {"render_modes": []}  # noqa: RUF012  (gymnasium declares it a plain attribute)
+    observation_space: spaces.Dict  # a Box per camera (+ "proprio")
 
     def __init__(
         self,
