@@ -366,7 +366,7 @@ class WeightsFollower:
             time.sleep(wait_s)
         newest: Weights | None = None
         for msg in receive(self.sub, self.limits, self.run_id, self.counters, expect=Weights):
-            if isinstance(msg, Weights) and self._trusted(msg):
+            if self._trusted(msg):
                 newest = msg
         if newest is not None:
             self.broadcast_seen = True

@@ -76,8 +76,8 @@ class Spool:
         for path in paths:
             try:
                 payload = path.read_bytes()
-                msg = decode(payload)
-                if not isinstance(msg, TransitionChunk) or msg.position != int(path.stem):
+                msg = decode(payload, expect=TransitionChunk)
+                if msg.position != int(path.stem):
                     raise ValueError("not the chunk its name says")
             except (OSError, ValueError) as e:  # DecodeError is a ValueError
                 self.unreadable += 1

@@ -64,14 +64,12 @@ class _Inbox:
         if payload is None:
             return None
         try:
-            msg = decode(payload, limits=self.limits, expected_run=self.run)
+            msg = decode(payload, limits=self.limits, expected_run=self.run, expect=Weights)
         except DecodeError as e:
             self.counters.drop(e.reason, str(e))
             log.warning("latest weights dropped: %s", e)
             return None
-        if not isinstance(msg, Weights) or not self._trusted(msg):
-            return None
-        return msg
+        return msg if self._trusted(msg) else None
 
     def drops(self) -> dict[str, int]:
         """What this inbox dropped, by reason (`dropped_<reason>`, for heartbeats)."""
@@ -85,14 +83,14 @@ class _Inbox:
         if wait_s and not len(self.weights) and not len(self.progress):
             time.sleep(wait_s)
         newest: Weights | None = None
-        for msg in receive(self.weights, self.limits, self.run, self.counters):
-            if isinstance(msg, Weights) and self._trusted(msg):
+        for msg in receive(self.weights, self.limits, self.run, self.counters, expect=Weights):
+            if self._trusted(msg):
                 newest = msg  # the last received is the newest
         if newest is not None:
             role.on_weights(newest)
-        for msg in receive(self.progress, self.limits, self.run, self.counters):
-            if isinstance(msg, Progress) and self._trusted(msg):
-                role.on_progress(msg)
+        for p in receive(self.progress, self.limits, self.run, self.counters, expect=Progress):
+            if self._trusted(p):
+                role.on_progress(p)
 
 
 class LearnerWatch:

@@ -39,13 +39,11 @@ def show_status(cfg: RunConfig, *, wait_s: float = 5.0, console: Console | None 
         deadline = time.monotonic() + wait_s
         while progress is None and time.monotonic() < deadline:
             for msg in receive(progress_sub, None, run, counters, expect=Progress):
-                assert isinstance(msg, Progress)
                 progress = msg
             time.sleep(0.05)
         evals = {
             (m.camera_set, m.fail_schedule or ""): m
-            for m in receive(eval_sub, None, run, counters)
-            if isinstance(m, EvalResult)
+            for m in receive(eval_sub, None, run, counters, expect=EvalResult)
         }
     finally:
         transport.close()

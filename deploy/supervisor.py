@@ -28,7 +28,7 @@ from protocol.codec import Limits
 from protocol.messages import EvalResult, Heartbeat, Progress
 from protocol.receive import ReceiveCounters, receive
 from protocol.session import ACCESS_ENV, SessionStoppedError, open_transport
-from protocol.transport import Transport
+from protocol.transport import Subscription, Transport
 from protocol.trust import learner_message_ok
 from runtime.process import EXIT_NO_READABLE_CHECKPOINT, PARENT_ENV
 
@@ -289,10 +289,11 @@ class Supervisor:
         run = self.cfg.run_id
         limits = Limits(cameras=frozenset(train_cameras(self.cfg)))
         counters = ReceiveCounters()
-        self._subs = [
-            transport.subscribe(keys.progress_key(run), maxsize=8, newest_wins=True),
-            transport.subscribe(keys.eval_all_key(run), maxsize=64),
-            transport.subscribe(keys.heartbeat_all_key(run), maxsize=256),
+        # each key with the one kind it carries (another is a "wrong_type" drop)
+        self._subs: list[tuple[Subscription, type[Progress | EvalResult | Heartbeat]]] = [
+            (transport.subscribe(keys.progress_key(run), maxsize=8, newest_wins=True), Progress),
+            (transport.subscribe(keys.eval_all_key(run), maxsize=64), EvalResult),
+            (transport.subscribe(keys.heartbeat_all_key(run), maxsize=256), Heartbeat),
         ]
 
         def on_alive(key: str, alive: bool) -> None:
@@ -304,8 +305,8 @@ class Supervisor:
         self._receive = (limits, run, counters)
 
     def _drain(self) -> None:
-        for sub in self._subs:
-            for m in receive(sub, *self._receive):
+        for sub, kind in self._subs:
+            for m in receive(sub, *self._receive, expect=kind):
                 self.record(m)
 
     def record(self, msg: object) -> None:

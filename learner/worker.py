@@ -331,9 +331,10 @@ class LearnerLoop:
     # -- the parts ---------------------------------------------------------------------------------
     def _receive(self) -> None:
         learner, run = self.learner, self.run
-        for msg in receive(self.chunks_sub, self.limits, run, self.counters):
+        chunks = receive(self.chunks_sub, self.limits, run, self.counters, expect=TransitionChunk)
+        for msg in chunks:
             past = learner.counters.past_budget_steps
-            stored = learner.ingest(msg) if isinstance(msg, TransitionChunk) else None
+            stored = learner.ingest(msg)
             if learner.counters.past_budget_steps > past:
                 log.info(
                     "%d env steps of %s past the budget of %d left out",
@@ -354,15 +355,14 @@ class LearnerLoop:
                         },
                         learner.counters.env_steps,
                     )
-        for msg in receive(self.eval_sub, self.limits, run, self.eval_counters):
-            if isinstance(msg, EvalResult):
-                self.scalars.add(
-                    {
-                        f"eval/{msg.camera_set}/success": msg.success_rate,
-                        f"eval/{msg.camera_set}/return": msg.mean_return,
-                    },
-                    msg.env_step,
-                )
+        for ev in receive(self.eval_sub, self.limits, run, self.eval_counters, expect=EvalResult):
+            self.scalars.add(
+                {
+                    f"eval/{ev.camera_set}/success": ev.success_rate,
+                    f"eval/{ev.camera_set}/return": ev.mean_return,
+                },
+                ev.env_step,
+            )
 
     def _publish_weights(self) -> None:
         self.latest = encode(self.learner.weights_message())

@@ -412,7 +412,10 @@ def _decode(
     if cls is None:
         raise DecodeError("malformed", f"unknown message type tag {view[3]}")
     if expect is not None and not issubclass(cls, expect):
-        raise DecodeError("wrong_type", f"got a {cls.__name__} where {expect} was expected")
+        wanted = " or ".join(
+            c.__name__ for c in (expect if isinstance(expect, tuple) else [expect])
+        )
+        raise DecodeError("wrong_type", f"got a {cls.__name__} where a {wanted} was expected")
     try:
         obj = msgpack.unpackb(
             view[HEADER_LEN:],

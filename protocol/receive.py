@@ -8,7 +8,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar, overload
 
 from protocol.codec import DecodeError, Limits, decode
 from protocol.messages import Message
@@ -69,6 +69,33 @@ class ReceiveCounters:
         }
 
 
+_M = TypeVar("_M")
+
+
+@overload
+def receive(
+    sub: Subscription,
+    limits: Limits | None,
+    expected_run: str | None,
+    counters: ReceiveCounters,
+    *,
+    max_items: int | None = None,
+    expect: type[_M],
+) -> list[_M]: ...
+
+
+@overload
+def receive(
+    sub: Subscription,
+    limits: Limits | None,
+    expected_run: str | None,
+    counters: ReceiveCounters,
+    *,
+    max_items: int | None = None,
+    expect: tuple[type[Any], ...] | None = None,
+) -> list[Message]: ...
+
+
 def receive(
     sub: Subscription,
     limits: Limits | None,
@@ -77,8 +104,10 @@ def receive(
     *,
     max_items: int | None = None,
     expect: type[Any] | tuple[type[Any], ...] | None = None,
-) -> list[Message]:
-    """Decode what `sub` holds now (up to `max_items`), count every drop, return the good ones."""
+) -> list[Any]:
+    """Decode what `sub` holds now (up to `max_items`), count every drop, return the good ones.
+    `expect`: the message class(es) this key carries; another is a "wrong_type" drop (one class
+    types the result)."""
     _, seen = counters._overflow_seen.get(id(sub), (sub, 0))
     overflow = sub.dropped_overflow
     if sub.newest_wins:
@@ -88,7 +117,7 @@ def receive(
             "overflow", overflow - seen, f"subscription {sub.key_expr} full ({sub.maxsize})"
         )
     counters._overflow_seen[id(sub)] = (sub, overflow)
-    out: list[Message] = []
+    out: list[Any] = []
     for sample in sub.drain(max_items):
         counters.received += 1
         try:

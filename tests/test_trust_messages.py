@@ -11,11 +11,12 @@ from pathlib import Path
 import pytest
 
 from actors.actor import Actor
-from actors.worker import run_actor
+from actors.worker import _Inbox, run_actor
 from learner.core import Learner
+from learner.worker import LearnerLoop
 from mvd.config import RunConfig, preset
 from protocol import InProcessBus, InProcessTransport, ReceiveCounters, encode, keys, receive
-from protocol.messages import Progress
+from protocol.messages import Heartbeat, Progress
 from protocol.transport import Sample, Subscription
 from protocol.trust import learner_message_ok
 
@@ -95,3 +96,41 @@ def test_a_fake_done_does_not_stop_an_actor(tmp_path: Path) -> None:
         t.join(30)
     assert not t.is_alive()
     assert out and out[0].progress is not None and not out[0].progress.done
+
+
+def test_a_well_formed_message_of_another_kind_on_a_key_is_counted_and_dropped(
+    tmp_path: Path,
+) -> None:
+    """Each key carries one kind: a heartbeat of this run on the learner's transitions and
+    evaluation keys, or on an actor's weights and progress keys, is a "wrong_type" drop that
+    the progress reports, not a message skipped without a trace (they used to be)."""
+    cfg = smoke(tmp_path)
+    run = cfg.run_id
+    bus = InProcessBus()
+    rogue = InProcessTransport(bus)
+    beat = encode(
+        Heartbeat(
+            run_id=run, sender="a0", seq=0, role="actor", process_id="a0", pid=1, status="running"
+        )
+    )
+    progress_sub = rogue.subscribe(keys.progress_key(run), maxsize=100)
+    loop = LearnerLoop(cfg, InProcessTransport(bus), resume=False, progress_every_s=0)
+    try:
+        rogue.publish(keys.transitions_key(run, "actor0"), beat)
+        rogue.publish(keys.eval_key(run, "all"), beat)
+        loop.tick()
+    finally:
+        loop.close()
+    assert loop.counters.dropped == {"wrong_type": 1}
+    assert loop.eval_counters.dropped == {"wrong_type": 1}
+    assert loop.learner.counters.env_steps == 0
+    published = receive(progress_sub, None, run, ReceiveCounters(), expect=Progress)
+    assert published and published[-1].drops["wrong_type"] == 1
+
+    inbox = _Inbox(cfg, InProcessTransport(bus))
+    got: list[object] = []
+    role = type("Role", (), {"on_weights": got.append, "on_progress": got.append})()
+    rogue.publish(keys.weights_key(run), beat)
+    rogue.publish(keys.progress_key(run), beat)
+    inbox.poll(role)
+    assert got == [] and inbox.counters.dropped == {"wrong_type": 2}
