@@ -123,6 +123,24 @@ def parse_alive_key(key: str) -> tuple[str, str, str]:
     return run, role, check_name(pid, "process id")
 
 
+def fixed_by_key(key: str) -> dict[str, str]:
+    """The message fields that a key of the run fixes, and their values: who may put on the key
+    (access control, `protocol.access`) is who the message may say it is. transitions/<actor>:
+    `sender`; heartbeat/<role>/<id>: `role`, `process_id` and `sender`; eval/<camera_set>:
+    `camera_set`. Other keys fix none (weights and progress: `protocol.trust`)."""
+    parts = key.split("/")
+    if len(parts) < 4 or parts[0] != PREFIX:
+        return {}
+    kind = parts[2]
+    if kind == "transitions" and len(parts) == 4:
+        return {"sender": parts[3]}
+    if kind == "heartbeat" and len(parts) == 5:
+        return {"role": parts[3], "process_id": parts[4], "sender": parts[4]}
+    if kind == "eval" and len(parts) == 4:
+        return {"camera_set": parts[3]}
+    return {}
+
+
 def run_all_key(run: str) -> str:
     """mvd/<run>/**: everything of a run (serial mode's single bus, debugging taps)."""
     return _key(run, "**")

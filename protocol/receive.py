@@ -10,6 +10,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, TypeVar, overload
 
+from protocol import keys
 from protocol.codec import DecodeError, Limits, decode
 from protocol.messages import Message
 from protocol.transport import Subscription
@@ -124,6 +125,14 @@ def receive(
             msg = decode(sample.payload, limits=limits, expected_run=expected_run, expect=expect)
         except DecodeError as e:
             counters.drop(e.reason, f"on {sample.key}: {e}")
+            continue
+        wrong = [
+            f"{name} {getattr(msg, name)!r}"
+            for name, value in keys.fixed_by_key(sample.key).items()
+            if getattr(msg, name, value) != value
+        ]
+        if wrong:  # an actor's chunk that says it is another's would steer that one's stream
+            counters.drop("key_mismatch", f"on {sample.key}: {', '.join(wrong)}")
             continue
         counters.decoded += 1
         out.append(msg)

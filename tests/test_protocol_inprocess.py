@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -142,22 +143,30 @@ def test_receive_counts_and_drops_with_one_log_line_per_reason(
     sub = t.subscribe(keys.transitions_all_key(RUN), maxsize=50)
     key = keys.transitions_key(RUN, "x")
     rng = np.random.default_rng(0)
-    good = [make_chunk(rng, run=RUN, seq=i, T=2, first_step=2 + 2 * i) for i in range(5)]
+    good = [
+        make_chunk(rng, run=RUN, sender="x", seq=i, T=2, first_step=2 + 2 * i) for i in range(5)
+    ]
     hb = Heartbeat(run_id=RUN, sender="x", seq=0, role="actor", process_id="x", pid=1, status="ok")
     for g in good:
         t.publish(key, b"garbage")
         t.publish(key, b"more garbage")
-        t.publish(key, encode(make_chunk(rng, run="foreign", T=2, first_step=2)))
+        t.publish(key, encode(make_chunk(rng, run="foreign", sender="x", T=2, first_step=2)))
         t.publish(key, encode(hb))
+        t.publish(key, encode(dataclasses.replace(g, sender="y")))  # x saying it is y
         t.publish(key, encode(g))
     counters = ReceiveCounters()
     with caplog.at_level(logging.WARNING, logger="protocol.receive"):
         out = receive(sub, None, RUN, counters, expect=TransitionChunk)
     assert [m.seq for m in out] == [0, 1, 2, 3, 4]
-    assert counters.received == 25 and counters.decoded == 5
-    assert counters.dropped == {"malformed": 10, "foreign_run": 5, "wrong_type": 5}
+    assert counters.received == 30 and counters.decoded == 5
+    assert counters.dropped == {
+        "malformed": 10,
+        "foreign_run": 5,
+        "wrong_type": 5,
+        "key_mismatch": 5,
+    }
     # one line per reason, not one per message (other loggers: a thread another test left)
-    assert len([r for r in caplog.records if r.name == "protocol.receive"]) == 3
+    assert len([r for r in caplog.records if r.name == "protocol.receive"]) == 4
     # overflow is counted too
     for _ in range(60):
         t.publish(key, encode(good[0]))
@@ -174,7 +183,7 @@ def test_a_newest_wins_subscription_counts_what_newer_samples_replaced_apart_fro
     # an evaluator busy for minutes while weights keep coming loads the newest; the ones in
     # between are superseded, not lost: no drop counted, no warning logged
     t = InProcessTransport()
-    key = keys.transitions_key(RUN, "x")
+    key = keys.transitions_key(RUN, "actor-0")  # make_chunk's sender
     sub = t.subscribe(key, maxsize=4, newest_wins=True)
     plain = t.subscribe(key, maxsize=4)
     rng = np.random.default_rng(0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from protocol import keys, messages
@@ -139,3 +141,30 @@ def test_protocol_imports_neither_torch_nor_mvd() -> None:
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_the_keys_that_name_their_publisher_fix_those_fields_of_the_message() -> None:
+    r = "run-1"
+    assert keys.fixed_by_key(keys.transitions_key(r, "actor0")) == {"sender": "actor0"}
+    assert keys.fixed_by_key(keys.heartbeat_key(r, "evaluator", "eval-all")) == {
+        "role": "evaluator",
+        "process_id": "eval-all",
+        "sender": "eval-all",
+    }
+    assert keys.fixed_by_key(keys.eval_key(r, "a+b")) == {"camera_set": "a+b"}
+    for free in (keys.weights_key(r), keys.progress_key(r), "other/r/transitions/a", "x"):
+        assert keys.fixed_by_key(free) == {}
+    # every field a key fixes is a field of the message its wire carries (a renamed field
+    # would pass the check unseen: `receive` reads it with getattr)
+    sample = {"<actor_id>": "actor0", "<role>": "actor", "<id>": "actor0", "<camera_set>": "all"}
+    fixed_any = 0
+    for wire in keys.wiring(r):
+        key = wire.key
+        for slot, value in sample.items():
+            key = key.replace(slot, value)
+        fixed = keys.fixed_by_key(key)
+        if fixed:
+            fields = {f.name for f in dataclasses.fields(getattr(messages, wire.message))}
+            assert set(fixed) <= fields, (wire.key, wire.message)
+            fixed_any += 1
+    assert fixed_any == 3  # transitions, heartbeats, evaluations

@@ -16,7 +16,7 @@ from learner.core import Learner
 from learner.worker import LearnerLoop
 from mvd.config import RunConfig, preset
 from protocol import InProcessBus, InProcessTransport, ReceiveCounters, encode, keys, receive
-from protocol.messages import Heartbeat, Progress
+from protocol.messages import Heartbeat, Progress, TransitionChunk
 from protocol.transport import Sample, Subscription
 from protocol.trust import learner_message_ok
 
@@ -134,3 +134,38 @@ def test_a_well_formed_message_of_another_kind_on_a_key_is_counted_and_dropped(
     rogue.publish(keys.progress_key(run), beat)
     inbox.poll(role)
     assert got == [] and inbox.counters.dropped == {"wrong_type": 2}
+
+
+def first_chunk(actor: Actor) -> TransitionChunk:
+    while (chunk := actor.step()) is None:
+        pass
+    return chunk
+
+
+def test_an_actor_cannot_speak_for_another_actor(tmp_path: Path) -> None:
+    """Access control lets actor0 put on transitions/actor0 only; a chunk there that says it is
+    actor1's, far ahead in actor1's stream, is a "key_mismatch" drop. Taken at its word, it went
+    into the replay as actor1's data and made actor1's real chunks look like resends, dropped
+    as duplicates."""
+    cfg = smoke(tmp_path)
+    run = cfg.run_id
+    bus = InProcessBus()
+    rogue = InProcessTransport(bus)
+    actors = [Actor(cfg, 0), Actor(cfg, 1)]
+    try:
+        first = [first_chunk(a) for a in actors]
+    finally:
+        for a in actors:
+            a.close()
+    posing = dataclasses.replace(first[0], sender="actor1", seq=first[1].seq + 1000)
+    loop = LearnerLoop(cfg, InProcessTransport(bus), resume=False)
+    try:
+        rogue.publish(keys.transitions_key(run, "actor0"), encode(posing))
+        rogue.publish(keys.transitions_key(run, "actor1"), encode(first[1]))
+        loop.tick()
+    finally:
+        loop.close()
+    assert loop.counters.dropped == {"key_mismatch": 1}
+    counts = loop.learner.counters
+    assert counts.env_steps == first[1].steps and counts.duplicate_chunks == 0
+    assert loop.learner.progress_message({}).received == {"actor1": first[1].position}
