@@ -52,6 +52,7 @@ def _settings(endpoint: str, listen: bool) -> ZenohSettings:
 
 def _receiver(endpoint: str, seconds: float, n_actors: int, out: mp.Queue) -> None:
     from protocol import keys
+    from protocol.messages import TransitionChunk
     from protocol.receive import ReceiveCounters, receive
     from protocol.zenoh_transport import ZenohTransport
 
@@ -62,10 +63,10 @@ def _receiver(endpoint: str, seconds: float, n_actors: int, out: mp.Queue) -> No
     ready = 0
     deadline = time.monotonic() + seconds + 60
     while time.monotonic() < deadline:
-        for msg in receive(sub, None, "bench", counters):
+        for msg in receive(sub, None, "bench", counters, expect=TransitionChunk):
             if first is None:
                 first = time.monotonic()
-            steps += msg.steps  # type: ignore[union-attr]
+            steps += msg.steps
         if first is not None and time.monotonic() - first >= seconds:
             break
         time.sleep(0.002)

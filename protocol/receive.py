@@ -8,11 +8,10 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, TypeVar, overload
+from typing import Any, TypeVar
 
 from protocol import keys
 from protocol.codec import DecodeError, Limits, decode
-from protocol.messages import Message
 from protocol.transport import Subscription
 
 log = logging.getLogger(__name__)
@@ -73,42 +72,18 @@ class ReceiveCounters:
 _M = TypeVar("_M")
 
 
-@overload
 def receive(
     sub: Subscription,
     limits: Limits | None,
     expected_run: str | None,
     counters: ReceiveCounters,
     *,
+    expect: type[_M] | tuple[type[_M], ...],
     max_items: int | None = None,
-    expect: type[_M],
-) -> list[_M]: ...
-
-
-@overload
-def receive(
-    sub: Subscription,
-    limits: Limits | None,
-    expected_run: str | None,
-    counters: ReceiveCounters,
-    *,
-    max_items: int | None = None,
-    expect: tuple[type[Any], ...] | None = None,
-) -> list[Message]: ...
-
-
-def receive(
-    sub: Subscription,
-    limits: Limits | None,
-    expected_run: str | None,
-    counters: ReceiveCounters,
-    *,
-    max_items: int | None = None,
-    expect: type[Any] | tuple[type[Any], ...] | None = None,
-) -> list[Any]:
+) -> list[_M]:
     """Decode what `sub` holds now (up to `max_items`), count every drop, return the good ones.
-    `expect`: the message class(es) this key carries; another is a "wrong_type" drop (one class
-    types the result)."""
+    `expect`: the message class this key carries (a tap on several keys: a tuple); another is
+    a "wrong_type" drop."""
     _, seen = counters._overflow_seen.get(id(sub), (sub, 0))
     overflow = sub.dropped_overflow
     if sub.newest_wins:

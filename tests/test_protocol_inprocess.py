@@ -170,9 +170,9 @@ def test_receive_counts_and_drops_with_one_log_line_per_reason(
     # overflow is counted too
     for _ in range(60):
         t.publish(key, encode(good[0]))
-    assert len(receive(sub, None, RUN, counters, max_items=10)) == 10
+    assert len(receive(sub, None, RUN, counters, expect=TransitionChunk, max_items=10)) == 10
     assert counters.dropped["overflow"] == 10
-    assert len(receive(sub, None, RUN, counters)) == 40
+    assert len(receive(sub, None, RUN, counters, expect=TransitionChunk)) == 40
     assert counters.as_dict()["dropped_overflow"] == 10
     t.close()
 
@@ -192,15 +192,17 @@ def test_a_newest_wins_subscription_counts_what_newer_samples_replaced_apart_fro
         t.publish(key, encode(m))
     counters, plain_counters = ReceiveCounters(), ReceiveCounters()
     with caplog.at_level(logging.WARNING, logger="protocol.receive"):
-        got = receive(sub, None, RUN, counters)
+        got = receive(sub, None, RUN, counters, expect=TransitionChunk)
     assert [m.seq for m in got] == [6, 7, 8, 9]
     assert counters.superseded == 6 and counters.dropped == {}
     assert not [r for r in caplog.records if r.name == "protocol.receive"]
     assert counters.as_dict()["superseded"] == 6
-    assert len(receive(plain, None, RUN, plain_counters)) == 4  # the same queue, counted as lost
+    assert (
+        len(receive(plain, None, RUN, plain_counters, expect=TransitionChunk)) == 4
+    )  # the same queue, counted as lost
     assert plain_counters.dropped == {"overflow": 6} and plain_counters.superseded == 0
     t.publish(key, encode(sent[0]))
-    receive(sub, None, RUN, counters)
+    receive(sub, None, RUN, counters, expect=TransitionChunk)
     assert counters.superseded == 6  # counted once
     t.close()
 

@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -46,6 +47,7 @@ from protocol import (
     receive,
     zenoh_config,
 )
+from protocol.messages import Message
 from protocol.zenoh_transport import Mode
 
 pytestmark = pytest.mark.timeout(60)
@@ -147,7 +149,7 @@ def test_every_message_type_and_20mb_weights_cross_processes(
     with spawned(child_publish_all, port, run, 3, 20, done, errors):
         t0 = time.perf_counter()
         while len(got) < len(expected) + 1 and time.perf_counter() - t0 < 30:
-            got += receive(sub, None, run, counters)
+            got += receive(sub, None, run, counters, expect=get_args(Message))  # every kind
             time.sleep(0.01)
         done.set()
     assert errors.empty(), errors.get()

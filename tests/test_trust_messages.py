@@ -40,7 +40,7 @@ def test_one_counter_over_two_subscriptions_counts_each_overflow_once() -> None:
     counters = ReceiveCounters()
     for _ in range(4):  # a role polls both in turn, again and again
         for sub in subs:
-            receive(sub, None, "r", counters)
+            receive(sub, None, "r", counters, expect=Progress)
     assert counters.dropped["overflow"] == 6  # not a multiple of it (53,635 for 17 seen)
 
 
