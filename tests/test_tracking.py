@@ -46,6 +46,7 @@ def test_a_run_logs_every_tensorboard_scalar_to_wandb_too(tmp_path: Path) -> Non
         timeout=180,
     )
     assert r.returncode == 0, r.stderr[-2000:]
+    assert "serial run w: 300 env steps" in r.stderr  # its cost, said before it starts
     folder = tmp_path / "runs" / "w"
     logs = list((folder / "wandb").glob("offline-run-*-w/run-w.wandb"))
     assert len(logs) == 1, list((folder / "wandb").rglob("*"))  # its W&B id is the run id

@@ -312,6 +312,9 @@ def serial(
                 )
             err.print(f"--new: moved the old run {run} to {r.replace_aside(folder)}")
         o.check_device(cfg)
+        from deploy.cost import estimate
+
+        say(estimate(cfg, say=say).line(f"serial run {run}"))
         from deploy.serial import run_serial  # torch: after the refusals (a 2 s import)
 
         with r.hold(folder, run):
