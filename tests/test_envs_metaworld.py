@@ -185,8 +185,11 @@ def test_paper_render_matches_fast_render_view() -> None:
 def test_close_frees_the_renderer_and_can_repeat() -> None:
     env = make("metaworld-peg-insert", cameras=["first_person"], image_size=16)
     env.reset()
+    sim = env.sim
+    assert isinstance(sim, MetaWorldSim) and sim._renderer is not None  # reset rendered
     env.close()
-    env.close()
+    assert sim._renderer is None
+    env.close()  # a second close is harmless
 
 
 @pytest.mark.slow
