@@ -14,7 +14,7 @@ from pathlib import Path
 from actors.evaluator import EVAL_SEED_OFFSET, Evaluator, eval_row
 from actors.policy_server import LoadedPolicy, best_policy_file, load_policy
 from actors.video import VideoInfo
-from mvd.config import camera_set_name, train_cameras
+from mvd.config import camera_set_name, decisions_per_episode, train_cameras
 from mvd.export import Dtype, Provenance, code_commit, write_policy_dir
 from mvd.runlog import EVAL_COLUMNS, CsvLog
 from protocol.messages import EvalResult
@@ -142,6 +142,66 @@ def _recorder(
     return episode_done
 
 
+class _ProbeDoneError(Exception):
+    """Ends a probe's episode once its decisions are timed."""
+
+
+@dataclass(frozen=True)
+class OfflineCost:
+    """What `evaluate_offline` will cost, from a short probe on this machine."""
+
+    decisions: int
+    """Policy decisions in all (every set's episodes at their full length)."""
+    images: int
+    """Camera images the policy is given: one per camera of its set per decision."""
+    seconds: float
+    """Projected wall time at most (episodes that end early take less)."""
+    image_s: float
+    """Seconds per camera image, its env step and decision included (the probe's)."""
+    probed: int
+    """Decisions timed by the probe."""
+
+
+def offline_cost(
+    loaded: LoadedPolicy,
+    camera_sets: Sequence[tuple[str, ...]],
+    episodes: int,
+    *,
+    fail_schedule: str | None = None,
+    probe_decisions: int = 3,
+) -> OfflineCost:
+    """Time `probe_decisions` decisions (after one untimed, which warms the policy up) and the
+    env's construction on the set with the most cameras, then scale by camera images: a set's
+    decision costs its share of the probe's (rendering is most of it for the simulators), an
+    episode's reset one decision more, each set one construction. ~1 s for Panda Reach."""
+    decisions = decisions_per_episode(loaded.cfg)
+    probe = max(camera_sets, key=len)
+    t0 = time.monotonic()
+    ev = _evaluator(loaded, probe, fail_schedule)
+    make_s = time.monotonic() - t0
+    marks: list[float] = []
+
+    def mark() -> None:
+        marks.append(time.monotonic())
+        if len(marks) > probe_decisions or len(marks) >= decisions:
+            raise _ProbeDoneError
+
+    try:
+        ev.play(1, default_seed(loaded), on_step=mark)
+    except _ProbeDoneError:
+        pass
+    finally:
+        ev.close()
+    timed = len(marks) - 1
+    step_s = (marks[-1] - marks[0]) / timed if timed > 0 else 0.0
+    image_s = step_s / len(probe)
+    seconds = sum(make_s + episodes * (decisions + 1) * image_s * len(c) for c in camera_sets)
+    images = sum(len(c) for c in camera_sets) * episodes * decisions
+    return OfflineCost(
+        len(camera_sets) * episodes * decisions, images, seconds, image_s, max(timed, 0)
+    )
+
+
 def evaluate_offline(
     loaded: LoadedPolicy,
     camera_sets: Sequence[tuple[str, ...]],
@@ -219,10 +279,12 @@ def render_video(
 
 __all__ = [
     "OFFLINE_COLUMNS",
+    "OfflineCost",
     "SetProgress",
     "default_seed",
     "evaluate_offline",
     "export_policy",
+    "offline_cost",
     "render_video",
     "run_folder_of",
 ]

@@ -211,6 +211,13 @@ def duration(hours: float) -> str:
     return f"{max(1, round(hours * 60))} min"
 
 
+def wall_time(seconds: float) -> str:
+    """`duration` for a job of seconds: 8 s under 90 s, else 2 min, 5.4 h."""
+    if seconds < 90:
+        return f"{max(1, round(seconds))} s"
+    return duration(seconds / 3600)
+
+
 __all__ = [
     "Estimate",
     "cache_path",
@@ -219,4 +226,5 @@ __all__ = [
     "seconds_per_update",
     "total_line",
     "updates_of",
+    "wall_time",
 ]

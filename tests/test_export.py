@@ -14,14 +14,20 @@ from cluster_helpers import cli_here
 from rich.console import Console
 
 from actors.best_policy import offer_best
-from actors.offline import OFFLINE_COLUMNS, SetProgress, evaluate_offline, export_policy
+from actors.offline import (
+    OFFLINE_COLUMNS,
+    SetProgress,
+    evaluate_offline,
+    export_policy,
+    offline_cost,
+)
 from actors.policy_server import PolicyServer, load_policy
 from deploy.commands.evaluate import live_table
 from deploy.serial import run_serial
 from mvd import Policy, export
 from mvd.agents import make_agent
 from mvd.checkpoint import load_latest
-from mvd.config import RunConfig, preset
+from mvd.config import RunConfig, decisions_per_episode, preset
 from mvd.envs import make_from_config
 from mvd.export import (
     BEST_POLICY_FILE,
@@ -306,6 +312,7 @@ def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_pa
     assert "2 camera set(s) x 2 episodes of up to 20 env steps (80 env steps, 120 camera" in (
         r.stderr
     )
+    assert " s on this machine (" in r.stderr and "timed on 3 decisions just now" in r.stderr
     # not a terminal: a line per camera set as it ends, in the order evaluated
     ended = [ln.split(":")[0] for ln in r.stderr.splitlines() if " episodes, success " in ln]
     assert ended == ["all", "cam_b"], r.stderr
@@ -318,6 +325,20 @@ def test_evaluate_checkpoint_prints_the_table_and_writes_a_csv(run: Path, tmp_pa
     assert all(row["actions"] == "deterministic" for row in rows)
     live = cli_here("evaluate", "--run", "x", "--sampled")
     assert live.returncode == 2 and "--sampled is invalid here" in live.stderr
+
+
+def test_offline_cost_times_a_few_decisions_and_counts_what_the_evaluation_plays(
+    run: Path,
+) -> None:
+    loaded = load_policy(run, best=False)
+    sets = [CAMS, ("cam_b",)]
+    d = decisions_per_episode(loaded.cfg)
+    c = offline_cost(loaded, sets, 3)
+    assert (c.decisions, c.images, c.probed) == (2 * 3 * d, 3 * 3 * d, 3)
+    # each set's episodes cost their images, their resets and one construction of its env
+    assert c.image_s > 0 and c.seconds > c.images * c.image_s
+    more = offline_cost(loaded, sets, 3, probe_decisions=10 * d)  # more than an episode has
+    assert 1 <= more.probed <= d - 1
 
 
 def test_sampled_actions_are_seeded_and_differ_from_the_deterministic_ones(run: Path) -> None:

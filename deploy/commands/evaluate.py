@@ -31,7 +31,6 @@ from mvd.config import (
     ConfigError,
     RunConfig,
     camera_set_name,
-    decisions_per_episode,
     train_cameras,
 )
 from mvd.envs.specs import task_spec
@@ -247,16 +246,20 @@ def _evaluate_offline(
     schedule = offline_fail(fail, loaded.cfg)
     if schedule:
         o.check_fail_leaves_camera(schedule, *sets)
-    from actors.offline import evaluate_offline, run_folder_of
+    from actors.offline import evaluate_offline, offline_cost, run_folder_of
+    from deploy.cost import wall_time
 
     folder = run_folder_of(loaded) or (source if source.is_dir() else source.parent)
     out = csv or folder / "eval-offline.csv"
     n = episodes or loaded.cfg.evaluator.eval_episodes
     steps = task_spec(loaded.cfg.env.task).episode_steps
-    images = sum(len(c) for c in sets) * n * decisions_per_episode(loaded.cfg)  # one per decision
+    cost = offline_cost(loaded, sets, n, fail_schedule=schedule)
     err.print(
         f"evaluating {describe(loaded)}: {len(sets)} camera set(s) x {n} episodes of up to "
-        f"{steps} env steps ({len(sets) * n * steps:,} env steps, {images:,} camera images)",
+        f"{steps} env steps ({len(sets) * n * steps:,} env steps, {cost.images:,} camera "
+        f"images); up to {wall_time(cost.seconds)} on this machine ({cost.image_s * 1000:.0f} "
+        f"ms per camera image with its step and decision, timed on {cost.probed} decisions "
+        "just now)",
         markup=False,
     )
     run = functools.partial(
