@@ -17,6 +17,7 @@ from mvd.analysis.saliency import (
     draw_saliency,
     observe,
     raw_saliency,
+    saliency_cost,
     saliency_maps,
 )
 from mvd.checkpoint import list_checkpoints, load_checkpoint
@@ -93,6 +94,24 @@ def test_shared_only_has_no_private_map_and_vib_is_refused() -> None:
         saliency_maps(Policy(vib, spec, seed=0), obs)
 
 
+def test_saliency_cost_counts_every_encoder_pass_and_times_one_batch(
+    trained: tuple[RunConfig, Path],
+) -> None:
+    cfg, ckpt = trained
+    obs, spec = observe(cfg, steps=3, seed=0)
+    agent = agent_from_state(load_checkpoint(ckpt), cfg, spec)
+    dims = cfg.agent.feature_dim
+    # each camera's shared and private encoders, per representation dim (weighted) or action
+    # dim (direct), per IG step and noise sample
+    weighted = saliency_cost(agent, obs, ["cam_b"], ig_steps=4, nt_samples=2, probe_rows=8)
+    assert (weighted.passes, weighted.probed) == (1 * 2 * dims * 4 * 2, 8)
+    assert weighted.pass_s > 0 and weighted.seconds == weighted.passes * weighted.pass_s
+    direct = saliency_cost(agent, obs, mode="direct", ig_steps=4, nt_samples=2)
+    assert direct.passes == 2 * 2 * spec.action_dim * 4 * 2
+    with pytest.raises(ValueError, match="cam_z"):
+        saliency_cost(agent, obs, ["cam_z"])
+
+
 def test_cli_saliency(trained: tuple[RunConfig, Path], tmp_path: Path) -> None:
     _, ckpt = trained
     out = tmp_path / "s.png"
@@ -100,5 +119,6 @@ def test_cli_saliency(trained: tuple[RunConfig, Path], tmp_path: Path) -> None:
     done = cli_here("saliency", str(ckpt.parent.parent), *args)
     assert done.returncode == 0, done.stderr
     assert out.stat().st_size > 1000 and "cam_a: shared max" in done.stdout
+    assert " image passes through an encoder (forward and backward); about " in done.stderr
     bad = cli_here("saliency", str(ckpt), "--mode", "lime")
     assert bad.returncode == 2 and "--mode" in bad.stderr and "weighted" in bad.stderr

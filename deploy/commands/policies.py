@@ -389,11 +389,25 @@ def saliency(
         cfg = RunConfig.from_dict(load_config_file(saved))
     else:
         raise ConfigError(f"CHECKPOINT={str(path)!r} is invalid: no config in it or beside it")
-    from mvd.analysis.saliency import agent_from_state, draw_saliency, observe, raw_saliency
+    from deploy.cost import wall_time
+    from mvd.analysis.saliency import (
+        agent_from_state,
+        draw_saliency,
+        observe,
+        raw_saliency,
+        saliency_cost,
+    )
 
     obs, spec = observe(cfg, steps=steps, seed=seed)
     agent = agent_from_state(state, cfg, spec)
     try:
+        cost = saliency_cost(agent, obs, mode=mode, ig_steps=ig_steps, nt_samples=nt_samples)
+        err.print(
+            f"saliency of {path.name} ({mode}): {cost.passes:,} image passes through an encoder "
+            f"(forward and backward); about {wall_time(cost.seconds)} on this machine "
+            f"({cost.pass_s * 1000:.2f} ms a pass, timed on {cost.probed} just now)",
+            markup=False,
+        )
         raw = raw_saliency(
             agent,
             obs,

@@ -6,6 +6,7 @@ The design in full: docs/design/mvd.analysis.saliency.md.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from typing import Any, Literal, NamedTuple
@@ -107,10 +108,7 @@ def raw_saliency(
         raise ValueError(f"mode={mode!r} is invalid: allowed one of {', '.join(MODES)}")
     parts = _parts(model)
     spec = parts.spec
-    cams = list(spec.cameras if cameras is None else cameras)
-    unknown = [c for c in cams if c not in spec.cameras or c not in obs]
-    if unknown:
-        raise ValueError(f"camera(s) {unknown} not in the policy's cameras {spec.cameras} and obs")
+    cams = _cameras(parts, obs, cameras)
     device = next(parts.actor.parameters()).device
     proprio_1P = None
     if spec.proprio_dim:
@@ -136,6 +134,63 @@ def raw_saliency(
                 None if private is None else private.double().cpu().numpy(),
             )
     return out
+
+
+def _cameras(
+    parts: _Parts, obs: Mapping[str, np.ndarray], cameras: Sequence[str] | None
+) -> list[str]:
+    spec = parts.spec
+    cams = list(spec.cameras if cameras is None else cameras)
+    unknown = [c for c in cams if c not in spec.cameras or c not in obs]
+    if unknown:
+        raise ValueError(f"camera(s) {unknown} not in the policy's cameras {spec.cameras} and obs")
+    return cams
+
+
+class SaliencyCost(NamedTuple):
+    """What `raw_saliency` will cost, from a probe on this machine."""
+
+    passes: int
+    """Image rows through an encoder, forward and backward (the policy MLP's left out)."""
+    seconds: float
+    pass_s: float
+    """Seconds per pass, as the probe timed them."""
+    probed: int
+    """Rows the probe timed (one batch, after an untimed one)."""
+
+
+def saliency_cost(
+    model: Agent | Policy,
+    obs: Mapping[str, np.ndarray],
+    cameras: Sequence[str] | None = None,
+    *,
+    mode: Mode = "weighted",
+    ig_steps: int = 32,
+    nt_samples: int = 5,
+    probe_rows: int = 128,
+) -> SaliencyCost:
+    """Count `raw_saliency`'s encoder passes (per camera and representation: each of its D
+    dims, 'direct': each action dim, x IG steps x noise samples) and time them: one encoder's
+    forward and backward on `probe_rows` copies of the first camera's image. ~0.1-1 s."""
+    if mode not in MODES:
+        raise ValueError(f"mode={mode!r} is invalid: allowed one of {', '.join(MODES)}")
+    parts = _parts(model)
+    cams = _cameras(parts, obs, cameras)
+    encoders = [e for e in (parts.shared, parts.private) if e is not None]
+    device = next(parts.actor.parameters()).device
+    img = torch.as_tensor(np.asarray(obs[cams[0]]).copy(), device=device).float().unsqueeze(0)
+    with torch.no_grad():
+        dims = int(parts.shared(img).shape[1])
+    targets = dims if mode == "weighted" else parts.spec.action_dim
+    passes = len(cams) * len(encoders) * targets * ig_steps * nt_samples
+    x = img.expand(probe_rows, *img.shape[1:]).clone().requires_grad_(True)
+    took = 0.0
+    for _ in range(2):  # the first warms the kernels up
+        t0 = time.perf_counter()
+        parts.shared(x).sum().backward()
+        took = time.perf_counter() - t0
+    pass_s = took / probe_rows
+    return SaliencyCost(passes, passes * pass_s, pass_s, probe_rows)
 
 
 def _camera_saliency(
@@ -361,6 +416,7 @@ __all__ = [
     "MODES",
     "SCALES",
     "Mode",
+    "SaliencyCost",
     "SaliencyMap",
     "Scale",
     "agent_from_state",
@@ -368,5 +424,6 @@ __all__ = [
     "normalise",
     "observe",
     "raw_saliency",
+    "saliency_cost",
     "saliency_maps",
 ]
