@@ -104,11 +104,8 @@ def raw_saliency(
     seed: int = 0,
 ) -> dict[str, SaliencyMap]:
     """Unnormalised (H, W) saliency of each camera (see the module docstring)."""
-    if mode not in MODES:
-        raise ValueError(f"mode={mode!r} is invalid: allowed one of {', '.join(MODES)}")
-    parts = _parts(model)
+    parts, cams = _checked(model, obs, cameras, mode)
     spec = parts.spec
-    cams = _cameras(parts, obs, cameras)
     device = next(parts.actor.parameters()).device
     proprio_1P = None
     if spec.proprio_dim:
@@ -136,15 +133,22 @@ def raw_saliency(
     return out
 
 
-def _cameras(
-    parts: _Parts, obs: Mapping[str, np.ndarray], cameras: Sequence[str] | None
-) -> list[str]:
+def _checked(
+    model: Agent | Policy,
+    obs: Mapping[str, np.ndarray],
+    cameras: Sequence[str] | None,
+    mode: str,
+) -> tuple[_Parts, list[str]]:
+    """The model's parts and the cameras to map, or ValueError naming what is wrong."""
+    if mode not in MODES:
+        raise ValueError(f"mode={mode!r} is invalid: allowed one of {', '.join(MODES)}")
+    parts = _parts(model)
     spec = parts.spec
     cams = list(spec.cameras if cameras is None else cameras)
     unknown = [c for c in cams if c not in spec.cameras or c not in obs]
     if unknown:
         raise ValueError(f"camera(s) {unknown} not in the policy's cameras {spec.cameras} and obs")
-    return cams
+    return parts, cams
 
 
 class SaliencyCost(NamedTuple):
@@ -172,10 +176,7 @@ def saliency_cost(
     """Count `raw_saliency`'s encoder passes (per camera and representation: each of its D
     dims, 'direct': each action dim, x IG steps x noise samples) and time them: one encoder's
     forward and backward on `probe_rows` copies of the first camera's image. ~0.1-1 s."""
-    if mode not in MODES:
-        raise ValueError(f"mode={mode!r} is invalid: allowed one of {', '.join(MODES)}")
-    parts = _parts(model)
-    cams = _cameras(parts, obs, cameras)
+    parts, cams = _checked(model, obs, cameras, mode)
     encoders = [e for e in (parts.shared, parts.private) if e is not None]
     device = next(parts.actor.parameters()).device
     img = torch.as_tensor(np.asarray(obs[cams[0]]).copy(), device=device).float().unsqueeze(0)
