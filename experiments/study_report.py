@@ -6,7 +6,7 @@ The design in full: docs/design/experiments.study_report.md.
 from __future__ import annotations
 
 import shutil
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -21,6 +21,7 @@ from experiments.study_carry import (
 )
 from experiments.study_claims import FAILS, SUCCEEDS, TableRow, check_claims, claims_markdown
 from experiments.study_pace import MeasuredPaces, measured_paces, pace_of, where_measured
+from experiments.study_saliency import SaliencyRecord, saliency_markdown, update_saliency
 from experiments.study_state import (
     STATE_FILE,
     StudyState,
@@ -165,6 +166,8 @@ class Report:
     """Where the study stands: each run's steps, latest evaluation and projected end."""
     carries: list[str] = field(default_factory=list)
     """What happened to the runs' carries (results/<study>/carry/): a line each."""
+    saliency: list[SaliencyRecord] = field(default_factory=list)
+    """The MVD runs' representation analyses (results/<study>/saliency/)."""
 
 
 def claims_markers(study: Study) -> tuple[str, str]:
@@ -288,7 +291,16 @@ def _carries(study: Study, state: StudyState, state_dir: Path, out: Path) -> lis
     return lines
 
 
-def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
+def write_report(
+    study: Study,
+    *,
+    state_dir: Path,
+    results_dir: Path,
+    saliency: bool = False,
+    say: Callable[[str], None] = print,
+) -> Report:
+    """`saliency`: analyse the MVD runs whose newest weights are newer than their analysis
+    (experiments/study_saliency.py); without it the stored analyses are shown as they are."""
     state_dir = state_dir.expanduser()
     state = own = load_state(state_dir)
     source = f"the state in {state_dir}"
@@ -326,6 +338,7 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
             results_dir / LEARNING_FIGURE,
         )
     rows = success_table(data, task)
+    analyses = update_saliency(study, state, state_dir, results_dir, compute=saliency, say=say)
     claims = claims_table(study, state, rows, extension_rows(study, state, results_dir / "runs"))
     write_json(results_dir / STATE_FILE, state.to_dict())
     paces = measured_paces(study, state, state_dir, results_dir)
@@ -343,9 +356,10 @@ def write_report(study: Study, *, state_dir: Path, results_dir: Path) -> Report:
         learning=learning,
         runs_dir=state_dir / "runs" if own else None,
         progress=progress,
+        saliency=analyses,
     )
     (results_dir / "README.md").write_text(text)
-    return Report(results_dir, figure, rows, source, claims, progress, carries)
+    return Report(results_dir, figure, rows, source, claims, progress, carries, analyses)
 
 
 @dataclass(frozen=True)
@@ -784,6 +798,7 @@ def readme(
     learning: Mapping[str, Mapping[str, Series]] | None = None,
     runs_dir: Path | None = None,
     progress: Sequence[str] = (),
+    saliency: Sequence[SaliencyRecord] = (),
 ) -> str:
     task = PRESETS[study.preset]["env"]["task"]
     columns = data.columns(task) if data.curves else []
@@ -864,6 +879,7 @@ def readme(
     if results_dir is not None:
         lines += _training_markdown(study, results_dir)
     lines += _learning_markdown(learning or {}, task)
+    lines += saliency_markdown(saliency)
     wall = sum(seconds_between(s["start"], s["end"]) for s in state.slices if s.get("end"))
     lines += [f"## Runs ({len(state.slices)} slice(s), {_duration(wall)} in all)", ""]
     lines += [*_runs_markdown(study, state, results_dir), ""]

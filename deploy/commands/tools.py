@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -309,10 +310,20 @@ def study_report(
             show_default=False,
         ),
     ] = None,
+    saliency: Annotated[
+        bool,
+        typer.Option(
+            "--saliency",
+            help="Also map the policy saliency (the paper's appendix) of each MVD run whose "
+            "newest checkpoint is newer than its map: ~30 s per run at 32 px on 2 cores, ~4 min "
+            "at 84 px. Without it the maps already made are shown.",
+        ),
+    ] = False,
 ) -> None:
     """Write results/<name>/: each run's eval.csv and progress.csv, the figure in the paper's
     layout and a README.md with the success table, the runs, commits and code versions."""
     from experiments.study_report import claims_span, replace_claims, write_report
+    from experiments.study_saliency import saliency_claim
 
     study, state, results = _study_dirs(study_file, state_dir, results_dir)
     text = ""
@@ -324,9 +335,13 @@ def study_report(
             claims_span(text, study)
         except ConfigError as e:
             raise ConfigError(f"--readme={str(readme)!r} is invalid: {e}") from None
-    report = write_report(study, state_dir=state, results_dir=results)
+    report = write_report(study, state_dir=state, results_dir=results, saliency=saliency)
     if readme is not None:
-        readme.write_text(replace_claims(text, study, [*report.claims, "", *report.progress]))
+        link = os.path.relpath(results / "README.md", readme.resolve().parent)
+        reading = saliency_claim(report.saliency, link)
+        extra = [reading, ""] if reading else []
+        table = [*report.claims, "", *extra, *report.progress]
+        readme.write_text(replace_claims(text, study, table))
         print(f"wrote the claims table and where the study stands into {readme}")
     for r in report.rows:
         cells = ", ".join(f"{c} {m:.2f}±{s:.2f}" for c, (m, s) in r.values.items())
