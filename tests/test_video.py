@@ -145,6 +145,7 @@ def test_mvd_cluster_video_renders_one_episode(exported: Path, tmp_path: Path) -
     assert r.returncode == 0, r.stderr
     frames, (w, h), _ = read_video(out)
     assert len(frames) == 21 and f"{len(frames)} frames {w}x{h}" in r.stdout
+    assert "one episode of up to 20 env steps, 2 camera(s) drawn per step" in r.stderr
     v = EpisodeVideo(("cam_a", "cam_b"), 16, title="")
     assert (w, h) == (v.width, v.height)
     x_b, top = 8 + v.side + 8, 26
@@ -168,6 +169,7 @@ def test_an_onlooker_camera_is_drawn_but_never_given_to_the_policy(
         "--out", str(watched),
     )  # fmt: skip
     assert a.returncode == 0 and w.returncode == 0, a.stderr + w.stderr
+    assert "1 camera(s) drawn per step" in a.stderr and "2 camera(s) drawn" in w.stderr
     assert a.stdout.split("cameras cam_a: ")[1] == w.stdout.split("cameras cam_a: ")[1]
     frames, (width, _), _ = read_video(watched)
     assert width == EpisodeVideo(("cam_a", "cam_b"), 16, title="").width

@@ -20,6 +20,7 @@ from deploy.commands.common import (
     open_role_transport,
 )
 from mvd.config import ConfigError, RunConfig
+from mvd.envs.specs import task_spec
 
 if TYPE_CHECKING:
     from actors.policy_server import LoadedPolicy
@@ -311,6 +312,13 @@ def video(
     watchers = check_onlookers(onlooker, loaded.cfg, cams)
     from actors.offline import render_video
 
+    drawn = len(cams) + len(watchers)
+    err.print(
+        f"filming {describe(loaded)}: one episode of up to "
+        f"{task_spec(loaded.cfg.env.task).episode_steps} env steps, {drawn} camera(s) drawn "
+        "per step",
+        markup=False,
+    )
     info, r = render_video(loaded, cams, out, seed=seed, fail_schedule=schedule, onlookers=watchers)
     print(
         f"wrote {info.path}: {info.frames} frames {info.size[0]}x{info.size[1]} at {info.fps} "
