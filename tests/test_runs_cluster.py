@@ -112,6 +112,11 @@ def test_two_runs_at_once_without_listen_then_refusals_and_a_resume(tmp_path: Pa
         )
         assert ev.returncode == 0, ev.stdout + ev.stderr
         assert "cam_b: env step" in ev.stdout
+        # what it will do, before it joins
+        assert "as eval-cam_b-joined" in ev.stderr and "1 episodes of up to 20 env steps on 1 " in (
+            ev.stderr
+        )
+        assert "camera(s) once" in ev.stderr
         joined = [
             r["evaluator"] for r in rows(runs / "a" / "eval.csv") if "joined" in r["evaluator"]
         ]

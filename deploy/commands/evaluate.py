@@ -149,6 +149,13 @@ def evaluate(
     # A joined evaluator has an id of its own: its rows never pass for (or overwrite) those of
     # the run's evaluator of the same camera set.
     name = f"eval-{camera_set_name(cams, train_cameras(cfg))}-joined{os.getpid()}"
+    ev = cfg.evaluator
+    err.print(
+        f"joining run {cfg.run_id} as {name}: {ev.eval_episodes} episodes of up to "
+        f"{task_spec(cfg.env.task).episode_steps} env steps on {len(cams)} camera(s) "
+        + (f"every {ev.eval_every:,} env steps until the run ends" if follow else "once"),
+        markup=False,
+    )
     results = run_role_command(
         cfg,
         "evaluator",
