@@ -103,11 +103,17 @@ def analyse(
 ) -> SaliencyRecord:
     """Map the checkpoint `state` on each observation (`mvd-cluster saliency`'s weighted maps,
     its defaults) and write its record and the first observation's figure into `out`."""
-    from mvd.analysis.saliency import agent_from_state, draw_saliency, observe, raw_saliency
-    from mvd.config import RunConfig, load_config_file
+    from mvd.analysis.saliency import (
+        agent_from_state,
+        checkpoint_config,
+        draw_saliency,
+        observe,
+        raw_saliency,
+    )
 
-    raw_cfg = state.get("config") or load_config_file(config_dir / "config.json")
-    cfg = RunConfig.from_dict(raw_cfg)
+    cfg = checkpoint_config(state, config_dir / "config.json")
+    if cfg is None:
+        raise ValueError(f"{run_id}: no config in its checkpoint or in {config_dir}")
     shared: dict[str, list[float]] = {}
     private: dict[str, list[float]] = {}
     figure = f"{run_id}.png"
@@ -143,11 +149,7 @@ def analyse(
 
 def analysed_runs(study: Study) -> list[str]:
     """The study's runs of `METHODS`, in schedule order."""
-    seen: dict[str, None] = {}
-    for e in entries(study):
-        if e.method in METHODS:
-            seen.setdefault(e.run_id)
-    return list(seen)
+    return [e.run_id for e in entries(study) if not e.extension and e.method in METHODS]
 
 
 def update_saliency(

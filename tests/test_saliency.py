@@ -106,6 +106,8 @@ def test_saliency_cost_counts_every_encoder_pass_and_times_one_batch(
     weighted = saliency_cost(agent, obs, ["cam_b"], ig_steps=4, nt_samples=2, probe_rows=8)
     assert (weighted.passes, weighted.probed) == (1 * 2 * dims * 4 * 2, 8)
     assert weighted.pass_s > 0 and weighted.seconds == weighted.passes * weighted.pass_s
+    encoder = agent.state.encoders["shared"]
+    assert all(p.grad is None for p in encoder.parameters())  # the probe leaves no gradients
     direct = saliency_cost(agent, obs, mode="direct", ig_steps=4, nt_samples=2)
     assert direct.passes == 2 * 2 * spec.action_dim * 4 * 2
     with pytest.raises(ValueError, match="cam_z"):

@@ -379,7 +379,6 @@ def saliency(
     if out.suffix not in (".png", ".pdf", ".svg"):
         raise ConfigError(f"--out={str(out)!r} is invalid: allowed a file ending .png, .pdf, .svg")
     from mvd.checkpoint import CheckpointError, find_checkpoint
-    from mvd.config import load_config_file
 
     if not checkpoint.exists():
         raise ConfigError(
@@ -390,21 +389,19 @@ def saliency(
     except CheckpointError as e:
         err.print(f"mvd-cluster saliency: {e}", markup=False)
         raise typer.Exit(1) from None
-    saved = path.parent.parent / "config.json"
-    if "config" in state:
-        cfg = RunConfig.from_dict(state["config"])
-    elif saved.is_file():
-        cfg = RunConfig.from_dict(load_config_file(saved))
-    else:
-        raise ConfigError(f"CHECKPOINT={str(path)!r} is invalid: no config in it or beside it")
     from deploy.cost import wall_time
     from mvd.analysis.saliency import (
         agent_from_state,
+        checkpoint_config,
         draw_saliency,
         observe,
         raw_saliency,
         saliency_cost,
     )
+
+    cfg = checkpoint_config(state, path.parent.parent / "config.json")
+    if cfg is None:
+        raise ConfigError(f"CHECKPOINT={str(path)!r} is invalid: no config in it or beside it")
 
     obs, spec = observe(cfg, steps=steps, seed=seed)
     agent = agent_from_state(state, cfg, spec)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -188,7 +189,8 @@ def saliency_cost(
     took = 0.0
     for _ in range(2):  # the first warms the kernels up
         t0 = time.perf_counter()
-        parts.shared(x).sum().backward()
+        # gradients to the pixels only, as captum takes them: no parameter's .grad is touched
+        torch.autograd.grad(parts.shared(x).sum(), x)
         took = time.perf_counter() - t0
     pass_s = took / probe_rows
     return SaliencyCost(passes, passes * pass_s, pass_s, probe_rows)
@@ -293,6 +295,19 @@ def saliency_maps(
 
 
 # -- from a checkpoint ---------------------------------------------------------------------------
+
+
+def checkpoint_config(state: Mapping[str, object], config_json: Path) -> RunConfig | None:
+    """The run config a learner checkpoint was written under: its own copy, else the run's
+    `config_json` beside it (None: neither)."""
+    from mvd.config import load_config_file
+
+    saved = state.get("config")
+    if isinstance(saved, dict):
+        return RunConfig.from_dict(saved)
+    if config_json.is_file():
+        return RunConfig.from_dict(load_config_file(config_json))
+    return None
 
 
 def agent_from_state(state: Mapping[str, object], cfg: RunConfig, spec: ObsSpec) -> Agent:
@@ -421,6 +436,7 @@ __all__ = [
     "SaliencyMap",
     "Scale",
     "agent_from_state",
+    "checkpoint_config",
     "draw_saliency",
     "normalise",
     "observe",
